@@ -1,0 +1,113 @@
+"""Safe file output: files are written whole or not at all, and never overwritten silently.
+
+Every writer in the package goes through :func:`atomic_write_bytes` (a temporary file in the
+target folder, then ``os.replace``), and refuses an existing target unless
+``overwrite=True``.  Arrays are loaded with ``allow_pickle=False``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "save_npz", "load_npz", "FileFormatError"]
+
+
+class FileFormatError(ValueError):
+    """A file is not of the expected format (wrong kind, version, keys or shapes)."""
+
+
+def _check_target(path: Path, overwrite: bool) -> Path:
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (or --force) to replace it")
+    if path.exists() and path.is_dir():
+        raise IsADirectoryError(f"{path} is a directory")
+    if not path.parent.exists():
+        raise FileNotFoundError(f"folder {path.parent} does not exist")
+    return path
+
+
+def atomic_write_bytes(path, data: bytes, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file + rename)."""
+    path = _check_target(Path(path), overwrite)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if not overwrite and path.exists():  # appeared meanwhile
+            raise FileExistsError(f"{path} exists; pass overwrite=True (or --force) to replace it")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path, text: str, *, overwrite: bool = False) -> Path:
+    """Write UTF-8 text atomically; see :func:`atomic_write_bytes`."""
+    return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
+
+
+def save_npz(path, kind: str, version: int, arrays: dict, metadata: dict, *, overwrite: bool = False) -> Path:
+    """Save ``arrays`` with a format tag and JSON metadata to an ``.npz`` (no pickle)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        raise ValueError(f"{path}: the file name must end in .npz")
+    buf = io.BytesIO()
+    payload = {k: np.asarray(v) for k, v in arrays.items()}
+    for k, v in payload.items():
+        if v.dtype == object:
+            raise TypeError(f"array {k!r} has dtype object, which would need pickle")
+    np.savez_compressed(buf, format=np.array(kind), version=np.array(int(version)),
+                        metadata=np.array(json.dumps(metadata, sort_keys=True, default=_json_default)), **payload)
+    return atomic_write_bytes(path, buf.getvalue(), overwrite=overwrite)
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"metadata value of type {type(obj).__name__} is not JSON-serializable")
+
+
+def load_npz(path, kind: str, max_version: int, required: tuple) -> tuple[dict, dict, int]:
+    """Load an ``.npz`` written by :func:`save_npz`; returns (arrays, metadata, version).
+
+    Raises FileNotFoundError for a missing file and :class:`FileFormatError` naming the
+    problem for anything else (not an npz, another kind, a newer version, missing keys).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except Exception as exc:  # zipfile.BadZipFile, ValueError (pickled content), OSError ...
+        raise FileFormatError(f"{path}: not a readable .npz file ({type(exc).__name__}: {exc})") from exc
+    found = str(data.get("format", np.array("<none>")))
+    if found != kind:
+        raise FileFormatError(f"{path}: expected a {kind!r} file, found format {found!r}")
+    version = int(data.get("version", np.array(-1)))
+    if not 1 <= version <= max_version:
+        raise FileFormatError(f"{path}: {kind} format version {version} is not supported (<= {max_version})")
+    missing = [k for k in required if k not in data]
+    if missing:
+        raise FileFormatError(f"{path}: missing arrays {missing}")
+    try:
+        metadata = json.loads(str(data.get("metadata", np.array("{}"))))
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(f"{path}: metadata is not valid JSON ({exc})") from exc
+    arrays = {k: v for k, v in data.items() if k not in ("format", "version", "metadata")}
+    return arrays, metadata, version

@@ -1,0 +1,484 @@
+"""The vehicle: URDF -> Pinocchio model + hydrodynamic parameters + limits; state layout.
+
+State layout (see also the README)
+----------------------------------
+``q`` (nq = 9), Pinocchio order::
+
+    q = [p_WB (3) | quaternion of R_WB as (x, y, z, w) (4) | psi | phi]
+
+``v`` (nv = 8)::
+
+    v = [v_B (3) | w_B (3) | psi_dot | phi_dot]
+
+``v_B`` and ``w_B`` are the hull's linear and angular velocity in hull (body) axes, i.e.
+Pinocchio's free-flyer velocity and Fossen's ``nu``.  ``x = [q; v]`` (nx = 17), tangent
+vectors ``dx = [dq; dv]`` (ndx = 16).  Input ``u = (f, tau_psi, tau_phi)``: thrust [N]
+along the thruster's +x axis, torques [N m] on the two thruster joints.
+
+Frames: world W z up, gravity (0, 0, -g); hull frame B x forward, y left, z up (FLU),
+origin at the hull's centre of origin.
+
+Thruster sign conventions
+-------------------------
+The pivot sits behind the hull origin (x = -1.325 m).  ``thruster_yaw`` turns about hull +z,
+``thruster_pitch`` about the yawed +y axis; the thrust direction in hull axes is
+``(cos phi cos psi, cos phi sin psi, -sin phi)``.  Hence with ``f > 0``:
+
+* ``psi = phi = 0``: the vehicle is pushed forward (+x).
+* ``psi > 0``: the stern is pushed left, the nose turns right (negative yaw moment).
+* ``phi > 0``: the stern is pushed down, the nose pitches up (negative moment about +y).
+
+The tangent chart (the only one in this package)
+------------------------------------------------
+``integrate(x, dx)`` is ``pinocchio.integrate`` on ``q`` (the SE(3) exponential on the
+free flyer, right/body-frame perturbation: ``M_WB -> M_WB Exp6(dq[:6])``; Euclidean on the
+joint angles) and plain addition on ``v``.  ``difference(x0, x1)`` is its inverse
+(``pinocchio.difference``, ``log6(M0^-1 M1)``).  The planner, the linearization, TVLQR,
+the MPC and the tests all use these two functions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from . import dynamics as _dyn
+from .hydro import HydroParams
+
+__all__ = ["Vehicle", "VehicleLimits", "load_vehicle", "default_urdf_path", "parse_hydrodynamics"]
+
+QUAT_TOL = 1e-6  # accepted deviation of |quaternion| from 1
+
+
+def _check_finite(arr: np.ndarray, name: str) -> None:
+    # a dot product is the cheapest finiteness test on small arrays (NaN and inf propagate)
+    if not math.isfinite(arr @ arr):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        raise ValueError(f"{name} has non-finite entries at indices {bad.tolist()}: {arr}")
+
+
+def default_urdf_path() -> Path:
+    """Path of the packaged ``deepleng.urdf`` (works for editable and normal installs)."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "data" / "deepleng.urdf", here.parent / "urdf" / "deepleng.urdf"):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError("the packaged deepleng.urdf was not found next to deepleng_ctrl")
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleLimits:
+    """Actuator limits (SI units, radians).
+
+    Attributes
+    ----------
+    thrust : (min, max) thrust [N].
+    angle_lower, angle_upper : (2,) thruster (psi, phi) angle bounds [rad].
+    rate : (2,) thruster angle rate bounds |psi_dot|, |phi_dot| [rad/s].
+    torque : (2,) joint torque bounds |tau_psi|, |tau_phi| [N m].
+    """
+
+    thrust: tuple
+    angle_lower: np.ndarray
+    angle_upper: np.ndarray
+    rate: np.ndarray
+    torque: np.ndarray
+
+    @property
+    def u_lower(self) -> np.ndarray:
+        """(3,) lower input bounds (f, tau_psi, tau_phi)."""
+        return np.array([self.thrust[0], -self.torque[0], -self.torque[1]])
+
+    @property
+    def u_upper(self) -> np.ndarray:
+        """(3,) upper input bounds (f, tau_psi, tau_phi)."""
+        return np.array([self.thrust[1], self.torque[0], self.torque[1]])
+
+    def replace(self, *, thrust=None, angle_lower=None, angle_upper=None, rate=None, torque=None):
+        """A copy with some limits changed."""
+        return VehicleLimits(
+            thrust=tuple(float(t) for t in (self.thrust if thrust is None else thrust)),
+            angle_lower=np.asarray(self.angle_lower if angle_lower is None else angle_lower, float),
+            angle_upper=np.asarray(self.angle_upper if angle_upper is None else angle_upper, float),
+            rate=np.asarray(self.rate if rate is None else rate, float),
+            torque=np.asarray(self.torque if torque is None else torque, float),
+        )
+
+
+def _floats(text: str | None, n: int | None, what: str) -> np.ndarray:
+    if text is None:
+        raise ValueError(f"<hydrodynamics>: missing {what}")
+    try:
+        vals = np.array([float(t) for t in text.replace(",", " ").split()], dtype=float)
+    except ValueError as exc:
+        raise ValueError(f"<hydrodynamics>: {what} is not a list of numbers: {text!r}") from exc
+    if n is not None and vals.size != n:
+        raise ValueError(f"<hydrodynamics>: {what} needs {n} numbers, got {vals.size}: {text!r}")
+    if not np.all(np.isfinite(vals)):
+        raise ValueError(f"<hydrodynamics>: {what} has non-finite numbers: {text!r}")
+    return vals
+
+
+def _matrix_element(root: ET.Element, tag: str, allow_matrix: bool) -> np.ndarray:
+    el = root.find(tag)
+    if el is None:
+        raise ValueError(f"<hydrodynamics>: missing <{tag}> element")
+    diag, matrix = el.get("diag"), el.get("matrix")
+    if (diag is None) == (matrix is None):
+        raise ValueError(f"<hydrodynamics>: <{tag}> needs exactly one of diag=\"...\" (6 numbers)"
+                         + (" or matrix=\"...\" (36 numbers, row-major)" if allow_matrix else ""))
+    if matrix is not None:
+        if not allow_matrix:
+            raise ValueError(f"<hydrodynamics>: <{tag}> takes diag=\"...\" only")
+        return _floats(matrix, 36, f"<{tag} matrix>").reshape(6, 6)
+    return _floats(diag, 6, f"<{tag} diag>")
+
+
+def parse_hydrodynamics(robot: ET.Element, gravity: float) -> HydroParams:
+    """Read the ``<hydrodynamics>`` extension element of a parsed URDF ``<robot>``."""
+    els = robot.findall("hydrodynamics")
+    if not els:
+        raise ValueError("URDF has no <hydrodynamics> element (see urdf/deepleng.urdf for the form)")
+    if len(els) > 1:
+        raise ValueError(f"URDF has {len(els)} <hydrodynamics> elements; exactly one is supported")
+    el = els[0]
+    link = el.get("link")
+    if not link:
+        raise ValueError("<hydrodynamics>: missing link=\"...\" attribute")
+    cob = el.find("center_of_buoyancy")
+    r_b = _floats(cob.get("xyz") if cob is not None else None, 3, "<center_of_buoyancy xyz>")
+    return HydroParams(
+        link=link,
+        fluid_density=float(_floats(el.get("fluid_density"), 1, "fluid_density attribute")[0]),
+        volume=float(_floats(el.get("volume"), 1, "volume attribute")[0]),
+        center_of_buoyancy=r_b,
+        added_mass=_matrix_element(el, "added_mass", True),
+        linear_damping=_matrix_element(el, "linear_damping", True),
+        quadratic_damping=_matrix_element(el, "quadratic_damping", False),
+        gravity=gravity,
+    )
+
+
+def _parse_thruster(robot: ET.Element):
+    el = robot.find("thruster")
+    if el is None:
+        raise ValueError("URDF has no <thruster link=... min_thrust=... max_thrust=...> element")
+    link = el.get("link")
+    if not link:
+        raise ValueError("<thruster>: missing link=\"...\" attribute")
+    lo = float(_floats(el.get("min_thrust"), 1, "<thruster min_thrust>")[0])
+    hi = float(_floats(el.get("max_thrust"), 1, "<thruster max_thrust>")[0])
+    if not lo < hi:
+        raise ValueError(f"<thruster>: min_thrust {lo} must be below max_thrust {hi}")
+    return link, (lo, hi)
+
+
+def load_vehicle(path: str | Path | None = None) -> "Vehicle":
+    """Load a vehicle from a URDF with the ``<hydrodynamics>`` and ``<thruster>`` extensions.
+
+    Parameters
+    ----------
+    path : URDF file; ``None`` loads the packaged ``urdf/deepleng.urdf``.
+
+    Raises
+    ------
+    FileNotFoundError if the file does not exist; ValueError if the URDF is malformed,
+    misses a parameter, names a link that does not exist, or lacks the expected joints.
+    """
+    path = default_urdf_path() if path is None else Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"URDF file not found: {path}")
+    text = path.read_text()
+    return Vehicle.from_urdf_string(text, source=str(path))
+
+
+class Vehicle:
+    """A DeepLeng-like AUV: Pinocchio multibody model plus Fossen hydrodynamics.
+
+    Create with :func:`load_vehicle`.  All arrays are SI, radians, shapes as in the module
+    docstring; ``current`` arguments are a constant world-frame water velocity (3,) [m/s]
+    or ``None``.  Methods validate their inputs and raise ``ValueError`` naming the problem.
+
+    Attributes
+    ----------
+    model : pinocchio.Model (free-flyer root ``root_joint``, joints ``thruster_yaw``,
+        ``thruster_pitch``).
+    hydro : HydroParams of the hull.
+    limits : VehicleLimits.
+    nq, nv, nx, ndx, nu : 9, 8, 17, 16, 3.
+    """
+
+    nq, nv, nx, ndx, nu = 9, 8, 17, 16, 3
+
+    def __init__(self, model: pin.Model, hydro: HydroParams, thruster_frame: str, limits: VehicleLimits,
+                 *, urdf_text: str = "", source: str = "<memory>"):
+        self.model = model
+        self.data = model.createData()
+        self.hydro = hydro
+        self.limits = limits
+        self.urdf_text = urdf_text
+        self.source = source
+        self.urdf_sha256 = hashlib.sha256(urdf_text.encode()).hexdigest()
+        if model.nq != self.nq or model.nv != self.nv:
+            raise ValueError(f"expected a free-flyer with two thruster joints (nq=9, nv=8), got nq={model.nq}, "
+                             f"nv={model.nv}")
+        for name in ("thruster_yaw", "thruster_pitch"):
+            if not model.existJointName(name):
+                raise ValueError(f"URDF has no joint named {name!r}")
+        if not model.existFrame(hydro.link):
+            raise ValueError(f"<hydrodynamics link={hydro.link!r}>: no such link in the URDF")
+        if model.frames[model.getFrameId(hydro.link)].parentJoint != 1:
+            raise ValueError(f"<hydrodynamics link={hydro.link!r}> must be the free-flyer root link")
+        if not model.existFrame(thruster_frame):
+            raise ValueError(f"<thruster link={thruster_frame!r}>: no such link in the URDF")
+        self.thruster_frame = thruster_frame
+        self.thruster_frame_id = model.getFrameId(thruster_frame)
+        frame = model.frames[self.thruster_frame_id]
+        self._thrust_joint = frame.parentJoint
+        # unit thrust (+x of the thruster frame, through its origin) in its joint's frame
+        self._thrust_unit = frame.placement.act(pin.Force(np.array([1.0, 0.0, 0.0]), np.zeros(3)))
+        self._fext = pin.StdVec_Force()
+        for _ in range(model.njoints):
+            self._fext.append(pin.Force.Zero())
+        self._zero_v = np.zeros(self.nv)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_urdf_string(cls, text: str, source: str = "<string>") -> "Vehicle":
+        """Build a vehicle from URDF text (see :func:`load_vehicle`)."""
+        try:
+            robot = ET.fromstring(text)
+        except ET.ParseError as exc:
+            raise ValueError(f"{source}: malformed URDF (XML error: {exc})") from exc
+        if robot.tag != "robot":
+            raise ValueError(f"{source}: not a URDF: the root element is <{robot.tag}>, expected <robot>")
+        try:
+            model = pin.buildModelFromXML(text, pin.JointModelFreeFlyer())
+        except Exception as exc:  # pinocchio raises RuntimeError/ValueError from urdfdom
+            raise ValueError(f"{source}: Pinocchio could not build a model from the URDF: {exc}") from exc
+        gravity = float(np.linalg.norm(model.gravity.linear))
+        try:
+            hydro = parse_hydrodynamics(robot, gravity)
+            thruster_link, thrust = _parse_thruster(robot)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from exc
+        ids = [model.getJointId(n) for n in ("thruster_yaw", "thruster_pitch")]
+        if any(i >= model.njoints for i in ids):
+            raise ValueError(f"{source}: URDF needs revolute joints 'thruster_yaw' and 'thruster_pitch'")
+        iq = [model.idx_qs[i] for i in ids]
+        iv = [model.idx_vs[i] for i in ids]
+        limits = VehicleLimits(
+            thrust=thrust,
+            angle_lower=model.lowerPositionLimit[iq].copy(),
+            angle_upper=model.upperPositionLimit[iq].copy(),
+            rate=model.velocityLimit[iv].copy(),
+            torque=model.effortLimit[iv].copy(),
+        )
+        if not (np.all(np.isfinite(limits.angle_lower)) and np.all(limits.angle_lower < limits.angle_upper)):
+            raise ValueError(f"{source}: thruster joints need finite lower < upper position limits")
+        try:
+            return cls(model, hydro, thruster_link, limits, urdf_text=text, source=source)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from exc
+
+    def modified(self, *, added_mass_scale: float = 1.0, damping_scale: float = 1.0,
+                 buoyancy_scale: float = 1.0, fluid_density: float | None = None,
+                 com_shift=None, limits: VehicleLimits | None = None) -> "Vehicle":
+        """A copy with changed parameters (for model-mismatch studies).
+
+        Parameters
+        ----------
+        added_mass_scale, damping_scale : factors on M_A and on both damping terms.
+        buoyancy_scale : factor on the displaced volume (1.01 = 1 % surplus buoyancy).
+        fluid_density : new rho [kg/m^3] (changes buoyancy and nothing else).
+        com_shift : (3,) [m] shift of the hull's centre of gravity in hull axes.
+        limits : replacement actuator limits.
+        """
+        hydro = self.hydro.replace(
+            added_mass=self.hydro.added_mass * added_mass_scale,
+            linear_damping=self.hydro.linear_damping * damping_scale,
+            quadratic_damping=self.hydro.quadratic_damping * damping_scale,
+            volume=self.hydro.volume * buoyancy_scale,
+            fluid_density=self.hydro.fluid_density if fluid_density is None else fluid_density,
+        )
+        model = pin.Model(self.model)
+        if com_shift is not None:
+            shift = np.asarray(com_shift, dtype=float)
+            if shift.shape != (3,) or not np.all(np.isfinite(shift)):
+                raise ValueError(f"com_shift must be 3 finite numbers, got {com_shift}")
+            old = model.inertias[1]
+            model.inertias[1] = pin.Inertia(old.mass, old.lever + shift, old.inertia)
+        return Vehicle(model, hydro, self.thruster_frame, self.limits if limits is None else limits,
+                       urdf_text=self.urdf_text, source=self.source)
+
+    # ------------------------------------------------------------------ validation
+    def check_q(self, q, name: str = "q") -> np.ndarray:
+        """Validate a configuration (9,): finite, unit quaternion (to 1e-6)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.nq,):
+            raise ValueError(f"{name} must have shape ({self.nq},), got {q.shape}")
+        _check_finite(q, name)
+        n = math.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5] + q[6] * q[6])
+        if abs(n - 1.0) > QUAT_TOL:
+            raise ValueError(f"{name}[3:7] (quaternion x, y, z, w) must have unit norm, got norm {n:.9g}; "
+                             "normalize it first")
+        return q
+
+    def check_v(self, v, name: str = "v") -> np.ndarray:
+        """Validate a velocity (8,)."""
+        v = np.asarray(v, dtype=float)
+        if v.shape != (self.nv,):
+            raise ValueError(f"{name} must have shape ({self.nv},), got {v.shape}")
+        _check_finite(v, name)
+        return v
+
+    def check_x(self, x, name: str = "x") -> np.ndarray:
+        """Validate a state (17,); see :meth:`check_q`."""
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.nx,):
+            raise ValueError(f"{name} must have shape ({self.nx},), got {x.shape}")
+        _check_finite(x, name)
+        n = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6])
+        if abs(n - 1.0) > QUAT_TOL:
+            raise ValueError(f"{name}[3:7] (quaternion x, y, z, w) must have unit norm, got norm {n:.9g}; "
+                             "normalize it first")
+        return x
+
+    def check_u(self, u, name: str = "u") -> np.ndarray:
+        """Validate an input (3,) = (f, tau_psi, tau_phi)."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.nu,):
+            raise ValueError(f"{name} must have shape ({self.nu},) = (f, tau_psi, tau_phi), got {u.shape}")
+        _check_finite(u, name)
+        return u
+
+    @staticmethod
+    def check_current(current) -> np.ndarray | None:
+        if current is None:
+            return None
+        c = np.asarray(current, dtype=float)
+        if c.shape != (3,):
+            raise ValueError(f"current must be a world-frame velocity of shape (3,), got {c.shape}")
+        _check_finite(c, "current")
+        return c
+
+    # ------------------------------------------------------------------ states and chart
+    def neutral_state(self) -> np.ndarray:
+        """(17,) level hull at the origin, thruster centred, at rest."""
+        x = np.zeros(self.nx)
+        x[6] = 1.0
+        return x
+
+    def make_state(self, position=(0.0, 0.0, 0.0), quaternion=(0.0, 0.0, 0.0, 1.0), thruster=(0.0, 0.0),
+                   linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0),
+                   thruster_rates=(0.0, 0.0)) -> np.ndarray:
+        """Assemble a state (17,).  ``quaternion`` is (x, y, z, w) of R_WB and is normalized;
+        velocities are in hull axes; ``thruster`` = (psi, phi) [rad]."""
+        quat = np.asarray(quaternion, dtype=float)
+        if quat.shape != (4,) or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 1e-9:
+            raise ValueError(f"quaternion must be 4 finite numbers (x, y, z, w), not all zero; got {quaternion}")
+        x = np.concatenate([np.asarray(position, float), quat / np.linalg.norm(quat), np.asarray(thruster, float),
+                            np.asarray(linear_velocity, float), np.asarray(angular_velocity, float),
+                            np.asarray(thruster_rates, float)])
+        return self.check_x(x)
+
+    def integrate(self, x, dx) -> np.ndarray:
+        """``x (+) dx``: (17,) from a state (17,) and a tangent vector (16,); see module docstring."""
+        x = self.check_x(x)
+        dx = np.asarray(dx, dtype=float)
+        if dx.shape != (self.ndx,):
+            raise ValueError(f"dx must have shape ({self.ndx},), got {dx.shape}")
+        if not np.all(np.isfinite(dx)):
+            raise ValueError(f"dx has non-finite entries: {dx}")
+        out = np.empty(self.nx)
+        out[:self.nq] = pin.integrate(self.model, x[:self.nq], dx[:self.nv])
+        out[self.nq:] = x[self.nq:] + dx[self.nv:]
+        return out
+
+    def difference(self, x0, x1) -> np.ndarray:
+        """``x1 (-) x0``: the tangent vector (16,) with ``integrate(x0, dx) == x1``."""
+        x0 = self.check_x(x0, "x0")
+        x1 = self.check_x(x1, "x1")
+        out = np.empty(self.ndx)
+        out[:self.nv] = pin.difference(self.model, x0[:self.nq], x1[:self.nq])
+        out[self.nv:] = x1[self.nq:] - x0[self.nq:]
+        return out
+
+    # ------------------------------------------------------------------ dynamics
+    def mass_matrix(self, q) -> np.ndarray:
+        """(8, 8) ``M_RB(q) + M_A``; the added mass acts on the hull's six coordinates."""
+        return _dyn.mass_matrix(self, self.check_q(q))
+
+    def acceleration(self, q, v, u, current=None) -> np.ndarray:
+        """Generalized acceleration ``v_dot`` (8,) with all hydrodynamic terms (Fossen eq. 10.7)."""
+        return _dyn.acceleration(self, self.check_q(q), self.check_v(v), self.check_u(u), self.check_current(current))
+
+    def dynamics(self, x, u, current=None) -> np.ndarray:
+        """Tangent-space state derivative (16,) ``[v; v_dot]``: ``integrate(x, h * f)`` advances
+        the state by ``h`` to first order."""
+        x = self.check_x(x)
+        a = _dyn.acceleration(self, x[:self.nq], x[self.nq:], self.check_u(u), self.check_current(current))
+        return np.concatenate([x[self.nq:], a])
+
+    def linearize(self, x, u, current=None):
+        """Exact Jacobians ``A (16, 16)``, ``B (16, 3)`` of :meth:`dynamics` in the chart:
+        ``A[:, j] = d dynamics(integrate(x, e_j s), u) / ds`` at ``s = 0``."""
+        x = self.check_x(x)
+        return _dyn.linearize(self, x, self.check_u(u), self.check_current(current))
+
+    def linearize_error(self, x, u, current=None):
+        """Jacobians of the *error* dynamics along a solution through ``(x, u)``.
+
+        For ``e = difference(x_ref(t), x(t))`` with ``x_ref`` following the dynamics with input
+        ``u_ref``, ``e_dot = A e + B (u - u_ref)`` to first order.  This is :meth:`linearize`
+        plus the transport of the SE(3) chart: the block ``A[:6, :6] = -ad(nu_ref)``.
+        """
+        x = self.check_x(x)
+        a_mat, b_mat = _dyn.linearize(self, x, self.check_u(u), self.check_current(current))
+        a_mat[:6, :6] = -_dyn.se3_ad(x[self.nq:self.nq + 6])
+        return a_mat, b_mat
+
+    # ------------------------------------------------------------------ reporting
+    def center_of_gravity(self, q=None) -> np.ndarray:
+        """(3,) centre of gravity of all bodies in hull axes [m] (default: thruster centred)."""
+        q = pin.neutral(self.model) if q is None else self.check_q(q)
+        q = q.copy()
+        q[:7] = [0, 0, 0, 0, 0, 0, 1]
+        return pin.centerOfMass(self.model, self.data, q).copy()
+
+    @property
+    def mass(self) -> float:
+        """Total mass of all bodies [kg]."""
+        return float(sum(inertia.mass for inertia in self.model.inertias))
+
+    @property
+    def weight(self) -> float:
+        return self.mass * self.hydro.gravity
+
+    def summary(self) -> str:
+        """Human-readable parameter summary."""
+        h = self.hydro
+        cg = self.center_of_gravity()
+        bg = h.center_of_buoyancy - cg
+        lines = [
+            f"vehicle from {self.source}",
+            f"  mass {self.mass:.3f} kg, weight {self.weight:.2f} N, buoyancy {h.buoyancy:.2f} N "
+            f"(rho {h.fluid_density} kg/m^3, V {h.volume:.6f} m^3)",
+            f"  CG {np.round(cg, 5)} m, CB {h.center_of_buoyancy} m, CB - CG {np.round(bg, 5)} m (hull axes)",
+            f"  added mass diag {np.round(np.diag(h.added_mass), 3)}",
+            f"  linear damping diag {np.round(np.diag(h.linear_damping), 3)}",
+            f"  quadratic damping {np.round(h.quadratic_damping, 3)}",
+            f"  thrust [{self.limits.thrust[0]}, {self.limits.thrust[1]}] N, thruster angles "
+            f"[{np.degrees(self.limits.angle_lower).round(2)}, {np.degrees(self.limits.angle_upper).round(2)}] deg, "
+            f"rates <= {self.limits.rate} rad/s, joint torques <= {self.limits.torque} N m",
+        ]
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return f"Vehicle(source={self.source!r}, mass={self.mass:.3f} kg)"
