@@ -1,0 +1,1 @@
+../../urdf/deepleng.urdf
