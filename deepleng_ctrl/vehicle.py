@@ -289,7 +289,8 @@ class Vehicle:
 
     def modified(self, *, added_mass_scale: float = 1.0, damping_scale: float = 1.0,
                  buoyancy_scale: float = 1.0, fluid_density: float | None = None,
-                 com_shift=None, limits: VehicleLimits | None = None) -> "Vehicle":
+                 com_shift=None, limits: VehicleLimits | None = None,
+                 abs_eps: float | None = None) -> "Vehicle":
         """A copy with changed parameters (for model-mismatch studies).
 
         Parameters
@@ -299,6 +300,7 @@ class Vehicle:
         fluid_density : new rho [kg/m^3] (changes buoyancy and nothing else).
         com_shift : (3,) [m] shift of the hull's centre of gravity in hull axes.
         limits : replacement actuator limits.
+        abs_eps : smoothing of ``|x|`` in the quadratic damping (0 = exact), see HydroParams.
         """
         hydro = self.hydro.replace(
             added_mass=self.hydro.added_mass * added_mass_scale,
@@ -306,6 +308,7 @@ class Vehicle:
             quadratic_damping=self.hydro.quadratic_damping * damping_scale,
             volume=self.hydro.volume * buoyancy_scale,
             fluid_density=self.hydro.fluid_density if fluid_density is None else fluid_density,
+            abs_eps=self.hydro.abs_eps if abs_eps is None else abs_eps,
         )
         model = pin.Model(self.model)
         if com_shift is not None:

@@ -1,0 +1,68 @@
+"""Shared fixtures: the default vehicle and seeded random states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl import load_vehicle
+
+
+@pytest.fixture(scope="session")
+def vehicle():
+    return load_vehicle()
+
+
+def random_state(vehicle, rng: np.random.Generator, *, speed: float = 1.0) -> np.ndarray:
+    """A random state: arbitrary position and orientation, thruster within its limits,
+    hull speeds of order ``speed``, moving joints."""
+    lim = vehicle.limits
+    quat = rng.normal(size=4)
+    return vehicle.make_state(
+        position=rng.uniform(-5, 5, 3),
+        quaternion=quat,
+        thruster=rng.uniform(0.9 * lim.angle_lower, 0.9 * lim.angle_upper),
+        linear_velocity=speed * rng.normal(size=3),
+        angular_velocity=0.5 * speed * rng.normal(size=3),
+        thruster_rates=rng.uniform(-1.0, 1.0, 2),
+    )
+
+
+def random_input(vehicle, rng: np.random.Generator) -> np.ndarray:
+    return rng.uniform(0.8 * vehicle.limits.u_lower, 0.8 * vehicle.limits.u_upper)
+
+
+def rk4(vehicle, x, u, dt, steps, current=None):
+    """Fixed-step RK4 in the tangent chart (test-local, independent of the simulator).
+    ``u`` is an input (3,) or a function ``u(x)`` evaluated once per step (zero-order hold)."""
+    policy = u if callable(u) else (lambda _x, _u=np.asarray(u, dtype=float): _u)
+    for _ in range(steps):
+        u = policy(x)
+        k1 = vehicle.dynamics(x, u, current)
+        k2 = vehicle.dynamics(vehicle.integrate(x, 0.5 * dt * k1), u, current)
+        k3 = vehicle.dynamics(vehicle.integrate(x, 0.5 * dt * k2), u, current)
+        k4 = vehicle.dynamics(vehicle.integrate(x, dt * k3), u, current)
+        x = vehicle.integrate(x, dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+    return x
+
+
+def assert_close(actual, expected, rtol, atol=0.0, what="value"):
+    """Element-wise ``|a - e| <= atol + rtol * |e|``; the message names the worst entry."""
+    actual = np.asarray(actual, dtype=float)
+    expected = np.asarray(expected, dtype=float)
+    assert actual.shape == expected.shape, f"{what}: shape {actual.shape} != {expected.shape}"
+    err = np.abs(actual - expected)
+    tol = atol + rtol * np.abs(expected)
+    ratio = err / np.maximum(tol, 1e-300)
+    worst = np.unravel_index(int(np.argmax(ratio)), ratio.shape) if ratio.size else ()
+    assert np.all(err <= tol), (
+        f"{what}: worst entry {worst}: got {actual[worst]:.12g}, expected {expected[worst]:.12g} "
+        f"(error {err[worst]:.3g} > tolerance {tol[worst]:.3g})")
+
+
+def hold_thruster(f: float, kp: float = 2.0, kd: float = 0.3):
+    """Input policy: constant thrust ``f``, thruster joints held at 0 by a stiff PD.
+
+    With zero joint torques the gimbal is free and the thruster swivels (the thrust passes
+    through the pivot, so nothing holds it): any test that flies needs the joints held."""
+    return lambda x: np.array([f, -kp * x[7] - kd * x[15], -kp * x[8] - kd * x[16]])

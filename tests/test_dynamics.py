@@ -1,0 +1,131 @@
+"""Exact linearization and the tangent chart, checked against central finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from conftest import assert_close, random_input, random_state
+
+SEEDS = [0, 1, 2, 3, 4]
+
+
+def central(fun, n, h):
+    """Fourth-order central differences of ``fun(s * e_j)`` at ``s = 0`` for ``j < n``
+    (truncation O(h^4), round-off O(eps / h): about 1e-11 relative at h = 1e-4)."""
+    cols = []
+    for j in range(n):
+        e = np.zeros(n)
+        e[j] = h
+        cols.append((-fun(2 * e) + 8 * fun(e) - 8 * fun(-e) + fun(-2 * e)) / (12 * h))
+    return np.stack(cols, axis=1)
+
+
+def fd_jacobians(vehicle, x, u, current, h=1e-4):
+    """Central differences of ``dynamics`` through ``integrate`` (tangent chart)."""
+    a_fd = central(lambda e: vehicle.dynamics(vehicle.integrate(x, e), u, current), 16, h)
+    b_fd = central(lambda e: vehicle.dynamics(x, u + e, current), 3, h)
+    return a_fd, b_fd
+
+
+def _scale_tol(jac):
+    # relative 1e-6 of each entry, floored at 1e-6 of the column's largest entry, and at the
+    # finite differences' own noise (1e-9 of the matrix's largest entry) for columns that are 0
+    return np.maximum(1e-6 * np.maximum(np.abs(jac), np.abs(jac).max(axis=0, keepdims=True)),
+                      1e-9 * np.abs(jac).max())
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("with_current", [False, True])
+def test_linearize_matches_central_differences(vehicle, seed, with_current):
+    rng = np.random.default_rng(seed)
+    x = random_state(vehicle, rng)
+    u = random_input(vehicle, rng)
+    current = rng.normal(scale=0.3, size=3) if with_current else None
+    a_mat, b_mat = vehicle.linearize(x, u, current)
+    a_fd, b_fd = fd_jacobians(vehicle, x, u, current)
+    assert a_mat.shape == (16, 16) and b_mat.shape == (16, 3)
+    assert_close(a_mat, a_fd, rtol=0.0, atol=_scale_tol(a_fd), what="A")
+    assert_close(b_mat, b_fd, rtol=0.0, atol=_scale_tol(b_fd), what="B")
+    # the structure that the chart implies: d(q_dot)/d(dv) = I, d(q_dot)/d(dq) = 0
+    assert np.array_equal(a_mat[:8, 8:], np.eye(8))
+    assert not np.any(a_mat[:8, :8])
+
+
+def test_linearize_with_smoothed_abs(vehicle):
+    v2 = vehicle.modified(abs_eps=1e-2)
+    rng = np.random.default_rng(7)
+    x = random_state(v2, rng, speed=0.02)  # speeds of the order of eps, where smoothing matters
+    u = random_input(v2, rng)
+    a_mat, _ = v2.linearize(x, u, None)
+    a_fd, _ = fd_jacobians(v2, x, u, None, h=1e-5)
+    assert_close(a_mat, a_fd, rtol=0.0, atol=_scale_tol(a_fd), what="A (smoothed |x|)")
+
+
+def _error_rate(vehicle, x_ref, x, u_ref, u, current):
+    """Exact d/dt difference(x_ref, x) when both follow the dynamics (pinocchio's dDifference)."""
+    model = vehicle.model
+    f_ref = vehicle.dynamics(x_ref, u_ref, current)
+    f = vehicle.dynamics(x, u, current)
+    j0 = pin.dDifference(model, x_ref[:9], x[:9], pin.ARG0)
+    j1 = pin.dDifference(model, x_ref[:9], x[:9], pin.ARG1)
+    return np.concatenate([j0 @ f_ref[:8] + j1 @ f[:8], f[8:] - f_ref[8:]])
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_linearize_error_is_the_error_dynamics(vehicle, seed):
+    rng = np.random.default_rng(100 + seed)
+    x = random_state(vehicle, rng)
+    u = random_input(vehicle, rng)
+    current = rng.normal(scale=0.2, size=3)
+    a_err, b_err = vehicle.linearize_error(x, u, current)
+    a_fd = central(lambda e: _error_rate(vehicle, x, vehicle.integrate(x, e), u, u, current), 16, 1e-4)
+    assert_close(a_err, a_fd, rtol=0.0, atol=_scale_tol(a_fd), what="A_err")
+    _, b_mat = vehicle.linearize(x, u, current)
+    assert np.array_equal(b_err, b_mat)
+    # the transport block is present whenever the hull moves
+    assert np.abs(a_err[:6, :6]).max() > 0.1
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_chart_round_trips(vehicle, seed):
+    rng = np.random.default_rng(200 + seed)
+    x = random_state(vehicle, rng)
+    dx = rng.normal(size=16)
+    dx[3:6] *= 0.5  # rotation angle well below pi, where log is the inverse of exp
+    x1 = vehicle.integrate(x, dx)
+    assert_close(vehicle.difference(x, x1), dx, rtol=0.0, atol=1e-10, what="difference(x, integrate(x, dx))")
+    assert_close(vehicle.difference(x, x), np.zeros(16), rtol=0.0, atol=1e-14, what="difference(x, x)")
+    assert abs(np.linalg.norm(x1[3:7]) - 1.0) < 1e-12
+    # integrate then go back: the state itself, with q and -q the same rotation
+    back = vehicle.integrate(x1, vehicle.difference(x1, x))
+    assert_close(back[:3], x[:3], rtol=0.0, atol=1e-10, what="position")
+    assert abs(abs(back[3:7] @ x[3:7]) - 1.0) < 1e-12
+    assert_close(back[7:], x[7:], rtol=0.0, atol=1e-10, what="joints and velocity")
+
+
+def test_chart_is_the_se3_exponential_with_body_perturbation(vehicle):
+    """integrate moves the pose by M_WB Exp6(dq): a body-x step moves along the rotated nose."""
+    from deepleng_ctrl.rotations import quat_to_matrix, rpy_to_quat
+
+    x = vehicle.make_state(quaternion=rpy_to_quat(0.0, -np.pi / 2, 0.0))  # nose up
+    dx = np.zeros(16)
+    dx[0] = 0.5  # along body x
+    x1 = vehicle.integrate(x, dx)
+    assert_close(x1[:3], [0.0, 0.0, 0.5], rtol=0.0, atol=1e-12, what="nose-up step goes up")
+    dx = np.zeros(16)
+    dx[5] = 0.3  # about body z
+    x2 = vehicle.integrate(x, dx)
+    r_expected = quat_to_matrix(x[3:7]) @ pin.exp3(np.array([0.0, 0.0, 0.3]))
+    assert_close(quat_to_matrix(x2[3:7]), r_expected, rtol=0.0, atol=1e-12, what="R Exp(dtheta)")
+
+
+def test_dynamics_layout(vehicle):
+    rng = np.random.default_rng(3)
+    x = random_state(vehicle, rng)
+    u = random_input(vehicle, rng)
+    f = vehicle.dynamics(x, u)
+    assert f.shape == (16,)
+    assert np.array_equal(f[:8], x[9:])
+    assert_close(f[8:], vehicle.acceleration(x[:9], x[9:], u), rtol=0.0, atol=0.0, what="acceleration")

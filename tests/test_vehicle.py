@@ -1,0 +1,150 @@
+"""Loading the vehicle, its default parameters, and bad input."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl import default_urdf_path, load_vehicle
+from deepleng_ctrl.vehicle import Vehicle
+
+
+@pytest.fixture(scope="module")
+def urdf_text():
+    return default_urdf_path().read_text()
+
+
+def load_text(tmp_path, text):
+    path = tmp_path / "v.urdf"
+    path.write_text(text)
+    return load_vehicle(path)
+
+
+def test_default_vehicle(vehicle):
+    assert (vehicle.nq, vehicle.nv, vehicle.nx, vehicle.ndx, vehicle.nu) == (9, 8, 17, 16, 3)
+    assert vehicle.model.nq == 9 and vehicle.model.nv == 8
+    names = list(vehicle.model.names)
+    assert names == ["universe", "root_joint", "thruster_yaw", "thruster_pitch"]
+    assert vehicle.mass == pytest.approx(116.0)
+    # neutrally buoyant and trimmed: CG straight below CB, 10 mm
+    assert vehicle.hydro.buoyancy == pytest.approx(vehicle.weight, rel=1e-12)
+    cg = vehicle.center_of_gravity()
+    assert abs(cg[0] - vehicle.hydro.center_of_buoyancy[0]) < 1e-9
+    assert cg[2] == pytest.approx(-0.010, abs=1e-9)
+    assert np.allclose(np.diag(vehicle.hydro.added_mass), [2.35, 122, 122, 0.34, 51.4, 51.4])
+    assert vehicle.limits.thrust == (-70.0, 70.0)
+    assert np.allclose(vehicle.limits.angle_upper, np.radians(30.0))
+    assert np.allclose(vehicle.limits.rate, 1.43)
+    x = vehicle.neutral_state()
+    assert x.shape == (17,) and x[6] == 1.0 and np.count_nonzero(x) == 1
+    # the trim holds for every thruster angle (the gimbal's mass sits on the pivot)
+    for psi, phi in [(0.4, 0.0), (-0.3, 0.5)]:
+        assert np.allclose(vehicle.center_of_gravity(vehicle.make_state(thruster=(psi, phi))[:9]), cg)
+
+
+def test_packaged_urdf_found_from_an_installed_package(tmp_path):
+    """default_urdf_path() does not depend on the repository layout: it is package data."""
+    code = ("import deepleng_ctrl, pathlib; p = deepleng_ctrl.default_urdf_path(); "
+            "assert p.is_file() and p.parent.name == 'data', p; print(p)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+
+
+def test_full_matrix_form(tmp_path, urdf_text):
+    ma = np.diag([2.35, 122, 122, 0.34, 51.4, 51.4])
+    ma[1, 5] = ma[5, 1] = 3.0  # sway-yaw coupling
+    text = urdf_text.replace('<added_mass diag="2.35 122 122 0.34 51.4 51.4"/>',
+                             f'<added_mass matrix="{" ".join(map(str, ma.ravel()))}"/>')
+    v = load_text(tmp_path, text)
+    assert np.array_equal(v.hydro.added_mass, ma)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: re.sub(r"<hydrodynamics.*?</hydrodynamics>", "", t, flags=re.S), "no <hydrodynamics>"),
+    (lambda t: t.replace('link="hull" fluid_density', 'link="fuselage" fluid_density'), "fuselage"),
+    (lambda t: t.replace('<added_mass diag="2.35 122 122 0.34 51.4 51.4"/>', '<added_mass diag="1 2 3"/>'),
+     "needs 6 numbers"),
+    (lambda t: t.replace('<linear_damping diag="30 80 80 5 200 200"/>', ""), "missing <linear_damping>"),
+    (lambda t: t.replace('<quadratic_damping diag="13.3', '<quadratic_damping diag="nan'), "non-finite"),
+    (lambda t: t.replace('<quadratic_damping diag="13.3', '<quadratic_damping diag="-13.3'), ">= 0"),
+    (lambda t: t.replace('<quadratic_damping diag="13.3', '<quadratic_damping diag="abc'), "not a list of numbers"),
+    (lambda t: t.replace('volume="0.11284046692607"', ""), "volume"),
+    (lambda t: t.replace('fluid_density="1028.0"', 'fluid_density="-1"'), "fluid_density"),
+    (lambda t: t.replace('<center_of_buoyancy xyz="0 0 0"/>', '<center_of_buoyancy xyz="0 0"/>'),
+     "center_of_buoyancy"),
+    (lambda t: t.replace('<linear_damping diag="30 80 80 5 200 200"/>',
+                         '<linear_damping diag="30 80 80 5 200 200" matrix="1"/>'), "exactly one of"),
+    (lambda t: t.replace('<added_mass diag="2.35 122 122 0.34 51.4 51.4"/>',
+                         '<added_mass diag="2.35 -122 122 0.34 51.4 51.4"/>'), "positive semi-definite"),
+    (lambda t: t.replace('<thruster link="thruster"', '<thruster link="propeller"'), "propeller"),
+    (lambda t: re.sub(r"<thruster link=.*?/>", "", t), "no <thruster"),
+    (lambda t: t.replace('min_thrust="-70.0"', 'min_thrust="80"'), "below max_thrust"),
+    (lambda t: t.replace('name="thruster_pitch"', 'name="tilt"'), "thruster_pitch"),
+    (lambda t: t.replace("</robot>", ""), "malformed URDF"),
+    (lambda t: t.replace("<robot", "<robt").replace("</robot>", "</robt>"), "not a URDF"),
+])
+def test_bad_urdf_gets_a_clear_error(tmp_path, urdf_text, edit, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        load_text(tmp_path, edit(urdf_text))
+
+
+def test_missing_file():
+    with pytest.raises(FileNotFoundError, match="not found"):
+        load_vehicle("/nonexistent/deepleng.urdf")
+
+
+def test_file_of_the_wrong_format(tmp_path):
+    path = tmp_path / "traj.urdf"
+    path.write_bytes(b"PK\x03\x04 not xml at all")
+    with pytest.raises(ValueError, match="malformed URDF"):
+        load_vehicle(path)
+
+
+def test_bad_arrays_get_clear_errors(vehicle):
+    x = vehicle.neutral_state()
+    u = np.zeros(3)
+    with pytest.raises(ValueError, match=r"shape \(17,\)"):
+        vehicle.dynamics(x[:16], u)
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        vehicle.dynamics(x, np.zeros(2))
+    bad = x.copy()
+    bad[10] = np.nan
+    with pytest.raises(ValueError, match="non-finite entries at indices \\[10\\]"):
+        vehicle.dynamics(bad, u)
+    with pytest.raises(ValueError, match="non-finite"):
+        vehicle.acceleration(x[:9], x[9:], np.array([np.inf, 0, 0]))
+    bad = x.copy()
+    bad[3:7] = [0.0, 0.0, 0.0, 2.0]
+    with pytest.raises(ValueError, match="unit norm"):
+        vehicle.linearize(bad, u)
+    with pytest.raises(ValueError, match="current"):
+        vehicle.dynamics(x, u, current=[0.1, 0.2])
+    with pytest.raises(ValueError, match="current"):
+        vehicle.dynamics(x, u, current=[0.1, np.nan, 0.0])
+    with pytest.raises(ValueError, match=r"dx must have shape \(16,\)"):
+        vehicle.integrate(x, np.zeros(17))
+    with pytest.raises(ValueError, match="quaternion"):
+        vehicle.make_state(quaternion=(0, 0, 0, 0))
+    # make_state normalizes a quaternion it is given (documented)
+    assert np.isclose(np.linalg.norm(vehicle.make_state(quaternion=(0, 0, 1, 1))[3:7]), 1.0)
+
+
+def test_modified_vehicle_is_independent(vehicle):
+    heavy = vehicle.modified(added_mass_scale=1.3, damping_scale=0.7, buoyancy_scale=1.02, com_shift=(0.0, 0.0, -0.01))
+    assert np.allclose(heavy.hydro.added_mass, 1.3 * vehicle.hydro.added_mass)
+    assert np.allclose(heavy.hydro.quadratic_damping, 0.7 * vehicle.hydro.quadratic_damping)
+    assert heavy.hydro.buoyancy == pytest.approx(1.02 * vehicle.hydro.buoyancy)
+    assert heavy.center_of_gravity()[2] < vehicle.center_of_gravity()[2] - 0.009
+    assert vehicle.center_of_gravity()[2] == pytest.approx(-0.010, abs=1e-9)  # original untouched
+    with pytest.raises(ValueError, match="com_shift"):
+        vehicle.modified(com_shift=(0.0, 0.0))
+
+
+def test_hydro_params_are_read_only(vehicle):
+    with pytest.raises(ValueError):
+        vehicle.hydro.added_mass[0, 0] = 5.0
+    assert isinstance(vehicle, Vehicle)
