@@ -1,0 +1,418 @@
+"""Time-varying LQR around a reference trajectory, in the package's tangent chart.
+
+Error state and linearization
+-----------------------------
+The error is ``e = vehicle.difference(x_ref(t), x)`` (16,), the one chart of
+:mod:`deepleng_ctrl.vehicle` (SE(3) logarithm on the hull pose, body frame; plain
+differences on angles and velocities).  This replaces the seed paper's reduced quaternion
+(Section "Trajectory Stabilization", whose ``q_w = 1 - sqrt(...)`` is wrong anyway) and
+includes the hydrodynamic terms the paper's ``A`` matrix left out: the continuous error
+dynamics ``e_dot = A_c e + B_c (u - u_ref)`` come from :meth:`Vehicle.linearize_error`
+(the exact Jacobian of the full Fossen model, Fossen 2021 eq. 10.7, plus the SE(3) transport
+block ``-ad(nu_ref)``).
+
+Discretization (zero-order hold, exact): the controller runs at period ``dt`` and holds its
+output.  At each knot ``t_k = t_0 + k dt``, ``A_c, B_c`` are evaluated at
+``(x_ref(t_k), u_ref(t_k))`` and discretized exactly for a held input,
+``[[A_d, B_d], [0, I]] = expm([[A_c, B_c], [0, 0]] dt)``, giving the discrete error dynamics
+
+    e_{k+1} = A_k e_k + B_k (u_k - u_ff_k).
+
+The feedforward ``u_ff_k`` stored in ``ReferenceLinearization.u`` is the mean of
+``u_ref(t)`` over the hold interval ``[t_k, t_k + dt]`` (Simpson's rule on the reference's
+piecewise-linear input): the held input that best reproduces the reference (the sample
+``u_ref(t_k)`` would lag the reference by ``dt / 2``).  Knots after the trajectory's end
+``t_f`` follow its trim continuation (final body twist and input held, see
+:class:`deepleng_ctrl.trajectory.Trajectory`).
+
+Riccati recursion (discrete, backward)
+--------------------------------------
+The final knot ``N`` is the first knot at or after ``t_f``.  The infinite-horizon LQR of the
+trim there (``scipy.linalg.solve_discrete_are`` on ``A_N, B_N``) gives ``S_inf, K_inf``: the
+terminal cost ``S_N = S_inf`` and the controller after ``t_f`` (seed paper, eq. for ``K^f``).
+Then, for ``k = N-1 ... 0``::
+
+    K_k = (R + B_k^T S_{k+1} B_k)^-1 B_k^T S_{k+1} A_k            (Cholesky solve)
+    S_k = Q + K_k^T R K_k + (A_k - B_k K_k)^T S_{k+1} (A_k - B_k K_k)   (Joseph form)
+
+symmetrized at every step.  The Joseph form is a sum of positive semi-definite terms, so
+``S_k`` stays symmetric PSD and ``R + B^T S B`` stays positive definite: the recursion
+cannot fail the way the seed paper's continuous Riccati ODE with the infinite-horizon
+terminal cost did (Discussion).
+
+Final-trim DARE.  A trim at rest (``f = 0``) is not stabilizable: with no thrust the
+linearized thruster cannot push sideways or up, so the hull's lateral and vertical
+positions are uncontrollable integrators (discrete eigenvalue 1).  ``solve_discrete_are``
+then returns a non-stabilizing, huge ``S`` (about 1e13 with Bryson weights) or fails.  This
+module detects it (closed-loop spectral radius ``>= 1`` or a bad residual) and falls back to
+the *discounted* DARE (``A, B`` scaled by ``sqrt(gamma)``, ``gamma`` = 0.999, 0.99, 0.95, 0.9:
+the infinite-horizon cost ``sum gamma^k (e^T Q e + du^T R du)``), which has a finite
+solution because the marginal modes scaled by ``sqrt(gamma)`` lie inside the unit circle.
+What happened is recorded in ``TVLQR.terminal`` (status, gamma, spectral radius, max|S|):
+the paper's failure is reported with numbers, never hidden.
+
+Controller protocol (shared by every controller the simulator runs): ``u = ctrl(t, x)``,
+``ctrl.reset()``, ``ctrl.dt`` (control period [s]), ``ctrl.info`` (dict of the last call),
+``ctrl.name``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from . import dynamics as _dyn
+
+__all__ = [
+    "ReferenceLinearization",
+    "linearize_along",
+    "bryson",
+    "dlqr",
+    "TVLQR",
+    "OpenLoop",
+    "DEFAULT_MAX_ERROR",
+    "DEFAULT_MAX_INPUT",
+]
+
+# Bryson's rule defaults: the error (tangent chart, 16) and input deviation (3) one would
+# accept.  Position 0.1 m, attitude 0.1 rad, thruster angles 0.2 rad, linear velocity
+# 0.2 m/s, angular velocity 0.2 rad/s, thruster rates 1 rad/s; thrust 20 N, joint torques
+# 1 N m (the joints are light: 1 N m accelerates the thruster at ~80 rad/s^2).
+DEFAULT_MAX_ERROR = np.array([0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.2, 0.2,
+                              0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 1.0, 1.0])
+DEFAULT_MAX_INPUT = np.array([20.0, 1.0, 1.0])
+
+_NX, _NDX, _NU = 17, 16, 3
+_DISCOUNTS = (0.999, 0.99, 0.95, 0.9)
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceLinearization:
+    """The reference sampled at the control period, with its discrete error dynamics.
+
+    ``e_{k+1} = A[k] e_k + B[k] (u_k - u[k])`` for ``e = vehicle.difference(x[k], x)``.
+
+    Attributes
+    ----------
+    dt : control period [s].
+    times : (K+1,) knot times ``t_0 + k dt`` [s].
+    x : (K+1, 17) reference states at the knots.
+    u : (K+1, 3) feedforward inputs (mean of the reference input over ``[t_k, t_k + dt]``).
+    A : (K+1, 16, 16) discrete (zero-order hold) error transition matrices.
+    B : (K+1, 16, 3) discrete input matrices.
+    final : index ``N`` of the final knot (first knot at or after the trajectory's end);
+        knots after it (``extra_steps``) follow the trim continuation.
+    A_c, B_c : (K+1, 16, 16), (K+1, 16, 3) the continuous Jacobians at the knots.
+    current : (3,) world-frame current the linearization assumed, or None.
+    """
+
+    dt: float
+    times: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    A: np.ndarray
+    B: np.ndarray
+    final: int
+    A_c: np.ndarray
+    B_c: np.ndarray
+    current: np.ndarray | None = None
+
+    @property
+    def n_knots(self) -> int:
+        return int(self.times.size)
+
+    def knot(self, t: float) -> int:
+        """Index of the knot whose hold interval contains ``t`` (clamped to ``[0, K]``)."""
+        k = math.floor((t - self.times[0]) / self.dt + 1e-9)
+        return min(max(k, 0), self.times.size - 1)
+
+
+def _hold_mean_inputs(traj, times: np.ndarray, dt: float) -> np.ndarray:
+    """Mean of ``traj.input`` over ``[t, t + dt]`` for each ``t``: composite Simpson on 4
+    sub-intervals, exact for linear pieces and within a few % of dt^2 |u''| at knots."""
+    offsets = np.linspace(0.0, dt, 5)
+    weights = np.array([1.0, 4.0, 2.0, 4.0, 1.0]) / 12.0
+    out = np.empty((times.size, _NU))
+    for i, t in enumerate(times):
+        out[i] = sum(w * traj.input(t + o) for w, o in zip(weights, offsets))
+    return out
+
+
+def linearize_along(vehicle, traj, dt: float, *, extra_steps: int = 0, current=None) -> ReferenceLinearization:
+    """Sample ``traj`` every ``dt`` and discretize its error dynamics (zero-order hold).
+
+    Parameters
+    ----------
+    vehicle : Vehicle (the controller's model).
+    traj : Trajectory, the reference.
+    dt : control period [s] > 0.
+    extra_steps : number of knots beyond the final knot (trim continuation), e.g. an MPC
+        horizon.
+    current : (3,) world-frame current [m/s] assumed by the model, or None.
+
+    Returns
+    -------
+    ReferenceLinearization with ``K + 1 = N + 1 + extra_steps`` knots, ``N =
+    ceil(duration / dt)``.
+    """
+    dt = float(dt)
+    if not math.isfinite(dt) or dt <= 0.0:
+        raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+    if int(extra_steps) != extra_steps or extra_steps < 0:
+        raise ValueError(f"extra_steps must be a non-negative integer, got {extra_steps}")
+    current = vehicle.check_current(current)
+    n_final = int(math.ceil(traj.duration / dt - 1e-9))
+    if n_final < 1:
+        raise ValueError(f"the trajectory ({traj.duration} s) is shorter than one control period ({dt} s)")
+    times = traj.t0 + dt * np.arange(n_final + 1 + int(extra_steps))
+    xs, us_sample = traj.sample(times)
+    u_ff = _hold_mean_inputs(traj, times, dt)
+    nk = times.size
+    a_c = np.empty((nk, _NDX, _NDX))
+    b_c = np.empty((nk, _NDX, _NU))
+    blocks = np.zeros((nk, _NDX + _NU, _NDX + _NU))
+    for k in range(nk):
+        x = vehicle.check_x(xs[k], f"reference state at t = {times[k]:.4f} s")
+        a, b = _dyn.linearize(vehicle, x, us_sample[k], current)
+        a[:6, :6] = -_dyn.se3_ad(x[vehicle.nq:vehicle.nq + 6])  # as Vehicle.linearize_error
+        a_c[k], b_c[k] = a, b
+    blocks[:, :_NDX, :_NDX] = a_c * dt
+    blocks[:, :_NDX, _NDX:] = b_c * dt
+    expo = sla.expm(blocks)  # batched over knots
+    a_d = np.ascontiguousarray(expo[:, :_NDX, :_NDX])
+    b_d = np.ascontiguousarray(expo[:, :_NDX, _NDX:])
+    if not (np.all(np.isfinite(a_d)) and np.all(np.isfinite(b_d))):
+        bad = int(np.flatnonzero(~np.isfinite(a_d).all(axis=(1, 2)) | ~np.isfinite(b_d).all(axis=(1, 2)))[0])
+        raise ValueError(f"the discretized linearization is not finite at knot {bad} (t = {times[bad]:.4f} s)")
+    for arr in (times, xs, u_ff, a_d, b_d, a_c, b_c):
+        arr.setflags(write=False)
+    return ReferenceLinearization(dt=dt, times=times, x=xs, u=u_ff, A=a_d, B=b_d, final=n_final,
+                                  A_c=a_c, B_c=b_c, current=current)
+
+
+def bryson(max_error=None, max_input=None):
+    """Bryson's rule: ``Q = diag(1 / max_error^2)``, ``R = diag(1 / max_input^2)``.
+
+    Parameters
+    ----------
+    max_error : (16,) acceptable error per tangent-chart component (position [m], rotation
+        [rad], thruster angles [rad], body linear velocity [m/s], angular velocity [rad/s],
+        thruster rates [rad/s]); ``inf`` means unweighted.  Default :data:`DEFAULT_MAX_ERROR`.
+    max_input : (3,) acceptable input deviation (thrust [N], joint torques [N m]).
+        Default :data:`DEFAULT_MAX_INPUT`.
+
+    Returns
+    -------
+    Q (16, 16), R (3, 3) diagonal.
+    """
+    e = DEFAULT_MAX_ERROR if max_error is None else np.asarray(max_error, dtype=float)
+    m = DEFAULT_MAX_INPUT if max_input is None else np.asarray(max_input, dtype=float)
+    if e.shape != (_NDX,):
+        raise ValueError(f"max_error must have shape ({_NDX},), got {e.shape}")
+    if m.shape != (_NU,):
+        raise ValueError(f"max_input must have shape ({_NU},), got {m.shape}")
+    if np.any(np.isnan(e)) or np.any(e <= 0.0):
+        raise ValueError(f"max_error entries must be > 0 (inf allowed), got {e}")
+    if not np.all(np.isfinite(m)) or np.any(m <= 0.0):
+        raise ValueError(f"max_input entries must be finite and > 0, got {m}")
+    return np.diag(1.0 / e ** 2), np.diag(1.0 / m ** 2)
+
+
+def _check_weights(Q, R):
+    Q = np.asarray(Q, dtype=float)
+    R = np.asarray(R, dtype=float)
+    if Q.shape != (_NDX, _NDX):
+        raise ValueError(f"Q must have shape ({_NDX}, {_NDX}), got {Q.shape}")
+    if R.shape != (_NU, _NU):
+        raise ValueError(f"R must have shape ({_NU}, {_NU}), got {R.shape}")
+    if not (np.all(np.isfinite(Q)) and np.all(np.isfinite(R))):
+        raise ValueError("Q and R must be finite")
+    if not (np.allclose(Q, Q.T) and np.allclose(R, R.T)):
+        raise ValueError("Q and R must be symmetric")
+    if np.linalg.eigvalsh(Q).min() < -1e-12 * max(1.0, np.abs(Q).max()):
+        raise ValueError("Q must be positive semi-definite")
+    if np.linalg.eigvalsh(R).min() <= 0.0:
+        raise ValueError("R must be positive definite")
+    return 0.5 * (Q + Q.T), 0.5 * (R + R.T)
+
+
+def _gain(a, b, s, r):
+    """``(R + B^T S B)^-1 B^T S A`` by Cholesky."""
+    sb = s @ b
+    h = r + b.T @ sb
+    return sla.cho_solve(sla.cho_factor(0.5 * (h + h.T)), sb.T @ a)
+
+
+def dlqr(A, B, Q, R):
+    """Infinite-horizon discrete LQR with a checked, possibly discounted, solution.
+
+    Parameters
+    ----------
+    A (16, 16), B (16, 3) : discrete system.  Q (16, 16), R (3, 3) : weights.
+
+    Returns
+    -------
+    S (16, 16), K (3, 16), info dict: ``status`` ("stabilizing", or "discounted" when the
+    plain DARE has no stabilizing solution, see the module docstring), ``gamma`` (1 or the
+    discount used), ``spectral_radius`` of ``A - B K``, ``max_abs_S``, ``residual`` (relative
+    DARE residual), and for a fallback ``undiscounted`` (what the plain DARE gave).
+
+    Raises
+    ------
+    ValueError if no discount in (0.999, 0.99, 0.95, 0.9) gives a finite solution either.
+    """
+    Q, R = _check_weights(Q, R)
+    attempts = []
+    for gamma in (1.0,) + _DISCOUNTS:
+        g = math.sqrt(gamma)
+        try:
+            s = sla.solve_discrete_are(g * A, g * B, Q, R)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            attempts.append({"gamma": gamma, "error": str(exc)})
+            continue
+        s = 0.5 * (s + s.T)
+        k = _gain(g * A, g * B, s, R)
+        acl = g * (A - B @ k)
+        rho = float(np.max(np.abs(np.linalg.eigvals(acl))))
+        ga, gb = g * A, g * B
+        res = ga.T @ s @ ga - s - ga.T @ s @ gb @ k + Q
+        rel = float(np.abs(res).max() / max(1.0, np.abs(s).max()))
+        rec = {"gamma": gamma, "spectral_radius": rho, "max_abs_S": float(np.abs(s).max()), "residual": rel,
+               "spectral_radius_undiscounted": float(np.max(np.abs(np.linalg.eigvals(A - B @ k))))}
+        if np.all(np.isfinite(s)) and rho < 1.0 - 1e-9 and rel < 1e-6:
+            info = dict(rec, status="stabilizing" if gamma == 1.0 else "discounted")
+            if gamma != 1.0:
+                info["undiscounted"] = attempts[0]
+                info["attempts"] = attempts
+            return s, k, info
+        attempts.append(rec)
+    raise ValueError(f"the final-trim DARE has no usable solution, even discounted: {attempts}")
+
+
+class OpenLoop:
+    """Open-loop feedforward: ``u = traj.input(t)`` (the planned input, no feedback).
+
+    Follows the controller protocol (``__call__(t, x)``, ``reset()``, ``dt``, ``info``,
+    ``name``).  ``dt`` [s] is the rate at which the simulator samples it.
+    """
+
+    name = "open_loop"
+
+    def __init__(self, traj, dt: float = 0.05):
+        self.traj = traj
+        self.dt = float(dt)
+        if not math.isfinite(self.dt) or self.dt <= 0.0:
+            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        self.info: dict = {}
+
+    def reset(self) -> None:
+        self.info = {}
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        return self.traj.input(t)
+
+
+class TVLQR:
+    """Time-varying LQR tracking ``traj`` (see the module docstring for the equations).
+
+    Parameters
+    ----------
+    vehicle : Vehicle, the controller's (nominal) model.
+    traj : Trajectory, the reference.
+    dt : control period [s] (the simulator holds the output for ``dt``).
+    Q (16, 16), R (3, 3) : weights on the error ``difference(x_ref, x)`` and on
+        ``u - u_ff``; default :func:`bryson` with its defaults.
+    current : (3,) world-frame current [m/s] the model assumes, or None.
+    lin : a ReferenceLinearization to reuse (its ``dt`` must equal ``dt``).
+    terminal_cost : (16, 16) PSD ``S_N`` replacing the final-trim DARE solution in the
+        recursion (``K_inf``, ``S_inf`` and the controller after ``t_f`` are still the DARE's).
+
+    Attributes
+    ----------
+    K : (K+1, 3, 16) gains at the knots (``K[k] = K_inf`` for ``k >= N``).
+    S : (K+1, 16, 16) cost-to-go matrices (``S[k] = S_inf`` for ``k >= N``).
+    K_inf (3, 16), S_inf (16, 16) : infinite-horizon LQR of the final trim.
+    terminal : dict from :func:`dlqr` (status of the final-trim DARE).
+    lin : ReferenceLinearization.
+    info : dict of the last call: ``k`` (knot), ``phase`` ("track" or "hold"), ``error_norm``.
+    """
+
+    name = "tvlqr"
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, Q=None, R=None, *, current=None, lin=None,
+                 terminal_cost=None):
+        self.vehicle = vehicle
+        self.traj = traj
+        if lin is None:
+            lin = linearize_along(vehicle, traj, dt, current=current)
+        elif abs(lin.dt - float(dt)) > 1e-12:
+            raise ValueError(f"lin.dt = {lin.dt} differs from dt = {dt}")
+        self.lin = lin
+        self.dt = lin.dt
+        if Q is None or R is None:
+            q0, r0 = bryson()
+            Q = q0 if Q is None else Q
+            R = r0 if R is None else R
+        self.Q, self.R = _check_weights(Q, R)
+        n = lin.final
+        self.S_inf, self.K_inf, self.terminal = dlqr(lin.A[n], lin.B[n], self.Q, self.R)
+        nk = lin.n_knots
+        self.K = np.empty((nk, _NU, _NDX))
+        self.S = np.empty((nk, _NDX, _NDX))
+        self.K[n:] = self.K_inf
+        self.S[n:] = self.S_inf
+        s_n = self.S_inf
+        if terminal_cost is not None:
+            s_n = np.asarray(terminal_cost, dtype=float)
+            if (s_n.shape != (_NDX, _NDX) or not np.all(np.isfinite(s_n)) or not np.allclose(s_n, s_n.T)
+                    or np.linalg.eigvalsh(0.5 * (s_n + s_n.T)).min() < -1e-9 * max(1.0, np.abs(s_n).max())):
+                raise ValueError(f"terminal_cost must be a finite symmetric PSD ({_NDX}, {_NDX}) matrix")
+            s_n = 0.5 * (s_n + s_n.T)
+            self.S[n] = s_n
+        self._riccati(n, s_n)
+        self._t_hold = float(lin.times[n])
+        self._nq = vehicle.nq
+        self.info: dict = {}
+
+    def _riccati(self, n: int, s: np.ndarray) -> None:
+        lin, Q, R = self.lin, self.Q, self.R
+        for k in range(n - 1, -1, -1):
+            a, b = lin.A[k], lin.B[k]
+            sb = s @ b
+            h = R + b.T @ sb
+            # R + B^T S B is positive definite by construction (S PSD, R PD); a 3x3 LU solve is
+            # the cheapest accurate way here (scipy's cho_* wrappers cost more than the solve)
+            kk = np.linalg.solve(0.5 * (h + h.T), sb.T @ a)
+            acl = a - b @ kk
+            s = Q + kk.T @ R @ kk + acl.T @ s @ acl
+            s = 0.5 * (s + s.T)
+            if not math.isfinite(s[0, 0]) or not np.all(np.isfinite(s)):
+                raise ValueError(f"Riccati recursion diverged at knot {k} (t = {lin.times[k]:.3f} s)")
+            self.K[k] = kk
+            self.S[k] = s
+        for arr in (self.K, self.S):
+            arr.setflags(write=False)
+
+    def reset(self) -> None:
+        self.info = {}
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """``u = u_ff_k - K_k difference(x_ref(t), x)`` with ``k`` the knot of ``t``.
+
+        On a knot the reference is ``lin.x[k]`` and the feedforward ``lin.u[k]``; between knots
+        (an off-grid call) ``traj.state(t)`` and ``traj.input(t)``.  After the last knot the
+        trim continuation with ``K_inf``.  The output is not clipped: the plant saturates.
+        """
+        lin = self.lin
+        k = lin.knot(t)
+        if abs(t - lin.times[k]) < 1e-9:
+            x_ref, u_ff = lin.x[k], lin.u[k]
+        else:
+            x_ref, u_ff = self.traj.state(t), (lin.u[-1] if t > lin.times[-1] else self.traj.input(t))
+        e = self.vehicle.difference(x_ref, x)
+        u = u_ff - self.K[k] @ e
+        self.info = {"k": k, "phase": "track" if t < self._t_hold else "hold", "error_norm": float(e @ e) ** 0.5}
+        return u
