@@ -295,3 +295,36 @@ def test_unsupported_joint_is_named():
     model.appendBodyToJoint(jid, pin.Inertia.Random(), pin.SE3.Identity())
     with pytest.raises(NotImplementedError, match="JointModelSphericalZYX"):
         rnea_function(model)
+
+
+def _general_vehicle(vehicle, rng):
+    """Full symmetric M_A and D_lin, CB off the origin, CG shifted: every term of h is exercised
+    (the default vehicle has diagonal matrices and CB at the origin)."""
+    base = vehicle.modified(com_shift=np.array([0.01, -0.005, 0.002]))
+    g = rng.normal(scale=0.3, size=(6, 6))
+    added = base.hydro.added_mass + g @ g.T
+    h = rng.normal(scale=2.0, size=(6, 6))
+    damping = base.hydro.linear_damping + h @ h.T
+    hydro = base.hydro.replace(added_mass=added, linear_damping=damping,
+                               center_of_buoyancy=np.array([0.02, -0.01, 0.015]))
+    return Vehicle(base.model, hydro, base.thruster_frame, base.limits)
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_general_hydrodynamics_match_numeric(vehicle, seed):
+    rng = np.random.default_rng(100 + seed)
+    gen = _general_vehicle(vehicle, rng)
+    sym_g = SymbolicVehicle(gen)
+    x, u, current = _case(gen, seed, with_current=True)
+    q, v = x[:9], x[9:]
+    assert_close(_np(sym_g.mass_matrix(q)), gen.mass_matrix(q), rtol=0.0, atol=_scaled(gen.mass_matrix(q)),
+                 what="M (full M_A)")
+    a_num = gen.acceleration(q, v, u, current)
+    assert_close(_np(sym_g.acceleration(q, v, u, current)), a_num, rtol=TOL, atol=TOL, what="acceleration (general)")
+    r = _np(sym_g.inverse_dynamics(q, v, a_num, u, current))
+    assert_close(r, np.zeros(8), rtol=0.0, atol=TOL * max(1.0, np.abs(gen.mass_matrix(q) @ a_num).max()),
+                 what="r (general)")
+    a_mat, b_mat = gen.linearize(x, u, current)
+    a_s, b_s = (_np(m) for m in sym_g.linearize(x, u, current))
+    assert_close(a_s, a_mat, rtol=TOL, atol=TOL * np.maximum(1.0, np.abs(a_mat).max(axis=0)), what="A (general)")
+    assert_close(b_s, b_mat, rtol=TOL, atol=TOL * np.maximum(1.0, np.abs(b_mat).max(axis=0)), what="B (general)")

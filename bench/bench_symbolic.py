@@ -1,0 +1,101 @@
+"""Benchmark the CasADi mirror (deepleng_ctrl.symbolic) beside the numeric Vehicle in one run.
+
+Measures the construction of ``SymbolicVehicle`` (median of repeats), the size of each
+``casadi.Function`` (SX instructions), the median time per Python call of each Function next
+to its numeric counterpart (``Vehicle`` / ``pinocchio``), and a batched evaluation
+(``Function.map``) of ``inverse_dynamics`` over 100 knots, as a transcription would use it.
+Writes JSON and prints a table.
+
+Usage: python bench/bench_symbolic.py [--out bench/results/symbolic.json] [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/ is not a package (as bench_dynamics)
+from common import machine_info, print_table, time_call, write_results  # noqa: E402
+
+from deepleng_ctrl import load_vehicle  # noqa: E402
+from deepleng_ctrl.symbolic import SymbolicVehicle  # noqa: E402
+
+KNOTS = 100
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="bench/results/symbolic.json")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--number", type=int, default=2000)
+    args = parser.parse_args(argv)
+
+    vehicle = load_vehicle()
+    builds = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        sym = SymbolicVehicle(vehicle)
+        builds.append((time.perf_counter() - t0) * 1e3)
+    rng = np.random.default_rng(0)
+    x = vehicle.make_state(position=rng.normal(size=3), quaternion=rng.normal(size=4), thruster=(0.2, -0.1),
+                           linear_velocity=rng.normal(size=3), angular_velocity=0.5 * rng.normal(size=3),
+                           thruster_rates=(0.3, -0.2))
+    u = np.array([40.0, 0.5, -0.3])
+    current = np.array([0.1, -0.05, 0.0])
+    q, v = x[:9], x[9:]
+    a = vehicle.acceleration(q, v, u, current)
+    dx = 0.1 * rng.normal(size=16)
+    x1 = vehicle.integrate(x, dx)
+    n, r = args.number, args.repeats
+
+    pairs = [  # (name, symbolic call, numeric counterpart, its name)
+        ("inverse_dynamics", lambda: sym.inverse_dynamics(q, v, a, u, current),
+         lambda: vehicle.mass_matrix(q) @ a, "Vehicle.mass_matrix @ a (a lower bound)"),
+        ("mass_matrix", lambda: sym.mass_matrix(q), lambda: vehicle.mass_matrix(q), "Vehicle.mass_matrix"),
+        ("acceleration", lambda: sym.acceleration(q, v, u, current),
+         lambda: vehicle.acceleration(q, v, u, current), "Vehicle.acceleration"),
+        ("dynamics", lambda: sym.dynamics(x, u, current), lambda: vehicle.dynamics(x, u, current),
+         "Vehicle.dynamics"),
+        ("integrate", lambda: sym.integrate(x, dx), lambda: vehicle.integrate(x, dx), "Vehicle.integrate"),
+        ("difference", lambda: sym.difference(x, x1), lambda: vehicle.difference(x, x1), "Vehicle.difference"),
+        ("linearize", lambda: sym.linearize(x, u, current), lambda: vehicle.linearize(x, u, current),
+         "Vehicle.linearize"),
+    ]
+    cases = {}
+    rows = []
+    for name, f_sym, f_num, num_name in pairs:
+        fun = getattr(sym, name)
+        t_sym = time_call(f_sym, number=n, repeats=r)
+        t_num = time_call(f_num, number=n, repeats=r)
+        cases[name] = {"symbolic": t_sym, "numeric": t_num, "numeric_call": num_name,
+                       "sx_instructions": int(fun.n_instructions())}
+        rows.append((name, fun.n_instructions(), f"{t_sym['median_us']:.1f}", num_name, f"{t_num['median_us']:.1f}"))
+
+    mapped = sym.inverse_dynamics.map(KNOTS)
+    qs, vs, as_ = np.tile(q, (KNOTS, 1)).T, np.tile(v, (KNOTS, 1)).T, np.tile(a, (KNOTS, 1)).T
+    us, cs = np.tile(u, (KNOTS, 1)).T, np.tile(current, (KNOTS, 1)).T
+    t_map = time_call(lambda: mapped(qs, vs, as_, us, cs), number=max(n // 20, 10), repeats=r)
+    t_loop = time_call(lambda: [vehicle.acceleration(q, v, u, current) for _ in range(KNOTS)],
+                       number=max(n // 200, 5), repeats=r)
+    cases[f"inverse_dynamics.map({KNOTS})"] = {"symbolic": t_map, "numeric": t_loop,
+                                               "numeric_call": f"{KNOTS} x Vehicle.acceleration"}
+    rows.append((f"inverse_dynamics.map({KNOTS})", "", f"{t_map['median_us']:.1f}", f"{KNOTS} x Vehicle.acceleration",
+                 f"{t_loop['median_us']:.1f}"))
+
+    build = {"median_ms": statistics.median(builds), "min_ms": min(builds), "max_ms": max(builds),
+             "repeats": args.repeats}
+    results = {"benchmark": "symbolic", "machine": machine_info(), "build_SymbolicVehicle": build, "cases": cases}
+    write_results(args.out, results)
+    print(f"SymbolicVehicle(vehicle) build: median {build['median_ms']:.1f} ms over {args.repeats} repeats\n")
+    print_table(rows, ["casadi Function", "SX instr.", "median us/call", "numeric baseline", "median us/call"])
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
