@@ -3,21 +3,30 @@
 Equation of motion on the 8 generalized velocities (Fossen 2021 eq. 10.7 on the hull's six
 free-flyer coordinates, Pinocchio's multibody terms on all eight)::
 
-    (M_RB(q) + M_A) a + C_RB(q, v) v + g_w(q) - J_T(q)^T (f e_x) + S h(R, nu) = S_j tau_j
+    (M_RB(q) + S' M_A S) a + C_RB(q, v) v + g_w(q) = J_T(q)' (f e_x) - S' h(R, nu) + S_j' tau_j
 
-* ``M_RB``, ``C_RB v``, the weight ``g_w`` of every body and the thrust's generalized force
-  come from one Pinocchio RNEA call with the thrust as an external force on the thruster
-  body (so its direction moves with the thruster); ``M_RB`` from CRBA.
+* ``M_RB``, ``C_RB v``, the weight ``g_w`` of every body: Pinocchio.
 * ``h``: :func:`deepleng_ctrl.hydro.hydro_force` (added-mass Coriolis with Munk moments,
-  damping, buoyancy, current) on the hull rows (``S`` selects them); ``M_A`` sits in the
-  mass matrix, never applied as a force from an estimated acceleration.
-* ``tau_j = (tau_psi, tau_phi)`` act on the two thruster joints.
+  damping, buoyancy, current) acts on the hull as an external wrench ``-h`` in hull axes
+  (the root joint's local frame); the thrust ``f e_x`` is an external force fixed in the
+  thruster frame, so its direction moves with the joints; ``tau_j`` act on the joints.
+* ``M_A`` sits inside the mass matrix, never applied as a force computed from an estimated
+  acceleration.
 
-Linearization: write the dynamics as inverse dynamics ``ID(q, v, a, u) = 0``.  Then
-``da/dx = -M^-1 dID/dx`` at the solution ``a``; Pinocchio's ``computeRNEADerivatives``
-(with the thrust as a body-fixed external force) gives the multibody part, and
-:func:`deepleng_ctrl.hydro.hydro_force_derivatives` the hydrodynamic part, both in the
-tangent chart of ``pinocchio.integrate``.  No finite differences.
+Two implementations of the same equation:
+
+* **diagonal M_A** (the default vehicle): ``diag(M_A)`` is Pinocchio's *armature* on the six
+  free-flyer coordinates of a private copy of the model, so ``pinocchio.aba`` and
+  ``pinocchio.computeABADerivatives`` (with external forces) solve the hydrodynamic
+  equations directly, O(n) and without forming M.
+* **general symmetric M_A** (``matrix="..."`` in the URDF): CRBA, ``M_A`` added to the hull
+  block, sparse Cholesky; derivatives from ``computeRNEADerivatives`` at the solution.
+
+Linearization, both paths: ``a = a(q, v, u, w(q, v))`` with the hull wrench ``w = -h``
+held in the local frame by Pinocchio's derivatives, plus the chain rule through
+:func:`deepleng_ctrl.hydro.hydro_force_derivatives`:
+``da/dx += M^-1[:, :6] (-dh/dx)``.  All in the tangent chart of ``pinocchio.integrate``;
+no finite differences.
 """
 
 from __future__ import annotations
@@ -28,14 +37,36 @@ import pinocchio as pin
 from .hydro import hydro_force, hydro_force_derivatives
 from .rotations import skew
 
-__all__ = ["mass_matrix", "acceleration", "linearize", "se3_ad"]
+__all__ = ["prepare", "mass_matrix", "acceleration", "linearize", "acceleration_general",
+           "linearize_general", "se3_ad"]
 
 
-def _factor_mass_matrix(vehicle, q: np.ndarray) -> None:
-    """CRBA, add M_A on the hull block, sparse Cholesky; all inside ``vehicle.data``."""
-    pin.crba(vehicle.model, vehicle.data, q)
-    vehicle.data.M[:6, :6] += vehicle.hydro.added_mass
-    pin.cholesky.decompose(vehicle.model, vehicle.data)
+def prepare(vehicle) -> None:
+    """Build the per-vehicle caches used by the hot paths (called by ``Vehicle``)."""
+    model = vehicle.model
+    fext = pin.StdVec_Force()
+    for _ in range(model.njoints):
+        fext.append(pin.Force.Zero())
+    vehicle._fext = fext
+    vehicle._tau = np.zeros(model.nv)
+    vehicle._zero_v = np.zeros(model.nv)
+    ma = vehicle.hydro.added_mass
+    if np.array_equal(ma, np.diag(np.diag(ma))):
+        am_model = pin.Model(model)
+        armature = np.array(am_model.armature, dtype=float)
+        armature[:6] += np.diag(ma)
+        am_model.armature = armature
+        vehicle._am = (am_model, am_model.createData())
+    else:
+        vehicle._am = None
+
+
+def _external_forces(vehicle, h: np.ndarray, f: float):
+    fext = vehicle._fext
+    fext[1] = pin.Force(-h)  # the root joint's local frame is the hull frame
+    fext[vehicle._thrust_joint] = vehicle._thrust_unit * f
+    tau = vehicle._tau
+    return fext, tau
 
 
 def mass_matrix(vehicle, q: np.ndarray) -> np.ndarray:
@@ -45,42 +76,87 @@ def mass_matrix(vehicle, q: np.ndarray) -> np.ndarray:
     return m
 
 
+def acceleration(vehicle, q: np.ndarray, v: np.ndarray, u: np.ndarray, current=None) -> np.ndarray:
+    """Generalized acceleration (8,); inputs are assumed validated (see ``Vehicle``)."""
+    if vehicle._am is None:
+        return acceleration_general(vehicle, q, v, u, current)
+    h = hydro_force(vehicle.hydro, q[3:7], v[:6], current)
+    fext, tau = _external_forces(vehicle, h, float(u[0]))
+    tau[6] = u[1]
+    tau[7] = u[2]
+    model, data = vehicle._am
+    return pin.aba(model, data, q, v, tau, fext)
+
+
+def linearize(vehicle, x: np.ndarray, u: np.ndarray, current=None):
+    """``A (16, 16)``, ``B (16, 3)``: Jacobians of ``[v; a(q, v, u)]`` in the tangent chart."""
+    if vehicle._am is None:
+        return linearize_general(vehicle, x, u, current)
+    nv = vehicle.nv
+    q, v = x[:vehicle.nq], x[vehicle.nq:]
+    h = hydro_force(vehicle.hydro, q[3:7], v[:6], current)
+    fext, tau = _external_forces(vehicle, h, float(u[0]))
+    tau[6] = u[1]
+    tau[7] = u[2]
+    model, data = vehicle._am
+    ddq_dq, ddq_dv, minv = pin.computeABADerivatives(model, data, q, v, tau, fext)
+    dh_dtheta, dh_dnu = hydro_force_derivatives(vehicle.hydro, q[3:7], v[:6], current)
+    a_mat = np.zeros((2 * nv, 2 * nv))
+    a_mat[:nv, nv:] = np.eye(nv)
+    a_mat[nv:, :nv] = ddq_dq
+    a_mat[nv:, nv:] = ddq_dv
+    m6 = minv[:, :6]
+    a_mat[nv:, 3:6] -= m6 @ dh_dtheta
+    a_mat[nv:, nv:nv + 6] -= m6 @ dh_dnu
+    b_mat = np.zeros((2 * nv, 3))
+    b_mat[nv:, 1:] = minv[:, 6:]
+    jac = pin.computeFrameJacobian(model, data, q, vehicle.thruster_frame_id, pin.LOCAL)
+    b_mat[nv:, 0] = minv @ jac[0]
+    return a_mat, b_mat
+
+
+# ---------------------------------------------------------------------- general M_A
+def _factor_mass_matrix(vehicle, q: np.ndarray) -> None:
+    """CRBA, add M_A on the hull block, sparse Cholesky; all inside ``vehicle.data``."""
+    pin.crba(vehicle.model, vehicle.data, q)
+    vehicle.data.M[:6, :6] += vehicle.hydro.added_mass
+    pin.cholesky.decompose(vehicle.model, vehicle.data)
+
+
 def _bias(vehicle, q, v, u, current):
     """``ID(q, v, a, u) - M a`` (8,): everything but the inertial term."""
-    vehicle._fext[vehicle._thrust_joint] = vehicle._thrust_unit * float(u[0])
-    b = pin.rnea(vehicle.model, vehicle.data, q, v, vehicle._zero_v, vehicle._fext)
-    b[:6] += hydro_force(vehicle.hydro, q[3:7], v[:6], current)
+    h = hydro_force(vehicle.hydro, q[3:7], v[:6], current)
+    fext, _ = _external_forces(vehicle, h, float(u[0]))
+    b = pin.rnea(vehicle.model, vehicle.data, q, v, vehicle._zero_v, fext)
     b[6] -= u[1]
     b[7] -= u[2]
     return b
 
 
-def acceleration(vehicle, q: np.ndarray, v: np.ndarray, u: np.ndarray, current=None) -> np.ndarray:
-    """Generalized acceleration (8,); inputs are assumed validated (see ``Vehicle``)."""
+def acceleration_general(vehicle, q, v, u, current=None) -> np.ndarray:
+    """:func:`acceleration` for any symmetric M_A (CRBA + Cholesky)."""
     b = _bias(vehicle, q, v, u, current)
     _factor_mass_matrix(vehicle, q)
     return pin.cholesky.solve(vehicle.model, vehicle.data, -b)
 
 
-def linearize(vehicle, x: np.ndarray, u: np.ndarray, current=None):
-    """``A (16, 16)``, ``B (16, 3)``: Jacobians of ``[v; a(q, v, u)]`` in the tangent chart."""
+def linearize_general(vehicle, x, u, current=None):
+    """:func:`linearize` for any symmetric M_A (RNEA derivatives at the solution)."""
     nq, nv = vehicle.nq, vehicle.nv
     q, v = x[:nq], x[nq:]
     b = _bias(vehicle, q, v, u, current)
     _factor_mass_matrix(vehicle, q)
     a = pin.cholesky.solve(vehicle.model, vehicle.data, -b)
     m_inv = pin.cholesky.computeMinv(vehicle.model, vehicle.data).copy()
-    # multibody part of dID/dq, dID/dv at the solution acceleration (thrust body-fixed)
+    # dID/dq, dID/dv at the solution: multibody part (wrenches fixed in their local frames)
     dtau_dq, dtau_dv, _ = pin.computeRNEADerivatives(vehicle.model, vehicle.data, q, v, a, vehicle._fext)
-    rhs = np.empty((nv, 2 * nv + 3))
+    rhs = np.zeros((nv, 2 * nv + 3))
     rhs[:, :nv] = dtau_dq
     rhs[:, nv:2 * nv] = dtau_dv
     dh_dtheta, dh_dnu = hydro_force_derivatives(vehicle.hydro, q[3:7], v[:6], current)
     rhs[:6, 3:6] += dh_dtheta
     rhs[:6, nv:nv + 6] += dh_dnu
-    # dID/du: thrust enters as -J^T (f e_x) (thruster frame, local axes), joint torques as -tau
     jac = pin.computeFrameJacobian(vehicle.model, vehicle.data, q, vehicle.thruster_frame_id, pin.LOCAL)
-    rhs[:, 2 * nv:] = 0.0
     rhs[:, 2 * nv] = -jac[0]
     rhs[6, 2 * nv + 1] = -1.0
     rhs[7, 2 * nv + 2] = -1.0

@@ -37,7 +37,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .rotations import skew
 
 __all__ = ["HydroParams", "hydro_force", "hydro_force_derivatives", "rotate_to_body", "smooth_abs"]
 
@@ -114,7 +113,11 @@ class HydroParams:
         ma_dlin_c[6:12, :6] = self.linear_damping
         ma_dlin_c[12:, 6:] = self.added_mass[:, :3]
         object.__setattr__(self, "_ma_dlin_c", ma_dlin_c)
+        object.__setattr__(self, "_ma3", np.ascontiguousarray(self.added_mass[:, :3]))
         object.__setattr__(self, "_dquad", tuple(self.quadratic_damping.tolist()))
+        is_diag = all(np.array_equal(m, np.diag(np.diag(m))) for m in (self.added_mass, self.linear_damping))
+        object.__setattr__(self, "_diagonal", tuple(np.diag(self.added_mass).tolist() + np.diag(
+            self.linear_damping).tolist()) if is_diag else None)
         object.__setattr__(self, "_r_b", tuple(self.center_of_buoyancy.tolist()))
 
     @property
@@ -125,6 +128,9 @@ class HydroParams:
     def replace(self, **changes) -> "HydroParams":
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)
+
+
+_DIAG6 = np.diag_indices(6)
 
 
 def smooth_abs(x: np.ndarray, eps: float) -> np.ndarray:
@@ -170,7 +176,21 @@ def hydro_force(params: HydroParams, quat, nu, current=None) -> np.ndarray:
     """
     quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
     n0, n1, n2, n3, n4, n5 = nu.tolist() if isinstance(nu, np.ndarray) else nu
-    if current is None:
+    diag = params._diagonal
+    if diag is not None:
+        # diagonal M_A and D_lin (the default vehicle): all in floats, no matvec
+        ma0, ma1, ma2, ma3, ma4, ma5, dl0, dl1, dl2, dl3, dl4, dl5 = diag
+        if current is None:
+            m0 = m1 = m2 = m3 = m4 = m5 = 0.0
+        else:
+            c0, c1, c2 = rotate_to_body(quat, current)
+            n0, n1, n2 = n0 - c0, n1 - c1, n2 - c2
+            # M_A nu_c_dot with nu_c_dot = (v_cb x w, 0)
+            m0, m1, m2 = ma0 * (c1 * n5 - c2 * n4), ma1 * (c2 * n3 - c0 * n5), ma2 * (c0 * n4 - c1 * n3)
+            m3 = m4 = m5 = 0.0
+        p0, p1, p2, p3, p4, p5 = ma0 * n0, ma1 * n1, ma2 * n2, ma3 * n3, ma4 * n4, ma5 * n5
+        d0, d1, d2, d3, d4, d5 = dl0 * n0, dl1 * n1, dl2 * n2, dl3 * n3, dl4 * n4, dl5 * n5
+    elif current is None:
         # one matvec for both M_A nu_r and D_lin nu_r
         p0, p1, p2, p3, p4, p5, d0, d1, d2, d3, d4, d5 = (params._ma_dlin @ np.array(
             [n0, n1, n2, n3, n4, n5])).tolist()
@@ -206,34 +226,43 @@ def hydro_force(params: HydroParams, quat, nu, current=None) -> np.ndarray:
     return h
 
 
-def hydro_force_derivatives(params: HydroParams, quat, nu: np.ndarray, current=None):
+def hydro_force_derivatives(params: HydroParams, quat, nu, current=None):
     """Exact partial derivatives of :func:`hydro_force`.
+
+    With ``p = M_A nu_r``: ``d(C_A(nu_r) nu_r)/d nu_r = C_A(nu_r) + [[S(w), 0], [S(v_r), S(w)]] M_A``;
+    ``d|x|x/dx = 2|x|``; ``d(R^T y)/d theta = S(R^T y)`` for ``R -> R Exp(theta)``.
 
     Returns
     -------
     dh_dtheta : (6, 3) with respect to a right rotation perturbation ``R Exp(dtheta)``.
     dh_dnu : (6, 6) with respect to the hull body velocity.
     """
+    quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
+    n0, n1, n2, n3, n4, n5 = nu.tolist() if isinstance(nu, np.ndarray) else nu
+    w0, w1, w2 = n3, n4, n5
+    if current is not None:
+        c0, c1, c2 = rotate_to_body(quat, current)
+        n0, n1, n2 = n0 - c0, n1 - c1, n2 - c2
+    nu_r = np.array([n0, n1, n2, n3, n4, n5])
     ma = params.added_mass
-    nu = np.asarray(nu, dtype=float)
-    if current is None:
-        nu_r = nu
-    else:
-        v_cb = np.array(rotate_to_body(quat, current))
-        nu_r = nu.copy()
-        nu_r[:3] -= v_cb
-    p = ma @ nu_r
-    s1, s2 = skew(nu_r[:3]), skew(nu_r[3:])
-    # d/dnu_r of C_A(nu_r) nu_r = C_A(nu_r) + [[S(w), 0], [S(v), S(w)]] M_A
-    jac = np.zeros((6, 6))
-    sp1 = skew(p[:3])
-    jac[:3, 3:] = -sp1
-    jac[3:, :3] = -sp1
-    jac[3:, 3:] = -skew(p[3:])
-    lever = np.zeros((6, 6))
-    lever[:3, :3] = s2
-    lever[3:, :3] = s1
-    lever[3:, 3:] = s2
+    p0, p1, p2, p3, p4, p5 = (ma @ nu_r).tolist()
+    # C_A(nu_r) = [[0, -S(p1)], [-S(p1), -S(p2)]]
+    jac = np.array([
+        [0.0, 0.0, 0.0, 0.0, p2, -p1],
+        [0.0, 0.0, 0.0, -p2, 0.0, p0],
+        [0.0, 0.0, 0.0, p1, -p0, 0.0],
+        [0.0, p2, -p1, 0.0, p5, -p4],
+        [-p2, 0.0, p0, -p5, 0.0, p3],
+        [p1, -p0, 0.0, p4, -p3, 0.0],
+    ])
+    lever = np.array([
+        [0.0, -w2, w1, 0.0, 0.0, 0.0],
+        [w2, 0.0, -w0, 0.0, 0.0, 0.0],
+        [-w1, w0, 0.0, 0.0, 0.0, 0.0],
+        [0.0, -n2, n1, 0.0, -w2, w1],
+        [n2, 0.0, -n0, w2, 0.0, -w0],
+        [-n1, n0, 0.0, -w1, w0, 0.0],
+    ])
     jac += lever @ ma
     jac += params.linear_damping
     eps = params.abs_eps
@@ -242,19 +271,28 @@ def hydro_force_derivatives(params: HydroParams, quat, nu: np.ndarray, current=N
     else:
         a = np.sqrt(nu_r * nu_r + eps * eps)
         dquad = a + nu_r * nu_r / a
-    jac[np.diag_indices(6)] += params.quadratic_damping * dquad
-    dh_dnu = jac
-    dh_dtheta = np.zeros((6, 3))
-    if current is not None:
-        s_c = skew(v_cb)
-        # nu_r[:3] = nu[:3] - R^T v_c and d(R^T v_c)/dtheta = S(v_cb)
-        dh_dtheta -= jac[:, :3] @ s_c
-        # -M_A[:, :3] (v_cb x w): d/dw = -M_A[:, :3] S(v_cb), d/dtheta = M_A[:, :3] S(w) S(v_cb)
-        dh_dnu = jac.copy()
-        dh_dnu[:, 3:] -= ma[:, :3] @ s_c
-        dh_dtheta += ma[:, :3] @ (skew(nu[3:]) @ s_c)
-    f_b = params.buoyancy * np.array(_body_up(quat))
-    s_fb = skew(f_b)
-    dh_dtheta[:3] -= s_fb
-    dh_dtheta[3:] -= skew(params.center_of_buoyancy) @ s_fb
-    return dh_dtheta, dh_dnu
+    jac[_DIAG6] += params.quadratic_damping * dquad
+    # buoyancy: -(f_B, r_B x f_B) with f_B = B R^T e_z, d f_B/d theta = S(f_B):
+    # rows -S(f_B) and -S(r_B) S(f_B) = (r_B . f_B) I - f_B r_B^T
+    bx, by, bz = _body_up(quat)
+    bb = params.buoyancy
+    fx, fy, fz = bb * bx, bb * by, bb * bz
+    rx, ry, rz = params._r_b
+    dh_dtheta = np.array([
+        [0.0, fz, -fy],
+        [-fz, 0.0, fx],
+        [fy, -fx, 0.0],
+        [ry * fy + rz * fz, -ry * fx, -rz * fx],
+        [-rx * fy, rx * fx + rz * fz, -rz * fy],
+        [-rx * fz, -ry * fz, rx * fx + ry * fy],
+    ])
+    if current is None:
+        return dh_dtheta, jac
+    s_c = np.array([[0.0, -c2, c1], [c2, 0.0, -c0], [-c1, c0, 0.0]])
+    ma3 = params._ma3
+    # nu_r[:3] = nu[:3] - R^T v_c: d/dtheta = -S(v_cb); and -M_A[:, :3] (v_cb x w):
+    # d/dw = -M_A[:, :3] S(v_cb), d/dtheta = M_A[:, :3] S(w) S(v_cb)
+    s_w = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+    dh_dtheta += (ma3 @ s_w - jac[:, :3]) @ s_c
+    jac[:, 3:] -= ma3 @ s_c
+    return dh_dtheta, jac

@@ -220,7 +220,7 @@ class Vehicle:
                  *, urdf_text: str = "", source: str = "<memory>"):
         self.model = model
         self.data = model.createData()
-        self.hydro = hydro
+        self._hydro = hydro
         self.limits = limits
         self.urdf_text = urdf_text
         self.source = source
@@ -243,10 +243,12 @@ class Vehicle:
         self._thrust_joint = frame.parentJoint
         # unit thrust (+x of the thruster frame, through its origin) in its joint's frame
         self._thrust_unit = frame.placement.act(pin.Force(np.array([1.0, 0.0, 0.0]), np.zeros(3)))
-        self._fext = pin.StdVec_Force()
-        for _ in range(model.njoints):
-            self._fext.append(pin.Force.Zero())
-        self._zero_v = np.zeros(self.nv)
+        _dyn.prepare(self)
+
+    @property
+    def hydro(self) -> HydroParams:
+        """Hydrodynamic parameters (read-only: use :meth:`modified` for a changed copy)."""
+        return self._hydro
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -129,3 +129,68 @@ def test_dynamics_layout(vehicle):
     assert f.shape == (16,)
     assert np.array_equal(f[:8], x[9:])
     assert_close(f[8:], vehicle.acceleration(x[:9], x[9:], u), rtol=0.0, atol=0.0, what="acceleration")
+
+
+@pytest.fixture(scope="module")
+def general_vehicle(tmp_path_factory):
+    """A vehicle with a full (coupled) added-mass matrix, coupled linear damping and the CB off
+    the origin: exercises the general CRBA path and every lever arm."""
+    from deepleng_ctrl import default_urdf_path, load_vehicle
+
+    ma = np.diag([2.35, 122, 122, 0.34, 51.4, 51.4])
+    ma[1, 5] = ma[5, 1] = 4.0
+    ma[2, 4] = ma[4, 2] = -3.0
+    ma[0, 3] = ma[3, 0] = 0.2
+    dl = np.diag([30.0, 80, 80, 5, 200, 200])
+    dl[1, 5] = dl[5, 1] = 6.0
+    text = default_urdf_path().read_text()
+    text = text.replace('<added_mass diag="2.35 122 122 0.34 51.4 51.4"/>',
+                        f'<added_mass matrix="{" ".join(map(str, ma.ravel()))}"/>')
+    text = text.replace('<linear_damping diag="30 80 80 5 200 200"/>',
+                        f'<linear_damping matrix="{" ".join(map(str, dl.ravel()))}"/>')
+    text = text.replace('<center_of_buoyancy xyz="0 0 0"/>', '<center_of_buoyancy xyz="0.05 -0.02 0.03"/>')
+    path = tmp_path_factory.mktemp("urdf") / "general.urdf"
+    path.write_text(text)
+    v = load_vehicle(path)
+    assert v._am is None  # the general path
+    return v
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_general_added_mass_path(vehicle, general_vehicle, seed):
+    from deepleng_ctrl import dynamics
+
+    rng = np.random.default_rng(300 + seed)
+    x = random_state(general_vehicle, rng)
+    u = random_input(general_vehicle, rng)
+    current = rng.normal(scale=0.3, size=3)
+    a_mat, b_mat = general_vehicle.linearize(x, u, current)
+    a_fd, b_fd = fd_jacobians(general_vehicle, x, u, current)
+    assert_close(a_mat, a_fd, rtol=0.0, atol=_scale_tol(a_fd), what="A (general M_A)")
+    assert_close(b_mat, b_fd, rtol=0.0, atol=_scale_tol(b_fd), what="B (general M_A)")
+    # on the default (diagonal) vehicle both implementations agree
+    q, v = x[:9], x[9:]
+    assert_close(dynamics.acceleration_general(vehicle, q, v, u, current),
+                 vehicle.acceleration(q, v, u, current), rtol=1e-10, atol=1e-10, what="general vs ABA path")
+    lin_fast = vehicle.linearize(x, u, current)
+    lin_gen = dynamics.linearize_general(vehicle, x, u, current)
+    for fast, gen in zip(lin_fast, lin_gen):
+        assert_close(gen, fast, rtol=1e-9, atol=1e-9 * np.abs(fast).max(), what="general vs ABA linearization")
+
+
+def test_cb_offset_on_the_armature_path(tmp_path):
+    """The diagonal (ABA) path with the CB off the origin."""
+    from deepleng_ctrl import default_urdf_path, load_vehicle
+
+    text = default_urdf_path().read_text().replace('<center_of_buoyancy xyz="0 0 0"/>',
+                                                   '<center_of_buoyancy xyz="-0.04 0.03 0.02"/>')
+    path = tmp_path / "cb.urdf"
+    path.write_text(text)
+    v = load_vehicle(path)
+    assert v._am is not None
+    rng = np.random.default_rng(11)
+    x = random_state(v, rng)
+    u = random_input(v, rng)
+    a_mat, b_mat = v.linearize(x, u, None)
+    a_fd, b_fd = fd_jacobians(v, x, u, None)
+    assert_close(a_mat, a_fd, rtol=0.0, atol=_scale_tol(a_fd), what="A (CB offset)")
