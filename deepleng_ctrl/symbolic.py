@@ -257,7 +257,7 @@ class _Tree:
 
     def __init__(self, model: pin.Model):
         self.model = model
-        self.joints = []  # (index, parent, kind, axis, idx_q, nq, idx_v, nv, S (sparse DM), placement, inertia)
+        self.joints = []  # one dict per joint 1..njoints-1: ids, kind, axis, index ranges, S, placement, inertia
         for i in range(1, model.njoints):
             jmodel = model.joints[i]
             kind, axis = _joint_info(jmodel)

@@ -284,6 +284,9 @@ def test_rnea_with_fext_on_every_joint_type():
             fext.append(pin.Force(forces[i, :3], forces[i, 3:]) if i > 0 else pin.Force.Zero())
         tau = pin.rnea(model, data, q, v, a, fext).copy()
         assert_close(_np(fun(q, v, a, forces.ravel())), tau, rtol=0.0, atol=_scaled(tau), what="rnea with fext")
+        # fext given as pinocchio.Force objects, as pinocchio.rnea takes them
+        tau_f = _np(rnea_expr(model, q, v, a, list(fext)))
+        assert_close(tau_f, tau, rtol=0.0, atol=_scaled(tau), what="rnea with fext (pin.Force)")
         m = pin.crba(model, data, q)
         m = np.triu(m) + np.triu(m, 1).T
         assert_close(_np(crba(q)), m, rtol=0.0, atol=_scaled(m), what="crba (all joint types)")
@@ -328,3 +331,33 @@ def test_general_hydrodynamics_match_numeric(vehicle, seed):
     a_s, b_s = (_np(m) for m in sym_g.linearize(x, u, current))
     assert_close(a_s, a_mat, rtol=TOL, atol=TOL * np.maximum(1.0, np.abs(a_mat).max(axis=0)), what="A (general)")
     assert_close(b_s, b_mat, rtol=TOL, atol=TOL * np.maximum(1.0, np.abs(b_mat).max(axis=0)), what="B (general)")
+
+
+@pytest.mark.parametrize("angle", [3.5, 5.0, 7.0])
+def test_integrate_beyond_pi_matches_pinocchio(vehicle, sym, angle):
+    """Past pi Pinocchio flips the quaternion onto the hemisphere of the start; so do we."""
+    rng = np.random.default_rng(int(10 * angle))
+    x = random_state(vehicle, rng)
+    dx = _tangent(rng, angle)
+    x1_num = vehicle.integrate(x, dx)
+    assert_close(_np(sym.integrate(x, dx)), x1_num, rtol=0.0, atol=TOL * max(1.0, np.abs(x1_num).max()),
+                 what="integrate past pi")
+    # difference takes the short way: it equals pinocchio's
+    assert_close(_np(sym.difference(x, x1_num)), vehicle.difference(x, x1_num), rtol=0.0, atol=1e-9,
+                 what="difference past pi")
+
+
+def test_functions_accept_mx_and_give_exact_hessians(vehicle, sym):
+    """The planner calls the Functions on MX; second derivatives must exist and be finite."""
+    x, u, current = _case(vehicle, 21)
+    q, v = x[:9], x[9:]
+    a_true = vehicle.acceleration(q, v, u, current)
+    am = ca.MX.sym("a", 8)
+    r = sym.inverse_dynamics(q, v, am, u, current)
+    obj = ca.sumsqr(r)
+    hess, grad = ca.hessian(obj, am)
+    fun = ca.Function("h", [am], [obj, grad, hess])
+    val, g, hmat = (np.array(m) for m in fun(a_true))
+    assert val < 1e-18 and np.abs(g).max() < 1e-7
+    m = vehicle.mass_matrix(q)
+    assert_close(hmat, 2 * m.T @ m, rtol=1e-9, atol=1e-9, what="hessian of |r|^2 in a")
