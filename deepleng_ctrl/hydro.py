@@ -133,6 +133,12 @@ class HydroParams:
 _DIAG6 = np.diag_indices(6)
 
 
+def _dsmooth(x: float, eps: float) -> float:
+    """d/dx of sqrt(x^2 + eps^2) x."""
+    a = math.sqrt(x * x + eps * eps)
+    return a + x * x / a
+
+
 def smooth_abs(x: np.ndarray, eps: float) -> np.ndarray:
     """``|x|`` for ``eps == 0``, else ``sqrt(x^2 + eps^2)``."""
     return np.abs(x) if eps == 0.0 else np.sqrt(x * x + eps * eps)
@@ -243,35 +249,48 @@ def hydro_force_derivatives(params: HydroParams, quat, nu, current=None):
     if current is not None:
         c0, c1, c2 = rotate_to_body(quat, current)
         n0, n1, n2 = n0 - c0, n1 - c1, n2 - c2
-    nu_r = np.array([n0, n1, n2, n3, n4, n5])
-    ma = params.added_mass
-    p0, p1, p2, p3, p4, p5 = (ma @ nu_r).tolist()
-    # C_A(nu_r) = [[0, -S(p1)], [-S(p1), -S(p2)]]
-    jac = np.array([
-        [0.0, 0.0, 0.0, 0.0, p2, -p1],
-        [0.0, 0.0, 0.0, -p2, 0.0, p0],
-        [0.0, 0.0, 0.0, p1, -p0, 0.0],
-        [0.0, p2, -p1, 0.0, p5, -p4],
-        [-p2, 0.0, p0, -p5, 0.0, p3],
-        [p1, -p0, 0.0, p4, -p3, 0.0],
-    ])
-    lever = np.array([
-        [0.0, -w2, w1, 0.0, 0.0, 0.0],
-        [w2, 0.0, -w0, 0.0, 0.0, 0.0],
-        [-w1, w0, 0.0, 0.0, 0.0, 0.0],
-        [0.0, -n2, n1, 0.0, -w2, w1],
-        [n2, 0.0, -n0, w2, 0.0, -w0],
-        [-n1, n0, 0.0, -w1, w0, 0.0],
-    ])
-    jac += lever @ ma
-    jac += params.linear_damping
     eps = params.abs_eps
-    if eps == 0.0:
-        dquad = 2.0 * np.abs(nu_r)
+    q0, q1, q2, q3, q4, q5 = params._dquad
+    if eps == 0.0:  # d(|x| x)/dx
+        g0, g1, g2, g3, g4, g5 = 2 * abs(n0), 2 * abs(n1), 2 * abs(n2), 2 * abs(n3), 2 * abs(n4), 2 * abs(n5)
     else:
-        a = np.sqrt(nu_r * nu_r + eps * eps)
-        dquad = a + nu_r * nu_r / a
-    jac[_DIAG6] += params.quadratic_damping * dquad
+        g0, g1, g2, g3, g4, g5 = (_dsmooth(n, eps) for n in (n0, n1, n2, n3, n4, n5))
+    diag = params._diagonal
+    if diag is not None:
+        # diagonal M_A and D_lin: C_A(nu_r) + L M_A + D_lin + diag(D_quad g), entry by entry
+        ma0, ma1, ma2, ma3, ma4, ma5, dl0, dl1, dl2, dl3, dl4, dl5 = diag
+        p0, p1, p2, p3, p4, p5 = ma0 * n0, ma1 * n1, ma2 * n2, ma3 * n3, ma4 * n4, ma5 * n5
+        jac = np.array([
+            [dl0 + q0 * g0, -w2 * ma1, w1 * ma2, 0.0, p2, -p1],
+            [w2 * ma0, dl1 + q1 * g1, -w0 * ma2, -p2, 0.0, p0],
+            [-w1 * ma0, w0 * ma1, dl2 + q2 * g2, p1, -p0, 0.0],
+            [0.0, p2 - n2 * ma1, n1 * ma2 - p1, dl3 + q3 * g3, p5 - w2 * ma4, w1 * ma5 - p4],
+            [n2 * ma0 - p2, 0.0, p0 - n0 * ma2, w2 * ma3 - p5, dl4 + q4 * g4, p3 - w0 * ma5],
+            [p1 - n1 * ma0, n0 * ma1 - p0, 0.0, p4 - w1 * ma3, w0 * ma4 - p3, dl5 + q5 * g5],
+        ])
+    else:
+        ma = params.added_mass
+        p0, p1, p2, p3, p4, p5 = (ma @ np.array([n0, n1, n2, n3, n4, n5])).tolist()
+        # C_A(nu_r) = [[0, -S(p1)], [-S(p1), -S(p2)]]
+        jac = np.array([
+            [0.0, 0.0, 0.0, 0.0, p2, -p1],
+            [0.0, 0.0, 0.0, -p2, 0.0, p0],
+            [0.0, 0.0, 0.0, p1, -p0, 0.0],
+            [0.0, p2, -p1, 0.0, p5, -p4],
+            [-p2, 0.0, p0, -p5, 0.0, p3],
+            [p1, -p0, 0.0, p4, -p3, 0.0],
+        ])
+        lever = np.array([
+            [0.0, -w2, w1, 0.0, 0.0, 0.0],
+            [w2, 0.0, -w0, 0.0, 0.0, 0.0],
+            [-w1, w0, 0.0, 0.0, 0.0, 0.0],
+            [0.0, -n2, n1, 0.0, -w2, w1],
+            [n2, 0.0, -n0, w2, 0.0, -w0],
+            [-n1, n0, 0.0, -w1, w0, 0.0],
+        ])
+        jac += lever @ ma
+        jac += params.linear_damping
+        jac[_DIAG6] += params.quadratic_damping * np.array([g0, g1, g2, g3, g4, g5])
     # buoyancy: -(f_B, r_B x f_B) with f_B = B R^T e_z, d f_B/d theta = S(f_B):
     # rows -S(f_B) and -S(r_B) S(f_B) = (r_B . f_B) I - f_B r_B^T
     bx, by, bz = _body_up(quat)
