@@ -6,7 +6,7 @@ to its numeric counterpart (``Vehicle`` / ``pinocchio``), and a batched evaluati
 (``Function.map``) of ``inverse_dynamics`` over 100 knots, as a transcription would use it.
 Writes JSON and prints a table.
 
-Usage: python bench/bench_symbolic.py [--out bench/results/symbolic.json] [--repeats 7]
+Usage (from the repository root): python -m bench.bench_symbolic [--out bench/results/symbolic.json] [--repeats 7]
 """
 
 from __future__ import annotations
@@ -19,11 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/ is not a package (as bench_dynamics)
-from common import machine_info, print_table, time_call, write_results  # noqa: E402
-
-from deepleng_ctrl import load_vehicle  # noqa: E402
-from deepleng_ctrl.symbolic import SymbolicVehicle  # noqa: E402
+from bench.common import machine_info, print_table, time_call, write_results
+from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.symbolic import SymbolicVehicle
 
 KNOTS = 100
 
