@@ -444,10 +444,6 @@ class Playback:
         The page defines ``window.deeplengSeek(t)`` (pause at trajectory time ``t`` [s]) and
         honours a ``#t=<seconds>`` URL fragment on load.
         """
-        import umsgpack
-
-        blobs = [base64.b64encode(umsgpack.packb(c.lower())).decode("ascii") for c in self.commands()]
-        js = _viewer_js()
         meta = self.reference.metadata
         title = f"deepleng playback: {meta.get('maneuver', 'trajectory')}"
         caption = (f"{_html_escape(title)} &middot; t = {self.t_start:.2f} .. {self.t_end:.2f} s &middot; "
@@ -459,9 +455,7 @@ class Playback:
                    + " &middot; <span style='color:#e61a1a'>&#10148;</span> thrust force on the vehicle "
                    f"({1.0 / self.thrust_scale:.0f} N per m), drawn behind the thruster"
                    "<br>Open Controls &rarr; Animations: play, pause, time, timeScale")
-        seek = json.dumps({"t0": self.t_start, "speed": self.speed})
-        return _PAGE.format(title=_html_escape(title), mainminjs=js, caption=caption,
-                            commands=json.dumps(blobs), seek=seek)
+        return _page_html(self.commands(), title=title, caption=caption, t0=self.t_start, speed=self.speed)
 
     def save_html(self, path, overwrite: bool = False) -> _FsPath:
         """Write :meth:`to_html` to ``path`` atomically; refuses to overwrite an existing file
@@ -472,6 +466,15 @@ class Playback:
         exe = "" if self.executed is None else f", executed={self.executed!r}"
         return (f"Playback(reference={self.reference!r}{exe}, fps={self.fps:g}, speed={self.speed:g}, "
                 f"{len(self.times)} key frames)")
+
+
+def _page_html(commands, *, title: str, caption: str, t0: float, speed: float) -> str:
+    """A self-contained meshcat page that runs ``commands`` (objects with ``.lower()``)."""
+    import umsgpack
+
+    blobs = [base64.b64encode(umsgpack.packb(c.lower())).decode("ascii") for c in commands]
+    return _PAGE.format(title=_html_escape(title), mainminjs=_viewer_js(), caption=caption,
+                        commands=json.dumps(blobs), seek=json.dumps({"t0": float(t0), "speed": float(speed)}))
 
 
 def _html_escape(text: str) -> str:
