@@ -35,6 +35,7 @@ def _cmd_info(args) -> int:
     print(vehicle.summary())
     # passive drift: released with a small pitch and a sideways push, no thrust
     from .rotations import elevation, rpy_to_quat
+    from .sim import rk4_step
 
     x = vehicle.make_state(quaternion=rpy_to_quat(0.0, np.radians(args.pitch_deg), 0.0),
                            linear_velocity=(0.0, 0.1, 0.0))
@@ -46,11 +47,7 @@ def _cmd_info(args) -> int:
         if k % int(round(steps / 5)) == 0:
             print(f"  t = {k * dt:6.2f} s  position {np.round(x[:3], 4)} m  elevation "
                   f"{np.degrees(elevation(x[3:7])):+7.3f} deg  speed {np.linalg.norm(x[9:12]):.4f} m/s")
-        k1 = vehicle.dynamics(x, u)
-        k2 = vehicle.dynamics(vehicle.integrate(x, 0.5 * dt * k1), u)
-        k3 = vehicle.dynamics(vehicle.integrate(x, 0.5 * dt * k2), u)
-        k4 = vehicle.dynamics(vehicle.integrate(x, dt * k3), u)
-        x = vehicle.integrate(x, dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
+        x = rk4_step(vehicle, x, u, dt)
     return 0
 
 

@@ -33,16 +33,13 @@ def random_input(vehicle, rng: np.random.Generator) -> np.ndarray:
 
 
 def rk4(vehicle, x, u, dt, steps, current=None):
-    """Fixed-step RK4 in the tangent chart (test-local, independent of the simulator).
+    """``steps`` fixed RK4 steps (:func:`deepleng_ctrl.sim.rk4_step`, no actuator limits).
     ``u`` is an input (3,) or a function ``u(x)`` evaluated once per step (zero-order hold)."""
+    from deepleng_ctrl.sim import rk4_step
+
     policy = u if callable(u) else (lambda _x, _u=np.asarray(u, dtype=float): _u)
     for _ in range(steps):
-        u = policy(x)
-        k1 = vehicle.dynamics(x, u, current)
-        k2 = vehicle.dynamics(vehicle.integrate(x, 0.5 * dt * k1), u, current)
-        k3 = vehicle.dynamics(vehicle.integrate(x, 0.5 * dt * k2), u, current)
-        k4 = vehicle.dynamics(vehicle.integrate(x, dt * k3), u, current)
-        x = vehicle.integrate(x, dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+        x = rk4_step(vehicle, x, policy(x), dt, current)
     return x
 
 
