@@ -33,6 +33,14 @@ The exported page adds one hook of its own: ``window.deeplengSeek(t)`` pauses an
 trajectory time ``t`` [s], and a URL fragment ``#t=2.5`` does the same when the page loads
 (used by the browser test to take screenshots at chosen times).
 
+Camera
+------
+meshcat 0.3.2's orbit camera always turns about the viewer's origin, so the scene root
+``/meshcat/deepleng`` and meshcat's ``/Grid`` and ``/Axes`` are translated by minus the
+centre of the run's bounding box (the world stays consistent: the grid is world z = 0, the
+axes the world origin), and the camera looks at the run from -y, slightly behind and above:
+world +x is to the right of the image, +z up.
+
 Conventions
 -----------
 Transforms are sent to meshcat as 4x4 homogeneous matrices (from ``pinocchio.SE3``), so no
@@ -373,20 +381,24 @@ class Playback:
         return mc.SetObject(mg.Line(geometry, mg.LineBasicMaterial(color=_color_int(rgb), linewidth=2)), path=path)
 
     def _camera_commands(self, positions: np.ndarray) -> list:
+        """Frame the run: meshcat 0.3.2's orbit camera always looks at the viewer's origin, so
+        the world (this scene, meshcat's grid and axes) is shifted to put the run's centre
+        there, and the camera is placed to see the whole run."""
         import meshcat.commands as mc
 
         lo, hi = positions.min(axis=0), positions.max(axis=0)
         centre = 0.5 * (lo + hi)
         extent = float(np.max(hi - lo)) + 3.5  # + a vehicle length
+        shift = _translation(-centre)
+        cmds = [mc.SetTransform(shift, _path()), mc.SetTransform(shift, _path("Grid", root=())),
+                mc.SetTransform(shift, _path("Axes", root=()))]
         # side view from -y, a little behind and above; meshcat's camera sits in a y-up frame
         # rotated by Rx(pi/2) from the world, so world (a, b, c) is (a, c, -b) there
         offset = np.array([-0.25, -1.0, 0.35])
         offset *= 0.8 * extent / np.linalg.norm(offset)
-        camera = mc.SetTransform(_translation(centre), _path("Cameras", "default", root=()))
         obj = _path("Cameras", "default", "rotated", "<object>", root=())
-        return [camera,
-                mc.SetProperty("position", [float(offset[0]), float(offset[2]), float(-offset[1])], obj),
-                mc.SetProperty("far", float(max(100.0, 10.0 * extent)), obj)]
+        return cmds + [mc.SetProperty("position", [float(offset[0]), float(offset[2]), float(-offset[1])], obj),
+                       mc.SetProperty("far", float(max(100.0, 10.0 * extent)), obj)]
 
     def commands(self) -> list:
         """The meshcat commands (objects with ``.lower()``) that build the scene and its

@@ -1,0 +1,187 @@
+"""Real-browser tests: headless chromium renders the exported HTML and the live page.
+
+How the screenshots are taken: ``chromium --headless ... --virtual-time-budget=MS
+--screenshot=PNG URL`` with software WebGL (SwiftShader).  The exported page honours a
+``#t=<seconds>`` fragment (it pauses the animation at that trajectory time, see
+:mod:`deepleng_ctrl.viewer`), so two screenshots of one file at two times show whether
+playback moves the vehicle.  The live page plays in real (virtual) time: two budgets give
+two animation times.
+
+Pixel checks: the hull colour (1.0, 0.78, 0.0) under Phong shading is "yellow" below
+(red high, green 0.6-0.92 of red, little blue); the default camera looks from -y, so world
++x is to the right of the image and +z up.
+
+Where chromium is missing the tests skip, unless the environment variable CI is set, in
+which case they fail (CI installs Debian's ``chromium``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl import viewer
+from deepleng_ctrl.rotations import rpy_to_quat
+from deepleng_ctrl.trajectory import Trajectory
+from deepleng_ctrl.viewer import Playback, demo_runs, serve
+
+pytestmark = pytest.mark.browser
+
+WIDTH, HEIGHT = 800, 600
+
+
+def find_chromium():
+    for name in (os.environ.get("DEEPLENG_CHROMIUM"), "chromium", "chromium-browser", "google-chrome"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+@pytest.fixture(scope="module")
+def chromium():
+    exe = find_chromium()
+    if exe is None:
+        if os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no"):
+            pytest.fail("CI is set but chromium was not found (apt-get install -y chromium)")
+        pytest.skip("chromium not found (apt-get install -y chromium); set CI=true to make this a failure")
+    return exe
+
+
+def screenshot(chromium, url: str, png, budget_ms: int = 3000) -> np.ndarray:
+    """Render ``url`` headless and return the screenshot as an (H, W, 3) uint8 array."""
+    from PIL import Image
+
+    with tempfile.TemporaryDirectory(prefix="deepleng-chromium-") as profile:
+        cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+               "--disable-background-networking", "--disable-component-update", "--disable-sync",
+               "--disable-extensions", "--enable-unsafe-swiftshader", "--use-gl=angle", "--use-angle=swiftshader",
+               "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", f"--user-data-dir={profile}",
+               f"--window-size={WIDTH},{HEIGHT}", "--hide-scrollbars", f"--virtual-time-budget={budget_ms}",
+               f"--screenshot={png}", url]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert os.path.isfile(png), (f"chromium wrote no screenshot (exit {proc.returncode}); stderr tail:\n"
+                                 f"{proc.stderr[-2000:]}")
+    img = np.asarray(Image.open(png).convert("RGB"))
+    assert img.shape == (HEIGHT, WIDTH, 3), img.shape
+    return img
+
+
+def yellow(img: np.ndarray) -> np.ndarray:
+    r, g, b = (img[..., i].astype(float) for i in range(3))
+    return (r > 150) & (g > 0.6 * r) & (g < 0.92 * r) & (b < 0.35 * r)
+
+
+def red(img: np.ndarray) -> np.ndarray:
+    r, g, b = (img[..., i].astype(float) for i in range(3))
+    return (r > 140) & (g < 0.4 * r) & (b < 0.4 * r)
+
+
+def centroid(mask: np.ndarray) -> np.ndarray:
+    rows, cols = np.nonzero(mask)
+    assert rows.size > 0, "empty mask"
+    return np.array([cols.mean(), rows.mean()])  # (x to the right, y down) in pixels
+
+
+def static_trajectory(vehicle, position=(20.0, 0.0, 0.0), quaternion=(0.0, 0.0, 0.0, 1.0), thruster=(0.0, 0.0),
+                      thrust=0.0):
+    x = vehicle.make_state(position=position, quaternion=quaternion, thruster=thruster)
+    return Trajectory([0.0, 1.0], [x, x], [[thrust, 0.0, 0.0]] * 2, metadata={"kind": "plan"})
+
+
+def write(tmp_path, name: str, html: str) -> str:
+    path = tmp_path / name
+    path.write_text(html)
+    return path.as_uri()
+
+
+def empty_scene(tmp_path, playback) -> str:
+    """The same page and camera without any of the playback's objects."""
+    view = [c for c in playback.commands() if c.lower()["type"] in ("set_transform", "set_property")
+            and c.lower()["path"] in ("/meshcat/deepleng", "/Grid", "/Axes", "/Cameras/default/rotated/<object>")]
+    assert len(view) == 5
+    return write(tmp_path, "empty.html", viewer._page_html(view, title="empty", caption="", t0=0.0, speed=1.0))
+
+
+@pytest.fixture(scope="module")
+def demo(vehicle):
+    return demo_runs(vehicle, seconds=6.0)
+
+
+def test_exported_html_draws_the_vehicle_and_playback_moves_it(chromium, vehicle, demo, tmp_path):
+    reference, executed = demo
+    pb = Playback(vehicle, reference, executed)
+    url = write(tmp_path, "run.html", pb.to_html())
+    empty = screenshot(chromium, empty_scene(tmp_path, pb), tmp_path / "empty.png")
+    early = screenshot(chromium, url + "#t=0.5", tmp_path / "early.png")
+    late = screenshot(chromium, url + "#t=5.5", tmp_path / "late.png")
+    n_empty, n_early, n_late = yellow(empty).sum(), yellow(early).sum(), yellow(late).sum()
+    assert n_empty < 20, f"the empty scene has {n_empty} yellow pixels"
+    assert n_early > 2000 and n_late > 2000, f"vehicle hardly visible: {n_early}, {n_late} yellow pixels"
+    diff = np.abs(early.astype(int) - empty.astype(int)).sum(axis=2) > 30
+    assert diff.sum() > 2000, f"the scene differs from an empty one in only {diff.sum()} pixels"
+    # playback moved it: the yellow regions differ, and forward (+x world = right in the image)
+    moved = yellow(early) ^ yellow(late)
+    assert moved.sum() > 1000, f"only {moved.sum()} pixels changed between t = 0.5 s and 5.5 s"
+    shift = centroid(yellow(late)) - centroid(yellow(early))
+    assert shift[0] > 30, f"the vehicle did not move right (forward) on screen: shift {shift} px"
+
+
+def test_orientation_and_quaternion_order_in_the_browser(chromium, vehicle, tmp_path):
+    # pitched nose-up by 30 deg (negative rotation about body y in FLU)
+    pitched = Playback(vehicle, static_trajectory(vehicle, quaternion=rpy_to_quat(0.0, -np.radians(30.0), 0.0)))
+    level = Playback(vehicle, static_trajectory(vehicle))
+    yawed = Playback(vehicle, static_trajectory(vehicle, quaternion=rpy_to_quat(0.0, 0.0, np.radians(90.0))))
+    imgs = {name: yellow(screenshot(chromium, write(tmp_path, f"{name}.html", pb.to_html()), tmp_path / f"{name}.png"))
+            for name, pb in (("pitched", pitched), ("level", level), ("yawed", yawed))}
+    mask = imgs["pitched"]
+    cols = np.nonzero(mask)[1]
+    mid = 0.5 * (cols.min() + cols.max())
+    right, left = centroid(mask & (np.arange(WIDTH) > mid)), centroid(mask & (np.arange(WIDTH) < mid))
+    assert right[1] < left[1] - 20, f"nose (right) not above the tail (left): rows {right[1]:.0f} vs {left[1]:.0f}"
+
+    def aspect(m):
+        rows, cols = np.nonzero(m)
+        return (cols.max() - cols.min() + 1) / (rows.max() - rows.min() + 1)
+
+    # level: a long body across the image; yawed 90 deg: nose along +y, away from the camera
+    assert aspect(imgs["level"]) > 4.0, aspect(imgs["level"])
+    assert aspect(imgs["yawed"]) < 0.6 * aspect(imgs["level"]), (aspect(imgs["yawed"]), aspect(imgs["level"]))
+
+
+def test_thruster_and_thrust_arrow_follow_the_joints(chromium, vehicle, tmp_path):
+    shots = {}
+    for sign in (+1, -1):
+        pb = Playback(vehicle, static_trajectory(vehicle, thruster=(0.0, sign * 0.5), thrust=70.0))
+        img = screenshot(chromium, write(tmp_path, f"phi{sign}.html", pb.to_html()), tmp_path / f"phi{sign}.png")
+        shots[sign] = (red(img), yellow(img))
+    for sign, (arrow, hull) in shots.items():
+        assert arrow.sum() > 200, f"phi = {sign * 0.5}: arrow hardly visible ({arrow.sum()} red pixels)"
+        hull_rows, hull_cols = np.nonzero(hull)
+        a = centroid(arrow)
+        assert a[0] < hull_cols.min(), "the arrow is not behind the stern"
+        # +phi tilts the thrust down (nose-up moment): the pushing arrow comes from above-behind
+        if sign > 0:
+            assert a[1] < hull_rows.mean() - 10, f"phi > 0: arrow row {a[1]:.0f} not above the hull {hull_rows.mean():.0f}"
+        else:
+            assert a[1] > hull_rows.mean() + 10, f"phi < 0: arrow row {a[1]:.0f} not below the hull {hull_rows.mean():.0f}"
+
+
+def test_live_page_draws_and_plays(chromium, vehicle, demo, tmp_path):
+    reference, executed = demo
+    pb = Playback(vehicle, reference, executed)
+    empty = screenshot(chromium, empty_scene(tmp_path, pb), tmp_path / "empty.png")
+    with serve(pb) as server:
+        assert server.url.startswith("http://127.0.0.1:")
+        early = screenshot(chromium, server.url, tmp_path / "live-early.png", budget_ms=1000)
+        late = screenshot(chromium, server.url, tmp_path / "live-late.png", budget_ms=5000)
+    assert yellow(empty).sum() < 20
+    assert yellow(early).sum() > 2000 and yellow(late).sum() > 2000, (yellow(early).sum(), yellow(late).sum())
+    diff = np.abs(early.astype(int) - empty.astype(int)).sum(axis=2) > 30
+    assert diff.sum() > 2000
+    shift = centroid(yellow(late)) - centroid(yellow(early))
+    assert (yellow(early) ^ yellow(late)).sum() > 1000 and shift[0] > 30, f"live playback did not move: {shift}"
