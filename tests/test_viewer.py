@@ -356,3 +356,19 @@ def test_live_server_binds_loopback_only(vehicle, runs):
         process = server.process
     assert process.poll() is not None  # stopped on exit
     assert listening_addresses(server.port) == set()
+
+
+def test_view_is_centred_on_the_run(vehicle):
+    """meshcat's camera orbits the viewer origin: the world is shifted by minus the run's centre."""
+    traj = swinging_trajectory(vehicle)
+    pb = Playback(vehicle, traj, fps=10)
+    hull = track_values(tracks(pb, "/meshcat/deepleng/reference/hull")[".position"])
+    centre = 0.5 * (hull.min(axis=0) + hull.max(axis=0))
+    shifts = {c["path"]: np.array(c["matrix"]).reshape(4, 4).T for c in lowered(pb)
+              if c["type"] == "set_transform" and c["path"] in ("/meshcat/deepleng", "/Grid", "/Axes")}
+    assert set(shifts) == {"/meshcat/deepleng", "/Grid", "/Axes"}
+    for m in shifts.values():
+        assert np.allclose(m[:3, :3], np.eye(3)) and np.allclose(m[:3, 3], -centre, atol=1e-12)
+    cam = {c["property"]: c["value"] for c in lowered(pb) if c["path"] == "/Cameras/default/rotated/<object>"}
+    # camera frame is y-up: (a, c, -b) for world (a, b, c); looking from -y, above
+    assert cam["position"][2] > 0.0 and cam["position"][1] > 0.0
