@@ -1,0 +1,508 @@
+"""Controller comparison: maneuvers x controllers x scenarios x Monte-Carlo seeds.
+
+``deepleng compare`` (and ``apps/compare_controllers.py``) plans the maneuvers (or loads
+them from ``--trajectories DIR/<maneuver>.npz``), builds each controller once per maneuver
+(open-loop feedforward, TVLQR, the proxsuite QP tracker), runs every scenario
+(:data:`deepleng_ctrl.sim.SCENARIOS`) with ``--seeds`` Monte-Carlo seeds (a scenario without
+random elements, e.g. ``nominal``, runs once), prints a table and writes an output folder.
+
+The plant always uses the limits the reference was planned with (``metadata["limits"]``,
+e.g. the raised thrust of pole balancing), and so do the controllers; the controllers keep
+the nominal model and know neither the current nor the mismatch.
+
+Output folder (refused if it exists and is not empty, unless ``--force``, which overwrites
+files of the same name and leaves other files alone)::
+
+    results.json                  the schema below
+    table.txt                     the printed table
+    trajectories/<maneuver>.npz   the references (Trajectory files)
+    runs/<maneuver>__<controller>__<scenario>__s<seed>.npz    simulation logs (Trajectory,
+                                  metadata kind "simulation"; see deepleng_ctrl.sim.SimResult)
+    figures/<same stem>.png       position, orientation, thruster angles and thrust against
+                                  the reference (paper Figures 6-8); by default for seed 0
+    figures/errors__<maneuver>__<scenario>.png   position error of every controller, seed 0
+
+``results.json`` schema (format "deepleng_ctrl.compare", version 1)
+-------------------------------------------------------------------
+==================  ===============================================================
+key                 content
+==================  ===============================================================
+format, version     ``"deepleng_ctrl.compare"``, ``1``
+created             UTC time stamp; ``command``: the argument list
+settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), ``step``
+                    [s] fine integration step, ``seeds``, ``settle`` [s] simulated past
+                    the reference's end, ``goal_tolerance`` [m], ``maneuvers``,
+                    ``controllers``, ``scenarios`` (name -> Scenario fields)
+vehicle             ``source``, ``urdf_sha256``
+references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``duration``
+                    [s], ``knots``, ``plan_time`` [s] or null, ``goal_position`` (3,),
+                    ``limits``
+controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s], and for
+                    TVLQR ``terminal`` (the final-trim DARE status, see
+                    deepleng_ctrl.tvlqr.dlqr)
+skipped             list of ``{maneuver, controller, reason}`` (e.g. mpc not available)
+runs                list of ``{maneuver, controller, scenario, seed, status, message,
+                    success, realization, metrics, log, figure}``; ``metrics`` as in
+                    deepleng_ctrl.sim (SI units, angles in rad), ``success`` = status ok
+                    and final position error <= goal_tolerance, ``log``/``figure``
+                    paths relative to the folder (figure null if not drawn)
+summary             list of ``{maneuver, controller, scenario, runs, ok, diverged,
+                    success_rate, final_position_error {median, mean, p95, max},
+                    rms_position_error {median, max}, worst_attitude_error_deg {median,
+                    max}, thrust_energy_median [N^2 s], saturated_fraction_mean,
+                    angle_stop_fraction_mean, controller_time_median_ms (median over
+                    runs), controller_time_p99_ms (max over runs), real_time_factor_median,
+                    fallbacks (QP tracker steps that fell back to TVLQR)}``
+==================  ===============================================================
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .io import atomic_write_text
+from .sim import SCENARIOS, DEFAULT_STEP, Scenario, get_scenario, simulate
+from .trajectory import Trajectory
+
+__all__ = ["register", "add_arguments", "run", "main", "run_comparison", "summarize", "format_table",
+           "build_controller", "DEFAULT_MANEUVERS", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
+           "RESULTS_FORMAT"]
+
+RESULTS_FORMAT = "deepleng_ctrl.compare"
+DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
+DEFAULT_CONTROLLERS = ("open_loop", "tvlqr", "mpc")
+DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise")
+CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc")
+
+
+# ---------------------------------------------------------------------------- helpers
+def _is_random(sc: Scenario) -> bool:
+    return bool(sc.mismatch > 0 or sc.current_speed > 0 or sc.current_ou_sigma > 0 or sc.noise_std is not None
+                or sc.initial_offset_std is not None)
+
+
+def _vehicle_for(vehicle, ref: Trajectory):
+    """The vehicle with the limits the reference was planned with (if recorded)."""
+    lm = ref.metadata.get("limits")
+    if not lm:
+        return vehicle
+    from .vehicle import VehicleLimits
+
+    try:
+        limits = VehicleLimits(thrust=tuple(float(t) for t in lm["thrust"]),
+                               angle_lower=np.asarray(lm["angle_lower"], float),
+                               angle_upper=np.asarray(lm["angle_upper"], float),
+                               rate=np.asarray(lm["rate"], float), torque=np.asarray(lm["torque"], float))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"reference metadata 'limits' is malformed: {lm!r} ({exc})") from exc
+    cur = vehicle.limits
+    if (tuple(limits.thrust) == tuple(cur.thrust) and np.array_equal(limits.angle_lower, cur.angle_lower)
+            and np.array_equal(limits.angle_upper, cur.angle_upper) and np.array_equal(limits.rate, cur.rate)
+            and np.array_equal(limits.torque, cur.torque)):
+        return vehicle
+    return vehicle.modified(limits=limits)
+
+
+def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
+    """A controller by name: ``open_loop``, ``tvlqr`` or ``mpc`` (the QP tracker, imported lazily).
+
+    Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.mpc` is not there.
+    """
+    from .tvlqr import TVLQR, OpenLoop
+
+    if name == "open_loop":
+        return OpenLoop(ref, dt)
+    if name == "tvlqr":
+        return tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
+    if name == "mpc":
+        from .mpc import QPTracker  # lazily: another module, optional
+
+        return QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
+    raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
+
+
+def _stats(values) -> dict:
+    arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if arr.size == 0:
+        return {"median": None, "mean": None, "p95": None, "max": None}
+    return {"median": float(np.median(arr)), "mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)),
+            "max": float(arr.max())}
+
+
+def summarize(runs: list, goal_tolerance: float = 0.5) -> list:
+    """Aggregate run records (see the module docstring) per (maneuver, controller, scenario)."""
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((r["maneuver"], r["controller"], r["scenario"]), []).append(r)
+    out = []
+    for (man, ctrl, sc), rs in groups.items():
+        m = [r["metrics"] for r in rs]
+        ok = sum(r["status"] == "ok" for r in rs)
+        succ = sum(bool(r["success"]) for r in rs)
+        p99 = [x["controller_time_p99_ms"] for x in m if x.get("controller_time_p99_ms") is not None]
+        med = [x["controller_time_median_ms"] for x in m if x.get("controller_time_median_ms") is not None]
+        out.append({
+            "maneuver": man, "controller": ctrl, "scenario": sc, "runs": len(rs), "ok": ok,
+            "diverged": len(rs) - ok, "success_rate": succ / len(rs), "goal_tolerance": goal_tolerance,
+            "final_position_error": _stats(x["final_position_error"] for x in m),
+            "rms_position_error": {k: v for k, v in _stats(x["rms_position_error"] for x in m).items()
+                                   if k in ("median", "max")},
+            "worst_attitude_error_deg": {k: (None if v is None else math.degrees(v)) for k, v in
+                                         _stats(x["worst_attitude_error"] for x in m).items() if k in ("median", "max")},
+            "thrust_energy_median": _stats(x["thrust_energy"] for x in m)["median"],
+            "saturated_fraction_mean": float(np.mean([x["saturated_fraction"] for x in m])),
+            "angle_stop_fraction_mean": float(np.mean([x["angle_stop_fraction"] for x in m])),
+            "controller_time_median_ms": float(np.median(med)) if med else None,
+            "controller_time_p99_ms": float(np.max(p99)) if p99 else None,
+            "real_time_factor_median": _stats(x.get("real_time_factor") for x in m)["median"],
+            "fallbacks": int(sum(r.get("fallbacks", 0) for r in rs)),
+        })
+    return out
+
+
+def _fmt(v, spec=".3f"):
+    return "-" if v is None else format(v, spec)
+
+
+def format_table(summary: list) -> str:
+    """The summary as a plain-text table."""
+    head = ["maneuver", "controller", "scenario", "runs", "ok", "success", "final med [m]", "final max [m]",
+            "rms med [m]", "att max [deg]", "sat %", "stop %", "ctrl med/p99 [ms]", "RTF"]
+    rows = []
+    for s in summary:
+        fe, rms, att = s["final_position_error"], s["rms_position_error"], s["worst_attitude_error_deg"]
+        rows.append([s["maneuver"], s["controller"], s["scenario"], str(s["runs"]), str(s["ok"]),
+                     f"{100 * s['success_rate']:.0f}%", _fmt(fe["median"]), _fmt(fe["max"]), _fmt(rms["median"]),
+                     _fmt(att["max"], ".1f"), f"{100 * s['saturated_fraction_mean']:.0f}",
+                     f"{100 * s['angle_stop_fraction_mean']:.0f}",
+                     f"{_fmt(s['controller_time_median_ms'])}/{_fmt(s['controller_time_p99_ms'])}",
+                     _fmt(s["real_time_factor_median"], ".0f")])
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
+    lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
+    lines += [" | ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    return "\n".join(lines)
+
+
+class _Progress:
+    """Plain-text progress on stderr: one rewritten line on a terminal, else every ~5 %."""
+
+    def __init__(self, total: int, stream=None):
+        self.total, self.done, self.t0 = max(total, 1), 0, time.perf_counter()
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last_pct = -100.0
+
+    def step(self, text: str) -> None:
+        self.done += 1
+        el = time.perf_counter() - self.t0
+        eta = el / self.done * (self.total - self.done)
+        pct = 100.0 * self.done / self.total
+        bar = "#" * int(pct / 5) + "." * (20 - int(pct / 5))
+        line = f"[{bar}] {self.done}/{self.total} {text}  ({el:.0f} s, eta {eta:.0f} s)"
+        if self.tty:
+            self.stream.write("\r" + line[:150].ljust(150))
+            if self.done == self.total:
+                self.stream.write("\n")
+        elif pct - self._last_pct >= 5.0 or self.done == self.total:
+            self.stream.write(line + "\n")
+            self._last_pct = pct
+        self.stream.flush()
+
+
+def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from .plots import save_figure
+
+    fig = Figure(figsize=(8, 4.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for ctrl, log in runs_by_ctrl.items():
+        ax.semilogy(log.t, np.maximum(log.extra["position_error"], 1e-4), label=ctrl)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("position error |p - p_ref| [m]")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    ax.set_title(title)
+    save_figure(fig, path, overwrite=overwrite)
+
+
+# ---------------------------------------------------------------------------- the run
+def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
+                   horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
+                   out: Path | None = None, overwrite: bool = False, figures: str = "first",
+                   progress: bool = True, reference_info: dict | None = None) -> dict:
+    """Run the comparison and return the ``results.json`` dictionary (module docstring).
+
+    Parameters
+    ----------
+    vehicle : Vehicle (nominal model; the plant and the controllers take the reference's limits).
+    references : maneuver name -> Trajectory.
+    controllers : names from ``("open_loop", "tvlqr", "mpc")``.
+    scenarios : Scenario objects or names.
+    seeds : Monte-Carlo seeds per random scenario (0 .. seeds-1).
+    dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
+    settle : extra simulated time after the reference's end [s].
+    goal_tolerance : success radius on the final position error [m].
+    out : output folder (created; must be prepared by the caller) or None for no files.
+    overwrite : overwrite files in ``out``.
+    figures : "none", "first" (seed 0 of each combination) or "all".
+    reference_info : maneuver -> dict merged into ``results["references"]``.
+    """
+    controllers = list(controllers)
+    for c in controllers:
+        if c not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {c!r}; choose from {CONTROLLER_NAMES}")
+    scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
+    if int(seeds) != seeds or seeds < 1:
+        raise ValueError(f"seeds must be a positive integer, got {seeds}")
+    if figures not in ("none", "first", "all"):
+        raise ValueError(f"figures must be 'none', 'first' or 'all', got {figures!r}")
+    if not math.isfinite(settle) or settle < 0.0:
+        raise ValueError(f"settle must be >= 0 s, got {settle}")
+    plot = None
+    if out is not None and figures != "none":
+        try:
+            from .plots import plot_trajectory as plot
+        except ImportError as exc:
+            print(f"deepleng compare: figures skipped: {exc}", file=sys.stderr)
+            plot = None
+    if out is not None:
+        for sub in ("trajectories", "runs", "figures"):
+            (out / sub).mkdir(parents=True, exist_ok=True)
+
+    results = {
+        "format": RESULTS_FORMAT, "version": 1,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "command": list(sys.argv),
+        "settings": {"dt": dt, "horizon": horizon, "step": step, "seeds": int(seeds), "settle": settle,
+                     "goal_tolerance": goal_tolerance, "maneuvers": list(references), "controllers": controllers,
+                     "scenarios": {s.name: s.to_dict() for s in scenarios}},
+        "vehicle": {"source": vehicle.source, "urdf_sha256": vehicle.urdf_sha256},
+        "references": {}, "controllers": {}, "skipped": [], "runs": [],
+    }
+    built: dict = {}
+    for man, ref in references.items():
+        veh = _vehicle_for(vehicle, ref)
+        info = {"duration": ref.duration, "knots": ref.n, "goal_position": ref.x[-1, :3].tolist(),
+                "limits": {"thrust": list(veh.limits.thrust), "angle_lower": veh.limits.angle_lower.tolist(),
+                           "angle_upper": veh.limits.angle_upper.tolist(), "rate": veh.limits.rate.tolist(),
+                           "torque": veh.limits.torque.tolist()}, "file": None}
+        info.update((reference_info or {}).get(man, {}))
+        if out is not None:
+            ref.save(out / "trajectories" / f"{man}.npz", overwrite=overwrite)
+            info["file"] = f"trajectories/{man}.npz"
+        results["references"][man] = info
+        results["controllers"][man] = {}
+        tv = None
+        if "tvlqr" in controllers or "mpc" in controllers:
+            from .tvlqr import TVLQR
+
+            t0 = time.perf_counter()
+            tv = TVLQR(veh, ref, dt)
+            tv_time = time.perf_counter() - t0
+        for c in controllers:
+            t0 = time.perf_counter()
+            try:
+                ctrl = build_controller(c, veh, ref, dt=dt, horizon=horizon, tvlqr=tv)
+            except ImportError as exc:
+                reason = f"deepleng_ctrl.mpc is not available ({exc})"
+                results["skipped"].append({"maneuver": man, "controller": c, "reason": reason})
+                print(f"deepleng compare: skipping {c} on {man}: {reason}", file=sys.stderr)
+                continue
+            except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+                reason = f"{type(exc).__name__}: {exc}"
+                results["skipped"].append({"maneuver": man, "controller": c, "reason": reason})
+                print(f"deepleng compare: skipping {c} on {man}: {reason}", file=sys.stderr)
+                continue
+            syn = time.perf_counter() - t0 + (tv_time if c == "tvlqr" else 0.0)
+            cinfo = {"class": type(ctrl).__name__, "synthesis_time": syn}
+            if c == "tvlqr":
+                cinfo["terminal"] = ctrl.terminal
+            results["controllers"][man][c] = cinfo
+            built[(man, c)] = (veh, ctrl)
+
+    jobs = []
+    for man, ref in references.items():
+        for sc in scenarios:
+            for seed in (range(int(seeds)) if _is_random(sc) else (0,)):
+                for c in controllers:
+                    if (man, c) in built:
+                        jobs.append((man, c, sc, seed))
+    bar = _Progress(len(jobs)) if progress else None
+    first_logs: dict = {}
+    for man, c, sc, seed in jobs:
+        ref = references[man]
+        veh, ctrl = built[(man, c)]
+        res = simulate(veh, ctrl, ref, sc, duration=ref.duration + settle, seed=seed, step=step)
+        stem = f"{man}__{c}__{sc.name}__s{seed}"
+        rec = {"maneuver": man, "controller": c, "scenario": sc.name, "seed": int(seed), "status": res.status,
+               "message": res.message, "realization": res.realization, "metrics": res.metrics,
+               "success": res.status == "ok" and res.metrics["final_position_error"] <= goal_tolerance,
+               "log": None, "figure": None}
+        if c == "mpc":
+            rec["fallbacks"] = int(sum(bool(d.get("fallback")) for d in res.info))
+        if out is not None:
+            res.log.save(out / "runs" / f"{stem}.npz", overwrite=overwrite)
+            rec["log"] = f"runs/{stem}.npz"
+            if plot is not None and (figures == "all" or seed == 0):
+                title = (f"{man}: {c}, scenario {sc.name}, seed {seed} ({res.status}, final error "
+                         f"{res.metrics['final_position_error']:.3f} m)")
+                plot(res.log, out / "figures" / f"{stem}.png", reference=ref, title=title, overwrite=overwrite)
+                rec["figure"] = f"figures/{stem}.png"
+        if seed == 0:
+            first_logs.setdefault((man, sc.name), {})[c] = res.log
+        results["runs"].append(rec)
+        if bar is not None:
+            bar.step(f"{man} {c} {sc.name} s{seed}: {res.status}, final {res.metrics['final_position_error']:.3f} m")
+    if out is not None and plot is not None:
+        for (man, scn), logs in first_logs.items():
+            _error_figure(logs, out / "figures" / f"errors__{man}__{scn}.png",
+                          f"{man}, scenario {scn}, seed 0", overwrite)
+    results["summary"] = summarize(results["runs"], goal_tolerance)
+    return results
+
+
+# ---------------------------------------------------------------------------- CLI
+def _csv(text: str) -> list:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--maneuvers", default=",".join(DEFAULT_MANEUVERS),
+                   help="comma-separated maneuver names or TOML files (default: %(default)s)")
+    p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
+                   help="comma-separated from open_loop,tvlqr,mpc (default: %(default)s)")
+    p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
+                   help=f"comma-separated from {','.join(SCENARIOS)} (default: %(default)s)")
+    p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default 3)")
+    p.add_argument("--out", default="compare_out", help="output folder (default: %(default)s)")
+    p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
+    p.add_argument("--trajectories", default=None,
+                   help="folder with <maneuver>.npz references (default: plan them with the planner)")
+    p.add_argument("--dt", type=float, default=0.05, help="control period [s] (default 0.05)")
+    p.add_argument("--horizon", type=int, default=20, help="QP tracker horizon in steps (default 20)")
+    p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default 0.002)")
+    p.add_argument("--settle", type=float, default=0.0, help="simulate this long after the reference ends [s]")
+    p.add_argument("--goal-tolerance", type=float, default=0.5, help="success radius [m] (default 0.5)")
+    p.add_argument("--figures", choices=("none", "first", "all"), default="first",
+                   help="per-run figures: none, first (seed 0, default) or all")
+    p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def register(subparsers) -> None:
+    """Add the ``compare`` sub-command to the ``deepleng`` parser."""
+    p = subparsers.add_parser("compare", help="compare open-loop, TVLQR and QP-tracker execution of maneuvers",
+                              description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _load_references(vehicle, names, folder):
+    refs, info = {}, {}
+    if folder is not None:
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise FileNotFoundError(f"--trajectories folder not found: {folder}")
+        for name in names:
+            key = Path(name).stem if name.endswith(".toml") else name
+            path = folder / f"{key}.npz"
+            if not path.is_file():
+                raise FileNotFoundError(f"no reference {path} for maneuver {name!r}")
+            refs[key] = Trajectory.load(path)
+            info[key] = {"source": "loaded", "loaded_from": str(path), "plan_time": None}
+        return refs, info, []
+    from .planner import plan  # lazily: needs CasADi/IPOPT
+    from .maneuvers import load_maneuver
+
+    failed = []
+    for name in names:
+        man = load_maneuver(name)
+        t0 = time.perf_counter()
+        print(f"deepleng compare: planning {man.name} ...", file=sys.stderr)
+        try:
+            refs[man.name] = plan(vehicle, man)
+        except RuntimeError as exc:  # PlanningError: the planner says why; skip that maneuver
+            print(f"deepleng compare: skipping maneuver {man.name}: {exc}", file=sys.stderr)
+            failed.append({"maneuver": man.name, "controller": None, "reason": f"planning failed: {exc}"})
+            continue
+        info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0}
+    if not refs:
+        raise ValueError("no maneuver could be planned: " + "; ".join(f["reason"] for f in failed))
+    return refs, info, failed
+
+
+def run(args) -> int:
+    from . import load_vehicle
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise FileExistsError(f"output folder {out} exists and is not empty; pass --force to write into it")
+    controllers = _csv(args.controllers)
+    for c in controllers:
+        if c not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
+    scenarios = [get_scenario(s) for s in _csv(args.scenarios)]
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if not (args.dt > 0 and math.isfinite(args.dt)):
+        raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
+    vehicle = load_vehicle(args.urdf)
+    refs, info, failed = _load_references(vehicle, _csv(args.maneuvers), args.trajectories)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,
+                             horizon=args.horizon, step=args.step, settle=args.settle,
+                             goal_tolerance=args.goal_tolerance, out=out, overwrite=args.force,
+                             figures=args.figures, progress=not args.quiet, reference_info=info)
+    results["wall_time"] = time.perf_counter() - t0
+    results["skipped"] = failed + results["skipped"]
+    table = format_table(results["summary"])
+    print(table)
+    for s in results["skipped"]:
+        print(f"skipped: {s['controller'] or 'maneuver'} on {s['maneuver']}: {s['reason']}")
+    atomic_write_text(out / "table.txt", table + "\n", overwrite=args.force)
+    atomic_write_text(out / "results.json", json.dumps(_plain(results), indent=1, sort_keys=True, allow_nan=False)
+                      + "\n", overwrite=args.force)
+    print(f"wrote {out / 'results.json'} ({len(results['runs'])} runs, {results['wall_time']:.0f} s)")
+    return 0
+
+
+def _plain(obj):
+    """JSON-ready copy: numpy to Python, NaN/inf to None (strict JSON), paths to str."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry point (``apps/compare_controllers.py``)."""
+    parser = argparse.ArgumentParser(prog="compare_controllers", description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"compare: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,81 @@
+"""Controller comparison app: a Monte-Carlo smoke run, the results schema, no silent overwrite."""
+
+import json
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.cli import main as cli_main
+from deepleng_ctrl.compare import format_table, main, run_comparison, summarize
+from deepleng_ctrl.sim import Scenario, smooth_reference
+
+
+@pytest.fixture(scope="module")
+def traj_dir(tmp_path_factory):
+    v = load_vehicle()
+    folder = tmp_path_factory.mktemp("refs")
+    smooth_reference(v, 3.0).save(folder / "wiggle.npz")
+    return folder
+
+
+def test_compare_smoke_writes_results_and_refuses_overwrite(traj_dir, tmp_path, capsys):
+    out = tmp_path / "cmp"
+    argv = ["--maneuvers", "wiggle", "--trajectories", str(traj_dir), "--controllers", "open_loop,tvlqr",
+            "--scenarios", "nominal,noise", "--seeds", "2", "--out", str(out), "--quiet"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "wiggle" in printed and "tvlqr" in printed and "results.json" in printed
+    res = json.loads((out / "results.json").read_text())
+    assert res["format"] == "deepleng_ctrl.compare" and res["version"] == 1
+    for key in ("settings", "vehicle", "references", "controllers", "skipped", "runs", "summary"):
+        assert key in res
+    # nominal is deterministic (1 run per controller), noise random (2 seeds each)
+    assert len(res["runs"]) == 2 * 1 + 2 * 2
+    by = {(r["controller"], r["scenario"], r["seed"]): r for r in res["runs"]}
+    nominal = by[("tvlqr", "nominal", 0)]
+    assert nominal["status"] == "ok" and nominal["success"]
+    assert nominal["metrics"]["final_position_error"] < 0.01
+    assert by[("tvlqr", "noise", 0)]["realization"] != by[("tvlqr", "noise", 1)]["realization"]
+    for r in res["runs"]:
+        assert (out / r["log"]).is_file()
+    assert (out / by[("tvlqr", "noise", 0)]["figure"]).is_file()
+    assert by[("tvlqr", "noise", 1)]["figure"] is None  # figures for seed 0 only by default
+    assert (out / "figures" / "errors__wiggle__noise.png").is_file()
+    assert (out / "trajectories" / "wiggle.npz").is_file() and (out / "table.txt").is_file()
+    summ = {(s["controller"], s["scenario"]): s for s in res["summary"]}
+    assert summ[("tvlqr", "noise")]["runs"] == 2 and summ[("tvlqr", "nominal")]["success_rate"] == 1.0
+    assert res["controllers"]["wiggle"]["tvlqr"]["terminal"]["status"] in ("stabilizing", "discounted")
+    # the folder is not overwritten silently: the CLI refuses with exit 2 ...
+    before = (out / "results.json").read_bytes()
+    assert cli_main(["compare"] + argv) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert (out / "results.json").read_bytes() == before
+    # ... unless --force
+    assert main(argv[:-1] + ["--figures", "none", "--force", "--quiet"]) == 0
+    assert json.loads((out / "results.json").read_text())["created"]
+
+
+def test_compare_bad_arguments(traj_dir, tmp_path):
+    base = ["--trajectories", str(traj_dir), "--out", str(tmp_path / "o"), "--quiet"]
+    assert main(["--maneuvers", "wiggle", "--controllers", "pid"] + base) == 2
+    assert main(["--maneuvers", "wiggle", "--scenarios", "storm"] + base) == 2
+    assert main(["--maneuvers", "nothere"] + base) == 2
+    assert not (tmp_path / "o").exists()
+
+
+def test_run_comparison_in_memory_and_summary():
+    v = load_vehicle()
+    ref = smooth_reference(v, 2.0)
+    sc = Scenario("offset", initial_offset=(0.2,) + (0.0,) * 15)
+    res = run_comparison(v, {"w": ref}, ["open_loop", "tvlqr"], [sc, "nominal"], seeds=3, progress=False)
+    assert len(res["runs"]) == 4  # both scenarios are deterministic
+    summ = summarize(res["runs"], goal_tolerance=0.05)
+    tv = next(s for s in summ if s["controller"] == "tvlqr" and s["scenario"] == "offset")
+    ol = next(s for s in summ if s["controller"] == "open_loop" and s["scenario"] == "offset")
+    assert tv["final_position_error"]["median"] < ol["final_position_error"]["median"]
+    assert np.isclose(ol["final_position_error"]["median"], 0.2, atol=0.1)
+    text = format_table(summ)
+    assert "offset" in text and "tvlqr" in text
+    with pytest.raises(ValueError, match="controller"):
+        run_comparison(v, {"w": ref}, ["lqg"], ["nominal"])
