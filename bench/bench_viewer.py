@@ -66,8 +66,8 @@ def main(argv=None) -> int:
     print(f"{'run [s]':>8} {'frames':>7} {'to_html [s]':>12} {'meshcat route [s]':>18} {'page [MB]':>10} "
           f"{'meshcat page [MB]':>18}")
     for r in rows:
-        print(f"{r['seconds']:8.0f} {r['key_frames']:7d} {r['to_html_s']:12.3f} {r['meshcat_server_static_html_s']:18.3f} "
-              f"{r['html_MB']:10.2f} {r['meshcat_static_html_MB']:18.2f}")
+        print(f"{r['seconds']:8.0f} {r['key_frames']:7d} {r['to_html_s']:12.3f} "
+              f"{r['meshcat_server_static_html_s']:18.3f} {r['html_MB']:10.2f} {r['meshcat_static_html_MB']:18.2f}")
     result = {"benchmark": "viewer", "fps": args.fps, "repeats": args.repeats, "python": platform.python_version(),
               "machine": platform.machine(), "rows": rows}
     atomic_write_text(args.out, json.dumps(result, indent=2), overwrite=True)

@@ -189,11 +189,14 @@ def _meshcat_shape(visual: _Visual):
 
 
 def _bounding_extent_x(visual: _Visual) -> float:
-    """Smallest x reached by a primitive in its link frame (rough: a bounding sphere)."""
-    r = max(visual.size) if visual.kind != "box" else 0.5 * float(np.linalg.norm(visual.size))
-    if visual.kind == "cylinder":
-        r = math.hypot(visual.size[0], 0.5 * visual.size[1])
-    return float(visual.placement[0, 3] - r)
+    """Smallest x reached by a primitive in its link frame (rough: its bounding sphere)."""
+    if visual.kind == "sphere":
+        radius = visual.size[0]
+    elif visual.kind == "cylinder":
+        radius = math.hypot(visual.size[0], 0.5 * visual.size[1])
+    else:
+        radius = 0.5 * float(np.linalg.norm(visual.size))
+    return float(visual.placement[0, 3] - radius)
 
 
 def _sign_continuous(quats: np.ndarray) -> np.ndarray:

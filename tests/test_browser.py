@@ -165,10 +165,11 @@ def test_thruster_and_thrust_arrow_follow_the_joints(chromium, vehicle, tmp_path
         a = centroid(arrow)
         assert a[0] < hull_cols.min(), "the arrow is not behind the stern"
         # +phi tilts the thrust down (nose-up moment): the pushing arrow comes from above-behind
+        where = f"phi = {sign * 0.5}: arrow row {a[1]:.0f}, hull rows around {hull_rows.mean():.0f}"
         if sign > 0:
-            assert a[1] < hull_rows.mean() - 10, f"phi > 0: arrow row {a[1]:.0f} not above the hull {hull_rows.mean():.0f}"
+            assert a[1] < hull_rows.mean() - 10, where + " (expected above)"
         else:
-            assert a[1] > hull_rows.mean() + 10, f"phi < 0: arrow row {a[1]:.0f} not below the hull {hull_rows.mean():.0f}"
+            assert a[1] > hull_rows.mean() + 10, where + " (expected below)"
 
 
 def test_live_page_draws_and_plays(chromium, vehicle, demo, tmp_path):
