@@ -65,6 +65,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import dynamics as _dyn
+from .rotations import slerp
 
 __all__ = [
     "ReferenceLinearization",
@@ -130,14 +131,37 @@ class ReferenceLinearization:
         return min(max(k, 0), self.times.size - 1)
 
 
+def _inputs_at(traj, times: np.ndarray) -> np.ndarray:
+    """``traj.input`` at many times (N, 3): linear between knots, end values held outside
+    (exactly ``Trajectory.input``, vectorized with ``np.interp``)."""
+    return np.stack([np.interp(times, traj.t, traj.u[:, j]) for j in range(_NU)], axis=1)
+
+
 def _hold_mean_inputs(traj, times: np.ndarray, dt: float) -> np.ndarray:
     """Mean of ``traj.input`` over ``[t, t + dt]`` for each ``t``: composite Simpson on 4
     sub-intervals, exact for linear pieces and within a few % of dt^2 |u''| at knots."""
     offsets = np.linspace(0.0, dt, 5)
     weights = np.array([1.0, 4.0, 2.0, 4.0, 1.0]) / 12.0
-    out = np.empty((times.size, _NU))
-    for i, t in enumerate(times):
-        out[i] = sum(w * traj.input(t + o) for w, o in zip(weights, offsets))
+    samples = _inputs_at(traj, (times[:, None] + offsets[None, :]).ravel()).reshape(times.size, 5, _NU)
+    return np.einsum("j,kjc->kc", weights, samples)
+
+
+def _states_at(traj, times: np.ndarray) -> np.ndarray:
+    """``traj.state`` at sorted ``times`` (N, 17): vectorized inside ``[t0, tf]`` (linear
+    interpolation, slerp of the quaternion: the same formulas as ``Trajectory.state``), the
+    trajectory's own trim continuation after ``tf``."""
+    out = np.empty((times.size, _NX))
+    inside = (times > traj.t[0]) & (times < traj.t[-1])
+    out[times <= traj.t[0]] = traj.x[0]
+    idx = np.flatnonzero(inside)
+    if idx.size:
+        k = np.clip(np.searchsorted(traj.t, times[idx], side="right") - 1, 0, traj.n - 2)
+        s = (times[idx] - traj.t[k]) / (traj.t[k + 1] - traj.t[k])
+        x0, x1 = traj.x[k], traj.x[k + 1]
+        out[idx] = (1.0 - s)[:, None] * x0 + s[:, None] * x1
+        out[idx, 3:7] = slerp(x0[:, 3:7], x1[:, 3:7], s)
+    for i in np.flatnonzero(times >= traj.t[-1]):
+        out[i] = traj.state(times[i])
     return out
 
 
@@ -168,7 +192,7 @@ def linearize_along(vehicle, traj, dt: float, *, extra_steps: int = 0, current=N
     if n_final < 1:
         raise ValueError(f"the trajectory ({traj.duration} s) is shorter than one control period ({dt} s)")
     times = traj.t0 + dt * np.arange(n_final + 1 + int(extra_steps))
-    xs, us_sample = traj.sample(times)
+    xs, us_sample = _states_at(traj, times), _inputs_at(traj, times)
     u_ff = _hold_mean_inputs(traj, times, dt)
     nk = times.size
     a_c = np.empty((nk, _NDX, _NDX))
@@ -379,20 +403,22 @@ class TVLQR:
 
     def _riccati(self, n: int, s: np.ndarray) -> None:
         lin, Q, R = self.lin, self.Q, self.R
+        solve = np.linalg.solve
         for k in range(n - 1, -1, -1):
             a, b = lin.A[k], lin.B[k]
             sb = s @ b
-            h = R + b.T @ sb
             # R + B^T S B is positive definite by construction (S PSD, R PD); a 3x3 LU solve is
             # the cheapest accurate way here (scipy's cho_* wrappers cost more than the solve)
-            kk = np.linalg.solve(0.5 * (h + h.T), sb.T @ a)
+            kk = solve(R + b.T @ sb, sb.T @ a)
             acl = a - b @ kk
-            s = Q + kk.T @ R @ kk + acl.T @ s @ acl
+            s = Q + kk.T @ (R @ kk) + acl.T @ (s @ acl)
             s = 0.5 * (s + s.T)
-            if not math.isfinite(s[0, 0]) or not np.all(np.isfinite(s)):
-                raise ValueError(f"Riccati recursion diverged at knot {k} (t = {lin.times[k]:.3f} s)")
             self.K[k] = kk
             self.S[k] = s
+        finite = np.isfinite(self.S[:n]).all(axis=(1, 2))
+        if not finite.all():  # cannot happen for PSD S and PD R; report where if it does
+            bad = int(np.flatnonzero(~finite).max())
+            raise ValueError(f"Riccati recursion produced non-finite S at knot {bad} (t = {lin.times[bad]:.3f} s)")
         for arr in (self.K, self.S):
             arr.setflags(write=False)
 

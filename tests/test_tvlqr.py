@@ -217,3 +217,13 @@ def test_linearize_along_validates(vehicle):
         TVLQR(vehicle, traj, 0.1, lin=lin)
     with pytest.raises(ValueError, match="terminal_cost"):
         TVLQR(vehicle, traj, 0.05, lin=lin, terminal_cost=-np.eye(16))
+
+
+def test_vectorized_sampling_matches_trajectory(vehicle):
+    from deepleng_ctrl.tvlqr import _inputs_at, _states_at
+
+    traj = _smooth_reference(vehicle, duration=2.0)
+    times = np.r_[-0.5, np.linspace(0.0, 2.0, 37), 2.0, 2.3, 3.1]
+    xs, us = traj.sample(times)
+    assert np.allclose(_states_at(traj, times), xs, rtol=0, atol=1e-12)
+    assert np.allclose(_inputs_at(traj, times), us, rtol=0, atol=1e-12)
