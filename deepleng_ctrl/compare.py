@@ -6,9 +6,13 @@ them from ``--trajectories DIR/<maneuver>.npz``), builds each controller once pe
 (:data:`deepleng_ctrl.sim.SCENARIOS`) with ``--seeds`` Monte-Carlo seeds (a scenario without
 random elements, e.g. ``nominal``, runs once), prints a table and writes an output folder.
 
-The plant always uses the limits the reference was planned with (``metadata["limits"]``,
-e.g. the raised thrust of pole balancing), and so do the controllers; the controllers keep
-the nominal model and know neither the current nor the mismatch.
+Limits and margin.  The planner is given the thrust, thruster-angle and angle-rate limits
+scaled by ``--plan-margin`` (default 0.9), the plant and the controllers get the full
+limits (the maneuver's own, e.g. the raised thrust of pole balancing): a time-optimal plan
+rides its limits, and a reference at the plant's limits leaves the feedback nothing to
+correct with (the seed paper kept such a margin).  For loaded references the plant limits
+are ``metadata["plant_limits"]`` if present, else ``metadata["limits"]``.  The controllers
+keep the nominal model and know neither the current nor the mismatch.
 
 Output folder (refused if it exists and is not empty, unless ``--force``, which overwrites
 files of the same name and leaves other files alone)::
@@ -35,8 +39,9 @@ settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), `
                     ``controllers``, ``scenarios`` (name -> Scenario fields)
 vehicle             ``source``, ``urdf_sha256``
 references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``duration``
-                    [s], ``knots``, ``plan_time`` [s] or null, ``goal_position`` (3,),
-                    ``limits``
+                    [s], ``knots``, ``plan_time`` [s] or null, ``plan_margin``,
+                    ``goal_position`` (3,), ``plant_limits`` (the simulated actuator
+                    limits), ``planned_limits`` (those the planner used)
 controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s], and for
                     TVLQR ``terminal`` (the final-trim DARE status, see
                     deepleng_ctrl.tvlqr.dlqr)
@@ -72,13 +77,14 @@ from .sim import SCENARIOS, DEFAULT_STEP, Scenario, get_scenario, simulate
 from .trajectory import Trajectory
 
 __all__ = ["register", "add_arguments", "run", "main", "run_comparison", "summarize", "format_table",
-           "build_controller", "DEFAULT_MANEUVERS", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
+           "build_controller", "plan_references", "DEFAULT_MANEUVERS", "DEFAULT_PLAN_MARGIN", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
            "RESULTS_FORMAT"]
 
 RESULTS_FORMAT = "deepleng_ctrl.compare"
 DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 DEFAULT_CONTROLLERS = ("open_loop", "tvlqr", "mpc")
 DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise")
+DEFAULT_PLAN_MARGIN = 0.9
 CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc")
 
 
@@ -88,9 +94,17 @@ def _is_random(sc: Scenario) -> bool:
                 or sc.initial_offset_std is not None)
 
 
+def _limits_dict(lim) -> dict:
+    return {"thrust": [float(t) for t in lim.thrust], "angle_lower": lim.angle_lower.tolist(),
+            "angle_upper": lim.angle_upper.tolist(), "rate": lim.rate.tolist(), "torque": lim.torque.tolist()}
+
+
 def _vehicle_for(vehicle, ref: Trajectory):
-    """The vehicle with the limits the reference was planned with (if recorded)."""
-    lm = ref.metadata.get("limits")
+    """The vehicle with the actuator limits of the plant for this reference:
+    ``metadata["plant_limits"]`` (written when the plan kept a margin, see
+    :func:`plan_references`), else ``metadata["limits"]`` (the limits it was planned with,
+    e.g. the raised thrust of pole balancing), else the vehicle's own."""
+    lm = ref.metadata.get("plant_limits") or ref.metadata.get("limits")
     if not lm:
         return vehicle
     from .vehicle import VehicleLimits
@@ -102,12 +116,54 @@ def _vehicle_for(vehicle, ref: Trajectory):
                                rate=np.asarray(lm["rate"], float), torque=np.asarray(lm["torque"], float))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"reference metadata 'limits' is malformed: {lm!r} ({exc})") from exc
-    cur = vehicle.limits
-    if (tuple(limits.thrust) == tuple(cur.thrust) and np.array_equal(limits.angle_lower, cur.angle_lower)
-            and np.array_equal(limits.angle_upper, cur.angle_upper) and np.array_equal(limits.rate, cur.rate)
-            and np.array_equal(limits.torque, cur.torque)):
+    if _limits_dict(limits) == _limits_dict(vehicle.limits):
         return vehicle
     return vehicle.modified(limits=limits)
+
+
+def plan_references(vehicle, names, *, margin: float = 1.0, stream=None):
+    """Plan maneuvers (names or TOML paths) with the planner, keeping a margin on the limits.
+
+    The planner gets thrust, thruster-angle and angle-rate limits scaled by ``margin``
+    (``<= 1``; the joint torques are left alone), so that the feedback has authority left
+    (the seed paper kept such a margin for its TVLQR); the full limits the plant will have
+    are written to ``metadata["plant_limits"]``, the scaled ones the planner used stay in
+    ``metadata["limits"]``.
+
+    Returns
+    -------
+    (references: name -> Trajectory, info: name -> dict, failed: list of skip records).
+    A planning failure skips that maneuver (recorded), it does not raise.
+    """
+    from .maneuvers import ManeuverLimits, load_maneuver
+    from .planner import plan  # lazily: needs CasADi/IPOPT
+
+    margin = float(margin)
+    if not (0.0 < margin <= 1.0):
+        raise ValueError(f"the plan margin must be in (0, 1], got {margin}")
+    stream = sys.stderr if stream is None else stream
+    refs, info, failed = {}, {}, []
+    for name in names:
+        man = load_maneuver(name)
+        full = man.limits.resolve(vehicle.limits)
+        if margin < 1.0:
+            man = man.replace(limits=ManeuverLimits(thrust=np.asarray(full.thrust) * margin,
+                                                    angle_lower=full.angle_lower * margin,
+                                                    angle_upper=full.angle_upper * margin,
+                                                    rate=full.rate * margin, torque=full.torque))
+        t0 = time.perf_counter()
+        print(f"deepleng compare: planning {man.name} (limits x {margin:g}) ...", file=stream)
+        try:
+            ref = plan(vehicle, man)
+        except RuntimeError as exc:  # PlanningError: the planner says why; skip that maneuver
+            print(f"deepleng compare: skipping maneuver {man.name}: {exc}", file=stream)
+            failed.append({"maneuver": man.name, "controller": None, "reason": f"planning failed: {exc}"})
+            continue
+        ref.metadata["plant_limits"] = _limits_dict(full)
+        ref.metadata["plan_margin"] = margin
+        refs[man.name] = ref
+        info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0, "plan_margin": margin}
+    return refs, info, failed
 
 
 def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
@@ -293,9 +349,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     for man, ref in references.items():
         veh = _vehicle_for(vehicle, ref)
         info = {"duration": ref.duration, "knots": ref.n, "goal_position": ref.x[-1, :3].tolist(),
-                "limits": {"thrust": list(veh.limits.thrust), "angle_lower": veh.limits.angle_lower.tolist(),
-                           "angle_upper": veh.limits.angle_upper.tolist(), "rate": veh.limits.rate.tolist(),
-                           "torque": veh.limits.torque.tolist()}, "file": None}
+                "plant_limits": _limits_dict(veh.limits), "planned_limits": ref.metadata.get("limits"),
+                "file": None}
         info.update((reference_info or {}).get(man, {}))
         if out is not None:
             ref.save(out / "trajectories" / f"{man}.npz", overwrite=overwrite)
@@ -388,6 +443,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
     p.add_argument("--trajectories", default=None,
                    help="folder with <maneuver>.npz references (default: plan them with the planner)")
+    p.add_argument("--plan-margin", type=float, default=DEFAULT_PLAN_MARGIN,
+                   help="plan with thrust, angle and rate limits scaled by this factor, simulate with the full "
+                        "ones (default %(default)s)")
     p.add_argument("--dt", type=float, default=0.05, help="control period [s] (default 0.05)")
     p.add_argument("--horizon", type=int, default=20, help="QP tracker horizon in steps (default 20)")
     p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default 0.002)")
@@ -407,38 +465,25 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _load_references(vehicle, names, folder):
+def _load_references(vehicle, names, folder, margin):
+    if folder is None:
+        refs, info, failed = plan_references(vehicle, names, margin=margin)
+        if not refs:
+            raise ValueError("no maneuver could be planned: " + "; ".join(f["reason"] for f in failed))
+        return refs, info, failed
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"--trajectories folder not found: {folder}")
     refs, info = {}, {}
-    if folder is not None:
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise FileNotFoundError(f"--trajectories folder not found: {folder}")
-        for name in names:
-            key = Path(name).stem if name.endswith(".toml") else name
-            path = folder / f"{key}.npz"
-            if not path.is_file():
-                raise FileNotFoundError(f"no reference {path} for maneuver {name!r}")
-            refs[key] = Trajectory.load(path)
-            info[key] = {"source": "loaded", "loaded_from": str(path), "plan_time": None}
-        return refs, info, []
-    from .planner import plan  # lazily: needs CasADi/IPOPT
-    from .maneuvers import load_maneuver
-
-    failed = []
     for name in names:
-        man = load_maneuver(name)
-        t0 = time.perf_counter()
-        print(f"deepleng compare: planning {man.name} ...", file=sys.stderr)
-        try:
-            refs[man.name] = plan(vehicle, man)
-        except RuntimeError as exc:  # PlanningError: the planner says why; skip that maneuver
-            print(f"deepleng compare: skipping maneuver {man.name}: {exc}", file=sys.stderr)
-            failed.append({"maneuver": man.name, "controller": None, "reason": f"planning failed: {exc}"})
-            continue
-        info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0}
-    if not refs:
-        raise ValueError("no maneuver could be planned: " + "; ".join(f["reason"] for f in failed))
-    return refs, info, failed
+        key = Path(name).stem if name.endswith(".toml") else name
+        path = folder / f"{key}.npz"
+        if not path.is_file():
+            raise FileNotFoundError(f"no reference {path} for maneuver {name!r}")
+        refs[key] = Trajectory.load(path)
+        info[key] = {"source": "loaded", "loaded_from": str(path), "plan_time": None,
+                     "plan_margin": refs[key].metadata.get("plan_margin")}
+    return refs, info, []
 
 
 def run(args) -> int:
@@ -459,7 +504,7 @@ def run(args) -> int:
     if not (args.dt > 0 and math.isfinite(args.dt)):
         raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
     vehicle = load_vehicle(args.urdf)
-    refs, info, failed = _load_references(vehicle, _csv(args.maneuvers), args.trajectories)
+    refs, info, failed = _load_references(vehicle, _csv(args.maneuvers), args.trajectories, args.plan_margin)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,
