@@ -2,7 +2,8 @@
 
 ``deepleng compare`` (and ``apps/compare_controllers.py``) plans the maneuvers (or loads
 them from ``--trajectories DIR/<maneuver>.npz``), builds each controller once per maneuver
-(open-loop feedforward, TVLQR, the proxsuite QP tracker), runs every scenario
+(open-loop feedforward, TVLQR, the proxsuite QP tracker; optionally ``tvlqr_i``, TVLQR with
+integral action on the position), runs every scenario
 (:data:`deepleng_ctrl.sim.SCENARIOS`) with ``--seeds`` Monte-Carlo seeds (a scenario without
 random elements, e.g. ``nominal``, runs once), prints a table and writes an output folder.
 
@@ -85,7 +86,7 @@ DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 DEFAULT_CONTROLLERS = ("open_loop", "tvlqr", "mpc")
 DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise")
 DEFAULT_PLAN_MARGIN = 0.9
-CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc")
+CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -167,16 +168,19 @@ def plan_references(vehicle, names, *, margin: float = 1.0, stream=None):
 
 
 def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
-    """A controller by name: ``open_loop``, ``tvlqr`` or ``mpc`` (the QP tracker, imported lazily).
+    """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily)
+    or ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.tvlqr.IntegralTVLQR`).
 
     Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.mpc` is not there.
     """
-    from .tvlqr import TVLQR, OpenLoop
+    from .tvlqr import TVLQR, IntegralTVLQR, OpenLoop
 
     if name == "open_loop":
         return OpenLoop(ref, dt)
     if name == "tvlqr":
         return tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
+    if name == "tvlqr_i":
+        return IntegralTVLQR(vehicle, ref, dt, lin=None if tvlqr is None else tvlqr.lin)
     if name == "mpc":
         from .mpc import QPTracker  # lazily: another module, optional
 
@@ -358,7 +362,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         results["references"][man] = info
         results["controllers"][man] = {}
         tv = None
-        if "tvlqr" in controllers or "mpc" in controllers:
+        if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i")):
             from .tvlqr import TVLQR
 
             t0 = time.perf_counter()
@@ -380,8 +384,10 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                 continue
             syn = time.perf_counter() - t0 + (tv_time if c == "tvlqr" else 0.0)
             cinfo = {"class": type(ctrl).__name__, "synthesis_time": syn}
-            if c == "tvlqr":
+            if c in ("tvlqr", "tvlqr_i"):
                 cinfo["terminal"] = ctrl.terminal
+            if c == "tvlqr_i":
+                cinfo["terminal_integral"] = ctrl.terminal_i
             results["controllers"][man][c] = cinfo
             built[(man, c)] = (veh, ctrl)
 
@@ -435,7 +441,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maneuvers", default=",".join(DEFAULT_MANEUVERS),
                    help="comma-separated maneuver names or TOML files (default: %(default)s)")
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
-                   help="comma-separated from open_loop,tvlqr,mpc (default: %(default)s)")
+                   help="comma-separated from open_loop,tvlqr,mpc,tvlqr_i (default: %(default)s)")
     p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
                    help=f"comma-separated from {','.join(SCENARIOS)} (default: %(default)s)")
     p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default 3)")

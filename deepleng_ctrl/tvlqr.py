@@ -65,14 +65,16 @@ import numpy as np
 import scipy.linalg as sla
 
 from . import dynamics as _dyn
-from .rotations import slerp
+from .rotations import quat_to_matrix, slerp
 
 __all__ = [
     "ReferenceLinearization",
     "linearize_along",
     "bryson",
     "dlqr",
+    "riccati_recursion",
     "TVLQR",
+    "IntegralTVLQR",
     "OpenLoop",
     "DEFAULT_MAX_ERROR",
     "DEFAULT_MAX_INPUT",
@@ -245,11 +247,11 @@ def bryson(max_error=None, max_input=None):
     return np.diag(1.0 / e ** 2), np.diag(1.0 / m ** 2)
 
 
-def _check_weights(Q, R):
+def _check_weights(Q, R, nx: int = _NDX):
     Q = np.asarray(Q, dtype=float)
     R = np.asarray(R, dtype=float)
-    if Q.shape != (_NDX, _NDX):
-        raise ValueError(f"Q must have shape ({_NDX}, {_NDX}), got {Q.shape}")
+    if Q.shape != (nx, nx):
+        raise ValueError(f"Q must have shape ({nx}, {nx}), got {Q.shape}")
     if R.shape != (_NU, _NU):
         raise ValueError(f"R must have shape ({_NU}, {_NU}), got {R.shape}")
     if not (np.all(np.isfinite(Q)) and np.all(np.isfinite(R))):
@@ -288,7 +290,7 @@ def dlqr(A, B, Q, R):
     ------
     ValueError if no discount in (0.999, 0.99, 0.95, 0.9) gives a finite solution either.
     """
-    Q, R = _check_weights(Q, R)
+    Q, R = _check_weights(Q, R, np.shape(A)[0])
     attempts = []
     for gamma in (1.0,) + _DISCOUNTS:
         g = math.sqrt(gamma)
@@ -314,6 +316,45 @@ def dlqr(A, B, Q, R):
             return s, k, info
         attempts.append(rec)
     raise ValueError(f"the final-trim DARE has no usable solution, even discounted: {attempts}")
+
+
+def riccati_recursion(A, B, Q, R, S_N, times=None):
+    """Backward discrete Riccati recursion (Joseph form, see the module docstring).
+
+    Parameters
+    ----------
+    A (n, m, m), B (n, m, p) : discrete system at knots ``0 .. n-1``.
+    Q (m, m), R (p, p) : weights.  S_N (m, m) : terminal cost at knot ``n``.
+    times : (>= n,) knot times, only for error messages.
+
+    Returns
+    -------
+    K (n, p, m), S (n, m, m) with ``u_k = -K_k e_k`` optimal for ``sum e^T Q e + u^T R u +
+    e_n^T S_N e_n``.  Raises ValueError if S becomes non-finite (it cannot for PSD ``S_N``,
+    PSD ``Q`` and PD ``R``; reported with the knot if it does).
+    """
+    n = A.shape[0]
+    K = np.empty((n, B.shape[2], A.shape[1]))
+    S = np.empty((n, A.shape[1], A.shape[1]))
+    solve = np.linalg.solve
+    s = S_N
+    for k in range(n - 1, -1, -1):
+        a, b = A[k], B[k]
+        sb = s @ b
+        # R + B^T S B is positive definite by construction (S PSD, R PD); a small LU solve is
+        # the cheapest accurate way here (scipy's cho_* wrappers cost more than the solve)
+        kk = solve(R + b.T @ sb, sb.T @ a)
+        acl = a - b @ kk
+        s = Q + kk.T @ (R @ kk) + acl.T @ (s @ acl)
+        s = 0.5 * (s + s.T)
+        K[k] = kk
+        S[k] = s
+    finite = np.isfinite(S).all(axis=(1, 2))
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite).max())
+        when = "" if times is None else f" (t = {times[bad]:.3f} s)"
+        raise ValueError(f"Riccati recursion produced a non-finite S at knot {bad}{when}")
+    return K, S
 
 
 class OpenLoop:
@@ -396,31 +437,12 @@ class TVLQR:
                 raise ValueError(f"terminal_cost must be a finite symmetric PSD ({_NDX}, {_NDX}) matrix")
             s_n = 0.5 * (s_n + s_n.T)
             self.S[n] = s_n
-        self._riccati(n, s_n)
+        self.K[:n], self.S[:n] = riccati_recursion(lin.A[:n], lin.B[:n], self.Q, self.R, s_n, lin.times)
+        for arr in (self.K, self.S):
+            arr.setflags(write=False)
         self._t_hold = float(lin.times[n])
         self._nq = vehicle.nq
         self.info: dict = {}
-
-    def _riccati(self, n: int, s: np.ndarray) -> None:
-        lin, Q, R = self.lin, self.Q, self.R
-        solve = np.linalg.solve
-        for k in range(n - 1, -1, -1):
-            a, b = lin.A[k], lin.B[k]
-            sb = s @ b
-            # R + B^T S B is positive definite by construction (S PSD, R PD); a 3x3 LU solve is
-            # the cheapest accurate way here (scipy's cho_* wrappers cost more than the solve)
-            kk = solve(R + b.T @ sb, sb.T @ a)
-            acl = a - b @ kk
-            s = Q + kk.T @ (R @ kk) + acl.T @ (s @ acl)
-            s = 0.5 * (s + s.T)
-            self.K[k] = kk
-            self.S[k] = s
-        finite = np.isfinite(self.S[:n]).all(axis=(1, 2))
-        if not finite.all():  # cannot happen for PSD S and PD R; report where if it does
-            bad = int(np.flatnonzero(~finite).max())
-            raise ValueError(f"Riccati recursion produced non-finite S at knot {bad} (t = {lin.times[bad]:.3f} s)")
-        for arr in (self.K, self.S):
-            arr.setflags(write=False)
 
     def reset(self) -> None:
         self.info = {}
@@ -441,4 +463,83 @@ class TVLQR:
         e = self.vehicle.difference(x_ref, x)
         u = u_ff - self.K[k] @ e
         self.info = {"k": k, "phase": "track" if t < self._t_hold else "hold", "error_norm": float(e @ e) ** 0.5}
+        return u
+
+
+class IntegralTVLQR(TVLQR):
+    """TVLQR with integral action on the position error (rejects a constant current).
+
+    The plain design (``K``, ``S``, ``K_inf``, ``S_inf``, ``lin``: what the QP tracker reuses)
+    is built as in :class:`TVLQR`; on top, the error is augmented with the integral of the
+    world-frame position error ``z_W = int (p - p_ref) dt`` [m s], expressed in the
+    reference's body axes for the gain (``z = R_ref^T z_W``, the axes of the tangent position
+    components ``e[:3]``), with the discrete model ``z_{k+1} = z_k + dt e_k[:3]``
+    (the rotation of the reference frame over one period is neglected in the design).  The
+    augmented system's final-trim DARE (:func:`dlqr`, discounted if needed) and Riccati
+    recursion give ``K_i (K+1, 3, 19)``; the law is ``u = u_ff - K_i [e; z]``.
+
+    Anti-windup: ``z_W`` is clamped to ``|z| <= integral_limit`` per axis.
+
+    Parameters
+    ----------
+    max_integral : Bryson scale of the integral state [m s] (``Q_z = I / max_integral^2``).
+    integral_limit : clamp of each integral component [m s] (default ``3 max_integral``).
+    Other parameters as :class:`TVLQR`.
+
+    Attributes
+    ----------
+    K_i (K+1, 3, 19), S_i (K+1, 19, 19), terminal_i (the augmented DARE's status); ``info``
+    adds ``integral`` (3,) [m s] (world axes).
+    """
+
+    name = "tvlqr_i"
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, Q=None, R=None, *, current=None, lin=None,
+                 max_integral: float = 1.0, integral_limit: float | None = None):
+        super().__init__(vehicle, traj, dt, Q, R, current=current, lin=lin)
+        max_integral = float(max_integral)
+        if not math.isfinite(max_integral) or max_integral <= 0.0:
+            raise ValueError(f"max_integral must be > 0 (m s), got {max_integral}")
+        self.integral_limit = 3.0 * max_integral if integral_limit is None else float(integral_limit)
+        if not math.isfinite(self.integral_limit) or self.integral_limit <= 0.0:
+            raise ValueError(f"integral_limit must be > 0 (m s), got {integral_limit}")
+        lin, nk, n, na = self.lin, self.lin.n_knots, self.lin.final, _NDX + 3
+        a = np.zeros((nk, na, na))
+        a[:, :_NDX, :_NDX] = lin.A
+        a[:, _NDX:, _NDX:] = np.eye(3)
+        a[:, _NDX:, :3] = self.dt * np.eye(3)
+        b = np.zeros((nk, na, _NU))
+        b[:, :_NDX] = lin.B
+        q = np.zeros((na, na))
+        q[:_NDX, :_NDX] = self.Q
+        q[_NDX:, _NDX:] = np.eye(3) / max_integral ** 2
+        s_inf, k_inf, self.terminal_i = dlqr(a[n], b[n], q, self.R)
+        self.K_i = np.empty((nk, _NU, na))
+        self.S_i = np.empty((nk, na, na))
+        self.K_i[n:], self.S_i[n:] = k_inf, s_inf
+        self.K_i[:n], self.S_i[:n] = riccati_recursion(a[:n], b[:n], q, self.R, s_inf, lin.times)
+        for arr in (self.K_i, self.S_i):
+            arr.setflags(write=False)
+        self.reset()
+
+    def reset(self) -> None:
+        self.info = {}
+        self._z = np.zeros(3)
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """``u = u_ff_k - K_i[k] [difference(x_ref, x); R_ref^T z_W]``, then ``z_W += dt (p - p_ref)``."""
+        lin = self.lin
+        k = lin.knot(t)
+        if abs(t - lin.times[k]) < 1e-9:
+            x_ref, u_ff = lin.x[k], lin.u[k]
+        else:
+            x_ref, u_ff = self.traj.state(t), (lin.u[-1] if t > lin.times[-1] else self.traj.input(t))
+        e = self.vehicle.difference(x_ref, x)
+        rot = quat_to_matrix(x_ref[3:7])
+        kk = self.K_i[k]
+        u = u_ff - kk[:, :_NDX] @ e - kk[:, _NDX:] @ (rot.T @ self._z)
+        np.clip(self._z + self.dt * (np.asarray(x, dtype=float)[:3] - x_ref[:3]), -self.integral_limit,
+                self.integral_limit, out=self._z)
+        self.info = {"k": k, "phase": "track" if t < self._t_hold else "hold", "error_norm": float(e @ e) ** 0.5,
+                     "integral": self._z.tolist()}
         return u

@@ -202,3 +202,21 @@ def test_attitude_error():
     q1 = np.array([0.0, np.sin(0.25), 0.0, np.cos(0.25)])
     assert attitude_error(q0, q1) == pytest.approx(0.5)
     assert attitude_error(q1, -q1) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_integral_tvlqr_rejects_a_constant_current(vehicle):
+    from deepleng_ctrl.tvlqr import IntegralTVLQR
+
+    traj = trim_reference(vehicle, 40.0, 40.0)
+    sc = Scenario("c", current=(0.0, 0.05, 0.0), initial_offset=(0.0, 0.2, -0.2) + (0.0,) * 13)
+    plain = simulate(vehicle, TVLQR(vehicle, traj, 0.05), traj, sc)
+    ctrl = IntegralTVLQR(vehicle, traj, 0.05)
+    assert ctrl.terminal_i["status"] == "stabilizing" and ctrl.K_i.shape == (ctrl.lin.n_knots, 3, 19)
+    integ = simulate(vehicle, ctrl, traj, sc)
+    assert integ.status == "ok"
+    assert plain.metrics["final_position_error"] > 0.05
+    assert integ.metrics["final_position_error"] < 0.2 * plain.metrics["final_position_error"]
+    z = np.array(integ.info[-1]["integral"])
+    assert 0.0 < z[1] < ctrl.integral_limit  # the downstream (+y) error it holds against, unsaturated
+    ctrl.reset()
+    assert np.all(ctrl._z == 0.0)
