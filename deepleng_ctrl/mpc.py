@@ -1,0 +1,427 @@
+"""Constraint-aware linearized tracker: a linear time-varying MPC solved with proxsuite.
+
+Model
+-----
+The tracker works on the error state ``e = Vehicle.difference(x_ref, x)`` (16,) in the
+package's one tangent chart and on the input deviation ``du = u - u_ref`` (3,), with the
+discrete error dynamics of the TVLQR (:mod:`deepleng_ctrl.tvlqr`, same linearization
+``e_{k+1} = A_k e_k + B_k du_k``; the reference is linearized ``horizon`` steps past its end
+so that late horizons run along the trim continuation of :class:`~deepleng_ctrl.trajectory.Trajectory`).
+
+At knot ``k`` the QP over the horizon ``N`` is (the finite-horizon LQR problem of Bryson & Ho,
+ch. 2, with constraints; the condensed form of e.g. Borrelli, Bemporad & Morari, *Predictive
+Control*, sec. 8.2)::
+
+    min  1/2 sum_{j<N} (e_j' Q e_j + du_j' R du_j) + 1/2 e_N' S_{k+N} e_N + w1 1's + 1/2 w2 |s|^2
+    s.t. e_0 = e (measured),  e_{j+1} = A_{k+j} e_j + B_{k+j} du_j
+         u_lo <= u_ref_{k+j} + du_j <= u_hi                       (hard: f, tau_psi, tau_phi)
+         a_lo - s_c <= x_ref_{k+j}[c] + e_j[c] <= a_hi + s_c     (soft, j = 1..N; c = psi, phi,
+                                                                   psi_dot, phi_dot), s >= 0
+
+``S_{k+N}`` is the TVLQR's cost-to-go (``S_inf`` past the trajectory's end), so without
+active constraints the first input is exactly the TVLQR's (the Riccati recursion is the
+solution of this unconstrained problem).  One slack per soft component, shared over the
+horizon, widens that component's window (an L-infinity exact penalty with weight ``w1``
+plus a small quadratic ``w2`` for strong convexity): the QP is always feasible.
+
+Condensing eliminates the states: ``E = Phi_k e + Gamma_k dU`` with ``Phi_k`` (16N, 16)
+the stacked state-transition products and ``Gamma_k`` (16N, 3N) the stacked input responses.
+The Hessian ``Gamma' Qbar Gamma + Rbar``, the linear-term map ``G_k = Gamma' Qbar Phi``,
+the constraint matrices and the bound offsets depend on the reference only, so they are
+computed for every start knot before the run.  A control step is one ``difference``, two
+small matrix-vector products, a proxsuite ``update`` and a warm-started ``solve``.
+
+Decision variables are scaled (``du = D z``, ``D`` = half the input range) so that the
+Hessian is well conditioned for the solver whatever units the inputs have.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import scipy.sparse as _sparse
+from proxsuite import proxqp
+
+__all__ = ["QPTracker", "condense"]
+
+# soft state components: thruster angles (psi, phi) and their rates
+_SOFT_TANGENT = np.array([6, 7, 14, 15])  # indices in the tangent error (16,)
+_SOFT_STATE = np.array([7, 8, 15, 16])    # the same components in the state (17,)
+_NS = _SOFT_TANGENT.size
+
+_DENSE_BACKEND = proxqp.dense.DenseBackend.PrimalDualLDLT
+
+_STATUS_NAMES = {
+    proxqp.PROXQP_SOLVED: "solved",
+    proxqp.PROXQP_MAX_ITER_REACHED: "max_iter_reached",
+    proxqp.PROXQP_PRIMAL_INFEASIBLE: "primal_infeasible",
+    proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "solved_closest_primal_feasible",
+    proxqp.PROXQP_DUAL_INFEASIBLE: "dual_infeasible",
+    proxqp.PROXQP_NOT_RUN: "not_run",
+}
+
+
+def condense(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked prediction matrices of ``e_{j+1} = A_j e_j + B_j du_j``, ``j = 0..N-1``.
+
+    Parameters
+    ----------
+    A : (N, nx, nx) discrete state matrices along the horizon.
+    B : (N, nx, nu) discrete input matrices.
+
+    Returns
+    -------
+    Phi : (N, nx, nx), ``Phi[j-1] = A_{j-1} ... A_0`` so that ``e_j = Phi[j-1] e_0 + ...``.
+    Gamma : (N, nx, N nu), ``e_j = Phi[j-1] e_0 + Gamma[j-1] dU`` with
+        ``dU = [du_0; ...; du_{N-1}]`` (columns of inputs at or after step ``j`` are zero).
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or B.ndim != 3 or B.shape[:2] != A.shape[:2]:
+        raise ValueError(f"condense needs A (N, nx, nx) and B (N, nx, nu), got {A.shape} and {B.shape}")
+    n, nx, nu = B.shape
+    phi = np.empty((n, nx, nx))
+    gamma = np.zeros((n, nx, n * nu))
+    phi[0] = A[0]
+    gamma[0, :, :nu] = B[0]
+    for j in range(1, n):
+        phi[j] = A[j] @ phi[j - 1]
+        gamma[j, :, :j * nu] = A[j] @ gamma[j - 1, :, :j * nu]
+        gamma[j, :, j * nu:(j + 1) * nu] = B[j]
+    return phi, gamma
+
+
+def _check_weight(mat, n: int, name: str, *, definite: bool) -> np.ndarray:
+    mat = np.asarray(mat, dtype=float)
+    if mat.shape != (n, n) or not np.all(np.isfinite(mat)):
+        raise ValueError(f"{name} must be a finite ({n}, {n}) matrix, got shape {mat.shape}")
+    if not np.allclose(mat, mat.T, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(mat).max()))):
+        raise ValueError(f"{name} must be symmetric")
+    low = float(np.linalg.eigvalsh(mat).min())
+    if (definite and low <= 0.0) or low < -1e-10 * max(1.0, float(np.abs(mat).max())):
+        kind = "positive definite" if definite else "positive semidefinite"
+        raise ValueError(f"{name} must be {kind}; its smallest eigenvalue is {low:.3g}")
+    return 0.5 * (mat + mat.T)
+
+
+class QPTracker:
+    """Linear time-varying MPC around a reference trajectory, solved with proxsuite.
+
+    A controller in the package's protocol: ``u = tracker(t, x)``, ``reset()``, ``dt``,
+    ``info`` (dict describing the last call) and ``name``.
+
+    Parameters
+    ----------
+    vehicle : :class:`deepleng_ctrl.vehicle.Vehicle` (the controller's model; its
+        ``limits`` are the constraints).
+    traj : :class:`deepleng_ctrl.trajectory.Trajectory`, the reference.
+    dt : control period [s] (also the discretization step).
+    horizon : number of steps ``N`` (>= 1).
+    Q, R : (16, 16) and (3, 3) stage weights on the tangent error and the input deviation;
+        default the TVLQR's.  The terminal weight is always the TVLQR's ``S``.
+    tvlqr : a :class:`deepleng_ctrl.tvlqr.TVLQR` with the same ``dt``; supplies ``S``, the
+        default weights and the fallback controller.  Built here (with ``Q``, ``R``,
+        ``current``) when ``None``.
+    current : (3,) world-frame water velocity [m/s] assumed by the linearization, or None.
+    backend : ``"dense"`` (proxsuite dense with box constraints, the default) or
+        ``"sparse"`` (proxsuite sparse on the same condensed QP; the box becomes rows).
+    max_iter, max_iter_in : proxsuite iteration caps (outer, inner); bound the worst case.
+    eps_abs : proxsuite absolute tolerance (in the scaled variables ``z = du / D``).
+    slack_weight : quadratic weight ``w2`` on the soft-constraint slacks (per rad^2 or
+        (rad/s)^2).
+    slack_linear_weight : linear (exact-penalty) weight ``w1`` on the slacks.
+    state_bounds : if False, the thruster angle and rate bounds are left out of the QP
+        (input bounds only).
+    lin : a precomputed ``ReferenceLinearization`` with at least ``horizon`` extra steps
+        past the reference's end (default: ``linearize_along(..., extra_steps=horizon)``).
+
+    Attributes
+    ----------
+    H : (nk, n, n) Hessians for every start knot (scaled variables ``[z; s]``).
+    G : (nk, 3N, 16) linear-term maps: ``g[:3N] = G[k] @ e``.
+    C : (nk, m, n) inequality matrices, ``m = 8N`` (or 0 without state bounds).
+    info : dict of the last call: ``k``, ``status`` (str), ``iterations``, ``solve_time``
+        [s] (proxsuite's update + solve), ``step_time`` [s] (the whole call), ``fallback``
+        (bool: the TVLQR's input was used), ``pri_res``, ``dua_res``, ``slack`` (4,)
+        (psi, phi, psi_dot, phi_dot window widening [rad, rad/s]), ``u_qp`` (3,) the
+        QP's input before the final clip (None on fallback).
+    stats : counters over the run since ``reset()``: ``calls``, ``fallbacks``,
+        ``iterations`` (total), ``max_iterations``.
+    """
+
+    name = "qp_tracker"
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, Q=None, R=None, *,
+                 tvlqr=None, current=None, backend: str = "dense", max_iter: int = 100,
+                 max_iter_in: int = 50, eps_abs: float = 1e-6, slack_weight: float = 1e4,
+                 slack_linear_weight: float = 1e2, state_bounds: bool = True, lin=None):
+        dt = float(dt)
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer number of steps, got {horizon!r}")
+        horizon = int(horizon)
+        if backend not in ("dense", "sparse"):
+            raise ValueError(f"backend must be 'dense' or 'sparse', got {backend!r}")
+        for name, val in (("max_iter", max_iter), ("max_iter_in", max_iter_in)):
+            if isinstance(val, bool) or int(val) != val or val < 1:
+                raise ValueError(f"{name} must be a positive integer, got {val!r}")
+        for name, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
+                          ("slack_linear_weight", slack_linear_weight)):
+            if not (math.isfinite(float(val)) and float(val) > 0.0):
+                raise ValueError(f"{name} must be a positive number, got {val!r}")
+        current = vehicle.check_current(current)
+
+        if lin is None:
+            from .tvlqr import linearize_along
+            lin = linearize_along(vehicle, traj, dt, extra_steps=horizon, current=current)
+        elif abs(float(lin.dt) - dt) > 1e-12:
+            raise ValueError(f"lin.dt = {lin.dt} differs from dt = {dt}")
+        final = int(lin.final)
+        if lin.n_knots < final + 1 + horizon:
+            raise ValueError(f"the linearization has {lin.n_knots} knots; the tracker needs {final + 1 + horizon} "
+                             f"(final knot {final} plus the horizon {horizon}): use "
+                             f"linearize_along(..., extra_steps={horizon})")
+        if abs(float(lin.times[0]) - float(traj.t0)) > 1e-9:
+            raise ValueError(f"lin starts at t = {lin.times[0]}, the reference at {traj.t0}")
+        if tvlqr is None:
+            from .tvlqr import TVLQR
+            tvlqr = TVLQR(vehicle, traj, dt, Q, R, current=current, lin=lin)
+        else:
+            if abs(float(tvlqr.dt) - dt) > 1e-12:
+                raise ValueError(f"tvlqr.dt = {tvlqr.dt} differs from dt = {dt}; both must use one discretization")
+            if int(tvlqr.lin.final) != final or not np.allclose(tvlqr.lin.A[:final + 1], lin.A[:final + 1]):
+                raise ValueError("tvlqr was built on a different linearization (other reference, model or current)")
+        Q = tvlqr.Q if Q is None else Q
+        R = tvlqr.R if R is None else R
+        self.Q = _check_weight(Q, vehicle.ndx, "Q", definite=False)
+        self.R = _check_weight(R, vehicle.nu, "R", definite=True)
+        nk = final + 1  # start knots: the reference's; after the final knot its trim QP is reused
+
+        self.vehicle, self.traj, self.dt, self.horizon = vehicle, traj, dt, horizon
+        self.tvlqr, self.lin, self.current, self.backend = tvlqr, lin, current, backend
+        self.state_bounds = bool(state_bounds)
+        self.nk = nk
+        self._t0 = float(lin.times[0])
+        lim = vehicle.limits
+        self._u_lo, self._u_hi = lim.u_lower.astype(float), lim.u_upper.astype(float)
+        n_u = vehicle.nu * horizon
+        ns = _NS if self.state_bounds else 0
+        self.n_u, self.n_s, self.n = n_u, ns, n_u + ns
+        self.n_soft = _NS * horizon if self.state_bounds else 0  # rows per side
+        # rows: [variable bounds (n) | soft upper (n_soft) | soft lower (n_soft)]
+        self.m = self.n + 2 * self.n_soft
+        self._precompute(tvlqr, float(slack_weight), float(slack_linear_weight))
+
+        self._max_iter, self._max_iter_in, self._eps_abs = int(max_iter), int(max_iter_in), float(eps_abs)
+        self._g = np.zeros(self.n)
+        self._g[n_u:] = float(slack_linear_weight)
+        self._l = np.full(self.m, -np.inf)
+        self._u = np.full(self.m, np.inf)
+        self._l[n_u:self.n] = 0.0  # slacks >= 0
+        self._shift_x, self._shift_z = self._shift_maps()
+        self._build_qp()
+        self.reset()
+
+    # ------------------------------------------------------------------ before the run
+    def _precompute(self, tvlqr, w2: float, w1: float) -> None:
+        """Condensed matrices for every start knot (they depend on the reference only)."""
+        lin, N, nk = self.lin, self.horizon, self.nk
+        nx, nu = self.vehicle.ndx, self.vehicle.nu
+        n_u, ns, n, n_soft = self.n_u, self.n_s, self.n, self.n_soft
+        S = np.asarray(tvlqr.S, dtype=float)
+        S_inf = np.asarray(tvlqr.S_inf, dtype=float)
+        if S.ndim != 3 or S.shape[1:] != (nx, nx) or S_inf.shape != (nx, nx):
+            raise ValueError(f"tvlqr.S must be (K+1, {nx}, {nx}) and S_inf ({nx}, {nx}); got {S.shape}, "
+                             f"{S_inf.shape}")
+        lo_soft = np.concatenate([self.vehicle.limits.angle_lower, -self.vehicle.limits.rate])
+        hi_soft = np.concatenate([self.vehicle.limits.angle_upper, self.vehicle.limits.rate])
+        r_bar = np.kron(np.eye(N), self.R)
+
+        # pass 1: unscaled condensed Hessians, linear maps and soft-constraint rows
+        h_u_all = np.empty((nk, n_u, n_u))
+        g_all = np.empty((nk, n_u, nx))
+        gc_all = np.empty((nk, _NS * N, n_u))
+        self._P = np.empty((nk, _NS * N, nx))  # soft rows of Phi: y = P e + Gc dU
+        for k in range(nk):
+            phi, gamma = condense(lin.A[k:k + N], lin.B[k:k + N])
+            s_term = S[k + N] if k + N < S.shape[0] else S_inf  # the TVLQR's cost-to-go
+            qbar_gamma = np.empty_like(gamma)  # Qbar Gamma, block rows j = 1..N
+            qbar_gamma[:-1] = np.einsum("ab,jbc->jac", self.Q, gamma[:-1])
+            qbar_gamma[-1] = s_term @ gamma[-1]
+            gamma2 = gamma.reshape(N * nx, n_u)
+            qg2 = qbar_gamma.reshape(N * nx, n_u)
+            h_u = gamma2.T @ qg2 + r_bar
+            h_u_all[k] = 0.5 * (h_u + h_u.T)
+            g_all[k] = qg2.T @ phi.reshape(N * nx, nx)
+            gc_all[k] = gamma[:, _SOFT_TANGENT, :].reshape(_NS * N, n_u)
+            self._P[k] = phi[:, _SOFT_TANGENT, :].reshape(_NS * N, nx)
+        # Jacobi scale per input component (du = D z): the joint torques act on tiny
+        # thruster inertias, so their natural unit is far below their limit and the
+        # unscaled Hessian spans ~7 decades
+        diag = np.einsum("kii->ki", h_u_all).reshape(nk, N, nu)
+        self._scale = 1.0 / np.sqrt(diag.mean(axis=(0, 1)))
+        d_all = np.tile(self._scale, N)
+        self._d_all = d_all
+
+        # pass 2: the scaled QP data
+        self.H = np.zeros((nk, n, n))
+        self.G = d_all[None, :, None] * g_all
+        self.C = np.zeros((nk, self.m, n))
+        self.C[:, :n, :] = np.eye(n)
+        u_ref = lin.u[:nk + N - 1]
+        self._z_lo = np.empty((nk, n_u))  # scaled input bounds per start knot
+        self._z_hi = np.empty((nk, n_u))
+        self._hi_rel = np.empty((nk, n_soft))  # soft bounds minus the reference
+        self._lo_rel = np.empty((nk, n_soft))
+        slack_map = np.tile(np.eye(_NS), (N, 1))  # row (j, c) -> slack c
+        for k in range(nk):
+            self.H[k, :n_u, :n_u] = d_all[:, None] * h_u_all[k] * d_all[None, :]
+            ur = u_ref[k:k + N].reshape(-1)
+            self._z_lo[k] = (np.tile(self._u_lo, N) - ur) / d_all
+            self._z_hi[k] = (np.tile(self._u_hi, N) - ur) / d_all
+            if ns:
+                self.H[k, n_u:, n_u:] = w2 * np.eye(ns)
+                gc = gc_all[k] * d_all[None, :]
+                up, lo = slice(n, n + n_soft), slice(n + n_soft, n + 2 * n_soft)
+                self.C[k, up, :n_u] = gc
+                self.C[k, up, n_u:] = -slack_map
+                self.C[k, lo, :n_u] = gc
+                self.C[k, lo, n_u:] = slack_map
+                x_ref = lin.x[k + 1:k + N + 1][:, _SOFT_STATE].reshape(-1)
+                self._hi_rel[k] = np.tile(hi_soft, N) - x_ref
+                self._lo_rel[k] = np.tile(lo_soft, N) - x_ref
+        if not ns:
+            self._P = self._P[:, :0]
+
+    def _shift_maps(self):
+        """Index maps that shift a solution one step forward in time (last step repeated),
+        for the warm start of the next knot's QP."""
+        N, nu = self.horizon, self.vehicle.nu
+        step = np.minimum(np.arange(N) + 1, N - 1)
+        sx = np.concatenate([(step[:, None] * nu + np.arange(nu)).reshape(-1), self.n_u + np.arange(self.n_s)])
+        parts = [sx]
+        if self.n_soft:
+            soft = (step[:, None] * _NS + np.arange(_NS)).reshape(-1)
+            parts += [self.n + soft, self.n + self.n_soft + soft]
+        return sx, np.concatenate(parts)
+
+    def _build_qp(self) -> None:
+        n, m = self.n, self.m
+        if self.backend == "dense":
+            # variable bounds as rows: proxsuite 0.8's box-constraint mode needed thousands
+            # of iterations on warm-started solves of these QPs
+            qp = proxqp.dense.QP(n, 0, m, False, proxqp.dense.HessianType.Dense, _DENSE_BACKEND)
+        else:
+            qp = proxqp.sparse.QP(n, 0, m)
+        s = qp.settings
+        s.max_iter = self._max_iter
+        s.max_iter_in = self._max_iter_in
+        s.eps_abs = self._eps_abs
+        s.eps_rel = 0.0
+        s.initial_guess = proxqp.WARM_START
+        s.compute_timings = False
+        s.verbose = False
+        self.qp = qp
+        self._qp_k = -1  # start knot whose matrices the QP holds
+
+    # ------------------------------------------------------------------ protocol
+    def reset(self) -> None:
+        """Forget the warm start and the counters (call before a new run)."""
+        self._x_prev = np.zeros(self.n)
+        self._z_prev = np.zeros(self.m)
+        self._have_prev = False
+        self.info: dict = {}
+        self.stats = {"calls": 0, "fallbacks": 0, "iterations": 0, "max_iterations": 0}
+        if hasattr(self.tvlqr, "reset"):
+            self.tvlqr.reset()
+
+    def knot(self, t: float) -> int:
+        """Start knot index used at time ``t`` [s] (clamped to the TVLQR's knots)."""
+        k = int(math.floor((float(t) - self._t0) / self.dt + 1e-9))
+        return min(max(k, 0), self.nk - 1)
+
+    def qp_data(self) -> dict:
+        """The QP solved in the last call, ``min 1/2 z'Hz + g'z  s.t.  l <= C z <= u`` in the
+        scaled variables ``[z; s]`` (``du = D z``): ``H (n, n)``, ``g (n,)``, ``C (m, n)``,
+        ``l, u (m,)``, ``D (3N,)``.  Copies; for other solvers and for KKT checks."""
+        k = self.info["k"]
+        return {"H": self.H[k].copy(), "g": self._g.copy(), "C": self.C[k].copy(), "l": self._l.copy(),
+                "u": self._u.copy(), "D": self._d_all.copy()}
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
+        t_start = time.perf_counter()
+        c_start = time.thread_time()
+        k = self.knot(t)
+        lin, n_u, n, n_soft = self.lin, self.n_u, self.n, self.n_soft
+        if abs(float(t) - float(lin.times[k])) < 1e-9:
+            x_ref = lin.x[k]
+        else:  # off the grid, or past the final knot (trim continuation, the final knot's QP)
+            x_ref = self.traj.state(t)
+        e = self.vehicle.difference(x_ref, x)
+
+        self._g[:n_u] = self.G[k] @ e
+        self._l[:n_u] = self._z_lo[k]
+        self._u[:n_u] = self._z_hi[k]
+        if n_soft:
+            pe = self._P[k] @ e
+            self._u[n:n + n_soft] = self._hi_rel[k] - pe
+            self._l[n + n_soft:] = self._lo_rel[k] - pe
+        qp = self.qp
+        t_qp = time.perf_counter()
+        if k != self._qp_k:
+            h_k, c_k = self.H[k], self.C[k]
+            if self.backend == "sparse":
+                h_k, c_k = _sparse.csc_matrix(h_k), _sparse.csc_matrix(c_k)
+            if self._qp_k < 0:
+                qp.init(H=h_k, g=self._g, C=c_k, l=self._l, u=self._u)
+            else:
+                qp.update(H=h_k, g=self._g, C=c_k, l=self._l, u=self._u)
+            shifted = k == self._qp_k + 1
+            self._qp_k = k
+        else:
+            qp.update(g=self._g, l=self._l, u=self._u)
+            shifted = False
+        if self._have_prev:
+            # warm start from the last solution, shifted one step when the knot advanced
+            if shifted:
+                qp.solve(self._x_prev[self._shift_x], None, self._z_prev[self._shift_z])
+            else:
+                qp.solve(self._x_prev, None, self._z_prev)
+        else:
+            qp.solve(None, None, None)
+        solve_time = time.perf_counter() - t_qp
+
+        res = qp.results
+        info = res.info
+        status = info.status
+        ok = status == proxqp.PROXQP_SOLVED
+        iters = int(info.iter)
+        st = self.stats
+        st["calls"] += 1
+        st["iterations"] += iters
+        st["max_iterations"] = max(st["max_iterations"], iters)
+        if ok:
+            z = res.x
+            u_qp = lin.u[k] + self._d_all[:3] * z[:3]
+            u = np.minimum(np.maximum(u_qp, self._u_lo), self._u_hi)  # removes tolerance-size excursions
+            self._x_prev = z.copy()
+            self._z_prev = res.z.copy()
+            self._have_prev = True
+            slack = z[n_u:].copy() if self.n_s else np.zeros(_NS)
+        else:
+            st["fallbacks"] += 1
+            u_qp = None
+            u = np.minimum(np.maximum(np.asarray(self.tvlqr(t, x), dtype=float), self._u_lo), self._u_hi)
+            self._have_prev = False  # a failed iterate is no warm start
+            slack = np.full(_NS, np.nan)
+        self.info = {
+            "k": k, "status": _STATUS_NAMES.get(status, str(status)), "iterations": iters,
+            "solve_time": solve_time, "fallback": not ok, "pri_res": float(info.pri_res),
+            "dua_res": float(info.dua_res), "slack": slack, "u_qp": u_qp,
+            "step_time": time.perf_counter() - t_start, "step_cpu_time": time.thread_time() - c_start,
+        }
+        return u

@@ -1,0 +1,251 @@
+"""Tests of the proxsuite QP tracker (linear time-varying MPC), deepleng_ctrl.mpc."""
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl import sim
+from deepleng_ctrl.mpc import QPTracker, condense
+from deepleng_ctrl.tvlqr import TVLQR, linearize_along
+from deepleng_ctrl.vehicle import load_vehicle
+
+DT, N = 0.05, 20
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    return load_vehicle()
+
+
+@pytest.fixture(scope="module")
+def reference(vehicle):
+    # an exact, time-varying 3-D reference (open-loop response to smooth inputs)
+    return sim.smooth_reference(vehicle, duration=6.0)
+
+
+@pytest.fixture(scope="module")
+def lin(vehicle, reference):
+    return linearize_along(vehicle, reference, DT, extra_steps=N)
+
+
+@pytest.fixture(scope="module")
+def tvlqr(vehicle, reference, lin):
+    return TVLQR(vehicle, reference, DT, lin=lin)
+
+
+def _rollout(lin, k, e0, du):
+    """Predicted errors e_1..e_N by the plain recursion (independent of the condensing)."""
+    out, e = [], e0
+    for j in range(du.shape[0]):
+        e = lin.A[k + j] @ e + lin.B[k + j] @ du[j]
+        out.append(e)
+    return np.array(out)
+
+
+def _du_sequence(tracker):
+    """The QP solution of the last call as input deviations (N, 3)."""
+    z = tracker.qp.results.x
+    return (tracker._d_all * z[:tracker.n_u]).reshape(tracker.horizon, 3)
+
+
+def test_condense_matches_recursion():
+    rng = np.random.default_rng(3)
+    n, nx, nu = 6, 5, 2
+    A = rng.normal(size=(n, nx, nx)) * 0.5
+    B = rng.normal(size=(n, nx, nu))
+    e0 = rng.normal(size=nx)
+    du = rng.normal(size=(n, nu))
+    phi, gamma = condense(A, B)
+    e = e0
+    for j in range(n):
+        e = A[j] @ e + B[j] @ du[j]
+        np.testing.assert_allclose(phi[j] @ e0 + gamma[j] @ du.ravel(), e, rtol=1e-12, atol=1e-12)
+    # causality: e_j does not depend on inputs at or after step j
+    assert np.all(gamma[2][:, 3 * nu:] == 0.0)
+
+
+def test_unconstrained_first_input_equals_tvlqr(vehicle, reference, lin, tvlqr):
+    """Finite-horizon LQR with the TVLQR's S_{k+N} as terminal cost == the Riccati gain."""
+    mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-11)
+    rng = np.random.default_rng(0)
+    final = lin.final
+    assert mpc.nk == final + 1
+    worst, feedback = 0.0, 0.0
+    for k in (0, 7, 40, 77, final - N):
+        t = float(lin.times[k])
+        x = vehicle.integrate(lin.x[k], 0.01 * rng.standard_normal(16))
+        mpc.reset()
+        u = mpc(t, x)
+        u_lqr = tvlqr(t, x)
+        assert mpc.info["status"] == "solved" and not mpc.info["fallback"]
+        assert np.all(np.abs(mpc.info["slack"]) < 1e-8)  # no soft constraint active
+        worst = max(worst, float(np.abs(u - u_lqr).max()))
+        feedback = max(feedback, float(np.abs(u_lqr - lin.u[k]).max()))
+    assert feedback > 0.05  # the comparison is about a real feedback term
+    assert worst < 1e-6, worst
+
+
+def test_equals_tvlqr_with_default_construction(vehicle, reference):
+    """Built without a TVLQR, the tracker builds its own with the same weights."""
+    mpc = QPTracker(vehicle, reference, DT, 10, eps_abs=1e-11)
+    lqr = mpc.tvlqr
+    np.testing.assert_array_equal(mpc.Q, lqr.Q)
+    x = vehicle.integrate(lqr.lin.x[30], np.r_[0.02, -0.01, 0.01, np.zeros(13)])
+    t = float(lqr.lin.times[30])
+    np.testing.assert_allclose(mpc(t, x), lqr(t, x), atol=1e-6)
+
+
+def test_tight_limits_respected_and_solved(vehicle, reference):
+    """Tight thrust and torque limits and soft rate bounds: the QP's input stays inside,
+    the predicted thruster rates and angles stay inside, the status is solved."""
+    lim = vehicle.limits
+    u_ref_max = float(reference.u[:, 0].max())
+    tight = vehicle.modified(limits=lim.replace(thrust=(0.0, u_ref_max + 3.0), torque=(0.3, 0.3),
+                                                rate=(0.5, 0.5)))
+    mpc = QPTracker(tight, reference, DT, N, eps_abs=1e-8)
+    lqr = mpc.tvlqr
+    k = 30
+    t = float(lqr.lin.times[k])
+    # 0.5 m behind and 0.3 m to the side, thruster 0.15 rad off: TVLQR saturates everything
+    x = tight.integrate(lqr.lin.x[k], np.r_[-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15, np.zeros(8)])
+    u_lqr = lqr(t, x)
+    lo, hi = tight.limits.u_lower, tight.limits.u_upper
+    assert np.any(u_lqr < lo - 1e-3) or np.any(u_lqr > hi + 1e-3)  # the limits do bind
+    u = mpc(t, x)
+    info = mpc.info
+    assert info["status"] == "solved" and not info["fallback"]
+    u_qp = info["u_qp"]
+    assert np.all(u_qp >= lo - 1e-6) and np.all(u_qp <= hi + 1e-6), (u_qp, lo, hi)
+    assert np.all(u >= lo) and np.all(u <= hi)
+    # some input bound is active in the QP's plan
+    du = _du_sequence(mpc)
+    u_plan = mpc.lin.u[k:k + N] + du
+    active = np.isclose(u_plan, lo, atol=1e-5) | np.isclose(u_plan, hi, atol=1e-5)
+    assert active.any()
+    assert np.all(u_plan >= lo - 1e-6) and np.all(u_plan <= hi + 1e-6)
+    # predicted thruster angles and rates (recursion, not the condensed matrices) within
+    # the bounds widened by the slacks, and the slacks are (nearly) unused here
+    e_pred = _rollout(mpc.lin, k, tight.difference(lqr.lin.x[k], x), du)
+    x_ref = mpc.lin.x[k + 1:k + N + 1]
+    angles = x_ref[:, 7:9] + e_pred[:, 6:8]
+    rates = x_ref[:, 15:17] + e_pred[:, 14:16]
+    slack = info["slack"]
+    assert np.all(slack >= -1e-8)
+    tol = 1e-6
+    assert np.all(angles <= tight.limits.angle_upper + slack[:2] + tol)
+    assert np.all(angles >= tight.limits.angle_lower - slack[:2] - tol)
+    assert np.all(np.abs(rates) <= tight.limits.rate + slack[2:] + tol)
+    assert np.abs(rates).max() > 0.45  # the rate bound shapes the plan
+    assert slack.max() < 0.05
+
+
+def test_kkt_residuals_small(vehicle, reference, lin, tvlqr):
+    """The returned solution satisfies the QP's KKT conditions (our own residuals) and
+    proxsuite's reported residuals are below its tolerance."""
+    eps = 1e-7
+    mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=eps)
+    rng = np.random.default_rng(5)
+    for k in (10, 60):
+        t = float(lin.times[k])
+        x = vehicle.integrate(lin.x[k], np.r_[0.4 * rng.standard_normal(3), 0.1 * rng.standard_normal(3),
+                                              0.1, -0.1, np.zeros(8)])
+        mpc(t, x)
+        info = mpc.info
+        assert info["status"] == "solved"
+        assert info["pri_res"] <= eps and info["dua_res"] <= eps
+        d = mpc.qp_data()
+        z, y = mpc.qp.results.x, mpc.qp.results.z
+        cz = d["C"] @ z
+        stationarity = d["H"] @ z + d["g"] + d["C"].T @ y
+        primal = np.maximum(np.maximum(d["l"] - cz, cz - d["u"]), 0.0)
+        scale = 1.0 + np.abs(d["g"]).max()
+        assert np.abs(stationarity).max() < 1e-5 * scale
+        assert primal.max() < 1e-5
+        # complementarity with proxsuite's sign convention (y > 0 at the upper, < 0 at the lower bound)
+        gap_u = np.where(np.isfinite(d["u"]), d["u"] - cz, 0.0)
+        gap_l = np.where(np.isfinite(d["l"]), cz - d["l"], 0.0)
+        assert np.abs(np.maximum(y, 0.0) * gap_u).max() < 1e-5
+        assert np.abs(np.minimum(y, 0.0) * gap_l).max() < 1e-5
+        assert np.any(np.abs(y) > 1e-6)  # some constraint is active: a real KKT check
+
+
+def test_forced_failure_falls_back_to_tvlqr(vehicle, reference, lin, tvlqr):
+    mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, max_iter=1, max_iter_in=1, eps_abs=1e-12)
+    k = 20
+    t = float(lin.times[k])
+    x = vehicle.integrate(lin.x[k], np.r_[0.5, -0.4, 0.3, 0.0, 0.0, 0.2, 0.2, -0.2, np.zeros(8)])
+    u = mpc(t, x)
+    info = mpc.info
+    assert info["fallback"] is True
+    assert info["status"] != "solved" and info["u_qp"] is None
+    assert info["iterations"] <= 2  # proxsuite counts inner iterations: at most max_iter * (max_iter_in + 1)
+    expected = np.clip(tvlqr(t, x), vehicle.limits.u_lower, vehicle.limits.u_upper)
+    np.testing.assert_allclose(u, expected, rtol=0, atol=1e-12)
+    assert mpc.stats["fallbacks"] == 1 and mpc.stats["calls"] == 1
+    # and the failed iterate is not used as a warm start
+    assert not mpc._have_prev
+
+
+def test_sparse_backend_agrees_with_dense(vehicle, reference, lin, tvlqr):
+    dense = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-9)
+    sparse = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-9, backend="sparse")
+    k = 25
+    t = float(lin.times[k])
+    x = vehicle.integrate(lin.x[k], np.r_[-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15, np.zeros(8)])
+    u_d, u_s = dense(t, x), sparse(t, x)
+    assert dense.info["status"] == sparse.info["status"] == "solved"
+    np.testing.assert_allclose(u_s, u_d, atol=1e-5 * (1 + np.abs(u_d).max()))
+
+
+def test_precomputed_hessians(vehicle, reference, lin, tvlqr):
+    mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin)
+    assert mpc.H.shape == (lin.final + 1, mpc.n, mpc.n)
+    assert mpc.C.shape == (lin.final + 1, mpc.n + 8 * N, mpc.n)
+    for k in (0, lin.final):
+        np.testing.assert_allclose(mpc.H[k], mpc.H[k].T, atol=0)
+        assert np.linalg.eigvalsh(mpc.H[k]).min() > 0.0
+    # the Jacobi scaling leaves the input block's diagonal near 1 on average
+    d = np.einsum("kii->ki", mpc.H[:, :mpc.n_u, :mpc.n_u])
+    assert 0.5 < d.mean() < 2.0
+    # no soft rows without state bounds
+    plain = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, state_bounds=False)
+    assert plain.n == 3 * N and plain.m == 3 * N
+
+
+def test_after_the_end_holds_the_trim(vehicle, reference, lin, tvlqr):
+    mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin)
+    t = reference.tf + 1.3
+    x = vehicle.integrate(reference.state(t), np.r_[0.1, 0.0, 0.0, np.zeros(13)])
+    u = mpc(t, x)
+    assert mpc.info["k"] == lin.final and mpc.info["status"] == "solved"
+    assert np.all(np.isfinite(u))
+    # pushed forward of the reference: less thrust than the trim's
+    assert u[0] < lin.u[lin.final][0]
+
+
+def test_closed_loop_converges_from_offset(vehicle, reference, lin, tvlqr):
+    mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin)
+    scen = sim.Scenario("offset", initial_offset=(0.3, -0.3, 0.2, 0.0, 0.0, 0.1, 0.1, -0.1) + (0.0,) * 8)
+    res = sim.simulate(vehicle, mpc, reference, scen, seed=2, duration=reference.duration + 2.0)
+    assert res.status == "ok", res.message
+    assert mpc.stats["fallbacks"] == 0 and mpc.stats["calls"] == 160
+    err = res.log.extra["position_error"]
+    assert err[0] > 0.45  # it started off the reference
+    assert res.metrics["final_position_error"] < 0.1
+    assert np.all(np.diff(err[::20]) < 0.0)  # and closed in steadily
+
+
+def test_bad_arguments(vehicle, reference, lin, tvlqr):
+    with pytest.raises(ValueError, match="horizon"):
+        QPTracker(vehicle, reference, DT, 0, tvlqr=tvlqr, lin=lin)
+    with pytest.raises(ValueError, match="backend"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, backend="qpoases")
+    with pytest.raises(ValueError, match="extra_steps"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=linearize_along(vehicle, reference, DT))
+    with pytest.raises(ValueError, match="dt"):
+        QPTracker(vehicle, reference, 0.1, N, tvlqr=tvlqr)
+    with pytest.raises(ValueError, match="max_iter"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, max_iter=0)
+    with pytest.raises(ValueError, match="R must be"):
+        QPTracker(vehicle, reference, DT, N, np.eye(16), -np.eye(3), tvlqr=tvlqr, lin=lin)
+    with pytest.raises(ValueError, match="slack_weight"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, slack_weight=-1.0)
