@@ -15,7 +15,10 @@ See :mod:`deepleng_ctrl.viewer` for what is drawn.
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
+import threading
 import time
 import warnings
 
@@ -25,7 +28,8 @@ __all__ = ["register", "run"]
 def register(subparsers) -> None:
     """Add the ``view`` sub-command to the ``deepleng`` parser."""
     p = subparsers.add_parser("view", help="play a trajectory in the browser (meshcat) or export it as HTML",
-                              description=__doc__.split("\n\n")[0])
+                              description="Play a trajectory (and a simulation log) in the browser with "
+                                          "meshcat, or export it as one self-contained HTML file.")
     p.add_argument("trajectory", help="reference trajectory file (.npz)")
     p.add_argument("--log", default=None, help="simulation log (.npz, kind 'simulation') drawn as the executed run")
     p.add_argument("--html", default=None, metavar="OUT", help="write a self-contained HTML file instead of serving")
@@ -38,6 +42,23 @@ def register(subparsers) -> None:
     p.add_argument("--seconds", type=float, default=None, help="stop the live server after N seconds (default: Ctrl-C)")
     p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged deepleng.urdf)")
     p.set_defaults(func=run)
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts():
+    """While serving, SIGTERM stops like Ctrl-C, so the server subprocess is closed too."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run(args) -> int:
@@ -75,14 +96,17 @@ def run(args) -> int:
     if args.host not in ("127.0.0.1", "localhost"):
         print(f"deepleng view: warning: serving on {args.host}, not loopback: other machines may connect",
               file=sys.stderr)
-    with serve(playback, host=args.host, port=args.port, open_browser=args.open) as server:
+    with serve(playback, host=args.host, port=args.port, open_browser=args.open) as server, _sigterm_interrupts():
         print(f"meshcat: {server.url}", flush=True)
         print("serving; Ctrl-C to stop" if args.seconds is None else f"serving for {args.seconds:g} s", flush=True)
         deadline = None if args.seconds is None else time.monotonic() + args.seconds
-        while deadline is None or time.monotonic() < deadline:
-            if server.process.poll() is not None:
-                print(f"deepleng view: error: the meshcat server stopped (exit code {server.process.returncode})",
-                      file=sys.stderr)
-                return 1
-            time.sleep(0.2 if deadline is None else max(0.0, min(0.2, deadline - time.monotonic())))
+        try:
+            while deadline is None or time.monotonic() < deadline:
+                if server.process.poll() is not None:
+                    print(f"deepleng view: error: the meshcat server stopped (exit code "
+                          f"{server.process.returncode})", file=sys.stderr)
+                    return 1
+                time.sleep(0.2 if deadline is None else max(0.0, min(0.2, deadline - time.monotonic())))
+        except KeyboardInterrupt:  # the normal way to stop a live server
+            print("stopped", flush=True)
     return 0

@@ -555,8 +555,13 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
 
 
 # ------------------------------------------------------------------------------ live server
-def _bridge_main(host: str, port: str) -> None:
-    """Entry point of the server subprocess: meshcat's bridge with the web server on ``host``."""
+def _bridge_main(host: str, port: str, parent_pid: str) -> None:
+    """Entry point of the server subprocess: meshcat's bridge with the web server on ``host``.
+
+    The server stops by itself when its parent process is gone (killed without closing it),
+    so no orphaned server keeps a port open.
+    """
+    import tornado.ioloop
     from meshcat.servers.zmqserver import ZMQWebSocketBridge
 
     class _HostBridge(ZMQWebSocketBridge):
@@ -571,6 +576,13 @@ def _bridge_main(host: str, port: str) -> None:
             return app
 
     bridge = _HostBridge(host=host, port=None if port == "auto" else int(port))
+    parent = int(parent_pid)
+
+    def stop_if_orphaned():
+        if os.getppid() != parent:
+            bridge.ioloop.stop()
+
+    tornado.ioloop.PeriodicCallback(stop_if_orphaned, 500).start()
     print(f"zmq_url={bridge.zmq_url}", flush=True)
     print(f"web_url={bridge.web_url}", flush=True)
     try:
@@ -681,8 +693,9 @@ def serve(playback: Playback, host: str = "127.0.0.1", port: int | None = None, 
         raise ValueError(f"port must be an integer in 1..65535 or None, got {port!r}")
     commands = playback.commands()  # build before starting anything
     log = tempfile.TemporaryFile()
-    code = "import sys; from deepleng_ctrl.viewer import _bridge_main; _bridge_main(sys.argv[1], sys.argv[2])"
-    process = subprocess.Popen([sys.executable, "-u", "-c", code, host, "auto" if port is None else str(port)],
+    code = "import sys; from deepleng_ctrl.viewer import _bridge_main; _bridge_main(*sys.argv[1:4])"
+    process = subprocess.Popen([sys.executable, "-u", "-c", code, host, "auto" if port is None else str(port),
+                                str(os.getpid())],
                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                start_new_session=True, env=dict(os.environ))
     server = LiveServer(process, "", "", host, log)

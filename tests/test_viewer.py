@@ -372,3 +372,31 @@ def test_view_is_centred_on_the_run(vehicle):
     cam = {c["property"]: c["value"] for c in lowered(pb) if c["path"] == "/Cameras/default/rotated/<object>"}
     # camera frame is y-up: (a, c, -b) for world (a, b, c); looking from -y, above
     assert cam["position"][2] > 0.0 and cam["position"][1] > 0.0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/net/tcp")
+def test_live_server_stops_when_its_parent_is_killed(tmp_path, files):
+    """A viewer process killed without closing its server leaves no server behind."""
+    import subprocess
+    import time
+
+    ref, _ = files
+    script = ("import sys, time\n"
+              "from deepleng_ctrl import load_vehicle\n"
+              "from deepleng_ctrl.trajectory import Trajectory\n"
+              "from deepleng_ctrl.viewer import Playback, serve\n"
+              "server = serve(Playback(load_vehicle(), Trajectory.load(sys.argv[1])))\n"
+              "print(server.url, flush=True)\n"
+              "time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script, str(ref)], stdout=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        port = int(url.rsplit(":", 1)[1].split("/")[0])
+        assert listening_addresses(port) == {"127.0.0.1"}
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    deadline = time.monotonic() + 15.0
+    while listening_addresses(port) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert listening_addresses(port) == set(), f"the orphaned server still listens on port {port}"
