@@ -131,6 +131,19 @@ def test_exported_html_draws_the_vehicle_and_playback_moves_it(chromium, vehicle
     assert shift[0] > 30, f"the vehicle did not move right (forward) on screen: shift {shift} px"
 
 
+def test_speed_factor_keeps_trajectory_time(chromium, vehicle, demo, tmp_path):
+    """At speed 2 the clip is half as long; ``#t=`` is trajectory time, so the same time
+    shows the same picture at either speed, and another time a different one."""
+    reference, executed = demo
+    one = write(tmp_path, "x1.html", Playback(vehicle, reference, executed, speed=1.0).to_html())
+    two = write(tmp_path, "x2.html", Playback(vehicle, reference, executed, speed=2.0).to_html())
+    a = yellow(screenshot(chromium, one + "#t=4.0", tmp_path / "x1.png"))
+    b = yellow(screenshot(chromium, two + "#t=4.0", tmp_path / "x2.png"))
+    c = yellow(screenshot(chromium, two + "#t=2.0", tmp_path / "x2-early.png"))
+    assert (a ^ b).sum() < 0.02 * a.sum(), f"speed changed the pose at t = 4 s: {(a ^ b).sum()} pixels differ"
+    assert (b ^ c).sum() > 500, "t = 2 s and t = 4 s look the same"
+
+
 def test_orientation_and_quaternion_order_in_the_browser(chromium, vehicle, tmp_path):
     # pitched nose-up by 30 deg (negative rotation about body y in FLU)
     pitched = Playback(vehicle, static_trajectory(vehicle, quaternion=rpy_to_quat(0.0, -np.radians(30.0), 0.0)))
