@@ -81,10 +81,13 @@ __all__ = [
 ]
 
 # Bryson's rule defaults: the error (tangent chart, 16) and input deviation (3) one would
-# accept.  Position 0.1 m, attitude 0.1 rad, thruster angles 0.2 rad, linear velocity
+# accept.  Position 0.05 m, attitude 0.2 rad, thruster angles 0.2 rad, linear velocity
 # 0.2 m/s, angular velocity 0.2 rad/s, thruster rates 1 rad/s; thrust 20 N, joint torques
-# 1 N m (the joints are light: 1 N m accelerates the thruster at ~80 rad/s^2).
-DEFAULT_MAX_ERROR = np.array([0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.2, 0.2,
+# 1 N m (the joints are light: 1 N m accelerates the thruster at ~80 rad/s^2).  Chosen on
+# the planned maneuvers (bench/compare runs): a tighter position than attitude weight lets
+# the hull crab into a current instead of drifting with it, and 0.05 m (vs 0.1 m) cut the
+# nominal and mismatch final errors by 10-50 % at the cost of more noise sensitivity.
+DEFAULT_MAX_ERROR = np.array([0.05, 0.05, 0.05, 0.2, 0.2, 0.2, 0.2, 0.2,
                               0.2, 0.2, 0.2, 0.2, 0.2, 0.2, 1.0, 1.0])
 DEFAULT_MAX_INPUT = np.array([20.0, 1.0, 1.0])
 

@@ -73,10 +73,13 @@ def test_cruise_trim_balances_drag(vehicle):
 
 
 def test_fine_step_convergence(vehicle, smooth, tvlqr):
-    """The default 2 ms step agrees with 1 ms on a closed-loop run (the justification for it)."""
-    sc = Scenario("offset", initial_offset=(0.2, -0.1, 0.1, 0.02, 0.03, -0.05) + (0.0,) * 10)
+    """The default 2 ms step agrees with 1 ms on a closed-loop run (the justification for it).
+    (Away from actuator-limit events: a rate clamp or angle stop acts at fine-step instants,
+    which makes those events first order in the step.)"""
+    sc = Scenario("offset", initial_offset=(0.06, -0.03, 0.03, 0.006, 0.01, -0.015) + (0.0,) * 10)
     a = simulate(vehicle, tvlqr, smooth, sc, step=DEFAULT_STEP)
     b = simulate(vehicle, tvlqr, smooth, sc, step=0.001)
+    assert a.metrics["rate_clamp_fraction"] == 0.0 and a.metrics["angle_stop_fraction"] == 0.0
     assert a.metrics["fine_step"] == pytest.approx(0.002) and b.metrics["fine_step"] == pytest.approx(0.001)
     diff = max(np.linalg.norm(vehicle.difference(xa, xb)) for xa, xb in zip(a.log.x, b.log.x))
     assert diff < 1e-6, diff
@@ -220,3 +223,39 @@ def test_integral_tvlqr_rejects_a_constant_current(vehicle):
     assert 0.0 < z[1] < ctrl.integral_limit  # the downstream (+y) error it holds against, unsaturated
     ctrl.reset()
     assert np.all(ctrl._z == 0.0)
+
+
+# ---------------------------------------------------------------------------- planned maneuvers
+_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
+
+
+@pytest.fixture(scope="module")
+def planned(vehicle):
+    """The three paper maneuvers, planned once with the comparison's default margin."""
+    from deepleng_ctrl.compare import DEFAULT_PLAN_MARGIN, _vehicle_for, plan_references
+
+    refs, _, failed = plan_references(vehicle, _MANEUVERS, margin=DEFAULT_PLAN_MARGIN)
+    return {name: (_vehicle_for(vehicle, ref), ref) for name, ref in refs.items()}, failed
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("maneuver", _MANEUVERS)
+def test_tvlqr_on_planned_maneuver(planned, maneuver):
+    """The Riccati recursion never fails; nominal tracking and convergence from an offset."""
+    refs, failed = planned
+    assert maneuver in refs, failed
+    veh, ref = refs[maneuver]
+    ctrl = TVLQR(veh, ref, 0.05)
+    assert ctrl.terminal["status"] in ("stabilizing", "discounted"), ctrl.terminal
+    assert ctrl.terminal["spectral_radius"] < 1.0
+    assert np.all(np.isfinite(ctrl.K)) and np.all(np.isfinite(ctrl.S))
+    assert np.all(np.linalg.eigvalsh(ctrl.S[0]) > -1e-8 * np.abs(ctrl.S[0]).max())
+    nominal = simulate(veh, ctrl, ref)
+    assert nominal.status == "ok" and nominal.metrics["final_position_error"] < 0.1, nominal.metrics
+    sc = Scenario("offset", initial_offset=(0.2, -0.2, 0.2, 0.03, 0.03, -0.05) + (0.0,) * 10)
+    res = simulate(veh, ctrl, ref, sc)
+    err = res.log.extra["position_error"]
+    assert res.status == "ok" and err[0] > 0.3
+    assert res.metrics["final_position_error"] < 0.15, res.metrics
+    ol = simulate(veh, OpenLoop(ref), ref, sc)
+    assert ol.metrics["final_position_error"] > 2.0 * res.metrics["final_position_error"]
