@@ -43,6 +43,9 @@ def main(argv=None) -> int:
         else:
             reference = Trajectory.load(args.trajectory)
             executed = Trajectory.load(args.log) if args.log else None
+            if executed is not None and executed.metadata.get("kind") != "simulation":
+                raise ValueError(f"--log {args.log}: expected a simulation log, found kind "
+                                 f"{executed.metadata.get('kind')!r}")
         playback = Playback(vehicle, reference, executed, speed=args.speed)
         if args.html:
             print(f"wrote {playback.save_html(args.html, overwrite=args.force)}")
