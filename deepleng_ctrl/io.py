@@ -91,6 +91,10 @@ def load_npz(path, kind: str, max_version: int, required: tuple) -> tuple[dict, 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"file not found: {path}")
+    with open(path, "rb") as fh:
+        magic = fh.read(4)
+    if magic != b"PK\x03\x04":
+        raise FileFormatError(f"{path}: not an .npz file (it does not start with a zip header)")
     try:
         with np.load(path, allow_pickle=False) as npz:
             data = {k: npz[k] for k in npz.files}
