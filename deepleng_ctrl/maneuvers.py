@@ -1,0 +1,655 @@
+"""Maneuvers as data: start, goal, limits, knots, time-step range, cost weights, box.
+
+A :class:`Maneuver` is everything the planner (:mod:`deepleng_ctrl.planner`) needs besides
+the vehicle: it is the paper's optimization problem (Rust et al., "AUV trajectory
+optimization with hydrodynamic forces for Icy Moon Exploration", eqs. costs, ulimits,
+hlimit, psi-phid and the boundary conditions) with the numbers filled in.
+
+Built-in maneuvers (the paper's three case studies, Results section)
+--------------------------------------------------------------------
+``pole_balancing``
+    From straight level cruise (1 m/s) swing the hull up to 90 deg nose-up and hold it.
+    The vehicle is neutrally buoyant with its CG 10 mm below the CB, so at 90 deg the
+    restoring moment ``W * BG = 11.4 N m`` has to be countered by tilting the thrust
+    (``asin(W BG / (f 1.325 m))``, 7 deg at 70 N).  Thrust along the hull axis also pushes
+    the vehicle along it, so there is no equilibrium at rest at 90 deg: "hold" means ending
+    in a steady nose-up climb (final acceleration zero, final velocity free).
+``quarter_helix``
+    A 90 deg left turn (heading +x to +y) of radius 10 m with a 3 m descent, from and to
+    straight level cruise at 1 m/s, so that quarters concatenate (:func:`concatenate_quarters`).
+``steep_elevation``
+    From rest to a steady vertical climb through 5 m above the start, with the hull origin
+    kept inside a +-3 m box in x and y (the hull is 3 m long: it has to back up, stand up
+    and climb in little more than its own length).  A strictly monotonic climb from rest is
+    impossible for this vehicle (see :func:`steep_elevation`); the option exists.
+
+TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
+-------------------------------------------------------------------------------------------
+Top level keys::
+
+    name = "my_maneuver"          # required
+    description = "..."           # optional
+    knots = 40                    # number of knots N (states x_0 .. x_{N-1})
+    h_min = 0.05                  # time-step bounds [s]
+    h_max = 0.5
+    scheme = "implicit_euler"     # or "trapezoidal"
+    duration_guess = 8.0          # optional [s], initial guess of N-1 steps
+    current = [0.0, 0.0, 0.0]     # optional constant world-frame water velocity [m/s]
+    target = [x, y, z]            # cost target position [m]; default goal.position
+    monotonic_climb = false       # optional: z non-decreasing from knot to knot
+
+``[start]`` (every key optional, defaults = level at the origin, at rest; SI units):
+``position`` (3) m, ``quaternion`` (4, x y z w, unit), ``thruster`` (2) psi, phi rad,
+``linear_velocity`` (3) m/s body axes, ``angular_velocity`` (3) rad/s body axes,
+``thruster_rates`` (2) rad/s, ``trim`` (bool, default true: initial acceleration zero).
+Instead of ``quaternion`` you may give *degrees* under explicitly named keys
+``heading_deg`` (about world +z, counter-clockwise, 0 = +x), ``elevation_deg``
+(nose-up positive) and ``roll_deg`` (about the body x axis); they are converted to a
+quaternion ``Rz(heading) Ry(-elevation) Rx(roll)`` at load time.
+
+``[goal]``: the same keys; a key that is left out is *free* at the final knot.  ``trim``
+(default true) demands zero final acceleration, i.e. the maneuver ends in a steady motion.
+
+``[limits]`` (optional; each key left out keeps the vehicle's URDF limit): ``thrust``
+(min, max) N, ``angle_lower`` / ``angle_upper`` (2) rad, ``rate`` (2) rad/s, ``torque`` (2) N m.
+
+``[weights]`` (optional): ``position`` (1/m^2), ``input`` (3, per N^2 and (N m)^2),
+``input_rate`` (3, on the knot-to-knot change of u), ``duration`` (1/s^2),
+``thruster_rate`` (2, on psi_dot^2 and phi_dot^2, s^2/rad^2).
+
+``[box]`` (optional): ``lower`` and ``upper`` (3) m on the hull origin; use ``inf`` /
+``-inf`` for an open side.
+
+Unknown keys, missing required keys, wrong shapes, NaN and non-unit quaternions raise
+``ValueError`` naming the key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .rotations import rpy_to_quat
+
+__all__ = [
+    "Goal",
+    "Weights",
+    "ManeuverLimits",
+    "Maneuver",
+    "SCHEMES",
+    "BUILTIN_MANEUVERS",
+    "pole_balancing",
+    "quarter_helix",
+    "steep_elevation",
+    "load_maneuver",
+    "maneuver_from_dict",
+    "cruise_trim",
+    "concatenate_quarters",
+]
+
+SCHEMES = ("implicit_euler", "trapezoidal")
+_QUAT_TOL = 1e-6
+
+
+# ---------------------------------------------------------------------------- validators
+def _vec(value, n: int, name: str, *, allow_inf: bool = False) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be {n} numbers, got {value!r}") from exc
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got shape {arr.shape}: {value!r}")
+    if np.any(np.isnan(arr)) or (not allow_inf and not np.all(np.isfinite(arr))):
+        raise ValueError(f"{name} must be finite numbers (no NaN{'' if allow_inf else '/inf'}), got {arr}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _quat(value, name: str) -> np.ndarray:
+    q = _vec(value, 4, name).copy()
+    n = float(np.linalg.norm(q))
+    if abs(n - 1.0) > _QUAT_TOL:
+        raise ValueError(f"{name} (x, y, z, w) must be a unit quaternion, got norm {n:.9g}")
+    q /= n
+    q.setflags(write=False)
+    return q
+
+
+def _scalar(value, name: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a number, got a boolean")
+    try:
+        val = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number, got {value!r}") from exc
+    if not math.isfinite(val):
+        raise ValueError(f"{name} must be finite, got {val}")
+    if positive and val <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {val}")
+    if nonnegative and val < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {val}")
+    return val
+
+
+# ---------------------------------------------------------------------------- data classes
+@dataclass(frozen=True, eq=False)
+class Goal:
+    """Final-knot conditions; ``None`` = free.  SI units, body-frame velocities.
+
+    Attributes
+    ----------
+    position : (3,) final hull position in the world frame [m] or None.
+    quaternion : (4,) final orientation (x, y, z, w) of R_WB or None.
+    thruster : (2,) final thruster angles (psi, phi) [rad] or None.
+    linear_velocity : (3,) final v_B [m/s] or None.
+    angular_velocity : (3,) final w_B [rad/s] or None.
+    thruster_rates : (2,) final (psi_dot, phi_dot) [rad/s] or None.
+    trim : final generalized acceleration zero (the maneuver ends in a steady motion that
+        :class:`~deepleng_ctrl.trajectory.Trajectory` continues after its end).
+    """
+
+    position: np.ndarray | None = None
+    quaternion: np.ndarray | None = None
+    thruster: np.ndarray | None = None
+    linear_velocity: np.ndarray | None = None
+    angular_velocity: np.ndarray | None = None
+    thruster_rates: np.ndarray | None = None
+    trim: bool = True
+
+    def __post_init__(self):
+        for name, n in (("position", 3), ("thruster", 2), ("linear_velocity", 3), ("angular_velocity", 3),
+                        ("thruster_rates", 2)):
+            val = getattr(self, name)
+            if val is not None:
+                object.__setattr__(self, name, _vec(val, n, f"goal.{name}"))
+        if self.quaternion is not None:
+            object.__setattr__(self, "quaternion", _quat(self.quaternion, "goal.quaternion"))
+        if not isinstance(self.trim, (bool, np.bool_)):
+            raise ValueError(f"goal.trim must be true or false, got {self.trim!r}")
+        object.__setattr__(self, "trim", bool(self.trim))
+
+    def tangent_mask(self) -> np.ndarray:
+        """(16,) bool: which tangent coordinates of the final state are fixed (orientation
+        as its 3 rotation coordinates)."""
+        m = np.zeros(16, dtype=bool)
+        m[0:3] = self.position is not None
+        m[3:6] = self.quaternion is not None
+        m[6:8] = self.thruster is not None
+        m[8:11] = self.linear_velocity is not None
+        m[11:14] = self.angular_velocity is not None
+        m[14:16] = self.thruster_rates is not None
+        return m
+
+
+@dataclass(frozen=True, eq=False)
+class Weights:
+    """Cost weights (see :mod:`deepleng_ctrl.planner` for the cost).
+
+    Attributes
+    ----------
+    position : weight on |p_k - target|^2, averaged over the knots [1/m^2].
+    input : (3,) weights on f^2, tau_psi^2, tau_phi^2, averaged over the knots [1/N^2, 1/(N m)^2].
+    input_rate : (3,) weights on the knot-to-knot change (u_{k+1} - u_k)^2, averaged.
+    duration : weight on the duration squared (T h)^2 [1/s^2].
+    thruster_rate : (2,) weights on psi_dot^2, phi_dot^2, averaged over the knots [s^2/rad^2].
+    """
+
+    position: float = 1.0
+    input: np.ndarray = field(default_factory=lambda: np.array([1e-3, 10.0, 10.0]))
+    input_rate: np.ndarray = field(default_factory=lambda: np.array([1e-2, 1.0, 1.0]))
+    duration: float = 0.1
+    thruster_rate: np.ndarray = field(default_factory=lambda: np.array([1.0, 1.0]))
+
+    def __post_init__(self):
+        object.__setattr__(self, "position", _scalar(self.position, "weights.position", nonnegative=True))
+        object.__setattr__(self, "duration", _scalar(self.duration, "weights.duration", nonnegative=True))
+        for name in ("input", "input_rate"):
+            arr = _vec(getattr(self, name), 3, f"weights.{name}")
+            if np.any(arr < 0.0):
+                raise ValueError(f"weights.{name} must be >= 0, got {arr}")
+            object.__setattr__(self, name, arr)
+        arr = _vec(self.thruster_rate, 2, "weights.thruster_rate")
+        if np.any(arr < 0.0):
+            raise ValueError(f"weights.thruster_rate must be >= 0, got {arr}")
+        object.__setattr__(self, "thruster_rate", arr)
+
+
+@dataclass(frozen=True, eq=False)
+class ManeuverLimits:
+    """Per-maneuver actuator limits; a field left ``None`` keeps the vehicle's limit.
+
+    Attributes
+    ----------
+    thrust : (min, max) [N].  angle_lower, angle_upper : (2,) [rad].  rate : (2,) [rad/s].
+    torque : (2,) [N m].
+    """
+
+    thrust: np.ndarray | None = None
+    angle_lower: np.ndarray | None = None
+    angle_upper: np.ndarray | None = None
+    rate: np.ndarray | None = None
+    torque: np.ndarray | None = None
+
+    def __post_init__(self):
+        for name in ("thrust", "angle_lower", "angle_upper", "rate", "torque"):
+            val = getattr(self, name)
+            if val is not None:
+                object.__setattr__(self, name, _vec(val, 2, f"limits.{name}"))
+        if self.thrust is not None and not self.thrust[0] < self.thrust[1]:
+            raise ValueError(f"limits.thrust must be (min, max) with min < max, got {self.thrust}")
+        for name in ("rate", "torque"):
+            val = getattr(self, name)
+            if val is not None and np.any(val <= 0.0):
+                raise ValueError(f"limits.{name} must be > 0, got {val}")
+
+    def resolve(self, base):
+        """A :class:`~deepleng_ctrl.vehicle.VehicleLimits` = ``base`` with these overrides."""
+        out = base.replace(thrust=self.thrust, angle_lower=self.angle_lower, angle_upper=self.angle_upper,
+                           rate=self.rate, torque=self.torque)
+        if not np.all(out.angle_lower < out.angle_upper):
+            raise ValueError(f"thruster angle bounds need lower < upper, got {out.angle_lower}, {out.angle_upper}")
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Maneuver:
+    """One trajectory-optimization problem (without the vehicle).
+
+    Attributes
+    ----------
+    name : identifier (recorded in the trajectory's metadata).
+    x0 : (17,) start state (package layout, unit quaternion).
+    goal : :class:`Goal` for the final knot.
+    target : (3,) world position [m] the position cost pulls towards (default ``goal.position``).
+    limits : :class:`ManeuverLimits` overrides of the vehicle's limits.
+    knots : number of knots N >= 3 (N - 1 intervals of one shared step h).
+    h_min, h_max : bounds on the time step [s], 0 < h_min <= h_max.
+    weights : :class:`Weights`.
+    box_lower, box_upper : (3,) optional bounds on the hull position at every knot [m]
+        (``inf`` allowed for an open side), or None.
+    scheme : default integration scheme, one of :data:`SCHEMES`.
+    start_trim : initial acceleration zero (the maneuver starts from a steady motion).
+    monotonic_climb : z_{k+1} >= z_k at every interval.
+    current : (3,) constant world-frame water velocity [m/s].
+    duration_guess : initial-guess duration [s] or None (mid of the h range).
+    description : free text.
+    """
+
+    name: str
+    x0: np.ndarray
+    goal: Goal
+    target: np.ndarray | None = None
+    limits: ManeuverLimits = field(default_factory=ManeuverLimits)
+    knots: int = 40
+    h_min: float = 0.02
+    h_max: float = 0.5
+    weights: Weights = field(default_factory=Weights)
+    box_lower: np.ndarray | None = None
+    box_upper: np.ndarray | None = None
+    scheme: str = "implicit_euler"
+    start_trim: bool = True
+    monotonic_climb: bool = False
+    current: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    duration_guess: float | None = None
+    description: str = ""
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError("maneuver name must be a non-empty string")
+        x0 = _vec(self.x0, 17, "x0").copy()
+        x0[3:7] = _quat(x0[3:7], "x0 quaternion (x0[3:7])")
+        x0.setflags(write=False)
+        object.__setattr__(self, "x0", x0)
+        if not isinstance(self.goal, Goal):
+            raise ValueError(f"goal must be a Goal, got {type(self.goal).__name__}")
+        if not isinstance(self.limits, ManeuverLimits):
+            raise ValueError(f"limits must be ManeuverLimits, got {type(self.limits).__name__}")
+        if not isinstance(self.weights, Weights):
+            raise ValueError(f"weights must be Weights, got {type(self.weights).__name__}")
+        target = self.goal.position if self.target is None else self.target
+        if target is None:
+            raise ValueError("a maneuver needs a cost target position: give target or goal.position")
+        object.__setattr__(self, "target", _vec(target, 3, "target"))
+        if isinstance(self.knots, bool) or not isinstance(self.knots, (int, np.integer)) or self.knots < 3:
+            raise ValueError(f"knots must be an integer >= 3, got {self.knots!r}")
+        object.__setattr__(self, "knots", int(self.knots))
+        h_min = _scalar(self.h_min, "h_min", positive=True)
+        h_max = _scalar(self.h_max, "h_max", positive=True)
+        if h_min > h_max:
+            raise ValueError(f"h_min ({h_min}) must be <= h_max ({h_max})")
+        object.__setattr__(self, "h_min", h_min)
+        object.__setattr__(self, "h_max", h_max)
+        if (self.box_lower is None) != (self.box_upper is None):
+            raise ValueError("give both box_lower and box_upper, or neither")
+        if self.box_lower is not None:
+            lo = _vec(self.box_lower, 3, "box.lower", allow_inf=True)
+            hi = _vec(self.box_upper, 3, "box.upper", allow_inf=True)
+            if np.any(lo >= hi):
+                raise ValueError(f"box.lower must be < box.upper, got {lo} and {hi}")
+            if np.any(x0[:3] < lo) or np.any(x0[:3] > hi):
+                raise ValueError(f"the start position {x0[:3]} lies outside the box [{lo}, {hi}]")
+            object.__setattr__(self, "box_lower", lo)
+            object.__setattr__(self, "box_upper", hi)
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
+        for name in ("start_trim", "monotonic_climb"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
+        object.__setattr__(self, "current", _vec(self.current, 3, "current"))
+        if self.duration_guess is not None:
+            object.__setattr__(self, "duration_guess",
+                               _scalar(self.duration_guess, "duration_guess", positive=True))
+
+    def replace(self, **changes) -> "Maneuver":
+        """A validated copy with some fields changed."""
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """A JSON-friendly summary (for trajectory metadata)."""
+        def conv(v):
+            if isinstance(v, np.ndarray):
+                return [float(a) for a in v]
+            if isinstance(v, (Goal, Weights, ManeuverLimits)):
+                return {f.name: conv(getattr(v, f.name)) for f in fields(v)}
+            return v
+        return {f.name: conv(getattr(self, f.name)) for f in fields(self)}
+
+
+# ---------------------------------------------------------------------------- trims
+def cruise_trim(vehicle, speed: float, *, position=(0.0, 0.0, 0.0), quaternion=(0.0, 0.0, 0.0, 1.0),
+                tol: float = 1e-10):
+    """Straight cruise at ``speed`` [m/s] along the body x axis, thruster centred.
+
+    Solves ``acceleration(q, v, (f, 0, 0))[0] = 0`` for the thrust f by Newton's method on
+    the numeric vehicle (for a level hull, f = D_lin,u U + D_quad,u U |U|).
+
+    Returns
+    -------
+    x : (17,) trim state.  u : (3,) trim input.
+
+    Raises
+    ------
+    ValueError if the trim needs thrust outside the vehicle's limits or the remaining
+    accelerations are not zero (e.g. a pitched hull that would rotate).
+    """
+    speed = _scalar(speed, "speed")
+    x = vehicle.make_state(position=position, quaternion=quaternion, linear_velocity=(speed, 0.0, 0.0))
+    q, v = x[:9], x[9:]
+    f = 0.0
+    for _ in range(50):
+        a0 = vehicle.acceleration(q, v, np.array([f, 0.0, 0.0]))[0]
+        da = (vehicle.acceleration(q, v, np.array([f + 1e-3, 0.0, 0.0]))[0] - a0) / 1e-3
+        step = -a0 / da
+        f += step
+        if abs(step) < tol:
+            break
+    u = np.array([f, 0.0, 0.0])
+    a = vehicle.acceleration(q, v, u)
+    if np.max(np.abs(a)) > 1e-8:
+        raise ValueError(f"no straight cruise trim at {speed} m/s with this orientation: residual accelerations {a}")
+    lo, hi = vehicle.limits.thrust
+    if not lo <= f <= hi:
+        raise ValueError(f"cruise at {speed} m/s needs {f:.2f} N of thrust, outside the limits [{lo}, {hi}] N")
+    return x, u
+
+
+def _level_state(position=(0.0, 0.0, 0.0), quaternion=(0.0, 0.0, 0.0, 1.0), speed: float = 0.0) -> np.ndarray:
+    x = np.zeros(17)
+    x[:3] = position
+    x[3:7] = quaternion
+    x[9] = speed
+    return x
+
+
+# ---------------------------------------------------------------------------- built-ins
+def pole_balancing(*, start_speed: float = 1.0, knots: int = 40, thrust_limit: float | None = None,
+                   target=(2.0, 0.0, 4.0)) -> Maneuver:
+    """Swing the hull from straight level cruise at ``start_speed`` [m/s] up to 90 deg
+    nose-up and end in a steady nose-up climb (final acceleration and thruster rates zero,
+    final position and velocity free).  ``thrust_limit`` [N] raises/lowers the symmetric
+    thrust bound (None: the vehicle's limit); ``target`` is the cost's target position."""
+    up = rpy_to_quat(0.0, -0.5 * math.pi, 0.0)  # +90 deg elevation: negative pitch in FLU
+    limits = ManeuverLimits() if thrust_limit is None else ManeuverLimits(thrust=(-thrust_limit, thrust_limit))
+    return Maneuver(
+        name="pole_balancing",
+        description="swing up from level cruise to 90 deg nose-up and hold it in a steady climb",
+        x0=_level_state(speed=start_speed),
+        goal=Goal(quaternion=up, thruster_rates=(0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0), trim=True),
+        target=target,
+        limits=limits,
+        knots=knots,
+        h_min=0.02,
+        h_max=0.5,
+        duration_guess=8.0,
+        weights=Weights(position=1.0, duration=0.1),
+    )
+
+
+def quarter_helix(*, speed: float = 1.0, radius: float = 10.0, depth_change: float = -3.0,
+                  knots: int = 40) -> Maneuver:
+    """A 90 deg left turn (heading +x -> +y) of ``radius`` [m] about a vertical axis with a
+    depth change ``depth_change`` [m] (negative = descend), from straight level cruise at
+    ``speed`` [m/s] at the origin to the same cruise at ``(radius, radius, depth_change)``.
+    The end state equals the start state up to a rigid motion, so copies concatenate
+    (:func:`concatenate_quarters`)."""
+    end_q = rpy_to_quat(0.0, 0.0, 0.5 * math.pi)
+    return Maneuver(
+        name="quarter_helix",
+        description=f"90 deg left turn, radius {radius} m, depth change {depth_change} m, cruise {speed} m/s",
+        x0=_level_state(speed=speed),
+        goal=Goal(position=(radius, radius, depth_change), quaternion=end_q, thruster=(0.0, 0.0),
+                  linear_velocity=(speed, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0),
+                  thruster_rates=(0.0, 0.0), trim=True),
+        knots=knots,
+        h_min=0.02,
+        h_max=0.8,
+        duration_guess=0.5 * math.pi * radius / max(abs(speed), 0.1),
+        # the paper's pull towards the goal cuts the corner of a turn: keep it weak
+        weights=Weights(position=0.01, duration=0.01),
+    )
+
+
+def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int = 40,
+                    monotonic: bool = False) -> Maneuver:
+    """From rest, climb to ``(0, 0, height)`` [m] and pass it in a steady vertical climb
+    (90 deg nose-up, final acceleration zero, final velocity free), with the hull origin
+    inside ``|x|, |y| <= half_width`` [m] at every knot.
+
+    ``monotonic`` adds ``z_{k+1} >= z_k``.  It is off by default because this vehicle cannot
+    start a nose-up rotation without sinking: the only pitch-up moment is the thruster's
+    side force at the stern, which points down (for either sign of thrust) and pushes the
+    hull origin down at first; from rest the optimum backs up and dips about 1 m before it
+    climbs.  (With ``monotonic=True`` IPOPT does not find a feasible point from rest.)
+    """
+    up = rpy_to_quat(0.0, -0.5 * math.pi, 0.0)
+    return Maneuver(
+        name="steep_elevation",
+        description=f"from rest to a vertical climb through z = {height} m inside a +-{half_width} m x-y box",
+        x0=_level_state(),
+        goal=Goal(position=(0.0, 0.0, height), quaternion=up, angular_velocity=(0.0, 0.0, 0.0),
+                  thruster_rates=(0.0, 0.0), trim=True),
+        box_lower=(-half_width, -half_width, -np.inf),
+        box_upper=(half_width, half_width, np.inf),
+        monotonic_climb=monotonic,
+        knots=knots,
+        h_min=0.02,
+        h_max=1.0,
+        duration_guess=15.0,
+        weights=Weights(position=1.0, duration=0.1),
+    )
+
+
+BUILTIN_MANEUVERS = {
+    "pole_balancing": pole_balancing,
+    "quarter_helix": quarter_helix,
+    "steep_elevation": steep_elevation,
+}
+
+
+# ---------------------------------------------------------------------------- TOML
+_TOP_KEYS = {"name", "description", "knots", "h_min", "h_max", "scheme", "duration_guess", "current", "target",
+             "monotonic_climb", "start", "goal", "limits", "weights", "box"}
+_STATE_KEYS = {"position", "quaternion", "thruster", "linear_velocity", "angular_velocity", "thruster_rates",
+               "trim", "heading_deg", "elevation_deg", "roll_deg"}
+_DEG_KEYS = ("heading_deg", "elevation_deg", "roll_deg")
+
+
+def _check_keys(table, allowed, where: str) -> dict:
+    if not isinstance(table, dict):
+        raise ValueError(f"{where} must be a table, got {type(table).__name__}")
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(allowed)}")
+    return table
+
+
+def _orientation(table: dict, where: str):
+    has_deg = any(k in table for k in _DEG_KEYS)
+    if "quaternion" in table and has_deg:
+        raise ValueError(f"{where}: give either quaternion or heading_deg/elevation_deg/roll_deg, not both")
+    if "quaternion" in table:
+        return _quat(table["quaternion"], f"{where}.quaternion")
+    if has_deg:
+        heading, elev, roll = (math.radians(_scalar(table.get(k, 0.0), f"{where}.{k}")) for k in _DEG_KEYS)
+        return rpy_to_quat(roll, -elev, heading)
+    return None
+
+
+def _bool(value, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    return value
+
+
+def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
+    """Build a :class:`Maneuver` from a dict with the TOML layout (module docstring)."""
+    try:
+        _check_keys(data, _TOP_KEYS, "maneuver")
+        if "name" not in data:
+            raise ValueError("missing required field 'name'")
+        start = _check_keys(data.get("start", {}), _STATE_KEYS, "[start]")
+        goal = _check_keys(data.get("goal", {}), _STATE_KEYS, "[goal]")
+        quat0 = _orientation(start, "[start]")
+        x0 = np.zeros(17)
+        x0[6] = 1.0
+        for key, sl, n in (("position", slice(0, 3), 3), ("thruster", slice(7, 9), 2),
+                           ("linear_velocity", slice(9, 12), 3), ("angular_velocity", slice(12, 15), 3),
+                           ("thruster_rates", slice(15, 17), 2)):
+            if key in start:
+                x0[sl] = _vec(start[key], n, f"[start].{key}")
+        if quat0 is not None:
+            x0[3:7] = quat0
+        goal_kw = {k: goal[k] for k in ("position", "thruster", "linear_velocity", "angular_velocity",
+                                        "thruster_rates") if k in goal}
+        goal_kw["quaternion"] = _orientation(goal, "[goal]")
+        goal_kw["trim"] = _bool(goal.get("trim", True), "[goal].trim")
+        for k, n in (("position", 3), ("thruster", 2), ("linear_velocity", 3), ("angular_velocity", 3),
+                     ("thruster_rates", 2)):
+            if k in goal_kw:
+                goal_kw[k] = _vec(goal_kw[k], n, f"[goal].{k}")
+        lim = _check_keys(data.get("limits", {}), {"thrust", "angle_lower", "angle_upper", "rate", "torque"},
+                          "[limits]")
+        wts = _check_keys(data.get("weights", {}), {"position", "input", "input_rate", "duration", "thruster_rate"}, "[weights]")
+        box = _check_keys(data.get("box", {}), {"lower", "upper"}, "[box]")
+        if box and set(box) != {"lower", "upper"}:
+            raise ValueError("[box] needs both 'lower' and 'upper'")
+        kw = dict(
+            name=data["name"],
+            description=str(data.get("description", "")),
+            x0=x0,
+            goal=Goal(**goal_kw),
+            target=data.get("target"),
+            limits=ManeuverLimits(**lim),
+            weights=Weights(**wts),
+            box_lower=box.get("lower"),
+            box_upper=box.get("upper"),
+            start_trim=_bool(start.get("trim", True), "[start].trim"),
+            monotonic_climb=_bool(data.get("monotonic_climb", False), "monotonic_climb"),
+            current=data.get("current", (0.0, 0.0, 0.0)),
+            duration_guess=data.get("duration_guess"),
+        )
+        for key in ("knots", "h_min", "h_max", "scheme"):
+            if key in data:
+                kw[key] = data[key]
+        return Maneuver(**kw)
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from exc
+
+
+def load_maneuver(name_or_path) -> Maneuver:
+    """A built-in maneuver by name (:data:`BUILTIN_MANEUVERS`) or one read from a TOML file.
+
+    Raises
+    ------
+    ValueError for an unknown name or an invalid file (naming the field);
+    FileNotFoundError for a ``.toml`` path that does not exist.
+    """
+    if isinstance(name_or_path, Maneuver):
+        return name_or_path
+    text = str(name_or_path)
+    if text in BUILTIN_MANEUVERS:
+        return BUILTIN_MANEUVERS[text]()
+    path = Path(text)
+    if path.suffix.lower() != ".toml":
+        raise ValueError(f"unknown maneuver {text!r}: use one of {sorted(BUILTIN_MANEUVERS)} or a .toml file")
+    if not path.is_file():
+        raise FileNotFoundError(f"maneuver file not found: {path}")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML ({exc})") from exc
+    return maneuver_from_dict(data, source=str(path))
+
+
+# ---------------------------------------------------------------------------- helix
+def concatenate_quarters(traj, n: int, *, tol: float = 1e-4):
+    """Chain ``n`` copies of a quarter (or any) maneuver that ends in the state it started in,
+    up to a rigid motion.
+
+    Copy ``i`` is the planned trajectory moved by ``G^i`` with ``G = M_T M_0^-1`` (the world
+    transformation that takes the start pose to the end pose), shifted in time by ``i`` times
+    the duration; body velocities, thruster states and inputs are unchanged.  The joint knot
+    is kept once.
+
+    Parameters
+    ----------
+    traj : Trajectory of one quarter.  n : number of copies >= 1.
+    tol : allowed mismatch between the body-frame start and end states (velocities, thruster
+        angles and rates) and inputs.
+
+    Raises
+    ------
+    ValueError if the end state does not match the start state in body terms.
+    """
+    from .trajectory import Trajectory
+
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    x, u, t = np.asarray(traj.x), np.asarray(traj.u), np.asarray(traj.t)
+    mismatch = max(np.max(np.abs(x[-1, 7:] - x[0, 7:])), np.max(np.abs(u[-1] - u[0])))
+    if mismatch > tol:
+        raise ValueError(f"the trajectory does not end in its start state up to a rigid motion (body-frame "
+                         f"mismatch {mismatch:.3g} > {tol}); it cannot be concatenated")
+    m0 = pin.XYZQUATToSE3(x[0, :7])
+    g = pin.XYZQUATToSE3(x[-1, :7]) * m0.inverse()
+    poses = [pin.XYZQUATToSE3(xk[:7]) for xk in x]
+    ts, xs, us = [t], [x], [u]
+    gi = pin.SE3.Identity()
+    for i in range(1, n):
+        gi = g * gi
+        xi = x[1:].copy()
+        for j, pose in enumerate(poses[1:]):
+            xi[j, :7] = pin.SE3ToXYZQUAT(gi * pose)
+        ts.append(t[1:] + i * (t[-1] - t[0]))
+        xs.append(xi)
+        us.append(u[1:])
+    meta = dict(traj.metadata)
+    meta["concatenated"] = int(n)
+    meta["maneuver"] = f"{meta.get('maneuver', 'maneuver')}x{n}"
+    return Trajectory(np.concatenate(ts), np.concatenate(xs), np.concatenate(us), metadata=meta)

@@ -1,0 +1,122 @@
+"""``deepleng plan``: trajectory optimization from the command line.
+
+    deepleng plan <maneuver or file.toml> --out traj.npz [--knots N] [--scheme S]
+                  [--plot fig.png] [--force] [--quiet] [--urdf FILE] [--linear-solver NAME]
+
+Progress: IPOPT's iteration table (objective, ``inf_pr`` = constraint violation,
+``inf_du`` = dual infeasibility) unless ``--quiet``.  Exit status 0 on success; 2 when the
+solver fails or the problem is infeasible (the message names IPOPT's status), for a bad
+maneuver or option, or when an output file exists and ``--force`` is not given.  Nothing is
+half-written: output files are checked before solving, the figure is rendered in memory,
+and both files are written atomically after a successful solve (the trajectory is removed
+again if the figure cannot be written).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers) -> None:
+    """Add the ``plan`` sub-command to ``deepleng``'s sub-parsers."""
+    from .maneuvers import BUILTIN_MANEUVERS, SCHEMES
+
+    p = subparsers.add_parser(
+        "plan", help="plan a maneuver by trajectory optimization (CasADi + IPOPT)",
+        description="Plan a maneuver by direct transcription and save the trajectory (.npz).")
+    p.add_argument("maneuver", help=f"built-in maneuver ({', '.join(sorted(BUILTIN_MANEUVERS))}) or a .toml file")
+    p.add_argument("--out", required=True, help="output trajectory file (.npz)")
+    p.add_argument("--knots", type=int, default=None, help="number of knots (default: the maneuver's)")
+    p.add_argument("--scheme", choices=SCHEMES, default=None, help="integration scheme (default: the maneuver's)")
+    p.add_argument("--plot", default=None, help="also write a figure (.png, .pdf or .svg)")
+    p.add_argument("--force", action="store_true", help="overwrite existing output files")
+    p.add_argument("--quiet", action="store_true", help="no IPOPT iteration output")
+    p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged deepleng.urdf)")
+    p.add_argument("--linear-solver", default=None, choices=("mumps", "spral"),
+                   help="IPOPT linear solver (default mumps)")
+    p.add_argument("--warm-start", default=None, help="an earlier trajectory (.npz) as the initial guess")
+    p.add_argument("--no-replay", action="store_true", help="skip the open-loop RK4 replay in the validation")
+    p.set_defaults(func=run)
+
+
+def _check_output(path: Path, force: bool, what: str) -> None:
+    if path.exists() and not force:
+        raise FileExistsError(f"{what} {path} exists; pass --force to replace it")
+    if path.exists() and path.is_dir():
+        raise ValueError(f"{what} {path} is a directory")
+    if not path.parent.exists():
+        raise FileNotFoundError(f"folder {path.parent} for the {what} does not exist")
+
+
+def run(args) -> int:
+    """Run ``deepleng plan``; returns the exit status."""
+    from . import load_vehicle
+    from .maneuvers import load_maneuver
+    from .planner import PlanningError, plan, validation_summary
+    from .trajectory import Trajectory
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise ValueError(f"--out {out}: the trajectory file must end in .npz")
+    _check_output(out, args.force, "output file")
+    plot_path = None
+    if args.plot is not None:
+        plot_path = Path(args.plot)
+        if plot_path.suffix.lower() not in (".png", ".pdf", ".svg"):
+            raise ValueError(f"--plot {plot_path}: the figure must end in .png, .pdf or .svg")
+        if plot_path.resolve() == out.resolve():
+            raise ValueError("--plot and --out name the same file")
+        _check_output(plot_path, args.force, "figure")
+    if args.knots is not None and args.knots < 3:
+        raise ValueError(f"--knots must be >= 3, got {args.knots}")
+    maneuver = load_maneuver(args.maneuver)
+    vehicle = load_vehicle(args.urdf)
+    warm = Trajectory.load(args.warm_start) if args.warm_start else None
+    options = {"linear_solver": args.linear_solver} if args.linear_solver else None
+    knots = args.knots or maneuver.knots
+    scheme = args.scheme or maneuver.scheme
+    print(f"planning {maneuver.name!r}: {knots} knots, {scheme}, h in [{maneuver.h_min}, {maneuver.h_max}] s "
+          f"(building the NLP ...)", flush=True)
+    try:
+        traj = plan(vehicle, maneuver, knots=knots, scheme=scheme, warm_start=warm, verbose=not args.quiet,
+                    ipopt_options=options, replay_dt=None if args.no_replay else 1e-3)
+    except PlanningError as exc:
+        sys.stdout.flush()
+        print(f"deepleng plan: error: {exc}", file=sys.stderr)
+        print(f"deepleng plan: no output written (IPOPT status {exc.status})", file=sys.stderr)
+        return 2
+    meta = traj.metadata
+    sys.stdout.flush()
+    print(f"solved: status {meta['solver_status']}, {meta['iterations']} iterations, "
+          f"{meta['solve_time']:.3f} s solve ({meta['build_time']:.2f} s build), cost {meta['cost']:.6g}, "
+          f"duration {meta['duration']:.3f} s, h {meta['h']:.4f} s")
+    report = meta["validation"]
+    print(validation_summary(report))
+    fig_bytes = None
+    if plot_path is not None:
+        import io
+
+        from .plots import plot_trajectory
+
+        fig = plot_trajectory(traj)
+        buf = io.BytesIO()
+        fig.savefig(buf, format=plot_path.suffix.lower().lstrip("."), dpi=120)
+        fig_bytes = buf.getvalue()
+    traj.save(out, overwrite=args.force)
+    print(f"wrote {out}")
+    if fig_bytes is not None:
+        from .io import atomic_write_bytes
+
+        try:
+            atomic_write_bytes(plot_path, fig_bytes, overwrite=args.force)
+        except BaseException:
+            out.unlink(missing_ok=True)  # whole or nothing
+            raise
+        print(f"wrote {plot_path}")
+    if not report["ok"]:
+        print("deepleng plan: warning: the validation found defects or bound violations above 1e-6 "
+              "(see above)", file=sys.stderr)
+    return 0

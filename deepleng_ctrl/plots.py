@@ -1,0 +1,103 @@
+"""Paper-style figures of trajectories (Rust et al., Figures 3-8).
+
+:func:`plot_trajectory` draws four panels against time: hull position (world x, y, z),
+orientation (roll, pitch, yaw and the nose-up elevation, in degrees - for plots only; the
+states hold quaternions), thruster angles (psi, phi in degrees) and thrust f.  With
+``reference=`` an executed run is overlaid on its reference (dashed), as in the paper's
+Figures 6-8.  Figures are drawn with matplotlib's non-interactive Agg canvas (no display
+needed, no global backend switch) and written atomically through :mod:`deepleng_ctrl.io`.
+"""
+
+from __future__ import annotations
+
+import io as _io
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from .io import atomic_write_bytes
+from .rotations import elevation, quat_to_rpy
+
+__all__ = ["plot_trajectory", "save_figure"]
+
+
+def _angles_deg(x: np.ndarray) -> np.ndarray:
+    rpy = quat_to_rpy(x[:, 3:7])
+    rpy[:, 2] = np.unwrap(rpy[:, 2])  # continuous heading through +-180 deg
+    return np.degrees(rpy)
+
+
+def save_figure(fig: Figure, path, *, overwrite: bool = False, dpi: int = 120) -> None:
+    """Render ``fig`` to PNG/PDF/SVG bytes (by the file suffix) and write them atomically."""
+    buf = _io.BytesIO()
+    suffix = str(path).rsplit(".", 1)[-1].lower() if "." in str(path) else "png"
+    if suffix not in ("png", "pdf", "svg"):
+        raise ValueError(f"{path}: figure files must end in .png, .pdf or .svg")
+    fig.savefig(buf, format=suffix, dpi=dpi)
+    atomic_write_bytes(path, buf.getvalue(), overwrite=overwrite)
+
+
+def plot_trajectory(traj, path=None, reference=None, title=None, *, overwrite: bool = False,
+                    labels=("executed", "reference")) -> Figure:
+    """Position, orientation, thruster angles and thrust of ``traj`` against time.
+
+    Parameters
+    ----------
+    traj : Trajectory (planned or simulated).
+    path : optional file (.png/.pdf/.svg) to write the figure to (atomically; an existing
+        file is refused unless ``overwrite``).
+    reference : optional Trajectory drawn dashed underneath (e.g. the plan a controller tracked).
+    title : figure title (default: the maneuver name from the metadata).
+    labels : legend names of ``traj`` and ``reference`` when a reference is given.
+
+    Returns
+    -------
+    matplotlib.figure.Figure (not attached to any pyplot state).
+    """
+    fig = Figure(figsize=(11, 7.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 2, sharex=True)
+    colors = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+    runs = [(traj, "-", labels[0] if reference is not None else None)]
+    if reference is not None:
+        runs.insert(0, (reference, "--", labels[1]))
+    for run, style, label in runs:
+        t, x, u = run.t, run.x, run.u
+        alpha = 0.8 if style == "--" else 1.0
+        suffix = f" ({label})" if label else ""
+        ax = axes[0, 0]
+        for i, name in enumerate("xyz"):
+            ax.plot(t, x[:, i], style, color=colors[i], alpha=alpha, label=f"{name}{suffix}")
+        ax = axes[0, 1]
+        ang = _angles_deg(x)
+        for i, name in enumerate(("roll", "pitch", "yaw")):
+            ax.plot(t, ang[:, i], style, color=colors[i], alpha=alpha, label=f"{name}{suffix}")
+        ax.plot(t, np.degrees(elevation(x[:, 3:7])), style, color=colors[3], alpha=alpha,
+                label=f"elevation (nose up){suffix}")
+        ax = axes[1, 0]
+        ax.plot(t, np.degrees(x[:, 7]), style, color=colors[0], alpha=alpha, label=f"psi (yaw){suffix}")
+        ax.plot(t, np.degrees(x[:, 8]), style, color=colors[1], alpha=alpha, label=f"phi (pitch){suffix}")
+        ax = axes[1, 1]
+        ax.plot(t, u[:, 0], style, color=colors[0], alpha=alpha, label=f"thrust f{suffix}")
+    limits = traj.metadata.get("limits") or (reference.metadata.get("limits") if reference is not None else None)
+    if limits:
+        for bound in limits["angle_lower"][:1] + limits["angle_upper"][:1]:
+            axes[1, 0].axhline(np.degrees(bound), color="grey", lw=0.8, ls=":")
+        for bound in limits["thrust"]:
+            axes[1, 1].axhline(bound, color="grey", lw=0.8, ls=":")
+    axes[0, 0].set_ylabel("position [m] (world, z up)")
+    axes[0, 1].set_ylabel("orientation [deg]")
+    axes[1, 0].set_ylabel("thruster angle [deg]")
+    axes[1, 1].set_ylabel("thrust [N]")
+    for ax in axes.ravel():
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    meta = traj.metadata
+    fig.suptitle(title or f"{meta.get('maneuver', 'trajectory')} "
+                 f"({meta.get('scheme', meta.get('kind', ''))}, {traj.n} knots, {traj.duration:.2f} s)")
+    if path is not None:
+        save_figure(fig, path, overwrite=overwrite)
+    return fig
