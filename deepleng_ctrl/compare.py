@@ -7,6 +7,10 @@ integral action on the position), runs every scenario
 (:data:`deepleng_ctrl.sim.SCENARIOS`) with ``--seeds`` Monte-Carlo seeds (a scenario without
 random elements, e.g. ``nominal``, runs once), prints a table and writes an output folder.
 
+Scheme.  Maneuvers are planned with trapezoidal collocation by default (``--scheme``), which
+matches the piecewise-linear reference input the controllers and the plant see; a plan
+that fails with it is retried with the maneuver's own scheme.
+
 Limits and margin.  The planner is given the thrust, thruster-angle and angle-rate limits
 scaled by ``--plan-margin`` (default 0.9), the plant and the controllers get the full
 limits (the maneuver's own, e.g. the raised thrust of pole balancing): a time-optimal plan
@@ -78,7 +82,7 @@ from .sim import SCENARIOS, DEFAULT_STEP, Scenario, get_scenario, simulate
 from .trajectory import Trajectory
 
 __all__ = ["register", "add_arguments", "run", "main", "run_comparison", "summarize", "format_table",
-           "build_controller", "plan_references", "DEFAULT_MANEUVERS", "DEFAULT_PLAN_MARGIN", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
+           "build_controller", "plan_references", "DEFAULT_MANEUVERS", "DEFAULT_PLAN_MARGIN", "DEFAULT_SCHEME", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
            "RESULTS_FORMAT"]
 
 RESULTS_FORMAT = "deepleng_ctrl.compare"
@@ -86,6 +90,11 @@ DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 DEFAULT_CONTROLLERS = ("open_loop", "tvlqr", "mpc")
 DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise")
 DEFAULT_PLAN_MARGIN = 0.9
+# trapezoidal collocation matches the piecewise-linear input the controllers and the plant
+# see; with implicit Euler (40 knots, h ~ 0.3-0.4 s) the reference is off the dynamics by
+# O(h) and TVLQR's nominal final error was 7-9 cm, with trapezoidal 1-3 mm (quarter helix,
+# pole balancing; see the README)
+DEFAULT_SCHEME = "trapezoidal"
 CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i")
 
 
@@ -122,8 +131,12 @@ def _vehicle_for(vehicle, ref: Trajectory):
     return vehicle.modified(limits=limits)
 
 
-def plan_references(vehicle, names, *, margin: float = 1.0, stream=None):
+def plan_references(vehicle, names, *, margin: float = 1.0, scheme: str | None = None, stream=None):
     """Plan maneuvers (names or TOML paths) with the planner, keeping a margin on the limits.
+
+    ``scheme`` overrides the maneuvers' transcription scheme (e.g. ``"trapezoidal"``); if
+    planning with it fails, the maneuver's own scheme is tried before giving up (recorded in
+    the info as ``scheme`` and ``scheme_fallback``).
 
     The planner gets thrust, thruster-angle and angle-rate limits scaled by ``margin``
     (``<= 1``; the joint torques are left alone), so that the feedback has authority left
@@ -153,17 +166,24 @@ def plan_references(vehicle, names, *, margin: float = 1.0, stream=None):
                                                     angle_upper=full.angle_upper * margin,
                                                     rate=full.rate * margin, torque=full.torque))
         t0 = time.perf_counter()
-        print(f"deepleng compare: planning {man.name} (limits x {margin:g}) ...", file=stream)
-        try:
-            ref = plan(vehicle, man)
-        except RuntimeError as exc:  # PlanningError: the planner says why; skip that maneuver
-            print(f"deepleng compare: skipping maneuver {man.name}: {exc}", file=stream)
-            failed.append({"maneuver": man.name, "controller": None, "reason": f"planning failed: {exc}"})
+        schemes = [man.scheme] if scheme is None or scheme == man.scheme else [scheme, man.scheme]
+        ref, errors = None, []
+        for sch in schemes:
+            print(f"deepleng compare: planning {man.name} ({sch}, limits x {margin:g}) ...", file=stream)
+            try:
+                ref = plan(vehicle, man.replace(scheme=sch))
+                break
+            except RuntimeError as exc:  # PlanningError: the planner says why
+                print(f"deepleng compare: planning {man.name} with {sch} failed: {exc}", file=stream)
+                errors.append(f"{sch}: {exc}")
+        if ref is None:
+            failed.append({"maneuver": man.name, "controller": None, "reason": "planning failed: " + "; ".join(errors)})
             continue
         ref.metadata["plant_limits"] = _limits_dict(full)
         ref.metadata["plan_margin"] = margin
         refs[man.name] = ref
-        info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0, "plan_margin": margin}
+        info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0, "plan_margin": margin,
+                          "scheme": sch, "scheme_fallback": bool(errors), "plan_errors": errors}
     return refs, info, failed
 
 
@@ -452,6 +472,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan-margin", type=float, default=DEFAULT_PLAN_MARGIN,
                    help="plan with thrust, angle and rate limits scaled by this factor, simulate with the full "
                         "ones (default %(default)s)")
+    p.add_argument("--scheme", default=DEFAULT_SCHEME,
+                   help="transcription scheme to plan with ('maneuver' = each maneuver's own; on failure the "
+                        "maneuver's own is tried) (default %(default)s)")
     p.add_argument("--dt", type=float, default=0.05, help="control period [s] (default 0.05)")
     p.add_argument("--horizon", type=int, default=20, help="QP tracker horizon in steps (default 20)")
     p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default 0.002)")
@@ -471,9 +494,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _load_references(vehicle, names, folder, margin):
+def _load_references(vehicle, names, folder, margin, scheme):
     if folder is None:
-        refs, info, failed = plan_references(vehicle, names, margin=margin)
+        refs, info, failed = plan_references(vehicle, names, margin=margin, scheme=scheme)
         if not refs:
             raise ValueError("no maneuver could be planned: " + "; ".join(f["reason"] for f in failed))
         return refs, info, failed
@@ -510,7 +533,8 @@ def run(args) -> int:
     if not (args.dt > 0 and math.isfinite(args.dt)):
         raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
     vehicle = load_vehicle(args.urdf)
-    refs, info, failed = _load_references(vehicle, _csv(args.maneuvers), args.trajectories, args.plan_margin)
+    refs, info, failed = _load_references(vehicle, _csv(args.maneuvers), args.trajectories, args.plan_margin,
+                                          None if args.scheme == "maneuver" else args.scheme)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,

@@ -232,9 +232,9 @@ _MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 @pytest.fixture(scope="module")
 def planned(vehicle):
     """The three paper maneuvers, planned once with the comparison's default margin."""
-    from deepleng_ctrl.compare import DEFAULT_PLAN_MARGIN, _vehicle_for, plan_references
+    from deepleng_ctrl.compare import DEFAULT_PLAN_MARGIN, DEFAULT_SCHEME, _vehicle_for, plan_references
 
-    refs, _, failed = plan_references(vehicle, _MANEUVERS, margin=DEFAULT_PLAN_MARGIN)
+    refs, _, failed = plan_references(vehicle, _MANEUVERS, margin=DEFAULT_PLAN_MARGIN, scheme=DEFAULT_SCHEME)
     return {name: (_vehicle_for(vehicle, ref), ref) for name, ref in refs.items()}, failed
 
 
@@ -251,7 +251,7 @@ def test_tvlqr_on_planned_maneuver(planned, maneuver):
     assert np.all(np.isfinite(ctrl.K)) and np.all(np.isfinite(ctrl.S))
     assert np.all(np.linalg.eigvalsh(ctrl.S[0]) > -1e-8 * np.abs(ctrl.S[0]).max())
     nominal = simulate(veh, ctrl, ref)
-    assert nominal.status == "ok" and nominal.metrics["final_position_error"] < 0.1, nominal.metrics
+    assert nominal.status == "ok" and nominal.metrics["final_position_error"] < 0.05, nominal.metrics
     sc = Scenario("offset", initial_offset=(0.2, -0.2, 0.2, 0.03, 0.03, -0.05) + (0.0,) * 10)
     res = simulate(veh, ctrl, ref, sc)
     err = res.log.extra["position_error"]
