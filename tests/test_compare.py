@@ -79,3 +79,23 @@ def test_run_comparison_in_memory_and_summary():
     assert "offset" in text and "tvlqr" in text
     with pytest.raises(ValueError, match="controller"):
         run_comparison(v, {"w": ref}, ["lqg"], ["nominal"])
+
+
+def test_plant_limits_come_from_the_reference():
+    from deepleng_ctrl.compare import _vehicle_for
+
+    v = load_vehicle()
+    ref = smooth_reference(v, 1.0)
+    assert _vehicle_for(v, ref) is v  # no limits recorded: the vehicle's own
+    lim = v.limits
+    planned = {"thrust": [-63.0, 63.0], "angle_lower": (0.9 * lim.angle_lower).tolist(),
+               "angle_upper": (0.9 * lim.angle_upper).tolist(), "rate": lim.rate.tolist(),
+               "torque": lim.torque.tolist()}
+    ref.metadata["limits"] = planned
+    assert _vehicle_for(v, ref).limits.thrust == (-63.0, 63.0)
+    ref.metadata["plant_limits"] = dict(planned, thrust=[-90.0, 90.0])  # e.g. pole balancing's raise
+    veh = _vehicle_for(v, ref)
+    assert veh.limits.thrust == (-90.0, 90.0) and np.allclose(veh.limits.angle_upper, 0.9 * lim.angle_upper)
+    ref.metadata["plant_limits"] = {"thrust": [1.0]}
+    with pytest.raises(ValueError, match="malformed"):
+        _vehicle_for(v, ref)
