@@ -3,36 +3,51 @@
 Model
 -----
 The tracker works on the error state ``e = Vehicle.difference(x_ref, x)`` (16,) in the
-package's one tangent chart and on the input deviation ``du = u - u_ref`` (3,), with the
-discrete error dynamics of the TVLQR (:mod:`deepleng_ctrl.tvlqr`, same linearization
-``e_{k+1} = A_k e_k + B_k du_k``; the reference is linearized ``horizon`` steps past its end
-so that late horizons run along the trim continuation of :class:`~deepleng_ctrl.trajectory.Trajectory`).
+package's one tangent chart and on the input deviation ``du = u - u_ff`` (3,), with the
+TVLQR's discrete error dynamics (:mod:`deepleng_ctrl.tvlqr`: exact zero-order-hold
+discretization of ``Vehicle.linearize_error``, hydrodynamics included)
+``e_{k+1} = A_k e_k + B_k du_k``.  The reference is linearized ``horizon`` steps past its
+final knot, so late horizons run along the trim continuation of
+:class:`~deepleng_ctrl.trajectory.Trajectory`.
 
-At knot ``k`` the QP over the horizon ``N`` is (the finite-horizon LQR problem of Bryson & Ho,
-ch. 2, with constraints; the condensed form of e.g. Borrelli, Bemporad & Morari, *Predictive
-Control*, sec. 8.2)::
+At knot ``k`` the QP over the horizon ``N`` is the finite-horizon LQR problem (Bryson & Ho,
+*Applied Optimal Control*, ch. 2) with constraints, in condensed form (Borrelli, Bemporad &
+Morari, *Predictive Control for Linear and Hybrid Systems*, sec. 11.3)::
 
-    min  1/2 sum_{j<N} (e_j' Q e_j + du_j' R du_j) + 1/2 e_N' S_{k+N} e_N + w1 1's + 1/2 w2 |s|^2
+    min  1/2 sum_{j<N} (e_j' Q e_j + du_j' R du_j) + 1/2 e_N' S_{k+N} e_N + w1 sum(s) + 1/2 w2 |s|^2
     s.t. e_0 = e (measured),  e_{j+1} = A_{k+j} e_j + B_{k+j} du_j
-         u_lo <= u_ref_{k+j} + du_j <= u_hi                       (hard: f, tau_psi, tau_phi)
-         a_lo - s_c <= x_ref_{k+j}[c] + e_j[c] <= a_hi + s_c     (soft, j = 1..N; c = psi, phi,
-                                                                   psi_dot, phi_dot), s >= 0
+         u_lo <= u_ff_{k+j} + du_j <= u_hi              (hard, j = 0..N-1: f, tau_psi, tau_phi)
+         lo_c - s_c <= x_ref_{k+j}[c] + e_j[c] <= hi_c + s_c,   s >= 0
+                 (soft, j in soft_steps; c = psi, phi: angle limits; psi_dot, phi_dot: rate limits)
 
-``S_{k+N}`` is the TVLQR's cost-to-go (``S_inf`` past the trajectory's end), so without
-active constraints the first input is exactly the TVLQR's (the Riccati recursion is the
-solution of this unconstrained problem).  One slack per soft component, shared over the
-horizon, widens that component's window (an L-infinity exact penalty with weight ``w1``
-plus a small quadratic ``w2`` for strong convexity): the QP is always feasible.
+``S_{k+N}`` is the TVLQR's cost-to-go (``S_inf`` past the final knot).  Without active
+constraints the QP's first input is therefore exactly the TVLQR's (the backward Riccati
+recursion solves this unconstrained problem): tested to 1e-6.  One slack per soft component,
+shared over the horizon, widens that component's window: a linear exact penalty ``w1`` (the
+slack stays 0 whenever the bounds can be met) plus a quadratic ``w2``; the QP is always
+feasible.  The angles and rates are constrained at ``soft_steps`` (default
+:func:`default_soft_steps`: 7 of the 20 steps, dense near the start, whose inputs are the
+ones applied; ``"all"`` constrains every step, at about 1.5x the solve time, see
+``bench/bench_mpc.py``).
 
-Condensing eliminates the states: ``E = Phi_k e + Gamma_k dU`` with ``Phi_k`` (16N, 16)
-the stacked state-transition products and ``Gamma_k`` (16N, 3N) the stacked input responses.
-The Hessian ``Gamma' Qbar Gamma + Rbar``, the linear-term map ``G_k = Gamma' Qbar Phi``,
-the constraint matrices and the bound offsets depend on the reference only, so they are
-computed for every start knot before the run.  A control step is one ``difference``, two
-small matrix-vector products, a proxsuite ``update`` and a warm-started ``solve``.
+Condensing eliminates the states: ``e_j = Phi_j e + Gamma_j dU`` (``Phi`` the products of
+``A``, ``Gamma`` the stacked input responses, :func:`condense`).  The Hessian
+``Gamma' Qbar Gamma + Rbar``, the linear-term map ``G_k = Gamma' Qbar Phi``, the constraint
+matrices and the bound offsets depend on the reference only, so they are computed for every
+start knot before the run.  A control step is one ``difference``, two small matrix-vector
+products (linear term, soft-bound offsets), a proxsuite ``update`` (the new knot's ``H`` and
+``C``: cheaper than a fresh ``init``, which recomputes the preconditioner) and a
+warm-started ``solve`` from the previous solution shifted by one step.
 
-Decision variables are scaled (``du = D z``, ``D`` = half the input range) so that the
-Hessian is well conditioned for the solver whatever units the inputs have.
+Solver notes (proxsuite 0.8, measured here): the decision variables are Jacobi-scaled
+(``du = D z``, ``D`` from the Hessian's mean diagonal per input: the joint torques act on
+a ~0.01 kg m^2 thruster, so their natural unit is ~1e-2 N m, and the unscaled Hessian spans
+seven decades).  Variable bounds are ordinary inequality rows: the dense solver's
+box-constraint mode took thousands of iterations on warm-started solves of these QPs.  The
+``PrimalDualLDLT`` dense backend needed fewer iterations than ``PrimalLDLT``.  The worst
+case is bounded by ``max_iter``/``max_iter_in``; a QP that is not solved (any status but
+``PROXQP_SOLVED``) is replaced by the TVLQR's input for that step, and recorded in ``info``
+and ``stats``.
 """
 
 from __future__ import annotations
@@ -44,7 +59,7 @@ import numpy as np
 import scipy.sparse as _sparse
 from proxsuite import proxqp
 
-__all__ = ["QPTracker", "condense"]
+__all__ = ["QPTracker", "condense", "default_soft_steps"]
 
 # soft state components: thruster angles (psi, phi) and their rates
 _SOFT_TANGENT = np.array([6, 7, 14, 15])  # indices in the tangent error (16,)
@@ -52,6 +67,17 @@ _SOFT_STATE = np.array([7, 8, 15, 16])    # the same components in the state (17
 _NS = _SOFT_TANGENT.size
 
 _DENSE_BACKEND = proxqp.dense.DenseBackend.PrimalDualLDLT
+_MU_IN = 1e-3
+
+
+def default_soft_steps(horizon: int) -> np.ndarray:
+    """Horizon steps where the soft thruster angle and rate bounds are imposed by default:
+    about 7 steps, geometrically spaced from 1 to ``horizon`` (dense where the plan is applied,
+    sparse further out; all steps for ``horizon <= 7``).  For N = 20: 1, 2, 3, 4, 7, 12, 20."""
+    horizon = int(horizon)
+    if horizon <= 7:
+        return np.arange(1, horizon + 1)
+    return np.unique(np.rint(np.geomspace(1.0, horizon, 7)).astype(int))
 
 _STATUS_NAMES = {
     proxqp.PROXQP_SOLVED: "solved",
@@ -125,38 +151,56 @@ class QPTracker:
         default weights and the fallback controller.  Built here (with ``Q``, ``R``,
         ``current``) when ``None``.
     current : (3,) world-frame water velocity [m/s] assumed by the linearization, or None.
-    backend : ``"dense"`` (proxsuite dense with box constraints, the default) or
-        ``"sparse"`` (proxsuite sparse on the same condensed QP; the box becomes rows).
+    backend : ``"dense"`` (proxsuite dense, the default) or ``"sparse"`` (proxsuite sparse
+        on the same condensed QP; slower here, kept for comparison).
     max_iter, max_iter_in : proxsuite iteration caps (outer, inner); bound the worst case.
-    eps_abs : proxsuite absolute tolerance (in the scaled variables ``z = du / D``).
-    slack_weight : quadratic weight ``w2`` on the soft-constraint slacks (per rad^2 or
-        (rad/s)^2).
-    slack_linear_weight : linear (exact-penalty) weight ``w1`` on the slacks.
+    eps_abs : proxsuite absolute tolerance (``eps_rel = 0``), in the scaled variables
+        ``z = du / D`` and the soft rows' units (rad, rad/s).
+    slack_weight : quadratic weight ``w2`` on the slacks [per rad^2 or (rad/s)^2].
+    slack_linear_weight : linear (exact-penalty) weight ``w1`` on the slacks [per rad or rad/s].
     state_bounds : if False, the thruster angle and rate bounds are left out of the QP
         (input bounds only).
-    lin : a precomputed ``ReferenceLinearization`` with at least ``horizon`` extra steps
-        past the reference's end (default: ``linearize_along(..., extra_steps=horizon)``).
+    soft_steps : horizon steps (1..N) where the angle and rate bounds apply: ``"thinned"``
+        (default, :func:`default_soft_steps`), ``"all"``, or a sequence of ints.
+    lin : a precomputed ``ReferenceLinearization`` with at least ``horizon`` knots past its
+        final knot (default: ``linearize_along(vehicle, traj, dt, extra_steps=horizon,
+        current=current)``).
 
     Attributes
     ----------
-    H : (nk, n, n) Hessians for every start knot (scaled variables ``[z; s]``).
+    nk : number of start knots (the reference's knots up to its final knot).
+    n, m : QP size: ``n = 3N + 4`` variables ``[z; s]`` (``3N`` without state bounds),
+        ``m = n + 8 len(soft_steps)`` inequality rows ``[variable bounds | soft upper | soft
+        lower]``.
+    H : (nk, n, n) Hessians for every start knot (scaled variables).
     G : (nk, 3N, 16) linear-term maps: ``g[:3N] = G[k] @ e``.
-    C : (nk, m, n) inequality matrices, ``m = 8N`` (or 0 without state bounds).
-    info : dict of the last call: ``k``, ``status`` (str), ``iterations``, ``solve_time``
-        [s] (proxsuite's update + solve), ``step_time`` [s] (the whole call), ``fallback``
-        (bool: the TVLQR's input was used), ``pri_res``, ``dua_res``, ``slack`` (4,)
-        (psi, phi, psi_dot, phi_dot window widening [rad, rad/s]), ``u_qp`` (3,) the
-        QP's input before the final clip (None on fallback).
-    stats : counters over the run since ``reset()``: ``calls``, ``fallbacks``,
-        ``iterations`` (total), ``max_iterations``.
+    C : (nk, m, n) inequality matrices.
+    tvlqr : the TVLQR (terminal cost, fallback).
+    info : dict of the last call: ``k`` (start knot), ``status`` (str), ``iterations``
+        (proxsuite's total inner iterations), ``solve_time`` [s] (update + solve),
+        ``step_time`` [s] (the whole call, wall clock), ``step_cpu_time`` [s] (the same in
+        thread CPU time), ``fallback`` (bool: the TVLQR's input was used), ``pri_res``,
+        ``dua_res`` (proxsuite's residuals), ``slack`` (4,) window widening for psi, phi [rad],
+        psi_dot, phi_dot [rad/s] (NaN on fallback), ``u_qp`` (3,) the QP's input before the
+        final clip to the limits (None on fallback).
+    stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``iterations`` (total),
+        ``max_iterations``.
+
+    Notes
+    -----
+    The output is clipped to the input limits (removing tolerance-size excursions; the
+    fallback TVLQR input is clipped too).  Calls on the grid ``t_0 + k dt`` use the knot's
+    reference ``lin.x[k]``; an off-grid call uses ``traj.state(t)`` with knot ``floor``'s QP.
+    After the final knot the final knot's QP (the trim) is reused with the trim
+    continuation as the reference.
     """
 
     name = "qp_tracker"
 
     def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, Q=None, R=None, *,
                  tvlqr=None, current=None, backend: str = "dense", max_iter: int = 100,
-                 max_iter_in: int = 50, eps_abs: float = 1e-6, slack_weight: float = 1e4,
-                 slack_linear_weight: float = 1e2, state_bounds: bool = True, lin=None):
+                 max_iter_in: int = 50, eps_abs: float = 1e-5, slack_weight: float = 1e6,
+                 slack_linear_weight: float = 1e4, state_bounds: bool = True, soft_steps="thinned", lin=None):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -210,7 +254,18 @@ class QPTracker:
         n_u = vehicle.nu * horizon
         ns = _NS if self.state_bounds else 0
         self.n_u, self.n_s, self.n = n_u, ns, n_u + ns
-        self.n_soft = _NS * horizon if self.state_bounds else 0  # rows per side
+        if isinstance(soft_steps, str):
+            if soft_steps == "all":
+                soft_steps = np.arange(1, horizon + 1)
+            elif soft_steps == "thinned":
+                soft_steps = default_soft_steps(horizon)
+            else:
+                raise ValueError(f"soft_steps must be 'all', 'thinned' or a list of steps, got {soft_steps!r}")
+        soft_steps = np.unique(np.asarray(soft_steps, dtype=int))
+        if soft_steps.size == 0 or soft_steps[0] < 1 or soft_steps[-1] > horizon:
+            raise ValueError(f"soft_steps must be horizon steps in 1..{horizon}, got {soft_steps.tolist()}")
+        self.soft_steps = soft_steps
+        self.n_soft = _NS * soft_steps.size if self.state_bounds else 0  # rows per side
         # rows: [variable bounds (n) | soft upper (n_soft) | soft lower (n_soft)]
         self.m = self.n + 2 * self.n_soft
         self._precompute(tvlqr, float(slack_weight), float(slack_linear_weight))
@@ -243,8 +298,10 @@ class QPTracker:
         # pass 1: unscaled condensed Hessians, linear maps and soft-constraint rows
         h_u_all = np.empty((nk, n_u, n_u))
         g_all = np.empty((nk, n_u, nx))
-        gc_all = np.empty((nk, _NS * N, n_u))
-        self._P = np.empty((nk, _NS * N, nx))  # soft rows of Phi: y = P e + Gc dU
+        sj = self.soft_steps - 1  # block rows of the constrained predictions e_j
+        n_sj = _NS * sj.size
+        gc_all = np.empty((nk, n_sj, n_u))
+        self._P = np.empty((nk, n_sj, nx))  # soft rows of Phi: y = P e + Gc dU
         for k in range(nk):
             phi, gamma = condense(lin.A[k:k + N], lin.B[k:k + N])
             s_term = S[k + N] if k + N < S.shape[0] else S_inf  # the TVLQR's cost-to-go
@@ -256,8 +313,8 @@ class QPTracker:
             h_u = gamma2.T @ qg2 + r_bar
             h_u_all[k] = 0.5 * (h_u + h_u.T)
             g_all[k] = qg2.T @ phi.reshape(N * nx, nx)
-            gc_all[k] = gamma[:, _SOFT_TANGENT, :].reshape(_NS * N, n_u)
-            self._P[k] = phi[:, _SOFT_TANGENT, :].reshape(_NS * N, nx)
+            gc_all[k] = gamma[sj][:, _SOFT_TANGENT, :].reshape(n_sj, n_u)
+            self._P[k] = phi[sj][:, _SOFT_TANGENT, :].reshape(n_sj, nx)
         # Jacobi scale per input component (du = D z): the joint torques act on tiny
         # thruster inertias, so their natural unit is far below their limit and the
         # unscaled Hessian spans ~7 decades
@@ -276,7 +333,7 @@ class QPTracker:
         self._z_hi = np.empty((nk, n_u))
         self._hi_rel = np.empty((nk, n_soft))  # soft bounds minus the reference
         self._lo_rel = np.empty((nk, n_soft))
-        slack_map = np.tile(np.eye(_NS), (N, 1))  # row (j, c) -> slack c
+        slack_map = np.tile(np.eye(_NS), (sj.size, 1))  # row (j, c) -> slack c
         for k in range(nk):
             self.H[k, :n_u, :n_u] = d_all[:, None] * h_u_all[k] * d_all[None, :]
             ur = u_ref[k:k + N].reshape(-1)
@@ -290,9 +347,9 @@ class QPTracker:
                 self.C[k, up, n_u:] = -slack_map
                 self.C[k, lo, :n_u] = gc
                 self.C[k, lo, n_u:] = slack_map
-                x_ref = lin.x[k + 1:k + N + 1][:, _SOFT_STATE].reshape(-1)
-                self._hi_rel[k] = np.tile(hi_soft, N) - x_ref
-                self._lo_rel[k] = np.tile(lo_soft, N) - x_ref
+                x_ref = lin.x[k + 1 + sj][:, _SOFT_STATE].reshape(-1)
+                self._hi_rel[k] = np.tile(hi_soft, sj.size) - x_ref
+                self._lo_rel[k] = np.tile(lo_soft, sj.size) - x_ref
         if not ns:
             self._P = self._P[:, :0]
 
@@ -304,7 +361,10 @@ class QPTracker:
         sx = np.concatenate([(step[:, None] * nu + np.arange(nu)).reshape(-1), self.n_u + np.arange(self.n_s)])
         parts = [sx]
         if self.n_soft:
-            soft = (step[:, None] * _NS + np.arange(_NS)).reshape(-1)
+            # the row of step j moves to the constrained step at or after j + 1
+            steps = self.soft_steps
+            nxt = np.minimum(np.searchsorted(steps, steps + 1), steps.size - 1)
+            soft = (nxt[:, None] * _NS + np.arange(_NS)).reshape(-1)
             parts += [self.n + soft, self.n + self.n_soft + soft]
         return sx, np.concatenate(parts)
 
@@ -322,6 +382,9 @@ class QPTracker:
         s.eps_abs = self._eps_abs
         s.eps_rel = 0.0
         s.initial_guess = proxqp.WARM_START
+        # the shifted warm start is close: start the inequality duals' proximal step small
+        # (measured: 2 instead of 6 iterations on the planned helix, see bench_mpc)
+        s.default_mu_in = _MU_IN
         s.compute_timings = False
         s.verbose = False
         self.qp = qp
@@ -355,11 +418,12 @@ class QPTracker:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
         t_start = time.perf_counter()
         c_start = time.thread_time()
-        k = self.knot(t)
         lin, n_u, n, n_soft = self.lin, self.n_u, self.n, self.n_soft
-        if abs(float(t) - float(lin.times[k])) < 1e-9:
-            x_ref = lin.x[k]
-        else:  # off the grid, or past the final knot (trim continuation, the final knot's QP)
+        j = lin.knot(t)
+        k = min(j, self.nk - 1)  # past the final knot: the final knot's QP (a trim)
+        if abs(float(t) - float(lin.times[j])) < 1e-9:
+            x_ref = lin.x[j]  # on the grid (also the trim continuation's knots)
+        else:
             x_ref = self.traj.state(t)
         e = self.vehicle.difference(x_ref, x)
 

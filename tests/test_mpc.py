@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl import sim
-from deepleng_ctrl.mpc import QPTracker, condense
+from deepleng_ctrl.mpc import QPTracker, condense, default_soft_steps
 from deepleng_ctrl.tvlqr import TVLQR, linearize_along
 from deepleng_ctrl.vehicle import load_vehicle
 
@@ -63,6 +63,14 @@ def test_condense_matches_recursion():
     assert np.all(gamma[2][:, 3 * nu:] == 0.0)
 
 
+def test_default_soft_steps():
+    np.testing.assert_array_equal(default_soft_steps(20), [1, 2, 3, 4, 7, 12, 20])
+    np.testing.assert_array_equal(default_soft_steps(5), [1, 2, 3, 4, 5])
+    for n in (8, 13, 40):
+        s = default_soft_steps(n)
+        assert s[0] == 1 and s[-1] == n and np.all(np.diff(s) > 0)
+
+
 def test_unconstrained_first_input_equals_tvlqr(vehicle, reference, lin, tvlqr):
     """Finite-horizon LQR with the TVLQR's S_{k+N} as terminal cost == the Riccati gain."""
     mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-11)
@@ -94,14 +102,15 @@ def test_equals_tvlqr_with_default_construction(vehicle, reference):
     np.testing.assert_allclose(mpc(t, x), lqr(t, x), atol=1e-6)
 
 
-def test_tight_limits_respected_and_solved(vehicle, reference):
+@pytest.mark.parametrize("soft_steps", ["thinned", "all"])
+def test_tight_limits_respected_and_solved(vehicle, reference, soft_steps):
     """Tight thrust and torque limits and soft rate bounds: the QP's input stays inside,
     the predicted thruster rates and angles stay inside, the status is solved."""
     lim = vehicle.limits
     u_ref_max = float(reference.u[:, 0].max())
     tight = vehicle.modified(limits=lim.replace(thrust=(0.0, u_ref_max + 3.0), torque=(0.3, 0.3),
                                                 rate=(0.5, 0.5)))
-    mpc = QPTracker(tight, reference, DT, N, eps_abs=1e-8)
+    mpc = QPTracker(tight, reference, DT, N, eps_abs=1e-8, soft_steps=soft_steps)
     lqr = mpc.tvlqr
     k = 30
     t = float(lqr.lin.times[k])
@@ -126,8 +135,10 @@ def test_tight_limits_respected_and_solved(vehicle, reference):
     # the bounds widened by the slacks, and the slacks are (nearly) unused here
     e_pred = _rollout(mpc.lin, k, tight.difference(lqr.lin.x[k], x), du)
     x_ref = mpc.lin.x[k + 1:k + N + 1]
-    angles = x_ref[:, 7:9] + e_pred[:, 6:8]
-    rates = x_ref[:, 15:17] + e_pred[:, 14:16]
+    j = mpc.soft_steps - 1  # the constrained steps
+    assert j.size == (N if soft_steps == "all" else 7) and j[0] == 0 and j[-1] == N - 1
+    angles = (x_ref[:, 7:9] + e_pred[:, 6:8])[j]
+    rates = (x_ref[:, 15:17] + e_pred[:, 14:16])[j]
     slack = info["slack"]
     assert np.all(slack >= -1e-8)
     tol = 1e-6
@@ -199,7 +210,7 @@ def test_sparse_backend_agrees_with_dense(vehicle, reference, lin, tvlqr):
 def test_precomputed_hessians(vehicle, reference, lin, tvlqr):
     mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin)
     assert mpc.H.shape == (lin.final + 1, mpc.n, mpc.n)
-    assert mpc.C.shape == (lin.final + 1, mpc.n + 8 * N, mpc.n)
+    assert mpc.C.shape == (lin.final + 1, mpc.n + 8 * 7, mpc.n)
     for k in (0, lin.final):
         np.testing.assert_allclose(mpc.H[k], mpc.H[k].T, atol=0)
         assert np.linalg.eigvalsh(mpc.H[k]).min() > 0.0
@@ -231,7 +242,7 @@ def test_closed_loop_converges_from_offset(vehicle, reference, lin, tvlqr):
     err = res.log.extra["position_error"]
     assert err[0] > 0.45  # it started off the reference
     assert res.metrics["final_position_error"] < 0.1
-    assert np.all(np.diff(err[::20]) < 0.0)  # and closed in steadily
+    assert np.all(np.diff(err[:121:20]) < 0.0)  # and closed in steadily along the reference (6 s)
 
 
 def test_bad_arguments(vehicle, reference, lin, tvlqr):
@@ -247,5 +258,9 @@ def test_bad_arguments(vehicle, reference, lin, tvlqr):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, max_iter=0)
     with pytest.raises(ValueError, match="R must be"):
         QPTracker(vehicle, reference, DT, N, np.eye(16), -np.eye(3), tvlqr=tvlqr, lin=lin)
+    with pytest.raises(ValueError, match="soft_steps"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, soft_steps=[0, 3])
+    with pytest.raises(ValueError, match="soft_steps"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, soft_steps="some")
     with pytest.raises(ValueError, match="slack_weight"):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, slack_weight=-1.0)
