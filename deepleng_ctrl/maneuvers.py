@@ -7,6 +7,9 @@ hlimit, psi-phid and the boundary conditions) with the numbers filled in.
 
 Built-in maneuvers (the paper's three case studies, Results section)
 --------------------------------------------------------------------
+All three default to 40 knots and the trapezoidal scheme (converges in the fewest
+iterations here and is second order; ``implicit_euler`` is the paper's).
+
 ``pole_balancing``
     From straight level cruise (1 m/s) swing the hull up to 90 deg nose-up and hold it.
     The vehicle is neutrally buoyant with its CG 10 mm below the CB, so at 90 deg the
@@ -200,7 +203,7 @@ class Weights:
     """
 
     position: float = 1.0
-    input: np.ndarray = field(default_factory=lambda: np.array([1e-3, 10.0, 10.0]))
+    input: np.ndarray = field(default_factory=lambda: np.array([1e-3, 1e3, 1e3]))
     input_rate: np.ndarray = field(default_factory=lambda: np.array([1e-2, 1.0, 1.0]))
     duration: float = 0.1
     thruster_rate: np.ndarray = field(default_factory=lambda: np.array([1.0, 1.0]))
@@ -424,8 +427,9 @@ def pole_balancing(*, start_speed: float = 1.0, knots: int = 40, thrust_limit: f
         target=target,
         limits=limits,
         knots=knots,
+        scheme="trapezoidal",
         h_min=0.02,
-        h_max=0.5,
+        h_max=1.0,
         duration_guess=8.0,
         weights=Weights(position=1.0, duration=0.1),
     )
@@ -447,8 +451,9 @@ def quarter_helix(*, speed: float = 1.0, radius: float = 10.0, depth_change: flo
                   linear_velocity=(speed, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0),
                   thruster_rates=(0.0, 0.0), trim=True),
         knots=knots,
+        scheme="trapezoidal",
         h_min=0.02,
-        h_max=0.8,
+        h_max=1.2,
         duration_guess=0.5 * math.pi * radius / max(abs(speed), 0.1),
         # the paper's pull towards the goal cuts the corner of a turn: keep it weak
         weights=Weights(position=0.01, duration=0.01),
@@ -478,6 +483,7 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
         box_upper=(half_width, half_width, np.inf),
         monotonic_climb=monotonic,
         knots=knots,
+        scheme="trapezoidal",
         h_min=0.02,
         h_max=1.0,
         duration_guess=15.0,

@@ -639,7 +639,8 @@ def validation_summary(report: dict) -> str:
              f"{'OK' if report['ok'] else 'NOT OK'}",
              f"  defects (numeric Vehicle): max {report['defect_max']:.2e} (position {report['defect_position_max']:.2e}"
              f" m, rotation {report['defect_rotation_max']:.2e} rad, velocity {report['defect_velocity_max']:.2e})",
-             f"  quaternion norm error {report['quat_norm_error']:.1e}"]
+             f"  quaternion norm error {report.get('quat_norm_error_raw', report['quat_norm_error']):.1e}"
+             + (" (solver output, before normalization)" if "quat_norm_error_raw" in report else "")]
     viol = report["bound_violation"]
     worst = max(viol, key=viol.get)
     lines.append(f"  bounds: worst margin {worst} {viol[worst]:+.2e} (<= 0 holds) over "

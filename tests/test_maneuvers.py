@@ -1,0 +1,176 @@
+"""Maneuvers as data: built-ins, the TOML loader and its errors, trims, concatenation."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from deepleng_ctrl.maneuvers import (BUILTIN_MANEUVERS, Goal, Maneuver, ManeuverLimits, Weights,
+                                     concatenate_quarters, cruise_trim, load_maneuver, maneuver_from_dict)
+from deepleng_ctrl.rotations import elevation, quat_to_rpy, rpy_to_quat
+from deepleng_ctrl.trajectory import Trajectory
+
+EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "maneuver_example.toml"
+
+
+def _minimal(**extra) -> dict:
+    data = {"name": "m", "goal": {"position": [1.0, 0.0, 0.0]}}
+    data.update(extra)
+    return data
+
+
+def test_builtins_are_consistent():
+    for name in BUILTIN_MANEUVERS:
+        m = load_maneuver(name)
+        assert m.name == name
+        assert m.x0.shape == (17,) and abs(np.linalg.norm(m.x0[3:7]) - 1.0) < 1e-12
+        assert m.knots >= 3 and 0.0 < m.h_min <= m.h_max
+        assert m.goal.trim
+    pole = load_maneuver("pole_balancing")
+    assert math.isclose(float(elevation(pole.goal.quaternion)), math.pi / 2, abs_tol=1e-12)
+    assert pole.goal.position is None and pole.goal.linear_velocity is None  # "hold" = steady climb
+    helix = load_maneuver("quarter_helix")
+    # ends in the start's cruise, turned +90 deg about world z (a left turn)
+    np.testing.assert_allclose(helix.goal.linear_velocity, helix.x0[9:12])
+    np.testing.assert_allclose(quat_to_rpy(helix.goal.quaternion), [0.0, 0.0, math.pi / 2], atol=1e-12)
+    assert helix.goal.position[0] > 0 and helix.goal.position[1] > 0 and helix.goal.position[2] < 0
+    steep = load_maneuver("steep_elevation")
+    assert steep.box_lower is not None and np.all(np.abs(steep.box_lower[:2]) <= 3.0)
+    assert steep.goal.position[2] == 5.0
+
+
+def test_goal_tangent_mask():
+    g = Goal(position=(0, 0, 1), quaternion=(0, 0, 0, 1), thruster_rates=(0, 0))
+    mask = g.tangent_mask()
+    assert mask[:6].all() and not mask[6:14].any() and mask[14:].all()
+
+
+def test_cruise_trim_matches_surge_damping(vehicle):
+    x, u = cruise_trim(vehicle, 1.0)
+    d_lin = vehicle.hydro.linear_damping[0, 0]
+    d_quad = vehicle.hydro.quadratic_damping[0]
+    assert math.isclose(u[0], d_lin * 1.0 + d_quad * 1.0, rel_tol=1e-9)
+    np.testing.assert_allclose(vehicle.acceleration(x[:9], x[9:], u), 0.0, atol=1e-9)
+    x, u = cruise_trim(vehicle, -0.5)  # backwards cruise needs negative thrust
+    assert u[0] < 0.0
+    with pytest.raises(ValueError, match="outside the limits"):
+        cruise_trim(vehicle, 3.0)
+    with pytest.raises(ValueError, match="no straight cruise trim"):
+        cruise_trim(vehicle, 1.0, quaternion=rpy_to_quat(0.0, 0.5, 0.0))
+
+
+def test_limits_resolve(vehicle):
+    lim = ManeuverLimits(thrust=(-100.0, 100.0)).resolve(vehicle.limits)
+    assert lim.thrust == (-100.0, 100.0)
+    np.testing.assert_array_equal(lim.rate, vehicle.limits.rate)
+    with pytest.raises(ValueError, match="min < max"):
+        ManeuverLimits(thrust=(5.0, 1.0))
+    with pytest.raises(ValueError, match="lower < upper"):
+        ManeuverLimits(angle_lower=(0.1, 0.1), angle_upper=(0.0, 0.2)).resolve(vehicle.limits)
+
+
+def test_example_toml_loads_and_converts_degrees():
+    m = load_maneuver(EXAMPLE)
+    assert m.name == "gentle_left_turn" and m.knots == 30 and m.scheme == "implicit_euler"
+    np.testing.assert_allclose(m.goal.quaternion, rpy_to_quat(0.0, 0.0, math.radians(45.0)), atol=1e-15)
+    np.testing.assert_allclose(m.x0[9:12], [1.0, 0.0, 0.0])
+    assert m.box_upper[2] == np.inf
+    np.testing.assert_allclose(m.weights.input, [1e-3, 10.0, 10.0])
+    # elevation_deg is nose-up: a positive value must give a positive elevation
+    m2 = maneuver_from_dict(_minimal(goal={"position": [1, 0, 0], "elevation_deg": 30.0}))
+    assert math.isclose(float(elevation(m2.goal.quaternion)), math.radians(30.0), abs_tol=1e-12)
+
+
+@pytest.mark.parametrize("data, match", [
+    ({"goal": {"position": [1, 0, 0]}}, "missing required field 'name'"),
+    (_minimal(colour="red"), r"unknown field\(s\) \['colour'\]"),
+    (_minimal(goal={"position": [1, 0, 0], "speed": 1.0}), r"\[goal\]: unknown field"),
+    (_minimal(weights={"positon": 1.0}), r"\[weights\]: unknown field"),
+    (_minimal(goal={"position": [1, 0]}), r"goal\]\.position must have shape \(3,\)"),
+    (_minimal(goal={"position": [1, float("nan"), 0]}), "NaN"),
+    (_minimal(start={"quaternion": [0, 0, 0, 2]}), "unit quaternion"),
+    (_minimal(start={"quaternion": [0, 0, 0, 1], "heading_deg": 10.0}), "either quaternion or"),
+    (_minimal(scheme="rk4"), "scheme must be one of"),
+    (_minimal(h_min=0.5, h_max=0.1), "h_min"),
+    (_minimal(knots=2), "knots must be an integer >= 3"),
+    (_minimal(box={"lower": [1, 1, 1], "upper": [0, 2, 2]}), "box.lower must be < box.upper"),
+    (_minimal(box={"lower": [1, 1, 1], "upper": [2, 2, 2]}), "outside the box"),
+    (_minimal(box={"lower": [-1, -1, -1]}), "needs both"),
+    (_minimal(goal={"position": [1, 0, 0], "trim": "yes"}), "true or false"),
+    ({"name": "m"}, "target"),
+    (_minimal(limits={"thrust": [10, -10]}), "min < max"),
+])
+def test_toml_errors(data, match):
+    with pytest.raises(ValueError, match=match):
+        maneuver_from_dict(data)
+
+
+def test_toml_file_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[goal]\nposition = [1, 0, 0]\nvelocity = [1, 0, 0]\n')
+    with pytest.raises(ValueError, match=r"bad\.toml: \[goal\]: unknown field\(s\) \['velocity'\]"):
+        load_maneuver(bad)
+    broken = tmp_path / "broken.toml"
+    broken.write_text('name = "x\n')
+    with pytest.raises(ValueError, match="not valid TOML"):
+        load_maneuver(broken)
+    nan = tmp_path / "nan.toml"
+    nan.write_text('name = "x"\n[goal]\nposition = [1, nan, 0]\n')
+    with pytest.raises(ValueError, match="NaN"):
+        load_maneuver(nan)
+    with pytest.raises(FileNotFoundError):
+        load_maneuver(tmp_path / "missing.toml")
+    with pytest.raises(ValueError, match="unknown maneuver"):
+        load_maneuver("backflip")
+
+
+def test_maneuver_validation_in_python():
+    x0 = np.zeros(17)
+    x0[6] = 1.0
+    with pytest.raises(ValueError, match="x0 must have shape"):
+        Maneuver(name="m", x0=np.zeros(16), goal=Goal(position=(1, 0, 0)))
+    with pytest.raises(ValueError, match="unit quaternion"):
+        Maneuver(name="m", x0=np.zeros(17), goal=Goal(position=(1, 0, 0)))
+    with pytest.raises(ValueError, match="weights.input must be >= 0"):
+        Weights(input=(-1.0, 0.0, 0.0))
+    m = Maneuver(name="m", x0=x0, goal=Goal(position=(1, 0, 0)))
+    assert m.replace(knots=12).knots == 12
+    with pytest.raises(ValueError):
+        m.replace(knots=1)
+    assert m.to_dict()["goal"]["position"] == [1.0, 0.0, 0.0]
+
+
+def test_concatenate_quarters_of_an_exact_turn():
+    # an exact steady turn: constant body twist, 90 deg of heading with a descent
+    speed, rate, sink = 1.0, 0.1, -0.2
+    nu = np.array([speed, 0.0, sink, 0.0, 0.0, rate])
+    duration = 0.5 * math.pi / rate
+    t = np.linspace(0.0, duration, 21)
+    x = np.zeros((t.size, 17))
+    for k, tk in enumerate(t):
+        x[k, :7] = pin.SE3ToXYZQUAT(pin.exp6(pin.Motion(nu * tk)))
+        x[k, 9:15] = nu
+    u = np.tile([40.0, 0.0, 0.0], (t.size, 1))
+    quarter = Trajectory(t, x, u, metadata={"maneuver": "turn"})
+    full = concatenate_quarters(quarter, 4)
+    assert full.n == 4 * 20 + 1
+    np.testing.assert_allclose(full.t[-1], 4 * duration)
+    assert np.all(np.diff(full.t) > 0)
+    # after four quarters: back to the start heading, straight below the start (helix axis
+    # through (0, speed / rate)), 4 times the quarter's depth change
+    np.testing.assert_allclose(full.x[-1, 3:7] * np.sign(full.x[-1, 6]), [0, 0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(full.x[-1, :3], [0.0, 0.0, 4 * sink * duration], atol=1e-9)
+    # every copy follows the same exact turn: compare with the analytic pose at the same time
+    for k in (25, 47, 66):
+        expect = pin.SE3ToXYZQUAT(pin.exp6(pin.Motion(nu * full.t[k])))
+        np.testing.assert_allclose(full.x[k, :3], expect[:3], atol=1e-9)
+    assert full.metadata["concatenated"] == 4
+    bad = Trajectory(t, x, np.tile([40.0, 0.0, 0.0], (t.size, 1)) + np.linspace(0, 1, t.size)[:, None])
+    with pytest.raises(ValueError, match="cannot be concatenated"):
+        concatenate_quarters(bad, 2)
+    with pytest.raises(ValueError, match="n must be"):
+        concatenate_quarters(quarter, 0)

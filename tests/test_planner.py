@@ -1,0 +1,243 @@
+"""Trajectory optimization: short-horizon solves of the paper's maneuvers, checked with the
+NUMERIC vehicle (not the symbolic model the NLP was built from), infeasibility reporting,
+warm starts, files and the ``deepleng plan`` command."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl.cli import main
+from deepleng_ctrl.maneuvers import ManeuverLimits, concatenate_quarters, load_maneuver
+from deepleng_ctrl.planner import Planner, PlanningError, _planner_for, plan, trim_input, validate
+from deepleng_ctrl.rotations import elevation, quat_to_rpy
+from deepleng_ctrl.trajectory import Trajectory
+
+KNOTS = 20
+TOL = 1e-6
+
+
+def _independent_defects(vehicle, traj, scheme):
+    """Transcription defects recomputed here with Vehicle.dynamics/integrate/difference."""
+    out = []
+    for k in range(traj.n - 1):
+        h = traj.t[k + 1] - traj.t[k]
+        f1 = vehicle.dynamics(traj.x[k + 1], traj.u[k + 1])
+        phi = f1 if scheme == "implicit_euler" else 0.5 * (vehicle.dynamics(traj.x[k], traj.u[k]) + f1)
+        out.append(vehicle.difference(traj.x[k + 1], vehicle.integrate(traj.x[k], h * phi)))
+    return np.abs(np.array(out)).max()
+
+
+def _check_plan(vehicle, traj, man, scheme):
+    meta = traj.metadata
+    assert meta["solver_status"] == "Solve_Succeeded"
+    assert meta["scheme"] == scheme and meta["knots"] == traj.n
+    assert meta["vehicle_sha256"] == vehicle.urdf_sha256
+    rep = meta["validation"]
+    assert rep["ok"], rep
+    assert rep["defect_max"] < TOL
+    assert _independent_defects(vehicle, traj, scheme) < TOL
+    assert meta["quat_norm_error_raw"] < 1e-9  # the solver's own quaternions, before normalization
+    lim = man.limits.resolve(vehicle.limits)
+    slack = 1e-6
+    assert np.all(traj.u[:, 0] >= lim.thrust[0] - slack) and np.all(traj.u[:, 0] <= lim.thrust[1] + slack)
+    assert np.all(np.abs(traj.u[:, 1:]) <= lim.torque + slack)
+    assert np.all(traj.x[:, 7:9] >= lim.angle_lower - slack) and np.all(traj.x[:, 7:9] <= lim.angle_upper + slack)
+    assert np.all(np.abs(traj.x[:, 15:17]) <= lim.rate + slack)
+    h = np.diff(traj.t)
+    assert np.all(h >= man.h_min - 1e-9) and np.all(h <= man.h_max + 1e-9)
+    np.testing.assert_allclose(h, h[0], rtol=1e-12)
+    np.testing.assert_allclose(traj.x[0], man.x0, atol=1e-9)
+    # the last knot is a trim: numeric acceleration zero
+    assert np.abs(vehicle.acceleration(traj.x[-1, :9], traj.x[-1, 9:], traj.u[-1])).max() < 1e-6
+    return rep
+
+
+@pytest.fixture(scope="module")
+def plans(vehicle):
+    out = {}
+    for name in ("pole_balancing", "quarter_helix", "steep_elevation"):
+        for scheme in ("implicit_euler", "trapezoidal"):
+            out[name, scheme] = plan(vehicle, name, knots=KNOTS, scheme=scheme, replay_dt=5e-3)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme", ["implicit_euler", "trapezoidal"])
+def test_pole_balancing(vehicle, plans, scheme):
+    traj = plans["pole_balancing", scheme]
+    man = load_maneuver("pole_balancing")
+    _check_plan(vehicle, traj, man, scheme)
+    assert math.isclose(float(elevation(traj.x[-1, 3:7])), math.pi / 2, abs_tol=1e-6)
+    assert traj.x[-1, 2] > traj.x[0, 2] + 0.5  # climbing
+    # holding 90 deg needs a thrust tilt that counters W * BG = 11.4 N m about the pivot
+    f, phi = traj.u[-1, 0], traj.x[-1, 8]
+    assert f * math.sin(phi) > 0.0
+    # the hull is planar (x-z plane): no yaw, no sideways motion
+    assert np.abs(traj.x[:, 1]).max() < 1e-6 and np.abs(traj.x[:, 7]).max() < 1e-6
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme", ["implicit_euler", "trapezoidal"])
+def test_quarter_helix(vehicle, plans, scheme):
+    traj = plans["quarter_helix", scheme]
+    man = load_maneuver("quarter_helix")
+    rep = _check_plan(vehicle, traj, man, scheme)
+    np.testing.assert_allclose(traj.x[-1, :3], man.goal.position, atol=1e-8)
+    np.testing.assert_allclose(quat_to_rpy(traj.x[-1, 3:7]), [0.0, 0.0, math.pi / 2], atol=1e-7)
+    np.testing.assert_allclose(traj.x[-1, 9:], traj.x[0, 9:], atol=1e-8)
+    assert rep["goal_error"]["position"] < 1e-8
+    # quarters concatenate into a helix: four of them end straight below the start
+    full = concatenate_quarters(traj, 4, tol=1e-6)
+    np.testing.assert_allclose(full.x[-1, :3], [0.0, 0.0, 4 * man.goal.position[2]], atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme", ["implicit_euler", "trapezoidal"])
+def test_steep_elevation(vehicle, plans, scheme):
+    traj = plans["steep_elevation", scheme]
+    man = load_maneuver("steep_elevation")
+    rep = _check_plan(vehicle, traj, man, scheme)
+    assert np.all(traj.x[:, :2] >= man.box_lower[:2] - 1e-6) and np.all(traj.x[:, :2] <= man.box_upper[:2] + 1e-6)
+    assert rep["bound_violation"]["box"] <= TOL
+    np.testing.assert_allclose(traj.x[-1, :3], man.goal.position, atol=1e-8)
+    assert math.isclose(float(elevation(traj.x[-1, 3:7])), math.pi / 2, abs_tol=1e-6)
+
+
+def test_trim_input_recovers_cruise(vehicle):
+    x = vehicle.make_state(linear_velocity=(1.0, 0.0, 0.0))
+    u, resid = trim_input(vehicle, x)
+    assert resid < 1e-10
+    np.testing.assert_allclose(u, [43.3, 0.0, 0.0], atol=1e-9)
+    # a hull pitched at rest is not a trim: the restoring moment turns it
+    from deepleng_ctrl.rotations import rpy_to_quat
+
+    _, resid = trim_input(vehicle, vehicle.make_state(quaternion=rpy_to_quat(0.0, 0.3, 0.0)))
+    assert resid > 1e-3
+
+
+def test_impossible_maneuver_raises_planning_error(vehicle):
+    man = load_maneuver("steep_elevation").replace(limits=ManeuverLimits(thrust=(-1.0, 1.0)), knots=KNOTS)
+    with pytest.raises(PlanningError) as info:
+        plan(vehicle, man)
+    err = info.value
+    assert err.status in ("Infeasible_Problem_Detected", "Restoration_Failed", "Maximum_Iterations_Exceeded")
+    assert err.status in str(err)
+    assert err.iterations > 0 and err.constraint_violation > 1e-3
+    assert err.stats["return_status"] == err.status
+    # a start that needs more thrust than allowed is refused before solving, by name
+    with pytest.raises(ValueError, match="start trim input"):
+        plan(vehicle, load_maneuver("quarter_helix").replace(limits=ManeuverLimits(thrust=(-1.0, 1.0))))
+
+
+def test_warm_start_and_reuse_without_rebuild(vehicle):
+    man = load_maneuver("quarter_helix").replace(knots=KNOTS)
+    cold = plan(vehicle, man, replay_dt=None)
+    planner = _planner_for(vehicle, man, KNOTS, man.scheme, None, False)
+    solver = planner._solver
+    warm = plan(vehicle, man, warm_start=cold, replay_dt=None)
+    assert planner._solver is solver  # same NLP object: nothing rebuilt
+    assert warm.metadata["warm_start"] and warm.metadata["iterations"] < cold.metadata["iterations"]
+    assert math.isclose(warm.metadata["cost"], cold.metadata["cost"], rel_tol=1e-5)
+    # new numbers (a different depth change) reuse the same NLP and change the result
+    deeper = man.replace(goal=man.goal.__class__(**{**man.goal.__dict__, "position": (10.0, 10.0, -4.0)}))
+    other = plan(vehicle, deeper, warm_start=cold, replay_dt=None)
+    assert _planner_for(vehicle, deeper, KNOTS, man.scheme, None, False)._solver is solver
+    np.testing.assert_allclose(other.x[-1, 2], -4.0, atol=1e-8)
+    # a warm start from a trajectory with other knots is resampled
+    resampled = plan(vehicle, man.replace(knots=17), warm_start=cold, replay_dt=None)
+    assert resampled.n == 17 and resampled.metadata["validation"]["defect_max"] < TOL
+
+
+def test_planner_rejects_other_structure(vehicle):
+    planner = Planner(vehicle, 10, "implicit_euler", goal_orientation=True)
+    steep = load_maneuver("steep_elevation").replace(knots=10, monotonic_climb=True)
+    with pytest.raises(ValueError, match="constraint structure"):
+        planner.solve(steep)
+    with pytest.raises(ValueError, match="scheme"):
+        Planner(vehicle, 10, "rk4")
+
+
+def test_validate_detects_errors(vehicle, plans):
+    traj = plans["quarter_helix", "implicit_euler"]
+    x = traj.x.copy()
+    x[7, 9] += 0.01  # a velocity kink at one knot
+    bad = Trajectory(traj.t, x, traj.u, metadata=traj.metadata)
+    rep = validate(vehicle, bad, replay_dt=None)
+    assert not rep["ok"] and rep["defect_max"] > 1e-3 and rep["worst_defect_interval"] in (6, 7)
+    u = traj.u.copy()
+    u[3, 0] = 80.0  # above the 70 N limit
+    rep = validate(vehicle, Trajectory(traj.t, traj.x, u, metadata=traj.metadata), replay_dt=None)
+    assert rep["bound_violation"]["thrust"] == pytest.approx(10.0) and not rep["ok"]
+    with pytest.raises(ValueError, match="scheme"):
+        validate(vehicle, traj, scheme="euler")
+
+
+def test_open_loop_replay_drift_reported(vehicle, plans):
+    rep = plans["pole_balancing", "trapezoidal"].metadata["validation"]
+    for key in ("replay_final_position_error", "replay_final_attitude_error", "replay_max_position_error"):
+        assert key in rep and np.isfinite(rep[key]) and rep[key] >= 0.0
+
+
+def test_save_load_round_trip(vehicle, plans, tmp_path):
+    traj = plans["pole_balancing", "implicit_euler"]
+    path = traj.save(tmp_path / "pole.npz")
+    back = Trajectory.load(path)
+    np.testing.assert_array_equal(back.t, traj.t)
+    np.testing.assert_allclose(back.x, traj.x, rtol=0, atol=1e-15)  # quaternions renormalized on load
+    np.testing.assert_array_equal(back.u, traj.u)
+    np.testing.assert_array_equal(back.extra["acceleration"], traj.extra["acceleration"])
+    for key in ("maneuver", "solver_status", "iterations", "solve_time", "cost", "scheme", "knots",
+                "vehicle_sha256", "validation"):
+        assert back.metadata[key] == traj.metadata[key]
+    with pytest.raises(FileExistsError):
+        traj.save(path)
+
+
+def test_plot_written_atomically(plans, tmp_path):
+    from deepleng_ctrl.plots import plot_trajectory
+
+    ref = plans["quarter_helix", "implicit_euler"]
+    run = plans["quarter_helix", "trapezoidal"]
+    fig = plot_trajectory(run, tmp_path / "f.png", reference=ref)
+    assert len(fig.axes) == 4 and (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(FileExistsError):
+        plot_trajectory(run, tmp_path / "f.png")
+    with pytest.raises(ValueError, match="png"):
+        plot_trajectory(run, tmp_path / "f.jpg")
+
+
+def test_cli_plan(tmp_path, capsys):
+    out = tmp_path / "helix.npz"
+    fig = tmp_path / "helix.png"
+    rc = main(["plan", "quarter_helix", "--out", str(out), "--knots", "20", "--quiet", "--no-replay",
+               "--plot", str(fig)])
+    assert rc == 0 and out.is_file() and fig.is_file()
+    text = capsys.readouterr().out
+    assert "Solve_Succeeded" in text and "validation" in text and "defects" in text
+    assert Trajectory.load(out).n == 20
+    before = out.read_bytes()
+    # refuses to overwrite without --force, before any solving
+    assert main(["plan", "quarter_helix", "--out", str(out), "--knots", "20", "--quiet"]) == 2
+    assert "exists" in capsys.readouterr().err and out.read_bytes() == before
+    assert main(["plan", "quarter_helix", "--out", str(out), "--knots", "20", "--quiet", "--no-replay",
+                 "--force"]) == 0
+    # unknown maneuver, bad knots
+    assert main(["plan", "backflip", "--out", str(tmp_path / "x.npz")]) == 2
+    assert main(["plan", "quarter_helix", "--out", str(tmp_path / "x.npz"), "--knots", "2"]) == 2
+
+
+def test_cli_infeasible_writes_nothing(tmp_path, capsys):
+    toml = tmp_path / "weak.toml"
+    toml.write_text('name = "weak_climb"\nknots = 12\n[goal]\nposition = [0.0, 0.0, 5.0]\n'
+                    'linear_velocity = [0.0, 0.0, 0.0]\nangular_velocity = [0.0, 0.0, 0.0]\n'
+                    'elevation_deg = 90.0\n[limits]\nthrust = [-1.0, 1.0]\n')
+    out, fig = tmp_path / "t.npz", tmp_path / "t.png"
+    rc = main(["plan", str(toml), "--out", str(out), "--plot", str(fig), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "IPOPT status" in err and "no output written" in err
+    assert not out.exists() and not fig.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["weak.toml"]  # no temporary files left
