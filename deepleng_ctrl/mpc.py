@@ -268,20 +268,18 @@ class QPTracker:
         self.n_soft = _NS * soft_steps.size if self.state_bounds else 0  # rows per side
         # rows: [variable bounds (n) | soft upper (n_soft) | soft lower (n_soft)]
         self.m = self.n + 2 * self.n_soft
-        self._precompute(tvlqr, float(slack_weight), float(slack_linear_weight))
+        self._precompute(tvlqr, float(slack_weight))
 
         self._max_iter, self._max_iter_in, self._eps_abs = int(max_iter), int(max_iter_in), float(eps_abs)
-        self._g = np.zeros(self.n)
-        self._g[n_u:] = float(slack_linear_weight)
-        self._l = np.full(self.m, -np.inf)
-        self._u = np.full(self.m, np.inf)
-        self._l[n_u:self.n] = 0.0  # slacks >= 0
+        self._g0 = np.zeros(self.n)
+        self._g0[n_u:] = float(slack_linear_weight)
+        self._g, self._l, self._u = self._g0.copy(), self._l0[0].copy(), self._u0[0].copy()
         self._shift_x, self._shift_z = self._shift_maps()
         self._build_qp()
         self.reset()
 
     # ------------------------------------------------------------------ before the run
-    def _precompute(self, tvlqr, w2: float, w1: float) -> None:
+    def _precompute(self, tvlqr, w2: float) -> None:
         """Condensed matrices for every start knot (they depend on the reference only)."""
         lin, N, nk = self.lin, self.horizon, self.nk
         nx, nu = self.vehicle.ndx, self.vehicle.nu
@@ -350,8 +348,22 @@ class QPTracker:
                 x_ref = lin.x[k + 1 + sj][:, _SOFT_STATE].reshape(-1)
                 self._hi_rel[k] = np.tile(hi_soft, sj.size) - x_ref
                 self._lo_rel[k] = np.tile(lo_soft, sj.size) - x_ref
-        if not ns:
-            self._P = self._P[:, :0]
+        # one map per knot from the error to every state-dependent QP vector (one matrix-
+        # vector product per step): w = W e, g = g0 + w[:n], l = l0 - w[n:], u = u0 - w[n:]
+        m = self.m
+        self._W = np.zeros((nk, n + m, nx))
+        self._W[:, :n_u] = self.G
+        self._l0 = np.full((nk, m), -np.inf)
+        self._u0 = np.full((nk, m), np.inf)
+        self._l0[:, :n_u], self._u0[:, :n_u] = self._z_lo, self._z_hi
+        if ns:
+            self._l0[:, n_u:n] = 0.0  # slacks >= 0
+            self._W[:, 2 * n:2 * n + n_soft] = self._P  # soft upper rows
+            self._W[:, 2 * n + n_soft:] = self._P       # soft lower rows
+            self._u0[:, n:n + n_soft] = self._hi_rel
+            self._l0[:, n + n_soft:] = self._lo_rel
+        self.G = self._W[:, :n_u]
+        del self._P, self._z_lo, self._z_hi, self._hi_rel, self._lo_rel
 
     def _shift_maps(self):
         """Index maps that shift a solution one step forward in time (last step repeated),
@@ -418,7 +430,7 @@ class QPTracker:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
         t_start = time.perf_counter()
         c_start = time.thread_time()
-        lin, n_u, n, n_soft = self.lin, self.n_u, self.n, self.n_soft
+        lin, n_u, n = self.lin, self.n_u, self.n
         j = lin.knot(t)
         k = min(j, self.nk - 1)  # past the final knot: the final knot's QP (a trim)
         if abs(float(t) - float(lin.times[j])) < 1e-9:
@@ -427,13 +439,10 @@ class QPTracker:
             x_ref = self.traj.state(t)
         e = self.vehicle.difference(x_ref, x)
 
-        self._g[:n_u] = self.G[k] @ e
-        self._l[:n_u] = self._z_lo[k]
-        self._u[:n_u] = self._z_hi[k]
-        if n_soft:
-            pe = self._P[k] @ e
-            self._u[n:n + n_soft] = self._hi_rel[k] - pe
-            self._l[n + n_soft:] = self._lo_rel[k] - pe
+        w = self._W[k] @ e
+        self._g = self._g0 + w[:n]
+        self._l = self._l0[k] - w[n:]
+        self._u = self._u0[k] - w[n:]
         qp = self.qp
         t_qp = time.perf_counter()
         if k != self._qp_k:
