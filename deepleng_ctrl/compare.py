@@ -11,9 +11,9 @@ Scheme.  Maneuvers are planned with trapezoidal collocation by default (``--sche
 matches the piecewise-linear reference input the controllers and the plant see; a plan
 that fails with it is retried with the maneuver's own scheme.
 
-Limits and margin.  The planner is given the thrust, thruster-angle and angle-rate limits
-scaled by ``--plan-margin`` (default 0.9), the plant and the controllers get the full
-limits (the maneuver's own, e.g. the raised thrust of pole balancing): a time-optimal plan
+Limits and margin.  The planner is given the thruster-angle and angle-rate limits scaled by
+``--plan-margin`` (default 0.9) and the thrust limits scaled by ``--thrust-margin`` (default
+0.75, enough for +30 % drag), the plant and the controllers get the full limits (the maneuver's own, e.g. the raised thrust of pole balancing): a time-optimal plan
 rides its limits, and a reference at the plant's limits leaves the feedback nothing to
 correct with (the seed paper kept such a margin).  For loaded references the plant limits
 are ``metadata["plant_limits"]`` if present, else ``metadata["limits"]``.  The controllers
@@ -45,6 +45,7 @@ settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), `
 vehicle             ``source``, ``urdf_sha256``
 references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``duration``
                     [s], ``knots``, ``plan_time`` [s] or null, ``plan_margin``,
+                    ``thrust_margin``, ``scheme``,
                     ``goal_position`` (3,), ``plant_limits`` (the simulated actuator
                     limits), ``planned_limits`` (those the planner used)
 controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s], and for
@@ -82,7 +83,8 @@ from .sim import SCENARIOS, DEFAULT_STEP, Scenario, get_scenario, simulate
 from .trajectory import Trajectory
 
 __all__ = ["register", "add_arguments", "run", "main", "run_comparison", "summarize", "format_table",
-           "build_controller", "plan_references", "DEFAULT_MANEUVERS", "DEFAULT_PLAN_MARGIN", "DEFAULT_SCHEME", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
+           "build_controller", "plan_references", "DEFAULT_MANEUVERS", "DEFAULT_PLAN_MARGIN", "DEFAULT_THRUST_MARGIN",
+           "DEFAULT_SCHEME", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
            "RESULTS_FORMAT"]
 
 RESULTS_FORMAT = "deepleng_ctrl.compare"
@@ -90,6 +92,11 @@ DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 DEFAULT_CONTROLLERS = ("open_loop", "tvlqr", "mpc")
 DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise")
 DEFAULT_PLAN_MARGIN = 0.9
+# thrust: +30 % damping needs up to 1.3x the planned thrust where drag dominates, so a plan
+# at <= 1/1.3 ~ 0.77 of the limit stays flyable; at 0.9 the time-optimal pole balancing
+# rides 61 N of 63 for 96 % of its duration and no run with damping x > 1.2 ended within
+# 0.5 m (0 of 7), at 0.75 98 % of 50 combined-scenario runs did (TVLQR)
+DEFAULT_THRUST_MARGIN = 0.75
 # trapezoidal collocation matches the piecewise-linear input the controllers and the plant
 # see; with implicit Euler (40 knots, h ~ 0.3-0.4 s) the reference is off the dynamics by
 # O(h) and TVLQR's nominal final error was 7-9 cm, with trapezoidal 1-3 mm (quarter helix,
@@ -131,17 +138,19 @@ def _vehicle_for(vehicle, ref: Trajectory):
     return vehicle.modified(limits=limits)
 
 
-def plan_references(vehicle, names, *, margin: float = 1.0, scheme: str | None = None, stream=None):
+def plan_references(vehicle, names, *, margin: float = 1.0, thrust_margin: float | None = None,
+                    scheme: str | None = None, stream=None):
     """Plan maneuvers (names or TOML paths) with the planner, keeping a margin on the limits.
 
     ``scheme`` overrides the maneuvers' transcription scheme (e.g. ``"trapezoidal"``); if
     planning with it fails, the maneuver's own scheme is tried before giving up (recorded in
     the info as ``scheme`` and ``scheme_fallback``).
 
-    The planner gets thrust, thruster-angle and angle-rate limits scaled by ``margin``
-    (``<= 1``; the joint torques are left alone), so that the feedback has authority left
-    (the seed paper kept such a margin for its TVLQR); the full limits the plant will have
-    are written to ``metadata["plant_limits"]``, the scaled ones the planner used stay in
+    The planner gets thruster-angle and angle-rate limits scaled by ``margin`` and thrust
+    limits scaled by ``thrust_margin`` (default ``margin``; both in (0, 1]; the joint
+    torques are left alone), so that the feedback has authority left (the seed paper kept
+    such a margin for its TVLQR); the full limits the plant will have are written to
+    ``metadata["plant_limits"]``, the scaled ones the planner used stay in
     ``metadata["limits"]``.
 
     Returns
@@ -153,15 +162,17 @@ def plan_references(vehicle, names, *, margin: float = 1.0, scheme: str | None =
     from .planner import plan  # lazily: needs CasADi/IPOPT
 
     margin = float(margin)
-    if not (0.0 < margin <= 1.0):
-        raise ValueError(f"the plan margin must be in (0, 1], got {margin}")
+    thrust_margin = margin if thrust_margin is None else float(thrust_margin)
+    for what, val in (("plan margin", margin), ("thrust margin", thrust_margin)):
+        if not (0.0 < val <= 1.0):
+            raise ValueError(f"the {what} must be in (0, 1], got {val}")
     stream = sys.stderr if stream is None else stream
     refs, info, failed = {}, {}, []
     for name in names:
         man = load_maneuver(name)
         full = man.limits.resolve(vehicle.limits)
-        if margin < 1.0:
-            man = man.replace(limits=ManeuverLimits(thrust=np.asarray(full.thrust) * margin,
+        if margin < 1.0 or thrust_margin < 1.0:
+            man = man.replace(limits=ManeuverLimits(thrust=np.asarray(full.thrust) * thrust_margin,
                                                     angle_lower=full.angle_lower * margin,
                                                     angle_upper=full.angle_upper * margin,
                                                     rate=full.rate * margin, torque=full.torque))
@@ -169,7 +180,8 @@ def plan_references(vehicle, names, *, margin: float = 1.0, scheme: str | None =
         schemes = [man.scheme] if scheme is None or scheme == man.scheme else [scheme, man.scheme]
         ref, errors = None, []
         for sch in schemes:
-            print(f"deepleng compare: planning {man.name} ({sch}, limits x {margin:g}) ...", file=stream)
+            print(f"deepleng compare: planning {man.name} ({sch}, angle/rate limits x {margin:g}, thrust x "
+                  f"{thrust_margin:g}) ...", file=stream)
             try:
                 ref = plan(vehicle, man.replace(scheme=sch))
                 break
@@ -181,8 +193,10 @@ def plan_references(vehicle, names, *, margin: float = 1.0, scheme: str | None =
             continue
         ref.metadata["plant_limits"] = _limits_dict(full)
         ref.metadata["plan_margin"] = margin
+        ref.metadata["thrust_margin"] = thrust_margin
         refs[man.name] = ref
         info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0, "plan_margin": margin,
+                          "thrust_margin": thrust_margin,
                           "scheme": sch, "scheme_fallback": bool(errors), "plan_errors": errors}
     return refs, info, failed
 
@@ -470,8 +484,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectories", default=None,
                    help="folder with <maneuver>.npz references (default: plan them with the planner)")
     p.add_argument("--plan-margin", type=float, default=DEFAULT_PLAN_MARGIN,
-                   help="plan with thrust, angle and rate limits scaled by this factor, simulate with the full "
+                   help="plan with thruster angle and rate limits scaled by this factor, simulate with the full "
                         "ones (default %(default)s)")
+    p.add_argument("--thrust-margin", type=float, default=DEFAULT_THRUST_MARGIN,
+                   help="plan with the thrust limits scaled by this factor (default %(default)s)")
     p.add_argument("--scheme", default=DEFAULT_SCHEME,
                    help="transcription scheme to plan with ('maneuver' = each maneuver's own; on failure the "
                         "maneuver's own is tried) (default %(default)s)")
@@ -494,9 +510,10 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _load_references(vehicle, names, folder, margin, scheme):
+def _load_references(vehicle, names, folder, margin, thrust_margin, scheme):
     if folder is None:
-        refs, info, failed = plan_references(vehicle, names, margin=margin, scheme=scheme)
+        refs, info, failed = plan_references(vehicle, names, margin=margin, thrust_margin=thrust_margin,
+                                             scheme=scheme)
         if not refs:
             raise ValueError("no maneuver could be planned: " + "; ".join(f["reason"] for f in failed))
         return refs, info, failed
@@ -511,7 +528,8 @@ def _load_references(vehicle, names, folder, margin, scheme):
             raise FileNotFoundError(f"no reference {path} for maneuver {name!r}")
         refs[key] = Trajectory.load(path)
         info[key] = {"source": "loaded", "loaded_from": str(path), "plan_time": None,
-                     "plan_margin": refs[key].metadata.get("plan_margin")}
+                     "plan_margin": refs[key].metadata.get("plan_margin"),
+                     "thrust_margin": refs[key].metadata.get("thrust_margin")}
     return refs, info, []
 
 
@@ -534,7 +552,7 @@ def run(args) -> int:
         raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
     vehicle = load_vehicle(args.urdf)
     refs, info, failed = _load_references(vehicle, _csv(args.maneuvers), args.trajectories, args.plan_margin,
-                                          None if args.scheme == "maneuver" else args.scheme)
+                                          args.thrust_margin, None if args.scheme == "maneuver" else args.scheme)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,

@@ -232,9 +232,11 @@ _MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 @pytest.fixture(scope="module")
 def planned(vehicle):
     """The three paper maneuvers, planned once with the comparison's default margin."""
-    from deepleng_ctrl.compare import DEFAULT_PLAN_MARGIN, DEFAULT_SCHEME, _vehicle_for, plan_references
+    from deepleng_ctrl.compare import (DEFAULT_PLAN_MARGIN, DEFAULT_SCHEME, DEFAULT_THRUST_MARGIN, _vehicle_for,
+                                       plan_references)
 
-    refs, _, failed = plan_references(vehicle, _MANEUVERS, margin=DEFAULT_PLAN_MARGIN, scheme=DEFAULT_SCHEME)
+    refs, _, failed = plan_references(vehicle, _MANEUVERS, margin=DEFAULT_PLAN_MARGIN,
+                                      thrust_margin=DEFAULT_THRUST_MARGIN, scheme=DEFAULT_SCHEME)
     return {name: (_vehicle_for(vehicle, ref), ref) for name, ref in refs.items()}, failed
 
 
