@@ -2,7 +2,8 @@
 
 :func:`plot_trajectory` draws four panels against time: hull position (world x, y, z),
 orientation (roll, pitch, yaw and the nose-up elevation, in degrees - for plots only; the
-states hold quaternions), thruster angles (psi, phi in degrees) and thrust f.  With
+states hold quaternions; roll and yaw are left blank within 3 deg of +-90 deg pitch, where
+they are undefined), thruster angles (psi, phi in degrees) and thrust f.  With
 ``reference=`` an executed run is overlaid on its reference (dashed), as in the paper's
 Figures 6-8.  Figures are drawn with matplotlib's non-interactive Agg canvas (no display
 needed, no global backend switch) and written atomically through :mod:`deepleng_ctrl.io`.
@@ -25,6 +26,11 @@ __all__ = ["plot_trajectory", "save_figure"]
 def _angles_deg(x: np.ndarray) -> np.ndarray:
     rpy = quat_to_rpy(x[:, 3:7])
     rpy[:, 2] = np.unwrap(rpy[:, 2])  # continuous heading through +-180 deg
+    # roll and yaw are undefined at +-90 deg pitch (gimbal lock): blank them there instead
+    # of drawing 180 deg jumps
+    near_lock = np.cos(rpy[:, 1]) < 0.05
+    rpy[near_lock, 0] = np.nan
+    rpy[near_lock, 2] = np.nan
     return np.degrees(rpy)
 
 

@@ -241,3 +241,36 @@ def test_cli_infeasible_writes_nothing(tmp_path, capsys):
     assert "IPOPT status" in err and "no output written" in err
     assert not out.exists() and not fig.exists()
     assert [p.name for p in tmp_path.iterdir()] == ["weak.toml"]  # no temporary files left
+
+
+def test_monotonic_climb_constraint(vehicle):
+    # a climbing quarter helix dips a few mm without the constraint and must not with it
+    free = plan(vehicle, load_maneuver("quarter_helix").replace(knots=KNOTS), replay_dt=None)
+    from deepleng_ctrl.maneuvers import quarter_helix
+
+    up = quarter_helix(depth_change=3.0, knots=KNOTS)
+    dipping = plan(vehicle, up, replay_dt=None)
+    assert np.diff(dipping.x[:, 2]).min() < -1e-4
+    mono = plan(vehicle, up.replace(monotonic_climb=True), replay_dt=None)
+    assert np.diff(mono.x[:, 2]).min() > -1e-7
+    rep = mono.metadata["validation"]
+    assert rep["ok"] and rep["bound_violation"]["monotonic_climb"] < 1e-7
+    assert free.metadata["validation"]["ok"]
+
+
+def test_plan_with_current(vehicle):
+    # swing up from cruise in a 0.2 m/s current along +x: the start trim needs less thrust
+    # (relative speed 0.8 m/s), and the defects vanish only with the same current in the check
+    current = np.array([0.2, 0.0, 0.0])
+    man = load_maneuver("pole_balancing").replace(knots=KNOTS, current=current)
+    traj = plan(vehicle, man, replay_dt=None)
+    d_lin, d_quad = vehicle.hydro.linear_damping[0, 0], vehicle.hydro.quadratic_damping[0]
+    assert traj.u[0, 0] == pytest.approx(d_lin * 0.8 + d_quad * 0.64, rel=1e-6)
+    rep = traj.metadata["validation"]
+    assert rep["ok"] and rep["defect_max"] < TOL
+    assert traj.metadata["current"] == current.tolist()
+    still = validate(vehicle, traj, current=np.zeros(3), replay_dt=None)
+    assert still["defect_max"] > 1e-3
+    # a turn that ends across the current cannot end in the start's cruise trim
+    with pytest.raises(ValueError, match="goal state is not a trim"):
+        plan(vehicle, load_maneuver("quarter_helix").replace(knots=KNOTS, current=current))
