@@ -336,7 +336,8 @@ class SimResult:
     ----------
     status : "ok" or "diverged".
     message : why a run diverged ("" if ok).
-    log : Trajectory (metadata kind "simulation"): true states ``x`` and applied inputs ``u``
+    log : Trajectory (metadata kind "simulation", ``limits`` the plant's actuator limits,
+        ``reference`` the reference's metadata): true states ``x`` and applied inputs ``u``
         at the control instants and the end; ``extra``: ``x_ref`` (N, 17), ``x_est`` (N, 17),
         ``u_cmd`` (N, 3), ``current`` (N, 3), ``ctrl_time`` (N,) [s], ``position_error`` (N,),
         ``attitude_error`` (N,), and ``info_<key>`` for numeric controller-info fields.
@@ -545,7 +546,10 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
             extra[k] = np.concatenate([extra[k], np.full(n_valid - extra[k].shape[0], np.nan)])
     meta = {"kind": "simulation", "status": status, "message": message, "controller": metrics["controller"],
             "scenario": scenario.to_dict(), "realization": real, "metrics": metrics,
-            "reference": dict(reference.metadata), "seed": int(seed)}
+            "reference": dict(reference.metadata), "seed": int(seed),
+            "limits": {"thrust": [float(f) for f in lim.thrust], "angle_lower": lim.angle_lower.tolist(),
+                       "angle_upper": lim.angle_upper.tolist(), "rate": lim.rate.tolist(),
+                       "torque": lim.torque.tolist()}}
     if n_valid < 2:  # a Trajectory needs two knots; repeat the only one a hair later
         t_log = np.array([t_log[0], t_log[0] + 1e-9])
         x_log = np.repeat(x_log[:1], 2, axis=0)

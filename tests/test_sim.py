@@ -261,3 +261,10 @@ def test_tvlqr_on_planned_maneuver(planned, maneuver):
     assert res.metrics["final_position_error"] < 0.15, res.metrics
     ol = simulate(veh, OpenLoop(ref), ref, sc)
     assert ol.metrics["final_position_error"] > 2.0 * res.metrics["final_position_error"]
+
+
+def test_log_records_plant_limits(vehicle, smooth):
+    lim = vehicle.limits.replace(thrust=(-50.0, 50.0))
+    res = simulate(vehicle.modified(limits=lim), _Const([80.0, 0.0, 0.0]), smooth, duration=0.5)
+    assert res.log.metadata["limits"]["thrust"] == [-50.0, 50.0]
+    assert np.allclose(res.log.u[:-1, 0], 50.0)
