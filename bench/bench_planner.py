@@ -26,14 +26,14 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before IPOPT/SPRAL's OpenMP runtime starts
 
-import argparse  # noqa: E402
-import statistics  # noqa: E402
-import sys  # noqa: E402
+import argparse
+import statistics
+import sys
 
-from bench.common import machine_info, print_table, write_results  # noqa: E402
-from deepleng_ctrl import load_vehicle  # noqa: E402
-from deepleng_ctrl.maneuvers import BUILTIN_MANEUVERS, load_maneuver  # noqa: E402
-from deepleng_ctrl.planner import Planner, PlanningError  # noqa: E402
+from bench.common import machine_info, print_table, write_results
+from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.maneuvers import BUILTIN_MANEUVERS, load_maneuver
+from deepleng_ctrl.planner import Planner, PlanningError
 
 _EVAL_KEYS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g", "t_wall_nlp_hess_l")
 

@@ -80,19 +80,19 @@ import pinocchio as pin
 from .rotations import rpy_to_quat
 
 __all__ = [
-    "Goal",
-    "Weights",
-    "ManeuverLimits",
-    "Maneuver",
-    "SCHEMES",
     "BUILTIN_MANEUVERS",
+    "SCHEMES",
+    "Goal",
+    "Maneuver",
+    "ManeuverLimits",
+    "Weights",
+    "concatenate_quarters",
+    "cruise_trim",
+    "load_maneuver",
+    "maneuver_from_dict",
     "pole_balancing",
     "quarter_helix",
     "steep_elevation",
-    "load_maneuver",
-    "maneuver_from_dict",
-    "cruise_trim",
-    "concatenate_quarters",
 ]
 
 SCHEMES = ("implicit_euler", "trapezoidal")
@@ -349,7 +349,7 @@ class Maneuver:
             object.__setattr__(self, "duration_guess",
                                _scalar(self.duration_guess, "duration_guess", positive=True))
 
-    def replace(self, **changes) -> "Maneuver":
+    def replace(self, **changes) -> Maneuver:
         """A validated copy with some fields changed."""
         return replace(self, **changes)
 

@@ -69,8 +69,15 @@ from .maneuvers import SCHEMES, Maneuver, load_maneuver
 from .rotations import quat_multiply, quat_to_matrix, slerp
 from .trajectory import Trajectory
 
-__all__ = ["Planner", "PlanningError", "plan", "validate", "trim_input", "DEFAULT_IPOPT_OPTIONS",
-           "validation_summary"]
+__all__ = [
+    "DEFAULT_IPOPT_OPTIONS",
+    "Planner",
+    "PlanningError",
+    "plan",
+    "trim_input",
+    "validate",
+    "validation_summary",
+]
 
 DEFAULT_IPOPT_OPTIONS = {
     "linear_solver": "mumps",
@@ -453,7 +460,7 @@ def _plain_stats(stats: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------- plan()
-_PLANNERS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_PLANNERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _planner_for(vehicle, man: Maneuver, knots: int, scheme: str, ipopt_options, verbose: bool) -> Planner:

@@ -9,8 +9,17 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from deepleng_ctrl.maneuvers import (BUILTIN_MANEUVERS, Goal, Maneuver, ManeuverLimits, Weights,
-                                     concatenate_quarters, cruise_trim, load_maneuver, maneuver_from_dict)
+from deepleng_ctrl.maneuvers import (
+    BUILTIN_MANEUVERS,
+    Goal,
+    Maneuver,
+    ManeuverLimits,
+    Weights,
+    concatenate_quarters,
+    cruise_trim,
+    load_maneuver,
+    maneuver_from_dict,
+)
 from deepleng_ctrl.rotations import elevation, quat_to_rpy, rpy_to_quat
 from deepleng_ctrl.trajectory import Trajectory
 

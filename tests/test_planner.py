@@ -11,7 +11,14 @@ import pytest
 
 from deepleng_ctrl.cli import main
 from deepleng_ctrl.maneuvers import ManeuverLimits, concatenate_quarters, load_maneuver
-from deepleng_ctrl.planner import Planner, PlanningError, _planner_for, plan, trim_input, validate
+from deepleng_ctrl.planner import (
+    Planner,
+    PlanningError,
+    _planner_for,
+    plan,
+    trim_input,
+    validate,
+)
 from deepleng_ctrl.rotations import elevation, quat_to_rpy
 from deepleng_ctrl.trajectory import Trajectory
 
