@@ -1,0 +1,312 @@
+"""Benchmark the proxsuite QP tracker (deepleng_ctrl.mpc) step in closed loop, beside OSQP.
+
+For each reference (an exact smooth open-loop reference, plus planned maneuvers from
+``--trajectories DIR`` or ``--plan``), in one run:
+
+* the precomputation (condensed matrices for every knot) and the whole construction time;
+* a closed-loop simulation (``deepleng_ctrl.sim.simulate``, scenario ``--scenario``, default
+  ``combined``: +-30 % added mass / damping, 0.1 m/s current, plus an initial offset) with
+  the QP tracker at N = ``--horizon``.  Every control step is timed with everything in the
+  loop (``difference``, the linear term, bounds, proxsuite update + warm-started solve,
+  status check): wall clock (``perf_counter``) and thread CPU time (``thread_time``, which
+  leaves out time the OS gave to other processes; this 2-core machine is shared);
+* OSQP solving the SAME QP at every step of the same run (same matrices, bounds, warm start
+  shifted the same way, ``eps_abs`` the same, ``eps_rel = 0``, no polishing), timed for its
+  ``update`` + ``warm_start`` + ``solve`` only (its matrices are also precomputed);
+* baselines in the same run: TVLQR's step, proxsuite's sparse backend on the same QPs, a
+  fresh ``init`` per step instead of ``update``, and the tracker with the soft angle/rate
+  bounds on all N steps (``soft_steps="all"``) instead of the default thinned set.
+
+Medians and 99th percentiles are taken over all steps of ``--repeats`` closed-loop runs.
+
+Usage (from the repository root)::
+
+    python -m bench.bench_mpc [--out bench/results/mpc.json] [--repeats 3] [--horizon 20]
+                              [--trajectories DIR | --plan] [--scenario combined]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from bench.common import machine_info, print_table, write_results
+from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.mpc import QPTracker
+from deepleng_ctrl.sim import get_scenario, simulate, smooth_reference
+from deepleng_ctrl.trajectory import Trajectory
+from deepleng_ctrl.tvlqr import TVLQR, linearize_along
+
+OFFSET = (0.3, -0.3, 0.2, 0.0, 0.0, 0.1, 0.1, -0.1) + (0.0,) * 8  # m, rad: start off the reference
+
+
+class _OsqpTwin:
+    """OSQP on the QPs of a QPTracker: fixed sparsity, matrices precomputed per knot."""
+
+    def __init__(self, tracker: QPTracker, eps_abs: float, max_iter: int):
+        import osqp
+
+        self.tracker = tracker
+        n, m = tracker.n, tracker.m
+        tri = np.triu(np.ones((n, n), dtype=bool))
+        p_pat = sp.csc_matrix(tri.astype(float))
+        c_pat = sp.csc_matrix((np.abs(tracker.C) > 0.0).any(axis=0).astype(float))
+        self._p_idx = (p_pat.indices, np.repeat(np.arange(n), np.diff(p_pat.indptr)))
+        self._a_idx = (c_pat.indices, np.repeat(np.arange(n), np.diff(c_pat.indptr)))
+        self.Px = np.ascontiguousarray(tracker.H[:, self._p_idx[0], self._p_idx[1]])
+        self.Ax = np.ascontiguousarray(tracker.C[:, self._a_idx[0], self._a_idx[1]])
+        self._p_pat, self._a_pat = p_pat, c_pat
+        self._osqp = osqp
+        self.settings = dict(eps_abs=eps_abs, eps_rel=0.0, polishing=False, warm_starting=True, verbose=False,
+                             max_iter=max_iter)
+        self.reset()
+
+    def reset(self):
+        self.solver = None
+        self.k = -1
+        self.x = self.y = None
+
+    def solve(self, d: dict, k: int):
+        """Solve the tracker's last QP; returns (first du (3,), wall s, cpu s, status, iterations)."""
+        w0, c0 = time.perf_counter(), time.thread_time()
+        if self.solver is None:
+            P = sp.csc_matrix((self.Px[k], self._p_pat.indices, self._p_pat.indptr), shape=self._p_pat.shape)
+            A = sp.csc_matrix((self.Ax[k], self._a_pat.indices, self._a_pat.indptr), shape=self._a_pat.shape)
+            self.solver = self._osqp.OSQP()
+            self.solver.setup(P=P, q=d["g"], A=A, l=d["l"], u=d["u"], **self.settings)
+        elif k != self.k:
+            self.solver.update(q=d["g"], l=d["l"], u=d["u"], Px=self.Px[k], Ax=self.Ax[k])
+        else:
+            self.solver.update(q=d["g"], l=d["l"], u=d["u"])
+        if self.x is not None:
+            tr = self.tracker
+            if k == self.k + 1:
+                self.solver.warm_start(x=self.x[tr._shift_x], y=self.y[tr._shift_z])
+            else:
+                self.solver.warm_start(x=self.x, y=self.y)
+        res = self.solver.solve()
+        wall, cpu = time.perf_counter() - w0, time.thread_time() - c0
+        status = str(res.info.status)
+        ok = status == "solved"
+        if ok:
+            self.x, self.y = res.x.copy(), res.y.copy()
+        self.k = k
+        du0 = d["D"][:3] * res.x[:3] if ok else np.full(3, np.nan)
+        return du0, wall, cpu, status, int(res.info.iter)
+
+
+class _Probe:
+    """A controller wrapper: runs the tracker, then (untimed by the tracker) OSQP on its QP."""
+
+    def __init__(self, tracker: QPTracker, twin: _OsqpTwin | None):
+        self.tracker, self.twin = tracker, twin
+        self.dt, self.name = tracker.dt, tracker.name
+        self.rows: list = []
+        self.info: dict = {}
+
+    def reset(self):
+        self.tracker.reset()
+        if self.twin is not None:
+            self.twin.reset()
+
+    def __call__(self, t, x):
+        u = self.tracker(t, x)
+        info = self.tracker.info
+        row = {"wall": info["step_time"], "cpu": info["step_cpu_time"], "solve": info["solve_time"],
+               "iters": info["iterations"], "fallback": info["fallback"], "k": info["k"]}
+        if self.twin is not None and not info["fallback"]:
+            d = self.tracker.qp_data()
+            du0, wall, cpu, status, iters = self.twin.solve(d, info["k"])
+            row.update(osqp_wall=wall, osqp_cpu=cpu, osqp_ok=status == "solved", osqp_iters=iters,
+                       du_diff=float(np.abs(du0 - (info["u_qp"] - self.tracker.lin.u[info["k"]])).max()))
+        self.rows.append(row)
+        self.info = info
+        return u
+
+
+def _stats(values) -> dict:
+    a = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    if a.size == 0:
+        return {"median": None, "p99": None, "max": None, "n": 0}
+    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()), "n": int(a.size)}
+
+
+def _us(d: dict) -> dict:
+    return {k: (None if v is None else (v * 1e6 if k != "n" else v)) for k, v in d.items()}
+
+
+def _fresh_init_replay(tracker: QPTracker, steps: list) -> dict:
+    """Re-solve recorded QPs with a fresh proxsuite object + init per step (no warm start)."""
+    from proxsuite import proxqp
+
+    from deepleng_ctrl import mpc as _mpc
+
+    walls = []
+    for k, g, lo, hi in steps:
+        w0 = time.perf_counter()
+        qp = proxqp.dense.QP(tracker.n, 0, tracker.m, False, proxqp.dense.HessianType.Dense, _mpc._DENSE_BACKEND)
+        qp.settings.eps_abs = tracker._eps_abs
+        qp.settings.eps_rel = 0.0
+        qp.settings.max_iter = tracker._max_iter
+        qp.settings.max_iter_in = tracker._max_iter_in
+        qp.init(H=tracker.H[k], g=g, C=tracker.C[k], l=lo, u=hi)
+        qp.solve()
+        walls.append(time.perf_counter() - w0)
+    return _us(_stats(walls))
+
+
+def bench_reference(name, vehicle, ref, args, scenario):
+    dt, N = args.dt, args.horizon
+    duration = ref.duration + args.tail
+    t0 = time.perf_counter()
+    lin = linearize_along(vehicle, ref, dt, extra_steps=N)
+    t_lin = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lqr = TVLQR(vehicle, ref, dt, lin=lin)
+    t_lqr = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    tracker = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps)
+    t_pre = time.perf_counter() - t0
+    twin = None if args.no_osqp else _OsqpTwin(tracker, args.eps, args.osqp_max_iter)
+    probe = _Probe(tracker, twin)
+    metrics = []
+    first = None
+    for _ in range(args.repeats):
+        res = simulate(vehicle, probe, ref, scenario, seed=args.seed, duration=duration)
+        metrics.append({k: res.metrics[k] for k in ("final_position_error", "rms_position_error",
+                                                    "saturated_fraction", "angle_stop_fraction")})
+        metrics[-1]["status"] = res.status
+        first = res if first is None else first
+    rows = probe.rows
+    # the first run's QPs again (same estimated states), for the fresh-init replay
+    replay_steps = []
+    tracker.reset()
+    for i in range(min(args.replay, first.log.n - 1)):
+        tracker(float(first.log.t[i]), first.log.extra["x_est"][i])
+        d = tracker.qp_data()
+        replay_steps.append((tracker.info["k"], d["g"], d["l"], d["u"]))
+    fresh = _fresh_init_replay(tracker, replay_steps)
+
+    # baselines in the same run: TVLQR alone, and proxsuite's sparse backend
+    res_lqr = simulate(vehicle, lqr, ref, scenario, seed=args.seed, duration=duration)
+    sparse = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, backend="sparse")
+    sprobe = _Probe(sparse, None)
+    simulate(vehicle, sprobe, ref, scenario, seed=args.seed, duration=duration)
+    every = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, soft_steps="all")
+    eprobe = _Probe(every, None)
+    res_all = simulate(vehicle, eprobe, ref, scenario, seed=args.seed, duration=duration)
+
+    out = {
+        "knots": int(tracker.nk), "n_variables": int(tracker.n), "n_constraints": int(tracker.m),
+        "linearize_s": t_lin, "tvlqr_s": t_lqr, "precompute_s": t_pre,
+        "step_wall_us": _us(_stats(r["wall"] for r in rows)),
+        "step_cpu_us": _us(_stats(r["cpu"] for r in rows)),
+        "proxsuite_update_solve_us": _us(_stats(r["solve"] for r in rows)),
+        "iterations": {"median": float(np.median([r["iters"] for r in rows])), "max": int(max(r["iters"] for r in rows))},
+        "fallbacks": int(sum(r["fallback"] for r in rows)), "steps": len(rows),
+        "tvlqr_step_us": {"median": res_lqr.metrics["controller_time_median_ms"] * 1e3,
+                          "p99": res_lqr.metrics["controller_time_p99_ms"] * 1e3},
+        "tvlqr_final_position_error": res_lqr.metrics["final_position_error"],
+        "sparse_backend_step_wall_us": _us(_stats(r["wall"] for r in sprobe.rows)),
+        "sparse_backend_step_cpu_us": _us(_stats(r["cpu"] for r in sprobe.rows)),
+        "fresh_init_solve_wall_us": fresh,
+        "soft_steps": tracker.soft_steps.tolist(),
+        "all_soft_steps_step_wall_us": _us(_stats(r["wall"] for r in eprobe.rows)),
+        "all_soft_steps_step_cpu_us": _us(_stats(r["cpu"] for r in eprobe.rows)),
+        "all_soft_steps_iterations": {"median": float(np.median([r["iters"] for r in eprobe.rows])),
+                                      "max": int(max(r["iters"] for r in eprobe.rows))},
+        "all_soft_steps_final_position_error": res_all.metrics["final_position_error"],
+        "closed_loop": metrics,
+    }
+    if twin is not None:
+        orows = [r for r in rows if "osqp_wall" in r]
+        out["osqp_update_solve_wall_us"] = _us(_stats(r["osqp_wall"] for r in orows))
+        out["osqp_update_solve_cpu_us"] = _us(_stats(r["osqp_cpu"] for r in orows))
+        out["osqp_iterations"] = {"median": float(np.median([r["osqp_iters"] for r in orows])),
+                                  "max": int(max(r["osqp_iters"] for r in orows))}
+        out["osqp_not_solved"] = int(sum(not r["osqp_ok"] for r in orows))
+        diffs = [r["du_diff"] for r in orows if r["osqp_ok"]]
+        out["max_first_input_difference"] = float(max(diffs)) if diffs else None
+        out["speedup_vs_osqp_wall"] = out["osqp_update_solve_wall_us"]["median"] / out["step_wall_us"]["median"]
+        out["speedup_vs_osqp_cpu"] = out["osqp_update_solve_cpu_us"]["median"] / out["step_cpu_us"]["median"]
+        out["speedup_solver_only_wall"] = (out["osqp_update_solve_wall_us"]["median"]
+                                           / out["proxsuite_update_solve_us"]["median"])
+    return out
+
+
+def _references(vehicle, args):
+    refs = {"smooth_reference": smooth_reference(vehicle)}
+    if args.trajectories:
+        for path in sorted(Path(args.trajectories).glob("*.npz")):
+            refs[path.stem] = Trajectory.load(path)
+    elif args.plan:
+        from deepleng_ctrl.compare import plan_references
+
+        planned, _, failed = plan_references(vehicle, ["pole_balancing", "quarter_helix", "steep_elevation"],
+                                             margin=0.9)
+        refs.update(planned)
+        for f in failed:
+            print(f"bench_mpc: {f['maneuver']} skipped: {f['reason']}", file=sys.stderr)
+    return refs
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="bench/results/mpc.json")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--dt", type=float, default=0.05)
+    p.add_argument("--eps", type=float, default=None, help="eps_abs for both solvers (default: QPTracker's)")
+    p.add_argument("--osqp-max-iter", type=int, default=4000)
+    p.add_argument("--scenario", default="combined", help="sim scenario name (an initial offset is added)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tail", type=float, default=2.0, help="seconds simulated past the reference's end")
+    p.add_argument("--replay", type=int, default=60, help="steps re-solved with a fresh init per step")
+    p.add_argument("--trajectories", default=None, help="folder of planned Trajectory .npz files")
+    p.add_argument("--plan", action="store_true", help="plan the three maneuvers in this run (needs IPOPT)")
+    p.add_argument("--no-osqp", action="store_true")
+    args = p.parse_args(argv)
+    if args.eps is None:
+        import inspect
+
+        args.eps = inspect.signature(QPTracker).parameters["eps_abs"].default
+    vehicle = load_vehicle()
+    base = get_scenario(args.scenario)
+    scenario = replace(base, name=base.name + "+offset", initial_offset=OFFSET)
+    results = {"machine": machine_info(), "settings": {k: v for k, v in vars(args).items()},
+               "scenario": scenario.to_dict(), "targets": {"step_median_us": 250.0, "step_p99_us": 1500.0,
+                                                           "speedup_vs_osqp": 3.0},
+               "references": {}}
+    rows = []
+    for name, ref in _references(vehicle, args).items():
+        print(f"bench_mpc: {name} ({ref.duration:.1f} s) ...", file=sys.stderr, flush=True)
+        r = bench_reference(name, vehicle, ref, args, scenario)
+        results["references"][name] = r
+        f1 = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
+        rows.append([name, r["knots"], f"{r['precompute_s'] * 1e3:.0f}",
+                     f1(r["step_wall_us"]["median"]), f1(r["step_wall_us"]["p99"]),
+                     f1(r["step_cpu_us"]["median"]), f1(r["step_cpu_us"]["p99"]),
+                     f"{r['iterations']['median']:.0f}/{r['iterations']['max']}", r["fallbacks"],
+                     f1(r.get("osqp_update_solve_wall_us", {}).get("median")),
+                     f1(r.get("osqp_update_solve_wall_us", {}).get("p99")),
+                     f"{r['speedup_vs_osqp_wall']:.1f}" if "speedup_vs_osqp_wall" in r else "-",
+                     f1(r["tvlqr_step_us"]["median"]), f1(r["sparse_backend_step_wall_us"]["median"]),
+                     f1(r["fresh_init_solve_wall_us"]["median"]), f1(r["all_soft_steps_step_wall_us"]["median"]),
+                     f1(r["all_soft_steps_step_wall_us"]["p99"])])
+    write_results(args.out, results)
+    print_table(rows, ["reference", "knots", "precomp ms", "step med us", "step p99 us", "cpu med us",
+                       "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp",
+                       "tvlqr med us", "sparse med us", "fresh-init med us", "all-steps med us",
+                       "all-steps p99 us"])
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
