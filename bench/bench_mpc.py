@@ -53,7 +53,7 @@ class _OsqpTwin:
         import osqp
 
         self.tracker = tracker
-        n, m = tracker.n, tracker.m
+        n = tracker.n
         tri = np.triu(np.ones((n, n), dtype=bool))
         p_pat = sp.csc_matrix(tri.astype(float))
         c_pat = sp.csc_matrix((np.abs(tracker.C) > 0.0).any(axis=0).astype(float))
@@ -63,8 +63,8 @@ class _OsqpTwin:
         self.Ax = np.ascontiguousarray(tracker.C[:, self._a_idx[0], self._a_idx[1]])
         self._p_pat, self._a_pat = p_pat, c_pat
         self._osqp = osqp
-        self.settings = dict(eps_abs=eps_abs, eps_rel=0.0, polishing=False, warm_starting=True, verbose=False,
-                             max_iter=max_iter)
+        self.settings = {"eps_abs": eps_abs, "eps_rel": 0.0, "polishing": False, "warm_starting": True,
+                         "verbose": False, "max_iter": max_iter}
         self.reset()
 
     def reset(self):
@@ -240,6 +240,10 @@ def bench_reference(name, vehicle, ref, args, scenario):
     return out
 
 
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.0f}"
+
+
 def _references(vehicle, args):
     refs = {"smooth_reference": smooth_reference(vehicle)}
     if args.trajectories:
@@ -288,17 +292,16 @@ def main(argv=None) -> int:
         print(f"bench_mpc: {name} ({ref.duration:.1f} s) ...", file=sys.stderr, flush=True)
         r = bench_reference(name, vehicle, ref, args, scenario)
         results["references"][name] = r
-        f1 = lambda v: "-" if v is None else f"{v:.0f}"  # noqa: E731
         rows.append([name, r["knots"], f"{r['precompute_s'] * 1e3:.0f}",
-                     f1(r["step_wall_us"]["median"]), f1(r["step_wall_us"]["p99"]),
-                     f1(r["step_cpu_us"]["median"]), f1(r["step_cpu_us"]["p99"]),
+                     _fmt(r["step_wall_us"]["median"]), _fmt(r["step_wall_us"]["p99"]),
+                     _fmt(r["step_cpu_us"]["median"]), _fmt(r["step_cpu_us"]["p99"]),
                      f"{r['iterations']['median']:.0f}/{r['iterations']['max']}", r["fallbacks"],
-                     f1(r.get("osqp_update_solve_wall_us", {}).get("median")),
-                     f1(r.get("osqp_update_solve_wall_us", {}).get("p99")),
+                     _fmt(r.get("osqp_update_solve_wall_us", {}).get("median")),
+                     _fmt(r.get("osqp_update_solve_wall_us", {}).get("p99")),
                      f"{r['speedup_vs_osqp_wall']:.1f}" if "speedup_vs_osqp_wall" in r else "-",
-                     f1(r["tvlqr_step_us"]["median"]), f1(r["sparse_backend_step_wall_us"]["median"]),
-                     f1(r["fresh_init_solve_wall_us"]["median"]), f1(r["all_soft_steps_step_wall_us"]["median"]),
-                     f1(r["all_soft_steps_step_wall_us"]["p99"])])
+                     _fmt(r["tvlqr_step_us"]["median"]), _fmt(r["sparse_backend_step_wall_us"]["median"]),
+                     _fmt(r["fresh_init_solve_wall_us"]["median"]), _fmt(r["all_soft_steps_step_wall_us"]["median"]),
+                     _fmt(r["all_soft_steps_step_wall_us"]["p99"])])
     write_results(args.out, results)
     print_table(rows, ["reference", "knots", "precomp ms", "step med us", "step p99 us", "cpu med us",
                        "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp",

@@ -27,8 +27,9 @@ shared over the horizon, widens that component's window: a linear exact penalty 
 slack stays 0 whenever the bounds can be met) plus a quadratic ``w2``; the QP is always
 feasible.  The angles and rates are constrained at ``soft_steps`` (default
 :func:`default_soft_steps`: 7 of the 20 steps, dense near the start, whose inputs are the
-ones applied; ``"all"`` constrains every step, at about 1.5x the solve time, see
-``bench/bench_mpc.py``).
+ones applied; ``"all"`` constrains every step: the same median step on the smooth reference
+and the planned helix, 1.5x the median and 2x the 99th percentile on the planned pole
+balancing, see ``bench/bench_mpc.py``).
 
 Condensing eliminates the states: ``e_j = Phi_j e + Gamma_j dU`` (``Phi`` the products of
 ``A``, ``Gamma`` the stacked input responses, :func:`condense`).  The Hessian
@@ -69,6 +70,15 @@ _NS = _SOFT_TANGENT.size
 _DENSE_BACKEND = proxqp.dense.DenseBackend.PrimalDualLDLT
 _MU_IN = 1e-3
 
+_STATUS_NAMES = {
+    proxqp.PROXQP_SOLVED: "solved",
+    proxqp.PROXQP_MAX_ITER_REACHED: "max_iter_reached",
+    proxqp.PROXQP_PRIMAL_INFEASIBLE: "primal_infeasible",
+    proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "solved_closest_primal_feasible",
+    proxqp.PROXQP_DUAL_INFEASIBLE: "dual_infeasible",
+    proxqp.PROXQP_NOT_RUN: "not_run",
+}
+
 
 def default_soft_steps(horizon: int) -> np.ndarray:
     """Horizon steps where the soft thruster angle and rate bounds are imposed by default:
@@ -78,15 +88,6 @@ def default_soft_steps(horizon: int) -> np.ndarray:
     if horizon <= 7:
         return np.arange(1, horizon + 1)
     return np.unique(np.rint(np.geomspace(1.0, horizon, 7)).astype(int))
-
-_STATUS_NAMES = {
-    proxqp.PROXQP_SOLVED: "solved",
-    proxqp.PROXQP_MAX_ITER_REACHED: "max_iter_reached",
-    proxqp.PROXQP_PRIMAL_INFEASIBLE: "primal_infeasible",
-    proxqp.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "solved_closest_primal_feasible",
-    proxqp.PROXQP_DUAL_INFEASIBLE: "dual_infeasible",
-    proxqp.PROXQP_NOT_RUN: "not_run",
-}
 
 
 def condense(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -395,7 +396,7 @@ class QPTracker:
         s.eps_rel = 0.0
         s.initial_guess = proxqp.WARM_START
         # the shifted warm start is close: start the inequality duals' proximal step small
-        # (measured: 2 instead of 6 iterations on the planned helix, see bench_mpc)
+        # (measured while tuning: median 2 instead of 6 iterations on a planned helix)
         s.default_mu_in = _MU_IN
         s.compute_timings = False
         s.verbose = False
@@ -415,7 +416,7 @@ class QPTracker:
 
     def knot(self, t: float) -> int:
         """Start knot index used at time ``t`` [s] (clamped to the TVLQR's knots)."""
-        k = int(math.floor((float(t) - self._t0) / self.dt + 1e-9))
+        k = math.floor((float(t) - self._t0) / self.dt + 1e-9)
         return min(max(k, 0), self.nk - 1)
 
     def qp_data(self) -> dict:
