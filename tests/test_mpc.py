@@ -245,6 +245,24 @@ def test_closed_loop_converges_from_offset(vehicle, reference, lin, tvlqr):
     assert np.all(np.diff(err[:121:20]) < 0.0)  # and closed in steadily along the reference (6 s)
 
 
+def test_closed_loop_keeps_commands_inside_tight_limits(vehicle, reference):
+    """Where TVLQR's commands leave a tight input box and drive the thruster into its stops,
+    the QP tracker's never leave the box and rarely touch the stops."""
+    tight = vehicle.modified(limits=vehicle.limits.replace(thrust=(0.0, 50.0), rate=(0.8, 0.8)))
+    mpc = QPTracker(tight, reference, DT, N)
+    scen = sim.Scenario("offset", initial_offset=(-0.6, 0.4, -0.3, 0.0, 0.0, 0.15, 0.2, -0.2) + (0.0,) * 8)
+    lqr_run = sim.simulate(tight, mpc.tvlqr, reference, scen, seed=0, duration=8.0).metrics
+    res = sim.simulate(tight, mpc, reference, scen, seed=0, duration=8.0)
+    qp_run = res.metrics
+    assert res.status == "ok" and mpc.stats["fallbacks"] == 0
+    assert lqr_run["saturated_fraction"] > 0.5 and lqr_run["max_command_excess"][0] > 10.0
+    assert qp_run["saturated_fraction"] == 0.0 and np.all(np.asarray(qp_run["max_command_excess"]) < 1e-9)
+    assert lqr_run["angle_stop_fraction"] > 0.1
+    assert qp_run["angle_stop_fraction"] < 0.25 * lqr_run["angle_stop_fraction"]
+    assert qp_run["rate_clamp_fraction"] < lqr_run["rate_clamp_fraction"]
+    assert all(d["status"] == "solved" for d in res.info)
+
+
 def test_bad_arguments(vehicle, reference, lin, tvlqr):
     with pytest.raises(ValueError, match="horizon"):
         QPTracker(vehicle, reference, DT, 0, tvlqr=tvlqr, lin=lin)
