@@ -149,6 +149,28 @@ def test_tight_limits_respected_and_solved(vehicle, reference, soft_steps):
     assert slack.max() < 0.05
 
 
+def test_soft_bounds_keep_an_infeasible_state_solvable(vehicle, reference, lin, tvlqr):
+    """A measured state far outside the thruster's angle and rate bounds (infeasible with
+    hard state bounds) still gives a solved QP: the slacks open exactly the windows needed."""
+    mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin)
+    k = 40
+    t = float(lin.times[k])
+    x = lin.x[k].copy()
+    x[7:9] = [0.9, -0.8]     # beyond the +-0.52 rad stops
+    x[15:17] = [6.0, -6.0]   # beyond the 1.43 rad/s rate limit
+    u = mpc(t, x)
+    info = mpc.info
+    assert info["status"] == "solved" and not info["fallback"]
+    assert info["iterations"] < 100
+    assert np.all(np.isfinite(u))
+    lim = vehicle.limits
+    assert info["slack"][0] > 0.3 and info["slack"][1] > 0.2  # angles: at least the excess at step 1
+    assert info["slack"][2] > 0.0 and info["slack"][3] > 0.0
+    # the torques push the thruster back towards its range
+    assert u[1] < 0.0 and u[2] > 0.0
+    assert np.all(u >= lim.u_lower) and np.all(u <= lim.u_upper)
+
+
 def test_kkt_residuals_small(vehicle, reference, lin, tvlqr):
     """The returned solution satisfies the QP's KKT conditions (our own residuals) and
     proxsuite's reported residuals are below its tolerance."""
