@@ -90,7 +90,7 @@ __all__ = ["register", "add_arguments", "run", "main", "run_comparison", "summar
 RESULTS_FORMAT = "deepleng_ctrl.compare"
 DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 DEFAULT_CONTROLLERS = ("open_loop", "tvlqr", "mpc")
-DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise")
+DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise", "combined")
 DEFAULT_PLAN_MARGIN = 0.9
 # thrust: +30 % damping needs up to 1.3x the planned thrust where drag dominates, so a plan
 # at <= 1/1.3 ~ 0.77 of the limit stays flyable; at 0.9 the time-optimal pole balancing
