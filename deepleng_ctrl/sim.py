@@ -201,6 +201,8 @@ SCENARIOS = {
                       initial_offset_std=(0.1, 0.1, 0.1, 0.03, 0.03, 0.03, 0.02, 0.02) + (0.0,) * 8),
     # the robustness target: +-30 % added mass and damping, 0.1 m/s random horizontal current
     "combined": Scenario("combined", mismatch=0.3, current_speed=0.1),
+    # a fixed initial offset (0.2 m per axis, 0.03-0.05 rad): convergence from a wrong start
+    "offset": Scenario("offset", initial_offset=(0.2, -0.2, 0.2, 0.03, 0.03, -0.05) + (0.0,) * 10),
 }
 
 
