@@ -21,10 +21,9 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     A 90 deg left turn (heading +x to +y) of radius 10 m with a 3 m descent, from and to
     straight level cruise at 1 m/s, so that quarters concatenate (:func:`concatenate_quarters`).
 ``steep_elevation``
-    From rest to a steady vertical climb through 5 m above the start, with the hull origin
-    kept inside a +-3 m box in x and y (the hull is 3 m long: it has to back up, stand up
-    and climb in little more than its own length).  A strictly monotonic climb from rest is
-    impossible for this vehicle (see :func:`steep_elevation`); the option exists.
+    A 5 m climb from rest to rest with the hull origin kept inside a +-3 m box in x and y
+    (the hull is 3 m long).  A strictly monotonic climb from rest is infeasible for this
+    vehicle (see :func:`steep_elevation`); the option exists (``monotonic_climb``).
 
 TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
 -------------------------------------------------------------------------------------------
@@ -462,22 +461,24 @@ def quarter_helix(*, speed: float = 1.0, radius: float = 10.0, depth_change: flo
 
 def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int = 40,
                     monotonic: bool = False) -> Maneuver:
-    """From rest, climb to ``(0, 0, height)`` [m] and pass it in a steady vertical climb
-    (90 deg nose-up, final acceleration zero, final velocity free), with the hull origin
+    """Climb ``height`` [m] from rest to rest (level hull at both ends) with the hull origin
     inside ``|x|, |y| <= half_width`` [m] at every knot.
 
-    ``monotonic`` adds ``z_{k+1} >= z_k``.  It is off by default because this vehicle cannot
-    start a nose-up rotation without sinking: the only pitch-up moment is the thruster's
-    side force at the stern, which points down (for either sign of thrust) and pushes the
-    hull origin down at first; from rest the optimum backs up and dips about 1 m before it
-    climbs.  (With ``monotonic=True`` IPOPT does not find a feasible point from rest.)
+    ``monotonic`` adds ``z_{k+1} >= z_k``.  It is off by default: from rest this vehicle
+    cannot pitch up without sinking (the only pitch-up moment is the thruster's side force
+    at the stern, which points down for either sign of thrust), so the optimum climbs
+    tail-first (nose down, reverse thrust) and overshoots the goal height by about 0.5 m
+    before it settles; IPOPT finds no feasible point with the constraint.  A vertical-climb
+    end (velocity free) was tried too: it dips 1 m below the start and fails to converge
+    with the 0.75 thrust margin the trackers plan with, rest-to-rest converges in all
+    combinations tried (both schemes, thrust 52.5-70 N, box +-3 m; not with +-1.5 m).
     """
-    up = rpy_to_quat(0.0, -0.5 * math.pi, 0.0)
     return Maneuver(
         name="steep_elevation",
-        description=f"from rest to a vertical climb through z = {height} m inside a +-{half_width} m x-y box",
+        description=f"rest-to-rest climb of {height} m inside a +-{half_width} m x-y box",
         x0=_level_state(),
-        goal=Goal(position=(0.0, 0.0, height), quaternion=up, angular_velocity=(0.0, 0.0, 0.0),
+        goal=Goal(position=(0.0, 0.0, height), quaternion=(0.0, 0.0, 0.0, 1.0), thruster=(0.0, 0.0),
+                  linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0),
                   thruster_rates=(0.0, 0.0), trim=True),
         box_lower=(-half_width, -half_width, -np.inf),
         box_upper=(half_width, half_width, np.inf),
@@ -485,9 +486,9 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
         knots=knots,
         scheme="trapezoidal",
         h_min=0.02,
-        h_max=1.0,
+        h_max=1.5,
         duration_guess=15.0,
-        weights=Weights(position=1.0, duration=0.1),
+        weights=Weights(position=0.3, duration=0.1),
     )
 
 

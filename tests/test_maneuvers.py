@@ -49,7 +49,7 @@ def test_builtins_are_consistent():
     assert helix.goal.position[0] > 0 and helix.goal.position[1] > 0 and helix.goal.position[2] < 0
     steep = load_maneuver("steep_elevation")
     assert steep.box_lower is not None and np.all(np.abs(steep.box_lower[:2]) <= 3.0)
-    assert steep.goal.position[2] == 5.0
+    assert steep.goal.position[2] == 5.0 and np.all(steep.goal.linear_velocity == 0.0)  # rest to rest
 
 
 def test_goal_tangent_mask():

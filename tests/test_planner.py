@@ -110,7 +110,9 @@ def test_steep_elevation(vehicle, plans, scheme):
     assert np.all(traj.x[:, :2] >= man.box_lower[:2] - 1e-6) and np.all(traj.x[:, :2] <= man.box_upper[:2] + 1e-6)
     assert rep["bound_violation"]["box"] <= TOL
     np.testing.assert_allclose(traj.x[-1, :3], man.goal.position, atol=1e-8)
-    assert math.isclose(float(elevation(traj.x[-1, 3:7])), math.pi / 2, abs_tol=1e-6)
+    np.testing.assert_allclose(traj.x[-1, 7:], 0.0, atol=1e-8)  # at rest, thruster centred
+    assert rep["goal_error"]["orientation"] < 1e-8
+    assert traj.x[:, 2].min() > -0.05 and traj.x[:, 2].max() > 0.5 * man.goal.position[2]
 
 
 def test_trim_input_recovers_cruise(vehicle):
