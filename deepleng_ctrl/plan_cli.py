@@ -36,7 +36,7 @@ def register(subparsers) -> None:
     p.add_argument("--quiet", action="store_true", help="no IPOPT iteration output")
     p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged deepleng.urdf)")
     p.add_argument("--linear-solver", default=None, choices=("mumps", "spral"),
-                   help="IPOPT linear solver (default mumps)")
+                   help="IPOPT linear solver (default mumps; for spral set OMP_NUM_THREADS=1 in the environment)")
     p.add_argument("--warm-start", default=None, help="an earlier trajectory (.npz) as the initial guess")
     p.add_argument("--no-replay", action="store_true", help="skip the open-loop RK4 replay in the validation")
     p.set_defaults(func=run)

@@ -49,6 +49,23 @@ Scaling: positions by 5 m, thrust by the vehicle's thrust limit, the inverse-dyn
 residuals by the diagonal of the mass matrix (so they read as accelerations); IPOPT's own
 gradient-based scaling is kept on top.
 
+Solver settings and what they fix (measured on the three built-in maneuvers, 20-80 knots):
+
+* ``linear_solver = mumps``: SPRAL (also in casadi's wheel) needs ``OMP_NUM_THREADS=1``
+  on this 2-core machine (otherwise > 100x slower) and is still 3-10x slower than MUMPS.
+* ``mu_strategy = monotone``: the adaptive strategy drove mu to 1e-11 early and then
+  crawled (hundreds of iterations with a regularized Hessian).
+* ``tol = 1e-6`` (optimality) with ``constr_viol_tol = 1e-9``: the defects end at
+  1e-10 - 1e-14 while the optimality error does not have to be pushed to 1e-8 along the
+  flat valleys of bang-bang solutions.
+* The thruster's inertia is tiny (0.013 kg m^2), so the joint torques barely cost anything
+  at the default of ``W_u`` for f; the default torque weight (1e3) and thruster-rate weight
+  regularize the otherwise nearly free zig-zag of accelerations (trapezoidal) that kept
+  IPOPT from converging.
+* The initial guess keeps the interior thrust at >= 30 % of its limit: with f = 0 the
+  thruster angles have no effect, the constraint Jacobian loses rank and rest-to-rest
+  maneuvers never converged.
+
 The NLP (casadi Functions and the nlpsol object) is built once per vehicle, knot count,
 scheme and constraint structure (:class:`Planner`); new maneuver numbers (start, goal,
 limits, weights, box, current) and warm starts only change bounds, parameters and the
