@@ -73,6 +73,7 @@ __all__ = [
     "bryson",
     "dlqr",
     "riccati_recursion",
+    "expm_batched",
     "TVLQR",
     "IntegralTVLQR",
     "OpenLoop",
@@ -170,6 +171,31 @@ def _states_at(traj, times: np.ndarray) -> np.ndarray:
     return out
 
 
+def expm_batched(M: np.ndarray, order: int = 12) -> np.ndarray:
+    """Matrix exponentials of a stack ``M (n, m, m)``: scaling and squaring of a Taylor series.
+
+    One scaling ``2^-s`` for the whole stack brings every 1-norm to <= 0.25, where the
+    order-12 Taylor remainder is below 0.25^13 / 13! ~ 1e-17; then ``s`` squarings.  Agrees
+    with ``scipy.linalg.expm`` to ~1e-14 here (tested).  Written out because scipy's batched
+    expm goes through multi-threaded BLAS, which on a loaded 2-core machine stalled for
+    seconds (thread oversubscription); these small stacked products stay single-threaded
+    and take ~7 ms for 400 19x19 blocks.
+    """
+    M = np.asarray(M, dtype=float)
+    norm = float(np.abs(M).sum(axis=-2).max()) if M.size else 0.0
+    if not math.isfinite(norm):
+        raise ValueError("expm_batched: the matrices have non-finite entries")
+    s = max(0, int(math.ceil(math.log2(norm / 0.25)))) if norm > 0.25 else 0
+    x = M / 2.0 ** s
+    eye = np.eye(M.shape[-1])
+    e = eye + x / order
+    for j in range(order - 1, 0, -1):  # Horner: I + X/1 (I + X/2 (... (I + X/order)))
+        e = eye + (x @ e) / j
+    for _ in range(s):
+        e = e @ e
+    return e
+
+
 def linearize_along(vehicle, traj, dt: float, *, extra_steps: int = 0, current=None) -> ReferenceLinearization:
     """Sample ``traj`` every ``dt`` and discretize its error dynamics (zero-order hold).
 
@@ -210,7 +236,7 @@ def linearize_along(vehicle, traj, dt: float, *, extra_steps: int = 0, current=N
         a_c[k], b_c[k] = a, b
     blocks[:, :_NDX, :_NDX] = a_c * dt
     blocks[:, :_NDX, _NDX:] = b_c * dt
-    expo = sla.expm(blocks)  # batched over knots
+    expo = expm_batched(blocks)
     a_d = np.ascontiguousarray(expo[:, :_NDX, :_NDX])
     b_d = np.ascontiguousarray(expo[:, :_NDX, _NDX:])
     if not (np.all(np.isfinite(a_d)) and np.all(np.isfinite(b_d))):

@@ -227,3 +227,17 @@ def test_vectorized_sampling_matches_trajectory(vehicle):
     xs, us = traj.sample(times)
     assert np.allclose(_states_at(traj, times), xs, rtol=0, atol=1e-12)
     assert np.allclose(_inputs_at(traj, times), us, rtol=0, atol=1e-12)
+
+
+def test_expm_batched_matches_scipy():
+    from deepleng_ctrl.tvlqr import expm_batched
+
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=(20, 19, 19)) * np.linspace(0.01, 3.0, 20)[:, None, None]
+    m[:, 16:] = 0.0  # the ZOH block structure [[A, B], [0, 0]]
+    ref = np.array([sla.expm(mi) for mi in m])
+    out = expm_batched(m)
+    assert np.abs(out - ref).max() < 1e-11 * np.abs(ref).max()
+    assert np.allclose(expm_batched(np.zeros((2, 4, 4))), np.eye(4))
+    with pytest.raises(ValueError, match="non-finite"):
+        expm_batched(np.full((1, 2, 2), np.nan))
