@@ -2,6 +2,7 @@
 
     deepleng plan <maneuver or file.toml> --out traj.npz [--knots N] [--scheme S]
                   [--plot fig.png] [--force] [--quiet] [--urdf FILE] [--linear-solver NAME]
+                  [--warm-start old.npz] [--repeat N] [--no-replay]
 
 Progress: IPOPT's iteration table (objective, ``inf_pr`` = constraint violation,
 ``inf_du`` = dual infeasibility) unless ``--quiet``.  Exit status 0 on success; 2 when the
@@ -39,6 +40,9 @@ def register(subparsers) -> None:
                    help="IPOPT linear solver (default mumps; for spral set OMP_NUM_THREADS=1 in the environment)")
     p.add_argument("--warm-start", default=None, help="an earlier trajectory (.npz) as the initial guess")
     p.add_argument("--no-replay", action="store_true", help="skip the open-loop RK4 replay in the validation")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="save N chained copies (e.g. a helix from quarter_helix); the maneuver must end in "
+                        "its start state up to a rigid motion")
     p.set_defaults(func=run)
 
 
@@ -70,6 +74,8 @@ def run(args) -> int:
         if plot_path.resolve() == out.resolve():
             raise ValueError("--plot and --out name the same file")
         _check_output(plot_path, args.force, "figure")
+    if args.repeat < 1:
+        raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
     if args.knots is not None and args.knots < 3:
         raise ValueError(f"--knots must be >= 3, got {args.knots}")
     maneuver = load_maneuver(args.maneuver)
@@ -95,6 +101,12 @@ def run(args) -> int:
           f"duration {meta['duration']:.3f} s, h {meta['h']:.4f} s")
     report = meta["validation"]
     print(validation_summary(report))
+    if args.repeat > 1:
+        from .maneuvers import concatenate_quarters
+
+        traj = concatenate_quarters(traj, args.repeat, tol=1e-6)
+        print(f"chained {args.repeat} copies: {traj.n} knots, {traj.duration:.3f} s, end position "
+              f"{traj.x[-1, :3].round(3)} m")
     fig_bytes = None
     if plot_path is not None:
         import io

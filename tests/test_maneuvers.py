@@ -84,7 +84,7 @@ def test_limits_resolve(vehicle):
 
 def test_example_toml_loads_and_converts_degrees():
     m = load_maneuver(EXAMPLE)
-    assert m.name == "gentle_left_turn" and m.knots == 30 and m.scheme == "implicit_euler"
+    assert m.name == "gentle_left_turn" and m.knots == 30 and m.scheme == "trapezoidal"
     np.testing.assert_allclose(m.goal.quaternion, rpy_to_quat(0.0, 0.0, math.radians(45.0)), atol=1e-15)
     np.testing.assert_allclose(m.x0[9:12], [1.0, 0.0, 0.0])
     assert m.box_upper[2] == np.inf

@@ -233,6 +233,16 @@ def test_cli_plan(tmp_path, capsys):
     assert "exists" in capsys.readouterr().err and out.read_bytes() == before
     assert main(["plan", "quarter_helix", "--out", str(out), "--knots", "20", "--quiet", "--no-replay",
                  "--force"]) == 0
+    # a helix of four quarters
+    helix = tmp_path / "helix4.npz"
+    assert main(["plan", "quarter_helix", "--out", str(helix), "--knots", "20", "--quiet", "--no-replay",
+                 "--repeat", "4"]) == 0
+    full = Trajectory.load(helix)
+    assert full.n == 4 * 19 + 1 and full.metadata["concatenated"] == 4
+    np.testing.assert_allclose(full.x[-1, :3], [0.0, 0.0, -12.0], atol=1e-6)
+    assert main(["plan", "pole_balancing", "--out", str(tmp_path / "p.npz"), "--knots", "20", "--quiet",
+                 "--no-replay", "--repeat", "2"]) == 2  # does not end in its start state
+    assert not (tmp_path / "p.npz").exists()
     # unknown maneuver, bad knots
     assert main(["plan", "backflip", "--out", str(tmp_path / "x.npz")]) == 2
     assert main(["plan", "quarter_helix", "--out", str(tmp_path / "x.npz"), "--knots", "2"]) == 2
