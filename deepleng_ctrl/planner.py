@@ -69,14 +69,14 @@ Solver settings and what they fix (measured on the three built-in maneuvers, 20-
 The NLP (casadi Functions and the nlpsol object) is built once per vehicle, knot count,
 scheme and constraint structure (:class:`Planner`); new maneuver numbers (start, goal,
 limits, weights, box, current) and warm starts only change bounds, parameters and the
-initial point.  :func:`plan` caches planners per vehicle.
+initial point.  :func:`plan` keeps the 16 most recently used planners.
 """
 
 from __future__ import annotations
 
 import math
 import time
-import weakref
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
@@ -477,18 +477,28 @@ def _plain_stats(stats: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------- plan()
-_PLANNERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+# Planners built by plan(), most recently used last.  Bounded: each one holds its vehicle
+# and an nlpsol (a few MB), and studies that plan with many modified vehicles would
+# otherwise keep all of them alive.
+_PLANNERS: OrderedDict = OrderedDict()
+_MAX_PLANNERS = 16
 
 
 def _planner_for(vehicle, man: Maneuver, knots: int, scheme: str, ipopt_options, verbose: bool) -> Planner:
-    key = (knots, scheme, man.goal.quaternion is not None, man.monotonic_climb,
+    key = (id(vehicle), knots, scheme, man.goal.quaternion is not None, man.monotonic_climb,
            tuple(sorted((ipopt_options or {}).items())), bool(verbose))
-    per_vehicle = _PLANNERS.setdefault(vehicle, {})
-    if key not in per_vehicle:
-        sym = next((pl._sv for pl in per_vehicle.values()), None)
-        per_vehicle[key] = Planner(vehicle, knots, scheme, goal_orientation=key[2], monotonic_climb=key[3],
-                                   ipopt_options=ipopt_options, verbose=verbose, symbolic=sym)
-    return per_vehicle[key]
+    planner = _PLANNERS.get(key)
+    if planner is not None and planner.vehicle is vehicle:
+        _PLANNERS.move_to_end(key)
+        return planner
+    # the symbolic mirror of this vehicle, if an earlier planner built it
+    sym = next((pl._sv for pl in _PLANNERS.values() if pl.vehicle is vehicle), None)
+    planner = Planner(vehicle, knots, scheme, goal_orientation=key[3], monotonic_climb=key[4],
+                      ipopt_options=ipopt_options, verbose=verbose, symbolic=sym)
+    _PLANNERS[key] = planner
+    while len(_PLANNERS) > _MAX_PLANNERS:
+        _PLANNERS.popitem(last=False)
+    return planner
 
 
 def plan(vehicle, maneuver, *, knots: int | None = None, scheme: str | None = None,
