@@ -28,26 +28,30 @@ _SUBCOMMAND_MODULES = (
 )
 
 
-def _cmd_info(args) -> int:
-    from . import load_vehicle
-
-    vehicle = load_vehicle(args.urdf)
-    print(vehicle.summary())
-    # passive drift: released with a small pitch and a sideways push, no thrust
+def passive_drift(vehicle, pitch_deg: float = 10.0, seconds: float = 20.0) -> None:
+    """Print a passive-drift simulation: released with a pitch and a sideways push, no input."""
     from .rotations import elevation, rpy_to_quat
     from .sim import rk4_step
 
-    x = vehicle.make_state(quaternion=rpy_to_quat(0.0, np.radians(args.pitch_deg), 0.0),
+    x = vehicle.make_state(quaternion=rpy_to_quat(0.0, np.radians(pitch_deg), 0.0),
                            linear_velocity=(0.0, 0.1, 0.0))
     u = np.zeros(3)
-    dt, steps = 0.01, int(round(args.seconds / 0.01))
-    print(f"passive drift from {args.pitch_deg:+.1f} deg pitch, 0.1 m/s sway, no input, "
-          f"{args.seconds:.0f} s (RK4, dt = {dt} s):")
+    dt, steps = 0.01, max(5, int(round(seconds / 0.01)))
+    print(f"passive drift from {pitch_deg:+.1f} deg pitch (nose down), 0.1 m/s sway, no input, "
+          f"{seconds:.0f} s (RK4, dt = {dt} s):")
     for k in range(steps + 1):
         if k % int(round(steps / 5)) == 0:
             print(f"  t = {k * dt:6.2f} s  position {np.round(x[:3], 4)} m  elevation "
                   f"{np.degrees(elevation(x[3:7])):+7.3f} deg  speed {np.linalg.norm(x[9:12]):.4f} m/s")
         x = rk4_step(vehicle, x, u, dt)
+
+
+def _cmd_info(args) -> int:
+    from . import load_vehicle
+
+    vehicle = load_vehicle(args.urdf)
+    print(vehicle.summary())
+    passive_drift(vehicle, args.pitch_deg, args.seconds)
     return 0
 
 
