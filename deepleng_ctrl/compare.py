@@ -53,7 +53,8 @@ controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s],
                     deepleng_ctrl.tvlqr.dlqr)
 skipped             list of ``{maneuver, controller, reason}`` (e.g. mpc not available)
 runs                list of ``{maneuver, controller, scenario, seed, status, message,
-                    success, realization, metrics, log, figure}``; ``metrics`` as in
+                    success, realization, metrics, log, figure}`` (plus ``fallbacks``,
+                    the QP tracker's steps that fell back to TVLQR); ``metrics`` as in
                     deepleng_ctrl.sim (SI units, angles in rad), ``success`` = status ok
                     and final position error <= goal_tolerance, ``log``/``figure``
                     paths relative to the folder (figure null if not drawn)
@@ -64,6 +65,7 @@ summary             list of ``{maneuver, controller, scenario, runs, ok, diverge
                     angle_stop_fraction_mean, controller_time_median_ms (median over
                     runs), controller_time_p99_ms (max over runs), real_time_factor_median,
                     fallbacks (QP tracker steps that fell back to TVLQR)}``
+wall_time           [s] of the whole comparison (CLI only)
 ==================  ===============================================================
 """
 
