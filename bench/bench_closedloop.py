@@ -106,12 +106,14 @@ def main(argv=None) -> int:
     write_results(args.out, results)
 
     print(f"TVLQR synthesis, {n_knots} knots (median of {args.repeats}):")
-    print_table([["linearize_along (lin + ZOH)", f"{t_lin * 1e3:.2f}"], ["Riccati recursion + DARE", f"{t_ric * 1e3:.2f}"],
+    print_table([["linearize_along (lin + ZOH)", f"{t_lin * 1e3:.2f}"],
+                 ["Riccati recursion + DARE", f"{t_ric * 1e3:.2f}"],
                  ["total (target <= 20)", f"{t_all * 1e3:.2f}"],
                  [f"baseline: {n_knots} x linearize_error", f"{synthesis['floor_linearizations_ms']:.2f}"],
                  ["baseline: one dynamics call [us]", f"{base_dyn['median_us']:.2f}"]], ["item", "ms"])
     print("\nclosed-loop simulation at 20 Hz (simulated s per wall s, target >= 20):")
-    print_table([[s["reference"], s["controller"], f"{s['fine_step'] * 1e3:.0f}", f"{s['simulated_s']:.1f}", s["status"],
+    print_table([[s["reference"], s["controller"], f"{s['fine_step'] * 1e3:.0f}", f"{s['simulated_s']:.1f}",
+                  s["status"],
                   f"{s['real_time_factor_median']:.1f}", f"{s['controller_time_median_ms']:.3f}",
                   f"{s['controller_time_p99_ms']:.3f}"] for s in speed],
                 ["reference", "controller", "step [ms]", "sim [s]", "status", "RTF", "ctrl med [ms]", "ctrl p99 [ms]"])

@@ -13,7 +13,8 @@ that fails with it is retried with the maneuver's own scheme.
 
 Limits and margin.  The planner is given the thruster-angle and angle-rate limits scaled by
 ``--plan-margin`` (default 0.9) and the thrust limits scaled by ``--thrust-margin`` (default
-0.75, enough for +30 % drag), the plant and the controllers get the full limits (the maneuver's own, e.g. the raised thrust of pole balancing): a time-optimal plan
+0.75, enough for +30 % drag), the plant and the controllers get the full limits (the
+maneuver's own, e.g. a raised thrust limit): a time-optimal plan
 rides its limits, and a reference at the plant's limits leaves the feedback nothing to
 correct with (the seed paper kept such a margin).  For loaded references the plant limits
 are ``metadata["plant_limits"]`` if present, else ``metadata["limits"]``.  The controllers
@@ -81,13 +82,27 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write_text
-from .sim import SCENARIOS, DEFAULT_STEP, Scenario, get_scenario, simulate
+from .sim import DEFAULT_STEP, SCENARIOS, Scenario, get_scenario, simulate
 from .trajectory import Trajectory
 
-__all__ = ["register", "add_arguments", "run", "main", "run_comparison", "summarize", "format_table",
-           "build_controller", "plan_references", "DEFAULT_MANEUVERS", "DEFAULT_PLAN_MARGIN", "DEFAULT_THRUST_MARGIN",
-           "DEFAULT_SCHEME", "DEFAULT_CONTROLLERS", "DEFAULT_SCENARIOS",
-           "RESULTS_FORMAT"]
+__all__ = [
+    "DEFAULT_CONTROLLERS",
+    "DEFAULT_MANEUVERS",
+    "DEFAULT_PLAN_MARGIN",
+    "DEFAULT_SCENARIOS",
+    "DEFAULT_SCHEME",
+    "DEFAULT_THRUST_MARGIN",
+    "RESULTS_FORMAT",
+    "add_arguments",
+    "build_controller",
+    "format_table",
+    "main",
+    "plan_references",
+    "register",
+    "run",
+    "run_comparison",
+    "summarize",
+]
 
 RESULTS_FORMAT = "deepleng_ctrl.compare"
 DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
@@ -251,7 +266,8 @@ def summarize(runs: list, goal_tolerance: float = 0.5) -> list:
             "rms_position_error": {k: v for k, v in _stats(x["rms_position_error"] for x in m).items()
                                    if k in ("median", "max")},
             "worst_attitude_error_deg": {k: (None if v is None else math.degrees(v)) for k, v in
-                                         _stats(x["worst_attitude_error"] for x in m).items() if k in ("median", "max")},
+                                         _stats(x["worst_attitude_error"] for x in m).items()
+                                         if k in ("median", "max")},
             "thrust_energy_median": _stats(x["thrust_energy"] for x in m)["median"],
             "saturated_fraction_mean": float(np.mean([x["saturated_fraction"] for x in m])),
             "angle_stop_fraction_mean": float(np.mean([x["angle_stop_fraction"] for x in m])),

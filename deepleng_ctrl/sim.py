@@ -65,7 +65,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pinocchio as pin
@@ -74,18 +74,18 @@ from . import dynamics as _dyn
 from .trajectory import Trajectory
 
 __all__ = [
-    "Scenario",
-    "SCENARIOS",
-    "get_scenario",
-    "SimResult",
-    "simulate",
-    "rk4_step",
-    "cruise_trim",
-    "trim_reference",
-    "smooth_reference",
-    "attitude_error",
     "DEFAULT_NOISE_STD",
     "DEFAULT_STEP",
+    "SCENARIOS",
+    "Scenario",
+    "SimResult",
+    "attitude_error",
+    "cruise_trim",
+    "get_scenario",
+    "rk4_step",
+    "simulate",
+    "smooth_reference",
+    "trim_reference",
 ]
 
 DEFAULT_STEP = 0.002  # fine integration step [s] (see the module docstring)
@@ -305,7 +305,7 @@ def smooth_reference(vehicle, duration: float = 8.0, *, step: float = 0.002, kno
     x = vehicle.make_state(linear_velocity=(0.3, 0.0, 0.0))
     model, nq = vehicle.model, vehicle.nq
     ts, xs, us = [], [], []
-    n = int(round(duration / step))
+    n = round(duration / step)
     for i in range(n + 1):
         t = i * step
         u = np.array([thrust[0] + (thrust[1] - thrust[0]) * min(t / 2.0, 1.0),
@@ -398,9 +398,9 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         raise ValueError(f"controller.dt must be a positive number of seconds, got {controller.dt}")
     if not math.isfinite(step) or step <= 0.0:
         raise ValueError(f"step must be a positive number of seconds, got {step}")
-    n_sub = max(1, int(math.ceil(dt_c / step - 1e-9)))
+    n_sub = max(1, math.ceil(dt_c / step - 1e-9))
     h = dt_c / n_sub
-    n_ctrl = int(math.ceil(duration / dt_c - 1e-9))
+    n_ctrl = math.ceil(duration / dt_c - 1e-9)
 
     real = scenario.realize(seed)
     plant = scenario.plant(vehicle_plant, real)

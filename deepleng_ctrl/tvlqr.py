@@ -68,17 +68,17 @@ from . import dynamics as _dyn
 from .rotations import quat_to_matrix, slerp
 
 __all__ = [
-    "ReferenceLinearization",
-    "linearize_along",
-    "bryson",
-    "dlqr",
-    "riccati_recursion",
-    "expm_batched",
+    "DEFAULT_MAX_ERROR",
+    "DEFAULT_MAX_INPUT",
     "TVLQR",
     "IntegralTVLQR",
     "OpenLoop",
-    "DEFAULT_MAX_ERROR",
-    "DEFAULT_MAX_INPUT",
+    "ReferenceLinearization",
+    "bryson",
+    "dlqr",
+    "expm_batched",
+    "linearize_along",
+    "riccati_recursion",
 ]
 
 # Bryson's rule defaults: the error (tangent chart, 16) and input deviation (3) one would
@@ -185,7 +185,7 @@ def expm_batched(M: np.ndarray, order: int = 12) -> np.ndarray:
     norm = float(np.abs(M).sum(axis=-2).max()) if M.size else 0.0
     if not math.isfinite(norm):
         raise ValueError("expm_batched: the matrices have non-finite entries")
-    s = max(0, int(math.ceil(math.log2(norm / 0.25)))) if norm > 0.25 else 0
+    s = max(0, math.ceil(math.log2(norm / 0.25))) if norm > 0.25 else 0
     x = M / 2.0 ** s
     eye = np.eye(M.shape[-1])
     e = eye + x / order
@@ -219,7 +219,7 @@ def linearize_along(vehicle, traj, dt: float, *, extra_steps: int = 0, current=N
     if int(extra_steps) != extra_steps or extra_steps < 0:
         raise ValueError(f"extra_steps must be a non-negative integer, got {extra_steps}")
     current = vehicle.check_current(current)
-    n_final = int(math.ceil(traj.duration / dt - 1e-9))
+    n_final = math.ceil(traj.duration / dt - 1e-9)
     if n_final < 1:
         raise ValueError(f"the trajectory ({traj.duration} s) is shorter than one control period ({dt} s)")
     times = traj.t0 + dt * np.arange(n_final + 1 + int(extra_steps))

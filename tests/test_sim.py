@@ -4,8 +4,18 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl import load_vehicle
-from deepleng_ctrl.sim import (DEFAULT_STEP, SCENARIOS, Scenario, attitude_error, cruise_trim, get_scenario,
-                               rk4_step, simulate, smooth_reference, trim_reference)
+from deepleng_ctrl.sim import (
+    DEFAULT_STEP,
+    SCENARIOS,
+    Scenario,
+    attitude_error,
+    cruise_trim,
+    get_scenario,
+    rk4_step,
+    simulate,
+    smooth_reference,
+    trim_reference,
+)
 from deepleng_ctrl.trajectory import Trajectory
 from deepleng_ctrl.tvlqr import TVLQR, OpenLoop
 
@@ -232,8 +242,13 @@ _MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
 @pytest.fixture(scope="module")
 def planned(vehicle):
     """The three paper maneuvers, planned once with the comparison's default margin."""
-    from deepleng_ctrl.compare import (DEFAULT_PLAN_MARGIN, DEFAULT_SCHEME, DEFAULT_THRUST_MARGIN, _vehicle_for,
-                                       plan_references)
+    from deepleng_ctrl.compare import (
+        DEFAULT_PLAN_MARGIN,
+        DEFAULT_SCHEME,
+        DEFAULT_THRUST_MARGIN,
+        _vehicle_for,
+        plan_references,
+    )
 
     refs, _, failed = plan_references(vehicle, _MANEUVERS, margin=DEFAULT_PLAN_MARGIN,
                                       thrust_margin=DEFAULT_THRUST_MARGIN, scheme=DEFAULT_SCHEME)

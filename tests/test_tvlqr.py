@@ -43,7 +43,7 @@ def _smooth_reference(v, duration=6.0, h=0.002):
     (the recorded u is the input that produced x)."""
     x = v.make_state(linear_velocity=(0.3, 0, 0))
     ts, xs, us = [], [], []
-    for i in range(int(round(duration / h)) + 1):
+    for i in range(round(duration / h) + 1):
         t = i * h
         u = np.array([20.0 + 20.0 * min(t / 2.0, 1.0),
                       5.0 * (0.1 * np.sin(0.6 * t) - x[7]) - x[15],
@@ -97,7 +97,8 @@ def test_zoh_discretization_matches_rk4_plant_on_trim(vehicle):
     for j, e in enumerate([1e-3, 1e-5, 1e-5]):
         du = np.zeros(3)
         du[j] = e
-        b_fd[:, j] = (v.difference(x_next, flow(x_ref, u_ref + du)) - v.difference(x_next, flow(x_ref, u_ref - du))) / (2 * e)
+        b_fd[:, j] = (v.difference(x_next, flow(x_ref, u_ref + du))
+                      - v.difference(x_next, flow(x_ref, u_ref - du))) / (2 * e)
     err_a = np.abs(a_fd - lin.A[k]).max() / np.abs(lin.A[k]).max()
     err_b = np.abs(b_fd - lin.B[k]).max() / np.abs(lin.B[k]).max()
     assert err_a < 1e-6, (err_a, np.unravel_index(np.argmax(np.abs(a_fd - lin.A[k])), (16, 16)))
@@ -164,7 +165,7 @@ def test_rest_trim_dare_is_reported_and_discounted(vehicle):
     traj = Trajectory([0.0, 2.0], [x0, x0], np.zeros((2, 3)))
     lin = linearize_along(v, traj, dt)
     q, r = bryson()
-    s, k, info = dlqr(lin.A[-1], lin.B[-1], q, r)
+    s, _, info = dlqr(lin.A[-1], lin.B[-1], q, r)
     assert info["status"] == "discounted" and info["gamma"] < 1.0
     assert info["spectral_radius"] < 1.0
     assert info["spectral_radius_undiscounted"] >= 1.0 - 1e-9
