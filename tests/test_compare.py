@@ -99,3 +99,17 @@ def test_plant_limits_come_from_the_reference():
     ref.metadata["plant_limits"] = {"thrust": [1.0]}
     with pytest.raises(ValueError, match="malformed"):
         _vehicle_for(v, ref)
+
+
+def test_run_comparison_with_the_qp_tracker():
+    pytest.importorskip("deepleng_ctrl.mpc")
+    v = load_vehicle()
+    ref = smooth_reference(v, 6.0)
+    res = run_comparison(v, {"w": ref}, ["tvlqr", "mpc"], ["offset"], progress=False)
+    assert res["skipped"] == [] and res["controllers"]["w"]["mpc"]["class"] == "QPTracker"
+    runs = {r["controller"]: r for r in res["runs"]}
+    assert runs["mpc"]["status"] == "ok" and "fallbacks" in runs["mpc"]
+    initial = 0.2 * np.sqrt(3)  # the offset scenario's position offset
+    assert runs["mpc"]["metrics"]["final_position_error"] < 0.3 * initial
+    assert runs["tvlqr"]["metrics"]["final_position_error"] < 0.3 * initial
+    assert runs["mpc"]["metrics"]["saturated_fraction"] == 0.0  # the QP respects the input box
