@@ -21,9 +21,11 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     A 90 deg left turn (heading +x to +y) of radius 10 m with a 3 m descent, from and to
     straight level cruise at 1 m/s, so that quarters concatenate (:func:`concatenate_quarters`).
 ``steep_elevation``
-    A 5 m climb from rest to rest with the hull origin kept inside a +-3 m box in x and y
-    (the hull is 3 m long).  A strictly monotonic climb from rest is infeasible for this
-    vehicle (see :func:`steep_elevation`); the option exists (``monotonic_climb``).
+    A monotonic 5 m climb from rest (z never decreases from knot to knot) with the hull
+    origin kept inside a +-3 m box in x and y (the hull is 3 m long), ending in a steady
+    tail-first climb at z = 5 m: stern up, reverse thrust (see :func:`steep_elevation` for
+    why tail-first).  ``steep_elevation(monotonic=False)`` is the older rest-to-rest
+    climb, which overshoots and sinks back.
 
 TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
 -------------------------------------------------------------------------------------------
@@ -39,6 +41,7 @@ Top level keys::
     current = [0.0, 0.0, 0.0]     # optional constant world-frame water velocity [m/s]
     target = [x, y, z]            # cost target position [m]; default goal.position
     monotonic_climb = false       # optional: z non-decreasing from knot to knot
+    initial_guess = "interpolate" # optional: or "tail_first" (a tail-first climb)
 
 ``[start]`` (every key optional, defaults = level at the origin, at rest; SI units):
 ``position`` (3) m, ``quaternion`` (4, x y z w, unit), ``thruster`` (2) psi, phi rad,
@@ -49,7 +52,8 @@ Instead of ``quaternion`` you may give *degrees* under explicitly named keys
 (nose-up positive) and ``roll_deg`` (about the body x axis); they are converted to a
 quaternion ``Rz(heading) Ry(-elevation) Rx(roll)`` at load time.
 
-``[goal]``: the same keys; a key that is left out is *free* at the final knot.  ``trim``
+``[goal]``: the same keys plus ``height`` (final z [m] with x and y free; not together with
+``position``); a key that is left out is *free* at the final knot.  ``trim``
 (default true) demands zero final acceleration, i.e. the maneuver ends in a steady motion.
 
 ``[limits]`` (optional; each key left out keeps the vehicle's URDF limit): ``thrust``
@@ -80,6 +84,7 @@ from .rotations import rpy_to_quat
 
 __all__ = [
     "BUILTIN_MANEUVERS",
+    "INITIAL_GUESSES",
     "SCHEMES",
     "Goal",
     "Maneuver",
@@ -95,6 +100,7 @@ __all__ = [
 ]
 
 SCHEMES = ("implicit_euler", "trapezoidal")
+INITIAL_GUESSES = ("interpolate", "tail_first")
 _QUAT_TOL = 1e-6
 
 
@@ -151,6 +157,8 @@ class Goal:
     linear_velocity : (3,) final v_B [m/s] or None.
     angular_velocity : (3,) final w_B [rad/s] or None.
     thruster_rates : (2,) final (psi_dot, phi_dot) [rad/s] or None.
+    height : final world z [m] or None; only with ``position=None`` (the final x and y are
+        then free, e.g. a climb that ends anywhere inside its box).
     trim : final generalized acceleration zero (the maneuver ends in a steady motion that
         :class:`~deepleng_ctrl.trajectory.Trajectory` continues after its end).
     """
@@ -162,8 +170,13 @@ class Goal:
     angular_velocity: np.ndarray | None = None
     thruster_rates: np.ndarray | None = None
     trim: bool = True
+    height: float | None = None
 
     def __post_init__(self):
+        if self.height is not None:
+            if self.position is not None:
+                raise ValueError("goal.height fixes the final z when goal.position is free: give one, not both")
+            object.__setattr__(self, "height", _scalar(self.height, "goal.height"))
         for name, n in (("position", 3), ("thruster", 2), ("linear_velocity", 3), ("angular_velocity", 3),
                         ("thruster_rates", 2)):
             val = getattr(self, name)
@@ -180,6 +193,7 @@ class Goal:
         as its 3 rotation coordinates)."""
         m = np.zeros(16, dtype=bool)
         m[0:3] = self.position is not None
+        m[2] |= self.height is not None
         m[3:6] = self.quaternion is not None
         m[6:8] = self.thruster is not None
         m[8:11] = self.linear_velocity is not None
@@ -279,6 +293,10 @@ class Maneuver:
     monotonic_climb : z_{k+1} >= z_k at every interval.
     current : (3,) constant world-frame water velocity [m/s].
     duration_guess : initial-guess duration [s] or None (mid of the h range).
+    initial_guess : one of :data:`INITIAL_GUESSES`: ``"interpolate"`` (cubic path from the
+        start to the goal position, slerped attitude) or ``"tail_first"`` (a tail-first
+        climb: hull pitching nose-down to 45 deg, reverse thrust, moving backwards to the
+        box's edge; see :func:`steep_elevation`).
     description : free text.
     """
 
@@ -298,6 +316,7 @@ class Maneuver:
     monotonic_climb: bool = False
     current: np.ndarray = field(default_factory=lambda: np.zeros(3))
     duration_guess: float | None = None
+    initial_guess: str = "interpolate"
     description: str = ""
 
     def __post_init__(self):
@@ -339,6 +358,8 @@ class Maneuver:
             object.__setattr__(self, "box_upper", hi)
         if self.scheme not in SCHEMES:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {self.scheme!r}")
+        if self.initial_guess not in INITIAL_GUESSES:
+            raise ValueError(f"initial_guess must be one of {INITIAL_GUESSES}, got {self.initial_guess!r}")
         for name in ("start_trim", "monotonic_climb"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -369,7 +390,7 @@ def cruise_trim(vehicle, speed: float, *, position=(0.0, 0.0, 0.0), quaternion=(
     """Straight cruise at ``speed`` [m/s] along the body x axis, thruster centred.
 
     Solves ``acceleration(q, v, (f, 0, 0))[0] = 0`` for the thrust f by Newton's method on
-    the numeric vehicle (for a level hull, f = D_lin,u U + D_quad,u U |U|).
+    the numeric vehicle (exact derivative from ``Vehicle.linearize``) (for a level hull, f = D_lin,u U + D_quad,u U |U|).
 
     Returns
     -------
@@ -385,8 +406,9 @@ def cruise_trim(vehicle, speed: float, *, position=(0.0, 0.0, 0.0), quaternion=(
     q, v = x[:9], x[9:]
     f = 0.0
     for _ in range(50):
-        a0 = vehicle.acceleration(q, v, np.array([f, 0.0, 0.0]))[0]
-        da = (vehicle.acceleration(q, v, np.array([f + 1e-3, 0.0, 0.0]))[0] - a0) / 1e-3
+        u = np.array([f, 0.0, 0.0])
+        a0 = vehicle.acceleration(q, v, u)[0]
+        da = vehicle.linearize(x, u)[1][8, 0]  # exact d(surge acceleration)/df
         step = -a0 / da
         f += step
         if abs(step) < tol:
@@ -460,34 +482,77 @@ def quarter_helix(*, speed: float = 1.0, radius: float = 10.0, depth_change: flo
 
 
 def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int = 40,
-                    monotonic: bool = False) -> Maneuver:
-    """Climb ``height`` [m] from rest to rest (level hull at both ends) with the hull origin
-    inside ``|x|, |y| <= half_width`` [m] at every knot.
+                    monotonic: bool = True) -> Maneuver:
+    """Climb ``height`` [m] from rest with the hull origin inside ``|x|, |y| <= half_width``
+    [m] at every knot; with ``monotonic`` (default) z never decreases from knot to knot.
 
-    ``monotonic`` adds ``z_{k+1} >= z_k``.  It is off by default: from rest this vehicle
-    cannot pitch up without sinking (the only pitch-up moment is the thruster's side force
-    at the stern, which points down for either sign of thrust), so the optimum climbs
-    tail-first (nose down, reverse thrust) and overshoots the goal height by about 0.5 m
-    before it settles; IPOPT finds no feasible point with the constraint.  A vertical-climb
-    end (velocity free) was tried too: it dips 1 m below the start and fails to converge
-    with the 0.75 thrust margin the trackers plan with, rest-to-rest converges in all
-    combinations tried (both schemes, thrust 52.5-70 N, box +-3 m; not with +-1.5 m).
+    ``monotonic=True``: the paper's "monotonic elevation in a tight space ... a fast way to
+    reach the surface".  Constraint ``z_{k+1} >= z_k`` (exact, no tolerance band) at every
+    interval; the climb ends at ``z = height`` in a steady climb (final acceleration,
+    angular velocity and thruster rates zero; final x, y, attitude, velocity and thruster
+    angles free), which :class:`~deepleng_ctrl.trajectory.Trajectory` continues after the end.
+
+    Why tail-first: the only force the vehicle can steer is the thrust at the pivot 1.325 m
+    behind the hull origin, direction ``(cos phi cos psi, cos phi sin psi, -sin phi)`` in
+    hull axes.  Its hull-z component ``-f sin phi`` always comes with the pitch moment
+    ``1.325 m * (-f sin phi)`` about the origin of the same sign as "stern up": from rest,
+    an *upward* force on the hull always pitches the nose *down*, and a nose-up pitch can
+    only be started with a downward force (the restoring moment ``W BG`` = 11.4 N m of the
+    CG 10 mm below the CB only ever levels the hull).  So a nose-up climb from rest must sink
+    first, but a tail-first climb need not: push the stern up (upward hull-z force, nose
+    pitches down) and run the thrust in reverse (``f < 0``, ``phi > 0``: force along -x and
+    +z of the hull), so the hull moves stern-first, up and backwards.  The optimum (40
+    knots, trapezoidal) first runs forward about 1 m with ``phi = -30 deg`` to pitch the
+    nose down while the stern force still lifts the hull, then reverses the thrust and climbs
+    stern-first at about 49 deg nose-down, reaching the box's far edge (x = -half_width)
+    at ``z = height`` after about 10 s (12 s with the trackers' 0.75 thrust / 0.9 angle
+    margins).  Planned from :data:`INITIAL_GUESSES` ``"tail_first"``: from the generic
+    straight-up guess with a level hull IPOPT's multipliers of the monotonic constraints
+    blow up and it hits the iteration limit in about half of the scheme/limit/knot
+    combinations; from the tail-first guess it converges in 17-47 iterations for both
+    schemes, 20 and 40 knots, full limits and the margins (box +-3 m; with +-2 m three of
+    the eight combinations still fail, so that is not the default).
+
+    ``monotonic=False``: the earlier rest-to-rest version (level hull at rest at
+    ``(0, 0, height)``); it overshoots the goal height by about 0.5 m and sinks back.  With
+    the rest-to-rest end and the constraint, IPOPT converges only with a large box (+-10 m,
+    2188 iterations, 22 s): the hull has to run forward about 4.5 m first so that the
+    backward tail-first climb and a level return leave it at x = 0 at rest.
     """
+    if not monotonic:
+        return Maneuver(
+            name="steep_elevation",
+            description=f"rest-to-rest climb of {height} m inside a +-{half_width} m x-y box (not monotonic)",
+            x0=_level_state(),
+            goal=Goal(position=(0.0, 0.0, height), quaternion=(0.0, 0.0, 0.0, 1.0), thruster=(0.0, 0.0),
+                      linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0),
+                      thruster_rates=(0.0, 0.0), trim=True),
+            box_lower=(-half_width, -half_width, -np.inf),
+            box_upper=(half_width, half_width, np.inf),
+            monotonic_climb=False,
+            knots=knots,
+            scheme="trapezoidal",
+            h_min=0.02,
+            h_max=1.5,
+            duration_guess=15.0,
+            weights=Weights(position=0.3, duration=0.1),
+        )
     return Maneuver(
         name="steep_elevation",
-        description=f"rest-to-rest climb of {height} m inside a +-{half_width} m x-y box",
+        description=f"monotonic tail-first climb of {height} m from rest inside a +-{half_width} m x-y box, "
+                    "ending in a steady climb",
         x0=_level_state(),
-        goal=Goal(position=(0.0, 0.0, height), quaternion=(0.0, 0.0, 0.0, 1.0), thruster=(0.0, 0.0),
-                  linear_velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0),
-                  thruster_rates=(0.0, 0.0), trim=True),
+        goal=Goal(height=height, angular_velocity=(0.0, 0.0, 0.0), thruster_rates=(0.0, 0.0), trim=True),
+        target=(0.0, 0.0, height),
         box_lower=(-half_width, -half_width, -np.inf),
         box_upper=(half_width, half_width, np.inf),
-        monotonic_climb=monotonic,
+        monotonic_climb=True,
+        initial_guess="tail_first",
         knots=knots,
         scheme="trapezoidal",
         h_min=0.02,
         h_max=1.5,
-        duration_guess=15.0,
+        duration_guess=11.0,
         weights=Weights(position=0.3, duration=0.1),
     )
 
@@ -501,7 +566,7 @@ BUILTIN_MANEUVERS = {
 
 # ---------------------------------------------------------------------------- TOML
 _TOP_KEYS = {"name", "description", "knots", "h_min", "h_max", "scheme", "duration_guess", "current", "target",
-             "monotonic_climb", "start", "goal", "limits", "weights", "box"}
+             "monotonic_climb", "initial_guess", "start", "goal", "limits", "weights", "box"}
 _STATE_KEYS = {"position", "quaternion", "thruster", "linear_velocity", "angular_velocity", "thruster_rates",
                "trim", "heading_deg", "elevation_deg", "roll_deg"}
 _DEG_KEYS = ("heading_deg", "elevation_deg", "roll_deg")
@@ -541,7 +606,7 @@ def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
         if "name" not in data:
             raise ValueError("missing required field 'name'")
         start = _check_keys(data.get("start", {}), _STATE_KEYS, "[start]")
-        goal = _check_keys(data.get("goal", {}), _STATE_KEYS, "[goal]")
+        goal = _check_keys(data.get("goal", {}), _STATE_KEYS | {"height"}, "[goal]")
         quat0 = _orientation(start, "[start]")
         x0 = np.zeros(17)
         x0[6] = 1.0
@@ -556,6 +621,8 @@ def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
                                         "thruster_rates") if k in goal}
         goal_kw["quaternion"] = _orientation(goal, "[goal]")
         goal_kw["trim"] = _bool(goal.get("trim", True), "[goal].trim")
+        if "height" in goal:
+            goal_kw["height"] = _scalar(goal["height"], "[goal].height")
         for k, n in (("position", 3), ("thruster", 2), ("linear_velocity", 3), ("angular_velocity", 3),
                      ("thruster_rates", 2)):
             if k in goal_kw:
@@ -581,7 +648,7 @@ def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
             current=data.get("current", (0.0, 0.0, 0.0)),
             duration_guess=data.get("duration_guess"),
         )
-        for key in ("knots", "h_min", "h_max", "scheme"):
+        for key in ("knots", "h_min", "h_max", "scheme", "initial_guess"):
             if key in data:
                 kw[key] = data[key]
         return Maneuver(**kw)

@@ -80,7 +80,7 @@ __all__ = [
     "Scenario",
     "SimResult",
     "attitude_error",
-    "cruise_trim",
+    "cruise_at_thrust",
     "get_scenario",
     "rk4_step",
     "simulate",
@@ -252,8 +252,9 @@ def rk4_step(vehicle, x, u, dt: float, current=None) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- references
-def cruise_trim(vehicle, thrust: float = 30.0):
-    """Straight level cruise: the surge speed where the drag equals ``thrust`` [N].
+def cruise_at_thrust(vehicle, thrust: float = 30.0):
+    """Straight level cruise at a given thrust: the surge speed where the drag equals ``thrust``
+    [N] (the inverse of :func:`deepleng_ctrl.maneuvers.cruise_trim`, which takes the speed).
 
     Returns ``(x, u)``: state (17,) at the origin, level, thruster centred, body velocity
     ``(s, 0, 0)``; input ``(thrust, 0, 0)``.  Raises ValueError if the accelerations do not
@@ -280,10 +281,10 @@ def cruise_trim(vehicle, thrust: float = 30.0):
 
 def trim_reference(vehicle, thrust: float = 30.0, duration: float = 10.0, *, yaw: float = 0.0,
                    position=(0.0, 0.0, 0.0)) -> Trajectory:
-    """An exact reference: straight level cruise (:func:`cruise_trim`) along heading ``yaw``
+    """An exact reference: straight level cruise (:func:`cruise_at_thrust`) along heading ``yaw``
     [rad] from ``position`` (3,) [m] for ``duration`` [s] (2 knots; straight lines interpolate
     exactly)."""
-    x0, u = cruise_trim(vehicle, thrust)
+    x0, u = cruise_at_thrust(vehicle, thrust)
     x0[:3] = position
     x0[3:7] = [0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)]
     x1 = x0.copy()

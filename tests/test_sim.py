@@ -9,7 +9,7 @@ from deepleng_ctrl.sim import (
     SCENARIOS,
     Scenario,
     attitude_error,
-    cruise_trim,
+    cruise_at_thrust,
     get_scenario,
     rk4_step,
     simulate,
@@ -75,10 +75,10 @@ def test_rk4_reproduces_trim_and_is_fourth_order(vehicle):
         rk4_step(vehicle, x0, u, -1.0)
 
 
-def test_cruise_trim_balances_drag(vehicle):
-    x, u = cruise_trim(vehicle, 30.0)
+def test_cruise_at_thrust_balances_drag(vehicle):
+    x, u = cruise_at_thrust(vehicle, 30.0)
     assert 0.5 < x[9] < 1.5 and np.abs(vehicle.dynamics(x, u)[8:]).max() < 1e-9
-    x_back, _ = cruise_trim(vehicle, -30.0)
+    x_back, _ = cruise_at_thrust(vehicle, -30.0)
     assert x_back[9] < 0.0
 
 
