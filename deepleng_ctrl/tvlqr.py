@@ -476,6 +476,16 @@ class TVLQR:
     def reset(self) -> None:
         self.info = {}
 
+    def _reference_and_error(self, t: float, x):
+        """(knot k, reference state, feedforward input, tangent error difference(x_ref, x))."""
+        lin = self.lin
+        k = lin.knot(t)
+        if abs(t - lin.times[k]) < 1e-9:
+            x_ref, u_ff = lin.x[k], lin.u[k]
+        else:
+            x_ref, u_ff = self.traj.state(t), (lin.u[-1] if t > lin.times[-1] else self.traj.input(t))
+        return k, x_ref, u_ff, self.vehicle.difference(x_ref, x)
+
     def __call__(self, t: float, x) -> np.ndarray:
         """``u = u_ff_k - K_k difference(x_ref(t), x)`` with ``k`` the knot of ``t``.
 
@@ -483,13 +493,7 @@ class TVLQR:
         (an off-grid call) ``traj.state(t)`` and ``traj.input(t)``.  After the last knot the
         trim continuation with ``K_inf``.  The output is not clipped: the plant saturates.
         """
-        lin = self.lin
-        k = lin.knot(t)
-        if abs(t - lin.times[k]) < 1e-9:
-            x_ref, u_ff = lin.x[k], lin.u[k]
-        else:
-            x_ref, u_ff = self.traj.state(t), (lin.u[-1] if t > lin.times[-1] else self.traj.input(t))
-        e = self.vehicle.difference(x_ref, x)
+        k, x_ref, u_ff, e = self._reference_and_error(t, x)
         u = u_ff - self.K[k] @ e
         self.info = {"k": k, "phase": "track" if t < self._t_hold else "hold", "error_norm": float(e @ e) ** 0.5}
         return u
@@ -557,13 +561,7 @@ class IntegralTVLQR(TVLQR):
 
     def __call__(self, t: float, x) -> np.ndarray:
         """``u = u_ff_k - K_i[k] [difference(x_ref, x); R_ref^T z_W]``, then ``z_W += dt (p - p_ref)``."""
-        lin = self.lin
-        k = lin.knot(t)
-        if abs(t - lin.times[k]) < 1e-9:
-            x_ref, u_ff = lin.x[k], lin.u[k]
-        else:
-            x_ref, u_ff = self.traj.state(t), (lin.u[-1] if t > lin.times[-1] else self.traj.input(t))
-        e = self.vehicle.difference(x_ref, x)
+        k, x_ref, u_ff, e = self._reference_and_error(t, x)
         rot = quat_to_matrix(x_ref[3:7])
         kk = self.K_i[k]
         u = u_ff - kk[:, :_NDX] @ e - kk[:, _NDX:] @ (rot.T @ self._z)

@@ -56,6 +56,14 @@ __all__ = ["Vehicle", "VehicleLimits", "load_vehicle", "default_urdf_path", "par
 QUAT_TOL = 1e-6  # accepted deviation of |quaternion| from 1
 
 
+def _check_unit_quaternion(q: np.ndarray, name: str) -> None:
+    """``q[3:7]`` (of a configuration or a state) must be a unit quaternion (x, y, z, w)."""
+    n = math.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5] + q[6] * q[6])
+    if abs(n - 1.0) > QUAT_TOL:
+        raise ValueError(f"{name}[3:7] (quaternion x, y, z, w) must have unit norm, got norm {n:.9g}; "
+                         "normalize it first")
+
+
 def _check_finite(arr: np.ndarray, name: str) -> None:
     # a dot product is the cheapest finiteness test on small arrays (NaN and inf propagate)
     if not math.isfinite(arr @ arr):
@@ -329,10 +337,7 @@ class Vehicle:
         if q.shape != (self.nq,):
             raise ValueError(f"{name} must have shape ({self.nq},), got {q.shape}")
         _check_finite(q, name)
-        n = math.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5] + q[6] * q[6])
-        if abs(n - 1.0) > QUAT_TOL:
-            raise ValueError(f"{name}[3:7] (quaternion x, y, z, w) must have unit norm, got norm {n:.9g}; "
-                             "normalize it first")
+        _check_unit_quaternion(q, name)
         return q
 
     def check_v(self, v, name: str = "v") -> np.ndarray:
@@ -349,10 +354,7 @@ class Vehicle:
         if x.shape != (self.nx,):
             raise ValueError(f"{name} must have shape ({self.nx},), got {x.shape}")
         _check_finite(x, name)
-        n = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] + x[6] * x[6])
-        if abs(n - 1.0) > QUAT_TOL:
-            raise ValueError(f"{name}[3:7] (quaternion x, y, z, w) must have unit norm, got norm {n:.9g}; "
-                             "normalize it first")
+        _check_unit_quaternion(x, name)
         return x
 
     def check_u(self, u, name: str = "u") -> np.ndarray:
