@@ -21,11 +21,11 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     A 90 deg left turn (heading +x to +y) of radius 10 m with a 3 m descent, from and to
     straight level cruise at 1 m/s, so that quarters concatenate (:func:`concatenate_quarters`).
 ``steep_elevation``
-    A monotonic 5 m climb from rest (z never decreases from knot to knot) with the hull
-    origin kept inside a +-3 m box in x and y (the hull is 3 m long), ending in a steady
-    tail-first climb at z = 5 m: stern up, reverse thrust (see :func:`steep_elevation` for
-    why tail-first).  ``steep_elevation(monotonic=False)`` is the older rest-to-rest
-    climb, which overshoots and sinks back.
+    A 5 m climb from rest with the hull origin kept inside a +-3 m box in x and y (the
+    hull is 3 m long).  Default: rest to rest (overshoots about 0.5 m and sinks back).
+    ``steep_elevation(monotonic=True)``: z never decreases from knot to knot, ending at
+    z = 5 m in a steady tail-first climb (stern up, reverse thrust; see
+    :func:`steep_elevation` for why tail-first and why it is not yet the default).
 
 TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
 -------------------------------------------------------------------------------------------
@@ -482,42 +482,51 @@ def quarter_helix(*, speed: float = 1.0, radius: float = 10.0, depth_change: flo
 
 
 def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int = 40,
-                    monotonic: bool = True) -> Maneuver:
+                    monotonic: bool = False) -> Maneuver:
     """Climb ``height`` [m] from rest with the hull origin inside ``|x|, |y| <= half_width``
-    [m] at every knot; with ``monotonic`` (default) z never decreases from knot to knot.
+    [m] at every knot.
 
     ``monotonic=True``: the paper's "monotonic elevation in a tight space ... a fast way to
     reach the surface".  Constraint ``z_{k+1} >= z_k`` (exact, no tolerance band) at every
     interval; the climb ends at ``z = height`` in a steady climb (final acceleration,
     angular velocity and thruster rates zero; final x, y, attitude, velocity and thruster
-    angles free), which :class:`~deepleng_ctrl.trajectory.Trajectory` continues after the end.
+    angles free), which :class:`~deepleng_ctrl.trajectory.Trajectory` continues after its
+    end (the continued trim leaves the box: the plan ends at its edge, moving outwards).
+
+    ``monotonic=False`` (default, for now): rest to rest, level hull at rest at
+    ``(0, 0, height)``; it overshoots the goal height by about 0.5 m and sinks back.  It is
+    still the default because the trackers cope far better with it: TVLQR from the
+    ``offset`` start of ``tests/test_sim.py`` (0.2 m, 0.03-0.05 rad) ends 0.02 m off this
+    reference but 0.40 m off the monotonic one (0.29-0.45 m over the variants tried),
+    because the monotonic climb needs nearly all of the thruster's pitch moment the whole
+    way up (phi on the planned 27 deg bound from 3.5 s to 10.5 s of 12.2 s with the
+    trackers' margins), so a lag in pitch is never made up.
 
     Why tail-first: the only force the vehicle can steer is the thrust at the pivot 1.325 m
     behind the hull origin, direction ``(cos phi cos psi, cos phi sin psi, -sin phi)`` in
     hull axes.  Its hull-z component ``-f sin phi`` always comes with the pitch moment
-    ``1.325 m * (-f sin phi)`` about the origin of the same sign as "stern up": from rest,
-    an *upward* force on the hull always pitches the nose *down*, and a nose-up pitch can
-    only be started with a downward force (the restoring moment ``W BG`` = 11.4 N m of the
-    CG 10 mm below the CB only ever levels the hull).  So a nose-up climb from rest must sink
-    first, but a tail-first climb need not: push the stern up (upward hull-z force, nose
-    pitches down) and run the thrust in reverse (``f < 0``, ``phi > 0``: force along -x and
-    +z of the hull), so the hull moves stern-first, up and backwards.  The optimum (40
-    knots, trapezoidal) first runs forward about 1 m with ``phi = -30 deg`` to pitch the
-    nose down while the stern force still lifts the hull, then reverses the thrust and climbs
-    stern-first at about 49 deg nose-down, reaching the box's far edge (x = -half_width)
-    at ``z = height`` after about 10 s (12 s with the trackers' 0.75 thrust / 0.9 angle
-    margins).  Planned from :data:`INITIAL_GUESSES` ``"tail_first"``: from the generic
-    straight-up guess with a level hull IPOPT's multipliers of the monotonic constraints
-    blow up and it hits the iteration limit in about half of the scheme/limit/knot
-    combinations; from the tail-first guess it converges in 17-47 iterations for both
-    schemes, 20 and 40 knots, full limits and the margins (box +-3 m; with +-2 m three of
-    the eight combinations still fail, so that is not the default).
+    ``1.325 m * (-f sin phi)`` of the "stern up" sign: an *upward* force on the hull always
+    pitches the nose *down*, and a nose-up pitch can only be started with a downward force
+    (the restoring moment of the CG 10 mm below the CB, ``W BG`` = 11.4 N m at 90 deg, only
+    ever levels the hull).  So a nose-up climb from rest must sink first, but a tail-first
+    climb need not: push the stern up (upward hull-z force, nose pitches down) and run the
+    thrust in reverse (``f < 0``, ``phi > 0``: force along -x and +z of the hull), and the
+    hull rises stern first, up and backwards.  The monotonic optimum (40 knots,
+    trapezoidal) first runs forward 1.0 m (1.3 m with the margins) with ``phi`` at its
+    negative bound so that the stern force pitches the nose down while it lifts the hull,
+    then reverses the thrust and climbs stern first to 49 deg (46 deg) nose-down, reaching
+    the box's far edge ``x = -half_width`` at ``z = height`` after 10.1 s (12.2 s with the
+    trackers' thrust x 0.75 and angle/rate x 0.9 margins), climbing at 0.85 (0.75) m/s.
 
-    ``monotonic=False``: the earlier rest-to-rest version (level hull at rest at
-    ``(0, 0, height)``); it overshoots the goal height by about 0.5 m and sinks back.  With
-    the rest-to-rest end and the constraint, IPOPT converges only with a large box (+-10 m,
-    2188 iterations, 22 s): the hull has to run forward about 4.5 m first so that the
-    backward tail-first climb and a level return leave it at x = 0 at rest.
+    Solving it: from the generic straight-up guess with a level hull, IPOPT's multipliers
+    of the monotonic constraints blow up (dual infeasibility 1e10) and it hits the
+    iteration limit in about half of the scheme/limit/knot combinations.  From the
+    ``"tail_first"`` guess (:data:`INITIAL_GUESSES`) it converges in 17-47 iterations
+    (< 0.5 s) for both schemes, 20, 40 and 60 knots, full limits and the margins, box +-3 m;
+    with +-2 m three of eight combinations still fail.  Ending the monotonic climb at rest
+    instead converges only with a large box (+-10 m: 2188 iterations, 22 s), since the hull
+    has to run forward 4.5 m first so that the backward climb and a level return leave it
+    at x = 0; ending it in a fixed -70 or -90 deg attitude did not converge with the margins.
     """
     if not monotonic:
         return Maneuver(

@@ -65,6 +65,11 @@ Solver settings and what they fix (measured on the three built-in maneuvers, 20-
 * The initial guess keeps the interior thrust at >= 30 % of its limit: with f = 0 the
   thruster angles have no effect, the constraint Jacobian loses rank and rest-to-rest
   maneuvers never converged.
+* ``Maneuver.initial_guess = "tail_first"`` (the monotonic ``steep_elevation``): a
+  stern-first climb guess (:meth:`Planner._tail_first_guess`).  From the straight-up,
+  level-hull guess the multipliers of the monotonic-climb constraints blow up (dual
+  infeasibility ~1e10) and IPOPT hits the iteration limit in about half of the cases;
+  from the tail-first guess it converges in 17-47 iterations.
 
 The NLP (casadi Functions and the nlpsol object) is built once per vehicle, knot count,
 scheme and constraint structure (:class:`Planner`); new maneuver numbers (start, goal,
@@ -83,7 +88,7 @@ import casadi as ca
 import numpy as np
 
 from .maneuvers import SCHEMES, Maneuver, load_maneuver
-from .rotations import quat_multiply, quat_to_matrix, slerp
+from .rotations import quat_multiply, quat_to_matrix, rpy_to_quat, slerp
 from .trajectory import Trajectory
 
 __all__ = [
@@ -292,6 +297,8 @@ class Planner:
                         (goal.thruster_rates, slice(15, 17))):
             if val is not None:
                 lo[last, sl] = hi[last, sl] = val
+        if goal.height is not None:
+            lo[last, 2] = hi[last, 2] = goal.height
         if goal.trim:
             if u_end is not None:
                 lo[last, _NX:_NX + _NU] = hi[last, _NX:_NX + _NU] = u_end
@@ -306,6 +313,8 @@ class Planner:
         return lbx, ubx, lbg, ubg
 
     def _initial_guess(self, man: Maneuver, u_start, u_end, limits):
+        if man.initial_guess == "tail_first":
+            return self._tail_first_guess(man, u_start, limits)
         n = self.knots
         s = np.linspace(0.0, 1.0, n)
         x0, goal = man.x0, man.goal
@@ -313,6 +322,8 @@ class Planner:
         h = float(np.clip(duration / (n - 1), man.h_min, man.h_max))
         x = np.tile(x0, (n, 1))
         p_end = goal.position if goal.position is not None else man.target
+        if goal.height is not None:
+            p_end = np.array([p_end[0], p_end[1], goal.height])
         # cubic Hermite path through the start and end positions with the start and end
         # world velocities as tangents (an arc for a turn, a line for rest-to-rest)
         tan0 = quat_to_matrix(x0[3:7]) @ x0[9:12] * duration
@@ -338,6 +349,60 @@ class Planner:
         u[:, 0] += 4.0 * s * (1.0 - s) * f_lift
         u = np.clip(u, limits.u_lower, limits.u_upper)
         a = np.zeros((n, _NV))
+        return h, x, u, a
+
+    def _tail_first_guess(self, man: Maneuver, u_start, limits):
+        """A stern-first climb: the hull pitches nose-down to 45 deg over the first half while
+        it moves backwards (against its start heading) to the box's edge and up to the goal
+        height on a smoothstep path, reverse thrust at 80 % of its limit with the thruster
+        tilted to 80 % of its upper pitch angle (stern force up); body velocities and the
+        pitch rate consistent with the path, accelerations from the numeric dynamics.  From
+        rest this is the only way up without sinking first (see
+        :func:`deepleng_ctrl.maneuvers.steep_elevation`)."""
+        n, x0, goal = self.knots, man.x0, man.goal
+        duration = man.duration_guess if man.duration_guess is not None else 0.5 * (man.h_min + man.h_max) * (n - 1)
+        h = float(np.clip(duration / (n - 1), man.h_min, man.h_max))
+        t = h * np.arange(n)
+        s = np.linspace(0.0, 1.0, n)
+        smooth = s * s * (3.0 - 2.0 * s)
+        p0 = x0[0:3]
+        z_end = goal.position[2] if goal.position is not None else (
+            goal.height if goal.height is not None else man.target[2])
+        climb = float(z_end - p0[2])
+        heading = quat_to_matrix(x0[3:7])[:, 0].copy()
+        heading[2] = 0.0
+        nrm = float(np.linalg.norm(heading))
+        heading = heading / nrm if nrm > 1e-6 else np.array([1.0, 0.0, 0.0])
+        travel = abs(climb)  # 45 deg without a box
+        if man.box_lower is not None:
+            for i in range(2):
+                if abs(heading[i]) > 1e-9:
+                    edge = man.box_lower[i] if heading[i] > 0 else man.box_upper[i]
+                    if np.isfinite(edge):
+                        travel = min(travel, abs((p0[i] - edge) / heading[i]))
+        x = np.tile(x0, (n, 1))
+        x[:, 0:3] = p0 + smooth[:, None] * (-travel * heading + np.array([0.0, 0.0, climb]))
+        ramp = np.clip(2.0 * s, 0.0, 1.0)
+        pitch = math.radians(45.0) * ramp * ramp * (3.0 - 2.0 * ramp)  # body-y rotation: nose down
+        for k in range(n):
+            x[k, 3:7] = quat_multiply(x0[3:7], rpy_to_quat(0.0, pitch[k], 0.0))
+        p_dot = np.gradient(x[:, 0:3], t, axis=0)
+        for k in range(n):
+            x[k, 9:12] = quat_to_matrix(x[k, 3:7]).T @ p_dot[k]
+        x[:, 12:15] = 0.0
+        x[:, 13] = np.gradient(pitch, t)
+        start = np.clip(4.0 * s, 0.0, 1.0)
+        x[:, 7] = 0.0
+        x[:, 8] = 0.8 * limits.angle_upper[1] * start
+        x[:, 15] = 0.0
+        x[:, 16] = np.gradient(x[:, 8], t)
+        x[0] = x0
+        u = np.zeros((n, _NU))
+        u[:, 0] = 0.8 * limits.thrust[0] * start
+        if u_start is not None:
+            u[0] = u_start
+        u = np.clip(u, limits.u_lower, limits.u_upper)
+        a = np.array([self.vehicle.acceleration(xk[:_NQ], xk[_NQ:], uk, man.current) for xk, uk in zip(x, u)])
         return h, x, u, a
 
     def _warm_guess(self, man: Maneuver, traj: Trajectory):
@@ -639,6 +704,8 @@ def validate(vehicle, traj: Trajectory, limits=None, *, scheme: str | None = Non
         goal_err = {}
         if g.position is not None:
             goal_err["position"] = float(np.linalg.norm(x[-1, 0:3] - g.position))
+        if g.height is not None:
+            goal_err["height"] = float(abs(x[-1, 2] - g.height))
         if g.quaternion is not None:
             goal_err["orientation"] = _rotation_angle(g.quaternion, x[-1, 3:7])
         for name, val, sl in (("thruster", g.thruster, slice(7, 9)), ("linear_velocity", g.linear_velocity,

@@ -19,6 +19,7 @@ from deepleng_ctrl.maneuvers import (
     cruise_trim,
     load_maneuver,
     maneuver_from_dict,
+    steep_elevation,
 )
 from deepleng_ctrl.rotations import elevation, quat_to_rpy, rpy_to_quat
 from deepleng_ctrl.trajectory import Trajectory
@@ -47,9 +48,29 @@ def test_builtins_are_consistent():
     np.testing.assert_allclose(helix.goal.linear_velocity, helix.x0[9:12])
     np.testing.assert_allclose(quat_to_rpy(helix.goal.quaternion), [0.0, 0.0, math.pi / 2], atol=1e-12)
     assert helix.goal.position[0] > 0 and helix.goal.position[1] > 0 and helix.goal.position[2] < 0
-    steep = load_maneuver("steep_elevation")
+    steep = load_maneuver("steep_elevation")  # the rest-to-rest default (not monotonic)
     assert steep.box_lower is not None and np.all(np.abs(steep.box_lower[:2]) <= 3.0)
     assert steep.goal.position[2] == 5.0 and np.all(steep.goal.linear_velocity == 0.0)  # rest to rest
+    assert not steep.monotonic_climb and steep.initial_guess == "interpolate"
+    mono = steep_elevation(monotonic=True)
+    assert np.all(mono.box_lower[:2] == steep.box_lower[:2]) and np.all(mono.box_upper[:2] == -mono.box_lower[:2])
+    assert mono.box_upper[2] == np.inf
+    # monotonic climb from rest, ending at z = 5 m in a steady climb (x, y, velocity free)
+    assert mono.monotonic_climb and mono.initial_guess == "tail_first"
+    assert mono.goal.height == 5.0 and mono.goal.position is None and mono.goal.linear_velocity is None
+    assert mono.goal.trim and np.all(mono.goal.angular_velocity == 0.0)
+    assert mono.goal.tangent_mask()[2] and not mono.goal.tangent_mask()[:2].any()
+    np.testing.assert_allclose(mono.x0[9:], 0.0)  # from rest
+    with pytest.raises(ValueError, match="goal.height"):
+        Goal(position=(0.0, 0.0, 1.0), height=1.0)
+    with pytest.raises(ValueError, match="initial_guess"):
+        mono.replace(initial_guess="straight")
+    toml = maneuver_from_dict({"name": "up", "goal": {"height": 2.0, "trim": False}, "target": [0.0, 0.0, 2.0],
+                               "initial_guess": "tail_first",
+                               "monotonic_climb": True})
+    assert toml.goal.height == 2.0 and toml.initial_guess == "tail_first" and toml.monotonic_climb
+    with pytest.raises(ValueError, match="unknown field"):
+        maneuver_from_dict({"name": "up", "start": {"height": 2.0}})
 
 
 def test_goal_tangent_mask():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl.cli import main
-from deepleng_ctrl.maneuvers import ManeuverLimits, concatenate_quarters, load_maneuver
+from deepleng_ctrl.maneuvers import ManeuverLimits, concatenate_quarters, load_maneuver, steep_elevation
 from deepleng_ctrl.planner import (
     Planner,
     PlanningError,
@@ -68,6 +68,9 @@ def plans(vehicle):
     for name in ("pole_balancing", "quarter_helix", "steep_elevation"):
         for scheme in ("implicit_euler", "trapezoidal"):
             out[name, scheme] = plan(vehicle, name, knots=KNOTS, scheme=scheme, replay_dt=5e-3)
+    for scheme in ("implicit_euler", "trapezoidal"):
+        out["steep_monotonic", scheme] = plan(vehicle, steep_elevation(monotonic=True), knots=KNOTS, scheme=scheme,
+                                              replay_dt=5e-3)
     return out
 
 
@@ -113,6 +116,48 @@ def test_steep_elevation(vehicle, plans, scheme):
     np.testing.assert_allclose(traj.x[-1, 7:], 0.0, atol=1e-8)  # at rest, thruster centred
     assert rep["goal_error"]["orientation"] < 1e-8
     assert traj.x[:, 2].min() > -0.05 and traj.x[:, 2].max() > 0.5 * man.goal.position[2]
+    # not monotonic: it overshoots the goal height and sinks back (why monotonic=True exists)
+    assert traj.x[:, 2].max() > man.goal.position[2] + 0.05 and np.diff(traj.x[:, 2]).min() < -1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scheme", ["implicit_euler", "trapezoidal"])
+def test_steep_elevation_monotonic(vehicle, plans, scheme):
+    traj = plans["steep_monotonic", scheme]
+    man = steep_elevation(monotonic=True).replace(knots=KNOTS, scheme=scheme)
+    rep = _check_plan(vehicle, traj, man, scheme)
+    assert np.all(traj.x[:, :2] >= man.box_lower[:2] - 1e-6) and np.all(traj.x[:, :2] <= man.box_upper[:2] + 1e-6)
+    assert rep["bound_violation"]["box"] <= TOL
+    # monotonic: z non-decreasing at every knot (up to IPOPT's constraint tolerance 1e-9)
+    dz = np.diff(traj.x[:, 2])
+    assert dz.min() >= -1e-8, dz.min()
+    assert rep["bound_violation"]["monotonic_climb"] <= 1e-8
+    assert traj.x[-1, 2] == pytest.approx(man.goal.height, abs=1e-8) and rep["goal_error"]["height"] < 1e-8
+    # tail-first: the hull ends pitched nose-down, moving backwards (body -x) and upwards
+    # under reverse thrust, with the stern force up (f sin(phi) < 0 -> hull-z force -f sin(phi) > 0)
+    assert float(elevation(traj.x[-1, 3:7])) < -math.radians(20.0)
+    assert traj.x[-1, 9] < -0.3 and traj.u[-1, 0] < 0.0 and traj.u[-1, 0] * math.sin(traj.x[-1, 8]) < 0.0
+    assert (traj.x[-1, 2] - traj.x[-2, 2]) / (traj.t[1] - traj.t[0]) > 0.3  # still climbing: a steady climb
+    np.testing.assert_allclose(traj.x[-1, 12:15], 0.0, atol=1e-8)
+    # planar: no sideways motion, no yaw
+    assert np.abs(traj.x[:, 1]).max() < 1e-6 and np.abs(traj.x[:, 7]).max() < 1e-6
+
+
+@pytest.mark.parametrize("scheme", ["trapezoidal", "implicit_euler"])
+def test_steep_elevation_with_tracker_margins(vehicle, scheme):
+    """The comparison app plans with 0.75 of the thrust and 0.9 of the thruster angles and
+    rates: the monotonic climb must solve with those limits too."""
+    man = steep_elevation(monotonic=True)  # default 40 knots
+    full = vehicle.limits
+    man = man.replace(limits=ManeuverLimits(thrust=np.asarray(full.thrust) * 0.75, angle_lower=full.angle_lower * 0.9,
+                                            angle_upper=full.angle_upper * 0.9, rate=full.rate * 0.9),
+                      scheme=scheme)
+    traj = plan(vehicle, man, replay_dt=None)
+    rep = _check_plan(vehicle, traj, man, scheme)
+    assert np.diff(traj.x[:, 2]).min() >= -1e-8
+    assert np.abs(traj.x[:, :2]).max() <= 3.0 + 1e-6 and rep["bound_violation"]["box"] <= TOL
+    assert np.abs(traj.u[:, 0]).max() <= 52.5 + 1e-6
+    assert traj.x[-1, 2] == pytest.approx(5.0, abs=1e-8)
 
 
 def test_trim_input_recovers_cruise(vehicle):
