@@ -105,7 +105,7 @@ __all__ = [
 ]
 
 RESULTS_FORMAT = "deepleng_ctrl.compare"
-DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation")
+DEFAULT_MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation", "steep_elevation_rest")
 DEFAULT_CONTROLLERS = ("open_loop", "tvlqr", "mpc")
 DEFAULT_SCENARIOS = ("nominal", "mismatch", "current", "noise", "combined")
 DEFAULT_PLAN_MARGIN = 0.9

@@ -21,11 +21,13 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     A 90 deg left turn (heading +x to +y) of radius 10 m with a 3 m descent, from and to
     straight level cruise at 1 m/s, so that quarters concatenate (:func:`concatenate_quarters`).
 ``steep_elevation``
-    A 5 m climb from rest with the hull origin kept inside a +-3 m box in x and y (the
-    hull is 3 m long).  Default: rest to rest (overshoots about 0.5 m and sinks back).
-    ``steep_elevation(monotonic=True)``: z never decreases from knot to knot, ending at
-    z = 5 m in a steady tail-first climb (stern up, reverse thrust; see
-    :func:`steep_elevation` for why tail-first and why it is not yet the default).
+    A monotonic 5 m climb from rest (z never decreases from knot to knot) with the hull
+    origin kept inside a +-3 m box in x and y (the hull is 3 m long), ending at z = 5 m in a
+    steady tail-first climb (stern up, reverse thrust; see :func:`steep_elevation` for why
+    tail-first).
+``steep_elevation_rest``
+    The same climb rest to rest, not monotonic (it overshoots about 0.5 m and sinks back):
+    far easier to track under model mismatch (see :func:`steep_elevation`).
 
 TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
 -------------------------------------------------------------------------------------------
@@ -97,6 +99,7 @@ __all__ = [
     "pole_balancing",
     "quarter_helix",
     "steep_elevation",
+    "steep_elevation_rest",
 ]
 
 SCHEMES = ("implicit_euler", "trapezoidal")
@@ -482,7 +485,7 @@ def quarter_helix(*, speed: float = 1.0, radius: float = 10.0, depth_change: flo
 
 
 def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int = 40,
-                    monotonic: bool = False) -> Maneuver:
+                    monotonic: bool = True) -> Maneuver:
     """Climb ``height`` [m] from rest with the hull origin inside ``|x|, |y| <= half_width``
     [m] at every knot.
 
@@ -493,14 +496,14 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     angles free), which :class:`~deepleng_ctrl.trajectory.Trajectory` continues after its
     end (the continued trim leaves the box: the plan ends at its edge, moving outwards).
 
-    ``monotonic=False`` (default, for now): rest to rest, level hull at rest at
-    ``(0, 0, height)``; it overshoots the goal height by about 0.5 m and sinks back.  It is
-    still the default because the trackers cope far better with it: TVLQR from the
-    ``offset`` start of ``tests/test_sim.py`` (0.2 m, 0.03-0.05 rad) ends 0.02 m off this
-    reference but 0.40 m off the monotonic one (0.29-0.45 m over the variants tried),
-    because the monotonic climb needs nearly all of the thruster's pitch moment the whole
-    way up (phi on the planned 27 deg bound from 3.5 s to 10.5 s of 12.2 s with the
-    trackers' margins), so a lag in pitch is never made up.
+    ``monotonic=False`` (the built-in ``steep_elevation_rest``): rest to rest, level hull at
+    rest at ``(0, 0, height)``; it overshoots the goal height by about 0.5 m and sinks back.
+    The trackers cope far better with it: TVLQR from the ``offset`` start of
+    ``tests/test_sim.py`` (0.2 m, 0.03-0.05 rad) ends 0.02 m off this reference but 0.40 m
+    off the monotonic one (0.29-0.45 m over the variants tried), because the monotonic
+    climb needs nearly all of the thruster's pitch moment the whole way up (phi on the
+    planned 27 deg bound from 3.5 s to 10.5 s of 12.2 s with the trackers' margins), so a
+    lag in pitch is never made up.
 
     Why tail-first: the only force the vehicle can steer is the thrust at the pivot 1.325 m
     behind the hull origin, direction ``(cos phi cos psi, cos phi sin psi, -sin phi)`` in
@@ -530,7 +533,7 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     """
     if not monotonic:
         return Maneuver(
-            name="steep_elevation",
+            name="steep_elevation_rest",
             description=f"rest-to-rest climb of {height} m inside a +-{half_width} m x-y box (not monotonic)",
             x0=_level_state(),
             goal=Goal(position=(0.0, 0.0, height), quaternion=(0.0, 0.0, 0.0, 1.0), thruster=(0.0, 0.0),
@@ -566,10 +569,16 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     )
 
 
+def steep_elevation_rest(**kwargs) -> Maneuver:
+    """The rest-to-rest (not monotonic) climb: ``steep_elevation(monotonic=False, ...)``."""
+    return steep_elevation(monotonic=False, **kwargs)
+
+
 BUILTIN_MANEUVERS = {
     "pole_balancing": pole_balancing,
     "quarter_helix": quarter_helix,
     "steep_elevation": steep_elevation,
+    "steep_elevation_rest": steep_elevation_rest,
 }
 
 

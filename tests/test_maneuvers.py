@@ -48,11 +48,12 @@ def test_builtins_are_consistent():
     np.testing.assert_allclose(helix.goal.linear_velocity, helix.x0[9:12])
     np.testing.assert_allclose(quat_to_rpy(helix.goal.quaternion), [0.0, 0.0, math.pi / 2], atol=1e-12)
     assert helix.goal.position[0] > 0 and helix.goal.position[1] > 0 and helix.goal.position[2] < 0
-    steep = load_maneuver("steep_elevation")  # the rest-to-rest default (not monotonic)
+    steep = load_maneuver("steep_elevation_rest")  # rest to rest (not monotonic)
     assert steep.box_lower is not None and np.all(np.abs(steep.box_lower[:2]) <= 3.0)
     assert steep.goal.position[2] == 5.0 and np.all(steep.goal.linear_velocity == 0.0)  # rest to rest
     assert not steep.monotonic_climb and steep.initial_guess == "interpolate"
-    mono = steep_elevation(monotonic=True)
+    mono = load_maneuver("steep_elevation")
+    assert mono.name == "steep_elevation" and steep.name == "steep_elevation_rest"
     assert np.all(mono.box_lower[:2] == steep.box_lower[:2]) and np.all(mono.box_upper[:2] == -mono.box_lower[:2])
     assert mono.box_upper[2] == np.inf
     # monotonic climb from rest, ending at z = 5 m in a steady climb (x, y, velocity free)

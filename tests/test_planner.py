@@ -65,11 +65,11 @@ def _check_plan(vehicle, traj, man, scheme):
 @pytest.fixture(scope="module")
 def plans(vehicle):
     out = {}
-    for name in ("pole_balancing", "quarter_helix", "steep_elevation"):
+    for name in ("pole_balancing", "quarter_helix", "steep_elevation_rest"):
         for scheme in ("implicit_euler", "trapezoidal"):
             out[name, scheme] = plan(vehicle, name, knots=KNOTS, scheme=scheme, replay_dt=5e-3)
     for scheme in ("implicit_euler", "trapezoidal"):
-        out["steep_monotonic", scheme] = plan(vehicle, steep_elevation(monotonic=True), knots=KNOTS, scheme=scheme,
+        out["steep_monotonic", scheme] = plan(vehicle, "steep_elevation", knots=KNOTS, scheme=scheme,
                                               replay_dt=5e-3)
     return out
 
@@ -106,9 +106,9 @@ def test_quarter_helix(vehicle, plans, scheme):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("scheme", ["implicit_euler", "trapezoidal"])
-def test_steep_elevation(vehicle, plans, scheme):
-    traj = plans["steep_elevation", scheme]
-    man = load_maneuver("steep_elevation")
+def test_steep_elevation_rest(vehicle, plans, scheme):
+    traj = plans["steep_elevation_rest", scheme]
+    man = load_maneuver("steep_elevation_rest")
     rep = _check_plan(vehicle, traj, man, scheme)
     assert np.all(traj.x[:, :2] >= man.box_lower[:2] - 1e-6) and np.all(traj.x[:, :2] <= man.box_upper[:2] + 1e-6)
     assert rep["bound_violation"]["box"] <= TOL
@@ -207,7 +207,7 @@ def test_warm_start_and_reuse_without_rebuild(vehicle):
 
 def test_planner_rejects_other_structure(vehicle):
     planner = Planner(vehicle, 10, "implicit_euler", goal_orientation=True)
-    steep = load_maneuver("steep_elevation").replace(knots=10, monotonic_climb=True)
+    steep = load_maneuver("steep_elevation_rest").replace(knots=10, monotonic_climb=True)
     with pytest.raises(ValueError, match="constraint structure"):
         planner.solve(steep)
     with pytest.raises(ValueError, match="scheme"):
