@@ -7,8 +7,8 @@ free-flyer coordinates, Pinocchio's multibody terms on all eight)::
 
 * ``M_RB``, ``C_RB v``, the weight ``g_w`` of every body: Pinocchio.
 * ``h``: :func:`deepleng_ctrl.hydro.hydro_force` (added-mass Coriolis with Munk moments,
-  damping, buoyancy, current) acts on the hull as an external wrench ``-h`` in hull axes
-  (the root joint's local frame); the thrust ``f e_x`` is an external force fixed in the
+  damping, buoyancy, current) acts on the hull as the wrench ``-h`` in hull axes, i.e. the
+  generalized force of the free-flyer coordinates; the thrust ``f e_x`` is an external force fixed in the
   thruster frame, so its direction moves with the joints; ``tau_j`` act on the joints.
 * ``M_A`` sits inside the mass matrix, never applied as a force computed from an estimated
   acceleration.
@@ -23,7 +23,7 @@ Two implementations of the same equation:
   block, sparse Cholesky; derivatives from ``computeRNEADerivatives`` at the solution.
 
 Linearization, both paths: ``a = a(q, v, u, w(q, v))`` with the hull wrench ``w = -h``
-held in the local frame by Pinocchio's derivatives, plus the chain rule through
+held fixed by Pinocchio's derivatives, plus the chain rule through
 :func:`deepleng_ctrl.hydro.hydro_force_derivatives`:
 ``da/dx += M^-1[:, :6] (-dh/dx)``.  All in the tangent chart of ``pinocchio.integrate``;
 no finite differences.
@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from .hydro import hydro_force, hydro_force_derivatives
+from .hydro import hydro_force_derivatives, hydro_force_terms
 from .rotations import skew
 
 __all__ = ["prepare", "mass_matrix", "acceleration", "linearize", "acceleration_general",
@@ -48,7 +48,9 @@ def prepare(vehicle) -> None:
     for _ in range(model.njoints):
         fext.append(pin.Force.Zero())
     vehicle._fext = fext
-    vehicle._tau = np.zeros(model.nv)
+    a_template = np.zeros((2 * model.nv, 2 * model.nv))
+    a_template[:model.nv, model.nv:] = np.eye(model.nv)
+    vehicle._a_template = a_template
     vehicle._zero_v = np.zeros(model.nv)
     ma = vehicle.hydro.added_mass
     if np.array_equal(ma, np.diag(np.diag(ma))):
@@ -61,12 +63,14 @@ def prepare(vehicle) -> None:
         vehicle._am = None
 
 
-def _external_forces(vehicle, h: np.ndarray, f: float):
+def _forces(vehicle, q, v, u, current):
+    """Generalized input (8,) and external forces for Pinocchio: the hull wrench ``-h`` in
+    hull axes is the root joint's generalized force (its motion subspace is the identity in
+    the local frame), the thrust an external force fixed in the thruster frame."""
+    h0, h1, h2, h3, h4, h5 = hydro_force_terms(vehicle.hydro, q[3:7], v[:6], current)
     fext = vehicle._fext
-    fext[1] = pin.Force(-h)  # the root joint's local frame is the hull frame
-    fext[vehicle._thrust_joint] = vehicle._thrust_unit * f
-    tau = vehicle._tau
-    return fext, tau
+    fext[vehicle._thrust_joint] = vehicle._thrust_unit * float(u[0])
+    return np.array((-h0, -h1, -h2, -h3, -h4, -h5, u[1], u[2])), fext
 
 
 def mass_matrix(vehicle, q: np.ndarray) -> np.ndarray:
@@ -80,10 +84,7 @@ def acceleration(vehicle, q: np.ndarray, v: np.ndarray, u: np.ndarray, current=N
     """Generalized acceleration (8,); inputs are assumed validated (see ``Vehicle``)."""
     if vehicle._am is None:
         return acceleration_general(vehicle, q, v, u, current)
-    h = hydro_force(vehicle.hydro, q[3:7], v[:6], current)
-    fext, tau = _external_forces(vehicle, h, float(u[0]))
-    tau[6] = u[1]
-    tau[7] = u[2]
+    tau, fext = _forces(vehicle, q, v, u, current)
     model, data = vehicle._am
     return pin.aba(model, data, q, v, tau, fext)
 
@@ -94,15 +95,11 @@ def linearize(vehicle, x: np.ndarray, u: np.ndarray, current=None):
         return linearize_general(vehicle, x, u, current)
     nv = vehicle.nv
     q, v = x[:vehicle.nq], x[vehicle.nq:]
-    h = hydro_force(vehicle.hydro, q[3:7], v[:6], current)
-    fext, tau = _external_forces(vehicle, h, float(u[0]))
-    tau[6] = u[1]
-    tau[7] = u[2]
+    tau, fext = _forces(vehicle, q, v, u, current)
     model, data = vehicle._am
     ddq_dq, ddq_dv, minv = pin.computeABADerivatives(model, data, q, v, tau, fext)
     dh_dtheta, dh_dnu = hydro_force_derivatives(vehicle.hydro, q[3:7], v[:6], current)
-    a_mat = np.zeros((2 * nv, 2 * nv))
-    a_mat[:nv, nv:] = np.eye(nv)
+    a_mat = vehicle._a_template.copy()  # zeros with the identity block d(q_dot)/d(dv)
     a_mat[nv:, :nv] = ddq_dq
     a_mat[nv:, nv:] = ddq_dv
     m6 = minv[:, :6]
@@ -125,12 +122,8 @@ def _factor_mass_matrix(vehicle, q: np.ndarray) -> None:
 
 def _bias(vehicle, q, v, u, current):
     """``ID(q, v, a, u) - M a`` (8,): everything but the inertial term."""
-    h = hydro_force(vehicle.hydro, q[3:7], v[:6], current)
-    fext, _ = _external_forces(vehicle, h, float(u[0]))
-    b = pin.rnea(vehicle.model, vehicle.data, q, v, vehicle._zero_v, fext)
-    b[6] -= u[1]
-    b[7] -= u[2]
-    return b
+    tau, fext = _forces(vehicle, q, v, u, current)
+    return pin.rnea(vehicle.model, vehicle.data, q, v, vehicle._zero_v, fext) - tau
 
 
 def acceleration_general(vehicle, q, v, u, current=None) -> np.ndarray:

@@ -38,7 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 
-__all__ = ["HydroParams", "hydro_force", "hydro_force_derivatives", "rotate_to_body", "smooth_abs"]
+__all__ = ["HydroParams", "hydro_force", "hydro_force_terms", "hydro_force_derivatives", "rotate_to_body", "smooth_abs"]
 
 
 def _as_matrix6(value, name: str, *, require_psd: bool) -> np.ndarray:
@@ -180,6 +180,12 @@ def hydro_force(params: HydroParams, quat, nu, current=None) -> np.ndarray:
     (6,) generalized force on the LEFT-hand side of the equations of motion (so the fluid
     pushes the hull with ``-h``), in body axes about the hull origin.
     """
+    return np.array(hydro_force_terms(params, quat, nu, current))
+
+
+def hydro_force_terms(params: HydroParams, quat, nu, current=None) -> tuple:
+    """:func:`hydro_force` as a tuple of six floats (the dynamics' hot path builds its own
+    arrays from them)."""
     quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
     n0, n1, n2, n3, n4, n5 = nu.tolist() if isinstance(nu, np.ndarray) else nu
     diag = params._diagonal
@@ -221,15 +227,14 @@ def hydro_force(params: HydroParams, quat, nu, current=None) -> np.ndarray:
     rx, ry, rz = params._r_b
     # C_A(nu_r) nu_r = (w_r x p1, v_r x p1 + w_r x p2) (w_r = w), damping, -M_A nu_c_dot,
     # then -(f_B, r_B x f_B)
-    h = np.array([
+    return (
         n4 * p2 - n5 * p1 + d0 + q0 * a0 * n0 - m0 - fx,
         n5 * p0 - n3 * p2 + d1 + q1 * a1 * n1 - m1 - fy,
         n3 * p1 - n4 * p0 + d2 + q2 * a2 * n2 - m2 - fz,
         n1 * p2 - n2 * p1 + n4 * p5 - n5 * p4 + d3 + q3 * a3 * n3 - m3 - (ry * fz - rz * fy),
         n2 * p0 - n0 * p2 + n5 * p3 - n3 * p5 + d4 + q4 * a4 * n4 - m4 - (rz * fx - rx * fz),
         n0 * p1 - n1 * p0 + n3 * p4 - n4 * p3 + d5 + q5 * a5 * n5 - m5 - (rx * fy - ry * fx),
-    ])
-    return h
+    )
 
 
 def hydro_force_derivatives(params: HydroParams, quat, nu, current=None):
