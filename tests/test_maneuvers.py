@@ -19,7 +19,6 @@ from deepleng_ctrl.maneuvers import (
     cruise_trim,
     load_maneuver,
     maneuver_from_dict,
-    steep_elevation,
 )
 from deepleng_ctrl.rotations import elevation, quat_to_rpy, rpy_to_quat
 from deepleng_ctrl.trajectory import Trajectory
