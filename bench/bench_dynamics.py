@@ -17,7 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from bench.common import machine_info, print_table, time_call, write_results
-from deepleng_ctrl import load_vehicle
+from deepleng_ctrl import dynamics, load_vehicle
 
 
 def fd_linearize(vehicle, x, u, current, h=1e-6):
@@ -59,6 +59,8 @@ def main(argv=None) -> int:
         "pinocchio.computeABADerivatives": time_call(lambda: pin.computeABADerivatives(model, data, q, v, tau),
                                                      number=n, repeats=r),
         "Vehicle.acceleration": time_call(lambda: vehicle.acceleration(q, v, u, current), number=n, repeats=r),
+        "dynamics.acceleration (no input checks; the simulator's hot path)":
+            time_call(lambda: dynamics.acceleration(vehicle, q, v, u, current), number=n, repeats=r),
         "Vehicle.dynamics": time_call(lambda: vehicle.dynamics(x, u, current), number=n, repeats=r),
         "Vehicle.linearize": time_call(lambda: vehicle.linearize(x, u, current), number=n // 4, repeats=r),
         "central-difference linearize": time_call(lambda: fd_linearize(vehicle, x, u, current),

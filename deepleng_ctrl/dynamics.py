@@ -68,9 +68,10 @@ def _forces(vehicle, q, v, u, current):
     hull axes is the root joint's generalized force (its motion subspace is the identity in
     the local frame), the thrust an external force fixed in the thruster frame."""
     h0, h1, h2, h3, h4, h5 = hydro_force_terms(vehicle.hydro, q[3:7], v[:6], current)
+    f, tau_psi, tau_phi = u.tolist()
     fext = vehicle._fext
-    fext[vehicle._thrust_joint] = vehicle._thrust_unit * float(u[0])
-    return np.array((-h0, -h1, -h2, -h3, -h4, -h5, u[1], u[2])), fext
+    fext[vehicle._thrust_joint] = vehicle._thrust_unit * f
+    return np.array((-h0, -h1, -h2, -h3, -h4, -h5, tau_psi, tau_phi)), fext
 
 
 def mass_matrix(vehicle, q: np.ndarray) -> np.ndarray:

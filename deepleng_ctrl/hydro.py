@@ -115,6 +115,7 @@ class HydroParams:
         object.__setattr__(self, "_ma_dlin_c", ma_dlin_c)
         object.__setattr__(self, "_ma3", np.ascontiguousarray(self.added_mass[:, :3]))
         object.__setattr__(self, "_dquad", tuple(self.quadratic_damping.tolist()))
+        object.__setattr__(self, "_buoyancy", self.fluid_density * self.gravity * self.volume)
         is_diag = all(np.array_equal(m, np.diag(np.diag(m))) for m in (self.added_mass, self.linear_damping))
         object.__setattr__(self, "_diagonal", tuple(np.diag(self.added_mass).tolist() + np.diag(
             self.linear_damping).tolist()) if is_diag else None)
@@ -186,8 +187,10 @@ def hydro_force(params: HydroParams, quat, nu, current=None) -> np.ndarray:
 def hydro_force_terms(params: HydroParams, quat, nu, current=None) -> tuple:
     """:func:`hydro_force` as a tuple of six floats (the dynamics' hot path builds its own
     arrays from them)."""
-    quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
+    qx, qy, qz, qw = quat.tolist() if isinstance(quat, np.ndarray) else quat
     n0, n1, n2, n3, n4, n5 = nu.tolist() if isinstance(nu, np.ndarray) else nu
+    # world up in body axes, R^T e_z (inlined: this is the hot path of every dynamics call)
+    bx, by, bz = 2.0 * (qx * qz - qy * qw), 2.0 * (qy * qz + qx * qw), 1.0 - 2.0 * (qx * qx + qy * qy)
     diag = params._diagonal
     if diag is not None:
         # diagonal M_A and D_lin (the default vehicle): all in floats, no matvec
@@ -195,7 +198,7 @@ def hydro_force_terms(params: HydroParams, quat, nu, current=None) -> tuple:
         if current is None:
             m0 = m1 = m2 = m3 = m4 = m5 = 0.0
         else:
-            c0, c1, c2 = rotate_to_body(quat, current)
+            c0, c1, c2 = rotate_to_body((qx, qy, qz, qw), current)
             n0, n1, n2 = n0 - c0, n1 - c1, n2 - c2
             # M_A nu_c_dot with nu_c_dot = (v_cb x w, 0)
             m0, m1, m2 = ma0 * (c1 * n5 - c2 * n4), ma1 * (c2 * n3 - c0 * n5), ma2 * (c0 * n4 - c1 * n3)
@@ -208,7 +211,7 @@ def hydro_force_terms(params: HydroParams, quat, nu, current=None) -> tuple:
             [n0, n1, n2, n3, n4, n5])).tolist()
         m0 = m1 = m2 = m3 = m4 = m5 = 0.0
     else:
-        c0, c1, c2 = rotate_to_body(quat, current)
+        c0, c1, c2 = rotate_to_body((qx, qy, qz, qw), current)
         n0, n1, n2 = n0 - c0, n1 - c1, n2 - c2
         # nu_c_dot = (v_cb x w, 0); one matvec gives M_A nu_r, D_lin nu_r and M_A nu_c_dot
         p0, p1, p2, p3, p4, p5, d0, d1, d2, d3, d4, d5, m0, m1, m2, m3, m4, m5 = (params._ma_dlin_c @ np.array(
@@ -221,8 +224,7 @@ def hydro_force_terms(params: HydroParams, quat, nu, current=None) -> tuple:
         a0, a1, a2 = math.sqrt(n0 * n0 + e2), math.sqrt(n1 * n1 + e2), math.sqrt(n2 * n2 + e2)
         a3, a4, a5 = math.sqrt(n3 * n3 + e2), math.sqrt(n4 * n4 + e2), math.sqrt(n5 * n5 + e2)
     q0, q1, q2, q3, q4, q5 = params._dquad
-    bx, by, bz = _body_up(quat)
-    bb = params.buoyancy
+    bb = params._buoyancy
     fx, fy, fz = bb * bx, bb * by, bb * bz
     rx, ry, rz = params._r_b
     # C_A(nu_r) nu_r = (w_r x p1, v_r x p1 + w_r x p2) (w_r = w), damping, -M_A nu_c_dot,

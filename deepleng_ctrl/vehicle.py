@@ -58,7 +58,8 @@ QUAT_TOL = 1e-6  # accepted deviation of |quaternion| from 1
 
 def _check_unit_quaternion(q: np.ndarray, name: str) -> None:
     """``q[3:7]`` (of a configuration or a state) must be a unit quaternion (x, y, z, w)."""
-    n = math.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5] + q[6] * q[6])
+    x, y, z, w = q[3:7].tolist()  # float arithmetic: numpy scalars cost ~0.1 us per operation
+    n = math.sqrt(x * x + y * y + z * z + w * w)
     if abs(n - 1.0) > QUAT_TOL:
         raise ValueError(f"{name}[3:7] (quaternion x, y, z, w) must have unit norm, got norm {n:.9g}; "
                          "normalize it first")
@@ -431,7 +432,10 @@ class Vehicle:
         the state by ``h`` to first order."""
         x = self.check_x(x)
         a = _dyn.acceleration(self, x[:self.nq], x[self.nq:], self.check_u(u), self.check_current(current))
-        return np.concatenate([x[self.nq:], a])
+        out = np.empty(self.ndx)
+        out[:self.nv] = x[self.nq:]
+        out[self.nv:] = a
+        return out
 
     def linearize(self, x, u, current=None):
         """Exact Jacobians ``A (16, 16)``, ``B (16, 3)`` of :meth:`dynamics` in the chart:
