@@ -148,10 +148,11 @@ def smooth_abs(x: np.ndarray, eps: float) -> np.ndarray:
 def rotate_to_body(quat, vec) -> tuple:
     """``R^T vec`` as a float 3-tuple, for a unit quaternion (x, y, z, w) of R_WB.
 
-    Plain float arithmetic: numpy costs about 1 us per call on 3-vectors, this about 0.5 us.
+    Plain float arithmetic: numpy costs about 1 us per operation on 3-vectors.
     """
-    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
-    vx, vy, vz = vec[0], vec[1], vec[2]
+    # plain floats: indexing a numpy array gives numpy scalars, ~10x slower per operation
+    x, y, z, w = quat.tolist() if isinstance(quat, np.ndarray) else quat
+    vx, vy, vz = vec.tolist() if isinstance(vec, np.ndarray) else vec
     # t = 2 (u x v) with u = -(x, y, z), the conjugate's vector part; R^T v = v + w t + u x t
     tx = 2.0 * (-y * vz + z * vy)
     ty = 2.0 * (-z * vx + x * vz)

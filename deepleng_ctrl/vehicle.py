@@ -427,11 +427,23 @@ class Vehicle:
         """Generalized acceleration ``v_dot`` (8,) with all hydrodynamic terms (Fossen eq. 10.7)."""
         return _dyn.acceleration(self, self.check_q(q), self.check_v(v), self.check_u(u), self.check_current(current))
 
+    def _check_xuc(self, x, u, current):
+        """:meth:`check_x`, :meth:`check_u`, :meth:`check_current` in one pass (one finiteness
+        test for all three); on any problem the individual checks raise their messages."""
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        c = None if current is None else np.asarray(current, dtype=float)
+        if (x.shape == (self.nx,) and u.shape == (self.nu,) and (c is None or c.shape == (3,))
+                and math.isfinite(x @ x + u @ u + (0.0 if c is None else c @ c))):
+            _check_unit_quaternion(x, "x")
+            return x, u, c
+        return self.check_x(x), self.check_u(u), self.check_current(current)
+
     def dynamics(self, x, u, current=None) -> np.ndarray:
         """Tangent-space state derivative (16,) ``[v; v_dot]``: ``integrate(x, h * f)`` advances
         the state by ``h`` to first order."""
-        x = self.check_x(x)
-        a = _dyn.acceleration(self, x[:self.nq], x[self.nq:], self.check_u(u), self.check_current(current))
+        x, u, current = self._check_xuc(x, u, current)
+        a = _dyn.acceleration(self, x[:self.nq], x[self.nq:], u, current)
         out = np.empty(self.ndx)
         out[:self.nv] = x[self.nq:]
         out[self.nv:] = a
@@ -440,8 +452,7 @@ class Vehicle:
     def linearize(self, x, u, current=None):
         """Exact Jacobians ``A (16, 16)``, ``B (16, 3)`` of :meth:`dynamics` in the chart:
         ``A[:, j] = d dynamics(integrate(x, e_j s), u) / ds`` at ``s = 0``."""
-        x = self.check_x(x)
-        return _dyn.linearize(self, x, self.check_u(u), self.check_current(current))
+        return _dyn.linearize(self, *self._check_xuc(x, u, current))
 
     def linearize_error(self, x, u, current=None):
         """Jacobians of the *error* dynamics along a solution through ``(x, u)``.
