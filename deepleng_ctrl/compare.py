@@ -31,6 +31,8 @@ files of the same name and leaves other files alone)::
     figures/<same stem>.png       position, orientation, thruster angles and thrust against
                                   the reference (paper Figures 6-8); by default for seed 0
     figures/errors__<maneuver>__<scenario>.png   position error of every controller, seed 0
+    playback/<same stem>.html     with --html: self-contained meshcat playback of the run
+                                  against its reference (deepleng_ctrl.viewer.Playback)
 
 ``results.json`` schema (format "deepleng_ctrl.compare", version 1)
 -------------------------------------------------------------------
@@ -54,11 +56,11 @@ controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s],
                     deepleng_ctrl.tvlqr.dlqr)
 skipped             list of ``{maneuver, controller, reason}`` (e.g. mpc not available)
 runs                list of ``{maneuver, controller, scenario, seed, status, message,
-                    success, realization, metrics, log, figure}`` (plus ``fallbacks``,
+                    success, realization, metrics, log, figure, playback}`` (plus ``fallbacks``,
                     the QP tracker's steps that fell back to TVLQR); ``metrics`` as in
                     deepleng_ctrl.sim (SI units, angles in rad), ``success`` = status ok
-                    and final position error <= goal_tolerance, ``log``/``figure``
-                    paths relative to the folder (figure null if not drawn)
+                    and final position error <= goal_tolerance, ``log``/``figure``/``playback``
+                    paths relative to the folder (figure, playback null if not written)
 summary             list of ``{maneuver, controller, scenario, runs, ok, diverged,
                     success_rate, final_position_error {median, mean, p95, max},
                     rms_position_error {median, max}, worst_attitude_error_deg {median,
@@ -350,7 +352,7 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
 # ---------------------------------------------------------------------------- the run
 def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
                    horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
-                   out: Path | None = None, overwrite: bool = False, figures: str = "first",
+                   out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
                    progress: bool = True, reference_info: dict | None = None) -> dict:
     """Run the comparison and return the ``results.json`` dictionary (module docstring).
 
@@ -376,6 +378,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
     if int(seeds) != seeds or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds}")
+    if html not in ("none", "first", "all"):
+        raise ValueError(f"html must be 'none', 'first' or 'all', got {html!r}")
     if figures not in ("none", "first", "all"):
         raise ValueError(f"figures must be 'none', 'first' or 'all', got {figures!r}")
     if not math.isfinite(settle) or settle < 0.0:
@@ -460,7 +464,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         rec = {"maneuver": man, "controller": c, "scenario": sc.name, "seed": int(seed), "status": res.status,
                "message": res.message, "realization": res.realization, "metrics": res.metrics,
                "success": res.status == "ok" and res.metrics["final_position_error"] <= goal_tolerance,
-               "log": None, "figure": None}
+               "log": None, "figure": None, "playback": None}
         if c == "mpc":
             rec["fallbacks"] = int(sum(bool(d.get("fallback")) for d in res.info))
         if out is not None:
@@ -471,6 +475,12 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                          f"{res.metrics['final_position_error']:.3f} m)")
                 plot(res.log, out / "figures" / f"{stem}.png", reference=ref, title=title, overwrite=overwrite)
                 rec["figure"] = f"figures/{stem}.png"
+            if html == "all" or (html == "first" and seed == 0):
+                from .viewer import Playback  # lazily: meshcat
+
+                (out / "playback").mkdir(exist_ok=True)
+                Playback(veh, ref, res.log).save_html(out / "playback" / f"{stem}.html", overwrite=overwrite)
+                rec["playback"] = f"playback/{stem}.html"
         if seed == 0:
             first_logs.setdefault((man, sc.name), {})[c] = res.log
         results["runs"].append(rec)
@@ -514,6 +524,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default 0.002)")
     p.add_argument("--settle", type=float, default=0.0, help="simulate this long after the reference ends [s]")
     p.add_argument("--goal-tolerance", type=float, default=0.5, help="success radius [m] (default 0.5)")
+    p.add_argument("--html", choices=("none", "first", "all"), default="none",
+                   help="self-contained meshcat playback page per run: none (default), first (seed 0) or all "
+                        "(about 1.5 MB each)")
     p.add_argument("--figures", choices=("none", "first", "all"), default="first",
                    help="per-run figures: none, first (seed 0, default) or all")
     p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
@@ -576,7 +589,7 @@ def run(args) -> int:
     results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,
                              horizon=args.horizon, step=args.step, settle=args.settle,
                              goal_tolerance=args.goal_tolerance, out=out, overwrite=args.force,
-                             figures=args.figures, progress=not args.quiet, reference_info=info)
+                             figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info)
     results["wall_time"] = time.perf_counter() - t0
     results["skipped"] = failed + results["skipped"]
     table = format_table(results["summary"])

@@ -45,7 +45,8 @@ def register(subparsers) -> None:
     add_arguments(p)
     p.set_defaults(func=run, out="deepleng_out", scenarios=",".join(DEFAULT_RUN_SCENARIOS),
                    seeds=DEFAULT_RUN_SEEDS)
-    p.add_argument("--no-html", action="store_true", help="skip the HTML playback pages")
+    p.add_argument("--no-html", action="store_true",
+                   help="skip the curated HTML playback pages (TVLQR and QP tracker, nominal and combined, seed 0)")
 
 
 def _drift_summary(vehicle) -> str:
@@ -163,7 +164,9 @@ def run(args: argparse.Namespace) -> int:
 
         (out / "playback").mkdir(exist_ok=True)
         for rec in results["runs"]:
-            if (rec["seed"] == 0 and rec["controller"] in _PLAYBACK_CONTROLLERS
+            if rec.get("playback"):  # already written by the comparison (--html)
+                pages.append(rec["playback"])
+            elif (rec["seed"] == 0 and rec["controller"] in _PLAYBACK_CONTROLLERS
                     and rec["scenario"] in _PLAYBACK_SCENARIOS and rec["log"]):
                 log = Trajectory.load(out / rec["log"])
                 rel = f"playback/{rec['maneuver']}__{rec['controller']}__{rec['scenario']}.html"

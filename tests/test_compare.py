@@ -22,7 +22,7 @@ def traj_dir(tmp_path_factory):
 def test_compare_smoke_writes_results_and_refuses_overwrite(traj_dir, tmp_path, capsys):
     out = tmp_path / "cmp"
     argv = ["--maneuvers", "wiggle", "--trajectories", str(traj_dir), "--controllers", "open_loop,tvlqr",
-            "--scenarios", "nominal,noise", "--seeds", "2", "--out", str(out), "--quiet"]
+            "--scenarios", "nominal,noise", "--seeds", "2", "--html", "first", "--out", str(out), "--quiet"]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "wiggle" in printed and "tvlqr" in printed and "results.json" in printed
@@ -41,6 +41,9 @@ def test_compare_smoke_writes_results_and_refuses_overwrite(traj_dir, tmp_path, 
         assert (out / r["log"]).is_file()
     assert (out / by[("tvlqr", "noise", 0)]["figure"]).is_file()
     assert by[("tvlqr", "noise", 1)]["figure"] is None  # figures for seed 0 only by default
+    page = out / by[("tvlqr", "noise", 0)]["playback"]  # --html first: a playback page for seed 0
+    assert page.is_file() and page.read_text().lstrip().lower().startswith("<!doctype html")
+    assert by[("tvlqr", "noise", 1)]["playback"] is None
     assert (out / "figures" / "errors__wiggle__noise.png").is_file()
     assert (out / "trajectories" / "wiggle.npz").is_file() and (out / "table.txt").is_file()
     summ = {(s["controller"], s["scenario"]): s for s in res["summary"]}
