@@ -10,13 +10,12 @@ Usage (from the repository root): python -m bench.bench_dynamics [--out bench/re
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import numpy as np
 import pinocchio as pin
 
-from bench.common import machine_info, print_table, time_call, write_results
+from bench.common import machine_info, print_table, time_call, timing_parser, write_results
 from deepleng_ctrl import dynamics, load_vehicle
 
 
@@ -36,11 +35,7 @@ def fd_linearize(vehicle, x, u, current, h=1e-6):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="bench/results/dynamics.json")
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--number", type=int, default=2000)
-    args = parser.parse_args(argv)
+    args = timing_parser(__doc__, "dynamics").parse_args(argv)
 
     vehicle = load_vehicle()
     rng = np.random.default_rng(0)

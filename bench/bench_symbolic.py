@@ -11,14 +11,13 @@ Usage (from the repository root): python -m bench.bench_symbolic [--out bench/re
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
 
 import numpy as np
 
-from bench.common import machine_info, print_table, time_call, write_results
+from bench.common import machine_info, print_table, time_call, timing_parser, write_results
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.symbolic import SymbolicVehicle
 
@@ -26,11 +25,7 @@ KNOTS = 100
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="bench/results/symbolic.json")
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--number", type=int, default=2000)
-    args = parser.parse_args(argv)
+    args = timing_parser(__doc__, "symbolic").parse_args(argv)
 
     vehicle = load_vehicle()
     builds = []

@@ -13,7 +13,19 @@ from pathlib import Path
 
 from deepleng_ctrl.io import atomic_write_text
 
-__all__ = ["time_call", "machine_info", "write_results", "print_table"]
+__all__ = ["time_call", "machine_info", "write_results", "print_table", "timing_parser"]
+
+
+def timing_parser(doc: str, name: str):
+    """argparse parser with the options every call-timing benchmark takes
+    (``--out bench/results/<name>.json``, ``--repeats``, ``--number``)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument("--out", default=f"bench/results/{name}.json")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--number", type=int, default=2000)
+    return parser
 
 
 def time_call(fn, *, number: int = 1000, repeats: int = 7) -> dict:
