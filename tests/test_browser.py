@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 
@@ -52,20 +53,43 @@ def chromium():
     return exe
 
 
+# Headless chromium with --virtual-time-budget occasionally hangs without drawing (seen once in
+# about a dozen suite runs here): each attempt gets a timeout, the whole process group is
+# killed, and a fresh profile is tried again.  A screenshot normally takes 2-5 s.
+_ATTEMPTS, _ATTEMPT_TIMEOUT = 3, 60
+
+
+def _run_chromium(cmd: list, png) -> tuple[int, str]:
+    """Run one chromium screenshot command; returns (exit code, stderr)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=_ATTEMPT_TIMEOUT)
+        return proc.returncode, err
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        _, err = proc.communicate()
+        if os.path.exists(png):
+            os.unlink(png)
+        return None, err
+
+
 def screenshot(chromium, url: str, png, budget_ms: int = 3000) -> np.ndarray:
     """Render ``url`` headless and return the screenshot as an (H, W, 3) uint8 array."""
     from PIL import Image
 
-    with tempfile.TemporaryDirectory(prefix="deepleng-chromium-") as profile:
-        cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-               "--disable-background-networking", "--disable-component-update", "--disable-sync",
-               "--disable-extensions", "--enable-unsafe-swiftshader", "--use-gl=angle", "--use-angle=swiftshader",
-               "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", f"--user-data-dir={profile}",
-               f"--window-size={WIDTH},{HEIGHT}", "--hide-scrollbars", f"--virtual-time-budget={budget_ms}",
-               f"--screenshot={png}", url]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
-    assert os.path.isfile(png), (f"chromium wrote no screenshot (exit {proc.returncode}); stderr tail:\n"
-                                 f"{proc.stderr[-2000:]}")
+    for attempt in range(_ATTEMPTS):
+        with tempfile.TemporaryDirectory(prefix="deepleng-chromium-") as profile:
+            cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                   "--disable-extensions", "--enable-unsafe-swiftshader", "--use-gl=angle",
+                   "--use-angle=swiftshader", "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1",
+                   f"--user-data-dir={profile}", f"--window-size={WIDTH},{HEIGHT}", "--hide-scrollbars",
+                   f"--virtual-time-budget={budget_ms}", f"--screenshot={png}", url]
+            code, err = _run_chromium(cmd, png)
+        if code is not None:
+            break
+    assert code is not None, f"chromium hung {_ATTEMPTS} times ({_ATTEMPT_TIMEOUT} s each) on {url}"
+    assert os.path.isfile(png), f"chromium wrote no screenshot (exit {code}); stderr tail:\n{err[-2000:]}"
     img = np.asarray(Image.open(png).convert("RGB"))
     assert img.shape == (HEIGHT, WIDTH, 3), img.shape
     return img
