@@ -15,7 +15,7 @@ import sys
 import numpy as np
 import pinocchio as pin
 
-from bench.common import machine_info, print_table, time_call, timing_parser, write_results
+from bench.common import benchmark_point, machine_info, print_table, time_call, timing_parser, write_results
 from deepleng_ctrl import dynamics, load_vehicle
 
 
@@ -38,12 +38,7 @@ def main(argv=None) -> int:
     args = timing_parser(__doc__, "dynamics").parse_args(argv)
 
     vehicle = load_vehicle()
-    rng = np.random.default_rng(0)
-    x = vehicle.make_state(position=rng.normal(size=3), quaternion=rng.normal(size=4), thruster=(0.2, -0.1),
-                           linear_velocity=rng.normal(size=3), angular_velocity=0.5 * rng.normal(size=3),
-                           thruster_rates=(0.3, -0.2))
-    u = np.array([40.0, 0.5, -0.3])
-    current = np.array([0.1, -0.05, 0.0])
+    x, u, current, rng = benchmark_point(vehicle)
     q, v = x[:9], x[9:]
     tau = np.zeros(8)
     tau[6:] = u[1:]

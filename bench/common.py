@@ -13,7 +13,7 @@ from pathlib import Path
 
 from deepleng_ctrl.io import atomic_write_text
 
-__all__ = ["time_call", "machine_info", "write_results", "print_table", "timing_parser"]
+__all__ = ["time_call", "machine_info", "write_results", "print_table", "timing_parser", "benchmark_point"]
 
 
 def timing_parser(doc: str, name: str):
@@ -26,6 +26,18 @@ def timing_parser(doc: str, name: str):
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--number", type=int, default=2000)
     return parser
+
+
+def benchmark_point(vehicle, seed: int = 0):
+    """The seeded state, input and current the call-timing benchmarks evaluate at:
+    ``(x (17,), u (3,), current (3,), rng)`` (rotated hull, deflected and moving thruster)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    x = vehicle.make_state(position=rng.normal(size=3), quaternion=rng.normal(size=4), thruster=(0.2, -0.1),
+                           linear_velocity=rng.normal(size=3), angular_velocity=0.5 * rng.normal(size=3),
+                           thruster_rates=(0.3, -0.2))
+    return x, np.array([40.0, 0.5, -0.3]), np.array([0.1, -0.05, 0.0]), rng
 
 
 def time_call(fn, *, number: int = 1000, repeats: int = 7) -> dict:

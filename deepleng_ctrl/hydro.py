@@ -190,8 +190,7 @@ def hydro_force_terms(params: HydroParams, quat, nu, current=None) -> tuple:
     arrays from them)."""
     qx, qy, qz, qw = quat.tolist() if isinstance(quat, np.ndarray) else quat
     n0, n1, n2, n3, n4, n5 = nu.tolist() if isinstance(nu, np.ndarray) else nu
-    # world up in body axes, R^T e_z (inlined: this is the hot path of every dynamics call)
-    bx, by, bz = 2.0 * (qx * qz - qy * qw), 2.0 * (qy * qz + qx * qw), 1.0 - 2.0 * (qx * qx + qy * qy)
+    bx, by, bz = _body_up((qx, qy, qz, qw))
     diag = params._diagonal
     if diag is not None:
         # diagonal M_A and D_lin (the default vehicle): all in floats, no matvec

@@ -461,8 +461,8 @@ class Vehicle:
         ``u_ref``, ``e_dot = A e + B (u - u_ref)`` to first order.  This is :meth:`linearize`
         plus the transport of the SE(3) chart: the block ``A[:6, :6] = -ad(nu_ref)``.
         """
-        x = self.check_x(x)
-        a_mat, b_mat = _dyn.linearize(self, x, self.check_u(u), self.check_current(current))
+        x, u, current = self._check_xuc(x, u, current)
+        a_mat, b_mat = _dyn.linearize(self, x, u, current)
         a_mat[:6, :6] = -_dyn.se3_ad(x[self.nq:self.nq + 6])
         return a_mat, b_mat
 
