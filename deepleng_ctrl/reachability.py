@@ -1,0 +1,762 @@
+"""Reachability oracle: could ANY admissible input have brought the true plant to the goal in time?
+
+A Monte-Carlo run of ``deepleng compare`` misses when the vehicle ends more than the goal
+tolerance (0.5 m) away from the reference's final position at the reference's end time.
+That can be the controller's fault (it knows neither the mismatch nor the current) or
+physics: with +30 % drag and a 0.1 m/s current against the motion the thruster may simply
+not have the authority.  This module separates the two: it re-plans the maneuver on the
+*true* plant of that run with perfect knowledge and asks for the smallest final position
+error any input sequence within the actuator limits achieves.
+
+What is solved (:class:`ReachabilityNLP`, direct transcription exactly as in
+:mod:`deepleng_ctrl.planner`: inverse-dynamics residuals of the seed paper's eq. maneqn at
+every knot, the same implicit-Euler / trapezoidal integration on the SE(3) chart, the same
+scaling)::
+
+    min   |p_{N-1} - p_goal|^2 / E^2  +  rho * R(u, psi_dot, phi_dot)
+    s.t.  ID(q_k, v_k, a_k, u_k, v_c) = 0              every knot (true plant, true current)
+          x_{k+1} = integrate(x_k, h phi_k)             every interval, h = T / (N - 1) FIXED
+          f, tau_psi, tau_phi within the plant's input limits      (paper eq. ulimits)
+          psi, phi within the angle stops, |psi_dot|, |phi_dot| <= rate  (eqs. psi - phid)
+          x_0 = the run's start state
+
+with ``T`` the reference's duration, ``E = 0.1 m`` and ``R`` the planner's default input,
+input-rate and thruster-rate regularization (:class:`deepleng_ctrl.maneuvers.Weights`),
+weighted by ``rho = 1e-3`` so that it only selects among near-optimal plans (it biases the
+final error by well under a millimetre) and keeps IPOPT off the flat valleys of bang-bang
+inputs.  The final attitude, velocity and thruster state are free, and so are the start
+input and the final acceleration (the run starts from the reference's state, which is not
+a trim of the mismatched plant in a current).  No box and no monotonic-climb constraint:
+the closed-loop success criterion does not impose them either, so the oracle asks only
+what the *physics* allows.
+
+Why not :func:`deepleng_ctrl.planner.plan` for the soft goal: the planner's position cost
+``w_p / N sum_k |p_k - target|^2`` is an average over ALL knots, so it rewards hurrying
+towards the target, not ending at it; minimizing it is not the same as minimizing the final
+error.  The planner IS used for the hard-goal check (:func:`best_achievable` with
+``hard_goal=True``): final position fixed to the goal, everything else free, same plant,
+limits and fixed time step, warm-started from the best soft plan; IPOPT's status is
+reported (``Solve_Succeeded`` proves reachability; ``Infeasible_Problem_Detected`` is
+IPOPT's local certificate that it is not).
+
+Honesty about what the numbers mean
+-----------------------------------
+IPOPT finds a *local* optimum.  "reachable" (``min_error <= tolerance``) is a proof: a plan
+exists and it is checked with the numeric model (:func:`deepleng_ctrl.planner.validate`:
+dynamics defects, bounds, and an open-loop RK4 replay of the planned inputs on the true
+plant).  "unreachable" means the best plan found from the starts tried, with perfect
+knowledge of the plant, misses; a better local optimum may exist.  The starts tried are
+recorded: the reference itself (resampled at the knots, accelerations from the true plant),
+and, if that misses, the reference's path shifted against the current's drift (the
+vehicle has to fly ``-v_c t`` relative to the water to stay on the reference) and the
+first solution re-solved with twice the knots (finer input steps).  Neither disturbance
+nor noise beyond the constant current enters: a slowly varying (Ornstein-Uhlenbeck) current
+and state-estimate noise are reported as ignored.
+
+Diagnostics (to show *why* with numbers): the peak thrust used against the limit, the
+fraction of knots with the thrust, a thruster angle or an angle rate on its limit (within
+1 %), the reference's own peak thrust, and the open-loop final error (the reference's
+inputs replayed on the true plant).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from numbers import Integral, Real
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .io import atomic_write_text
+from .maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
+from .sim import SCENARIOS, Scenario, get_scenario
+from .trajectory import Trajectory
+
+__all__ = [
+    "DEFAULT_TOLERANCE",
+    "ERROR_SCALE",
+    "REGULARIZATION",
+    "RESULTS_FORMAT",
+    "ReachabilityNLP",
+    "add_arguments",
+    "best_achievable",
+    "format_table",
+    "main",
+    "plant_for",
+    "register",
+    "run",
+    "select_runs",
+]
+
+DEFAULT_TOLERANCE = 0.5  # [m], the comparison's goal tolerance
+ERROR_SCALE = 0.1  # E [m]: the final error enters the cost as (|e| / E)^2
+REGULARIZATION = 1e-3  # rho: weight of the planner's default regularization
+_ON_LIMIT = 0.01  # a knot is "on a limit" within 1 % of the limit's range
+
+_POS_SCALE = 5.0
+_NX, _NDX, _NQ, _NV, _NU = 17, 16, 9, 8, 3
+_NZ = _NX + _NU + _NV
+
+
+# ---------------------------------------------------------------------------- the plant
+def _limits_from_metadata(vehicle, reference: Trajectory):
+    """The plant's full actuator limits: ``metadata["plant_limits"]`` (a plan with margins),
+    else ``metadata["limits"]``, else the vehicle's (as ``deepleng compare`` does)."""
+    from .vehicle import VehicleLimits
+
+    lm = reference.metadata.get("plant_limits") or reference.metadata.get("limits")
+    if not lm:
+        return vehicle.limits, "vehicle"
+    try:
+        lim = VehicleLimits(thrust=tuple(float(t) for t in lm["thrust"]),
+                            angle_lower=np.asarray(lm["angle_lower"], float),
+                            angle_upper=np.asarray(lm["angle_upper"], float),
+                            rate=np.asarray(lm["rate"], float), torque=np.asarray(lm["torque"], float))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"reference metadata limits are malformed: {lm!r} ({exc})") from exc
+    return lim, "plant_limits" if reference.metadata.get("plant_limits") else "limits"
+
+
+def _check_inputs(vehicle, reference, scenario, seed):
+    from .vehicle import Vehicle
+
+    if not isinstance(vehicle, Vehicle):
+        raise ValueError(f"vehicle must be a deepleng_ctrl Vehicle, got {type(vehicle).__name__}")
+    if not isinstance(reference, Trajectory):
+        raise ValueError(f"reference must be a Trajectory, got {type(reference).__name__}")
+    if isinstance(scenario, str):
+        scenario = get_scenario(scenario)  # ValueError naming the unknown scenario
+    elif not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario must be a Scenario or a scenario name, got {type(scenario).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    sha = reference.metadata.get("vehicle_sha256")
+    if sha is not None and sha != vehicle.urdf_sha256:
+        raise ValueError(f"the reference was planned for another vehicle (vehicle_sha256 {str(sha)[:12]}... != "
+                         f"this vehicle's {vehicle.urdf_sha256[:12]}...)")
+    if reference.n < 3 or reference.duration <= 0.0:
+        raise ValueError(f"reference needs >= 3 knots and a positive duration, got {reference.n} knots, "
+                         f"{reference.duration} s")
+    return scenario, int(seed)
+
+
+def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=None):
+    """The true plant of one simulated run, built as :func:`deepleng_ctrl.sim.simulate` does.
+
+    Parameters
+    ----------
+    vehicle : nominal Vehicle.  reference : the run's reference Trajectory.
+    scenario : Scenario or name (:data:`deepleng_ctrl.sim.SCENARIOS`).  seed : run seed.
+    limits : VehicleLimits replacing the reference's plant limits (e.g. a hypothetical
+        weaker thruster), or None.
+
+    Returns
+    -------
+    dict with ``plant`` (Vehicle: ``Scenario.plant`` of the realization, with the full
+    plant limits), ``realization`` (``Scenario.realize(seed)``), ``current`` (3,) world
+    [m/s] (the constant part), ``x0`` (17,) the run's start state, ``limits``
+    (VehicleLimits), ``limits_source``, ``ignored`` (list of disturbances the oracle does
+    not model: the OU current, estimate noise), ``scenario`` (Scenario), ``base`` (the
+    vehicle with the plant limits, before the scenario's parameter changes).
+    """
+    from .vehicle import VehicleLimits
+
+    scenario, seed = _check_inputs(vehicle, reference, scenario, seed)
+    if limits is None:
+        limits, source = _limits_from_metadata(vehicle, reference)
+    elif isinstance(limits, VehicleLimits):
+        source = "argument"
+    else:
+        raise ValueError(f"limits must be VehicleLimits or None, got {type(limits).__name__}")
+    base = vehicle if _same_limits(limits, vehicle.limits) else vehicle.modified(limits=limits)
+    real = scenario.realize(seed)
+    plant = scenario.plant(base, real)
+    x0 = plant.integrate(reference.state(reference.t0), np.asarray(real["initial_offset"], dtype=float))
+    ignored = []
+    if scenario.current_ou_sigma > 0.0:
+        ignored.append("slowly varying (OU) current")
+    if scenario.noise_std is not None:
+        ignored.append("state-estimate noise")
+    return {"plant": plant, "realization": real, "current": np.asarray(real["current"], dtype=float),
+            "x0": x0, "limits": plant.limits, "limits_source": source, "ignored": ignored,
+            "scenario": scenario, "base": base}
+
+
+def _same_limits(a, b) -> bool:
+    return (tuple(a.thrust) == tuple(b.thrust) and np.array_equal(a.angle_lower, b.angle_lower)
+            and np.array_equal(a.angle_upper, b.angle_upper) and np.array_equal(a.rate, b.rate)
+            and np.array_equal(a.torque, b.torque))
+
+
+# ---------------------------------------------------------------------------- the NLP
+class ReachabilityNLP:
+    """Minimal final position error on one plant, knot count and scheme (built once).
+
+    Parameters
+    ----------
+    plant : Vehicle (the true plant: its hydrodynamic parameters are baked into the
+        expressions; its limits are NOT, they come per solve).
+    knots : N >= 3.  scheme : one of :data:`deepleng_ctrl.maneuvers.SCHEMES`.
+    symbolic : an existing ``SymbolicVehicle`` of ``plant`` to reuse.
+    max_iter : IPOPT iteration cap.
+
+    The transcription mirrors :class:`deepleng_ctrl.planner.Planner` (see the module
+    docstring for the problem); the time step is a parameter, not a variable.
+    """
+
+    def __init__(self, plant, knots: int, scheme: str = "trapezoidal", *, symbolic=None, max_iter: int = 500):
+        from .symbolic import SymbolicVehicle
+
+        if isinstance(knots, bool) or not isinstance(knots, Integral) or knots < 3:
+            raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
+        if scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+        t_build = time.perf_counter()
+        n = int(knots)
+        self.plant, self.knots, self.scheme = plant, n, scheme
+        sv = SymbolicVehicle(plant) if symbolic is None else symbolic
+        self.symbolic = sv
+        xs = np.ones(_NX)
+        xs[0:3] = _POS_SCALE
+        us = np.array([max(abs(plant.limits.thrust[0]), abs(plant.limits.thrust[1]), 1.0), 1.0, 1.0])
+        self._zscale = np.concatenate([xs, us, np.ones(_NV)])
+        rscale = np.abs(np.diag(plant.mass_matrix(plant.neutral_state()[:_NQ])))
+
+        w = ca.MX.sym("w", _NZ * n)
+        p = ca.MX.sym("p", 3 + 3 + 1 + 1 + 3 + 3 + 2)
+        goal, current, h, rho = p[0:3], p[3:6], p[6], p[7]
+        w_u, w_rate, w_thr = p[8:11], p[11:14], p[14:16]
+        z = ca.reshape(w, _NZ, n) * ca.DM(self._zscale)
+        xk, uk, ak = z[:_NX, :], z[_NX:_NX + _NU, :], z[_NX + _NU:, :]
+        res = sv.inverse_dynamics.map(n)(xk[:_NQ, :], xk[_NQ:, :], ak, uk, ca.repmat(current, 1, n))
+        vel = ca.vertcat(xk[_NQ:, :], ak)
+        phi = vel[:, 1:] if scheme == "implicit_euler" else 0.5 * (vel[:, :-1] + vel[:, 1:])
+        x_next = sv.integrate.map(n - 1)(xk[:, :-1], h * phi)
+        g = ca.vertcat(ca.vec(res / ca.DM(rscale)), ca.vec((xk[:, 1:] - x_next) / ca.DM(xs)))
+        err = xk[0:3, n - 1] - goal
+        du = uk[:, 1:] - uk[:, :-1]
+        rates = xk[15:17, :]
+        reg = (ca.sum1(ca.mtimes(ca.diag(w_u), uk * uk) @ ca.DM.ones(n, 1)) / n
+               + ca.sum1(ca.mtimes(ca.diag(w_rate), du * du) @ ca.DM.ones(n - 1, 1)) / (n - 1)
+               + ca.sum1(ca.mtimes(ca.diag(w_thr), rates * rates) @ ca.DM.ones(n, 1)) / n)
+        cost = ca.sumsqr(err) / ERROR_SCALE ** 2 + rho * reg
+        self._err = ca.Function("final_error", [w, p], [ca.norm_2(err)])
+        self.n_w, self.n_g = w.numel(), g.numel()
+        opts = {"expand": True, "print_time": False, "error_on_fail": False,
+                "ipopt": {"linear_solver": "mumps", "tol": 1e-6, "constr_viol_tol": 1e-9,
+                          "max_iter": int(max_iter), "mu_strategy": "monotone", "print_level": 0, "sb": "yes"}}
+        self._solver = ca.nlpsol("deepleng_reachability", "ipopt", {"x": w, "p": p, "f": cost, "g": g}, opts)
+        self.build_time = time.perf_counter() - t_build
+
+    def guess_from(self, traj: Trajectory, h: float, current, shift=None):
+        """Knot values (x (N,17), u (N,3), a (N,8)) of ``traj`` resampled at ``t0 + h k``;
+        accelerations from the numeric plant; ``shift`` (3,) [m/s] adds ``shift * t`` to
+        the positions (e.g. ``-current``)."""
+        n = self.knots
+        times = traj.t0 + h * np.arange(n)
+        x, u = traj.sample(times)
+        x = np.array(x, dtype=float)
+        if shift is not None:
+            x[:, 0:3] += np.outer(times - traj.t0, np.asarray(shift, dtype=float))
+        u = np.array(u, dtype=float)
+        a = np.array([self.plant.acceleration(xk[:_NQ], xk[_NQ:], uk, current) for xk, uk in zip(x, u)])
+        return x, u, a
+
+    def solve(self, x0, goal, h: float, current, limits, guess, *, regularization: float = REGULARIZATION,
+              weights: Weights | None = None) -> dict:
+        """Solve from ``guess = (x, u, a)`` knot arrays.
+
+        Returns
+        -------
+        dict: ``status`` (IPOPT return status), ``success``, ``iterations``, ``solve_time``
+        [s], ``final_error`` [m] (|p_{N-1} - goal| of the solution), ``constraint_violation``
+        (max, scaled units), ``trajectory`` (Trajectory with ``extra["acceleration"]``).
+        """
+        n = self.knots
+        wt = Weights() if weights is None else weights
+        lo = np.full((n, _NZ), -np.inf)
+        hi = np.full((n, _NZ), np.inf)
+        lo[:, 7:9], hi[:, 7:9] = limits.angle_lower, limits.angle_upper
+        lo[:, 15:17], hi[:, 15:17] = -limits.rate, limits.rate
+        lo[:, _NX:_NX + _NU], hi[:, _NX:_NX + _NU] = limits.u_lower, limits.u_upper
+        lo[0, :_NX] = hi[0, :_NX] = x0
+        lbx, ubx = (lo / self._zscale).reshape(-1), (hi / self._zscale).reshape(-1)
+        x, u, a = guess
+        x = np.array(x, dtype=float)
+        x[0] = x0
+        w0 = np.clip((np.concatenate([x, u, a], axis=1) / self._zscale).reshape(-1), lbx, ubx)
+        p = np.concatenate([goal, current, [h, regularization], wt.input, wt.input_rate, wt.thruster_rate])
+        zeros = np.zeros(self.n_g)
+        t0 = time.perf_counter()
+        sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=zeros, ubg=zeros)
+        solve_time = time.perf_counter() - t0
+        stats = self._solver.stats()
+        w_opt = np.asarray(sol["x"]).ravel()
+        g_opt = np.asarray(sol["g"]).ravel()
+        viol = float(max(np.max(np.abs(g_opt), initial=0.0), np.max(np.maximum(lbx - w_opt, 0.0)),
+                         np.max(np.maximum(w_opt - ubx, 0.0))))
+        zz = w_opt.reshape(n, _NZ) * self._zscale
+        xs, us, as_ = zz[:, :_NX].copy(), zz[:, _NX:_NX + _NU].copy(), zz[:, _NX + _NU:].copy()
+        xs[:, 3:7] /= np.linalg.norm(xs[:, 3:7], axis=1, keepdims=True)
+        traj = Trajectory(h * np.arange(n), xs, us, extra={"acceleration": as_},
+                          metadata={"kind": "plan", "maneuver": "reachability", "scheme": self.scheme, "knots": n,
+                                    "h": h, "duration": h * (n - 1), "current": list(map(float, current)),
+                                    "solver_status": str(stats.get("return_status", "unknown"))})
+        return {"status": str(stats.get("return_status", "unknown")), "success": bool(stats.get("success", False)),
+                "iterations": int(stats.get("iter_count", -1)), "solve_time": solve_time,
+                "final_error": float(self._err(w_opt, p)), "constraint_violation": viol, "trajectory": traj}
+
+
+# ---------------------------------------------------------------------------- diagnostics
+def _limit_usage(traj: Trajectory, limits) -> dict:
+    u, x = traj.u, traj.x
+    f_lo, f_hi = float(limits.thrust[0]), float(limits.thrust[1])
+    span_f = f_hi - f_lo
+    on_f = (u[:, 0] >= f_hi - _ON_LIMIT * span_f) | (u[:, 0] <= f_lo + _ON_LIMIT * span_f)
+    span_a = limits.angle_upper - limits.angle_lower
+    on_a = ((x[:, 7:9] >= limits.angle_upper - _ON_LIMIT * span_a)
+            | (x[:, 7:9] <= limits.angle_lower + _ON_LIMIT * span_a))
+    on_r = np.abs(x[:, 15:17]) >= (1.0 - _ON_LIMIT) * limits.rate
+    return {"peak_thrust": float(np.max(np.abs(u[:, 0]))), "thrust_limit": [f_lo, f_hi],
+            "thrust_on_limit_fraction": float(on_f.mean()),
+            "angle_on_limit_fraction": float(on_a.any(axis=1).mean()),
+            "pitch_angle_on_limit_fraction": float(on_a[:, 1].mean()),
+            "rate_on_limit_fraction": float(on_r.any(axis=1).mean()),
+            "any_on_limit_fraction": float((on_f | on_a.any(axis=1) | on_r.any(axis=1)).mean())}
+
+
+def _validation(plant, traj, limits, current, goal, replay_dt) -> dict:
+    from .planner import validate
+
+    rep = validate(plant, traj, limits, scheme=traj.metadata["scheme"], current=current, replay_dt=replay_dt)
+    keys = ("ok", "defect_max", "bound_violation", "replay_final_position_error", "replay_max_position_error")
+    out = {k: rep[k] for k in keys if k in rep}
+    out["worst_bound_violation"] = float(max(rep["bound_violation"].values()))
+    return out
+
+
+def _num(value, name: str, *, positive: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value) or (
+            positive and value <= 0.0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+# ---------------------------------------------------------------------------- the oracle
+def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tolerance: float = DEFAULT_TOLERANCE,
+                    knots: int | None = None, scheme: str | None = None, hard_goal: bool = True,
+                    refine: bool = True, max_iter: int = 500, regularization: float = REGULARIZATION,
+                    replay_dt: float | None = 2e-3, closed_loop_dt: float | None = 0.05,
+                    plant_limits=None) -> dict:
+    """The smallest final position error any admissible input achieves on a run's true plant.
+
+    Parameters
+    ----------
+    vehicle : nominal Vehicle (the one the reference was planned for; checked against the
+        reference's ``vehicle_sha256``).
+    reference : the run's reference Trajectory; the goal is its final position
+        ``reference.x[-1, :3]`` [m, world] at its end time, the horizon its duration.
+    scenario : Scenario or name; seed : the run's seed (``Scenario.realize(seed)``: mismatch
+        scales, constant current, initial offset).
+    tolerance : success radius [m]; ``reachable = min_error <= tolerance``.
+    knots : knot count (default: the reference's); ``h = duration / (knots - 1)`` is fixed.
+    scheme : transcription scheme (default: the reference's ``metadata["scheme"]``, else
+        trapezoidal).
+    hard_goal : also solve with the final position fixed to the goal using
+        :class:`deepleng_ctrl.planner.Planner` and report IPOPT's status.
+    refine : when the first start misses, also try the current-shifted start and a re-solve
+        with ``2 knots - 1`` knots (see the module docstring).
+    max_iter : IPOPT iteration cap per solve.  regularization : rho of the cost.
+    replay_dt : RK4 step [s] of the validation replay (None: no replay).
+    closed_loop_dt : control period [s] of the closed-loop check: a TVLQR built on the TRUE
+        plant and current tracks the best plan in the simulator (None: skip it).
+    plant_limits : VehicleLimits overriding the reference metadata's plant limits (e.g. a
+        hypothetical weaker thruster).
+
+    Returns
+    -------
+    dict (JSON-ready apart from ``trajectory``): ``reachable`` (bool), ``min_error`` [m],
+    ``tolerance``, ``status`` / ``iterations`` / ``solve_time`` of the best soft solve,
+    ``attempts`` (each start: ``start``, ``knots``, ``status``, ``iterations``,
+    ``final_error``, ``solve_time``), ``hard_goal`` (``status``, ``iterations``,
+    ``final_error`` or ``message``; None if not tried), ``diagnostics``
+    (:func:`_limit_usage` of the best plan: ``peak_thrust`` [N] and ``thrust_limit``,
+    fractions of knots on the thrust / angle / rate limits; ``reference_peak_thrust`` [N];
+    ``open_loop_final_error`` [m]), ``validation`` (of the best plan on the numeric plant),
+    ``realization``, ``current`` (3,), ``current_heading_deg``, ``goal`` (3,), ``duration``
+    [s], ``knots``, ``h`` [s], ``scheme``, ``limits``, ``ignored``, ``build_time`` [s], and
+    ``trajectory`` (the best plan, a Trajectory).
+
+    Raises
+    ------
+    ValueError for an unknown scenario, wrong types, a reference planned for another
+    vehicle, or bad numbers.  Solver failures are not raised: they are reported in
+    ``status`` / ``attempts`` / ``hard_goal``.
+    """
+    tolerance = _num(tolerance, "tolerance")
+    regularization = _num(regularization, "regularization", positive=False)
+    if isinstance(max_iter, bool) or not isinstance(max_iter, Integral) or max_iter < 1:
+        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
+    plant, current, x0, limits = env["plant"], env["current"], env["x0"], env["limits"]
+    n = reference.n if knots is None else knots
+    if isinstance(n, bool) or not isinstance(n, Integral) or n < 3:
+        raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
+    n = int(n)
+    scheme = scheme or reference.metadata.get("scheme") or "trapezoidal"
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    duration = float(reference.duration)
+    goal = np.asarray(reference.x[-1, :3], dtype=float)
+
+    t_build = time.perf_counter()
+    nlp = ReachabilityNLP(plant, n, scheme, max_iter=max_iter)
+    build_time = time.perf_counter() - t_build
+    h = duration / (n - 1)
+
+    attempts, best = [], None
+
+    def attempt(label, solver, guess, hh):
+        nonlocal best
+        r = solver.solve(x0, goal, hh, current, limits, guess, regularization=regularization)
+        attempts.append({"start": label, "knots": solver.knots, "status": r["status"], "success": r["success"],
+                         "iterations": r["iterations"], "final_error": r["final_error"],
+                         "solve_time": r["solve_time"], "constraint_violation": r["constraint_violation"]})
+        # a point IPOPT did not accept counts only if it is (nearly) feasible
+        feasible = r["success"] or r["constraint_violation"] <= 1e-6
+        if feasible and (best is None or r["final_error"] < best["final_error"]):
+            best = r
+        return r
+
+    attempt("reference", nlp, nlp.guess_from(reference, h, current), h)
+    if refine and (best is None or best["final_error"] > tolerance):
+        attempt("reference shifted by -current * t", nlp, nlp.guess_from(reference, h, current, shift=-current), h)
+        n2 = 2 * n - 1
+        nlp2 = ReachabilityNLP(plant, n2, scheme, symbolic=nlp.symbolic, max_iter=max_iter)
+        build_time += nlp2.build_time
+        h2 = duration / (n2 - 1)
+        src = best["trajectory"] if best is not None else reference
+        attempt(f"best solution on {n2} knots", nlp2, nlp2.guess_from(src, h2, current), h2)
+
+    out = {
+        "maneuver": reference.metadata.get("maneuver"), "scenario": env["scenario"].name, "seed": int(seed),
+        "tolerance": tolerance, "goal": goal.tolist(), "duration": duration, "knots": n, "h": h, "scheme": scheme,
+        "realization": env["realization"], "current": current.tolist(),
+        "current_heading_deg": float(math.degrees(math.atan2(current[1], current[0]))) if np.any(current) else None,
+        "limits": {"thrust": list(map(float, limits.thrust)), "angle_lower": limits.angle_lower.tolist(),
+                   "angle_upper": limits.angle_upper.tolist(), "rate": limits.rate.tolist(),
+                   "torque": limits.torque.tolist()},
+        "limits_source": env["limits_source"],
+        "ignored": env["ignored"], "attempts": attempts, "build_time": build_time,
+    }
+    ref_usage = _limit_usage(reference, limits)
+    open_loop = None
+    if replay_dt is not None:
+        from .planner import validate
+
+        rep = validate(plant, reference, limits, scheme=scheme, current=current, replay_dt=replay_dt)
+        open_loop = rep.get("replay_final_position_error")
+    if best is None:
+        out.update({"reachable": False, "min_error": None, "status": attempts[-1]["status"],
+                    "iterations": attempts[-1]["iterations"], "solve_time": attempts[-1]["solve_time"],
+                    "diagnostics": {"reference_peak_thrust": ref_usage["peak_thrust"],
+                                    "open_loop_final_error": open_loop},
+                    "validation": None, "hard_goal": None, "closed_loop": None, "trajectory": None})
+        return out
+    traj = best["trajectory"]
+    diag = _limit_usage(traj, limits)
+    diag["reference_peak_thrust"] = ref_usage["peak_thrust"]
+    diag["open_loop_final_error"] = open_loop
+    out.update({"reachable": bool(best["final_error"] <= tolerance), "min_error": best["final_error"],
+                "status": best["status"], "iterations": best["iterations"], "solve_time": best["solve_time"],
+                "best_knots": traj.n, "diagnostics": diag,
+                "validation": _validation(plant, traj, limits, current, goal, replay_dt), "trajectory": traj})
+    out["hard_goal"] = _hard_goal(plant, x0, goal, traj, limits, current, scheme, max_iter, replay_dt) \
+        if hard_goal else None
+    out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt) \
+        if closed_loop_dt is not None else None
+    return out
+
+
+def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float) -> dict:
+    """TVLQR with the TRUE model and current tracking ``plan`` in :func:`deepleng_ctrl.sim.simulate`
+    (zero-order hold at ``dt``, thrust saturation, angle stops, rate clamps) on the true plant."""
+    from .sim import simulate
+    from .tvlqr import TVLQR
+
+    real = env["realization"]
+    # the realized plant as a fixed scenario: same parameters, same constant current, no draws
+    sc = Scenario("reachability", current=tuple(float(c) for c in current),
+                  added_mass_scale=float(real["added_mass_scale"]), damping_scale=float(real["damping_scale"]),
+                  buoyancy_scale=env["scenario"].buoyancy_scale, fluid_density=env["scenario"].fluid_density,
+                  com_shift=env["scenario"].com_shift)
+    t0 = time.perf_counter()
+    ctrl = TVLQR(plant, plan, dt, current=current)
+    res = simulate(env["base"].modified(limits=plant.limits), ctrl, plan, sc, seed=0)
+    p_end = res.log.x[-1, :3]
+    return {"controller": "tvlqr (true model and current)", "dt": float(dt), "status": res.status,
+            "message": res.message, "final_error_to_goal": float(np.linalg.norm(p_end - goal)),
+            "end_time": float(res.log.t[-1]), "final_position_error_to_plan": res.metrics["final_position_error"],
+            "saturated_fraction": res.metrics["saturated_fraction"],
+            "angle_stop_fraction": res.metrics["angle_stop_fraction"], "time": time.perf_counter() - t0}
+
+
+def _hard_goal(plant, x0, goal, warm: Trajectory, limits, current, scheme, max_iter, replay_dt) -> dict:
+    """The planner with the final position fixed to ``goal`` (everything else free), the
+    plant's limits, the fixed time step of ``warm`` and its knots, warm-started from it."""
+    from .planner import Planner, PlanningError
+
+    n = warm.n
+    h = float(warm.duration / (n - 1))
+    man = Maneuver(name="reachability_hard_goal", x0=x0, goal=Goal(position=goal, trim=False), target=goal,
+                   limits=ManeuverLimits(thrust=limits.thrust, angle_lower=limits.angle_lower,
+                                         angle_upper=limits.angle_upper, rate=limits.rate, torque=limits.torque),
+                   knots=n, h_min=h, h_max=h, weights=Weights(position=0.0, duration=0.0), scheme=scheme,
+                   start_trim=False, current=current)
+    t0 = time.perf_counter()
+    planner = Planner(plant, n, scheme, goal_orientation=False, ipopt_options={"max_iter": int(max_iter)})
+    try:
+        traj = planner.solve(man, warm_start=warm, validate_result=False)
+    except PlanningError as exc:
+        return {"status": exc.status, "success": False, "iterations": exc.iterations,
+                "constraint_violation": exc.constraint_violation, "message": str(exc),
+                "time": time.perf_counter() - t0}
+    return {"status": traj.metadata["solver_status"], "success": True, "iterations": traj.metadata["iterations"],
+            "final_error": float(np.linalg.norm(traj.x[-1, :3] - goal)),
+            "validation": _validation(plant, traj, limits, current, goal, replay_dt),
+            "time": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------------------- table
+def format_table(rows: list) -> str:
+    """Plain-text table of oracle results; each row a dict with the run's ``maneuver``,
+    ``seed``, ``realization``, ``current_heading_deg``, optional ``tracker_error`` [m]
+    and the oracle's ``min_error``, ``status``, ``hard_goal``, ``diagnostics``."""
+    head = ["maneuver", "ctrl", "seed", "am x", "damp x", "current dir [deg]", "tracker [m]", "oracle min [m]",
+            "reachable", "IPOPT (soft)", "hard goal", "peak |f| / limit [N]", "f on limit %", "open loop [m]"]
+    out_rows = []
+    for r in rows:
+        real = r.get("realization") or {}
+        hg = r.get("hard_goal")
+        d = r.get("diagnostics") or {}
+        lim = d.get("thrust_limit")
+        out_rows.append([
+            str(r.get("maneuver")), str(r.get("controller", "-")), str(r.get("seed")),
+            _f(real.get("added_mass_scale"), ".2f"), _f(real.get("damping_scale"), ".2f"),
+            _f(r.get("current_heading_deg"), ".0f"), _f(r.get("tracker_error"), ".3f"),
+            _f(r.get("min_error"), ".3f"), "yes" if r.get("reachable") else "NO", str(r.get("status")),
+            "-" if hg is None else str(hg.get("status")),
+            "-" if lim is None else f"{d['peak_thrust']:.1f} / {max(abs(lim[0]), abs(lim[1])):.0f}",
+            _f(None if "thrust_on_limit_fraction" not in d else 100 * d["thrust_on_limit_fraction"], ".0f"),
+            _f(d.get("open_loop_final_error"), ".2f")])
+    widths = [max(len(h), *(len(x[i]) for x in out_rows)) if out_rows else len(h) for i, h in enumerate(head)]
+    lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
+    lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]
+    return "\n".join(lines)
+
+
+def _f(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+# ---------------------------------------------------------------------------- the app
+_APP_DOC = """Reachability of missed Monte-Carlo runs: physics or controller?
+
+Reads a ``deepleng compare`` output folder (``results.json`` and ``trajectories/``), takes
+the runs that missed the goal tolerance (or every run with ``--all``), and for each distinct
+(maneuver, scenario, seed) runs :func:`deepleng_ctrl.reachability.best_achievable`: the
+smallest final position error any admissible input achieves on that run's true plant
+(mismatched added mass and damping, the constant current) with perfect knowledge, the
+planner's hard-goal status, and a closed-loop check (TVLQR on the true model).  Prints a
+table and writes a JSON file (never overwriting one without ``--force``)::
+
+    python apps/reachability.py /tmp/reach_mc                 # failed runs of any controller
+    python apps/reachability.py /tmp/reach_mc --controllers mpc --out reach.json --force
+
+Output JSON: ``format = "deepleng_ctrl.reachability"``, ``version = 1``, ``source`` (the
+results folder), ``settings`` (tolerance, knots, hard_goal, refine, max_iter,
+closed_loop_dt, selection), ``runs`` (one per (maneuver, scenario, seed): the oracle's dict
+without the plan trajectory, plus ``tracker_errors`` {controller: final position error [m]}
+and ``tracker_success`` {controller: bool} from ``results.json``), ``summary`` (per
+maneuver: runs, reachable, unreachable), ``wall_time`` [s].
+"""
+
+RESULTS_FORMAT = "deepleng_ctrl.reachability"
+
+
+def _plain(obj):
+    """JSON-ready copy: numpy to Python, NaN/inf to None."""
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
+    return obj
+
+
+def _scenario(results: dict, name: str) -> Scenario:
+    """The scenario exactly as the comparison recorded it (else the built-in of that name)."""
+    fields = (results.get("settings", {}).get("scenarios") or {}).get(name)
+    if fields is None:
+        if name not in SCENARIOS:
+            raise ValueError(f"results.json has no settings for scenario {name!r} and it is not built in")
+        return SCENARIOS[name]
+    try:
+        return Scenario(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+    except TypeError as exc:
+        raise ValueError(f"results.json settings for scenario {name!r} are malformed: {exc}") from exc
+
+
+def _csv(text):
+    return None if text is None else [t.strip() for t in text.split(",") if t.strip()]
+
+
+def select_runs(results: dict, *, all_runs: bool = False, controllers=None, maneuvers=None) -> list:
+    """Distinct (maneuver, scenario, seed) of the failed (or all) runs, with every listed
+    controller's final error and success for that key."""
+    runs = results.get("runs")
+    if not isinstance(runs, list):
+        raise ValueError("results.json has no 'runs' list")
+    by_key: dict = {}
+    for r in runs:
+        if controllers is not None and r["controller"] not in controllers:
+            continue
+        if maneuvers is not None and r["maneuver"] not in maneuvers:
+            continue
+        key = (r["maneuver"], r["scenario"], int(r["seed"]))
+        ent = by_key.setdefault(key, {"selected": False, "errors": {}, "success": {}})
+        ent["errors"][r["controller"]] = (r.get("metrics") or {}).get("final_position_error")
+        ent["success"][r["controller"]] = bool(r["success"])
+        if all_runs or not r["success"]:
+            ent["selected"] = True
+    return [(k, v) for k, v in sorted(by_key.items()) if v["selected"]]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The app's options (``apps/reachability.py``; also usable as a ``deepleng`` sub-command)."""
+    p.add_argument("results", help="a deepleng compare output folder (results.json, trajectories/)")
+    p.add_argument("--all", action="store_true", help="every run, not only the failed ones")
+    p.add_argument("--controllers", default=None,
+                   help="comma-separated controllers whose failures count (default: all in the results)")
+    p.add_argument("--maneuvers", default=None, help="comma-separated maneuvers (default: all)")
+    p.add_argument("--tolerance", type=float, default=None,
+                   help="success radius [m] (default: the comparison's goal_tolerance)")
+    p.add_argument("--knots", type=int, default=None, help="oracle knots (default: the reference's)")
+    p.add_argument("--no-hard-goal", action="store_true", help="skip the planner's hard-goal check")
+    p.add_argument("--no-refine", action="store_true", help="only the start from the reference")
+    p.add_argument("--no-closed-loop", action="store_true", help="skip the TVLQR-on-the-true-model check")
+    p.add_argument("--max-iter", type=int, default=500, help="IPOPT iteration cap per solve (default 500)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many runs (the first ones)")
+    p.add_argument("--out", default=None, help="output JSON (default: RESULTS/reachability.json)")
+    p.add_argument("--force", action="store_true", help="overwrite the output JSON")
+    p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
+
+
+def register(subparsers) -> None:
+    """Add a ``reachability`` sub-command to the ``deepleng`` parser."""
+    p = subparsers.add_parser("reachability", help="could the missed Monte-Carlo runs have reached the goal?",
+                              description=_APP_DOC)
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry point (``apps/reachability.py``); returns the exit code."""
+    p = argparse.ArgumentParser(prog="reachability", description=_APP_DOC)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"reachability: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def run(args) -> int:
+    """Run the app on parsed arguments (see :func:`add_arguments`); returns 0."""
+    from . import load_vehicle
+
+    folder = Path(args.results)
+    res_path = folder / "results.json"
+    if not res_path.is_file():
+        raise FileNotFoundError(f"no results.json in {folder}")
+    out = Path(args.out) if args.out else folder / "reachability.json"
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out} exists; pass --force to overwrite it")
+    results = json.loads(res_path.read_text())
+    if results.get("format") != "deepleng_ctrl.compare":
+        raise ValueError(f"{res_path} is not a deepleng compare results file (format {results.get('format')!r})")
+    tol = args.tolerance if args.tolerance is not None else results.get("settings", {}).get("goal_tolerance", 0.5)
+    if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        raise ValueError(f"--tolerance must be a positive number of metres, got {tol}")
+    if args.limit is not None and args.limit < 1:
+        raise ValueError(f"--limit must be >= 1, got {args.limit}")
+    selected = select_runs(results, all_runs=args.all, controllers=_csv(args.controllers),
+                           maneuvers=_csv(args.maneuvers))
+    if args.limit is not None:
+        selected = selected[:args.limit]
+    vehicle = load_vehicle(args.urdf)
+    refs: dict = {}
+    rows, t_all = [], time.perf_counter()
+    for i, ((man, scn, seed), ent) in enumerate(selected):
+        if man not in refs:
+            info = results.get("references", {}).get(man) or {}
+            rel = info.get("file") or f"trajectories/{man}.npz"
+            path = folder / rel
+            if not path.is_file():
+                raise FileNotFoundError(f"reference {path} of maneuver {man!r} not found")
+            refs[man] = Trajectory.load(path)
+        t0 = time.perf_counter()
+        r = best_achievable(vehicle, refs[man], _scenario(results, scn), seed, tolerance=float(tol), knots=args.knots,
+                            hard_goal=not args.no_hard_goal, refine=not args.no_refine, max_iter=args.max_iter,
+                            closed_loop_dt=None if args.no_closed_loop else float(results["settings"].get("dt", 0.05)))
+        r.pop("trajectory", None)
+        r["maneuver"] = man
+        r["tracker_errors"], r["tracker_success"] = ent["errors"], ent["success"]
+        rows.append(r)
+        errs = ", ".join(f"{c} {e:.3f}" for c, e in ent["errors"].items() if e is not None)
+        cl = r.get("closed_loop") or {}
+        print(f"[{i + 1}/{len(selected)}] {man} {scn} s{seed}: trackers {errs} m; oracle min "
+              f"{r['min_error'] if r['min_error'] is None else round(r['min_error'], 4)} m ({r['status']}), "
+              f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, closed loop "
+              f"{cl.get('final_error_to_goal', float('nan')):.3f} m ({time.perf_counter() - t0:.1f} s)",
+              file=sys.stderr)
+    table_rows = []
+    for r in rows:
+        for c, e in r["tracker_errors"].items():
+            if args.all or not r["tracker_success"][c]:
+                table_rows.append({**r, "controller": c, "tracker_error": e})
+    print(format_table(table_rows))
+    summary: dict = {}
+    for r in rows:
+        s = summary.setdefault(r["maneuver"], {"runs": 0, "reachable": 0, "unreachable": 0,
+                                               "closed_loop_within_tolerance": 0})
+        s["runs"] += 1
+        s["reachable" if r["reachable"] else "unreachable"] += 1
+        cl = r.get("closed_loop")
+        if cl and cl["status"] == "ok" and cl["final_error_to_goal"] <= tol:
+            s["closed_loop_within_tolerance"] += 1
+    for man, s in summary.items():
+        print(f"{man}: {s['runs']} runs, {s['reachable']} reachable with perfect knowledge, {s['unreachable']} not; "
+              f"TVLQR on the true model within {tol} m in {s['closed_loop_within_tolerance']}")
+    doc = {"format": RESULTS_FORMAT, "version": 1, "source": str(folder),
+           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": list(sys.argv),
+           "settings": {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,
+                        "refine": not args.no_refine, "max_iter": args.max_iter,
+                        "closed_loop": not args.no_closed_loop, "all": bool(args.all),
+                        "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
+           "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}
+    atomic_write_text(out, json.dumps(_plain(doc), indent=1, sort_keys=True, allow_nan=False) + "\n",
+                      overwrite=args.force)
+    print(f"wrote {out} ({len(rows)} runs, {doc['wall_time']:.0f} s)")
+    return 0

@@ -1,0 +1,187 @@
+"""The reachability oracle (deepleng_ctrl.reachability) and its app."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl.reachability import best_achievable, main, plant_for, select_runs
+from deepleng_ctrl.sim import SCENARIOS, Scenario
+from deepleng_ctrl.trajectory import Trajectory
+
+
+@pytest.fixture(scope="module")
+def reference(vehicle):
+    """Pole balancing on 20 knots (about 1 s to plan), full limits, still water."""
+    from deepleng_ctrl.planner import plan
+
+    return plan(vehicle, "pole_balancing", knots=20)
+
+
+def test_plant_is_built_as_the_simulator_builds_it(vehicle, reference):
+    ref = Trajectory(reference.t, reference.x, reference.u, metadata=dict(reference.metadata))
+    full = {"thrust": [-70.0, 70.0], "angle_lower": [-0.5, -0.5], "angle_upper": [0.5, 0.5], "rate": [1.4, 1.4],
+            "torque": [10.0, 10.0]}
+    ref.metadata["plant_limits"] = full  # what compare writes for a plan with margins
+    env = plant_for(vehicle, ref, "combined", 7)
+    real = SCENARIOS["combined"].realize(7)
+    assert env["realization"] == real
+    np.testing.assert_allclose(env["current"], real["current"])
+    assert abs(np.linalg.norm(env["current"]) - 0.1) < 1e-12 and env["current"][2] == 0.0
+    np.testing.assert_allclose(env["plant"].hydro.added_mass, vehicle.hydro.added_mass * real["added_mass_scale"])
+    np.testing.assert_allclose(env["plant"].hydro.linear_damping,
+                               vehicle.hydro.linear_damping * real["damping_scale"])
+    assert env["limits_source"] == "plant_limits"
+    assert tuple(env["limits"].thrust) == (-70.0, 70.0)
+    np.testing.assert_allclose(env["limits"].angle_upper, [0.5, 0.5])
+    np.testing.assert_allclose(env["x0"], ref.x[0])
+    assert env["ignored"] == []
+    weak = vehicle.limits.replace(thrust=(-3.0, 3.0))
+    env = plant_for(vehicle, ref, "combined", 7, limits=weak)
+    assert env["limits_source"] == "argument" and tuple(env["plant"].limits.thrust) == (-3.0, 3.0)
+    assert "slowly varying (OU) current" in plant_for(vehicle, ref, "current", 0)["ignored"]
+
+
+def test_nominal_plant_reaches_the_reference_goal(vehicle, reference):
+    r = best_achievable(vehicle, reference, "nominal", 0)
+    assert r["reachable"] is True
+    assert r["min_error"] < 1e-3, r["attempts"]
+    assert r["status"] == "Solve_Succeeded"
+    assert [a["start"] for a in r["attempts"]] == ["reference"]  # no refinement needed
+    np.testing.assert_allclose(r["goal"], reference.x[-1, :3])
+    assert abs(r["duration"] - reference.duration) < 1e-12 and r["knots"] == reference.n
+    plan = r["trajectory"]
+    np.testing.assert_allclose(plan.x[0], reference.x[0], atol=1e-9)
+    assert abs(plan.duration - reference.duration) < 1e-9
+    np.testing.assert_allclose(np.diff(plan.t), reference.duration / (reference.n - 1), rtol=1e-12)
+    # the plan holds on the numeric model and within the plant's limits
+    val = r["validation"]
+    assert val["defect_max"] < 1e-6 and val["worst_bound_violation"] <= 1e-6
+    d = r["diagnostics"]
+    assert d["peak_thrust"] <= 70.0 + 1e-6 and d["thrust_limit"] == [-70.0, 70.0]
+    assert 0.0 <= d["thrust_on_limit_fraction"] <= 1.0
+    # the planner with the goal as a hard constraint agrees
+    assert r["hard_goal"]["status"] == "Solve_Succeeded" and r["hard_goal"]["final_error"] < 1e-6
+    # and a TVLQR on the true model flies the plan there in the simulator
+    cl = r["closed_loop"]
+    assert cl["status"] == "ok" and cl["final_error_to_goal"] < 0.1
+    json.dumps({k: v for k, v in r.items() if k != "trajectory"}, allow_nan=False)
+
+
+def test_combined_seed_is_reachable_where_open_loop_misses(vehicle, reference):
+    """Perfect knowledge of the mismatched plant and its current beats the nominal inputs."""
+    r = best_achievable(vehicle, reference, "combined", 3, hard_goal=False)
+    assert r["realization"]["damping_scale"] != 1.0 and np.linalg.norm(r["current"]) > 0.09
+    assert r["diagnostics"]["open_loop_final_error"] > 0.5  # the reference's inputs drift off
+    assert r["reachable"] and r["min_error"] < 0.01
+    assert r["closed_loop"]["final_error_to_goal"] < 0.1
+    assert r["hard_goal"] is None
+
+
+def test_huge_current_is_out_of_reach_with_numbers(vehicle, reference):
+    # 2.5 m/s along +x: more than the vehicle's top speed, for 10 s
+    flood = Scenario("flood", current=(2.5, 0.0, 0.0))
+    r = best_achievable(vehicle, reference, flood, 0, refine=False, max_iter=150, closed_loop_dt=None)
+    assert r["reachable"] is False
+    assert r["min_error"] > 1.0
+    assert isinstance(r["status"], str) and r["status"]
+    assert r["hard_goal"]["status"] != "Solve_Succeeded" and not r["hard_goal"]["success"]
+    # why: the thrust rides its limit, and the best end point lies downstream of the goal
+    assert r["diagnostics"]["thrust_on_limit_fraction"] > 0.5
+    assert r["diagnostics"]["peak_thrust"] == pytest.approx(70.0, abs=1e-3)
+    miss = r["trajectory"].x[-1, :3] - reference.x[-1, :3]
+    assert miss[0] > 0.5 * np.linalg.norm(miss)
+    assert r["min_error"] < r["diagnostics"]["open_loop_final_error"]
+
+
+def test_weak_thruster_is_out_of_reach(vehicle, reference):
+    # a reference without limit metadata: the plant takes the (weak) vehicle's own limits
+    meta = {k: v for k, v in reference.metadata.items() if k not in ("limits", "plant_limits")}
+    ref = Trajectory(reference.t, reference.x, reference.u, metadata=meta, extra=reference.extra)
+    weak = vehicle.modified(limits=vehicle.limits.replace(thrust=(-3.0, 3.0)))
+    r = best_achievable(weak, ref, "nominal", 0, refine=False, max_iter=150, closed_loop_dt=None, replay_dt=None)
+    assert r["limits_source"] == "vehicle" and r["limits"]["thrust"] == [-3.0, 3.0]
+    assert r["reachable"] is False and r["min_error"] > 2.0
+    assert r["diagnostics"]["peak_thrust"] <= 3.0 + 1e-6
+    assert r["diagnostics"]["thrust_on_limit_fraction"] > 0.5
+    assert r["hard_goal"]["status"] != "Solve_Succeeded"
+    assert r["diagnostics"]["open_loop_final_error"] is None  # replay_dt=None: no replay
+
+
+def test_bad_input_is_refused(vehicle, reference):
+    with pytest.raises(ValueError, match="unknown scenario 'storm'"):
+        best_achievable(vehicle, reference, "storm", 0)
+    with pytest.raises(ValueError, match="vehicle must be"):
+        best_achievable("deepleng", reference, "nominal", 0)
+    with pytest.raises(ValueError, match="reference must be a Trajectory"):
+        best_achievable(vehicle, reference.x, "nominal", 0)
+    with pytest.raises(ValueError, match="scenario must be"):
+        best_achievable(vehicle, reference, 3, 0)
+    for seed in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="seed"):
+            best_achievable(vehicle, reference, "nominal", seed)
+    with pytest.raises(ValueError, match="tolerance"):
+        best_achievable(vehicle, reference, "nominal", 0, tolerance=-0.5)
+    with pytest.raises(ValueError, match="knots"):
+        best_achievable(vehicle, reference, "nominal", 0, knots=2)
+    with pytest.raises(ValueError, match="scheme"):
+        best_achievable(vehicle, reference, "nominal", 0, scheme="rk4")
+    with pytest.raises(ValueError, match="limits must be VehicleLimits"):
+        best_achievable(vehicle, reference, "nominal", 0, plant_limits=(-3.0, 3.0))
+    other = Trajectory(reference.t, reference.x, reference.u,
+                       metadata={**reference.metadata, "vehicle_sha256": "0" * 64})
+    with pytest.raises(ValueError, match="another vehicle"):
+        best_achievable(vehicle, other, "nominal", 0)
+
+
+def _fake_results(folder, reference):
+    (folder / "trajectories").mkdir(parents=True)
+    reference.save(folder / "trajectories" / "pole_balancing.npz")
+    runs = []
+    for seed, (err, ok) in enumerate(((0.2, True), (0.9, False))):
+        for ctrl in ("tvlqr", "mpc"):
+            runs.append({"maneuver": "pole_balancing", "controller": ctrl, "scenario": "combined", "seed": seed,
+                         "status": "ok", "success": ok if ctrl == "mpc" else True,
+                         "metrics": {"final_position_error": err}, "realization": {}})
+    results = {"format": "deepleng_ctrl.compare", "version": 1,
+               "settings": {"dt": 0.05, "goal_tolerance": 0.5,
+                            "scenarios": {"combined": SCENARIOS["combined"].to_dict()}},
+               "references": {"pole_balancing": {"file": "trajectories/pole_balancing.npz"}}, "runs": runs}
+    (folder / "results.json").write_text(json.dumps(results))
+    return results
+
+
+def test_select_runs_takes_the_failed_keys(reference, tmp_path):
+    results = _fake_results(tmp_path / "mc", reference)
+    sel = select_runs(results)
+    assert [k for k, _ in sel] == [("pole_balancing", "combined", 1)]
+    assert sel[0][1]["errors"] == {"tvlqr": 0.9, "mpc": 0.9} and sel[0][1]["success"]["mpc"] is False
+    assert select_runs(results, controllers=["tvlqr"]) == []
+    assert len(select_runs(results, all_runs=True)) == 2
+    with pytest.raises(ValueError, match="runs"):
+        select_runs({"runs": None})
+
+
+def test_app_writes_json_and_refuses_to_overwrite(reference, tmp_path, capsys):
+    folder = tmp_path / "mc"
+    _fake_results(folder, reference)
+    args = [str(folder), "--no-refine", "--no-hard-goal", "--no-closed-loop"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "pole_balancing" in out and "oracle min [m]" in out
+    doc = json.loads((folder / "reachability.json").read_text())
+    assert doc["format"] == "deepleng_ctrl.reachability" and doc["version"] == 1
+    assert len(doc["runs"]) == 1
+    run = doc["runs"][0]
+    assert run["seed"] == 1 and run["scenario"] == "combined" and run["tracker_errors"]["mpc"] == 0.9
+    assert run["reachable"] is True and run["min_error"] < 0.01
+    assert run["realization"] == SCENARIOS["combined"].realize(1)
+    assert doc["summary"]["pole_balancing"]["reachable"] == 1
+    # never overwritten silently
+    assert main(args) == 2
+    assert "exists" in capsys.readouterr().err
+    assert main(args + ["--force", "--limit", "1"]) == 0
+    assert main([str(tmp_path / "nowhere")]) == 2
+    assert "no results.json" in capsys.readouterr().err
