@@ -56,7 +56,23 @@ and state-estimate noise are reported as ignored.
 Diagnostics (to show *why* with numbers): the peak thrust used against the limit, the
 fraction of knots with the thrust, a thruster angle or an angle rate on its limit (within
 1 %), the reference's own peak thrust, and the open-loop final error (the reference's
-inputs replayed on the true plant).
+inputs replayed on the true plant).  Optionally (``thrust_search``) the smallest thrust
+limit at which the goal stays reachable, by bisection on a factor of the thrust limits
+(7 halvings, about 0.5 N at 70 N).
+
+Closed-loop checks (``closed_loop_dt``), both with :func:`deepleng_ctrl.sim.simulate` on
+the true plant (zero-order hold, thrust saturation, angle stops, rate clamps) and a TVLQR
+that KNOWS the true model and current:
+
+* ``closed_loop``: tracking the oracle's plan.  This turns "a transcribed plan exists" into
+  "the simulator's plant gets there": the plan's inputs replayed open loop can drift (the
+  trapezoidal plan is off the continuous dynamics by O(h^2) and pole balancing is unstable
+  open loop), the closed loop does not.
+* ``closed_loop_reference``: tracking the ORIGINAL reference.  If this reaches the goal,
+  the reference is flyable on the true plant and the miss is the controller's lack of
+  model knowledge; if it misses while the oracle reaches, the reference itself (planned
+  for the nominal plant) asks too much of the true plant and only a different path
+  (re-planning with the true drag and current) gets there.
 """
 
 from __future__ import annotations
@@ -352,7 +368,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     knots: int | None = None, scheme: str | None = None, hard_goal: bool = True,
                     refine: bool = True, max_iter: int = 500, regularization: float = REGULARIZATION,
                     replay_dt: float | None = 2e-3, closed_loop_dt: float | None = 0.05,
-                    plant_limits=None) -> dict:
+                    thrust_search: bool = False, plant_limits=None) -> dict:
     """The smallest final position error any admissible input achieves on a run's true plant.
 
     Parameters
@@ -374,7 +390,10 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     max_iter : IPOPT iteration cap per solve.  regularization : rho of the cost.
     replay_dt : RK4 step [s] of the validation replay (None: no replay).
     closed_loop_dt : control period [s] of the closed-loop check: a TVLQR built on the TRUE
-        plant and current tracks the best plan in the simulator (None: skip it).
+        plant and current tracks the best plan in the simulator, and another one the
+        original reference (None: skip both).
+    thrust_search : if reachable, bisect on a factor of the thrust limits for the smallest
+        thrust limit at which the goal stays within ``tolerance`` (``thrust_needed``).
     plant_limits : VehicleLimits overriding the reference metadata's plant limits (e.g. a
         hypothetical weaker thruster).
 
@@ -388,6 +407,10 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     (:func:`_limit_usage` of the best plan: ``peak_thrust`` [N] and ``thrust_limit``,
     fractions of knots on the thrust / angle / rate limits; ``reference_peak_thrust`` [N];
     ``open_loop_final_error`` [m]), ``validation`` (of the best plan on the numeric plant),
+    ``closed_loop`` / ``closed_loop_reference`` (TVLQR with the true model and current
+    tracking the best plan / the original reference in :func:`deepleng_ctrl.sim.simulate`:
+    ``status``, ``final_error_to_goal`` [m] at the run's end time, saturation and stop
+    fractions; None if skipped), ``thrust_needed`` (see ``thrust_search``; None if skipped),
     ``realization``, ``current`` (3,), ``current_heading_deg``, ``goal`` (3,), ``duration``
     [s], ``knots``, ``h`` [s], ``scheme``, ``limits``, ``ignored``, ``build_time`` [s], and
     ``trajectory`` (the best plan, a Trajectory).
@@ -434,6 +457,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
         return r
 
     attempt("reference", nlp, nlp.guess_from(reference, h, current), h)
+    nlp2 = None
     if refine and (best is None or best["final_error"] > tolerance):
         attempt("reference shifted by -current * t", nlp, nlp.guess_from(reference, h, current, shift=-current), h)
         n2 = 2 * n - 1
@@ -466,7 +490,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     "iterations": attempts[-1]["iterations"], "solve_time": attempts[-1]["solve_time"],
                     "diagnostics": {"reference_peak_thrust": ref_usage["peak_thrust"],
                                     "open_loop_final_error": open_loop},
-                    "validation": None, "hard_goal": None, "closed_loop": None, "trajectory": None})
+                    "validation": None, "hard_goal": None, "closed_loop": None, "closed_loop_reference": None,
+                    "thrust_needed": None, "trajectory": None})
         return out
     traj = best["trajectory"]
     diag = _limit_usage(traj, limits)
@@ -478,14 +503,45 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                 "validation": _validation(plant, traj, limits, current, goal, replay_dt), "trajectory": traj})
     out["hard_goal"] = _hard_goal(plant, x0, goal, traj, limits, current, scheme, max_iter, replay_dt) \
         if hard_goal else None
-    out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt) \
-        if closed_loop_dt is not None else None
+    out["closed_loop"] = out["closed_loop_reference"] = None
+    if closed_loop_dt is not None:
+        out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt)
+        out["closed_loop_reference"] = _closed_loop(env, plant, reference, goal, current, closed_loop_dt,
+                                                    offset=env["realization"]["initial_offset"])
+    out["thrust_needed"] = None
+    if thrust_search and out["reachable"]:
+        out["thrust_needed"] = _thrust_needed(nlp if traj.n == n else nlp2, x0, goal, current, limits, traj,
+                                              tolerance, regularization)
     return out
 
 
-def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float) -> dict:
+def _thrust_needed(nlp, x0, goal, current, limits, plan: Trajectory, tolerance, regularization,
+                   steps: int = 7) -> dict:
+    """Bisection on a factor ``s`` of the thrust limits: the smallest ``s`` (to ``2^-steps``)
+    at which the soft oracle still ends within ``tolerance``, warm-started from the last
+    plan that did.  Local optima can make the true value smaller, never larger."""
+    h = plan.duration / (plan.n - 1)
+    lo_s, hi_s, best = 0.0, 1.0, plan
+    solves = []
+    for _ in range(steps):
+        mid = 0.5 * (lo_s + hi_s)
+        lim = limits.replace(thrust=(limits.thrust[0] * mid, limits.thrust[1] * mid))
+        r = nlp.solve(x0, goal, h, current, lim, nlp.guess_from(best, h, current), regularization=regularization)
+        ok = (r["success"] or r["constraint_violation"] <= 1e-6) and r["final_error"] <= tolerance
+        solves.append({"scale": mid, "status": r["status"], "final_error": r["final_error"]})
+        if ok:
+            hi_s, best = mid, r["trajectory"]
+        else:
+            lo_s = mid
+    f_max = max(abs(limits.thrust[0]), abs(limits.thrust[1]))
+    return {"thrust_needed": hi_s * f_max, "thrust_limit": f_max, "scale": hi_s, "resolution": (hi_s - lo_s) * f_max,
+            "peak_thrust_of_that_plan": float(np.max(np.abs(best.u[:, 0]))), "solves": solves}
+
+
+def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float, offset=None) -> dict:
     """TVLQR with the TRUE model and current tracking ``plan`` in :func:`deepleng_ctrl.sim.simulate`
-    (zero-order hold at ``dt``, thrust saturation, angle stops, rate clamps) on the true plant."""
+    (zero-order hold at ``dt``, thrust saturation, angle stops, rate clamps) on the true plant,
+    starting from ``integrate(plan.x[0], offset)``."""
     from .sim import simulate
     from .tvlqr import TVLQR
 
@@ -494,7 +550,8 @@ def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float) -> dict
     sc = Scenario("reachability", current=tuple(float(c) for c in current),
                   added_mass_scale=float(real["added_mass_scale"]), damping_scale=float(real["damping_scale"]),
                   buoyancy_scale=env["scenario"].buoyancy_scale, fluid_density=env["scenario"].fluid_density,
-                  com_shift=env["scenario"].com_shift)
+                  com_shift=env["scenario"].com_shift,
+                  initial_offset=None if offset is None else tuple(float(o) for o in offset))
     t0 = time.perf_counter()
     ctrl = TVLQR(plant, plan, dt, current=current)
     res = simulate(env["base"].modified(limits=plant.limits), ctrl, plan, sc, seed=0)
@@ -536,9 +593,11 @@ def _hard_goal(plant, x0, goal, warm: Trajectory, limits, current, scheme, max_i
 def format_table(rows: list) -> str:
     """Plain-text table of oracle results; each row a dict with the run's ``maneuver``,
     ``seed``, ``realization``, ``current_heading_deg``, optional ``tracker_error`` [m]
-    and the oracle's ``min_error``, ``status``, ``hard_goal``, ``diagnostics``."""
+    and the oracle's ``min_error``, ``status``, ``hard_goal``, ``diagnostics``,
+    ``thrust_needed``, ``closed_loop``, ``closed_loop_reference``."""
     head = ["maneuver", "ctrl", "seed", "am x", "damp x", "current dir [deg]", "tracker [m]", "oracle min [m]",
-            "reachable", "IPOPT (soft)", "hard goal", "peak |f| / limit [N]", "f on limit %", "open loop [m]"]
+            "reachable", "IPOPT (soft)", "hard goal", "peak |f| / limit [N]", "f on limit %", "f needed [N]",
+            "open loop [m]", "true-model TVLQR plan/ref [m]"]
     out_rows = []
     for r in rows:
         real = r.get("realization") or {}
@@ -553,7 +612,10 @@ def format_table(rows: list) -> str:
             "-" if hg is None else str(hg.get("status")),
             "-" if lim is None else f"{d['peak_thrust']:.1f} / {max(abs(lim[0]), abs(lim[1])):.0f}",
             _f(None if "thrust_on_limit_fraction" not in d else 100 * d["thrust_on_limit_fraction"], ".0f"),
-            _f(d.get("open_loop_final_error"), ".2f")])
+            _f((r.get("thrust_needed") or {}).get("thrust_needed"), ".1f"),
+            _f(d.get("open_loop_final_error"), ".2f"),
+            (f"{_f((r.get('closed_loop') or {}).get('final_error_to_goal'), '.3f')} / "
+             f"{_f((r.get('closed_loop_reference') or {}).get('final_error_to_goal'), '.3f')}")])
     widths = [max(len(h), *(len(x[i]) for x in out_rows)) if out_rows else len(h) for i, h in enumerate(head)]
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]
@@ -654,7 +716,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--knots", type=int, default=None, help="oracle knots (default: the reference's)")
     p.add_argument("--no-hard-goal", action="store_true", help="skip the planner's hard-goal check")
     p.add_argument("--no-refine", action="store_true", help="only the start from the reference")
-    p.add_argument("--no-closed-loop", action="store_true", help="skip the TVLQR-on-the-true-model check")
+    p.add_argument("--no-closed-loop", action="store_true", help="skip the TVLQR-on-the-true-model checks")
+    p.add_argument("--no-thrust-search", action="store_true",
+                   help="skip the bisection for the smallest thrust limit that still reaches")
     p.add_argument("--max-iter", type=int, default=500, help="IPOPT iteration cap per solve (default 500)")
     p.add_argument("--limit", type=int, default=None, help="at most this many runs (the first ones)")
     p.add_argument("--out", default=None, help="output JSON (default: RESULTS/reachability.json)")
@@ -719,6 +783,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         r = best_achievable(vehicle, refs[man], _scenario(results, scn), seed, tolerance=float(tol), knots=args.knots,
                             hard_goal=not args.no_hard_goal, refine=not args.no_refine, max_iter=args.max_iter,
+                            thrust_search=not args.no_thrust_search,
                             closed_loop_dt=None if args.no_closed_loop else float(results["settings"].get("dt", 0.05)))
         r.pop("trajectory", None)
         r["maneuver"] = man
@@ -726,10 +791,13 @@ def run(args) -> int:
         rows.append(r)
         errs = ", ".join(f"{c} {e:.3f}" for c, e in ent["errors"].items() if e is not None)
         cl = r.get("closed_loop") or {}
+        clr = r.get("closed_loop_reference") or {}
+        tn = (r.get("thrust_needed") or {}).get("thrust_needed")
         print(f"[{i + 1}/{len(selected)}] {man} {scn} s{seed}: trackers {errs} m; oracle min "
               f"{r['min_error'] if r['min_error'] is None else round(r['min_error'], 4)} m ({r['status']}), "
-              f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, closed loop "
-              f"{cl.get('final_error_to_goal', float('nan')):.3f} m ({time.perf_counter() - t0:.1f} s)",
+              f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, true-model TVLQR on plan / reference "
+              f"{cl.get('final_error_to_goal', float('nan')):.3f} / {clr.get('final_error_to_goal', float('nan')):.3f}"
+              f" m, thrust needed {'-' if tn is None else f'{tn:.1f} N'} ({time.perf_counter() - t0:.1f} s)",
               file=sys.stderr)
     table_rows = []
     for r in rows:
@@ -753,7 +821,8 @@ def run(args) -> int:
            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": list(sys.argv),
            "settings": {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,
                         "refine": not args.no_refine, "max_iter": args.max_iter,
-                        "closed_loop": not args.no_closed_loop, "all": bool(args.all),
+                        "closed_loop": not args.no_closed_loop, "thrust_search": not args.no_thrust_search,
+                        "all": bool(args.all),
                         "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
            "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}
     atomic_write_text(out, json.dumps(_plain(doc), indent=1, sort_keys=True, allow_nan=False) + "\n",

@@ -67,17 +67,26 @@ def test_nominal_plant_reaches_the_reference_goal(vehicle, reference):
     # and a TVLQR on the true model flies the plan there in the simulator
     cl = r["closed_loop"]
     assert cl["status"] == "ok" and cl["final_error_to_goal"] < 0.1
+    # on the nominal plant the reference itself is flyable (it was planned for it)
+    assert r["closed_loop_reference"]["final_error_to_goal"] < 0.05
+    assert r["thrust_needed"] is None  # not asked for
     json.dumps({k: v for k, v in r.items() if k != "trajectory"}, allow_nan=False)
 
 
 def test_combined_seed_is_reachable_where_open_loop_misses(vehicle, reference):
     """Perfect knowledge of the mismatched plant and its current beats the nominal inputs."""
-    r = best_achievable(vehicle, reference, "combined", 3, hard_goal=False)
+    r = best_achievable(vehicle, reference, "combined", 3, hard_goal=False, thrust_search=True)
     assert r["realization"]["damping_scale"] != 1.0 and np.linalg.norm(r["current"]) > 0.09
     assert r["diagnostics"]["open_loop_final_error"] > 0.5  # the reference's inputs drift off
     assert r["reachable"] and r["min_error"] < 0.01
     assert r["closed_loop"]["final_error_to_goal"] < 0.1
     assert r["hard_goal"] is None
+    tn = r["thrust_needed"]
+    assert 0.0 < tn["thrust_needed"] <= 70.0 and tn["thrust_limit"] == 70.0
+    assert tn["peak_thrust_of_that_plan"] <= tn["thrust_needed"] + 1e-6
+    # bisection: every accepted scale reached the goal, every rejected one missed it
+    for sv in tn["solves"]:
+        assert (sv["final_error"] <= 0.5) == (sv["scale"] >= tn["scale"])
 
 
 def test_huge_current_is_out_of_reach_with_numbers(vehicle, reference):
