@@ -1,7 +1,9 @@
 """Reachability oracle: could ANY admissible input have brought the true plant to the goal in time?
 
 A Monte-Carlo run of ``deepleng compare`` misses when the vehicle ends more than the goal
-tolerance (0.5 m) away from the reference's final position at the reference's end time.
+tolerance (0.5 m) away from the reference at the end of the run (the reference's end time
+rounded up to the control period: at most 50 ms later, a few cm along the final motion;
+the oracle takes the reference's final position at its end time).
 That can be the controller's fault (it knows neither the mismatch nor the current) or
 physics: with +30 % drag and a 0.1 m/s current against the motion the thruster may simply
 not have the authority.  This module separates the two: it re-plans the maneuver on the
@@ -41,11 +43,14 @@ IPOPT's local certificate that it is not).
 
 Honesty about what the numbers mean
 -----------------------------------
-IPOPT finds a *local* optimum.  "reachable" (``min_error <= tolerance``) is a proof: a plan
-exists and it is checked with the numeric model (:func:`deepleng_ctrl.planner.validate`:
+IPOPT finds a *local* optimum.  "reachable" (``min_error <= tolerance``) is constructive:
+a plan exists, it is checked with the numeric model (:func:`deepleng_ctrl.planner.validate`:
 dynamics defects, bounds, and an open-loop RK4 replay of the planned inputs on the true
-plant).  "unreachable" means the best plan found from the starts tried, with perfect
-knowledge of the plant, misses; a better local optimum may exist.  The starts tried are
+plant), and the closed-loop check below flies it on the simulator's plant.  "unreachable"
+means the best plan found from the starts tried, with perfect knowledge of the plant,
+misses; a better local optimum may exist.  A solve that stops at the iteration cap still
+counts if its point is feasible (constraint violation <= 1e-6): its error is then only an
+upper bound of what that start leads to, and the status says so.  The starts tried are
 recorded: the reference itself (resampled at the knots, accelerations from the true plant),
 and, if that misses, the reference's path shifted against the current's drift (the
 vehicle has to fly ``-v_c t`` relative to the water to stay on the reference) and the
@@ -60,19 +65,15 @@ inputs replayed on the true plant).  Optionally (``thrust_search``) the smallest
 limit at which the goal stays reachable, by bisection on a factor of the thrust limits
 (7 halvings, about 0.5 N at 70 N).
 
-Closed-loop checks (``closed_loop_dt``), both with :func:`deepleng_ctrl.sim.simulate` on
-the true plant (zero-order hold, thrust saturation, angle stops, rate clamps) and a TVLQR
-that KNOWS the true model and current:
-
-* ``closed_loop``: tracking the oracle's plan.  This turns "a transcribed plan exists" into
-  "the simulator's plant gets there": the plan's inputs replayed open loop can drift (the
-  trapezoidal plan is off the continuous dynamics by O(h^2) and pole balancing is unstable
-  open loop), the closed loop does not.
-* ``closed_loop_reference``: tracking the ORIGINAL reference.  If this reaches the goal,
-  the reference is flyable on the true plant and the miss is the controller's lack of
-  model knowledge; if it misses while the oracle reaches, the reference itself (planned
-  for the nominal plant) asks too much of the true plant and only a different path
-  (re-planning with the true drag and current) gets there.
+Closed-loop check (``closed_loop_dt``): a TVLQR that KNOWS the true model and current
+tracks the oracle's plan in :func:`deepleng_ctrl.sim.simulate` on the true plant
+(zero-order hold, thrust saturation, angle stops, rate clamps).  This turns "a transcribed
+plan exists" into "the simulator's plant gets there": the plan's inputs replayed open loop
+can drift (the trapezoidal plan is off the continuous dynamics by O(h^2), and pole
+balancing is unstable open loop); the closed loop does not.  (Tracking the ORIGINAL
+reference with true-model gains is no such test: its feedforward is still the nominal
+plant's input, and on ``steep_elevation_rest`` seed 43 it ended 1.30 m off against 0.82 m
+with nominal gains.)
 """
 
 from __future__ import annotations
@@ -390,8 +391,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     max_iter : IPOPT iteration cap per solve.  regularization : rho of the cost.
     replay_dt : RK4 step [s] of the validation replay (None: no replay).
     closed_loop_dt : control period [s] of the closed-loop check: a TVLQR built on the TRUE
-        plant and current tracks the best plan in the simulator, and another one the
-        original reference (None: skip both).
+        plant and current tracks the best plan in the simulator (None: skip it).
     thrust_search : if reachable, bisect on a factor of the thrust limits for the smallest
         thrust limit at which the goal stays within ``tolerance`` (``thrust_needed``).
     plant_limits : VehicleLimits overriding the reference metadata's plant limits (e.g. a
@@ -407,10 +407,9 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     (:func:`_limit_usage` of the best plan: ``peak_thrust`` [N] and ``thrust_limit``,
     fractions of knots on the thrust / angle / rate limits; ``reference_peak_thrust`` [N];
     ``open_loop_final_error`` [m]), ``validation`` (of the best plan on the numeric plant),
-    ``closed_loop`` / ``closed_loop_reference`` (TVLQR with the true model and current
-    tracking the best plan / the original reference in :func:`deepleng_ctrl.sim.simulate`:
-    ``status``, ``final_error_to_goal`` [m] at the run's end time, saturation and stop
-    fractions; None if skipped), ``thrust_needed`` (see ``thrust_search``; None if skipped),
+    ``closed_loop`` (TVLQR with the true model and current tracking the best plan in
+    :func:`deepleng_ctrl.sim.simulate`: ``status``, ``final_error_to_goal`` [m] at the run's
+    end time, saturation and stop fractions; None if skipped), ``thrust_needed`` (see ``thrust_search``; None if skipped),
     ``realization``, ``current`` (3,), ``current_heading_deg``, ``goal`` (3,), ``duration``
     [s], ``knots``, ``h`` [s], ``scheme``, ``limits``, ``ignored``, ``build_time`` [s], and
     ``trajectory`` (the best plan, a Trajectory).
@@ -490,8 +489,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     "iterations": attempts[-1]["iterations"], "solve_time": attempts[-1]["solve_time"],
                     "diagnostics": {"reference_peak_thrust": ref_usage["peak_thrust"],
                                     "open_loop_final_error": open_loop},
-                    "validation": None, "hard_goal": None, "closed_loop": None, "closed_loop_reference": None,
-                    "thrust_needed": None, "trajectory": None})
+                    "validation": None, "hard_goal": None, "closed_loop": None, "thrust_needed": None,
+                    "trajectory": None})
         return out
     traj = best["trajectory"]
     diag = _limit_usage(traj, limits)
@@ -503,11 +502,9 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                 "validation": _validation(plant, traj, limits, current, goal, replay_dt), "trajectory": traj})
     out["hard_goal"] = _hard_goal(plant, x0, goal, traj, limits, current, scheme, max_iter, replay_dt) \
         if hard_goal else None
-    out["closed_loop"] = out["closed_loop_reference"] = None
+    out["closed_loop"] = None
     if closed_loop_dt is not None:
         out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt)
-        out["closed_loop_reference"] = _closed_loop(env, plant, reference, goal, current, closed_loop_dt,
-                                                    offset=env["realization"]["initial_offset"])
     out["thrust_needed"] = None
     if thrust_search and out["reachable"]:
         out["thrust_needed"] = _thrust_needed(nlp if traj.n == n else nlp2, x0, goal, current, limits, traj,
@@ -538,10 +535,9 @@ def _thrust_needed(nlp, x0, goal, current, limits, plan: Trajectory, tolerance, 
             "peak_thrust_of_that_plan": float(np.max(np.abs(best.u[:, 0]))), "solves": solves}
 
 
-def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float, offset=None) -> dict:
+def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float) -> dict:
     """TVLQR with the TRUE model and current tracking ``plan`` in :func:`deepleng_ctrl.sim.simulate`
-    (zero-order hold at ``dt``, thrust saturation, angle stops, rate clamps) on the true plant,
-    starting from ``integrate(plan.x[0], offset)``."""
+    (zero-order hold at ``dt``, thrust saturation, angle stops, rate clamps) on the true plant."""
     from .sim import simulate
     from .tvlqr import TVLQR
 
@@ -550,8 +546,7 @@ def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float, offset=
     sc = Scenario("reachability", current=tuple(float(c) for c in current),
                   added_mass_scale=float(real["added_mass_scale"]), damping_scale=float(real["damping_scale"]),
                   buoyancy_scale=env["scenario"].buoyancy_scale, fluid_density=env["scenario"].fluid_density,
-                  com_shift=env["scenario"].com_shift,
-                  initial_offset=None if offset is None else tuple(float(o) for o in offset))
+                  com_shift=env["scenario"].com_shift)
     t0 = time.perf_counter()
     ctrl = TVLQR(plant, plan, dt, current=current)
     res = simulate(env["base"].modified(limits=plant.limits), ctrl, plan, sc, seed=0)
@@ -594,10 +589,10 @@ def format_table(rows: list) -> str:
     """Plain-text table of oracle results; each row a dict with the run's ``maneuver``,
     ``seed``, ``realization``, ``current_heading_deg``, optional ``tracker_error`` [m]
     and the oracle's ``min_error``, ``status``, ``hard_goal``, ``diagnostics``,
-    ``thrust_needed``, ``closed_loop``, ``closed_loop_reference``."""
+    ``thrust_needed``, ``closed_loop``."""
     head = ["maneuver", "ctrl", "seed", "am x", "damp x", "current dir [deg]", "tracker [m]", "oracle min [m]",
             "reachable", "IPOPT (soft)", "hard goal", "peak |f| / limit [N]", "f on limit %", "f needed [N]",
-            "open loop [m]", "true-model TVLQR plan/ref [m]"]
+            "open loop [m]", "true-model TVLQR on plan [m]"]
     out_rows = []
     for r in rows:
         real = r.get("realization") or {}
@@ -614,8 +609,7 @@ def format_table(rows: list) -> str:
             _f(None if "thrust_on_limit_fraction" not in d else 100 * d["thrust_on_limit_fraction"], ".0f"),
             _f((r.get("thrust_needed") or {}).get("thrust_needed"), ".1f"),
             _f(d.get("open_loop_final_error"), ".2f"),
-            (f"{_f((r.get('closed_loop') or {}).get('final_error_to_goal'), '.3f')} / "
-             f"{_f((r.get('closed_loop_reference') or {}).get('final_error_to_goal'), '.3f')}")])
+            _f((r.get("closed_loop") or {}).get("final_error_to_goal"), ".3f")])
     widths = [max(len(h), *(len(x[i]) for x in out_rows)) if out_rows else len(h) for i, h in enumerate(head)]
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]
@@ -791,13 +785,11 @@ def run(args) -> int:
         rows.append(r)
         errs = ", ".join(f"{c} {e:.3f}" for c, e in ent["errors"].items() if e is not None)
         cl = r.get("closed_loop") or {}
-        clr = r.get("closed_loop_reference") or {}
         tn = (r.get("thrust_needed") or {}).get("thrust_needed")
         print(f"[{i + 1}/{len(selected)}] {man} {scn} s{seed}: trackers {errs} m; oracle min "
               f"{r['min_error'] if r['min_error'] is None else round(r['min_error'], 4)} m ({r['status']}), "
-              f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, true-model TVLQR on plan / reference "
-              f"{cl.get('final_error_to_goal', float('nan')):.3f} / {clr.get('final_error_to_goal', float('nan')):.3f}"
-              f" m, thrust needed {'-' if tn is None else f'{tn:.1f} N'} ({time.perf_counter() - t0:.1f} s)",
+              f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, true-model TVLQR on the plan "
+              f"{cl.get('final_error_to_goal', float('nan')):.3f} m, thrust needed {'-' if tn is None else f'{tn:.1f} N'} ({time.perf_counter() - t0:.1f} s)",
               file=sys.stderr)
     table_rows = []
     for r in rows:

@@ -67,8 +67,6 @@ def test_nominal_plant_reaches_the_reference_goal(vehicle, reference):
     # and a TVLQR on the true model flies the plan there in the simulator
     cl = r["closed_loop"]
     assert cl["status"] == "ok" and cl["final_error_to_goal"] < 0.1
-    # on the nominal plant the reference itself is flyable (it was planned for it)
-    assert r["closed_loop_reference"]["final_error_to_goal"] < 0.05
     assert r["thrust_needed"] is None  # not asked for
     json.dumps({k: v for k, v in r.items() if k != "trajectory"}, allow_nan=False)
 
