@@ -28,6 +28,7 @@ Usage (from the repository root)::
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import replace
@@ -49,22 +50,26 @@ OFFSET = (0.3, -0.3, 0.2, 0.0, 0.0, 0.1, 0.1, -0.1) + (0.0,) * 8  # m, rad: star
 class _OsqpTwin:
     """OSQP on the QPs of a QPTracker: fixed sparsity, matrices precomputed per knot."""
 
-    def __init__(self, tracker: QPTracker, eps_abs: float, max_iter: int):
+    def __init__(self, tracker: QPTracker, eps_abs: float, max_iter: int, check_every: int = 1):
         import osqp
 
         self.tracker = tracker
         n = tracker.n
-        tri = np.triu(np.ones((n, n), dtype=bool))
-        p_pat = sp.csc_matrix(tri.astype(float))
+        hess = np.stack([tracker._qp_hessian(k) for k in range(tracker.nk)])
+        p_pat = sp.csc_matrix(np.triu((np.abs(hess) > 0.0).any(axis=0)).astype(float))
         c_pat = sp.csc_matrix((np.abs(tracker.C) > 0.0).any(axis=0).astype(float))
         self._p_idx = (p_pat.indices, np.repeat(np.arange(n), np.diff(p_pat.indptr)))
         self._a_idx = (c_pat.indices, np.repeat(np.arange(n), np.diff(c_pat.indptr)))
-        self.Px = np.ascontiguousarray(tracker.H[:, self._p_idx[0], self._p_idx[1]])
+        self.Px = np.ascontiguousarray(hess[:, self._p_idx[0], self._p_idx[1]])
+        self._p_const = bool(np.all(self.Px == self.Px[0]))  # innovation form: one Hessian
         self.Ax = np.ascontiguousarray(tracker.C[:, self._a_idx[0], self._a_idx[1]])
         self._p_pat, self._a_pat = p_pat, c_pat
         self._osqp = osqp
+        # OSQP's defaults otherwise (adaptive rho); termination checked every iteration: the
+        # warm-started QPs converge in a few iterations, the default check every 25 would
+        # make it run at least 25
         self.settings = {"eps_abs": eps_abs, "eps_rel": 0.0, "polishing": False, "warm_starting": True,
-                         "verbose": False, "max_iter": max_iter}
+                         "verbose": False, "max_iter": max_iter, "check_termination": check_every}
         self.reset()
 
     def reset(self):
@@ -81,12 +86,15 @@ class _OsqpTwin:
             self.solver = self._osqp.OSQP()
             self.solver.setup(P=P, q=d["g"], A=A, l=d["l"], u=d["u"], **self.settings)
         elif k != self.k:
-            self.solver.update(q=d["g"], l=d["l"], u=d["u"], Px=self.Px[k], Ax=self.Ax[k])
+            if self._p_const:
+                self.solver.update(q=d["g"], l=d["l"], u=d["u"], Ax=self.Ax[k])
+            else:
+                self.solver.update(q=d["g"], l=d["l"], u=d["u"], Px=self.Px[k], Ax=self.Ax[k])
         else:
             self.solver.update(q=d["g"], l=d["l"], u=d["u"])
         if self.x is not None:
             tr = self.tracker
-            if k == self.k + 1:
+            if k == self.k + 1 and tr.warm_start == "shifted":
                 self.solver.warm_start(x=self.x[tr._shift_x], y=self.y[tr._shift_z])
             else:
                 self.solver.warm_start(x=self.x, y=self.y)
@@ -97,7 +105,7 @@ class _OsqpTwin:
         if ok:
             self.x, self.y = res.x.copy(), res.y.copy()
         self.k = k
-        du0 = d["D"][:3] * res.x[:3] if ok else np.full(3, np.nan)
+        du0 = d["plan_offset"][:3] + d["plan_map"][:3] @ res.x if ok else np.full(3, np.nan)
         return du0, wall, cpu, status, int(res.info.iter)
 
 
@@ -148,14 +156,14 @@ def _fresh_init_replay(tracker: QPTracker, steps: list) -> dict:
     from deepleng_ctrl import mpc as _mpc
 
     walls = []
-    for k, g, lo, hi in steps:
+    for d in steps:
         w0 = time.perf_counter()
         qp = proxqp.dense.QP(tracker.n, 0, tracker.m, False, proxqp.dense.HessianType.Dense, _mpc._DENSE_BACKEND)
         qp.settings.eps_abs = tracker._eps_abs
         qp.settings.eps_rel = 0.0
         qp.settings.max_iter = tracker._max_iter
         qp.settings.max_iter_in = tracker._max_iter_in
-        qp.init(H=tracker.H[k], g=g, C=tracker.C[k], l=lo, u=hi)
+        qp.init(H=d["H"], g=d["g"], C=d["C"], l=d["l"], u=d["u"])
         qp.solve()
         walls.append(time.perf_counter() - w0)
     return _us(_stats(walls))
@@ -164,6 +172,7 @@ def _fresh_init_replay(tracker: QPTracker, steps: list) -> dict:
 def bench_reference(name, vehicle, ref, args, scenario):
     dt, N = args.dt, args.horizon
     duration = ref.duration + args.tail
+    load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     lin = linearize_along(vehicle, ref, dt, extra_steps=N)
     t_lin = time.perf_counter() - t0
@@ -173,7 +182,7 @@ def bench_reference(name, vehicle, ref, args, scenario):
     t0 = time.perf_counter()
     tracker = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps)
     t_pre = time.perf_counter() - t0
-    twin = None if args.no_osqp else _OsqpTwin(tracker, args.eps, args.osqp_max_iter)
+    twin = None if args.no_osqp else _OsqpTwin(tracker, args.eps, args.osqp_max_iter, args.osqp_check_termination)
     probe = _Probe(tracker, twin)
     metrics = []
     first = None
@@ -189,18 +198,24 @@ def bench_reference(name, vehicle, ref, args, scenario):
     tracker.reset()
     for i in range(min(args.replay, first.log.n - 1)):
         tracker(float(first.log.t[i]), first.log.extra["x_est"][i])
-        d = tracker.qp_data()
-        replay_steps.append((tracker.info["k"], d["g"], d["l"], d["u"]))
+        replay_steps.append(tracker.qp_data())
     fresh = _fresh_init_replay(tracker, replay_steps)
 
-    # baselines in the same run: TVLQR alone, and proxsuite's sparse backend
+    # baselines in the same run: TVLQR alone, proxsuite's sparse backend, the soft bounds on
+    # every step, and the former formulation (input variables, shifted warm start)
     res_lqr = simulate(vehicle, lqr, ref, scenario, seed=args.seed, duration=duration)
-    sparse = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, backend="sparse")
-    sprobe = _Probe(sparse, None)
-    simulate(vehicle, sprobe, ref, scenario, seed=args.seed, duration=duration)
-    every = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, soft_steps="all")
-    eprobe = _Probe(every, None)
-    res_all = simulate(vehicle, eprobe, ref, scenario, seed=args.seed, duration=duration)
+    base = {}
+    for label, kw in (("sparse_backend", {"backend": "sparse"}), ("all_soft_steps", {"soft_steps": "all"}),
+                      ("input_variables", {"variables": "input", "warm_start": "shifted"})):
+        other = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, **kw)
+        oprobe = _Probe(other, None)
+        res_o = simulate(vehicle, oprobe, ref, scenario, seed=args.seed, duration=duration)
+        base[label] = {"step_wall_us": _us(_stats(r["wall"] for r in oprobe.rows)),
+                       "step_cpu_us": _us(_stats(r["cpu"] for r in oprobe.rows)),
+                       "iterations": {"median": float(np.median([r["iters"] for r in oprobe.rows])),
+                                      "max": int(max(r["iters"] for r in oprobe.rows))},
+                       "fallbacks": int(sum(r["fallback"] for r in oprobe.rows)),
+                       "final_position_error": res_o.metrics["final_position_error"]}
 
     out = {
         "knots": int(tracker.nk), "n_variables": int(tracker.n), "n_constraints": int(tracker.m),
@@ -213,16 +228,10 @@ def bench_reference(name, vehicle, ref, args, scenario):
         "tvlqr_step_us": {"median": res_lqr.metrics["controller_time_median_ms"] * 1e3,
                           "p99": res_lqr.metrics["controller_time_p99_ms"] * 1e3},
         "tvlqr_final_position_error": res_lqr.metrics["final_position_error"],
-        "sparse_backend_step_wall_us": _us(_stats(r["wall"] for r in sprobe.rows)),
-        "sparse_backend_step_cpu_us": _us(_stats(r["cpu"] for r in sprobe.rows)),
         "fresh_init_solve_wall_us": fresh,
-        "soft_steps": tracker.soft_steps.tolist(),
-        "all_soft_steps_step_wall_us": _us(_stats(r["wall"] for r in eprobe.rows)),
-        "all_soft_steps_step_cpu_us": _us(_stats(r["cpu"] for r in eprobe.rows)),
-        "all_soft_steps_iterations": {"median": float(np.median([r["iters"] for r in eprobe.rows])),
-                                      "max": int(max(r["iters"] for r in eprobe.rows))},
-        "all_soft_steps_final_position_error": res_all.metrics["final_position_error"],
-        "closed_loop": metrics,
+        "soft_steps": tracker.soft_steps.tolist(), "variables": tracker.variables,
+        "warm_start": tracker.warm_start, "baselines": base,
+        "closed_loop": metrics, "load_average_1min": [load_start, os.getloadavg()[0]],
     }
     if twin is not None:
         orows = [r for r in rows if "osqp_wall" in r]
@@ -268,6 +277,9 @@ def main(argv=None) -> int:
     p.add_argument("--dt", type=float, default=0.05)
     p.add_argument("--eps", type=float, default=None, help="eps_abs for both solvers (default: QPTracker's)")
     p.add_argument("--osqp-max-iter", type=int, default=4000)
+    p.add_argument("--osqp-check-termination", type=int, default=1,
+                   help="OSQP checks convergence every this many iterations (its default is 25)")
+    p.add_argument("--only", default=None, help="comma-separated reference names to run (default: all)")
     p.add_argument("--scenario", default="combined", help="sim scenario name (an initial offset is added)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tail", type=float, default=2.0, help="seconds simulated past the reference's end")
@@ -288,10 +300,14 @@ def main(argv=None) -> int:
                                                            "speedup_vs_osqp": 3.0},
                "references": {}}
     rows = []
+    only = None if args.only is None else set(args.only.split(","))
     for name, ref in _references(vehicle, args).items():
+        if only is not None and name not in only:
+            continue
         print(f"bench_mpc: {name} ({ref.duration:.1f} s) ...", file=sys.stderr, flush=True)
         r = bench_reference(name, vehicle, ref, args, scenario)
         results["references"][name] = r
+        b = r["baselines"]
         rows.append([name, r["knots"], f"{r['precompute_s'] * 1e3:.0f}",
                      _fmt(r["step_wall_us"]["median"]), _fmt(r["step_wall_us"]["p99"]),
                      _fmt(r["step_cpu_us"]["median"]), _fmt(r["step_cpu_us"]["p99"]),
@@ -299,14 +315,17 @@ def main(argv=None) -> int:
                      _fmt(r.get("osqp_update_solve_wall_us", {}).get("median")),
                      _fmt(r.get("osqp_update_solve_wall_us", {}).get("p99")),
                      f"{r['speedup_vs_osqp_wall']:.1f}" if "speedup_vs_osqp_wall" in r else "-",
-                     _fmt(r["tvlqr_step_us"]["median"]), _fmt(r["sparse_backend_step_wall_us"]["median"]),
-                     _fmt(r["fresh_init_solve_wall_us"]["median"]), _fmt(r["all_soft_steps_step_wall_us"]["median"]),
-                     _fmt(r["all_soft_steps_step_wall_us"]["p99"])])
+                     _fmt(r["tvlqr_step_us"]["median"]), _fmt(b["input_variables"]["step_wall_us"]["median"]),
+                     _fmt(b["input_variables"]["step_wall_us"]["p99"]),
+                     f"{b['input_variables']['iterations']['median']:.0f}",
+                     _fmt(b["sparse_backend"]["step_wall_us"]["median"]),
+                     _fmt(r["fresh_init_solve_wall_us"]["median"]), _fmt(b["all_soft_steps"]["step_wall_us"]["median"]),
+                     _fmt(b["all_soft_steps"]["step_wall_us"]["p99"])])
     write_results(args.out, results)
     print_table(rows, ["reference", "knots", "precomp ms", "step med us", "step p99 us", "cpu med us",
                        "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp",
-                       "tvlqr med us", "sparse med us", "fresh-init med us", "all-steps med us",
-                       "all-steps p99 us"])
+                       "tvlqr med us", "input-vars med us", "input-vars p99 us", "input-vars iters",
+                       "sparse med us", "fresh-init med us", "all-steps med us", "all-steps p99 us"])
     print(f"wrote {args.out}")
     return 0
 

@@ -133,6 +133,19 @@ def _check_weight(mat, n: int, name: str, *, definite: bool) -> np.ndarray:
     return 0.5 * (mat + mat.T)
 
 
+def _reverse_cholesky_inverse(h: np.ndarray) -> np.ndarray:
+    """Batched ``T`` lower triangular with ``T' h T = I`` (``h = L' L``, ``T = L^-1``).
+
+    The reverse (upper-lower) factorization keeps ``T`` causal: the input at step ``j``
+    depends on the innovations ``w_0 .. w_j`` only, like the Riccati recursion's
+    ``du_j = -K_j e_j + W_j^(-1/2) w_j`` (whose factor it is, by uniqueness)."""
+    flipped = np.linalg.cholesky(h[:, ::-1, ::-1])  # P h P = F F', F lower
+    upper = np.ascontiguousarray(np.swapaxes(flipped, 1, 2))  # F' upper; P F' P = L lower
+    eye = np.broadcast_to(np.eye(h.shape[1]), h.shape)
+    inv_upper = np.linalg.solve(upper, eye)  # (F')^-1, upper triangular
+    return np.ascontiguousarray(inv_upper[:, ::-1, ::-1])  # T = P (F')^-1 P = L^-1
+
+
 class QPTracker:
     """Linear time-varying MPC around a reference trajectory, solved with proxsuite.
 
@@ -155,8 +168,8 @@ class QPTracker:
     backend : ``"dense"`` (proxsuite dense, the default) or ``"sparse"`` (proxsuite sparse
         on the same condensed QP; slower here, kept for comparison).
     max_iter, max_iter_in : proxsuite iteration caps (outer, inner); bound the worst case.
-    eps_abs : proxsuite absolute tolerance (``eps_rel = 0``), in the scaled variables
-        ``z = du / D`` and the soft rows' units (rad, rad/s).
+    eps_abs : proxsuite absolute tolerance (``eps_rel = 0``) in the QP's own variables and
+        rows (see ``variables``).
     slack_weight : quadratic weight ``w2`` on the slacks [per rad^2 or (rad/s)^2].
     slack_linear_weight : linear (exact-penalty) weight ``w1`` on the slacks [per rad or rad/s].
     state_bounds : if False, the thruster angle and rate bounds are left out of the QP
@@ -166,16 +179,27 @@ class QPTracker:
     lin : a precomputed ``ReferenceLinearization`` with at least ``horizon`` knots past its
         final knot (default: ``linearize_along(vehicle, traj, dt, extra_steps=horizon,
         current=current)``).
+    variables : the QP's decision variables besides the slacks: ``"innovation"`` (default)
+        ``w`` with ``z = M_k e + T_k w``: the deviation from the unconstrained (TVLQR)
+        solution, whitened by the Hessian, so that the Hessian is the identity, the linear
+        term a constant and the measured error enters the bounds only; or ``"input"``: the
+        Jacobi-scaled input deviations ``z = du / D`` (the condensed Hessian and the linear
+        term ``G_k e`` change every step; the earlier formulation, kept for comparison).
+    warm_start : ``"previous"`` (default: the last solution as it is) or ``"shifted"`` (the
+        last solution shifted one step forward in time when the knot advanced).
 
     Attributes
     ----------
     nk : number of start knots (the reference's knots up to its final knot).
-    n, m : QP size: ``n = 3N + 4`` variables ``[z; s]`` (``3N`` without state bounds),
-        ``m = n + 8 len(soft_steps)`` inequality rows ``[variable bounds | soft upper | soft
-        lower]``.
-    H : (nk, n, n) Hessians for every start knot (scaled variables).
-    G : (nk, 3N, 16) linear-term maps: ``g[:3N] = G[k] @ e``.
-    C : (nk, m, n) inequality matrices.
+    n, m : QP size: ``n = 3N + 4`` variables (``3N`` without state bounds), ``m = n + 8
+        len(soft_steps)`` inequality rows ``[input bounds (3N) | slacks >= 0 (4) | soft
+        upper | soft lower]``.
+    H : (nk, 3N, 3N) condensed Hessians of the scaled input deviations ``z`` per start knot.
+    G : (nk, 3N, 16) their linear-term maps: the cost's linear term in ``z`` is ``G[k] @ e``.
+    C : (nk, m, n) inequality matrices in the QP's variables (``variables``); rows
+        normalized to unit length in the ``"innovation"`` form.
+    T, M : (nk, 3N, 3N), (nk, 3N, 16) the innovation map ``z = M[k] e + T[k] w`` (``T``
+        lower triangular, ``T' H T = I``, ``M = -H^-1 G``); None in the ``"input"`` form.
     tvlqr : the TVLQR (terminal cost, fallback).
     info : dict of the last call: ``k`` (start knot), ``status`` (str), ``iterations``
         (proxsuite's total inner iterations), ``solve_time`` [s] (update + solve),
@@ -201,7 +225,8 @@ class QPTracker:
     def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, Q=None, R=None, *,
                  tvlqr=None, current=None, backend: str = "dense", max_iter: int = 100,
                  max_iter_in: int = 50, eps_abs: float = 1e-5, slack_weight: float = 1e6,
-                 slack_linear_weight: float = 1e4, state_bounds: bool = True, soft_steps="thinned", lin=None):
+                 slack_linear_weight: float = 1e4, state_bounds: bool = True, soft_steps="thinned", lin=None,
+                 variables: str = "innovation", warm_start: str = "previous"):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -210,6 +235,10 @@ class QPTracker:
         horizon = int(horizon)
         if backend not in ("dense", "sparse"):
             raise ValueError(f"backend must be 'dense' or 'sparse', got {backend!r}")
+        if variables not in ("innovation", "input"):
+            raise ValueError(f"variables must be 'innovation' or 'input', got {variables!r}")
+        if warm_start not in ("previous", "shifted"):
+            raise ValueError(f"warm_start must be 'previous' or 'shifted', got {warm_start!r}")
         for name, val in (("max_iter", max_iter), ("max_iter_in", max_iter_in)):
             if isinstance(val, bool) or int(val) != val or val < 1:
                 raise ValueError(f"{name} must be a positive integer, got {val!r}")
@@ -247,6 +276,8 @@ class QPTracker:
 
         self.vehicle, self.traj, self.dt, self.horizon = vehicle, traj, dt, horizon
         self.tvlqr, self.lin, self.current, self.backend = tvlqr, lin, current, backend
+        self.variables, self.warm_start = variables, warm_start
+        self._innovation = variables == "innovation"
         self.state_bounds = bool(state_bounds)
         self.nk = nk
         self._t0 = float(lin.times[0])
@@ -267,13 +298,12 @@ class QPTracker:
             raise ValueError(f"soft_steps must be horizon steps in 1..{horizon}, got {soft_steps.tolist()}")
         self.soft_steps = soft_steps
         self.n_soft = _NS * soft_steps.size if self.state_bounds else 0  # rows per side
-        # rows: [variable bounds (n) | soft upper (n_soft) | soft lower (n_soft)]
+        # rows: [input bounds (n_u) | slacks >= 0 (ns) | soft upper (n_soft) | soft lower (n_soft)]
         self.m = self.n + 2 * self.n_soft
-        self._precompute(tvlqr, float(slack_weight))
-
         self._max_iter, self._max_iter_in, self._eps_abs = int(max_iter), int(max_iter_in), float(eps_abs)
         self._g0 = np.zeros(self.n)
         self._g0[n_u:] = float(slack_linear_weight)
+        self._precompute(tvlqr, float(slack_weight))
         self._g, self._l, self._u = self._g0.copy(), self._l0[0].copy(), self._u0[0].copy()
         self._shift_x, self._shift_z = self._shift_maps()
         self._build_qp()
@@ -284,7 +314,7 @@ class QPTracker:
         """Condensed matrices for every start knot (they depend on the reference only)."""
         lin, N, nk = self.lin, self.horizon, self.nk
         nx, nu = self.vehicle.ndx, self.vehicle.nu
-        n_u, ns, n, n_soft = self.n_u, self.n_s, self.n, self.n_soft
+        n_u, ns, n, n_soft, m = self.n_u, self.n_s, self.n, self.n_soft, self.m
         S = np.asarray(tvlqr.S, dtype=float)
         S_inf = np.asarray(tvlqr.S_inf, dtype=float)
         if S.ndim != 3 or S.shape[1:] != (nx, nx) or S_inf.shape != (nx, nx):
@@ -300,7 +330,7 @@ class QPTracker:
         sj = self.soft_steps - 1  # block rows of the constrained predictions e_j
         n_sj = _NS * sj.size
         gc_all = np.empty((nk, n_sj, n_u))
-        self._P = np.empty((nk, n_sj, nx))  # soft rows of Phi: y = P e + Gc dU
+        p_all = np.empty((nk, n_sj, nx))  # soft rows of Phi: y = P e + Gc dU
         for k in range(nk):
             phi, gamma = condense(lin.A[k:k + N], lin.B[k:k + N])
             s_term = S[k + N] if k + N < S.shape[0] else S_inf  # the TVLQR's cost-to-go
@@ -313,7 +343,7 @@ class QPTracker:
             h_u_all[k] = 0.5 * (h_u + h_u.T)
             g_all[k] = qg2.T @ phi.reshape(N * nx, nx)
             gc_all[k] = gamma[sj][:, _SOFT_TANGENT, :].reshape(n_sj, n_u)
-            self._P[k] = phi[sj][:, _SOFT_TANGENT, :].reshape(n_sj, nx)
+            p_all[k] = phi[sj][:, _SOFT_TANGENT, :].reshape(n_sj, nx)
         # Jacobi scale per input component (du = D z): the joint torques act on tiny
         # thruster inertias, so their natural unit is far below their limit and the
         # unscaled Hessian spans ~7 decades
@@ -322,56 +352,75 @@ class QPTracker:
         d_all = np.tile(self._scale, N)
         self._d_all = d_all
 
-        # pass 2: the scaled QP data
-        self.H = np.zeros((nk, n, n))
+        # pass 2: the QP in the scaled input deviations z = du / D:
+        #   min 1/2 z'Hz + (G e)'z + QP slack terms,  l0 - W e <= C [z; s] <= u0 - W e
+        self.H = d_all[None, :, None] * h_u_all * d_all[None, None, :]
         self.G = d_all[None, :, None] * g_all
-        self.C = np.zeros((nk, self.m, n))
-        self.C[:, :n, :] = np.eye(n)
+        C = np.zeros((nk, m, n))
+        C[:, :n, :] = np.eye(n)
+        W = np.zeros((nk, m, nx))  # the error's effect on the rows' bounds
+        l0 = np.full((nk, m), -np.inf)
+        u0 = np.full((nk, m), np.inf)
         u_ref = lin.u[:nk + N - 1]
-        self._z_lo = np.empty((nk, n_u))  # scaled input bounds per start knot
-        self._z_hi = np.empty((nk, n_u))
-        self._hi_rel = np.empty((nk, n_soft))  # soft bounds minus the reference
-        self._lo_rel = np.empty((nk, n_soft))
-        slack_map = np.tile(np.eye(_NS), (sj.size, 1))  # row (j, c) -> slack c
         for k in range(nk):
-            self.H[k, :n_u, :n_u] = d_all[:, None] * h_u_all[k] * d_all[None, :]
             ur = u_ref[k:k + N].reshape(-1)
-            self._z_lo[k] = (np.tile(self._u_lo, N) - ur) / d_all
-            self._z_hi[k] = (np.tile(self._u_hi, N) - ur) / d_all
-            if ns:
-                self.H[k, n_u:, n_u:] = w2 * np.eye(ns)
-                gc = gc_all[k] * d_all[None, :]
-                up, lo = slice(n, n + n_soft), slice(n + n_soft, n + 2 * n_soft)
-                self.C[k, up, :n_u] = gc
-                self.C[k, up, n_u:] = -slack_map
-                self.C[k, lo, :n_u] = gc
-                self.C[k, lo, n_u:] = slack_map
-                x_ref = lin.x[k + 1 + sj][:, _SOFT_STATE].reshape(-1)
-                self._hi_rel[k] = np.tile(hi_soft, sj.size) - x_ref
-                self._lo_rel[k] = np.tile(lo_soft, sj.size) - x_ref
-        # one map per knot from the error to every state-dependent QP vector (one matrix-
-        # vector product per step): w = W e, g = g0 + w[:n], l = l0 - w[n:], u = u0 - w[n:]
-        m = self.m
-        self._W = np.zeros((nk, n + m, nx))
-        self._W[:, :n_u] = self.G
-        self._l0 = np.full((nk, m), -np.inf)
-        self._u0 = np.full((nk, m), np.inf)
-        self._l0[:, :n_u], self._u0[:, :n_u] = self._z_lo, self._z_hi
+            l0[k, :n_u] = (np.tile(self._u_lo, N) - ur) / d_all
+            u0[k, :n_u] = (np.tile(self._u_hi, N) - ur) / d_all
         if ns:
-            self._l0[:, n_u:n] = 0.0  # slacks >= 0
-            self._W[:, 2 * n:2 * n + n_soft] = self._P  # soft upper rows
-            self._W[:, 2 * n + n_soft:] = self._P       # soft lower rows
-            self._u0[:, n:n + n_soft] = self._hi_rel
-            self._l0[:, n + n_soft:] = self._lo_rel
-        self.G = self._W[:, :n_u]
-        del self._P, self._z_lo, self._z_hi, self._hi_rel, self._lo_rel
+            l0[:, n_u:n] = 0.0  # slacks >= 0
+            up, lo = slice(n, n + n_soft), slice(n + n_soft, m)
+            slack_map = np.tile(np.eye(_NS), (sj.size, 1))  # row (j, c) -> slack c
+            gc = gc_all * d_all[None, None, :]
+            C[:, up, :n_u] = gc
+            C[:, up, n_u:] = -slack_map
+            C[:, lo, :n_u] = gc
+            C[:, lo, n_u:] = slack_map
+            W[:, up] = p_all
+            W[:, lo] = p_all
+            x_ref = lin.x[1 + sj[None, :] + np.arange(nk)[:, None]][..., _SOFT_STATE].reshape(nk, -1)
+            u0[:, up] = np.tile(hi_soft, sj.size)[None, :] - x_ref
+            l0[:, lo] = np.tile(lo_soft, sj.size)[None, :] - x_ref
+        self._h_slack = w2
+
+        if self._innovation:
+            # z = M e + T w: M e is the unconstrained minimizer (TVLQR's plan), T whitens H
+            T = _reverse_cholesky_inverse(self.H)
+            M = np.empty_like(self.G)
+            for k in range(nk):  # 2-D products (BLAS); batched matmul on strided views is slow
+                M[k] = -(T[k] @ (T[k].T @ self.G[k]))
+                c_z = np.ascontiguousarray(C[k, :, :n_u])
+                W[k] += c_z @ M[k]
+                C[k, :, :n_u] = c_z @ T[k]
+            # unit rows (the input-bound rows of T span the inputs' scales; slack rows are unit)
+            norm = np.linalg.norm(C, axis=2)
+            C /= norm[:, :, None]
+            W /= norm[:, :, None]
+            l0 /= norm
+            u0 /= norm
+            self.T, self.M = T, M
+            self._first = np.ascontiguousarray(self._d_all[None, :3, None] * T[:, :3, :3])  # du_0 from w_0
+            self._first_e = np.ascontiguousarray(self._d_all[None, :3, None] * M[:, :3, :])  # du_0 from e
+        else:
+            self.T = self.M = None
+        self.C, self._W, self._l0, self._u0 = C, W, l0, u0
+
+    def _qp_hessian(self, k: int) -> np.ndarray:
+        """The QP's Hessian at start knot ``k`` in its own variables."""
+        if self._innovation:
+            h = np.eye(self.n)
+        else:
+            h = np.zeros((self.n, self.n))
+            h[:self.n_u, :self.n_u] = self.H[k]
+        h[self.n_u:, self.n_u:] = self._h_slack * np.eye(self.n_s)
+        return h
 
     def _shift_maps(self):
         """Index maps that shift a solution one step forward in time (last step repeated),
-        for the warm start of the next knot's QP."""
+        for the ``"shifted"`` warm start of the next knot's QP."""
         N, nu = self.horizon, self.vehicle.nu
         step = np.minimum(np.arange(N) + 1, N - 1)
-        sx = np.concatenate([(step[:, None] * nu + np.arange(nu)).reshape(-1), self.n_u + np.arange(self.n_s)])
+        shift_u = (step[:, None] * nu + np.arange(nu)).reshape(-1)
+        sx = np.concatenate([shift_u, self.n_u + np.arange(self.n_s)])
         parts = [sx]
         if self.n_soft:
             # the row of step j moves to the constrained step at or after j + 1
@@ -384,8 +433,7 @@ class QPTracker:
     def _build_qp(self) -> None:
         n, m = self.n, self.m
         if self.backend == "dense":
-            # variable bounds as rows: proxsuite 0.8's box-constraint mode needed thousands
-            # of iterations on warm-started solves of these QPs
+            # input bounds as rows (in the innovation form they are general rows anyway)
             qp = proxqp.dense.QP(n, 0, m, False, proxqp.dense.HessianType.Dense, _DENSE_BACKEND)
         else:
             qp = proxqp.sparse.QP(n, 0, m)
@@ -395,13 +443,26 @@ class QPTracker:
         s.eps_abs = self._eps_abs
         s.eps_rel = 0.0
         s.initial_guess = proxqp.WARM_START
-        # the shifted warm start is close: start the inequality duals' proximal step small
-        # (measured while tuning: median 2 instead of 6 iterations on a planned helix)
+        # the warm start is close: start the inequality duals' proximal step small
         s.default_mu_in = _MU_IN
+        # terminate on the duality gap too: with a warm start from the previous solution, the
+        # primal and dual residuals alone can pass at iteration 0 with stale multipliers on
+        # constraints that are no longer active (a non-optimal point; seen here)
+        s.check_duality_gap = True
+        # the QP is feasible by construction (soft state bounds, a non-empty input box), so
+        # proxsuite's infeasibility test, a heuristic on one inner step's dual direction, can
+        # only be wrong here; with its default threshold it flagged feasible QPs (3 of 260
+        # steps on the monotonic climb, a cold start under tight limits): effectively off,
+        # the iteration caps bound the work instead
+        s.eps_primal_inf = 1e-14
+        s.eps_dual_inf = 1e-14
         s.compute_timings = False
         s.verbose = False
         self.qp = qp
         self._qp_k = -1  # start knot whose matrices the QP holds
+        self._H_qp = self._qp_hessian(0)
+        if self.backend == "sparse":
+            self._H_qp_sparse = _sparse.csc_matrix(self._H_qp)
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
@@ -420,18 +481,37 @@ class QPTracker:
         return min(max(k, 0), self.nk - 1)
 
     def qp_data(self) -> dict:
-        """The QP solved in the last call, ``min 1/2 z'Hz + g'z  s.t.  l <= C z <= u`` in the
-        scaled variables ``[z; s]`` (``du = D z``): ``H (n, n)``, ``g (n,)``, ``C (m, n)``,
-        ``l, u (m,)``, ``D (3N,)``.  Copies; for other solvers and for KKT checks."""
+        """The QP solved in the last call, ``min 1/2 x'Hx + g'x  s.t.  l <= C x <= u`` in the
+        QP's variables ``x = [w or z; s]`` (see ``variables``): ``H (n, n)``, ``g (n,)``,
+        ``C (m, n)``, ``l, u (m,)``; and the affine map from a solution ``x`` to the planned
+        input deviations ``dU = plan_offset + plan_map @ x`` [N, N m] (``plan_offset (3N,)``,
+        ``plan_map (3N, n)``; the first three entries are the applied step's), ``D (3N,)``.
+        Copies; for other solvers and for KKT checks."""
         k = self.info["k"]
-        return {"H": self.H[k].copy(), "g": self._g.copy(), "C": self.C[k].copy(), "l": self._l.copy(),
-                "u": self._u.copy(), "D": self._d_all.copy()}
+        d = self._d_all
+        pmap = np.zeros((self.n_u, self.n))
+        if self._innovation:
+            offset = d * (self.M[k] @ self._e)
+            pmap[:, :self.n_u] = d[:, None] * self.T[k]
+        else:
+            offset = np.zeros(self.n_u)
+            pmap[:, :self.n_u] = np.diag(d)
+        return {"H": self._qp_hessian(k), "g": self._g.copy(), "C": self.C[k].copy(), "l": self._l.copy(),
+                "u": self._u.copy(), "D": d.copy(), "plan_offset": offset, "plan_map": pmap}
+
+    def plan(self) -> np.ndarray:
+        """The last solved QP's planned input deviations ``du_j = u_j - u_ff`` (N, 3)
+        [N, N m] (NaN after a fallback)."""
+        if not self._have_prev or self.info.get("fallback", True):
+            return np.full((self.horizon, 3), np.nan)
+        d = self.qp_data()
+        return (d["plan_offset"] + d["plan_map"] @ self._x_prev).reshape(self.horizon, 3)
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
         t_start = time.perf_counter()
         c_start = time.thread_time()
-        lin, n_u, n = self.lin, self.n_u, self.n
+        lin = self.lin
         j = lin.knot(t)
         k = min(j, self.nk - 1)  # past the final knot: the final knot's QP (a trim)
         if abs(float(t) - float(lin.times[j])) < 1e-9:
@@ -439,29 +519,41 @@ class QPTracker:
         else:
             x_ref = self.traj.state(t)
         e = self.vehicle.difference(x_ref, x)
+        self._e = e
 
         w = self._W[k] @ e
-        self._g = self._g0 + w[:n]
-        self._l = self._l0[k] - w[n:]
-        self._u = self._u0[k] - w[n:]
+        self._l = self._l0[k] - w
+        self._u = self._u0[k] - w
         qp = self.qp
         t_qp = time.perf_counter()
-        if k != self._qp_k:
-            h_k, c_k = self.H[k], self.C[k]
-            if self.backend == "sparse":
-                h_k, c_k = _sparse.csc_matrix(h_k), _sparse.csc_matrix(c_k)
+        new_knot = k != self._qp_k
+        if self._innovation:
             if self._qp_k < 0:
-                qp.init(H=h_k, g=self._g, C=c_k, l=self._l, u=self._u)
+                h = self._H_qp_sparse if self.backend == "sparse" else self._H_qp
+                c = _sparse.csc_matrix(self.C[k]) if self.backend == "sparse" else self.C[k]
+                qp.init(H=h, g=self._g, C=c, l=self._l, u=self._u)
+            elif new_knot:
+                c = _sparse.csc_matrix(self.C[k]) if self.backend == "sparse" else self.C[k]
+                qp.update(C=c, l=self._l, u=self._u)
             else:
-                qp.update(H=h_k, g=self._g, C=c_k, l=self._l, u=self._u)
-            shifted = k == self._qp_k + 1
-            self._qp_k = k
+                qp.update(l=self._l, u=self._u)
         else:
-            qp.update(g=self._g, l=self._l, u=self._u)
-            shifted = False
+            self._g = self._g0.copy()
+            self._g[:self.n_u] += self.G[k] @ e
+            if new_knot:
+                h, c = self._qp_hessian(k), self.C[k]
+                if self.backend == "sparse":
+                    h, c = _sparse.csc_matrix(h), _sparse.csc_matrix(c)
+                if self._qp_k < 0:
+                    qp.init(H=h, g=self._g, C=c, l=self._l, u=self._u)
+                else:
+                    qp.update(H=h, g=self._g, C=c, l=self._l, u=self._u)
+            else:
+                qp.update(g=self._g, l=self._l, u=self._u)
+        shifted = new_knot and k == self._qp_k + 1
+        self._qp_k = k
         if self._have_prev:
-            # warm start from the last solution, shifted one step when the knot advanced
-            if shifted:
+            if shifted and self.warm_start == "shifted":
                 qp.solve(self._x_prev[self._shift_x], None, self._z_prev[self._shift_z])
             else:
                 qp.solve(self._x_prev, None, self._z_prev)
@@ -479,13 +571,16 @@ class QPTracker:
         st["iterations"] += iters
         st["max_iterations"] = max(st["max_iterations"], iters)
         if ok:
-            z = res.x
-            u_qp = lin.u[k] + self._d_all[:3] * z[:3]
+            sol = res.x
+            if self._innovation:
+                u_qp = lin.u[k] + self._first_e[k] @ e + self._first[k] @ sol[:3]
+            else:
+                u_qp = lin.u[k] + self._d_all[:3] * sol[:3]
             u = np.minimum(np.maximum(u_qp, self._u_lo), self._u_hi)  # removes tolerance-size excursions
-            self._x_prev = z.copy()
+            self._x_prev = sol.copy()
             self._z_prev = res.z.copy()
             self._have_prev = True
-            slack = z[n_u:].copy() if self.n_s else np.zeros(_NS)
+            slack = sol[self.n_u:].copy() if self.n_s else np.zeros(_NS)
         else:
             st["fallbacks"] += 1
             u_qp = None

@@ -1,5 +1,7 @@
 """Tests of the proxsuite QP tracker (linear time-varying MPC), deepleng_ctrl.mpc."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -43,8 +45,7 @@ def _rollout(lin, k, e0, du):
 
 def _du_sequence(tracker):
     """The QP solution of the last call as input deviations (N, 3)."""
-    z = tracker.qp.results.x
-    return (tracker._d_all * z[:tracker.n_u]).reshape(tracker.horizon, 3)
+    return tracker.plan()
 
 
 def test_condense_matches_recursion():
@@ -231,17 +232,89 @@ def test_sparse_backend_agrees_with_dense(vehicle, reference, lin, tvlqr):
 
 def test_precomputed_hessians(vehicle, reference, lin, tvlqr):
     mpc = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin)
-    assert mpc.H.shape == (lin.final + 1, mpc.n, mpc.n)
-    assert mpc.C.shape == (lin.final + 1, mpc.n + 8 * 7, mpc.n)
+    nk, n_u = lin.final + 1, 3 * N
+    assert mpc.H.shape == (nk, n_u, n_u) and mpc.G.shape == (nk, n_u, 16)
+    assert mpc.C.shape == (nk, mpc.n + 8 * 7, mpc.n)
     for k in (0, lin.final):
         np.testing.assert_allclose(mpc.H[k], mpc.H[k].T, atol=0)
         assert np.linalg.eigvalsh(mpc.H[k]).min() > 0.0
+        # the innovation map: T lower triangular (causal), T' H T = I, M = -H^-1 G
+        T = mpc.T[k]
+        assert np.all(np.triu(T, 1) == 0.0) and np.all(np.diag(T) > 0.0)
+        np.testing.assert_allclose(T.T @ mpc.H[k] @ T, np.eye(n_u), atol=1e-9)
+        np.testing.assert_allclose(mpc.H[k] @ mpc.M[k], -mpc.G[k], atol=1e-9 * np.abs(mpc.G[k]).max())
+    # unit rows in the innovation form; the QP's Hessian is constant
+    np.testing.assert_allclose(np.linalg.norm(mpc.C, axis=2), 1.0, rtol=1e-12)
     # the Jacobi scaling leaves the input block's diagonal near 1 on average
-    d = np.einsum("kii->ki", mpc.H[:, :mpc.n_u, :mpc.n_u])
+    d = np.einsum("kii->ki", mpc.H)
     assert 0.5 < d.mean() < 2.0
     # no soft rows without state bounds
     plain = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, state_bounds=False)
     assert plain.n == 3 * N and plain.m == 3 * N
+
+
+def _cold_first_input(d):
+    """First input deviation of the QP ``d`` (from ``qp_data``) by a fresh, tight proxsuite solve."""
+    from proxsuite import proxqp
+
+    qp = proxqp.dense.QP(d["H"].shape[0], 0, d["C"].shape[0])
+    qp.settings.eps_abs, qp.settings.eps_rel = 1e-10, 0.0
+    qp.settings.max_iter, qp.settings.max_iter_in = 10000, 1500
+    qp.init(H=d["H"], g=d["g"], C=d["C"], l=d["l"], u=d["u"])
+    qp.solve()
+    assert qp.results.info.status == proxqp.PROXQP_SOLVED
+    return d["plan_offset"][:3] + d["plan_map"][:3] @ qp.results.x
+
+
+@pytest.mark.parametrize("variables", ["innovation", "input"])
+def test_warm_started_steps_are_optimal(vehicle, reference, variables):
+    """Along a closed loop where the limits bind, every warm-started step's input equals a
+    cold, tight solve of the same QP: the warm start (previous solution, its multipliers
+    included) must never end on a stationary, feasible but non-optimal point."""
+    mpc = QPTracker(vehicle, reference, DT, N, variables=variables,
+                    warm_start="previous" if variables == "innovation" else "shifted")
+    # model mismatch, a current, estimate noise and an offset: the thrust sits on a bound
+    scen = replace(sim.get_scenario("combined"), initial_offset=(0.3, -0.3, 0.2, 0.0, 0.0, 0.1, 0.1, -0.1) + (0.0,) * 8)
+    res = sim.simulate(vehicle, mpc, reference, scen, seed=0, duration=2.0)
+    assert res.status == "ok"
+    scale = np.array([70.0, 10.0, 10.0])  # the input ranges
+    active, worst = 0, 0.0
+    mpc.reset()
+    for i in range(res.log.n - 1):
+        t, x = float(res.log.t[i]), res.log.extra["x_est"][i]
+        mpc(t, x)
+        info = mpc.info
+        assert info["status"] == "solved", info["status"]
+        d = mpc.qp_data()
+        du_cold = _cold_first_input(d)
+        worst = max(worst, float(np.max(np.abs(info["u_qp"] - mpc.lin.u[info["k"]] - du_cold) / scale)))
+        z = mpc.qp.results.z
+        active += bool(np.any(np.abs(z[:mpc.n_u]) > 1e-9) or np.any(np.abs(z[mpc.n:]) > 1e-9))
+    # bounds bind at the start, then release: the case where a stale multiplier on a bound
+    # that is no longer active passed proxsuite's residual tests at iteration 0 (first
+    # input off by 0.1 of its range without the duality-gap test)
+    assert active >= 2, active
+    assert worst < 1e-4, worst
+
+
+def test_formulations_agree(vehicle, reference, lin, tvlqr):
+    """The innovation and the input variables describe one QP: same first input, same plan."""
+    inno = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-9)
+    inp = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-9, variables="input")
+    assert inp.T is None and inno.T is not None
+    k = 25
+    t = float(lin.times[k])
+    x = vehicle.integrate(lin.x[k], np.r_[-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.25, -0.25, np.zeros(8)])
+    u_a, u_b = inno(t, x), inp(t, x)
+    assert inno.info["status"] == inp.info["status"] == "solved"
+    assert np.any(np.abs(inno.info["slack"]) > 0) or np.any(np.abs(inno.qp.results.z) > 1e-6)  # constrained
+    np.testing.assert_allclose(u_a, u_b, atol=1e-5 * (1 + np.abs(u_b).max()))
+    np.testing.assert_allclose(inno.plan(), inp.plan(), atol=1e-4 * (1 + np.abs(inp.plan()).max()))
+    np.testing.assert_allclose(inno.info["slack"], inp.info["slack"], atol=1e-6)
+    # the innovation form's QP: identity Hessian on w, constant linear term
+    d = inno.qp_data()
+    np.testing.assert_allclose(d["H"][:3 * N, :3 * N], np.eye(3 * N))
+    np.testing.assert_array_equal(d["g"][:3 * N], 0.0)
 
 
 def test_after_the_end_holds_the_trim(vehicle, reference, lin, tvlqr):
@@ -304,3 +377,7 @@ def test_bad_arguments(vehicle, reference, lin, tvlqr):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, soft_steps="some")
     with pytest.raises(ValueError, match="slack_weight"):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, slack_weight=-1.0)
+    with pytest.raises(ValueError, match="variables"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, variables="states")
+    with pytest.raises(ValueError, match="warm_start"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, warm_start="cold")
