@@ -63,7 +63,8 @@ fraction of knots with the thrust, a thruster angle or an angle rate on its limi
 1 %), the reference's own peak thrust, and the open-loop final error (the reference's
 inputs replayed on the true plant).  Optionally (``thrust_search``) the smallest thrust
 limit at which the goal stays reachable, by bisection on a factor of the thrust limits
-(7 halvings, about 0.5 N at 70 N).
+(7 halvings, about 0.5 N at 70 N), and (``current_search``) the largest current speed in
+the realized direction at which it stays reachable (doubling, then 6 bisections).
 
 Closed-loop check (``closed_loop_dt``): a TVLQR that KNOWS the true model and current
 tracks the oracle's plan in :func:`deepleng_ctrl.sim.simulate` on the true plant
@@ -369,7 +370,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     knots: int | None = None, scheme: str | None = None, hard_goal: bool = True,
                     refine: bool = True, max_iter: int = 500, regularization: float = REGULARIZATION,
                     replay_dt: float | None = 2e-3, closed_loop_dt: float | None = 0.05,
-                    thrust_search: bool = False, plant_limits=None) -> dict:
+                    thrust_search: bool = False, current_search: bool = False, plant_limits=None) -> dict:
     """The smallest final position error any admissible input achieves on a run's true plant.
 
     Parameters
@@ -394,6 +395,10 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
         plant and current tracks the best plan in the simulator (None: skip it).
     thrust_search : if reachable, bisect on a factor of the thrust limits for the smallest
         thrust limit at which the goal stays within ``tolerance`` (``thrust_needed``).
+    current_search : if reachable in a current, search the largest current speed in the same
+        direction at which the goal stays within ``tolerance`` (``current_tolerated``:
+        ``speed_tolerated`` [m/s], ``first_unreachable_speed`` [m/s] or None if still
+        reachable at 5 m/s).
     plant_limits : VehicleLimits overriding the reference metadata's plant limits (e.g. a
         hypothetical weaker thruster).
 
@@ -409,7 +414,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     ``open_loop_final_error`` [m]), ``validation`` (of the best plan on the numeric plant),
     ``closed_loop`` (TVLQR with the true model and current tracking the best plan in
     :func:`deepleng_ctrl.sim.simulate`: ``status``, ``final_error_to_goal`` [m] at the run's
-    end time, saturation and stop fractions; None if skipped), ``thrust_needed`` (see ``thrust_search``; None if skipped),
+    end time, saturation and stop fractions; None if skipped), ``thrust_needed`` (see
+    ``thrust_search``), ``current_tolerated`` (see ``current_search``; both None if skipped),
     ``realization``, ``current`` (3,), ``current_heading_deg``, ``goal`` (3,), ``duration``
     [s], ``knots``, ``h`` [s], ``scheme``, ``limits``, ``ignored``, ``build_time`` [s], and
     ``trajectory`` (the best plan, a Trajectory).
@@ -490,7 +496,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     "diagnostics": {"reference_peak_thrust": ref_usage["peak_thrust"],
                                     "open_loop_final_error": open_loop},
                     "validation": None, "hard_goal": None, "closed_loop": None, "thrust_needed": None,
-                    "trajectory": None})
+                    "current_tolerated": None, "trajectory": None})
         return out
     traj = best["trajectory"]
     diag = _limit_usage(traj, limits)
@@ -509,7 +515,50 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     if thrust_search and out["reachable"]:
         out["thrust_needed"] = _thrust_needed(nlp if traj.n == n else nlp2, x0, goal, current, limits, traj,
                                               tolerance, regularization)
+    out["current_tolerated"] = None
+    if current_search and out["reachable"] and np.linalg.norm(current) > 0.0:
+        out["current_tolerated"] = _current_tolerated(nlp if traj.n == n else nlp2, x0, goal, current, limits, traj,
+                                                      tolerance, regularization)
     return out
+
+
+def _current_tolerated(nlp, x0, goal, current, limits, plan: Trajectory, tolerance, regularization,
+                       top: float = 5.0, steps: int = 6) -> dict:
+    """The largest speed of a current in the realized direction at which the soft oracle still
+    ends within ``tolerance``: doubling from the realized speed (up to ``top`` m/s), then
+    ``steps`` bisections, each warm-started from the last plan that reached.  A local optimum
+    can make the true value larger, never smaller."""
+    h = plan.duration / (plan.n - 1)
+    speed = float(np.linalg.norm(current))
+    direction = np.asarray(current, dtype=float) / speed
+    solves = []
+
+    def reaches(c, guess):
+        cur = c * direction
+        r = nlp.solve(x0, goal, h, cur, limits, nlp.guess_from(guess, h, cur), regularization=regularization)
+        ok = (r["success"] or r["constraint_violation"] <= 1e-6) and r["final_error"] <= tolerance
+        solves.append({"speed": c, "status": r["status"], "final_error": r["final_error"]})
+        return ok, r["trajectory"]
+
+    lo, hi, best = speed, None, plan
+    while hi is None and lo < top:
+        c = min(2.0 * lo, top)
+        ok, traj = reaches(c, best)
+        if ok:
+            lo, best = c, traj
+        else:
+            hi = c
+    if hi is not None:
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            ok, traj = reaches(mid, best)
+            if ok:
+                lo, best = mid, traj
+            else:
+                hi = mid
+    return {"speed_tolerated": lo, "first_unreachable_speed": hi, "direction": direction.tolist(),
+            "direction_deg": float(math.degrees(math.atan2(direction[1], direction[0]))),
+            "capped": hi is None, "solves": solves}
 
 
 def _thrust_needed(nlp, x0, goal, current, limits, plan: Trajectory, tolerance, regularization,
@@ -592,7 +641,7 @@ def format_table(rows: list) -> str:
     ``thrust_needed``, ``closed_loop``."""
     head = ["maneuver", "ctrl", "seed", "am x", "damp x", "current dir [deg]", "tracker [m]", "oracle min [m]",
             "reachable", "IPOPT (soft)", "hard goal", "peak |f| / limit [N]", "f on limit %", "f needed [N]",
-            "open loop [m]", "true-model TVLQR on plan [m]"]
+            "current tolerated [m/s]", "open loop [m]", "true-model TVLQR on plan [m]"]
     out_rows = []
     for r in rows:
         real = r.get("realization") or {}
@@ -608,12 +657,19 @@ def format_table(rows: list) -> str:
             "-" if lim is None else f"{d['peak_thrust']:.1f} / {max(abs(lim[0]), abs(lim[1])):.0f}",
             _f(None if "thrust_on_limit_fraction" not in d else 100 * d["thrust_on_limit_fraction"], ".0f"),
             _f((r.get("thrust_needed") or {}).get("thrust_needed"), ".1f"),
+            _current_cell(r.get("current_tolerated")),
             _f(d.get("open_loop_final_error"), ".2f"),
             _f((r.get("closed_loop") or {}).get("final_error_to_goal"), ".3f")])
     widths = [max(len(h), *(len(x[i]) for x in out_rows)) if out_rows else len(h) for i, h in enumerate(head)]
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]
     return "\n".join(lines)
+
+
+def _current_cell(ct) -> str:
+    if not ct:
+        return "-"
+    return f">= {ct['speed_tolerated']:.2f}" if ct["capped"] else f"{ct['speed_tolerated']:.2f}"
 
 
 def _f(v, spec):
@@ -713,6 +769,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-closed-loop", action="store_true", help="skip the TVLQR-on-the-true-model checks")
     p.add_argument("--no-thrust-search", action="store_true",
                    help="skip the bisection for the smallest thrust limit that still reaches")
+    p.add_argument("--current-search", action="store_true",
+                   help="also search the largest current speed (realized direction) that still reaches")
     p.add_argument("--max-iter", type=int, default=500, help="IPOPT iteration cap per solve (default 500)")
     p.add_argument("--limit", type=int, default=None, help="at most this many runs (the first ones)")
     p.add_argument("--out", default=None, help="output JSON (default: RESULTS/reachability.json)")
@@ -777,7 +835,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         r = best_achievable(vehicle, refs[man], _scenario(results, scn), seed, tolerance=float(tol), knots=args.knots,
                             hard_goal=not args.no_hard_goal, refine=not args.no_refine, max_iter=args.max_iter,
-                            thrust_search=not args.no_thrust_search,
+                            thrust_search=not args.no_thrust_search, current_search=args.current_search,
                             closed_loop_dt=None if args.no_closed_loop else float(results["settings"].get("dt", 0.05)))
         r.pop("trajectory", None)
         r["maneuver"] = man
@@ -814,6 +872,7 @@ def run(args) -> int:
            "settings": {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,
                         "refine": not args.no_refine, "max_iter": args.max_iter,
                         "closed_loop": not args.no_closed_loop, "thrust_search": not args.no_thrust_search,
+                        "current_search": bool(args.current_search),
                         "all": bool(args.all),
                         "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
            "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}

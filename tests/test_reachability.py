@@ -73,7 +73,8 @@ def test_nominal_plant_reaches_the_reference_goal(vehicle, reference):
 
 def test_combined_seed_is_reachable_where_open_loop_misses(vehicle, reference):
     """Perfect knowledge of the mismatched plant and its current beats the nominal inputs."""
-    r = best_achievable(vehicle, reference, "combined", 3, hard_goal=False, thrust_search=True)
+    r = best_achievable(vehicle, reference, "combined", 3, hard_goal=False, thrust_search=True,
+                        current_search=True)
     assert r["realization"]["damping_scale"] != 1.0 and np.linalg.norm(r["current"]) > 0.09
     assert r["diagnostics"]["open_loop_final_error"] > 0.5  # the reference's inputs drift off
     assert r["reachable"] and r["min_error"] < 0.01
@@ -85,6 +86,13 @@ def test_combined_seed_is_reachable_where_open_loop_misses(vehicle, reference):
     # bisection: every accepted scale reached the goal, every rejected one missed it
     for sv in tn["solves"]:
         assert (sv["final_error"] <= 0.5) == (sv["scale"] >= tn["scale"])
+    ct = r["current_tolerated"]
+    speed = np.linalg.norm(r["current"])
+    np.testing.assert_allclose(np.asarray(ct["direction"]) * speed, r["current"], atol=1e-12)
+    assert ct["speed_tolerated"] >= speed and not ct["capped"]
+    assert ct["speed_tolerated"] < ct["first_unreachable_speed"] < 5.0
+    for sv in ct["solves"]:
+        assert (sv["final_error"] <= 0.5) == (sv["speed"] <= ct["speed_tolerated"])
 
 
 def test_huge_current_is_out_of_reach_with_numbers(vehicle, reference):
