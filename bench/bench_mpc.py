@@ -208,7 +208,10 @@ def bench_reference(name, vehicle, ref, args, scenario):
     for label, kw in (("sparse_backend", {"backend": "sparse"}), ("all_soft_steps", {"soft_steps": "all"}),
                       ("input_variables", {"variables": "input", "warm_start": "shifted"})):
         other = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, **kw)
-        oprobe = _Probe(other, None)
+        # OSQP on the former formulation's QPs too (they are harder for it)
+        otwin = (_OsqpTwin(other, args.eps, args.osqp_max_iter, args.osqp_check_termination)
+                 if label == "input_variables" and not args.no_osqp else None)
+        oprobe = _Probe(other, otwin)
         res_o = simulate(vehicle, oprobe, ref, scenario, seed=args.seed, duration=duration)
         base[label] = {"step_wall_us": _us(_stats(r["wall"] for r in oprobe.rows)),
                        "step_cpu_us": _us(_stats(r["cpu"] for r in oprobe.rows)),
@@ -216,6 +219,12 @@ def bench_reference(name, vehicle, ref, args, scenario):
                                       "max": int(max(r["iters"] for r in oprobe.rows))},
                        "fallbacks": int(sum(r["fallback"] for r in oprobe.rows)),
                        "final_position_error": res_o.metrics["final_position_error"]}
+        if otwin is not None:
+            orows = [r for r in oprobe.rows if "osqp_wall" in r]
+            base[label]["osqp_update_solve_wall_us"] = _us(_stats(r["osqp_wall"] for r in orows))
+            base[label]["osqp_iterations_median"] = float(np.median([r["osqp_iters"] for r in orows]))
+            base[label]["speedup_vs_osqp_wall"] = (base[label]["osqp_update_solve_wall_us"]["median"]
+                                                   / base[label]["step_wall_us"]["median"])
 
     out = {
         "knots": int(tracker.nk), "n_variables": int(tracker.n), "n_constraints": int(tracker.m),
@@ -318,13 +327,14 @@ def main(argv=None) -> int:
                      _fmt(r["tvlqr_step_us"]["median"]), _fmt(b["input_variables"]["step_wall_us"]["median"]),
                      _fmt(b["input_variables"]["step_wall_us"]["p99"]),
                      f"{b['input_variables']['iterations']['median']:.0f}",
+                     f"{b['input_variables'].get('speedup_vs_osqp_wall', float('nan')):.1f}",
                      _fmt(b["sparse_backend"]["step_wall_us"]["median"]),
                      _fmt(r["fresh_init_solve_wall_us"]["median"]), _fmt(b["all_soft_steps"]["step_wall_us"]["median"]),
                      _fmt(b["all_soft_steps"]["step_wall_us"]["p99"])])
     write_results(args.out, results)
     print_table(rows, ["reference", "knots", "precomp ms", "step med us", "step p99 us", "cpu med us",
                        "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp",
-                       "tvlqr med us", "input-vars med us", "input-vars p99 us", "input-vars iters",
+                       "tvlqr med us", "input-vars med us", "input-vars p99 us", "input-vars iters", "input-vars x vs osqp",
                        "sparse med us", "fresh-init med us", "all-steps med us", "all-steps p99 us"])
     print(f"wrote {args.out}")
     return 0

@@ -27,26 +27,64 @@ shared over the horizon, widens that component's window: a linear exact penalty 
 slack stays 0 whenever the bounds can be met) plus a quadratic ``w2``; the QP is always
 feasible.  The angles and rates are constrained at ``soft_steps`` (default
 :func:`default_soft_steps`: 7 of the 20 steps, dense near the start, whose inputs are the
-ones applied; ``"all"`` constrains every step: the same median step on the smooth reference
-and the planned helix, 1.5x the median and 2x the 99th percentile on the planned pole
-balancing, see ``bench/bench_mpc.py``).
+ones applied; ``"all"`` constrains every step).  Each constrained step adds 8 rows, and a
+solver iteration costs about 0.35 us per row.  Fewer steps were measured and not taken:
+``[1, 2, 4, 9, 20]`` made the monotonic climb's closed-loop step about 20 % faster with the
+same final errors on the planned maneuvers, but under tight limits (thrust 0..50 N, rate
+0.8 rad/s, the test below) the thruster then sat on its angle stops 11 % of the time
+instead of 0.5 % (the near steps 3 and 4 matter; ``[1, 2, 3, 4, 6, 20]`` kept 0.5 %).
 
 Condensing eliminates the states: ``e_j = Phi_j e + Gamma_j dU`` (``Phi`` the products of
-``A``, ``Gamma`` the stacked input responses, :func:`condense`).  The Hessian
-``Gamma' Qbar Gamma + Rbar``, the linear-term map ``G_k = Gamma' Qbar Phi``, the constraint
-matrices and the bound offsets depend on the reference only, so they are computed for every
-start knot before the run.  A control step is one ``difference``, two small matrix-vector
-products (linear term, soft-bound offsets), a proxsuite ``update`` (the new knot's ``H`` and
-``C``: cheaper than a fresh ``init``, which recomputes the preconditioner) and a
-warm-started ``solve`` from the previous solution shifted by one step.
+``A``, ``Gamma`` the stacked input responses, :func:`condense`), in Jacobi-scaled inputs
+``dU = D z`` (``D`` from the Hessian's mean diagonal per input: the joint torques act on a
+~0.01 kg m^2 thruster, so their natural unit is ~1e-2 N m and the unscaled Hessian spans
+seven decades).  The cost is ``1/2 z' H_k z + (G_k e)' z`` with ``H_k = D (Gamma' Qbar Gamma
++ Rbar) D`` and ``G_k = D Gamma' Qbar Phi``.
 
-Solver notes (proxsuite 0.8, measured here): the decision variables are Jacobi-scaled
-(``du = D z``, ``D`` from the Hessian's mean diagonal per input: the joint torques act on
-a ~0.01 kg m^2 thruster, so their natural unit is ~1e-2 N m, and the unscaled Hessian spans
-seven decades).  Variable bounds are ordinary inequality rows: the dense solver's
-box-constraint mode took thousands of iterations on warm-started solves of these QPs.  The
-``PrimalDualLDLT`` dense backend needed fewer iterations than ``PrimalLDLT``.  The worst
-case is bounded by ``max_iter``/``max_iter_in``; a QP that is not solved (any status but
+Innovation variables (default, ``variables="innovation"``).  The unconstrained minimizer
+is ``z* = M_k e`` with ``M_k = -H_k^-1 G_k`` (the TVLQR's plan), and with the reverse
+Cholesky factor ``H_k = L' L`` (``L`` lower triangular), ``T_k = L^-1``, the substitution
+``z = M_k e + T_k w`` turns the cost into ``1/2 |w|^2`` plus a constant.  ``T_k`` is lower
+triangular, so the input at step ``j`` depends on ``w_0 .. w_j`` only: ``w`` plays the role
+of the Riccati form's whitened deviation from the feedback, ``W_j^(1/2) (du_j + K_j e_j)``
+with ``W_j = R + B' S_{j+1} B``, and ``w = 0`` is the TVLQR's plan for any ``e``.  The QP
+then has the identity Hessian (``w2`` on the
+slacks), a constant linear term (``w1`` on the slacks), and the measured error enters its
+bounds only; every row of ``C_k`` (input bounds ``T_k`` rows, soft rows ``Gc_k T_k``) is
+scaled to unit length.  Everything that does not depend on the measured state (``M_k``,
+``T_k``, ``C_k``, the bound offsets ``l0, u0`` and their error map ``W_k``) is computed for
+every start knot before the run.  A control step is one ``difference``, one matrix-vector
+product ``W_k e`` for the bounds, a proxsuite ``update`` (the new knot's ``C`` and the
+bounds; cheaper than a fresh ``init``, which recomputes the preconditioner) and a
+``solve`` warm-started from the previous solution and its multipliers; the applied input is
+``u_ff + D_0 (M_k e + T_k w)_0`` (three rows: ``T`` is triangular).  ``variables="input"``
+keeps ``z`` itself (the knot's ``H_k`` and ``G_k e`` change every step; the earlier
+formulation, for comparison).
+
+Solver notes (proxsuite 0.8 dense, ``PrimalDualLDLT``; measured here, ``bench/bench_mpc.py``
+and the README): a warm-started solve costs about 50-60 us before its first iteration (data
+copy, equilibration with the kept preconditioner, factorization) and 20 us (60 rows) to
+40 us (120 rows) per inner iteration, so the step time is set by the iteration count.  On
+the monotonic climb, whose closed loop rides the thruster's angle stop, the solve needs a
+median 8 inner iterations in 5 outer (multiplier) updates although the active set changes
+by only 1-2 constraints a step: the innovation variables cut the median from 11 to 8 and
+the maximum from 57 to 42 against ``"input"``, and the step time by 1.3-1.6x on every
+reference.  Settings that did not help (each measured on the recorded closed-loop QPs):
+``PrimalLDLT`` (2-3x slower per iteration), ``default_mu_in`` 1e-5..3e-2, ``rho``,
+the BCL/Martinez updates, the iterative-refinement count, proxsuite's per-knot
+preconditioner update (440 us), no preconditioner, row or cost rescaling, a looser
+``eps_abs`` or an ``eps_rel``, ``WARM_START_WITH_PREVIOUS_RESULT``, a diagonal Hessian type,
+and outer-iteration caps (they add fallbacks without bounding the inner iterations).  The
+dense box-constraint mode works when its multipliers are warm-started (proxsuite 0.8's
+``solve(x, y, z)`` only takes ``n_in`` multipliers, so the box part must be written into
+``qp.results.z`` in place; it then needed the same iterations as bound rows, 7 % faster in
+the ``"input"`` form), but the innovation form has no variable bounds.  Two settings are
+needed for correctness: ``check_duality_gap`` (with the previous solution as warm start, the
+primal and dual residuals alone passed at iteration 0 with stale multipliers on bounds that
+were no longer active: the first input was off by up to 0.1 of its range; tested), and a
+vanishing ``eps_primal_inf`` (the QP is feasible by construction, and proxsuite's one-step
+infeasibility heuristic flagged feasible QPs: the fallbacks seen earlier).  The worst case
+is bounded by ``max_iter``/``max_iter_in``; a QP that is not solved (any status but
 ``PROXQP_SOLVED``) is replaced by the TVLQR's input for that step, and recorded in ``info``
 and ``stats``.
 """
@@ -68,6 +106,7 @@ _SOFT_STATE = np.array([7, 8, 15, 16])    # the same components in the state (17
 _NS = _SOFT_TANGENT.size
 
 _DENSE_BACKEND = proxqp.dense.DenseBackend.PrimalDualLDLT
+_N_SOFT_STEPS = 7  # default number of horizon steps with soft angle and rate bounds
 _MU_IN = 1e-3
 
 _STATUS_NAMES = {
@@ -85,9 +124,9 @@ def default_soft_steps(horizon: int) -> np.ndarray:
     about 7 steps, geometrically spaced from 1 to ``horizon`` (dense where the plan is applied,
     sparse further out; all steps for ``horizon <= 7``).  For N = 20: 1, 2, 3, 4, 7, 12, 20."""
     horizon = int(horizon)
-    if horizon <= 7:
+    if horizon <= _N_SOFT_STEPS:
         return np.arange(1, horizon + 1)
-    return np.unique(np.rint(np.geomspace(1.0, horizon, 7)).astype(int))
+    return np.unique(np.rint(np.geomspace(1.0, horizon, _N_SOFT_STEPS)).astype(int))
 
 
 def condense(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -136,9 +175,9 @@ def _check_weight(mat, n: int, name: str, *, definite: bool) -> np.ndarray:
 def _reverse_cholesky_inverse(h: np.ndarray) -> np.ndarray:
     """Batched ``T`` lower triangular with ``T' h T = I`` (``h = L' L``, ``T = L^-1``).
 
-    The reverse (upper-lower) factorization keeps ``T`` causal: the input at step ``j``
-    depends on the innovations ``w_0 .. w_j`` only, like the Riccati recursion's
-    ``du_j = -K_j e_j + W_j^(-1/2) w_j`` (whose factor it is, by uniqueness)."""
+    h : (K, n, n) symmetric positive definite.  Returns T (K, n, n).  The reverse
+    (upper-lower) factorization keeps ``T`` causal: the input at step ``j`` depends on the
+    innovations ``w_0 .. w_j`` only, like the Riccati form ``du_j = -K_j e_j + W_j^(-1/2) w_j``."""
     flipped = np.linalg.cholesky(h[:, ::-1, ::-1])  # P h P = F F', F lower
     upper = np.ascontiguousarray(np.swapaxes(flipped, 1, 2))  # F' upper; P F' P = L lower
     eye = np.broadcast_to(np.eye(h.shape[1]), h.shape)
