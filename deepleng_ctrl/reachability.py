@@ -414,7 +414,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     ``open_loop_final_error`` [m]), ``validation`` (of the best plan on the numeric plant),
     ``closed_loop`` (TVLQR with the true model and current tracking the best plan in
     :func:`deepleng_ctrl.sim.simulate`: ``status``, ``final_error_to_goal`` [m] at the run's
-    end time, saturation and stop fractions; None if skipped), ``thrust_needed`` (see
+    end time, saturation and stop fractions; None if skipped), ``verified`` (that closed
+    loop ended within ``tolerance``; None if skipped), ``thrust_needed`` (see
     ``thrust_search``), ``current_tolerated`` (see ``current_search``; both None if skipped),
     ``realization``, ``current`` (3,), ``current_heading_deg``, ``goal`` (3,), ``duration``
     [s], ``knots``, ``h`` [s], ``scheme``, ``limits``, ``ignored``, ``build_time`` [s], and
@@ -495,7 +496,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     "iterations": attempts[-1]["iterations"], "solve_time": attempts[-1]["solve_time"],
                     "diagnostics": {"reference_peak_thrust": ref_usage["peak_thrust"],
                                     "open_loop_final_error": open_loop},
-                    "validation": None, "hard_goal": None, "closed_loop": None, "thrust_needed": None,
+                    "validation": None, "hard_goal": None, "closed_loop": None, "verified": None,
+                    "thrust_needed": None,
                     "current_tolerated": None, "trajectory": None})
         return out
     traj = best["trajectory"]
@@ -508,9 +510,10 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                 "validation": _validation(plant, traj, limits, current, goal, replay_dt), "trajectory": traj})
     out["hard_goal"] = _hard_goal(plant, x0, goal, traj, limits, current, scheme, max_iter, replay_dt) \
         if hard_goal else None
-    out["closed_loop"] = None
+    out["closed_loop"] = out["verified"] = None
     if closed_loop_dt is not None:
-        out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt)
+        cl = out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt)
+        out["verified"] = bool(cl["status"] == "ok" and cl["final_error_to_goal"] <= tolerance)
     out["thrust_needed"] = None
     if thrust_search and out["reachable"]:
         out["thrust_needed"] = _thrust_needed(nlp if traj.n == n else nlp2, x0, goal, current, limits, traj,

@@ -66,7 +66,7 @@ def test_nominal_plant_reaches_the_reference_goal(vehicle, reference):
     assert r["hard_goal"]["status"] == "Solve_Succeeded" and r["hard_goal"]["final_error"] < 1e-6
     # and a TVLQR on the true model flies the plan there in the simulator
     cl = r["closed_loop"]
-    assert cl["status"] == "ok" and cl["final_error_to_goal"] < 0.1
+    assert cl["status"] == "ok" and cl["final_error_to_goal"] < 0.1 and r["verified"] is True
     assert r["thrust_needed"] is None  # not asked for
     json.dumps({k: v for k, v in r.items() if k != "trajectory"}, allow_nan=False)
 
@@ -99,7 +99,7 @@ def test_huge_current_is_out_of_reach_with_numbers(vehicle, reference):
     # 2.5 m/s along +x: more than the vehicle's top speed, for 10 s
     flood = Scenario("flood", current=(2.5, 0.0, 0.0))
     r = best_achievable(vehicle, reference, flood, 0, refine=False, max_iter=150, closed_loop_dt=None)
-    assert r["reachable"] is False
+    assert r["reachable"] is False and r["verified"] is None
     assert r["min_error"] > 1.0
     assert isinstance(r["status"], str) and r["status"]
     assert r["hard_goal"]["status"] != "Solve_Succeeded" and not r["hard_goal"]["success"]
@@ -200,3 +200,16 @@ def test_app_writes_json_and_refuses_to_overwrite(reference, tmp_path, capsys):
     assert main(args + ["--force", "--limit", "1"]) == 0
     assert main([str(tmp_path / "nowhere")]) == 2
     assert "no results.json" in capsys.readouterr().err
+
+
+def test_refinement_tries_the_documented_starts_and_keeps_the_best(vehicle, reference):
+    flood = Scenario("flood", current=(2.5, 0.0, 0.0))
+    r = best_achievable(vehicle, reference, flood, 0, max_iter=150, hard_goal=False, closed_loop_dt=None,
+                        replay_dt=None)
+    starts = [a["start"] for a in r["attempts"]]
+    n2 = 2 * reference.n - 1
+    assert starts == ["reference", "reference shifted by -current * t", f"best solution on {n2} knots"]
+    feasible = [a["final_error"] for a in r["attempts"] if a["success"] or a["constraint_violation"] <= 1e-6]
+    assert r["min_error"] == pytest.approx(min(feasible))
+    assert r["best_knots"] in (reference.n, n2) and r["trajectory"].n == r["best_knots"]
+    assert r["reachable"] is False
