@@ -12,11 +12,13 @@ matches the piecewise-linear reference input the controllers and the plant see; 
 that fails with it is retried with the maneuver's own scheme.
 
 Limits and margin.  The planner is given the thruster-angle and angle-rate limits scaled by
-``--plan-margin`` (default 0.9) and the thrust limits scaled by ``--thrust-margin`` (default
-0.75, enough for +30 % drag), the plant and the controllers get the full limits (the
-maneuver's own, e.g. a raised thrust limit): a time-optimal plan
-rides its limits, and a reference at the plant's limits leaves the feedback nothing to
-correct with (the seed paper kept such a margin).  For loaded references the plant limits
+an angle margin and the thrust limits scaled by a thrust margin: ``--plan-margin`` /
+``--thrust-margin`` for every maneuver if given, else the maneuver's own
+(``Maneuver.angle_margin`` / ``thrust_margin``: 0.7 for the angles of pole balancing and
+the rest-to-rest climb), else 0.9 and 0.75 (enough for +30 % drag).  The plant and the
+controllers get the full limits (the maneuver's own, e.g. a raised thrust limit): a
+time-optimal plan rides its limits, and a reference at the plant's limits leaves the
+feedback nothing to correct with (the seed paper kept such a margin).  For loaded references the plant limits
 are ``metadata["plant_limits"]`` if present, else ``metadata["limits"]``.  The controllers
 keep the nominal model and know neither the current nor the mismatch.
 
@@ -48,7 +50,9 @@ settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), `
 vehicle             ``source``, ``urdf_sha256``
 references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``duration``
                     [s], ``knots``, ``plan_time`` [s] or null, ``plan_margin``,
-                    ``thrust_margin``, ``scheme``,
+                    ``thrust_margin``, ``margin_source`` ({angle, thrust} ->
+                    "given"/"maneuver"/"default"), ``continuation`` ([] or the
+                    [angle, thrust] margin pairs solved in turn), ``scheme``,
                     ``goal_position`` (3,), ``plant_limits`` (the simulated actuator
                     limits), ``planned_limits`` (those the planner used)
 controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s], and for
@@ -157,7 +161,65 @@ def _vehicle_for(vehicle, ref: Trajectory):
     return vehicle.modified(limits=limits)
 
 
-def plan_references(vehicle, names, *, margin: float = 1.0, thrust_margin: float | None = None,
+def _margins_for(man, margin, thrust_margin):
+    """The (angle, thrust) margins and their source for one maneuver: an explicit value wins,
+    then the maneuver's own (:attr:`Maneuver.angle_margin` / ``thrust_margin``), then the
+    defaults."""
+    am = margin if margin is not None else man.angle_margin
+    tm = thrust_margin if thrust_margin is not None else man.thrust_margin
+    source = {"angle": "given" if margin is not None else ("maneuver" if man.angle_margin is not None else "default"),
+              "thrust": "given" if thrust_margin is not None else
+              ("maneuver" if man.thrust_margin is not None else "default")}
+    am = DEFAULT_PLAN_MARGIN if am is None else float(am)
+    tm = DEFAULT_THRUST_MARGIN if tm is None else float(tm)
+    return am, tm, source
+
+
+def _with_margins(man, full, am: float, tm: float):
+    from .maneuvers import ManeuverLimits
+
+    if am >= 1.0 and tm >= 1.0:
+        return man
+    return man.replace(limits=ManeuverLimits(thrust=np.asarray(full.thrust) * tm, angle_lower=full.angle_lower * am,
+                                             angle_upper=full.angle_upper * am, rate=full.rate * am,
+                                             torque=full.torque))
+
+
+def _continuation_path(am: float, tm: float) -> list:
+    """Margin pairs from an easy start (the defaults if they are looser, else the full
+    limits) down to ``(am, tm)`` in steps of at most 0.1."""
+    a0, t0 = ((DEFAULT_PLAN_MARGIN, DEFAULT_THRUST_MARGIN)
+              if DEFAULT_PLAN_MARGIN >= am and DEFAULT_THRUST_MARGIN >= tm else (1.0, 1.0))
+    steps = max(1, math.ceil(max(a0 - am, t0 - tm) / 0.1 - 1e-9))
+    return [(a0 + (am - a0) * i / steps, t0 + (tm - t0) * i / steps) for i in range(steps + 1)]
+
+
+def _plan_margined(vehicle, man, full, am: float, tm: float):
+    """Plan ``man`` with the margins; if the cold solve fails, by continuation: solve with
+    looser margins and tighten them step by step, each solve warm-started from the last
+    (IPOPT stalls from the generic guess on some tight-margin problems that it solves from
+    a nearby solution in a few dozen iterations).  Returns (trajectory, continuation path:
+    [] for a cold solve, else the margin pairs solved)."""
+    from .planner import PlanningError, plan
+
+    try:
+        return plan(vehicle, _with_margins(man, full, am, tm)), []
+    except PlanningError as cold:
+        path = _continuation_path(am, tm)
+        if len(path) < 2:
+            raise
+        prev = None
+        try:
+            for a, t in path:
+                prev = plan(vehicle, _with_margins(man, full, a, t), warm_start=prev)
+        except PlanningError as exc:
+            raise PlanningError(f"{cold}; continuation from margins {path[0][0]:g}/{path[0][1]:g} failed at "
+                                f"{a:.3g}/{t:.3g}: {exc}", status=exc.status, stats=exc.stats,
+                                iterations=exc.iterations, constraint_violation=exc.constraint_violation) from exc
+        return prev, [[float(a), float(t)] for a, t in path]
+
+
+def plan_references(vehicle, names, *, margin: float | None = None, thrust_margin: float | None = None,
                     scheme: str | None = None, stream=None):
     """Plan maneuvers (names or TOML paths) with the planner, keeping a margin on the limits.
 
@@ -165,44 +227,47 @@ def plan_references(vehicle, names, *, margin: float = 1.0, thrust_margin: float
     planning with it fails, the maneuver's own scheme is tried before giving up (recorded in
     the info as ``scheme`` and ``scheme_fallback``).
 
-    The planner gets thruster-angle and angle-rate limits scaled by ``margin`` and thrust
-    limits scaled by ``thrust_margin`` (default ``margin``; both in (0, 1]; the joint
-    torques are left alone), so that the feedback has authority left (the seed paper kept
-    such a margin for its TVLQR); the full limits the plant will have are written to
-    ``metadata["plant_limits"]``, the scaled ones the planner used stay in
-    ``metadata["limits"]``.
+    The planner gets thruster-angle and angle-rate limits scaled by the angle margin and
+    thrust limits scaled by the thrust margin (both in (0, 1]; the joint torques are left
+    alone), so that the feedback has authority left (the seed paper kept such a margin for
+    its TVLQR).  ``margin`` / ``thrust_margin`` given: for every maneuver; None: each
+    maneuver's own (:attr:`~deepleng_ctrl.maneuvers.Maneuver.angle_margin`,
+    ``thrust_margin``), else :data:`DEFAULT_PLAN_MARGIN` / :data:`DEFAULT_THRUST_MARGIN`.
+    If the solve with the margins fails, they are reached by continuation (warm-started
+    solves with the margins tightened in steps of 0.1, recorded as ``continuation``).
+    The full limits the plant will have are written to ``metadata["plant_limits"]``, the
+    scaled ones the planner used stay in ``metadata["limits"]``, the margins in
+    ``metadata["plan_margin"]``, ``["thrust_margin"]`` and ``["margin_source"]`` (per
+    margin ``"given"``, ``"maneuver"`` or ``"default"``).
 
     Returns
     -------
     (references: name -> Trajectory, info: name -> dict, failed: list of skip records).
     A planning failure skips that maneuver (recorded), it does not raise.
-    """
-    from .maneuvers import ManeuverLimits, load_maneuver
-    from .planner import plan  # lazily: needs CasADi/IPOPT
 
-    margin = float(margin)
-    thrust_margin = margin if thrust_margin is None else float(thrust_margin)
+    Raises
+    ------
+    ValueError for a margin outside (0, 1].
+    """
+    from .maneuvers import load_maneuver
+
     for what, val in (("plan margin", margin), ("thrust margin", thrust_margin)):
-        if not (0.0 < val <= 1.0):
+        if val is not None and not (0.0 < float(val) <= 1.0):
             raise ValueError(f"the {what} must be in (0, 1], got {val}")
     stream = sys.stderr if stream is None else stream
     refs, info, failed = {}, {}, []
     for name in names:
         man = load_maneuver(name)
         full = man.limits.resolve(vehicle.limits)
-        if margin < 1.0 or thrust_margin < 1.0:
-            man = man.replace(limits=ManeuverLimits(thrust=np.asarray(full.thrust) * thrust_margin,
-                                                    angle_lower=full.angle_lower * margin,
-                                                    angle_upper=full.angle_upper * margin,
-                                                    rate=full.rate * margin, torque=full.torque))
+        am, tm, source = _margins_for(man, margin, thrust_margin)
         t0 = time.perf_counter()
         schemes = [man.scheme] if scheme is None or scheme == man.scheme else [scheme, man.scheme]
-        ref, errors = None, []
+        ref, errors, path = None, [], []
         for sch in schemes:
-            print(f"deepleng compare: planning {man.name} ({sch}, angle/rate limits x {margin:g}, thrust x "
-                  f"{thrust_margin:g}) ...", file=stream)
+            print(f"deepleng compare: planning {man.name} ({sch}, angle/rate limits x {am:g}, thrust x "
+                  f"{tm:g}) ...", file=stream)
             try:
-                ref = plan(vehicle, man.replace(scheme=sch))
+                ref, path = _plan_margined(vehicle, man.replace(scheme=sch), full, am, tm)
                 break
             except RuntimeError as exc:  # PlanningError: the planner says why
                 print(f"deepleng compare: planning {man.name} with {sch} failed: {exc}", file=stream)
@@ -211,11 +276,13 @@ def plan_references(vehicle, names, *, margin: float = 1.0, thrust_margin: float
             failed.append({"maneuver": man.name, "controller": None, "reason": "planning failed: " + "; ".join(errors)})
             continue
         ref.metadata["plant_limits"] = _limits_dict(full)
-        ref.metadata["plan_margin"] = margin
-        ref.metadata["thrust_margin"] = thrust_margin
+        ref.metadata["plan_margin"] = am
+        ref.metadata["thrust_margin"] = tm
+        ref.metadata["margin_source"] = source
+        ref.metadata["continuation"] = path
         refs[man.name] = ref
-        info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0, "plan_margin": margin,
-                          "thrust_margin": thrust_margin,
+        info[man.name] = {"source": "planned", "plan_time": time.perf_counter() - t0, "plan_margin": am,
+                          "thrust_margin": tm, "margin_source": source, "continuation": path,
                           "scheme": sch, "scheme_fallback": bool(errors), "plan_errors": errors}
     return refs, info, failed
 
@@ -511,11 +578,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
     p.add_argument("--trajectories", default=None,
                    help="folder with <maneuver>.npz references (default: plan them with the planner)")
-    p.add_argument("--plan-margin", type=float, default=DEFAULT_PLAN_MARGIN,
-                   help="plan with thruster angle and rate limits scaled by this factor, simulate with the full "
-                        "ones (default %(default)s)")
-    p.add_argument("--thrust-margin", type=float, default=DEFAULT_THRUST_MARGIN,
-                   help="plan with the thrust limits scaled by this factor (default %(default)s)")
+    p.add_argument("--plan-margin", type=float, default=None,
+                   help="plan with thruster angle and rate limits scaled by this factor for every maneuver, "
+                        f"simulate with the full ones (default: each maneuver's angle_margin, else "
+                        f"{DEFAULT_PLAN_MARGIN})")
+    p.add_argument("--thrust-margin", type=float, default=None,
+                   help="plan with the thrust limits scaled by this factor for every maneuver (default: each "
+                        f"maneuver's thrust_margin, else {DEFAULT_THRUST_MARGIN})")
     p.add_argument("--scheme", default=DEFAULT_SCHEME,
                    help="transcription scheme to plan with ('maneuver' = each maneuver's own; on failure the "
                         "maneuver's own is tried) (default %(default)s)")

@@ -16,7 +16,8 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     restoring moment ``W * BG = 11.4 N m`` has to be countered by tilting the thrust
     (``asin(W BG / (f 1.325 m))``, 7 deg at 70 N).  Thrust along the hull axis also pushes
     the vehicle along it, so there is no equilibrium at rest at 90 deg: "hold" means ending
-    in a steady nose-up climb (final acceleration zero, final velocity free).
+    in a steady nose-up climb (final acceleration zero, final velocity free).  Its
+    tracking reference keeps 0.7 of the thruster angle limits (``angle_margin``).
 ``quarter_helix``
     A 90 deg left turn (heading +x to +y) of radius 10 m with a 3 m descent, from and to
     straight level cruise at 1 m/s, so that quarters concatenate (:func:`concatenate_quarters`).
@@ -24,10 +25,11 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     A monotonic 5 m climb from rest (z never decreases from knot to knot) with the hull
     origin kept inside a +-3 m box in x and y (the hull is 3 m long), ending at z = 5 m in a
     steady tail-first climb (stern up, reverse thrust; see :func:`steep_elevation` for why
-    tail-first).
+    tail-first), slowly and with the thruster pitch kept off its bound (its weights).
 ``steep_elevation_rest``
-    The same climb rest to rest, not monotonic (it overshoots about 0.5 m and sinks back):
-    far easier to track under model mismatch (see :func:`steep_elevation`).
+    The same climb rest to rest, not monotonic (it overshoots 0.3-0.8 m and sinks back):
+    far easier to track under model mismatch (see :func:`steep_elevation`); its tracking
+    reference keeps 0.7 of the thruster angle limits.
 
 TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
 -------------------------------------------------------------------------------------------
@@ -44,6 +46,8 @@ Top level keys::
     target = [x, y, z]            # cost target position [m]; default goal.position
     monotonic_climb = false       # optional: z non-decreasing from knot to knot
     initial_guess = "interpolate" # optional: or "tail_first" (a tail-first climb)
+    angle_margin = 0.7            # optional: fraction of the thruster angle/rate limits a
+    thrust_margin = 0.75          #   reference planned for tracking may use (deepleng compare)
 
 ``[start]`` (every key optional, defaults = level at the origin, at rest; SI units):
 ``position`` (3) m, ``quaternion`` (4, x y z w, unit), ``thruster`` (2) psi, phi rad,
@@ -63,7 +67,8 @@ quaternion ``Rz(heading) Ry(-elevation) Rx(roll)`` at load time.
 
 ``[weights]`` (optional): ``position`` (1/m^2), ``input`` (3, per N^2 and (N m)^2),
 ``input_rate`` (3, on the knot-to-knot change of u), ``duration`` (1/s^2),
-``thruster_rate`` (2, on psi_dot^2 and phi_dot^2, s^2/rad^2).
+``thruster_rate`` (2, on psi_dot^2 and phi_dot^2, s^2/rad^2), ``thruster_angle`` (2, on psi^2 and
+phi^2, 1/rad^2, default 0).
 
 ``[box]`` (optional): ``lower`` and ``upper`` (3) m on the hull origin; use ``inf`` /
 ``-inf`` for an open side.
@@ -216,6 +221,10 @@ class Weights:
     input_rate : (3,) weights on the knot-to-knot change (u_{k+1} - u_k)^2, averaged.
     duration : weight on the duration squared (T h)^2 [1/s^2].
     thruster_rate : (2,) weights on psi_dot^2, phi_dot^2, averaged over the knots [s^2/rad^2].
+    thruster_angle : (2,) weights on psi^2, phi^2, averaged over the knots [1/rad^2] (default
+        0: the paper's cost).  Minimizing thrust alone puts the thruster on its angle bound
+        wherever a moment is needed (the largest lever per newton); this term trades a little
+        thrust for angle, which leaves the trackers pitch authority.
     """
 
     position: float = 1.0
@@ -223,6 +232,7 @@ class Weights:
     input_rate: np.ndarray = field(default_factory=lambda: np.array([1e-2, 1.0, 1.0]))
     duration: float = 0.1
     thruster_rate: np.ndarray = field(default_factory=lambda: np.array([1.0, 1.0]))
+    thruster_angle: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0]))
 
     def __post_init__(self):
         object.__setattr__(self, "position", _scalar(self.position, "weights.position", nonnegative=True))
@@ -232,10 +242,11 @@ class Weights:
             if np.any(arr < 0.0):
                 raise ValueError(f"weights.{name} must be >= 0, got {arr}")
             object.__setattr__(self, name, arr)
-        arr = _vec(self.thruster_rate, 2, "weights.thruster_rate")
-        if np.any(arr < 0.0):
-            raise ValueError(f"weights.thruster_rate must be >= 0, got {arr}")
-        object.__setattr__(self, "thruster_rate", arr)
+        for name in ("thruster_rate", "thruster_angle"):
+            arr = _vec(getattr(self, name), 2, f"weights.{name}")
+            if np.any(arr < 0.0):
+                raise ValueError(f"weights.{name} must be >= 0, got {arr}")
+            object.__setattr__(self, name, arr)
 
 
 @dataclass(frozen=True, eq=False)
@@ -300,6 +311,13 @@ class Maneuver:
         start to the goal position, slerped attitude) or ``"tail_first"`` (a tail-first
         climb: hull pitching nose-down to 45 deg, reverse thrust, moving backwards to the
         box's edge; see :func:`steep_elevation`).
+    angle_margin, thrust_margin : fractions in (0, 1] of the thruster angle and angle-rate
+        limits and of the thrust limits that a reference planned *for tracking* may use
+        (:func:`deepleng_ctrl.compare.plan_references`, ``deepleng compare`` and ``deepleng
+        run``), so that the feedback keeps authority under model mismatch; None = the
+        comparison's defaults (:data:`deepleng_ctrl.compare.DEFAULT_PLAN_MARGIN`,
+        :data:`~deepleng_ctrl.compare.DEFAULT_THRUST_MARGIN`).  :func:`deepleng_ctrl.planner.plan`
+        itself plans with ``limits`` and ignores them.
     description : free text.
     """
 
@@ -321,6 +339,8 @@ class Maneuver:
     duration_guess: float | None = None
     initial_guess: str = "interpolate"
     description: str = ""
+    angle_margin: float | None = None
+    thrust_margin: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -371,6 +391,13 @@ class Maneuver:
         if self.duration_guess is not None:
             object.__setattr__(self, "duration_guess",
                                _scalar(self.duration_guess, "duration_guess", positive=True))
+        for name in ("angle_margin", "thrust_margin"):
+            val = getattr(self, name)
+            if val is not None:
+                val = _scalar(val, name)
+                if not 0.0 < val <= 1.0:
+                    raise ValueError(f"{name} must be in (0, 1] (a fraction of the limits), got {val}")
+                object.__setattr__(self, name, val)
 
     def replace(self, **changes) -> Maneuver:
         """A validated copy with some fields changed."""
@@ -456,6 +483,10 @@ def pole_balancing(*, start_speed: float = 1.0, knots: int = 40, thrust_limit: f
         h_max=1.0,
         duration_guess=8.0,
         weights=Weights(position=1.0, duration=0.1),
+        # the swing-up rides the planned pitch bound for most of its duration: with 0.9 of
+        # the angle limits the trackers sat on the thruster's stop and 3 of 50 combined
+        # runs of the QP tracker missed (0.51-0.82 m); with 0.7 none did (max 0.36 m)
+        angle_margin=0.7,
     )
 
 
@@ -497,13 +528,25 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     end (the continued trim leaves the box: the plan ends at its edge, moving outwards).
 
     ``monotonic=False`` (the built-in ``steep_elevation_rest``): rest to rest, level hull at
-    rest at ``(0, 0, height)``; it overshoots the goal height by about 0.5 m and sinks back.
-    The trackers cope far better with it: TVLQR from the ``offset`` start of
-    ``tests/test_sim.py`` (0.2 m, 0.03-0.05 rad) ends 0.02 m off this reference but 0.40 m
-    off the monotonic one (0.29-0.45 m over the variants tried), because the monotonic
-    climb needs nearly all of the thruster's pitch moment the whole way up (phi on the
-    planned 27 deg bound from 3.5 s to 10.5 s of 12.2 s with the trackers' margins), so a
-    lag in pitch is never made up.
+    rest at ``(0, 0, height)``; it overshoots the goal height by 0.3-0.8 m and sinks back.
+    It is far easier to track under model mismatch (it ends at rest with slack in its
+    attitude), so its tracking reference keeps 0.7 of the thruster angle limits
+    (``angle_margin``): at 0.9 its level-out rides the planned pitch bound and 3 of 50
+    combined-scenario runs ended 0.6-0.75 m low.
+
+    The monotonic climb's cost (``weights``): a weak duration and position pull (0.01 and
+    0.03, against 0.1 and 0.3 for the rest-to-rest climb) and a thruster-angle weight of
+    50 / rad^2.  With the former time-optimal weights it climbed in 12.2 s at 0.93 m/s
+    with the thruster pitch on its planned 27 deg bound from 3.5 s to 10.5 s (the cost
+    of thrust alone puts the pitch on its bound wherever a moment is needed: the largest
+    lever per newton), so the trackers had no pitch authority left: the thruster sat on
+    its 30 deg stop in 42-59 % of the fine steps of the combined-scenario runs, 7 of 50
+    ended within 0.5 m, and TVLQR from the ``offset`` start of ``tests/test_sim.py``
+    ended 0.40 m off.  The duration weight has a threshold: 0.02 and above still give the
+    fast climb (at 0.02, with a thruster-angle weight of 20: 13.5 s, QP tracker 12 %
+    and TVLQR 54 % within 0.5 m), 0.01 a slow one.  With the current weights the pitch touches its planned bound at 2 of 40 knots, TVLQR from the
+    ``offset`` start ends 2 mm off, and 50 of 50 combined runs end within 0.5 m (both
+    trackers, see the README).
 
     Why tail-first: the only force the vehicle can steer is the thrust at the pivot 1.325 m
     behind the hull origin, direction ``(cos phi cos psi, cos phi sin psi, -sin phi)`` in
@@ -515,21 +558,25 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     climb need not: push the stern up (upward hull-z force, nose pitches down) and run the
     thrust in reverse (``f < 0``, ``phi > 0``: force along -x and +z of the hull), and the
     hull rises stern first, up and backwards.  The monotonic optimum (40 knots,
-    trapezoidal) first runs forward 1.0 m (1.3 m with the margins) with ``phi`` at its
-    negative bound so that the stern force pitches the nose down while it lifts the hull,
-    then reverses the thrust and climbs stern first to 49 deg (46 deg) nose-down, reaching
-    the box's far edge ``x = -half_width`` at ``z = height`` after 10.1 s (12.2 s with the
-    trackers' thrust x 0.75 and angle/rate x 0.9 margins), climbing at 0.85 (0.75) m/s.
+    trapezoidal, with the trackers' thrust x 0.75 and angle/rate x 0.9 margins) first runs
+    forward nearly level across the box to ``x = +half_width`` at up to 0.8 m/s, tilts the
+    thruster down (``phi < 0``) so that the stern force pitches the nose down, then
+    reverses the thrust (``f < 0``, ``phi > 0``) and climbs stern first, pitching to
+    36 deg nose-down, and reaches the box's far edge ``x = -half_width`` at ``z = height``
+    after 17.4 s (18.0 s with the full limits), 25 deg nose-down, moving at 0.54 m/s
+    (climbing at 0.27 m/s).
 
     Solving it: from the generic straight-up guess with a level hull, IPOPT's multipliers
     of the monotonic constraints blow up (dual infeasibility 1e10) and it hits the
     iteration limit in about half of the scheme/limit/knot combinations.  From the
-    ``"tail_first"`` guess (:data:`INITIAL_GUESSES`) it converges in 17-47 iterations
-    (< 0.5 s) for both schemes, 20, 40 and 60 knots, full limits and the margins, box +-3 m;
-    with +-2 m three of eight combinations still fail.  Ending the monotonic climb at rest
-    instead converges only with a large box (+-10 m: 2188 iterations, 22 s), since the hull
-    has to run forward 4.5 m first so that the backward climb and a level return leave it
-    at x = 0; ending it in a fixed -70 or -90 deg attitude did not converge with the margins.
+    ``"tail_first"`` guess (:data:`INITIAL_GUESSES`) it converges in 18-66 iterations
+    (0.1-1.8 s) for both schemes, 20, 40 and 60 knots, full limits and the trackers'
+    margins, box +-3 m; with +-2 m in 22-161 iterations, except trapezoidal at 20 knots
+    with the margins (iteration limit).  With the former time-optimal weights, ending the
+    monotonic climb at rest instead converged only with a large box (+-10 m: 2188
+    iterations, 22 s), since the hull has to run forward 4.5 m first so that
+    the backward climb and a level return leave it at x = 0; ending it in a fixed -70 or
+    -90 deg attitude did not converge with the margins.
     """
     if not monotonic:
         return Maneuver(
@@ -546,8 +593,13 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
             scheme="trapezoidal",
             h_min=0.02,
             h_max=1.5,
-            duration_guess=15.0,
+            # 18 s: with the 0.7 margin a 15 s guess ends in a worse local optimum (23.6 s,
+            # cost 70.7 against 62.4) after 172 iterations, 18 s converges in 87
+            duration_guess=18.0,
             weights=Weights(position=0.3, duration=0.1),
+            # 0.9 of the angle limits: the level-out rides the pitch bound and the hull
+            # lags 20 deg, 3 of 50 combined runs ended 0.6-0.75 m low; 0.7: none (max 0.32 m)
+            angle_margin=0.7,
         )
     return Maneuver(
         name="steep_elevation",
@@ -564,8 +616,10 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
         scheme="trapezoidal",
         h_min=0.02,
         h_max=1.5,
-        duration_guess=11.0,
-        weights=Weights(position=0.3, duration=0.1),
+        duration_guess=15.0,
+        # a slow climb (weak duration and position weights) with the thruster pitch kept
+        # off its bound (thruster-angle weight): the trackers keep pitch authority
+        weights=Weights(position=0.03, duration=0.01, thruster_angle=(50.0, 50.0)),
     )
 
 
@@ -584,7 +638,8 @@ BUILTIN_MANEUVERS = {
 
 # ---------------------------------------------------------------------------- TOML
 _TOP_KEYS = {"name", "description", "knots", "h_min", "h_max", "scheme", "duration_guess", "current", "target",
-             "monotonic_climb", "initial_guess", "start", "goal", "limits", "weights", "box"}
+             "monotonic_climb", "initial_guess", "angle_margin", "thrust_margin", "start", "goal", "limits", "weights",
+             "box"}
 _STATE_KEYS = {"position", "quaternion", "thruster", "linear_velocity", "angular_velocity", "thruster_rates",
                "trim", "heading_deg", "elevation_deg", "roll_deg"}
 _DEG_KEYS = ("heading_deg", "elevation_deg", "roll_deg")
@@ -647,7 +702,8 @@ def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
                 goal_kw[k] = _vec(goal_kw[k], n, f"[goal].{k}")
         lim = _check_keys(data.get("limits", {}), {"thrust", "angle_lower", "angle_upper", "rate", "torque"},
                           "[limits]")
-        wts = _check_keys(data.get("weights", {}), {"position", "input", "input_rate", "duration", "thruster_rate"}, "[weights]")
+        wts = _check_keys(data.get("weights", {}), {"position", "input", "input_rate", "duration", "thruster_rate",
+                                                    "thruster_angle"}, "[weights]")
         box = _check_keys(data.get("box", {}), {"lower", "upper"}, "[box]")
         if box and set(box) != {"lower", "upper"}:
             raise ValueError("[box] needs both 'lower' and 'upper'")
@@ -666,7 +722,7 @@ def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
             current=data.get("current", (0.0, 0.0, 0.0)),
             duration_guess=data.get("duration_guess"),
         )
-        for key in ("knots", "h_min", "h_max", "scheme", "initial_guess"):
+        for key in ("knots", "h_min", "h_max", "scheme", "initial_guess", "angle_margin", "thrust_margin"):
             if key in data:
                 kw[key] = data[key]
         return Maneuver(**kw)

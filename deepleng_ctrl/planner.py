@@ -8,6 +8,7 @@ N knots ``k = 0 .. N-1`` with one time step ``h`` shared by all intervals::
         + 1/(N-1)  sum_k (u_{k+1} - u_k)^T W_r (u_{k+1} - u_k)     (added: smooth inputs)
         + w_T ((N - 1) h)^2                                         (paper: (T d)^2)
         + 1 / N    sum_k (psi_dot_k, phi_dot_k)^T W_t (psi_dot_k, phi_dot_k)  (added: smooth angles)
+        + 1 / N    sum_k (psi_k, phi_k)^T W_a (psi_k, phi_k)                  (added: angles off their bounds)
     s.t.  ID(q_k, v_k, a_k, u_k, v_c) = 0        every knot         (paper eq. maneqn)
           x_{k+1} = integrate(x_k, h * phi_k)    every interval     (paper eqs. posint, velint)
           h_min <= h <= h_max                                       (eq. hlimit)
@@ -217,12 +218,12 @@ class Planner:
         self._gscale_int = xs
 
         w = ca.MX.sym("w", 1 + _NZ * n)
-        p = ca.MX.sym("p", 20)
+        p = ca.MX.sym("p", 22)
         h = w[0] * self._hscale
         zmat = ca.reshape(w[1:], _NZ, n) * ca.DM(self._zscale)  # column k = [x_k; u_k; a_k], SI units
         xk, uk, ak = zmat[:_NX, :], zmat[_NX:_NX + _NU, :], zmat[_NX + _NU:, :]
         target, q_goal, current = p[0:3], p[3:7], p[7:10]
-        w_pos, w_u, w_rate, w_dur, w_thr = p[10], p[11:14], p[14:17], p[17], p[18:20]
+        w_pos, w_u, w_rate, w_dur, w_thr, w_ang = p[10], p[11:14], p[14:17], p[17], p[18:20], p[20:22]
 
         # dynamics at every knot (paper eq. maneqn), residuals scaled to accelerations
         id_map = sv.inverse_dynamics.map(n)
@@ -252,12 +253,14 @@ class Planner:
         dp = xk[0:3, :] - ca.repmat(target, 1, n)
         du = uk[:, 1:] - uk[:, :-1]
         rates = xk[15:17, :]
+        angles = xk[7:9, :]
         terms = [w_pos / n * ca.sumsqr(dp),
                  ca.sum1(ca.mtimes(ca.diag(w_u), uk * uk) @ ca.DM.ones(n, 1)) / n,
                  ca.sum1(ca.mtimes(ca.diag(w_rate), du * du) @ ca.DM.ones(n - 1, 1)) / (n - 1),
                  w_dur * ((n - 1) * h) ** 2,
-                 ca.sum1(ca.mtimes(ca.diag(w_thr), rates * rates) @ ca.DM.ones(n, 1)) / n]
-        cost = terms[0] + terms[1] + terms[2] + terms[3] + terms[4]
+                 ca.sum1(ca.mtimes(ca.diag(w_thr), rates * rates) @ ca.DM.ones(n, 1)) / n,
+                 ca.sum1(ca.mtimes(ca.diag(w_ang), angles * angles) @ ca.DM.ones(n, 1)) / n]
+        cost = terms[0] + terms[1] + terms[2] + terms[3] + terms[4] + terms[5]
         self._cost_terms = ca.Function("cost_terms", [w, p], terms)
         self.n_w, self.n_g = w.numel(), g.numel()
         nlp_opts = {"expand": bool(expand), "print_time": False, "error_on_fail": False,
@@ -469,7 +472,7 @@ class Planner:
         q_goal = goal.quaternion if goal.quaternion is not None else np.array([0.0, 0.0, 0.0, 1.0])
         wt = man.weights
         p = np.concatenate([man.target, q_goal, man.current, [wt.position], wt.input, wt.input_rate, [wt.duration],
-                            wt.thruster_rate])
+                            wt.thruster_rate, wt.thruster_angle])
 
         t0 = time.perf_counter()
         sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
@@ -502,7 +505,8 @@ class Planner:
             "solve_time": solve_time,
             "build_time": self.build_time,
             "cost": float(sol["f"]),
-            "cost_terms": dict(zip(("position", "input", "input_rate", "duration", "thruster_rate"), terms)),
+            "cost_terms": dict(zip(("position", "input", "input_rate", "duration", "thruster_rate",
+                                         "thruster_angle"), terms)),
             "constraint_violation": viol,
             "scheme": self.scheme,
             "knots": self.knots,

@@ -116,3 +116,69 @@ def test_run_comparison_with_the_qp_tracker():
     assert runs["mpc"]["metrics"]["final_position_error"] < 0.3 * initial
     assert runs["tvlqr"]["metrics"]["final_position_error"] < 0.3 * initial
     assert runs["mpc"]["metrics"]["saturated_fraction"] == 0.0  # the QP respects the input box
+
+
+# ---------------------------------------------------------------------------- tracking margins
+def test_continuation_path_tightens_in_small_steps():
+    from deepleng_ctrl.compare import _continuation_path
+
+    path = _continuation_path(0.7, 0.75)
+    assert path[0] == (0.9, 0.75) and path[-1] == pytest.approx((0.7, 0.75))
+    assert len(path) == 3 and all(abs(a - b) <= 0.1 + 1e-12 for (a, _), (b, _) in zip(path, path[1:]))
+    # tighter thrust than the default: start from the full limits
+    path = _continuation_path(0.95, 0.5)
+    assert path[0] == (1.0, 1.0) and path[-1] == pytest.approx((0.95, 0.5)) and len(path) == 6
+
+
+def test_plan_references_uses_the_maneuvers_margins_and_continuation(monkeypatch):
+    import deepleng_ctrl.planner as planner
+    from deepleng_ctrl.compare import DEFAULT_THRUST_MARGIN, plan_references
+    from deepleng_ctrl.maneuvers import load_maneuver
+
+    v = load_vehicle()
+    man = load_maneuver("pole_balancing").replace(knots=20, angle_margin=0.7)
+    full = v.limits
+    refs, info, failed = plan_references(v, [man], scheme="trapezoidal")
+    assert not failed
+    ref = refs["pole_balancing"]
+    lim = ref.metadata["limits"]  # what the planner was given
+    np.testing.assert_allclose(lim["angle_upper"], 0.7 * full.angle_upper)
+    np.testing.assert_allclose(lim["rate"], 0.7 * full.rate)
+    np.testing.assert_allclose(lim["thrust"], DEFAULT_THRUST_MARGIN * np.asarray(full.thrust))
+    assert ref.metadata["plant_limits"]["angle_upper"] == full.angle_upper.tolist()
+    assert np.abs(ref.x[:, 8]).max() <= 0.7 * full.angle_upper[1] + 1e-8
+    assert info["pole_balancing"]["plan_margin"] == 0.7 and ref.metadata["plan_margin"] == 0.7
+    assert info["pole_balancing"]["margin_source"] == {"angle": "maneuver", "thrust": "default"}
+    assert info["pole_balancing"]["continuation"] == []
+    # an explicit margin wins over the maneuver's
+    refs, info, _ = plan_references(v, [man], margin=0.9, thrust_margin=0.8, scheme="trapezoidal")
+    np.testing.assert_allclose(refs["pole_balancing"].metadata["limits"]["angle_upper"], 0.9 * full.angle_upper)
+    assert info["pole_balancing"]["margin_source"] == {"angle": "given", "thrust": "given"}
+    with pytest.raises(ValueError, match="plan margin"):
+        plan_references(v, [man], margin=1.5)
+    with pytest.raises(ValueError, match="thrust margin"):
+        plan_references(v, [man], thrust_margin=0.0)
+
+    # a cold solve that fails at the tight margins is reached by warm-started continuation
+    real_plan, calls = planner.plan, []
+
+    def flaky_plan(vehicle, maneuver, **kw):
+        upper = maneuver.limits.angle_upper[1]
+        calls.append((round(upper / full.angle_upper[1], 6), kw.get("warm_start") is not None))
+        if kw.get("warm_start") is None and upper < 0.85 * full.angle_upper[1]:
+            raise planner.PlanningError("stalled", status="Maximum_Iterations_Exceeded", stats={}, iterations=500,
+                                        constraint_violation=1e-11)
+        return real_plan(vehicle, maneuver, **kw)
+
+    monkeypatch.setattr(planner, "plan", flaky_plan)
+    refs, info, failed = plan_references(v, [man], scheme="trapezoidal")
+    assert not failed
+    assert calls == [(0.7, False), (0.9, False), (0.8, True), (0.7, True)]
+    np.testing.assert_allclose(info["pole_balancing"]["continuation"], [[0.9, 0.75], [0.8, 0.75], [0.7, 0.75]])
+    assert np.abs(refs["pole_balancing"].x[:, 8]).max() <= 0.7 * full.angle_upper[1] + 1e-8
+    # a continuation that fails too is reported with both failures, not raised
+    monkeypatch.setattr(planner, "plan", lambda *a, **k: (_ for _ in ()).throw(
+        planner.PlanningError("stalled", status="Maximum_Iterations_Exceeded", stats={}, iterations=500,
+                              constraint_violation=1e-11)))
+    refs, _, failed = plan_references(v, [man.replace(scheme="trapezoidal")], scheme="trapezoidal")
+    assert not refs and "continuation from margins 0.9/0.75 failed" in failed[0]["reason"]

@@ -133,6 +133,12 @@ def test_example_toml_loads_and_converts_degrees():
     (_minimal(goal={"position": [1, 0, 0], "trim": "yes"}), "true or false"),
     ({"name": "m"}, "target"),
     (_minimal(limits={"thrust": [10, -10]}), "min < max"),
+    (_minimal(angle_margin=0.0), r"angle_margin must be in \(0, 1\]"),
+    (_minimal(angle_margin=1.2), r"angle_margin must be in \(0, 1\]"),
+    (_minimal(thrust_margin=-0.5), r"thrust_margin must be in \(0, 1\]"),
+    (_minimal(thrust_margin="lots"), "thrust_margin must be a number"),
+    (_minimal(weights={"thruster_angle": [1.0]}), r"weights\.thruster_angle must have shape \(2,\)"),
+    (_minimal(weights={"thruster_angle": [1.0, -1.0]}), r"weights\.thruster_angle must be >= 0"),
 ])
 def test_toml_errors(data, match):
     with pytest.raises(ValueError, match=match):
@@ -172,6 +178,27 @@ def test_maneuver_validation_in_python():
     with pytest.raises(ValueError):
         m.replace(knots=1)
     assert m.to_dict()["goal"]["position"] == [1.0, 0.0, 0.0]
+
+
+def test_margins_and_thruster_angle_weight():
+    # per-maneuver tracking margins: None by default, fractions in (0, 1] from Python and TOML
+    m = maneuver_from_dict(_minimal(angle_margin=0.7, thrust_margin=0.6, weights={"thruster_angle": [2.0, 3.0]}))
+    assert m.angle_margin == 0.7 and m.thrust_margin == 0.6
+    np.testing.assert_allclose(m.weights.thruster_angle, [2.0, 3.0])
+    d = maneuver_from_dict(_minimal())
+    assert d.angle_margin is None and d.thrust_margin is None
+    np.testing.assert_allclose(d.weights.thruster_angle, [0.0, 0.0])  # the paper's cost
+    assert m.to_dict()["angle_margin"] == 0.7 and m.to_dict()["weights"]["thruster_angle"] == [2.0, 3.0]
+    assert m.replace(angle_margin=None).angle_margin is None
+    with pytest.raises(ValueError, match="angle_margin"):
+        m.replace(angle_margin=1.5)
+    with pytest.raises(ValueError, match="thrust_margin"):
+        m.replace(thrust_margin=float("nan"))
+    # the built-ins that ride their pitch bound plan their tracking references at 0.7
+    assert load_maneuver("pole_balancing").angle_margin == 0.7
+    assert load_maneuver("steep_elevation_rest").angle_margin == 0.7
+    mono = load_maneuver("steep_elevation")
+    assert mono.angle_margin is None and np.all(mono.weights.thruster_angle > 0.0)
 
 
 def test_concatenate_quarters_of_an_exact_turn():

@@ -338,3 +338,24 @@ def test_plan_with_current(vehicle):
     # a turn that ends across the current cannot end in the start's cruise trim
     with pytest.raises(ValueError, match="goal state is not a trim"):
         plan(vehicle, load_maneuver("quarter_helix").replace(knots=KNOTS, current=current))
+
+
+def test_thruster_angle_weight_keeps_the_pitch_off_its_bound(vehicle):
+    """Weights.thruster_angle adds w / N sum_k (psi_k^2, phi_k^2) to the cost: reported as its
+    own cost term, zero by default (the paper's cost), and a positive weight trades thrust
+    for angle, so the plan spends less of the pitch range."""
+    from deepleng_ctrl.maneuvers import Weights
+
+    base = load_maneuver("pole_balancing").replace(knots=KNOTS, scheme="trapezoidal")
+    plain = plan(vehicle, base, replay_dt=None)
+    assert plain.metadata["cost_terms"]["thruster_angle"] == 0.0
+    w = np.array([30.0, 200.0])
+    man = base.replace(weights=Weights(position=1.0, duration=0.1, thruster_angle=w))
+    traj = plan(vehicle, man, replay_dt=None)
+    _check_plan(vehicle, traj, man, "trapezoidal")
+    expected = float(np.sum(w * traj.x[:, 7:9] ** 2)) / traj.n
+    assert traj.metadata["cost_terms"]["thruster_angle"] == pytest.approx(expected, rel=1e-9)
+    assert expected > 0.0
+    assert np.mean(traj.x[:, 8] ** 2) < 0.9 * np.mean(plain.x[:, 8] ** 2)
+    bound = vehicle.limits.angle_upper[1]
+    assert np.mean(np.abs(traj.x[:, 8]) > bound - 1e-4) < np.mean(np.abs(plain.x[:, 8]) > bound - 1e-4)
