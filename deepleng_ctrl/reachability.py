@@ -75,6 +75,13 @@ balancing is unstable open loop); the closed loop does not.  (Tracking the ORIGI
 reference with true-model gains is no such test: its feedforward is still the nominal
 plant's input, and on ``steep_elevation_rest`` seed 43 it ended 1.30 m off against 0.82 m
 with nominal gains.)
+
+Which knowledge closes the gap (:func:`knowledge_ablation`): the same problem solved on a
+*partially* known plant (only the current, only the added-mass/damping mismatch, or
+neither), tracked by a TVLQR built on that same partial model, and flown on the true plant.
+The ``"none"`` level is a re-plan of the goal on the nominal plant in still water: it shows
+how much of a miss comes from the reference's own constraints (box, monotonic climb, the
+planning margins) rather than from what the controller does not know.
 """
 
 from __future__ import annotations
@@ -98,12 +105,14 @@ from .trajectory import Trajectory
 __all__ = [
     "DEFAULT_TOLERANCE",
     "ERROR_SCALE",
+    "KNOWLEDGE",
     "REGULARIZATION",
     "RESULTS_FORMAT",
     "ReachabilityNLP",
     "add_arguments",
     "best_achievable",
     "format_table",
+    "knowledge_ablation",
     "main",
     "plant_for",
     "register",
@@ -636,6 +645,78 @@ def _hard_goal(plant, x0, goal, warm: Trajectory, limits, current, scheme, max_i
             "time": time.perf_counter() - t0}
 
 
+# ---------------------------------------------------------------------------- what knowledge is needed
+KNOWLEDGE = ("full", "current", "mismatch", "none")
+
+
+def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, knowledge=("current", "mismatch"),
+                       tolerance: float = DEFAULT_TOLERANCE, dt: float = 0.05, max_iter: int = 500,
+                       plant_limits=None) -> dict:
+    """Which part of the truth closes the gap: plan AND track with a partially known plant.
+
+    For each level in ``knowledge`` the oracle's problem (minimal final error, fixed
+    duration, full limits, same start) is solved on a *model* of the run's plant, a TVLQR
+    built on that same model (and its current) tracks the plan, and the run is simulated
+    on the TRUE plant with :func:`deepleng_ctrl.sim.simulate`:
+
+    * ``"full"``: the true hydrodynamics and current (the oracle's closed-loop check);
+    * ``"current"``: the nominal hydrodynamics, the true constant current;
+    * ``"mismatch"``: the true added-mass and damping scales, no current;
+    * ``"none"``: the nominal plant in still water (a re-plan of the reference itself).
+
+    Parameters as :func:`best_achievable`; ``dt`` is the TVLQR's control period [s].
+
+    Returns
+    -------
+    dict: ``realization``, ``current`` (3,), ``goal`` (3,), and per level a dict with
+    ``plan_error`` [m] (the model's own final error), ``plan_status`` (IPOPT),
+    ``status`` (simulation), ``final_error_to_goal`` [m] on the true plant and
+    ``within_tolerance``.
+    """
+    from .sim import simulate
+    from .tvlqr import TVLQR
+
+    levels = (knowledge,) if isinstance(knowledge, str) else tuple(knowledge)
+    for lv in levels:
+        if lv not in KNOWLEDGE:
+            raise ValueError(f"unknown knowledge level {lv!r}; choose from {KNOWLEDGE}")
+    tolerance = _num(tolerance, "tolerance")
+    dt = _num(dt, "dt")
+    env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
+    real, cur, sc = env["realization"], env["current"], env["scenario"]
+    offset = tuple(float(o) for o in real["initial_offset"])
+    # the truth as a fixed scenario; no initial offset: the plans start at the run's start state
+    truth = Scenario("truth", current=tuple(float(c) for c in cur), added_mass_scale=float(real["added_mass_scale"]),
+                     damping_scale=float(real["damping_scale"]), buoyancy_scale=sc.buoyancy_scale,
+                     fluid_density=sc.fluid_density, com_shift=sc.com_shift)
+    base = env["base"]
+    out = {"scenario": sc.name, "seed": int(seed), "realization": real, "current": cur.tolist(),
+           "goal": reference.x[-1, :3].tolist(), "tolerance": tolerance, "dt": dt}
+    for lv in levels:
+        know_cur = lv in ("full", "current")
+        know_par = lv in ("full", "mismatch")
+        model_sc = Scenario(lv, current=tuple(float(c) for c in cur) if know_cur else (0.0, 0.0, 0.0),
+                            added_mass_scale=float(real["added_mass_scale"]) if know_par else 1.0,
+                            damping_scale=float(real["damping_scale"]) if know_par else 1.0,
+                            buoyancy_scale=sc.buoyancy_scale if know_par else 1.0,
+                            fluid_density=sc.fluid_density if know_par else None,
+                            com_shift=sc.com_shift if know_par else None, initial_offset=offset)
+        r = best_achievable(base, reference, model_sc, 0, tolerance=tolerance, hard_goal=False, max_iter=max_iter,
+                            replay_dt=None, closed_loop_dt=None, plant_limits=base.limits)
+        if r["trajectory"] is None:
+            out[lv] = {"plan_error": None, "plan_status": r["status"], "status": None, "final_error_to_goal": None,
+                       "within_tolerance": False}
+            continue
+        model = model_sc.plant(base, model_sc.realize(0))
+        ctrl = TVLQR(model, r["trajectory"], dt, current=cur if know_cur else None)
+        res = simulate(base, ctrl, r["trajectory"], truth, seed=0)
+        err = float(np.linalg.norm(res.log.x[-1, :3] - reference.x[-1, :3]))
+        out[lv] = {"plan_error": r["min_error"], "plan_status": r["status"], "status": res.status,
+                   "message": res.message, "final_error_to_goal": err,
+                   "within_tolerance": bool(res.status == "ok" and err <= tolerance)}
+    return out
+
+
 # ---------------------------------------------------------------------------- table
 def format_table(rows: list) -> str:
     """Plain-text table of oracle results; each row a dict with the run's ``maneuver``,
@@ -667,6 +748,13 @@ def format_table(rows: list) -> str:
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]
     return "\n".join(lines)
+
+
+def _ablation_text(ab) -> str:
+    if not ab:
+        return ""
+    return "; knowing only " + ", ".join(f"{lv} {ab[lv]['final_error_to_goal']:.2f} m" for lv in KNOWLEDGE
+                                         if lv in ab and ab[lv]["final_error_to_goal"] is not None)
 
 
 def _current_cell(ct) -> str:
@@ -774,6 +862,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip the bisection for the smallest thrust limit that still reaches")
     p.add_argument("--current-search", action="store_true",
                    help="also search the largest current speed (realized direction) that still reaches")
+    p.add_argument("--ablation", action="store_true",
+                   help="also re-plan and track knowing only the current / only the mismatch / neither "
+                        "(knowledge_ablation)")
     p.add_argument("--max-iter", type=int, default=500, help="IPOPT iteration cap per solve (default 500)")
     p.add_argument("--limit", type=int, default=None, help="at most this many runs (the first ones)")
     p.add_argument("--out", default=None, help="output JSON (default: RESULTS/reachability.json)")
@@ -843,6 +934,11 @@ def run(args) -> int:
         r.pop("trajectory", None)
         r["maneuver"] = man
         r["tracker_errors"], r["tracker_success"] = ent["errors"], ent["success"]
+        r["ablation"] = None
+        if args.ablation:
+            r["ablation"] = knowledge_ablation(vehicle, refs[man], _scenario(results, scn), seed,
+                                               knowledge=("current", "mismatch", "none"), tolerance=float(tol),
+                                               dt=float(results["settings"].get("dt", 0.05)), max_iter=args.max_iter)
         rows.append(r)
         errs = ", ".join(f"{c} {e:.3f}" for c, e in ent["errors"].items() if e is not None)
         cl = r.get("closed_loop") or {}
@@ -850,8 +946,9 @@ def run(args) -> int:
         print(f"[{i + 1}/{len(selected)}] {man} {scn} s{seed}: trackers {errs} m; oracle min "
               f"{r['min_error'] if r['min_error'] is None else round(r['min_error'], 4)} m ({r['status']}), "
               f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, true-model TVLQR on the plan "
-              f"{cl.get('final_error_to_goal', float('nan')):.3f} m, thrust needed {'-' if tn is None else f'{tn:.1f} N'} ({time.perf_counter() - t0:.1f} s)",
-              file=sys.stderr)
+              f"{cl.get('final_error_to_goal', float('nan')):.3f} m, thrust needed "
+              f"{'-' if tn is None else f'{tn:.1f} N'}{_ablation_text(r.get('ablation'))} "
+              f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     table_rows = []
     for r in rows:
         for c, e in r["tracker_errors"].items():
@@ -867,15 +964,23 @@ def run(args) -> int:
         cl = r.get("closed_loop")
         if cl and cl["status"] == "ok" and cl["final_error_to_goal"] <= tol:
             s["closed_loop_within_tolerance"] += 1
+        for lv, a in (r.get("ablation") or {}).items():
+            if lv in KNOWLEDGE:
+                s[f"within_tolerance_knowing_{lv}"] = s.get(f"within_tolerance_knowing_{lv}", 0) + a["within_tolerance"]
     for man, s in summary.items():
         print(f"{man}: {s['runs']} runs, {s['reachable']} reachable with perfect knowledge, {s['unreachable']} not; "
               f"TVLQR on the true model within {tol} m in {s['closed_loop_within_tolerance']}")
+        abl = {k[len("within_tolerance_knowing_"):]: v for k, v in s.items()
+               if k.startswith("within_tolerance_knowing_")}
+        if abl:
+            print("  re-planned and tracked knowing only: " + ", ".join(f"{k} {v}/{s['runs']}" for k, v in abl.items())
+                  + f" within {tol} m")
     doc = {"format": RESULTS_FORMAT, "version": 1, "source": str(folder),
            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": list(sys.argv),
            "settings": {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,
                         "refine": not args.no_refine, "max_iter": args.max_iter,
                         "closed_loop": not args.no_closed_loop, "thrust_search": not args.no_thrust_search,
-                        "current_search": bool(args.current_search),
+                        "current_search": bool(args.current_search), "ablation": bool(args.ablation),
                         "all": bool(args.all),
                         "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
            "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}

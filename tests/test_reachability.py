@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from deepleng_ctrl.reachability import best_achievable, main, plant_for, select_runs
+from deepleng_ctrl.reachability import best_achievable, knowledge_ablation, main, plant_for, select_runs
 from deepleng_ctrl.sim import SCENARIOS, Scenario
 from deepleng_ctrl.trajectory import Trajectory
 
@@ -86,6 +86,10 @@ def test_combined_seed_is_reachable_where_open_loop_misses(vehicle, reference):
     # bisection: every accepted scale reached the goal, every rejected one missed it
     for sv in tn["solves"]:
         assert (sv["final_error"] <= 0.5) == (sv["scale"] >= tn["scale"])
+    # the ablation's "full" level re-plans the same problem and flies it the same way
+    ab = knowledge_ablation(vehicle, reference, "combined", 3, knowledge="full")
+    assert ab["full"]["final_error_to_goal"] == pytest.approx(r["closed_loop"]["final_error_to_goal"], abs=1e-9)
+    assert ab["full"]["within_tolerance"] is True
     ct = r["current_tolerated"]
     speed = np.linalg.norm(r["current"])
     np.testing.assert_allclose(np.asarray(ct["direction"]) * speed, r["current"], atol=1e-12)
@@ -213,3 +217,12 @@ def test_refinement_tries_the_documented_starts_and_keeps_the_best(vehicle, refe
     assert r["min_error"] == pytest.approx(min(feasible))
     assert r["best_knots"] in (reference.n, n2) and r["trajectory"].n == r["best_knots"]
     assert r["reachable"] is False
+
+
+def test_knowledge_levels_coincide_when_the_truth_is_nominal(vehicle, reference):
+    ab = knowledge_ablation(vehicle, reference, "nominal", 0, knowledge=("full", "current", "mismatch", "none"))
+    errs = [ab[lv]["final_error_to_goal"] for lv in ("full", "current", "mismatch", "none")]
+    assert max(errs) - min(errs) < 1e-9 and max(errs) < 0.1
+    assert all(ab[lv]["plan_error"] < 1e-3 for lv in ("full", "current", "mismatch", "none"))
+    with pytest.raises(ValueError, match="unknown knowledge level 'psychic'"):
+        knowledge_ablation(vehicle, reference, "nominal", 0, knowledge=("psychic",))
