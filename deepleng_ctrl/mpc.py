@@ -65,11 +65,15 @@ Solver notes (proxsuite 0.8 dense, ``PrimalDualLDLT``; measured here, ``bench/be
 and the README): a warm-started solve costs about 50-60 us before its first iteration (data
 copy, equilibration with the kept preconditioner, factorization) and 20 us (60 rows) to
 40 us (120 rows) per inner iteration, so the step time is set by the iteration count.  On
-the monotonic climb, whose closed loop rides the thruster's angle stop, the solve needs a
-median 8 inner iterations in 5 outer (multiplier) updates although the active set changes
-by only 1-2 constraints a step: the innovation variables cut the median from 11 to 8 and
-the maximum from 57 to 42 against ``"input"``, and the step time by 1.3-1.6x on every
-reference.  Settings that did not help (each measured on the recorded closed-loop QPs):
+an earlier plan of the monotonic climb (11 s, whose combined-scenario closed loop rode the
+thruster's angle stop, 40 of 120 rows active) the solve needed a median 8 inner iterations
+in 5 outer (multiplier) updates although the active set changed by only 1-2 constraints a
+step: the innovation variables cut the median from 11 to 8 and the maximum from 57 to 42
+against ``"input"``, the step 1.5x; on the current plans the constraints are rarely active
+(median 0-1 iterations) and the step is 1.0-1.5x faster than with ``"input"``.  Under the
+tight limits of the tests (thrust 0..50 N, rate 0.8 rad/s) ``"input"`` needed fewer
+iterations (median 3 against 5, max 31 against 16) and was about 20 % faster at the median.
+Settings that did not help (each measured on recorded closed-loop QPs):
 ``PrimalLDLT`` (2-3x slower per iteration), ``default_mu_in`` 1e-5..3e-2, ``rho``,
 the BCL/Martinez updates, the iterative-refinement count, proxsuite's per-knot
 preconditioner update (440 us), no preconditioner, row or cost rescaling, a looser
