@@ -1,8 +1,10 @@
 """The main job, ``deepleng run`` (what ``bash run.sh`` does).
 
 1. Load the vehicle, print its parameters and a short passive-drift simulation.
-2. Plan the three maneuvers (pole balancing, quarter helix, steep elevation) with the
-   planner, with a margin on the limits (:func:`deepleng_ctrl.compare.plan_references`).
+2. Plan the maneuvers (pole balancing, quarter helix, the monotonic and the rest-to-rest
+   steep elevation) with the planner, with a margin on the limits (each maneuver's own
+   ``angle_margin`` / ``thrust_margin`` or the defaults, see
+   :func:`deepleng_ctrl.compare.plan_references`).
 3. Track them with every controller (open-loop feedforward, TVLQR, the proxsuite QP tracker)
    in every scenario (nominal, model mismatch, current, noise, and the combined
    mismatch-plus-current robustness scenario) with Monte-Carlo seeds
@@ -75,8 +77,22 @@ def _plan_rows(results: dict, trajectories: dict) -> list:
             "replay_drift": val.get("replay_final_position_error"),
             "plan_margin": info.get("plan_margin"),
             "thrust_margin": info.get("thrust_margin"),
+            "margin_source": info.get("margin_source") or {},
+            "continuation": info.get("continuation") or [],
         })
     return rows
+
+
+def _margin_text(row: dict) -> str:
+    """'0.7 (maneuver), 0.75': the angle and thrust margins, with the source of a margin that
+    is the maneuver's own, and the continuation steps if the cold solve needed them."""
+    src = row.get("margin_source") or {}
+    parts = [f"{row.get(key)}" + (" (maneuver)" if src.get(which) == "maneuver" else "")
+             for key, which in (("plan_margin", "angle"), ("thrust_margin", "thrust"))]
+    text = ", ".join(parts)
+    if row.get("continuation"):
+        text += f"; by continuation in {len(row['continuation'])} solves"
+    return text
 
 
 def _fmt(value, spec: str) -> str:
@@ -100,7 +116,7 @@ def _report(vehicle_summary: str, drift: str, plan_rows: list, results: dict, ta
     for r in plan_rows:
         lines.append(f"| {r['maneuver']} | {r['scheme']} | {r['knots']} | {_fmt(r['duration'], '.2f')} | {r['status']} "
                      f"| {r['iterations']} | {_fmt(r['solve_time'], '.3f')} | {_fmt(r['defect_max'], '.1e')} | "
-                     f"{_fmt(r['replay_drift'], '.3f')} | {r['plan_margin']}, {r['thrust_margin']} |")
+                     f"{_fmt(r['replay_drift'], '.3f')} | {_margin_text(r)} |")
     for s in results.get("skipped", []):
         lines.append(f"\nSkipped: {s.get('controller') or 'maneuver'} on {s['maneuver']}: {s['reason']}")
     lines += ["", "## Closed loop (paper Figures 6-8: `figures/<maneuver>__<controller>__<scenario>__s0.png`)", "",

@@ -1,0 +1,22 @@
+"""The main job's report: the plan table shows each maneuver's margins and their source."""
+
+from deepleng_ctrl.mainjob import _margin_text, _plan_rows
+from deepleng_ctrl.trajectory import Trajectory
+
+import numpy as np
+
+
+def test_plan_rows_show_margins_and_their_source():
+    traj = Trajectory(np.array([0.0, 1.0]), np.tile(np.r_[np.zeros(6), 1.0, np.zeros(10)], (2, 1)), np.zeros((2, 3)),
+                      metadata={"scheme": "trapezoidal", "knots": 2, "solver_status": "Solve_Succeeded"})
+    results = {"references": {
+        "a": {"plan_margin": 0.7, "thrust_margin": 0.75, "margin_source": {"angle": "maneuver", "thrust": "default"},
+              "continuation": []},
+        "b": {"plan_margin": 0.6, "thrust_margin": 0.5, "margin_source": {"angle": "given", "thrust": "given"},
+              "continuation": [[0.9, 0.75], [0.8, 0.65], [0.7, 0.55], [0.6, 0.5]]},
+        "c": {"source": "loaded", "plan_margin": None, "thrust_margin": None}}}
+    rows = {r["maneuver"]: r for r in _plan_rows(results, {"a": traj, "b": traj, "c": traj})}
+    assert _margin_text(rows["a"]) == "0.7 (maneuver), 0.75"
+    assert _margin_text(rows["b"]) == "0.6, 0.5; by continuation in 4 solves"
+    assert _margin_text(rows["c"]) == "None, None"  # a loaded reference without margins
+    assert rows["a"]["scheme"] == "trapezoidal" and rows["a"]["status"] == "Solve_Succeeded"
