@@ -11,10 +11,15 @@ For each reference (an exact smooth open-loop reference, plus planned maneuvers 
   status check): wall clock (``perf_counter``) and thread CPU time (``thread_time``, which
   leaves out time the OS gave to other processes; this 2-core machine is shared);
 * OSQP solving the SAME QP at every step of the same run (same matrices, bounds, warm start
-  shifted the same way, ``eps_abs`` the same, ``eps_rel = 0``, no polishing), timed for its
-  ``update`` + ``warm_start`` + ``solve`` only (its matrices are also precomputed);
-* baselines in the same run: TVLQR's step, proxsuite's sparse backend on the same QPs, a
-  fresh ``init`` per step instead of ``update``, and the tracker with the soft angle/rate
+  from its own previous solution taken the same way as the tracker's, ``eps_abs`` the same,
+  ``eps_rel = 0``, no polishing, termination checked every iteration: OSQP's default of
+  every 25 would make it run at least 25 iterations on QPs it solves in one), timed for its
+  ``update`` + ``warm_start`` + ``solve`` only (its matrices are also precomputed); the
+  ratio is OSQP's median over the tracker's whole-step median ("solver-only": over
+  proxsuite's update + solve);
+* baselines in the same run: TVLQR's step, the former formulation (``variables="input"``,
+  shifted warm start) with OSQP on its QPs too, proxsuite's sparse backend on the same QPs,
+  a fresh ``init`` per step instead of ``update``, and the tracker with the soft angle/rate
   bounds on all N steps (``soft_steps="all"``) instead of the default thinned set.
 
 Medians and 99th percentiles are taken over all steps of ``--repeats`` closed-loop runs.
@@ -22,7 +27,10 @@ Medians and 99th percentiles are taken over all steps of ``--repeats`` closed-lo
 Usage (from the repository root)::
 
     python -m bench.bench_mpc [--out bench/results/mpc.json] [--repeats 3] [--horizon 20]
-                              [--trajectories DIR | --plan] [--scenario combined]
+                              [--trajectories DIR | --plan] [--scenario combined] [--only NAMES]
+
+The run-to-run spread on the shared 2-core VM is large (wall p99 especially, when other
+processes preempt the loop): compare the CPU-time columns and the load average printed.
 """
 
 from __future__ import annotations
@@ -324,6 +332,8 @@ def main(argv=None) -> int:
                      _fmt(r.get("osqp_update_solve_wall_us", {}).get("median")),
                      _fmt(r.get("osqp_update_solve_wall_us", {}).get("p99")),
                      f"{r['speedup_vs_osqp_wall']:.1f}" if "speedup_vs_osqp_wall" in r else "-",
+                     f"{r['speedup_vs_osqp_cpu']:.1f}" if "speedup_vs_osqp_cpu" in r else "-",
+                     f"{r['speedup_solver_only_wall']:.1f}" if "speedup_solver_only_wall" in r else "-",
                      _fmt(r["tvlqr_step_us"]["median"]), _fmt(b["input_variables"]["step_wall_us"]["median"]),
                      _fmt(b["input_variables"]["step_wall_us"]["p99"]),
                      f"{b['input_variables']['iterations']['median']:.0f}",
@@ -333,9 +343,13 @@ def main(argv=None) -> int:
                      _fmt(b["all_soft_steps"]["step_wall_us"]["p99"])])
     write_results(args.out, results)
     print_table(rows, ["reference", "knots", "precomp ms", "step med us", "step p99 us", "cpu med us",
-                       "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp",
+                       "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp", "x vs osqp cpu",
+                       "solver-only x",
                        "tvlqr med us", "input-vars med us", "input-vars p99 us", "input-vars iters", "input-vars x vs osqp",
                        "sparse med us", "fresh-init med us", "all-steps med us", "all-steps p99 us"])
+    loads = [v for r in results["references"].values() for v in r["load_average_1min"]]
+    if loads:
+        print(f"1-minute load average during the run: {min(loads):.2f} .. {max(loads):.2f} ({os.cpu_count()} cores)")
     print(f"wrote {args.out}")
     return 0
 
