@@ -915,6 +915,9 @@ def run(args) -> int:
                            maneuvers=_csv(args.maneuvers))
     if args.limit is not None:
         selected = selected[:args.limit]
+    if not selected:
+        print(f"reachability: no {'' if args.all else 'failed '}runs selected in {res_path}; nothing to check"
+              + ("" if args.all else " (--all checks every run)"), file=sys.stderr)
     vehicle = load_vehicle(args.urdf)
     refs: dict = {}
     rows, t_all = [], time.perf_counter()

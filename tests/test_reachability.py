@@ -204,6 +204,10 @@ def test_app_writes_json_and_refuses_to_overwrite(reference, tmp_path, capsys):
     assert main(args + ["--force", "--limit", "1"]) == 0
     assert main([str(tmp_path / "nowhere")]) == 2
     assert "no results.json" in capsys.readouterr().err
+    # nothing failed for this controller: said so, an empty report written
+    assert main([str(folder), "--controllers", "tvlqr", "--out", str(tmp_path / "none.json")]) == 0
+    assert "no failed runs selected" in capsys.readouterr().err
+    assert json.loads((tmp_path / "none.json").read_text())["runs"] == []
 
 
 def test_refinement_tries_the_documented_starts_and_keeps_the_best(vehicle, reference):
