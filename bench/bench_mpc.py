@@ -19,8 +19,10 @@ For each reference (an exact smooth open-loop reference, plus planned maneuvers 
   proxsuite's update + solve);
 * baselines in the same run: TVLQR's step, the former formulation (``variables="input"``,
   shifted warm start) with OSQP on its QPs too, proxsuite's sparse backend on the same QPs,
-  a fresh ``init`` per step instead of ``update``, and the tracker with the soft angle/rate
-  bounds on all N steps (``soft_steps="all"``) instead of the default thinned set.
+  a fresh ``init`` per step instead of ``update``, the tracker with the soft angle/rate
+  bounds on all N steps (``soft_steps="all"``) instead of the default thinned set, and the
+  ``certify_unconstrained`` option (steps whose TVLQR plan meets every row skip the solver;
+  not a solver comparison, so OSQP is not run against it).
 
 Medians and 99th percentiles are taken over all steps of ``--repeats`` closed-loop runs.
 
@@ -135,7 +137,8 @@ class _Probe:
         u = self.tracker(t, x)
         info = self.tracker.info
         row = {"wall": info["step_time"], "cpu": info["step_cpu_time"], "solve": info["solve_time"],
-               "iters": info["iterations"], "fallback": info["fallback"], "k": info["k"]}
+               "iters": info["iterations"], "fallback": info["fallback"], "k": info["k"],
+               "certified": bool(info.get("certified", False))}
         if self.twin is not None and not info["fallback"]:
             d = self.tracker.qp_data()
             du0, wall, cpu, status, iters = self.twin.solve(d, info["k"])
@@ -214,7 +217,8 @@ def bench_reference(name, vehicle, ref, args, scenario):
     res_lqr = simulate(vehicle, lqr, ref, scenario, seed=args.seed, duration=duration)
     base = {}
     for label, kw in (("sparse_backend", {"backend": "sparse"}), ("all_soft_steps", {"soft_steps": "all"}),
-                      ("input_variables", {"variables": "input", "warm_start": "shifted"})):
+                      ("input_variables", {"variables": "input", "warm_start": "shifted"}),
+                      ("certify_unconstrained", {"certify_unconstrained": True})):
         other = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, **kw)
         # OSQP on the former formulation's QPs too (they are harder for it)
         otwin = (_OsqpTwin(other, args.eps, args.osqp_max_iter, args.osqp_check_termination)
@@ -226,6 +230,7 @@ def bench_reference(name, vehicle, ref, args, scenario):
                        "iterations": {"median": float(np.median([r["iters"] for r in oprobe.rows])),
                                       "max": int(max(r["iters"] for r in oprobe.rows))},
                        "fallbacks": int(sum(r["fallback"] for r in oprobe.rows)),
+                       "certified_fraction": float(np.mean([r["certified"] for r in oprobe.rows])),
                        "final_position_error": res_o.metrics["final_position_error"]}
         if otwin is not None:
             orows = [r for r in oprobe.rows if "osqp_wall" in r]
@@ -340,13 +345,17 @@ def main(argv=None) -> int:
                      f"{b['input_variables'].get('speedup_vs_osqp_wall', float('nan')):.1f}",
                      _fmt(b["sparse_backend"]["step_wall_us"]["median"]),
                      _fmt(r["fresh_init_solve_wall_us"]["median"]), _fmt(b["all_soft_steps"]["step_wall_us"]["median"]),
-                     _fmt(b["all_soft_steps"]["step_wall_us"]["p99"])])
+                     _fmt(b["all_soft_steps"]["step_wall_us"]["p99"]),
+                     _fmt(b["certify_unconstrained"]["step_wall_us"]["median"]),
+                     _fmt(b["certify_unconstrained"]["step_wall_us"]["p99"]),
+                     f"{100 * b['certify_unconstrained']['certified_fraction']:.0f}"])
     write_results(args.out, results)
     print_table(rows, ["reference", "knots", "precomp ms", "step med us", "step p99 us", "cpu med us",
                        "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp", "x vs osqp cpu",
                        "solver-only x",
                        "tvlqr med us", "input-vars med us", "input-vars p99 us", "input-vars iters", "input-vars x vs osqp",
-                       "sparse med us", "fresh-init med us", "all-steps med us", "all-steps p99 us"])
+                       "sparse med us", "fresh-init med us", "all-steps med us", "all-steps p99 us",
+                       "certify med us", "certify p99 us", "certified %"])
     loads = [v for r in results["references"].values() for v in r["load_average_1min"]]
     if loads:
         print(f"1-minute load average during the run: {min(loads):.2f} .. {max(loads):.2f} ({os.cpu_count()} cores)")

@@ -230,6 +230,12 @@ class QPTracker:
         term ``G_k e`` change every step; the earlier formulation, kept for comparison).
     warm_start : ``"previous"`` (default: the last solution as it is) or ``"shifted"`` (the
         last solution shifted one step forward in time when the knot advanced).
+    certify_unconstrained : innovation form only.  If True, a step whose unconstrained
+        minimizer (``w = 0, s = 0``: the TVLQR's plan) satisfies every row (``l <= 0 <= u``)
+        returns it without calling proxsuite: it is the QP's exact solution (the KKT
+        conditions hold exactly with the slack rows' multipliers at ``-w1``), reported with
+        status ``"solved"``, 0 iterations and ``info["certified"] = True``.  Off by default,
+        so that every step is a proxsuite solve (the benchmark's solver comparison).
 
     Attributes
     ----------
@@ -250,7 +256,8 @@ class QPTracker:
         thread CPU time), ``fallback`` (bool: the TVLQR's input was used), ``pri_res``,
         ``dua_res`` (proxsuite's residuals), ``slack`` (4,) window widening for psi, phi [rad],
         psi_dot, phi_dot [rad/s] (NaN on fallback), ``u_qp`` (3,) the QP's input before the
-        final clip to the limits (None on fallback).
+        final clip to the limits (None on fallback), ``certified`` (bool: solved in closed
+        form, see ``certify_unconstrained``).
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``iterations`` (total),
         ``max_iterations``.
 
@@ -269,7 +276,7 @@ class QPTracker:
                  tvlqr=None, current=None, backend: str = "dense", max_iter: int = 100,
                  max_iter_in: int = 50, eps_abs: float = 1e-5, slack_weight: float = 1e6,
                  slack_linear_weight: float = 1e4, state_bounds: bool = True, soft_steps="thinned", lin=None,
-                 variables: str = "innovation", warm_start: str = "previous"):
+                 variables: str = "innovation", warm_start: str = "previous", certify_unconstrained: bool = False):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -282,6 +289,8 @@ class QPTracker:
             raise ValueError(f"variables must be 'innovation' or 'input', got {variables!r}")
         if warm_start not in ("previous", "shifted"):
             raise ValueError(f"warm_start must be 'previous' or 'shifted', got {warm_start!r}")
+        if certify_unconstrained and variables != "innovation":
+            raise ValueError("certify_unconstrained needs variables='innovation' (w = 0 is the unconstrained minimizer there)")
         for name, val in (("max_iter", max_iter), ("max_iter_in", max_iter_in)):
             if isinstance(val, bool) or int(val) != val or val < 1:
                 raise ValueError(f"{name} must be a positive integer, got {val!r}")
@@ -320,6 +329,7 @@ class QPTracker:
         self.vehicle, self.traj, self.dt, self.horizon = vehicle, traj, dt, horizon
         self.tvlqr, self.lin, self.current, self.backend = tvlqr, lin, current, backend
         self.variables, self.warm_start = variables, warm_start
+        self.certify_unconstrained = bool(certify_unconstrained)
         self._innovation = variables == "innovation"
         self.state_bounds = bool(state_bounds)
         self.nk = nk
@@ -348,6 +358,9 @@ class QPTracker:
         self._g0[n_u:] = float(slack_linear_weight)
         self._precompute(tvlqr, float(slack_weight))
         self._g, self._l, self._u = self._g0.copy(), self._l0[0].copy(), self._u0[0].copy()
+        # KKT multipliers of the unconstrained minimizer (only the slacks' rows s >= 0 active)
+        self._z_cert = np.zeros(self.m)
+        self._z_cert[n_u:self.n] = -self._g0[n_u:]  # the slack rows are unit rows [0 | I]
         self._shift_x, self._shift_z = self._shift_maps()
         self._build_qp()
         self.reset()
@@ -567,6 +580,8 @@ class QPTracker:
         w = self._W[k] @ e
         self._l = self._l0[k] - w
         self._u = self._u0[k] - w
+        if self.certify_unconstrained and np.all(self._l <= 0.0) and np.all(self._u >= 0.0):
+            return self._certified(t_start, c_start, k, e)
         qp = self.qp
         t_qp = time.perf_counter()
         new_knot = k != self._qp_k
@@ -634,6 +649,23 @@ class QPTracker:
             "k": k, "status": _STATUS_NAMES.get(status, str(status)), "iterations": iters,
             "solve_time": solve_time, "fallback": not ok, "pri_res": float(info.pri_res),
             "dua_res": float(info.dua_res), "slack": slack, "u_qp": u_qp,
+            "certified": False,
+            "step_time": time.perf_counter() - t_start, "step_cpu_time": time.thread_time() - c_start,
+        }
+        return u
+
+    def _certified(self, t_start: float, c_start: float, k: int, e: np.ndarray) -> np.ndarray:
+        """The step's QP solved in closed form: its unconstrained minimizer is feasible."""
+        st = self.stats
+        st["calls"] += 1
+        u_qp = self.lin.u[k] + self._first_e[k] @ e
+        u = np.minimum(np.maximum(u_qp, self._u_lo), self._u_hi)
+        self._x_prev = np.zeros(self.n)
+        self._z_prev = self._z_cert.copy()
+        self._have_prev = True
+        self.info = {
+            "k": k, "status": "solved", "iterations": 0, "solve_time": 0.0, "fallback": False,
+            "pri_res": 0.0, "dua_res": 0.0, "slack": np.zeros(_NS), "u_qp": u_qp, "certified": True,
             "step_time": time.perf_counter() - t_start, "step_cpu_time": time.thread_time() - c_start,
         }
         return u

@@ -381,3 +381,34 @@ def test_bad_arguments(vehicle, reference, lin, tvlqr):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, variables="states")
     with pytest.raises(ValueError, match="warm_start"):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, warm_start="cold")
+
+
+def test_certified_unconstrained_steps_equal_the_solver(vehicle, reference, lin, tvlqr):
+    """With ``certify_unconstrained``, steps whose TVLQR plan meets every row skip proxsuite
+    and return the same input as the solver (and TVLQR's); constrained steps still solve."""
+    cert = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, certify_unconstrained=True, eps_abs=1e-9)
+    plain = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-9)
+    rng = np.random.default_rng(4)
+    n_cert = n_solved = 0
+    for k in range(5, 100, 6):
+        t = float(lin.times[k])
+        big = k % 4 == 1  # a large offset that makes the limits bind
+        dx = np.r_[rng.normal(scale=0.6 if big else 0.02, size=3), np.zeros(3),
+                   (0.3 if big else 0.0) * np.ones(2), np.zeros(8)]
+        x = vehicle.integrate(lin.x[k], dx)
+        cert.reset(), plain.reset()
+        u_c, u_p = cert(t, x), plain(t, x)
+        assert cert.info["status"] == plain.info["status"] == "solved"
+        np.testing.assert_allclose(u_c, u_p, atol=1e-6 * (1 + np.abs(u_p).max()))
+        if cert.info["certified"]:
+            n_cert += 1
+            assert cert.info["iterations"] == 0 and np.all(cert.info["slack"] == 0.0)
+            np.testing.assert_allclose(u_c, tvlqr(t, x), atol=1e-9)
+            # it is the QP's exact KKT point
+            d, z = cert.qp_data(), cert._z_prev
+            np.testing.assert_allclose(d["g"] + d["C"].T @ z, 0.0, atol=1e-9)
+        else:
+            n_solved += 1
+    assert n_cert >= 5 and n_solved >= 3, (n_cert, n_solved)
+    with pytest.raises(ValueError, match="certify_unconstrained"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, variables="input", certify_unconstrained=True)
