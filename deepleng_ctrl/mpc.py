@@ -91,6 +91,14 @@ infeasibility heuristic flagged feasible QPs: the fallbacks seen earlier).  The 
 is bounded by ``max_iter``/``max_iter_in``; a QP that is not solved (any status but
 ``PROXQP_SOLVED``) is replaced by the TVLQR's input for that step, and recorded in ``info``
 and ``stats``.
+
+Against OSQP (``bench/bench_mpc.py``, same QPs, same tolerance, warm-started, termination
+checked every iteration): the well-conditioned innovation QPs are easy for OSQP too (median
+1 iteration; its time is the refactorization after each knot's new ``C``), so the step is
+only about 2x faster than OSQP (proxsuite's update + solve alone 2.7-3.1x; on the
+``"input"`` form's QPs OSQP needs a median 24-62 iterations and the step is 2.3-3.6x
+faster).  On the current plans the TVLQR plan meets every row on 53-99 % of the steps:
+``certify_unconstrained`` returns those without a solve (step median about 30-40 us).
 """
 
 from __future__ import annotations
