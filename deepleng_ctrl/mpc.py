@@ -95,10 +95,12 @@ and ``stats``.
 Against OSQP (``bench/bench_mpc.py``, same QPs, same tolerance, warm-started, termination
 checked every iteration): the well-conditioned innovation QPs are easy for OSQP too (median
 1 iteration; its time is the refactorization after each knot's new ``C``), so the step is
-only about 2x faster than OSQP (proxsuite's update + solve alone 2.7-3.1x; on the
-``"input"`` form's QPs OSQP needs a median 24-62 iterations and the step is 2.3-3.6x
-faster).  On the current plans the TVLQR plan meets every row on 53-99 % of the steps:
-``certify_unconstrained`` returns those without a solve (step median about 30-40 us).
+only 1.8-2.3x faster than OSQP (proxsuite's update + solve alone 2.8-3.3x; on the
+``"input"`` form's QPs OSQP needs a median 24-62 iterations and the step is 2.4-3.6x
+faster).  About 50 us of a step is Python around the solver (``difference``, bounds,
+bookkeeping) with the caches cold from the simulator (TVLQR's whole step: 14 us).  On the
+current plans the TVLQR plan meets every row on 53-99 % of the steps:
+``certify_unconstrained`` returns those without a solve (step median 30-80 us).
 """
 
 from __future__ import annotations
