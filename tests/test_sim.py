@@ -237,27 +237,15 @@ def test_integral_tvlqr_rejects_a_constant_current(vehicle):
 
 # ---------------------------------------------------------------------------- planned maneuvers
 _MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation_rest", "steep_elevation")
-# the monotonic climb rides the thruster's pitch authority (phi at its stop for most of the
-# climb, see deepleng_ctrl.maneuvers.steep_elevation): from the 0.35 m offset TVLQR ends
-# 0.40 m off (open loop 0.66 m), so it is held to the goal tolerance (0.5 m) instead of
-# 0.15 m and to 1.5x better than open loop instead of 2x
-_OFFSET_FINAL = {"steep_elevation": 0.5}
-_OFFSET_GAIN_OVER_OPEN_LOOP = {"steep_elevation": 1.5}
 
 
 @pytest.fixture(scope="module")
 def planned(vehicle):
-    """The three paper maneuvers, planned once with the comparison's default margin."""
-    from deepleng_ctrl.compare import (
-        DEFAULT_PLAN_MARGIN,
-        DEFAULT_SCHEME,
-        DEFAULT_THRUST_MARGIN,
-        _vehicle_for,
-        plan_references,
-    )
+    """The paper's maneuvers, planned once as the comparison plans them (each maneuver's own
+    margins, else the comparison's defaults)."""
+    from deepleng_ctrl.compare import DEFAULT_SCHEME, _vehicle_for, plan_references
 
-    refs, _, failed = plan_references(vehicle, _MANEUVERS, margin=DEFAULT_PLAN_MARGIN,
-                                      thrust_margin=DEFAULT_THRUST_MARGIN, scheme=DEFAULT_SCHEME)
+    refs, _, failed = plan_references(vehicle, _MANEUVERS, scheme=DEFAULT_SCHEME)
     return {name: (_vehicle_for(vehicle, ref), ref) for name, ref in refs.items()}, failed
 
 
@@ -279,10 +267,9 @@ def test_tvlqr_on_planned_maneuver(planned, maneuver):
     res = simulate(veh, ctrl, ref, sc)
     err = res.log.extra["position_error"]
     assert res.status == "ok" and err[0] > 0.3
-    assert res.metrics["final_position_error"] < _OFFSET_FINAL.get(maneuver, 0.15), res.metrics
+    assert res.metrics["final_position_error"] < 0.15, res.metrics
     ol = simulate(veh, OpenLoop(ref), ref, sc)
-    gain = _OFFSET_GAIN_OVER_OPEN_LOOP.get(maneuver, 2.0)
-    assert ol.metrics["final_position_error"] > gain * res.metrics["final_position_error"]
+    assert ol.metrics["final_position_error"] > 2.0 * res.metrics["final_position_error"]
 
 
 def test_log_records_plant_limits(vehicle, smooth):
