@@ -68,7 +68,8 @@ quaternion ``Rz(heading) Ry(-elevation) Rx(roll)`` at load time.
 ``[weights]`` (optional): ``position`` (1/m^2), ``input`` (3, per N^2 and (N m)^2),
 ``input_rate`` (3, on the knot-to-knot change of u), ``duration`` (1/s^2),
 ``thruster_rate`` (2, on psi_dot^2 and phi_dot^2, s^2/rad^2), ``thruster_angle`` (2, on psi^2 and
-phi^2, 1/rad^2, default 0).
+phi^2, 1/rad^2, default 0), ``final_position`` (on |p_{N-1} - target|^2 at the last knot
+only, 1/m^2, default 0).
 
 ``[box]`` (optional): ``lower`` and ``upper`` (3) m on the hull origin; use ``inf`` /
 ``-inf`` for an open side.
@@ -225,6 +226,10 @@ class Weights:
         0: the paper's cost).  Minimizing thrust alone puts the thruster on its angle bound
         wherever a moment is needed (the largest lever per newton); this term trades a little
         thrust for angle, which leaves the trackers pitch authority.
+    final_position : weight on |p_{N-1} - target|^2, the final knot only [1/m^2] (default
+        0: the paper's cost).  ``position`` averages over all knots and so rewards hurrying
+        towards the target; this term rewards ending at it (with ``position = 0``: the
+        smallest final miss of a soft goal, as :mod:`deepleng_ctrl.reachability` asks).
     """
 
     position: float = 1.0
@@ -233,9 +238,12 @@ class Weights:
     duration: float = 0.1
     thruster_rate: np.ndarray = field(default_factory=lambda: np.array([1.0, 1.0]))
     thruster_angle: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0]))
+    final_position: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "position", _scalar(self.position, "weights.position", nonnegative=True))
+        object.__setattr__(self, "final_position",
+                           _scalar(self.final_position, "weights.final_position", nonnegative=True))
         object.__setattr__(self, "duration", _scalar(self.duration, "weights.duration", nonnegative=True))
         for name in ("input", "input_rate"):
             arr = _vec(getattr(self, name), 3, f"weights.{name}")
@@ -298,7 +306,7 @@ class Maneuver:
     target : (3,) world position [m] the position cost pulls towards (default ``goal.position``).
     limits : :class:`ManeuverLimits` overrides of the vehicle's limits.
     knots : number of knots N >= 3 (N - 1 intervals of one shared step h).
-    h_min, h_max : bounds on the time step [s], 0 < h_min <= h_max.
+    h_min, h_max : bounds on the time step [s], 0 < h_min <= h_max (equal: a fixed step).
     weights : :class:`Weights`.
     box_lower, box_upper : (3,) optional bounds on the hull position at every knot [m]
         (``inf`` allowed for an open side), or None.
@@ -703,7 +711,7 @@ def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
         lim = _check_keys(data.get("limits", {}), {"thrust", "angle_lower", "angle_upper", "rate", "torque"},
                           "[limits]")
         wts = _check_keys(data.get("weights", {}), {"position", "input", "input_rate", "duration", "thruster_rate",
-                                                    "thruster_angle"}, "[weights]")
+                                                    "thruster_angle", "final_position"}, "[weights]")
         box = _check_keys(data.get("box", {}), {"lower", "upper"}, "[box]")
         if box and set(box) != {"lower", "upper"}:
             raise ValueError("[box] needs both 'lower' and 'upper'")

@@ -9,6 +9,7 @@ N knots ``k = 0 .. N-1`` with one time step ``h`` shared by all intervals::
         + w_T ((N - 1) h)^2                                         (paper: (T d)^2)
         + 1 / N    sum_k (psi_dot_k, phi_dot_k)^T W_t (psi_dot_k, phi_dot_k)  (added: smooth angles)
         + 1 / N    sum_k (psi_k, phi_k)^T W_a (psi_k, phi_k)                  (added: angles off their bounds)
+        + w_f |p_{N-1} - p_target|^2                                (added: end at the target)
     s.t.  ID(q_k, v_k, a_k, u_k, v_c) = 0        every knot         (paper eq. maneqn)
           x_{k+1} = integrate(x_k, h * phi_k)    every interval     (paper eqs. posint, velint)
           h_min <= h <= h_max                                       (eq. hlimit)
@@ -19,7 +20,10 @@ N knots ``k = 0 .. N-1`` with one time step ``h`` shared by all intervals::
 The position and input sums are divided by the number of knots so that the same weights
 mean the same thing for any N (for a fixed N this is the paper's cost with scaled weights);
 the input-rate and thruster-rate terms are additions that give the trackers (TVLQR/MPC at
-20 Hz) smooth references; set their weights to zero for the paper's cost.
+20 Hz) smooth references; set their weights to zero for the paper's cost.  The final-position
+term (``Weights.final_position``, default 0) is the cost of a soft goal that should be *ended*
+at rather than hurried towards: with ``w_p = 0`` and ``h_min == h_max`` (a fixed time step) it
+is the smallest-final-miss problem of :mod:`deepleng_ctrl.reachability`.
 
 Decision variables are the states ``x_k`` (17 coordinates), inputs ``u_k``, generalized
 accelerations ``a_k`` (8) and ``h``; the dynamics enter as *inverse* dynamics residuals
@@ -113,6 +117,8 @@ DEFAULT_IPOPT_OPTIONS = {
 _POS_SCALE = 5.0
 _NX, _NDX, _NQ, _NV, _NU = 17, 16, 9, 8, 3
 _NZ = _NX + _NU + _NV  # variables per knot
+# names of the cost terms, in the order of the NLP's cost (metadata["cost_terms"])
+_COST_TERMS = ("position", "input", "input_rate", "duration", "thruster_rate", "thruster_angle", "final_position")
 
 
 class PlanningError(RuntimeError):
@@ -218,12 +224,13 @@ class Planner:
         self._gscale_int = xs
 
         w = ca.MX.sym("w", 1 + _NZ * n)
-        p = ca.MX.sym("p", 22)
+        p = ca.MX.sym("p", 23)
         h = w[0] * self._hscale
         zmat = ca.reshape(w[1:], _NZ, n) * ca.DM(self._zscale)  # column k = [x_k; u_k; a_k], SI units
         xk, uk, ak = zmat[:_NX, :], zmat[_NX:_NX + _NU, :], zmat[_NX + _NU:, :]
         target, q_goal, current = p[0:3], p[3:7], p[7:10]
         w_pos, w_u, w_rate, w_dur, w_thr, w_ang = p[10], p[11:14], p[14:17], p[17], p[18:20], p[20:22]
+        w_fin = p[22]
 
         # dynamics at every knot (paper eq. maneqn), residuals scaled to accelerations
         id_map = sv.inverse_dynamics.map(n)
@@ -259,8 +266,9 @@ class Planner:
                  ca.sum1(ca.mtimes(ca.diag(w_rate), du * du) @ ca.DM.ones(n - 1, 1)) / (n - 1),
                  w_dur * ((n - 1) * h) ** 2,
                  ca.sum1(ca.mtimes(ca.diag(w_thr), rates * rates) @ ca.DM.ones(n, 1)) / n,
-                 ca.sum1(ca.mtimes(ca.diag(w_ang), angles * angles) @ ca.DM.ones(n, 1)) / n]
-        cost = terms[0] + terms[1] + terms[2] + terms[3] + terms[4] + terms[5]
+                 ca.sum1(ca.mtimes(ca.diag(w_ang), angles * angles) @ ca.DM.ones(n, 1)) / n,
+                 w_fin * ca.sumsqr(dp[:, n - 1])]
+        cost = terms[0] + terms[1] + terms[2] + terms[3] + terms[4] + terms[5] + terms[6]
         self._cost_terms = ca.Function("cost_terms", [w, p], terms)
         self.n_w, self.n_g = w.numel(), g.numel()
         nlp_opts = {"expand": bool(expand), "print_time": False, "error_on_fail": False,
@@ -422,7 +430,7 @@ class Planner:
 
     # ------------------------------------------------------------------ solve
     def solve(self, maneuver, *, warm_start: Trajectory | None = None, validate_result: bool = True,
-              replay_dt: float = 1e-3) -> Trajectory:
+              replay_dt: float = 1e-3, raise_on_failure: bool = True) -> Trajectory:
         """Solve the NLP for ``maneuver`` and return the planned :class:`Trajectory`.
 
         Parameters
@@ -432,10 +440,18 @@ class Planner:
         warm_start : an earlier Trajectory used as the initial point (resampled to the knots).
         validate_result : run :func:`validate` and store its dict in the metadata.
         replay_dt : RK4 step of the open-loop replay in the validation [s].
+        raise_on_failure : when IPOPT does not succeed, raise :class:`PlanningError` (True,
+            the default) or return IPOPT's last iterate (False) with ``metadata["success"]``
+            False, its ``solver_status``, ``iterations``, ``constraint_violation`` (max,
+            scaled units: judge with it whether the point is usable) and ``message``; its
+            quaternions are normalized (the raw error is in ``quat_norm_error_raw``).  For
+            studies that need the best point of a solve that may not converge (the
+            reachability oracle); a plan for tracking should keep the default.
 
         Raises
         ------
-        PlanningError when IPOPT does not converge; ValueError for an inconsistent maneuver.
+        PlanningError when IPOPT does not converge (unless ``raise_on_failure=False``);
+        ValueError for an inconsistent maneuver.
         """
         man = load_maneuver(maneuver)
         st = self.structure
@@ -472,7 +488,7 @@ class Planner:
         q_goal = goal.quaternion if goal.quaternion is not None else np.array([0.0, 0.0, 0.0, 1.0])
         wt = man.weights
         p = np.concatenate([man.target, q_goal, man.current, [wt.position], wt.input, wt.input_rate, [wt.duration],
-                            wt.thruster_rate, wt.thruster_angle])
+                            wt.thruster_rate, wt.thruster_angle, [wt.final_position]])
 
         t0 = time.perf_counter()
         sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
@@ -486,27 +502,32 @@ class Planner:
                          np.max(np.maximum(w_opt - ubx, 0.0), initial=0.0)))
         status = str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
-        if not stats.get("success", False):
-            raise PlanningError(
-                f"planning {man.name!r} failed: IPOPT status {status} after {iters} iterations "
-                f"(max scaled constraint violation {viol:.3g}, {solve_time:.2f} s)",
-                status=status, stats=_plain_stats(stats), iterations=iters, constraint_violation=viol)
+        success = bool(stats.get("success", False))
+        message = None
+        if not success:
+            message = (f"planning {man.name!r} failed: IPOPT status {status} after {iters} iterations "
+                       f"(max scaled constraint violation {viol:.3g}, {solve_time:.2f} s)")
+            if raise_on_failure:
+                raise PlanningError(message, status=status, stats=_plain_stats(stats), iterations=iters,
+                                    constraint_violation=viol)
 
         h, x, u, a = self._unpack(w_opt)
-        quat_err = float(np.max(np.abs(np.linalg.norm(x[:, 3:7], axis=1) - 1.0)))
+        qn = np.linalg.norm(x[:, 3:7], axis=1)
+        quat_err = float(np.max(np.abs(qn - 1.0)))
+        # an unconverged iterate may be off the unit sphere by more than Trajectory accepts
+        x[:, 3:7] /= np.where(qn > 0.0, qn, 1.0)[:, None]
         terms = [float(t) for t in self._cost_terms(w_opt, p)]
         meta = {
             "kind": "plan",
             "maneuver": man.name,
             "maneuver_spec": man.to_dict(),
             "solver_status": status,
-            "success": True,
+            "success": success,
             "iterations": iters,
             "solve_time": solve_time,
             "build_time": self.build_time,
             "cost": float(sol["f"]),
-            "cost_terms": dict(zip(("position", "input", "input_rate", "duration", "thruster_rate",
-                                         "thruster_angle"), terms)),
+            "cost_terms": dict(zip(_COST_TERMS, terms)),
             "constraint_violation": viol,
             "scheme": self.scheme,
             "knots": self.knots,
@@ -522,6 +543,8 @@ class Planner:
             "warm_start": warm_start is not None,
             "quat_norm_error_raw": quat_err,
         }
+        if message is not None:
+            meta["message"] = message
         traj = Trajectory(h * np.arange(self.knots), x, u, metadata=meta, extra={"acceleration": a})
         if validate_result:
             report = validate(vehicle, traj, limits, scheme=self.scheme, current=man.current, maneuver=man,
@@ -572,7 +595,7 @@ def _planner_for(vehicle, man: Maneuver, knots: int, scheme: str, ipopt_options,
 
 def plan(vehicle, maneuver, *, knots: int | None = None, scheme: str | None = None,
          warm_start: Trajectory | None = None, verbose: bool = False, ipopt_options: dict | None = None,
-         validate_result: bool = True, replay_dt: float = 1e-3) -> Trajectory:
+         validate_result: bool = True, replay_dt: float = 1e-3, raise_on_failure: bool = True) -> Trajectory:
     """Plan a trajectory for ``maneuver`` (a :class:`Maneuver`, a built-in name or a TOML path).
 
     Parameters
@@ -583,7 +606,7 @@ def plan(vehicle, maneuver, *, knots: int | None = None, scheme: str | None = No
     warm_start : an earlier Trajectory as the initial point.
     verbose : print IPOPT's iteration table.
     ipopt_options : IPOPT options overriding :data:`DEFAULT_IPOPT_OPTIONS`.
-    validate_result, replay_dt : see :meth:`Planner.solve`.
+    validate_result, replay_dt, raise_on_failure : see :meth:`Planner.solve`.
 
     Returns
     -------
@@ -593,14 +616,15 @@ def plan(vehicle, maneuver, *, knots: int | None = None, scheme: str | None = No
 
     Raises
     ------
-    PlanningError on solver failure or infeasibility (with ``.status``); ValueError for a
-    bad maneuver or options.
+    PlanningError on solver failure or infeasibility (with ``.status``; unless
+    ``raise_on_failure=False``); ValueError for a bad maneuver or options.
     """
     man = load_maneuver(maneuver)
     if knots is not None or scheme is not None:
         man = man.replace(knots=man.knots if knots is None else knots, scheme=man.scheme if scheme is None else scheme)
     planner = _planner_for(vehicle, man, man.knots, man.scheme, ipopt_options, verbose)
-    return planner.solve(man, warm_start=warm_start, validate_result=validate_result, replay_dt=replay_dt)
+    return planner.solve(man, warm_start=warm_start, validate_result=validate_result, replay_dt=replay_dt,
+                         raise_on_failure=raise_on_failure)
 
 
 # ---------------------------------------------------------------------------- validation

@@ -10,10 +10,10 @@ not have the authority.  This module separates the two: it re-plans the maneuver
 *true* plant of that run with perfect knowledge and asks for the smallest final position
 error any input sequence within the actuator limits achieves.
 
-What is solved (:class:`ReachabilityNLP`, direct transcription exactly as in
-:mod:`deepleng_ctrl.planner`: inverse-dynamics residuals of the seed paper's eq. maneqn at
-every knot, the same implicit-Euler / trapezoidal integration on the SE(3) chart, the same
-scaling)::
+What is solved: the planner's own transcription (:class:`deepleng_ctrl.planner.Planner`:
+inverse-dynamics residuals of the seed paper's eq. maneqn at every knot, implicit-Euler /
+trapezoidal integration on the SE(3) chart, its scaling and IPOPT settings) on the true
+plant, with a maneuver built here (``_Oracle.maneuver``)::
 
     min   |p_{N-1} - p_goal|^2 / E^2  +  rho * R(u, psi_dot, phi_dot)
     s.t.  ID(q_k, v_k, a_k, u_k, v_c) = 0              every knot (true plant, true current)
@@ -22,24 +22,27 @@ scaling)::
           psi, phi within the angle stops, |psi_dot|, |phi_dot| <= rate  (eqs. psi - phid)
           x_0 = the run's start state
 
-with ``T`` the reference's duration, ``E = 0.1 m`` and ``R`` the planner's default input,
-input-rate and thruster-rate regularization (:class:`deepleng_ctrl.maneuvers.Weights`),
-weighted by ``rho = 1e-3`` so that it only selects among near-optimal plans (it biases the
-final error by well under a millimetre) and keeps IPOPT off the flat valleys of bang-bang
-inputs.  The final attitude, velocity and thruster state are free, and so are the start
-input and the final acceleration (the run starts from the reference's state, which is not
-a trim of the mismatched plant in a current).  No box and no monotonic-climb constraint:
-the closed-loop success criterion does not impose them either, so the oracle asks only
-what the *physics* allows.
+with ``T`` the reference's duration (``h_min = h_max = h``), ``E = 0.1 m`` and ``R`` the
+planner's default input, input-rate and thruster-rate regularization
+(:class:`deepleng_ctrl.maneuvers.Weights`), weighted by ``rho = 1e-3`` so that it only
+selects among near-optimal plans (it biases the final error by well under a millimetre) and
+keeps IPOPT off the flat valleys of bang-bang inputs.  As planner weights:
+``Weights(position=0, final_position=1 / E^2, duration=0, input, input_rate,
+thruster_rate = rho * defaults, thruster_angle=0)`` (the planner's knot-averaged position
+cost rewards hurrying towards the target, not ending at it, so it is off).  The final
+attitude, velocity and thruster state are free (``Goal(trim=False)``), and so are the start
+input (``start_trim=False``) and the final acceleration (the run starts from the
+reference's state, which is not a trim of the mismatched plant in a current).  No box and
+no monotonic-climb constraint: the closed-loop success criterion does not impose them
+either, so the oracle asks only what the *physics* allows.  Solves use
+``Planner.solve(..., raise_on_failure=False)``: an IPOPT failure returns its last iterate
+and status instead of raising.
 
-Why not :func:`deepleng_ctrl.planner.plan` for the soft goal: the planner's position cost
-``w_p / N sum_k |p_k - target|^2`` is an average over ALL knots, so it rewards hurrying
-towards the target, not ending at it; minimizing it is not the same as minimizing the final
-error.  The planner IS used for the hard-goal check (:func:`best_achievable` with
-``hard_goal=True``): final position fixed to the goal, everything else free, same plant,
-limits and fixed time step, warm-started from the best soft plan; IPOPT's status is
-reported (``Solve_Succeeded`` proves reachability; ``Infeasible_Problem_Detected`` is
-IPOPT's local certificate that it is not).
+The hard-goal check (:func:`best_achievable` with ``hard_goal=True``) is the same planner
+with the final position fixed to the goal, everything else free, the same plant, limits
+and fixed time step, warm-started from the best soft plan; IPOPT's status is reported
+(``Solve_Succeeded`` proves reachability; ``Infeasible_Problem_Detected`` is IPOPT's local
+certificate that it is not).
 
 Honesty about what the numbers mean
 -----------------------------------
@@ -94,7 +97,6 @@ import time
 from numbers import Integral, Real
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 from .io import atomic_write_text
@@ -108,7 +110,6 @@ __all__ = [
     "KNOWLEDGE",
     "REGULARIZATION",
     "RESULTS_FORMAT",
-    "ReachabilityNLP",
     "add_arguments",
     "best_achievable",
     "format_table",
@@ -125,9 +126,6 @@ ERROR_SCALE = 0.1  # E [m]: the final error enters the cost as (|e| / E)^2
 REGULARIZATION = 1e-3  # rho: weight of the planner's default regularization
 _ON_LIMIT = 0.01  # a knot is "on a limit" within 1 % of the limit's range
 
-_POS_SCALE = 5.0
-_NX, _NDX, _NQ, _NV, _NU = 17, 16, 9, 8, 3
-_NZ = _NX + _NU + _NV
 
 
 # ---------------------------------------------------------------------------- the plant
@@ -220,123 +218,77 @@ def _same_limits(a, b) -> bool:
             and np.array_equal(a.torque, b.torque))
 
 
-# ---------------------------------------------------------------------------- the NLP
-class ReachabilityNLP:
-    """Minimal final position error on one plant, knot count and scheme (built once).
+# ---------------------------------------------------------------------------- the problem
+def _oracle_weights(regularization: float) -> Weights:
+    """The oracle's cost as planner weights: ``|p_{N-1} - goal|^2 / E^2`` (``final_position``)
+    plus ``rho`` times the planner's default input, input-rate and thruster-rate weights."""
+    d = Weights()
+    return Weights(position=0.0, final_position=1.0 / ERROR_SCALE ** 2, duration=0.0,
+                   input=regularization * d.input, input_rate=regularization * d.input_rate,
+                   thruster_rate=regularization * d.thruster_rate, thruster_angle=(0.0, 0.0))
 
-    Parameters
-    ----------
-    plant : Vehicle (the true plant: its hydrodynamic parameters are baked into the
-        expressions; its limits are NOT, they come per solve).
-    knots : N >= 3.  scheme : one of :data:`deepleng_ctrl.maneuvers.SCHEMES`.
-    symbolic : an existing ``SymbolicVehicle`` of ``plant`` to reuse.
-    max_iter : IPOPT iteration cap.
 
-    The transcription mirrors :class:`deepleng_ctrl.planner.Planner` (see the module
-    docstring for the problem); the time step is a parameter, not a variable.
-    """
+def _guess(traj: Trajectory, shift=None) -> Trajectory:
+    """``traj`` as a warm start without its accelerations (the planner then computes them
+    on the plant it solves for, in that solve's current); ``shift`` (3,) [m/s] adds
+    ``shift * (t - t0)`` to the positions (e.g. ``-current``)."""
+    x = np.array(traj.x, dtype=float)
+    if shift is not None:
+        x[:, 0:3] += np.outer(traj.t - traj.t0, np.asarray(shift, dtype=float))
+    return Trajectory(traj.t, x, traj.u)
 
-    def __init__(self, plant, knots: int, scheme: str = "trapezoidal", *, symbolic=None, max_iter: int = 500):
-        from .symbolic import SymbolicVehicle
 
-        if isinstance(knots, bool) or not isinstance(knots, Integral) or knots < 3:
-            raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
-        if scheme not in SCHEMES:
-            raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
-        t_build = time.perf_counter()
-        n = int(knots)
-        self.plant, self.knots, self.scheme = plant, n, scheme
-        sv = SymbolicVehicle(plant) if symbolic is None else symbolic
-        self.symbolic = sv
-        xs = np.ones(_NX)
-        xs[0:3] = _POS_SCALE
-        us = np.array([max(abs(plant.limits.thrust[0]), abs(plant.limits.thrust[1]), 1.0), 1.0, 1.0])
-        self._zscale = np.concatenate([xs, us, np.ones(_NV)])
-        rscale = np.abs(np.diag(plant.mass_matrix(plant.neutral_state()[:_NQ])))
+class _Oracle:
+    """The soft-goal problem on one plant, solved with :class:`deepleng_ctrl.planner.Planner`
+    (one planner per knot count, built on first use and reused within one oracle call)."""
 
-        w = ca.MX.sym("w", _NZ * n)
-        p = ca.MX.sym("p", 3 + 3 + 1 + 1 + 3 + 3 + 2)
-        goal, current, h, rho = p[0:3], p[3:6], p[6], p[7]
-        w_u, w_rate, w_thr = p[8:11], p[11:14], p[14:16]
-        z = ca.reshape(w, _NZ, n) * ca.DM(self._zscale)
-        xk, uk, ak = z[:_NX, :], z[_NX:_NX + _NU, :], z[_NX + _NU:, :]
-        res = sv.inverse_dynamics.map(n)(xk[:_NQ, :], xk[_NQ:, :], ak, uk, ca.repmat(current, 1, n))
-        vel = ca.vertcat(xk[_NQ:, :], ak)
-        phi = vel[:, 1:] if scheme == "implicit_euler" else 0.5 * (vel[:, :-1] + vel[:, 1:])
-        x_next = sv.integrate.map(n - 1)(xk[:, :-1], h * phi)
-        g = ca.vertcat(ca.vec(res / ca.DM(rscale)), ca.vec((xk[:, 1:] - x_next) / ca.DM(xs)))
-        err = xk[0:3, n - 1] - goal
-        du = uk[:, 1:] - uk[:, :-1]
-        rates = xk[15:17, :]
-        reg = (ca.sum1(ca.mtimes(ca.diag(w_u), uk * uk) @ ca.DM.ones(n, 1)) / n
-               + ca.sum1(ca.mtimes(ca.diag(w_rate), du * du) @ ca.DM.ones(n - 1, 1)) / (n - 1)
-               + ca.sum1(ca.mtimes(ca.diag(w_thr), rates * rates) @ ca.DM.ones(n, 1)) / n)
-        cost = ca.sumsqr(err) / ERROR_SCALE ** 2 + rho * reg
-        self._err = ca.Function("final_error", [w, p], [ca.norm_2(err)])
-        self.n_w, self.n_g = w.numel(), g.numel()
-        opts = {"expand": True, "print_time": False, "error_on_fail": False,
-                "ipopt": {"linear_solver": "mumps", "tol": 1e-6, "constr_viol_tol": 1e-9,
-                          "max_iter": int(max_iter), "mu_strategy": "monotone", "print_level": 0, "sb": "yes"}}
-        self._solver = ca.nlpsol("deepleng_reachability", "ipopt", {"x": w, "p": p, "f": cost, "g": g}, opts)
-        self.build_time = time.perf_counter() - t_build
+    def __init__(self, plant, x0, goal, duration, scheme, current, limits, regularization, max_iter):
+        self.plant, self.x0, self.goal, self.duration, self.scheme = plant, x0, goal, duration, scheme
+        self.current, self.limits, self.max_iter = current, limits, int(max_iter)
+        self.weights = _oracle_weights(regularization)
+        self.build_time = 0.0
+        self._planners: dict = {}
 
-    def guess_from(self, traj: Trajectory, h: float, current, shift=None):
-        """Knot values (x (N,17), u (N,3), a (N,8)) of ``traj`` resampled at ``t0 + h k``;
-        accelerations from the numeric plant; ``shift`` (3,) [m/s] adds ``shift * t`` to
-        the positions (e.g. ``-current``)."""
-        n = self.knots
-        times = traj.t0 + h * np.arange(n)
-        x, u = traj.sample(times)
-        x = np.array(x, dtype=float)
-        if shift is not None:
-            x[:, 0:3] += np.outer(times - traj.t0, np.asarray(shift, dtype=float))
-        u = np.array(u, dtype=float)
-        a = np.array([self.plant.acceleration(xk[:_NQ], xk[_NQ:], uk, current) for xk, uk in zip(x, u)])
-        return x, u, a
+    def planner(self, n: int):
+        from .planner import Planner
 
-    def solve(self, x0, goal, h: float, current, limits, guess, *, regularization: float = REGULARIZATION,
-              weights: Weights | None = None) -> dict:
-        """Solve from ``guess = (x, u, a)`` knot arrays.
+        pl = self._planners.get(n)
+        if pl is None:
+            sym = next((p._sv for p in self._planners.values()), None)  # one symbolic plant for all
+            pl = Planner(self.plant, n, self.scheme, goal_orientation=False,
+                         ipopt_options={"max_iter": self.max_iter}, symbolic=sym)
+            self.build_time += pl.build_time
+            self._planners[n] = pl
+        return pl
+
+    def maneuver(self, n: int, *, current=None, limits=None, hard: bool = False) -> Maneuver:
+        """Start x0 (no start trim), the goal position as the target (fixed at the last knot
+        if ``hard``, else everything free), fixed step ``duration / (n - 1)``, full limits."""
+        lim = self.limits if limits is None else limits
+        h = self.duration / (n - 1)
+        return Maneuver(name="reachability_hard_goal" if hard else "reachability", x0=self.x0,
+                        goal=Goal(position=self.goal if hard else None, trim=False), target=self.goal,
+                        limits=ManeuverLimits(thrust=lim.thrust, angle_lower=lim.angle_lower,
+                                              angle_upper=lim.angle_upper, rate=lim.rate, torque=lim.torque),
+                        knots=n, h_min=h, h_max=h, scheme=self.scheme, start_trim=False,
+                        weights=Weights(position=0.0, duration=0.0) if hard else self.weights,
+                        current=self.current if current is None else current)
+
+    def solve(self, guess: Trajectory, n: int, *, current=None, limits=None) -> dict:
+        """One soft solve from ``guess``; IPOPT failures are returned, not raised.
 
         Returns
         -------
         dict: ``status`` (IPOPT return status), ``success``, ``iterations``, ``solve_time``
-        [s], ``final_error`` [m] (|p_{N-1} - goal| of the solution), ``constraint_violation``
-        (max, scaled units), ``trajectory`` (Trajectory with ``extra["acceleration"]``).
+        [s], ``final_error`` [m] (|p_{N-1} - goal| of the returned point),
+        ``constraint_violation`` (max, scaled units), ``trajectory``.
         """
-        n = self.knots
-        wt = Weights() if weights is None else weights
-        lo = np.full((n, _NZ), -np.inf)
-        hi = np.full((n, _NZ), np.inf)
-        lo[:, 7:9], hi[:, 7:9] = limits.angle_lower, limits.angle_upper
-        lo[:, 15:17], hi[:, 15:17] = -limits.rate, limits.rate
-        lo[:, _NX:_NX + _NU], hi[:, _NX:_NX + _NU] = limits.u_lower, limits.u_upper
-        lo[0, :_NX] = hi[0, :_NX] = x0
-        lbx, ubx = (lo / self._zscale).reshape(-1), (hi / self._zscale).reshape(-1)
-        x, u, a = guess
-        x = np.array(x, dtype=float)
-        x[0] = x0
-        w0 = np.clip((np.concatenate([x, u, a], axis=1) / self._zscale).reshape(-1), lbx, ubx)
-        p = np.concatenate([goal, current, [h, regularization], wt.input, wt.input_rate, wt.thruster_rate])
-        zeros = np.zeros(self.n_g)
-        t0 = time.perf_counter()
-        sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=zeros, ubg=zeros)
-        solve_time = time.perf_counter() - t0
-        stats = self._solver.stats()
-        w_opt = np.asarray(sol["x"]).ravel()
-        g_opt = np.asarray(sol["g"]).ravel()
-        viol = float(max(np.max(np.abs(g_opt), initial=0.0), np.max(np.maximum(lbx - w_opt, 0.0)),
-                         np.max(np.maximum(w_opt - ubx, 0.0))))
-        zz = w_opt.reshape(n, _NZ) * self._zscale
-        xs, us, as_ = zz[:, :_NX].copy(), zz[:, _NX:_NX + _NU].copy(), zz[:, _NX + _NU:].copy()
-        xs[:, 3:7] /= np.linalg.norm(xs[:, 3:7], axis=1, keepdims=True)
-        traj = Trajectory(h * np.arange(n), xs, us, extra={"acceleration": as_},
-                          metadata={"kind": "plan", "maneuver": "reachability", "scheme": self.scheme, "knots": n,
-                                    "h": h, "duration": h * (n - 1), "current": list(map(float, current)),
-                                    "solver_status": str(stats.get("return_status", "unknown"))})
-        return {"status": str(stats.get("return_status", "unknown")), "success": bool(stats.get("success", False)),
-                "iterations": int(stats.get("iter_count", -1)), "solve_time": solve_time,
-                "final_error": float(self._err(w_opt, p)), "constraint_violation": viol, "trajectory": traj}
+        man = self.maneuver(n, current=current, limits=limits)
+        traj = self.planner(n).solve(man, warm_start=guess, validate_result=False, raise_on_failure=False)
+        m = traj.metadata
+        return {"status": m["solver_status"], "success": bool(m["success"]), "iterations": m["iterations"],
+                "solve_time": m["solve_time"], "final_error": float(np.linalg.norm(traj.x[-1, :3] - self.goal)),
+                "constraint_violation": m["constraint_violation"], "trajectory": traj}
 
 
 # ---------------------------------------------------------------------------- diagnostics
@@ -452,17 +404,16 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     duration = float(reference.duration)
     goal = np.asarray(reference.x[-1, :3], dtype=float)
 
-    t_build = time.perf_counter()
-    nlp = ReachabilityNLP(plant, n, scheme, max_iter=max_iter)
-    build_time = time.perf_counter() - t_build
+    oracle = _Oracle(plant, x0, goal, duration, scheme, current, limits, regularization, max_iter)
+    oracle.planner(n)  # build first: build_time apart from the solve times
     h = duration / (n - 1)
 
     attempts, best = [], None
 
-    def attempt(label, solver, guess, hh):
+    def attempt(label, guess, nn):
         nonlocal best
-        r = solver.solve(x0, goal, hh, current, limits, guess, regularization=regularization)
-        attempts.append({"start": label, "knots": solver.knots, "status": r["status"], "success": r["success"],
+        r = oracle.solve(guess, nn)
+        attempts.append({"start": label, "knots": nn, "status": r["status"], "success": r["success"],
                          "iterations": r["iterations"], "final_error": r["final_error"],
                          "solve_time": r["solve_time"], "constraint_violation": r["constraint_violation"]})
         # a point IPOPT did not accept counts only if it is (nearly) feasible
@@ -471,16 +422,12 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
             best = r
         return r
 
-    attempt("reference", nlp, nlp.guess_from(reference, h, current), h)
-    nlp2 = None
+    attempt("reference", _guess(reference), n)
     if refine and (best is None or best["final_error"] > tolerance):
-        attempt("reference shifted by -current * t", nlp, nlp.guess_from(reference, h, current, shift=-current), h)
+        attempt("reference shifted by -current * t", _guess(reference, shift=-current), n)
         n2 = 2 * n - 1
-        nlp2 = ReachabilityNLP(plant, n2, scheme, symbolic=nlp.symbolic, max_iter=max_iter)
-        build_time += nlp2.build_time
-        h2 = duration / (n2 - 1)
         src = best["trajectory"] if best is not None else reference
-        attempt(f"best solution on {n2} knots", nlp2, nlp2.guess_from(src, h2, current), h2)
+        attempt(f"best solution on {n2} knots", _guess(src), n2)
 
     out = {
         "maneuver": reference.metadata.get("maneuver"), "scenario": env["scenario"].name, "seed": int(seed),
@@ -491,7 +438,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                    "angle_upper": limits.angle_upper.tolist(), "rate": limits.rate.tolist(),
                    "torque": limits.torque.tolist()},
         "limits_source": env["limits_source"],
-        "ignored": env["ignored"], "attempts": attempts, "build_time": build_time,
+        "ignored": env["ignored"], "attempts": attempts, "build_time": oracle.build_time,
     }
     ref_usage = _limit_usage(reference, limits)
     open_loop = None
@@ -517,37 +464,32 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                 "status": best["status"], "iterations": best["iterations"], "solve_time": best["solve_time"],
                 "best_knots": traj.n, "diagnostics": diag,
                 "validation": _validation(plant, traj, limits, current, goal, replay_dt), "trajectory": traj})
-    out["hard_goal"] = _hard_goal(plant, x0, goal, traj, limits, current, scheme, max_iter, replay_dt) \
-        if hard_goal else None
+    out["hard_goal"] = _hard_goal(oracle, traj, replay_dt) if hard_goal else None
     out["closed_loop"] = out["verified"] = None
     if closed_loop_dt is not None:
         cl = out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt)
         out["verified"] = bool(cl["status"] == "ok" and cl["final_error_to_goal"] <= tolerance)
     out["thrust_needed"] = None
     if thrust_search and out["reachable"]:
-        out["thrust_needed"] = _thrust_needed(nlp if traj.n == n else nlp2, x0, goal, current, limits, traj,
-                                              tolerance, regularization)
+        out["thrust_needed"] = _thrust_needed(oracle, traj, tolerance)
     out["current_tolerated"] = None
     if current_search and out["reachable"] and np.linalg.norm(current) > 0.0:
-        out["current_tolerated"] = _current_tolerated(nlp if traj.n == n else nlp2, x0, goal, current, limits, traj,
-                                                      tolerance, regularization)
+        out["current_tolerated"] = _current_tolerated(oracle, traj, tolerance)
     return out
 
 
-def _current_tolerated(nlp, x0, goal, current, limits, plan: Trajectory, tolerance, regularization,
-                       top: float = 5.0, steps: int = 6) -> dict:
+def _current_tolerated(oracle: _Oracle, plan: Trajectory, tolerance, top: float = 5.0, steps: int = 6) -> dict:
     """The largest speed of a current in the realized direction at which the soft oracle still
     ends within ``tolerance``: doubling from the realized speed (up to ``top`` m/s), then
     ``steps`` bisections, each warm-started from the last plan that reached.  A local optimum
     can make the true value larger, never smaller."""
-    h = plan.duration / (plan.n - 1)
-    speed = float(np.linalg.norm(current))
-    direction = np.asarray(current, dtype=float) / speed
+    speed = float(np.linalg.norm(oracle.current))
+    direction = np.asarray(oracle.current, dtype=float) / speed
     solves = []
 
     def reaches(c, guess):
         cur = c * direction
-        r = nlp.solve(x0, goal, h, cur, limits, nlp.guess_from(guess, h, cur), regularization=regularization)
+        r = oracle.solve(_guess(guess), plan.n, current=cur)
         ok = (r["success"] or r["constraint_violation"] <= 1e-6) and r["final_error"] <= tolerance
         solves.append({"speed": c, "status": r["status"], "final_error": r["final_error"]})
         return ok, r["trajectory"]
@@ -573,18 +515,17 @@ def _current_tolerated(nlp, x0, goal, current, limits, plan: Trajectory, toleran
             "capped": hi is None, "solves": solves}
 
 
-def _thrust_needed(nlp, x0, goal, current, limits, plan: Trajectory, tolerance, regularization,
-                   steps: int = 7) -> dict:
+def _thrust_needed(oracle: _Oracle, plan: Trajectory, tolerance, steps: int = 7) -> dict:
     """Bisection on a factor ``s`` of the thrust limits: the smallest ``s`` (to ``2^-steps``)
     at which the soft oracle still ends within ``tolerance``, warm-started from the last
     plan that did.  Local optima can make the true value smaller, never larger."""
-    h = plan.duration / (plan.n - 1)
+    limits = oracle.limits
     lo_s, hi_s, best = 0.0, 1.0, plan
     solves = []
     for _ in range(steps):
         mid = 0.5 * (lo_s + hi_s)
         lim = limits.replace(thrust=(limits.thrust[0] * mid, limits.thrust[1] * mid))
-        r = nlp.solve(x0, goal, h, current, lim, nlp.guess_from(best, h, current), regularization=regularization)
+        r = oracle.solve(_guess(best), plan.n, limits=lim)
         ok = (r["success"] or r["constraint_violation"] <= 1e-6) and r["final_error"] <= tolerance
         solves.append({"scale": mid, "status": r["status"], "final_error": r["final_error"]})
         if ok:
@@ -619,29 +560,23 @@ def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float) -> dict
             "angle_stop_fraction": res.metrics["angle_stop_fraction"], "time": time.perf_counter() - t0}
 
 
-def _hard_goal(plant, x0, goal, warm: Trajectory, limits, current, scheme, max_iter, replay_dt) -> dict:
-    """The planner with the final position fixed to ``goal`` (everything else free), the
-    plant's limits, the fixed time step of ``warm`` and its knots, warm-started from it."""
-    from .planner import Planner, PlanningError
+def _hard_goal(oracle: _Oracle, warm: Trajectory, replay_dt) -> dict:
+    """The planner with the final position fixed to the goal (everything else free), the
+    plant's limits, the fixed time step of ``warm`` and its knots, warm-started from it (the
+    soft oracle's planner of that knot count: only bounds and weights differ)."""
+    from .planner import PlanningError
 
-    n = warm.n
-    h = float(warm.duration / (n - 1))
-    man = Maneuver(name="reachability_hard_goal", x0=x0, goal=Goal(position=goal, trim=False), target=goal,
-                   limits=ManeuverLimits(thrust=limits.thrust, angle_lower=limits.angle_lower,
-                                         angle_upper=limits.angle_upper, rate=limits.rate, torque=limits.torque),
-                   knots=n, h_min=h, h_max=h, weights=Weights(position=0.0, duration=0.0), scheme=scheme,
-                   start_trim=False, current=current)
     t0 = time.perf_counter()
-    planner = Planner(plant, n, scheme, goal_orientation=False, ipopt_options={"max_iter": int(max_iter)})
     try:
-        traj = planner.solve(man, warm_start=warm, validate_result=False)
+        traj = oracle.planner(warm.n).solve(oracle.maneuver(warm.n, hard=True), warm_start=warm,
+                                            validate_result=False)
     except PlanningError as exc:
         return {"status": exc.status, "success": False, "iterations": exc.iterations,
                 "constraint_violation": exc.constraint_violation, "message": str(exc),
                 "time": time.perf_counter() - t0}
     return {"status": traj.metadata["solver_status"], "success": True, "iterations": traj.metadata["iterations"],
-            "final_error": float(np.linalg.norm(traj.x[-1, :3] - goal)),
-            "validation": _validation(plant, traj, limits, current, goal, replay_dt),
+            "final_error": float(np.linalg.norm(traj.x[-1, :3] - oracle.goal)),
+            "validation": _validation(oracle.plant, traj, oracle.limits, oracle.current, oracle.goal, replay_dt),
             "time": time.perf_counter() - t0}
 
 

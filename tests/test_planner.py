@@ -359,3 +359,41 @@ def test_thruster_angle_weight_keeps_the_pitch_off_its_bound(vehicle):
     assert np.mean(traj.x[:, 8] ** 2) < 0.9 * np.mean(plain.x[:, 8] ** 2)
     bound = vehicle.limits.angle_upper[1]
     assert np.mean(np.abs(traj.x[:, 8]) > bound - 1e-4) < np.mean(np.abs(plain.x[:, 8]) > bound - 1e-4)
+
+
+def test_final_position_weight_pulls_the_last_knot_to_the_target(vehicle):
+    """Weights.final_position adds w_f |p_{N-1} - target|^2: its own cost term (zero by
+    default), and a positive weight ends the plan closer to the target than the knot-averaged
+    position cost alone, at a fixed time step (h_min == h_max) as the reachability oracle uses."""
+    from deepleng_ctrl.maneuvers import Weights
+
+    free = plan(vehicle, load_maneuver("pole_balancing").replace(knots=KNOTS, scheme="trapezoidal"), replay_dt=None)
+    h = 1.1 * free.metadata["h"]  # a fixed step, not the optimal one
+    base = load_maneuver("pole_balancing").replace(
+        knots=KNOTS, scheme="trapezoidal", h_min=h, h_max=h)
+    plain = plan(vehicle, base, warm_start=free, replay_dt=None)
+    np.testing.assert_allclose(np.diff(plain.t), h, rtol=1e-12)  # the step is fixed
+    assert plain.metadata["cost_terms"]["final_position"] == 0.0
+    miss_plain = float(np.linalg.norm(plain.x[-1, :3] - base.target))
+    man = base.replace(weights=Weights(position=1.0, duration=0.1, final_position=50.0))
+    traj = plan(vehicle, man, warm_start=plain, replay_dt=None)
+    assert traj.metadata["solver_status"] == "Solve_Succeeded" and traj.metadata["validation"]["ok"]
+    miss = float(np.linalg.norm(traj.x[-1, :3] - man.target))
+    expected = 50.0 * float(np.sum((traj.x[-1, :3] - man.target) ** 2))
+    assert traj.metadata["cost_terms"]["final_position"] == pytest.approx(expected, rel=1e-9)
+    assert miss_plain > 1.0 and miss < 0.8 * miss_plain, (miss_plain, miss)  # measured 5.54 -> 3.20 m
+    assert traj.metadata["cost"] == pytest.approx(sum(traj.metadata["cost_terms"].values()), rel=1e-9)
+
+
+def test_failed_solve_can_return_the_last_iterate(vehicle):
+    """raise_on_failure=False: IPOPT's last iterate with its status instead of PlanningError."""
+    man = load_maneuver("quarter_helix").replace(knots=KNOTS)
+    with pytest.raises(PlanningError):
+        plan(vehicle, man, ipopt_options={"max_iter": 3}, replay_dt=None)
+    traj = plan(vehicle, man, ipopt_options={"max_iter": 3}, replay_dt=None, raise_on_failure=False)
+    meta = traj.metadata
+    assert meta["success"] is False and meta["solver_status"] == "Maximum_Iterations_Exceeded"
+    assert meta["iterations"] == 3 and meta["constraint_violation"] > 1e-6
+    assert meta["solver_status"] in meta["message"]
+    assert not meta["validation"]["ok"]
+    np.testing.assert_allclose(np.linalg.norm(traj.x[:, 3:7], axis=1), 1.0, atol=1e-12)
