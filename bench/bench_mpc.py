@@ -283,8 +283,8 @@ def _references(vehicle, args):
     elif args.plan:
         from deepleng_ctrl.compare import plan_references
 
-        planned, _, failed = plan_references(vehicle, ["pole_balancing", "quarter_helix", "steep_elevation"],
-                                             margin=0.9)
+        # planned as `deepleng compare` plans them (each maneuver's own margins)
+        planned, _, failed = plan_references(vehicle, ["pole_balancing", "quarter_helix", "steep_elevation"])
         refs.update(planned)
         for f in failed:
             print(f"bench_mpc: {f['maneuver']} skipped: {f['reason']}", file=sys.stderr)

@@ -25,3 +25,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
 fi
 export PATH="$root/.venv/bin:$PATH"
 export MPLBACKEND=Agg
+# the matrices here are small (16x16 to 184x184): a multi-threaded BLAS only adds
+# synchronization, and under load it made building a QP tracker 1-8 s instead of 0.2-0.6 s
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
