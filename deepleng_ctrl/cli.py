@@ -8,6 +8,8 @@ parser whose ``func(args) -> int`` runs it:
 * ``view``      meshcat playback and HTML export (:mod:`deepleng_ctrl.view_cli`)
 * ``compare``   controller comparison (:mod:`deepleng_ctrl.compare`)
 * ``run``       the main job: plan, track, compare, report (:mod:`deepleng_ctrl.mainjob`)
+* ``reachability``  could the missed runs of a comparison have reached the goal
+  (:mod:`deepleng_ctrl.reachability`)
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ _SUBCOMMAND_MODULES = (
     "deepleng_ctrl.view_cli",
     "deepleng_ctrl.compare",
     "deepleng_ctrl.mainjob",
+    "deepleng_ctrl.reachability",
 )
 
 

@@ -204,6 +204,11 @@ def test_app_writes_json_and_refuses_to_overwrite(reference, tmp_path, capsys):
     assert main(args + ["--force", "--limit", "1"]) == 0
     assert main([str(tmp_path / "nowhere")]) == 2
     assert "no results.json" in capsys.readouterr().err
+    # the same app as a sub-command of the deepleng command
+    from deepleng_ctrl.cli import main as cli_main
+
+    assert cli_main(["reachability", str(tmp_path / "nowhere")]) == 2
+    assert "no results.json" in capsys.readouterr().err
     # nothing failed for this controller: said so, an empty report written
     assert main([str(folder), "--controllers", "tvlqr", "--out", str(tmp_path / "none.json")]) == 0
     assert "no failed runs selected" in capsys.readouterr().err
