@@ -79,7 +79,6 @@ wall_time           [s] of the whole comparison (CLI only)
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -87,7 +86,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_text
+from .io import atomic_write_json, atomic_write_text
 from .sim import DEFAULT_STEP, SCENARIOS, Scenario, get_scenario, simulate
 from .trajectory import Trajectory
 
@@ -666,27 +665,9 @@ def run(args) -> int:
     for s in results["skipped"]:
         print(f"skipped: {s['controller'] or 'maneuver'} on {s['maneuver']}: {s['reason']}")
     atomic_write_text(out / "table.txt", table + "\n", overwrite=args.force)
-    atomic_write_text(out / "results.json", json.dumps(_plain(results), indent=1, sort_keys=True, allow_nan=False)
-                      + "\n", overwrite=args.force)
+    atomic_write_json(out / "results.json", results, overwrite=args.force)
     print(f"wrote {out / 'results.json'} ({len(results['runs'])} runs, {results['wall_time']:.0f} s)")
     return 0
-
-
-def _plain(obj):
-    """JSON-ready copy: numpy to Python, NaN/inf to None (strict JSON), paths to str."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, (np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def main(argv=None) -> int:

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "save_npz", "load_npz", "FileFormatError"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "json_ready", "save_npz", "load_npz",
+           "FileFormatError"]
 
 
 class FileFormatError(ValueError):
@@ -55,6 +57,31 @@ def atomic_write_bytes(path, data: bytes, *, overwrite: bool = False) -> Path:
 def atomic_write_text(path, text: str, *, overwrite: bool = False) -> Path:
     """Write UTF-8 text atomically; see :func:`atomic_write_bytes`."""
     return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
+
+
+def json_ready(obj):
+    """A copy of ``obj`` that strict JSON can hold: numpy arrays and scalars to Python,
+    NaN and infinities to None, paths to str, dict keys to str, tuples to lists."""
+    if isinstance(obj, dict):
+        return {str(k): json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_ready(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def atomic_write_json(path, obj, *, overwrite: bool = False) -> Path:
+    """Write ``json_ready(obj)`` as indented, key-sorted strict JSON, atomically; see
+    :func:`atomic_write_bytes`."""
+    text = json.dumps(json_ready(obj), indent=1, sort_keys=True, allow_nan=False) + "\n"
+    return atomic_write_text(path, text, overwrite=overwrite)
 
 
 def save_npz(path, kind: str, version: int, arrays: dict, metadata: dict, *, overwrite: bool = False) -> Path:

@@ -99,7 +99,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_text
+from .io import atomic_write_json
 from .maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
 from .sim import SCENARIOS, Scenario, get_scenario
 from .trajectory import Trajectory
@@ -727,21 +727,6 @@ maneuver: runs, reachable, unreachable), ``wall_time`` [s].
 RESULTS_FORMAT = "deepleng_ctrl.reachability"
 
 
-def _plain(obj):
-    """JSON-ready copy: numpy to Python, NaN/inf to None."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, (np.integer, np.bool_)):
-        return obj.item()
-    return obj
-
-
 def _scenario(results: dict, name: str) -> Scenario:
     """The scenario exactly as the comparison recorded it (else the built-in of that name)."""
     fields = (results.get("settings", {}).get("scenarios") or {}).get(name)
@@ -922,7 +907,6 @@ def run(args) -> int:
                         "all": bool(args.all),
                         "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
            "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}
-    atomic_write_text(out, json.dumps(_plain(doc), indent=1, sort_keys=True, allow_nan=False) + "\n",
-                      overwrite=args.force)
+    atomic_write_json(out, doc, overwrite=args.force)
     print(f"wrote {out} ({len(rows)} runs, {doc['wall_time']:.0f} s)")
     return 0

@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from deepleng_ctrl.io import FileFormatError, atomic_write_text, save_npz
+from deepleng_ctrl.io import FileFormatError, atomic_write_json, atomic_write_text, json_ready, save_npz
 from deepleng_ctrl.rotations import quat_from_axis_angle, quat_to_matrix
 from deepleng_ctrl.trajectory import Trajectory
 
@@ -133,3 +133,15 @@ def test_atomic_text_writer(tmp_path):
     assert json.loads(path.read_text()) == {"a": 1}
     with pytest.raises(FileNotFoundError, match="does not exist"):
         atomic_write_text(tmp_path / "no" / "r.json", "{}")
+
+
+def test_json_writer_makes_strict_json(tmp_path):
+    obj = {1: np.array([1.5, np.nan]), "b": (np.int64(3), np.float32(np.inf), np.bool_(True)), "p": tmp_path}
+    want = {"1": [1.5, None], "b": [3, None, True], "p": str(tmp_path)}
+    assert json_ready(obj) == want
+    path = atomic_write_json(tmp_path / "r.json", obj)
+    assert json.loads(path.read_text()) == want
+    with pytest.raises(FileExistsError):
+        atomic_write_json(path, {})
+    atomic_write_json(path, {"x": 1}, overwrite=True)
+    assert json.loads(path.read_text()) == {"x": 1}
