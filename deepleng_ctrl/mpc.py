@@ -199,6 +199,12 @@ def _reverse_cholesky_inverse(h: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(inv_upper[:, ::-1, ::-1])  # T = P (F')^-1 P = L^-1
 
 
+def _fixed_pattern_csc(mat: np.ndarray, pattern: np.ndarray):
+    """CSC matrix holding ``mat``'s entries at every True of ``pattern`` (zeros included)."""
+    rows, cols = np.nonzero(pattern.T)[::-1]  # column-major order
+    return _sparse.csc_matrix((mat[rows, cols], (rows, cols)), shape=mat.shape)
+
+
 class QPTracker:
     """Linear time-varying MPC around a reference trajectory, solved with proxsuite.
 
@@ -480,6 +486,20 @@ class QPTracker:
         h[self.n_u:, self.n_u:] = self._h_slack * np.eye(self.n_s)
         return h
 
+    def _sparse_c(self, k: int):
+        """``C[k]`` as CSC in the union pattern of all knots (explicit zeros kept)."""
+        return _fixed_pattern_csc(self.C[k], self._c_pattern)
+
+    def _sparse_hessian(self, k: int):
+        """The QP's Hessian at knot ``k`` as CSC in one pattern for all knots."""
+        h = self._qp_hessian(k)
+        if self._innovation:
+            return _sparse.csc_matrix(h)  # the identity (and slack weights) at every knot
+        pattern = np.zeros((self.n, self.n), dtype=bool)
+        pattern[:self.n_u, :self.n_u] = self._h_pattern
+        pattern[self.n_u:, self.n_u:] = np.eye(self.n_s, dtype=bool)
+        return _fixed_pattern_csc(h, pattern)
+
     def _shift_maps(self):
         """Index maps that shift a solution one step forward in time (last step repeated),
         for the ``"shifted"`` warm start of the next knot's QP."""
@@ -525,10 +545,18 @@ class QPTracker:
         s.compute_timings = False
         s.verbose = False
         self.qp = qp
-        self._qp_k = -1  # start knot whose matrices the QP holds
         self._H_qp = self._qp_hessian(0)
+        # set the QP up now with the first knot's data (zero error), so that the first control
+        # step is an update like every other one instead of a fresh init (0.6-0.9 ms here)
+        h, c = self._H_qp, self.C[0]
         if self.backend == "sparse":
-            self._H_qp_sparse = _sparse.csc_matrix(self._H_qp)
+            # proxsuite's sparse update keeps the sparsity pattern given to init: every knot's
+            # matrices are handed over in one pattern, the union over the knots
+            self._h_pattern = np.abs(self.H).max(axis=0) > 0.0 if not self._innovation else None
+            self._c_pattern = np.abs(self.C).max(axis=0) > 0.0
+            h, c = self._sparse_hessian(0), self._sparse_c(0)
+        qp.init(H=h, g=self._g0, C=c, l=self._l0[0], u=self._u0[0])
+        self._qp_k = 0  # start knot whose matrices the QP holds
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
@@ -596,12 +624,8 @@ class QPTracker:
         t_qp = time.perf_counter()
         new_knot = k != self._qp_k
         if self._innovation:
-            if self._qp_k < 0:
-                h = self._H_qp_sparse if self.backend == "sparse" else self._H_qp
-                c = _sparse.csc_matrix(self.C[k]) if self.backend == "sparse" else self.C[k]
-                qp.init(H=h, g=self._g, C=c, l=self._l, u=self._u)
-            elif new_knot:
-                c = _sparse.csc_matrix(self.C[k]) if self.backend == "sparse" else self.C[k]
+            if new_knot:
+                c = self._sparse_c(k) if self.backend == "sparse" else self.C[k]
                 qp.update(C=c, l=self._l, u=self._u)
             else:
                 qp.update(l=self._l, u=self._u)
@@ -609,13 +633,11 @@ class QPTracker:
             self._g = self._g0.copy()
             self._g[:self.n_u] += self.G[k] @ e
             if new_knot:
-                h, c = self._qp_hessian(k), self.C[k]
                 if self.backend == "sparse":
-                    h, c = _sparse.csc_matrix(h), _sparse.csc_matrix(c)
-                if self._qp_k < 0:
-                    qp.init(H=h, g=self._g, C=c, l=self._l, u=self._u)
+                    h, c = self._sparse_hessian(k), self._sparse_c(k)
                 else:
-                    qp.update(H=h, g=self._g, C=c, l=self._l, u=self._u)
+                    h, c = self._qp_hessian(k), self.C[k]
+                qp.update(H=h, g=self._g, C=c, l=self._l, u=self._u)
             else:
                 qp.update(g=self._g, l=self._l, u=self._u)
         shifted = new_knot and k == self._qp_k + 1

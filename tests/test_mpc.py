@@ -222,12 +222,14 @@ def test_forced_failure_falls_back_to_tvlqr(vehicle, reference, lin, tvlqr):
 def test_sparse_backend_agrees_with_dense(vehicle, reference, lin, tvlqr):
     dense = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-9)
     sparse = QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, eps_abs=1e-9, backend="sparse")
-    k = 25
-    t = float(lin.times[k])
-    x = vehicle.integrate(lin.x[k], np.r_[-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15, np.zeros(8)])
-    u_d, u_s = dense(t, x), sparse(t, x)
-    assert dense.info["status"] == sparse.info["status"] == "solved"
-    np.testing.assert_allclose(u_s, u_d, atol=1e-5 * (1 + np.abs(u_d).max()))
+    # several knots in a row: proxsuite's sparse update keeps the pattern given to init, so
+    # every knot's matrices must come in one pattern (each knot's own nonzeros gave wrong inputs)
+    for k in (25, 26, 40):
+        t = float(lin.times[k])
+        x = vehicle.integrate(lin.x[k], np.r_[-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15, np.zeros(8)])
+        u_d, u_s = dense(t, x), sparse(t, x)
+        assert dense.info["status"] == sparse.info["status"] == "solved"
+        np.testing.assert_allclose(u_s, u_d, atol=1e-5 * (1 + np.abs(u_d).max()))
 
 
 def test_precomputed_hessians(vehicle, reference, lin, tvlqr):
