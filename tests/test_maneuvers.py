@@ -103,9 +103,24 @@ def test_limits_resolve(vehicle):
         ManeuverLimits(angle_lower=(0.1, 0.1), angle_upper=(0.0, 0.2)).resolve(vehicle.limits)
 
 
+def test_example_toml_plans_as_its_comments_say(tmp_path):
+    """The README's example: planned with its own scheme, then refined with trapezoidal
+    from that plan (the commands in the file's comments)."""
+    from deepleng_ctrl.cli import main
+
+    euler, trap = tmp_path / "turn_euler.npz", tmp_path / "turn.npz"
+    assert main(["plan", str(EXAMPLE), "--out", str(euler), "--quiet"]) == 0
+    assert main(["plan", str(EXAMPLE), "--scheme", "trapezoidal", "--warm-start", str(euler), "--out", str(trap),
+                 "--quiet"]) == 0
+    for path, scheme in ((euler, "implicit_euler"), (trap, "trapezoidal")):
+        t = Trajectory.load(path)
+        assert t.metadata["solver_status"] == "Solve_Succeeded" and t.metadata["scheme"] == scheme
+        np.testing.assert_allclose(t.x[-1, :3], [5.66, 2.34, -1.0], atol=1e-6)
+
+
 def test_example_toml_loads_and_converts_degrees():
     m = load_maneuver(EXAMPLE)
-    assert m.name == "gentle_left_turn" and m.knots == 30 and m.scheme == "trapezoidal"
+    assert m.name == "gentle_left_turn" and m.knots == 30 and m.scheme == "implicit_euler"
     np.testing.assert_allclose(m.goal.quaternion, rpy_to_quat(0.0, 0.0, math.radians(45.0)), atol=1e-15)
     np.testing.assert_allclose(m.x0[9:12], [1.0, 0.0, 0.0])
     assert m.box_upper[2] == np.inf
