@@ -103,10 +103,12 @@ __all__ = [
     "format_table",
     "main",
     "plan_references",
+    "reference_plant_limits",
     "register",
     "run",
     "run_comparison",
     "summarize",
+    "vehicle_with_limits",
 ]
 
 RESULTS_FORMAT = "deepleng_ctrl.compare"
@@ -133,31 +135,32 @@ def _is_random(sc: Scenario) -> bool:
                 or sc.initial_offset_std is not None)
 
 
-def _limits_dict(lim) -> dict:
-    return {"thrust": [float(t) for t in lim.thrust], "angle_lower": lim.angle_lower.tolist(),
-            "angle_upper": lim.angle_upper.tolist(), "rate": lim.rate.tolist(), "torque": lim.torque.tolist()}
+def reference_plant_limits(vehicle, ref: Trajectory):
+    """The actuator limits of the plant that flies ``ref``, and where they came from:
+    ``(limits, "plant_limits")`` from ``metadata["plant_limits"]`` (written when the plan kept
+    a margin, see :func:`plan_references`), else ``(limits, "limits")`` from
+    ``metadata["limits"]`` (the limits it was planned with, e.g. the raised thrust of pole
+    balancing), else ``(vehicle.limits, "vehicle")``.  ValueError for malformed metadata."""
+    from .vehicle import VehicleLimits
+
+    key = "plant_limits" if ref.metadata.get("plant_limits") else "limits"
+    lm = ref.metadata.get(key)
+    if not lm:
+        return vehicle.limits, "vehicle"
+    return VehicleLimits.from_dict(lm, f"reference metadata {key!r}"), key
+
+
+def vehicle_with_limits(vehicle, limits):
+    """``vehicle`` itself if it already has ``limits`` (VehicleLimits), else a copy with them."""
+    if limits.to_dict() == vehicle.limits.to_dict():
+        return vehicle
+    return vehicle.modified(limits=limits)
 
 
 def _vehicle_for(vehicle, ref: Trajectory):
-    """The vehicle with the actuator limits of the plant for this reference:
-    ``metadata["plant_limits"]`` (written when the plan kept a margin, see
-    :func:`plan_references`), else ``metadata["limits"]`` (the limits it was planned with,
-    e.g. the raised thrust of pole balancing), else the vehicle's own."""
-    lm = ref.metadata.get("plant_limits") or ref.metadata.get("limits")
-    if not lm:
-        return vehicle
-    from .vehicle import VehicleLimits
-
-    try:
-        limits = VehicleLimits(thrust=tuple(float(t) for t in lm["thrust"]),
-                               angle_lower=np.asarray(lm["angle_lower"], float),
-                               angle_upper=np.asarray(lm["angle_upper"], float),
-                               rate=np.asarray(lm["rate"], float), torque=np.asarray(lm["torque"], float))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"reference metadata 'limits' is malformed: {lm!r} ({exc})") from exc
-    if _limits_dict(limits) == _limits_dict(vehicle.limits):
-        return vehicle
-    return vehicle.modified(limits=limits)
+    """The vehicle with the actuator limits of the plant for this reference
+    (:func:`reference_plant_limits`)."""
+    return vehicle_with_limits(vehicle, reference_plant_limits(vehicle, ref)[0])
 
 
 def _margins_for(man, margin, thrust_margin):
@@ -274,7 +277,7 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
         if ref is None:
             failed.append({"maneuver": man.name, "controller": None, "reason": "planning failed: " + "; ".join(errors)})
             continue
-        ref.metadata["plant_limits"] = _limits_dict(full)
+        ref.metadata["plant_limits"] = full.to_dict()
         ref.metadata["plan_margin"] = am
         ref.metadata["thrust_margin"] = tm
         ref.metadata["margin_source"] = source
@@ -475,7 +478,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     for man, ref in references.items():
         veh = _vehicle_for(vehicle, ref)
         info = {"duration": ref.duration, "knots": ref.n, "goal_position": ref.x[-1, :3].tolist(),
-                "plant_limits": _limits_dict(veh.limits), "planned_limits": ref.metadata.get("limits"),
+                "plant_limits": veh.limits.to_dict(), "planned_limits": ref.metadata.get("limits"),
                 "file": None}
         info.update((reference_info or {}).get(man, {}))
         if out is not None:

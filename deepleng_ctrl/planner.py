@@ -95,6 +95,7 @@ import numpy as np
 from .maneuvers import SCHEMES, Maneuver, load_maneuver
 from .rotations import quat_multiply, quat_to_matrix, rpy_to_quat, slerp
 from .trajectory import Trajectory
+from .vehicle import VehicleLimits
 
 __all__ = [
     "DEFAULT_IPOPT_OPTIONS",
@@ -533,9 +534,7 @@ class Planner:
             "knots": self.knots,
             "h": h,
             "duration": h * (self.knots - 1),
-            "limits": {"thrust": list(limits.thrust), "angle_lower": limits.angle_lower.tolist(),
-                       "angle_upper": limits.angle_upper.tolist(), "rate": limits.rate.tolist(),
-                       "torque": limits.torque.tolist()},
+            "limits": limits.to_dict(),
             "current": man.current.tolist(),
             "vehicle_sha256": vehicle.urdf_sha256,
             "vehicle_source": vehicle.source,
@@ -685,9 +684,7 @@ def validate(vehicle, traj: Trajectory, limits=None, *, scheme: str | None = Non
         raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
     if limits is None:
         if "limits" in meta:
-            lm = meta["limits"]
-            limits = vehicle.limits.replace(thrust=lm["thrust"], angle_lower=lm["angle_lower"],
-                                            angle_upper=lm["angle_upper"], rate=lm["rate"], torque=lm["torque"])
+            limits = VehicleLimits.from_dict(meta["limits"], "trajectory metadata 'limits'")
         else:
             limits = vehicle.limits
     if current is None:

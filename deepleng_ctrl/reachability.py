@@ -99,6 +99,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .compare import reference_plant_limits, vehicle_with_limits
 from .io import atomic_write_json
 from .maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
 from .sim import SCENARIOS, Scenario, get_scenario
@@ -129,24 +130,6 @@ _ON_LIMIT = 0.01  # a knot is "on a limit" within 1 % of the limit's range
 
 
 # ---------------------------------------------------------------------------- the plant
-def _limits_from_metadata(vehicle, reference: Trajectory):
-    """The plant's full actuator limits: ``metadata["plant_limits"]`` (a plan with margins),
-    else ``metadata["limits"]``, else the vehicle's (as ``deepleng compare`` does)."""
-    from .vehicle import VehicleLimits
-
-    lm = reference.metadata.get("plant_limits") or reference.metadata.get("limits")
-    if not lm:
-        return vehicle.limits, "vehicle"
-    try:
-        lim = VehicleLimits(thrust=tuple(float(t) for t in lm["thrust"]),
-                            angle_lower=np.asarray(lm["angle_lower"], float),
-                            angle_upper=np.asarray(lm["angle_upper"], float),
-                            rate=np.asarray(lm["rate"], float), torque=np.asarray(lm["torque"], float))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"reference metadata limits are malformed: {lm!r} ({exc})") from exc
-    return lim, "plant_limits" if reference.metadata.get("plant_limits") else "limits"
-
-
 def _check_inputs(vehicle, reference, scenario, seed):
     from .vehicle import Vehicle
 
@@ -193,12 +176,12 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
 
     scenario, seed = _check_inputs(vehicle, reference, scenario, seed)
     if limits is None:
-        limits, source = _limits_from_metadata(vehicle, reference)
+        limits, source = reference_plant_limits(vehicle, reference)
     elif isinstance(limits, VehicleLimits):
         source = "argument"
     else:
         raise ValueError(f"limits must be VehicleLimits or None, got {type(limits).__name__}")
-    base = vehicle if _same_limits(limits, vehicle.limits) else vehicle.modified(limits=limits)
+    base = vehicle_with_limits(vehicle, limits)
     real = scenario.realize(seed)
     plant = scenario.plant(base, real)
     x0 = plant.integrate(reference.state(reference.t0), np.asarray(real["initial_offset"], dtype=float))
@@ -210,12 +193,6 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
     return {"plant": plant, "realization": real, "current": np.asarray(real["current"], dtype=float),
             "x0": x0, "limits": plant.limits, "limits_source": source, "ignored": ignored,
             "scenario": scenario, "base": base}
-
-
-def _same_limits(a, b) -> bool:
-    return (tuple(a.thrust) == tuple(b.thrust) and np.array_equal(a.angle_lower, b.angle_lower)
-            and np.array_equal(a.angle_upper, b.angle_upper) and np.array_equal(a.rate, b.rate)
-            and np.array_equal(a.torque, b.torque))
 
 
 # ---------------------------------------------------------------------------- the problem
@@ -434,9 +411,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
         "tolerance": tolerance, "goal": goal.tolist(), "duration": duration, "knots": n, "h": h, "scheme": scheme,
         "realization": env["realization"], "current": current.tolist(),
         "current_heading_deg": float(math.degrees(math.atan2(current[1], current[0]))) if np.any(current) else None,
-        "limits": {"thrust": list(map(float, limits.thrust)), "angle_lower": limits.angle_lower.tolist(),
-                   "angle_upper": limits.angle_upper.tolist(), "rate": limits.rate.tolist(),
-                   "torque": limits.torque.tolist()},
+        "limits": limits.to_dict(),
         "limits_source": env["limits_source"],
         "ignored": env["ignored"], "attempts": attempts, "build_time": oracle.build_time,
     }

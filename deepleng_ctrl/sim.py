@@ -550,9 +550,7 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     meta = {"kind": "simulation", "status": status, "message": message, "controller": metrics["controller"],
             "scenario": scenario.to_dict(), "realization": real, "metrics": metrics,
             "reference": dict(reference.metadata), "seed": int(seed),
-            "limits": {"thrust": [float(f) for f in lim.thrust], "angle_lower": lim.angle_lower.tolist(),
-                       "angle_upper": lim.angle_upper.tolist(), "rate": lim.rate.tolist(),
-                       "torque": lim.torque.tolist()}}
+            "limits": lim.to_dict()}
     if n_valid < 2:  # a Trajectory needs two knots; repeat the only one a hair later
         t_log = np.array([t_log[0], t_log[0] + 1e-9])
         x_log = np.repeat(x_log[:1], 2, axis=0)

@@ -109,6 +109,24 @@ class VehicleLimits:
         """(3,) upper input bounds (f, tau_psi, tau_phi)."""
         return np.array([self.thrust[1], self.torque[0], self.torque[1]])
 
+    def to_dict(self) -> dict:
+        """JSON-ready ``{"thrust": [min, max], "angle_lower": [2], "angle_upper": [2], "rate": [2],
+        "torque": [2]}`` (the form trajectory and results metadata store)."""
+        return {"thrust": [float(t) for t in self.thrust], "angle_lower": self.angle_lower.tolist(),
+                "angle_upper": self.angle_upper.tolist(), "rate": self.rate.tolist(),
+                "torque": self.torque.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict, what: str = "limits") -> VehicleLimits:
+        """The inverse of :meth:`to_dict`; ValueError naming ``what`` if ``data`` is malformed."""
+        try:
+            return cls(thrust=tuple(float(t) for t in data["thrust"]),
+                       angle_lower=np.asarray(data["angle_lower"], float),
+                       angle_upper=np.asarray(data["angle_upper"], float),
+                       rate=np.asarray(data["rate"], float), torque=np.asarray(data["torque"], float))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{what} is malformed: {data!r} ({exc})") from exc
+
     def replace(self, *, thrust=None, angle_lower=None, angle_upper=None, rate=None, torque=None):
         """A copy with some limits changed."""
         return VehicleLimits(

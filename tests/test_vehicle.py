@@ -148,3 +148,16 @@ def test_hydro_params_are_read_only(vehicle):
     with pytest.raises(ValueError):
         vehicle.hydro.added_mass[0, 0] = 5.0
     assert isinstance(vehicle, Vehicle)
+
+
+def test_limits_dict_round_trip_and_malformed_input():
+    lim = load_vehicle().limits.replace(thrust=(-50.0, 60.0), rate=(0.5, 0.7))
+    d = lim.to_dict()
+    assert d["thrust"] == [-50.0, 60.0] and d["rate"] == [0.5, 0.7] and all(type(v) is list for v in d.values())
+    back = type(lim).from_dict(d)
+    assert back.to_dict() == d and back.thrust == (-50.0, 60.0)
+    np.testing.assert_array_equal(back.angle_upper, lim.angle_upper)
+    with pytest.raises(ValueError, match="plan metadata is malformed"):
+        type(lim).from_dict({"thrust": [1.0]}, "plan metadata")
+    with pytest.raises(ValueError, match="limits is malformed"):
+        type(lim).from_dict({**d, "thrust": "x"})
