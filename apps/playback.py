@@ -9,7 +9,7 @@ Examples::
 The reference is drawn as a green path (and a transparent ghost when a log is given), the
 executed run as the solid vehicle with an orange trail, the thrust as a red arrow (the force
 on the vehicle, drawn behind the thruster).  Same engine as ``deepleng view``
-(:mod:`deepleng_ctrl.viewer`).
+(:mod:`deepleng_ctrl.viz.playback`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.viewer import Playback, demo_runs, serve
+from deepleng_ctrl.viz.playback import Playback, demo_runs, serve
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,6 @@
 """Reachability of missed Monte-Carlo runs: physics or controller?
 
-A thin wrapper of :func:`deepleng_ctrl.reachability.main` (see that module for the oracle,
+A thin wrapper of :func:`deepleng_ctrl.cli.reachability.main` (see that module for the oracle,
 the options and the output JSON).  Example::
 
     python apps/reachability.py /tmp/reach_mc --controllers mpc
@@ -8,7 +8,7 @@ the options and the output JSON).  Example::
 
 import sys
 
-from deepleng_ctrl.reachability import main
+from deepleng_ctrl.cli.reachability import main
 
 if __name__ == "__main__":
     sys.exit(main())

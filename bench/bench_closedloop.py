@@ -8,7 +8,7 @@ Measures, in one run, medians over ``--repeats``:
   call measured in the same run (the baselines: 201 linearizations are the floor).
 * Closed-loop simulation speed (simulated seconds per wall-clock second) at a 20 Hz
   controller for open loop (the plant's own cost, the baseline), TVLQR and the QP tracker
-  (if :mod:`deepleng_ctrl.mpc` is importable), at the default 2 ms and at a 1 ms fine step,
+  (if :mod:`deepleng_ctrl.control.qp_tracker` is importable), at the default 2 ms and at a 1 ms fine step,
   on an exact smooth reference and on the planned maneuvers of ``--trajectories DIR``.
 
 Usage (from the repository root)::
@@ -29,7 +29,7 @@ from bench.common import machine_info, print_table, time_call, write_results
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.sim import simulate, smooth_reference
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.tvlqr import TVLQR, OpenLoop, linearize_along
+from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop, linearize_along
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -46,7 +46,7 @@ def _controllers(vehicle, ref, dt):
     tv = TVLQR(vehicle, ref, dt)
     out = {"open_loop": OpenLoop(ref, dt), "tvlqr": tv}
     try:
-        from deepleng_ctrl.mpc import QPTracker
+        from deepleng_ctrl.control.qp_tracker import QPTracker
     except ImportError as exc:
         print(f"bench_closedloop: QP tracker skipped ({exc})", file=sys.stderr)
         return out

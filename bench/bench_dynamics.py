@@ -16,7 +16,8 @@ import numpy as np
 import pinocchio as pin
 
 from bench.common import benchmark_point, machine_info, print_table, time_call, timing_parser, write_results
-from deepleng_ctrl import dynamics, load_vehicle
+from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.model import dynamics
 
 
 def fd_linearize(vehicle, x, u, current, h=1e-6):

@@ -1,4 +1,4 @@
-"""Benchmark the proxsuite QP tracker (deepleng_ctrl.mpc) step in closed loop, beside OSQP.
+"""Benchmark the proxsuite QP tracker (deepleng_ctrl.control.qp_tracker) step in closed loop, beside OSQP.
 
 For each reference (an exact smooth open-loop reference, plus planned maneuvers from
 ``--trajectories DIR`` or ``--plan``), in one run:
@@ -49,10 +49,10 @@ import scipy.sparse as sp
 
 from bench.common import machine_info, print_table, write_results
 from deepleng_ctrl import load_vehicle
-from deepleng_ctrl.mpc import QPTracker
+from deepleng_ctrl.control.qp_tracker import QPTracker
 from deepleng_ctrl.sim import get_scenario, simulate, smooth_reference
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.tvlqr import TVLQR, linearize_along
+from deepleng_ctrl.control.tvlqr import TVLQR, linearize_along
 
 OFFSET = (0.3, -0.3, 0.2, 0.0, 0.0, 0.1, 0.1, -0.1) + (0.0,) * 8  # m, rad: start off the reference
 
@@ -164,7 +164,7 @@ def _fresh_init_replay(tracker: QPTracker, steps: list) -> dict:
     """Re-solve recorded QPs with a fresh proxsuite object + init per step (no warm start)."""
     from proxsuite import proxqp
 
-    from deepleng_ctrl import mpc as _mpc
+    from deepleng_ctrl.control import qp_tracker as _mpc
 
     walls = []
     for d in steps:
@@ -281,7 +281,7 @@ def _references(vehicle, args):
         for path in sorted(Path(args.trajectories).glob("*.npz")):
             refs[path.stem] = Trajectory.load(path)
     elif args.plan:
-        from deepleng_ctrl.compare import plan_references
+        from deepleng_ctrl.studies.compare import plan_references
 
         # planned as `deepleng compare` plans them (each maneuver's own margins)
         planned, _, failed = plan_references(vehicle, ["pole_balancing", "quarter_helix", "steep_elevation"])

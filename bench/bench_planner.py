@@ -32,8 +32,8 @@ import sys
 
 from bench.common import machine_info, print_table, write_results
 from deepleng_ctrl import load_vehicle
-from deepleng_ctrl.maneuvers import BUILTIN_MANEUVERS, load_maneuver
-from deepleng_ctrl.planner import Planner, PlanningError
+from deepleng_ctrl.planning.maneuvers import BUILTIN_MANEUVERS, load_maneuver
+from deepleng_ctrl.planning.planner import Planner, PlanningError
 
 _EVAL_KEYS = ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f", "t_wall_nlp_jac_g", "t_wall_nlp_hess_l")
 

@@ -1,4 +1,4 @@
-"""Benchmark the CasADi mirror (deepleng_ctrl.symbolic) beside the numeric Vehicle in one run.
+"""Benchmark the CasADi mirror (deepleng_ctrl.model.symbolic) beside the numeric Vehicle in one run.
 
 Measures the construction of ``SymbolicVehicle`` (median of repeats), the size of each
 ``casadi.Function`` (SX instructions), the median time per Python call of each Function next
@@ -19,7 +19,7 @@ import numpy as np
 
 from bench.common import benchmark_point, machine_info, print_table, time_call, timing_parser, write_results
 from deepleng_ctrl import load_vehicle
-from deepleng_ctrl.symbolic import SymbolicVehicle
+from deepleng_ctrl.model.symbolic import SymbolicVehicle
 
 KNOTS = 100
 

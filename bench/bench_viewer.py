@@ -19,7 +19,7 @@ import zmq
 
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.io import atomic_write_text
-from deepleng_ctrl.viewer import Playback, demo_runs, serve
+from deepleng_ctrl.viz.playback import Playback, demo_runs, serve
 
 
 def median_time(fn, repeats):

@@ -1,7 +1,7 @@
 """Trajectories: time-stamped states and inputs, interpolation, and the ``.npz`` file format.
 
 A :class:`Trajectory` holds knots ``t (N,)``, states ``x (N, 17)`` and inputs ``u (N, 3)``
-in the package's state layout (see :mod:`deepleng_ctrl.vehicle`), plus JSON metadata.
+in the package's state layout (see :mod:`deepleng_ctrl.model.vehicle`), plus JSON metadata.
 Planned references and simulation logs use the same container (``metadata["kind"]`` is
 ``"plan"`` or ``"simulation"``).
 

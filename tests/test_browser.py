@@ -3,7 +3,7 @@
 How the screenshots are taken: ``chromium --headless ... --virtual-time-budget=MS
 --screenshot=PNG URL`` with software WebGL (SwiftShader).  The exported page honours a
 ``#t=<seconds>`` fragment (it pauses the animation at that trajectory time, see
-:mod:`deepleng_ctrl.viewer`), so two screenshots of one file at two times show whether
+:mod:`deepleng_ctrl.viz.playback`), so two screenshots of one file at two times show whether
 playback moves the vehicle.  The live page plays in real (virtual) time: two budgets give
 two animation times.
 
@@ -26,10 +26,10 @@ import tempfile
 import numpy as np
 import pytest
 
-from deepleng_ctrl import viewer
+from deepleng_ctrl.viz import playback as viewer
 from deepleng_ctrl.rotations import rpy_to_quat
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.viewer import Playback, demo_runs, serve
+from deepleng_ctrl.viz.playback import Playback, demo_runs, serve
 
 pytestmark = pytest.mark.browser
 

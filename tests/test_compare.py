@@ -7,7 +7,8 @@ import pytest
 
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.cli import main as cli_main
-from deepleng_ctrl.compare import format_table, main, run_comparison, summarize
+from deepleng_ctrl.cli.compare import main
+from deepleng_ctrl.studies.compare import format_table, run_comparison, summarize
 from deepleng_ctrl.sim import Scenario, smooth_reference
 
 
@@ -85,7 +86,7 @@ def test_run_comparison_in_memory_and_summary():
 
 
 def test_plant_limits_come_from_the_reference():
-    from deepleng_ctrl.compare import _vehicle_for
+    from deepleng_ctrl.studies.compare import _vehicle_for
 
     v = load_vehicle()
     ref = smooth_reference(v, 1.0)
@@ -105,7 +106,7 @@ def test_plant_limits_come_from_the_reference():
 
 
 def test_run_comparison_with_the_qp_tracker():
-    pytest.importorskip("deepleng_ctrl.mpc")
+    pytest.importorskip("deepleng_ctrl.control.qp_tracker")
     v = load_vehicle()
     ref = smooth_reference(v, 6.0)
     res = run_comparison(v, {"w": ref}, ["tvlqr", "mpc"], ["offset"], progress=False)
@@ -120,7 +121,7 @@ def test_run_comparison_with_the_qp_tracker():
 
 # ---------------------------------------------------------------------------- tracking margins
 def test_continuation_path_tightens_in_small_steps():
-    from deepleng_ctrl.compare import _continuation_path
+    from deepleng_ctrl.studies.compare import _continuation_path
 
     path = _continuation_path(0.7, 0.75)
     assert path[0] == (0.9, 0.75) and path[-1] == pytest.approx((0.7, 0.75))
@@ -131,9 +132,9 @@ def test_continuation_path_tightens_in_small_steps():
 
 
 def test_plan_references_uses_the_maneuvers_margins_and_continuation(monkeypatch):
-    import deepleng_ctrl.planner as planner
-    from deepleng_ctrl.compare import DEFAULT_THRUST_MARGIN, plan_references
-    from deepleng_ctrl.maneuvers import load_maneuver
+    import deepleng_ctrl.planning.planner as planner
+    from deepleng_ctrl.studies.compare import DEFAULT_THRUST_MARGIN, plan_references
+    from deepleng_ctrl.planning.maneuvers import load_maneuver
 
     v = load_vehicle()
     man = load_maneuver("pole_balancing").replace(knots=20, angle_margin=0.7)

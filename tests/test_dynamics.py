@@ -158,7 +158,7 @@ def general_vehicle(tmp_path_factory):
 
 @pytest.mark.parametrize("seed", SEEDS[:3])
 def test_general_added_mass_path(vehicle, general_vehicle, seed):
-    from deepleng_ctrl import dynamics
+    from deepleng_ctrl.model import dynamics
 
     rng = np.random.default_rng(300 + seed)
     x = random_state(general_vehicle, rng)

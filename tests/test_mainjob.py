@@ -1,6 +1,6 @@
 """The main job's report: the plan table shows each maneuver's margins and their source."""
 
-from deepleng_ctrl.mainjob import _margin_text, _plan_rows
+from deepleng_ctrl.studies.report import margin_text as _margin_text, plan_rows as _plan_rows
 from deepleng_ctrl.trajectory import Trajectory
 
 import numpy as np

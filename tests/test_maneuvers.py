@@ -9,7 +9,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from deepleng_ctrl.maneuvers import (
+from deepleng_ctrl.planning.maneuvers import (
     BUILTIN_MANEUVERS,
     Goal,
     Maneuver,

@@ -1,4 +1,4 @@
-"""Tests of the proxsuite QP tracker (linear time-varying MPC), deepleng_ctrl.mpc."""
+"""Tests of the proxsuite QP tracker (linear time-varying MPC), deepleng_ctrl.control.qp_tracker."""
 
 from dataclasses import replace
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl import sim
-from deepleng_ctrl.mpc import QPTracker, condense, default_soft_steps
-from deepleng_ctrl.tvlqr import TVLQR, linearize_along
-from deepleng_ctrl.vehicle import load_vehicle
+from deepleng_ctrl.control.qp_tracker import QPTracker, condense, default_soft_steps
+from deepleng_ctrl.control.tvlqr import TVLQR, linearize_along
+from deepleng_ctrl.model.vehicle import load_vehicle
 
 DT, N = 0.05, 20
 

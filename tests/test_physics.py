@@ -37,7 +37,7 @@ def test_energy_conserved_without_damping_and_thrust(vehicle):
 
 
 def test_added_mass_coriolis_is_power_free(vehicle):
-    from deepleng_ctrl.hydro import hydro_force
+    from deepleng_ctrl.model.hydro import hydro_force
 
     rng = np.random.default_rng(5)
     ideal = vehicle.modified(damping_scale=0.0, buoyancy_scale=0.0 + 1e-12)
@@ -50,7 +50,7 @@ def test_added_mass_coriolis_is_power_free(vehicle):
 def test_munk_moment_destabilizes_forward_motion_with_sideslip(vehicle):
     """Forward at u with sway v > 0 (velocity to the left of the nose): the Munk moment
     N = -(Y_vdot - X_udot) u v turns the nose further right, away from the velocity."""
-    from deepleng_ctrl.hydro import hydro_force
+    from deepleng_ctrl.model.hydro import hydro_force
 
     u_fwd, v_side = 1.0, 0.1
     x = vehicle.make_state(linear_velocity=(u_fwd, v_side, 0.0))

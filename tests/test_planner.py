@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl.cli import main
-from deepleng_ctrl.maneuvers import ManeuverLimits, concatenate_quarters, load_maneuver, steep_elevation
-from deepleng_ctrl.planner import (
+from deepleng_ctrl.planning.maneuvers import ManeuverLimits, concatenate_quarters, load_maneuver, steep_elevation
+from deepleng_ctrl.planning.planner import (
     Planner,
     PlanningError,
     _planner_for,
@@ -251,7 +251,7 @@ def test_save_load_round_trip(vehicle, plans, tmp_path):
 
 
 def test_plot_written_atomically(plans, tmp_path):
-    from deepleng_ctrl.plots import plot_trajectory
+    from deepleng_ctrl.viz.figures import plot_trajectory
 
     ref = plans["quarter_helix", "implicit_euler"]
     run = plans["quarter_helix", "trapezoidal"]
@@ -310,7 +310,7 @@ def test_cli_infeasible_writes_nothing(tmp_path, capsys):
 def test_monotonic_climb_constraint(vehicle):
     # a climbing quarter helix dips a few mm without the constraint and must not with it
     free = plan(vehicle, load_maneuver("quarter_helix").replace(knots=KNOTS), replay_dt=None)
-    from deepleng_ctrl.maneuvers import quarter_helix
+    from deepleng_ctrl.planning.maneuvers import quarter_helix
 
     up = quarter_helix(depth_change=3.0, knots=KNOTS)
     dipping = plan(vehicle, up, replay_dt=None)
@@ -344,7 +344,7 @@ def test_thruster_angle_weight_keeps_the_pitch_off_its_bound(vehicle):
     """Weights.thruster_angle adds w / N sum_k (psi_k^2, phi_k^2) to the cost: reported as its
     own cost term, zero by default (the paper's cost), and a positive weight trades thrust
     for angle, so the plan spends less of the pitch range."""
-    from deepleng_ctrl.maneuvers import Weights
+    from deepleng_ctrl.planning.maneuvers import Weights
 
     base = load_maneuver("pole_balancing").replace(knots=KNOTS, scheme="trapezoidal")
     plain = plan(vehicle, base, replay_dt=None)
@@ -365,7 +365,7 @@ def test_final_position_weight_pulls_the_last_knot_to_the_target(vehicle):
     """Weights.final_position adds w_f |p_{N-1} - target|^2: its own cost term (zero by
     default), and a positive weight ends the plan closer to the target than the knot-averaged
     position cost alone, at a fixed time step (h_min == h_max) as the reachability oracle uses."""
-    from deepleng_ctrl.maneuvers import Weights
+    from deepleng_ctrl.planning.maneuvers import Weights
 
     free = plan(vehicle, load_maneuver("pole_balancing").replace(knots=KNOTS, scheme="trapezoidal"), replay_dt=None)
     h = 1.1 * free.metadata["h"]  # a fixed step, not the optimal one

@@ -1,4 +1,4 @@
-"""The reachability oracle (deepleng_ctrl.reachability) and its app."""
+"""The reachability oracle (deepleng_ctrl.studies.reachability) and its app."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from deepleng_ctrl.reachability import best_achievable, knowledge_ablation, main, plant_for, select_runs
+from deepleng_ctrl.cli.reachability import main
+from deepleng_ctrl.studies.reachability import best_achievable, knowledge_ablation, plant_for, select_runs
 from deepleng_ctrl.sim import SCENARIOS, Scenario
 from deepleng_ctrl.trajectory import Trajectory
 
@@ -15,7 +16,7 @@ from deepleng_ctrl.trajectory import Trajectory
 @pytest.fixture(scope="module")
 def reference(vehicle):
     """Pole balancing on 20 knots (about 1 s to plan), full limits, still water."""
-    from deepleng_ctrl.planner import plan
+    from deepleng_ctrl.planning.planner import plan
 
     return plan(vehicle, "pole_balancing", knots=20)
 

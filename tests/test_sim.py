@@ -17,7 +17,7 @@ from deepleng_ctrl.sim import (
     trim_reference,
 )
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.tvlqr import TVLQR, OpenLoop
+from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +218,7 @@ def test_attitude_error():
 
 
 def test_integral_tvlqr_rejects_a_constant_current(vehicle):
-    from deepleng_ctrl.tvlqr import IntegralTVLQR
+    from deepleng_ctrl.control.tvlqr import IntegralTVLQR
 
     traj = trim_reference(vehicle, 40.0, 40.0)
     sc = Scenario("c", current=(0.0, 0.05, 0.0), initial_offset=(0.0, 0.2, -0.2) + (0.0,) * 13)
@@ -243,7 +243,7 @@ _MANEUVERS = ("pole_balancing", "quarter_helix", "steep_elevation_rest", "steep_
 def planned(vehicle):
     """The paper's maneuvers, planned once as the comparison plans them (each maneuver's own
     margins, else the comparison's defaults)."""
-    from deepleng_ctrl.compare import DEFAULT_SCHEME, _vehicle_for, plan_references
+    from deepleng_ctrl.studies.compare import DEFAULT_SCHEME, _vehicle_for, plan_references
 
     refs, _, failed = plan_references(vehicle, _MANEUVERS, scheme=DEFAULT_SCHEME)
     return {name: (_vehicle_for(vehicle, ref), ref) for name, ref in refs.items()}, failed

@@ -1,4 +1,4 @@
-"""The CasADi mirror (deepleng_ctrl.symbolic) against Pinocchio and the numeric Vehicle."""
+"""The CasADi mirror (deepleng_ctrl.model.symbolic) against Pinocchio and the numeric Vehicle."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pinocchio as pin
 import pytest
 
 from conftest import assert_close, random_input, random_state
-from deepleng_ctrl.symbolic import (SymbolicVehicle, crba_function, difference_expr, integrate_expr, rnea_expr,
+from deepleng_ctrl.model.symbolic import (SymbolicVehicle, crba_function, difference_expr, integrate_expr, rnea_expr,
                                     rnea_function)
-from deepleng_ctrl.vehicle import Vehicle
+from deepleng_ctrl.model.vehicle import Vehicle
 
 SEEDS = [0, 1, 2, 3, 4, 5]
 TOL = 1e-9

@@ -7,7 +7,7 @@ import scipy.linalg as sla
 
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.tvlqr import TVLQR, OpenLoop, bryson, dlqr, linearize_along
+from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop, bryson, dlqr, linearize_along
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +221,7 @@ def test_linearize_along_validates(vehicle):
 
 
 def test_vectorized_sampling_matches_trajectory(vehicle):
-    from deepleng_ctrl.tvlqr import _inputs_at, _states_at
+    from deepleng_ctrl.control.tvlqr import _inputs_at, _states_at
 
     traj = _smooth_reference(vehicle, duration=2.0)
     times = np.r_[-0.5, np.linspace(0.0, 2.0, 37), 2.0, 2.3, 3.1]
@@ -231,7 +231,7 @@ def test_vectorized_sampling_matches_trajectory(vehicle):
 
 
 def test_expm_batched_matches_scipy():
-    from deepleng_ctrl.tvlqr import expm_batched
+    from deepleng_ctrl.control.tvlqr import expm_batched
 
     rng = np.random.default_rng(3)
     m = rng.normal(size=(20, 19, 19)) * np.linspace(0.01, 3.0, 20)[:, None, None]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl import default_urdf_path, load_vehicle
-from deepleng_ctrl.vehicle import Vehicle
+from deepleng_ctrl.model.vehicle import Vehicle
 
 
 @pytest.fixture(scope="module")

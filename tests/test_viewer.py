@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 import umsgpack
 
-from deepleng_ctrl import viewer
+from deepleng_ctrl.viz import playback as viewer
 from deepleng_ctrl.cli import main as cli_main
 from deepleng_ctrl.rotations import quat_to_matrix, rpy_to_quat
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.viewer import HULL_COLOR, Playback, VehicleMismatchWarning, demo_runs, serve
+from deepleng_ctrl.viz.playback import HULL_COLOR, Playback, VehicleMismatchWarning, demo_runs, serve
 
 PIVOT = np.array([-1.325, 0.0, 0.0])
 
@@ -384,7 +384,7 @@ def test_live_server_stops_when_its_parent_is_killed(tmp_path, files):
     script = ("import sys, time\n"
               "from deepleng_ctrl import load_vehicle\n"
               "from deepleng_ctrl.trajectory import Trajectory\n"
-              "from deepleng_ctrl.viewer import Playback, serve\n"
+              "from deepleng_ctrl.viz.playback import Playback, serve\n"
               "server = serve(Playback(load_vehicle(), Trajectory.load(sys.argv[1])))\n"
               "print(server.url, flush=True)\n"
               "time.sleep(120)\n")

@@ -17,11 +17,11 @@ the expressions the numeric layer gets from Pinocchio:
   closed forms are replaced by Taylor series (``casadi.if_else``) so that values AND derivatives
   stay finite at ``dx = 0``.
 * :func:`hydro_expr` - Fossen (2021) eq. 10.1-10.7 hull terms exactly as
-  :func:`deepleng_ctrl.hydro.hydro_force`: ``h = C_A(nu_r) nu_r + D(nu_r) nu_r - M_A nu_c_dot -
+  :func:`deepleng_ctrl.model.hydro.hydro_force`: ``h = C_A(nu_r) nu_r + D(nu_r) nu_r - M_A nu_c_dot -
   (f_B, r_B x f_B)`` (eq. 6.43 with Munk terms, eq. 6.59-6.62, eq. 4.5 with z up).
 
 :class:`SymbolicVehicle` assembles these into ``casadi.Function`` objects for a
-:class:`deepleng_ctrl.vehicle.Vehicle`; the equations of motion are (Fossen eq. 10.7)::
+:class:`deepleng_ctrl.model.vehicle.Vehicle`; the equations of motion are (Fossen eq. 10.7)::
 
     r(q, v, a, u, v_c) = (M_RB(q) + M_A) a + C_RB(v) v + g_w(q) + h(R, nu, v_c) - tau(q, u) = 0
 
@@ -567,7 +567,7 @@ def difference_expr(model: pin.Model, q0, q1):
 
 # ---------------------------------------------------------------------------- hydrodynamics
 def hydro_expr(params, quat, nu, current):
-    """The hull term ``h`` (6x1 SX) of :func:`deepleng_ctrl.hydro.hydro_force`, term by term.
+    """The hull term ``h`` (6x1 SX) of :func:`deepleng_ctrl.model.hydro.hydro_force`, term by term.
 
     Parameters
     ----------
@@ -631,7 +631,7 @@ class SymbolicVehicle:
 
     Parameters
     ----------
-    vehicle : deepleng_ctrl.vehicle.Vehicle (its model and parameters are copied into the
+    vehicle : deepleng_ctrl.model.vehicle.Vehicle (its model and parameters are copied into the
         expressions; later changes to the vehicle are not seen).
     """
 

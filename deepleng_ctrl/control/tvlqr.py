@@ -3,7 +3,7 @@
 Error state and linearization
 -----------------------------
 The error is ``e = vehicle.difference(x_ref(t), x)`` (16,), the one chart of
-:mod:`deepleng_ctrl.vehicle` (SE(3) logarithm on the hull pose, body frame; plain
+:mod:`deepleng_ctrl.model.vehicle` (SE(3) logarithm on the hull pose, body frame; plain
 differences on angles and velocities).  This replaces the seed paper's reduced quaternion
 (Section "Trajectory Stabilization", whose ``q_w = 1 - sqrt(...)`` is wrong anyway) and
 includes the hydrodynamic terms the paper's ``A`` matrix left out: the continuous error
@@ -64,8 +64,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from . import dynamics as _dyn
-from .rotations import quat_to_matrix, slerp
+from ..model import dynamics as _dyn
+from ..rotations import quat_to_matrix, slerp
 
 __all__ = [
     "DEFAULT_MAX_ERROR",

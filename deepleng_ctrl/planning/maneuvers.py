@@ -1,6 +1,6 @@
 """Maneuvers as data: start, goal, limits, knots, time-step range, cost weights, box.
 
-A :class:`Maneuver` is everything the planner (:mod:`deepleng_ctrl.planner`) needs besides
+A :class:`Maneuver` is everything the planner (:mod:`deepleng_ctrl.planning.planner`) needs besides
 the vehicle: it is the paper's optimization problem (Rust et al., "AUV trajectory
 optimization with hydrodynamic forces for Icy Moon Exploration", eqs. costs, ulimits,
 hlimit, psi-phid and the boundary conditions) with the numbers filled in.
@@ -88,7 +88,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .rotations import rpy_to_quat
+from ..rotations import rpy_to_quat
 
 __all__ = [
     "BUILTIN_MANEUVERS",
@@ -213,7 +213,7 @@ class Goal:
 
 @dataclass(frozen=True, eq=False)
 class Weights:
-    """Cost weights (see :mod:`deepleng_ctrl.planner` for the cost).
+    """Cost weights (see :mod:`deepleng_ctrl.planning.planner` for the cost).
 
     Attributes
     ----------
@@ -229,7 +229,7 @@ class Weights:
     final_position : weight on |p_{N-1} - target|^2, the final knot only [1/m^2] (default
         0: the paper's cost).  ``position`` averages over all knots and so rewards hurrying
         towards the target; this term rewards ending at it (with ``position = 0``: the
-        smallest final miss of a soft goal, as :mod:`deepleng_ctrl.reachability` asks).
+        smallest final miss of a soft goal, as :mod:`deepleng_ctrl.studies.reachability` asks).
     """
 
     position: float = 1.0
@@ -286,7 +286,7 @@ class ManeuverLimits:
                 raise ValueError(f"limits.{name} must be > 0, got {val}")
 
     def resolve(self, base):
-        """A :class:`~deepleng_ctrl.vehicle.VehicleLimits` = ``base`` with these overrides."""
+        """A :class:`~deepleng_ctrl.model.vehicle.VehicleLimits` = ``base`` with these overrides."""
         out = base.replace(thrust=self.thrust, angle_lower=self.angle_lower, angle_upper=self.angle_upper,
                            rate=self.rate, torque=self.torque)
         if not np.all(out.angle_lower < out.angle_upper):
@@ -321,10 +321,10 @@ class Maneuver:
         box's edge; see :func:`steep_elevation`).
     angle_margin, thrust_margin : fractions in (0, 1] of the thruster angle and angle-rate
         limits and of the thrust limits that a reference planned *for tracking* may use
-        (:func:`deepleng_ctrl.compare.plan_references`, ``deepleng compare`` and ``deepleng
+        (:func:`deepleng_ctrl.studies.compare.plan_references`, ``deepleng compare`` and ``deepleng
         run``), so that the feedback keeps authority under model mismatch; None = the
-        comparison's defaults (:data:`deepleng_ctrl.compare.DEFAULT_PLAN_MARGIN`,
-        :data:`~deepleng_ctrl.compare.DEFAULT_THRUST_MARGIN`).  :func:`deepleng_ctrl.planner.plan`
+        comparison's defaults (:data:`deepleng_ctrl.studies.compare.DEFAULT_PLAN_MARGIN`,
+        :data:`~deepleng_ctrl.studies.compare.DEFAULT_THRUST_MARGIN`).  :func:`deepleng_ctrl.planner.plan`
         itself plans with ``limits`` and ignores them.
     description : free text.
     """
@@ -783,7 +783,7 @@ def concatenate_quarters(traj, n: int, *, tol: float = 1e-4):
     ------
     ValueError if the end state does not match the start state in body terms.
     """
-    from .trajectory import Trajectory
+    from ..trajectory import Trajectory
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"n must be an integer >= 1, got {n!r}")

@@ -75,7 +75,7 @@ def _check_finite(arr: np.ndarray, name: str) -> None:
 def default_urdf_path() -> Path:
     """Path of the packaged ``deepleng.urdf`` (works for editable and normal installs)."""
     here = Path(__file__).resolve().parent
-    for candidate in (here / "data" / "deepleng.urdf", here.parent / "urdf" / "deepleng.urdf"):
+    for candidate in (here.parent / "data" / "deepleng.urdf", here.parent.parent / "urdf" / "deepleng.urdf"):
         if candidate.is_file():
             return candidate
     raise FileNotFoundError("the packaged deepleng.urdf was not found next to deepleng_ctrl")

@@ -6,7 +6,7 @@ free-flyer coordinates, Pinocchio's multibody terms on all eight)::
     (M_RB(q) + S' M_A S) a + C_RB(q, v) v + g_w(q) = J_T(q)' (f e_x) - S' h(R, nu) + S_j' tau_j
 
 * ``M_RB``, ``C_RB v``, the weight ``g_w`` of every body: Pinocchio.
-* ``h``: :func:`deepleng_ctrl.hydro.hydro_force` (added-mass Coriolis with Munk moments,
+* ``h``: :func:`deepleng_ctrl.model.hydro.hydro_force` (added-mass Coriolis with Munk moments,
   damping, buoyancy, current) acts on the hull as the wrench ``-h`` in hull axes, i.e. the
   generalized force of the free-flyer coordinates; the thrust ``f e_x`` is an external force fixed in the
   thruster frame, so its direction moves with the joints; ``tau_j`` act on the joints.
@@ -24,7 +24,7 @@ Two implementations of the same equation:
 
 Linearization, both paths: ``a = a(q, v, u, w(q, v))`` with the hull wrench ``w = -h``
 held fixed by Pinocchio's derivatives, plus the chain rule through
-:func:`deepleng_ctrl.hydro.hydro_force_derivatives`:
+:func:`deepleng_ctrl.model.hydro.hydro_force_derivatives`:
 ``da/dx += M^-1[:, :6] (-dh/dx)``.  All in the tangent chart of ``pinocchio.integrate``;
 no finite differences.
 """
@@ -35,7 +35,7 @@ import numpy as np
 import pinocchio as pin
 
 from .hydro import hydro_force_derivatives, hydro_force_terms
-from .rotations import skew
+from ..rotations import skew
 
 __all__ = ["prepare", "mass_matrix", "acceleration", "linearize", "acceleration_general",
            "linearize_general", "se3_ad"]

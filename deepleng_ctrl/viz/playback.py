@@ -81,9 +81,9 @@ from pathlib import Path as _FsPath
 import numpy as np
 import pinocchio as pin
 
-from .io import atomic_write_text
-from .rotations import matrix_to_quat
-from .trajectory import Trajectory
+from ..io import atomic_write_text
+from ..rotations import matrix_to_quat
+from ..trajectory import Trajectory
 
 __all__ = [
     "Playback",
@@ -693,7 +693,7 @@ def serve(playback: Playback, host: str = "127.0.0.1", port: int | None = None, 
         raise ValueError(f"port must be an integer in 1..65535 or None, got {port!r}")
     commands = playback.commands()  # build before starting anything
     log = tempfile.TemporaryFile()
-    code = "import sys; from deepleng_ctrl.viewer import _bridge_main; _bridge_main(*sys.argv[1:4])"
+    code = "import sys; from deepleng_ctrl.viz.playback import _bridge_main; _bridge_main(*sys.argv[1:4])"
     process = subprocess.Popen([sys.executable, "-u", "-c", code, host, "auto" if port is None else str(port),
                                 str(os.getpid())],
                                stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

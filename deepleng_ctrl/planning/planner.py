@@ -23,7 +23,7 @@ the input-rate and thruster-rate terms are additions that give the trackers (TVL
 20 Hz) smooth references; set their weights to zero for the paper's cost.  The final-position
 term (``Weights.final_position``, default 0) is the cost of a soft goal that should be *ended*
 at rather than hurried towards: with ``w_p = 0`` and ``h_min == h_max`` (a fixed time step) it
-is the smallest-final-miss problem of :mod:`deepleng_ctrl.reachability`.
+is the smallest-final-miss problem of :mod:`deepleng_ctrl.studies.reachability`.
 
 Decision variables are the states ``x_k`` (17 coordinates), inputs ``u_k``, generalized
 accelerations ``a_k`` (8) and ``h``; the dynamics enter as *inverse* dynamics residuals
@@ -93,9 +93,9 @@ import casadi as ca
 import numpy as np
 
 from .maneuvers import SCHEMES, Maneuver, load_maneuver
-from .rotations import quat_multiply, quat_to_matrix, rpy_to_quat, slerp
-from .trajectory import Trajectory
-from .vehicle import VehicleLimits
+from ..rotations import quat_multiply, quat_to_matrix, rpy_to_quat, slerp
+from ..trajectory import Trajectory
+from ..model.vehicle import VehicleLimits
 
 __all__ = [
     "DEFAULT_IPOPT_OPTIONS",
@@ -163,7 +163,7 @@ def trim_input(vehicle, x, current=None):
 
 
 def _symbolic(vehicle):
-    from .symbolic import SymbolicVehicle
+    from ..model.symbolic import SymbolicVehicle
 
     return SymbolicVehicle(vehicle)
 
@@ -370,7 +370,7 @@ class Planner:
         tilted to 80 % of its upper pitch angle (stern force up); body velocities and the
         pitch rate consistent with the path, accelerations from the numeric dynamics.  From
         rest this is the only way up without sinking first (see
-        :func:`deepleng_ctrl.maneuvers.steep_elevation`)."""
+        :func:`deepleng_ctrl.planning.maneuvers.steep_elevation`)."""
         n, x0, goal = self.knots, man.x0, man.goal
         duration = man.duration_guess if man.duration_guess is not None else 0.5 * (man.h_min + man.h_max) * (n - 1)
         h = float(np.clip(duration / (n - 1), man.h_min, man.h_max))

@@ -34,7 +34,7 @@ files of the same name and leaves other files alone)::
                                   the reference (paper Figures 6-8); by default for seed 0
     figures/errors__<maneuver>__<scenario>.png   position error of every controller, seed 0
     playback/<same stem>.html     with --html: self-contained meshcat playback of the run
-                                  against its reference (deepleng_ctrl.viewer.Playback)
+                                  against its reference (deepleng_ctrl.viz.playback.Playback)
 
 ``results.json`` schema (format "deepleng_ctrl.compare", version 1)
 -------------------------------------------------------------------
@@ -57,7 +57,7 @@ references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``dur
                     limits), ``planned_limits`` (those the planner used)
 controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s], and for
                     TVLQR ``terminal`` (the final-trim DARE status, see
-                    deepleng_ctrl.tvlqr.dlqr)
+                    deepleng_ctrl.control.tvlqr.dlqr)
 skipped             list of ``{maneuver, controller, reason}`` (e.g. mpc not available)
 runs                list of ``{maneuver, controller, scenario, seed, status, message,
                     success, realization, metrics, log, figure, playback}`` (plus ``fallbacks``,
@@ -86,9 +86,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_json, atomic_write_text
-from .sim import DEFAULT_STEP, SCENARIOS, Scenario, get_scenario, simulate
-from .trajectory import Trajectory
+from ..io import atomic_write_json, atomic_write_text
+from ..sim import DEFAULT_STEP, SCENARIOS, Scenario, get_scenario, simulate
+from ..trajectory import Trajectory
 
 __all__ = [
     "DEFAULT_CONTROLLERS",
@@ -141,7 +141,7 @@ def reference_plant_limits(vehicle, ref: Trajectory):
     a margin, see :func:`plan_references`), else ``(limits, "limits")`` from
     ``metadata["limits"]`` (the limits it was planned with, e.g. the raised thrust of pole
     balancing), else ``(vehicle.limits, "vehicle")``.  ValueError for malformed metadata."""
-    from .vehicle import VehicleLimits
+    from ..model.vehicle import VehicleLimits
 
     key = "plant_limits" if ref.metadata.get("plant_limits") else "limits"
     lm = ref.metadata.get(key)
@@ -178,7 +178,7 @@ def _margins_for(man, margin, thrust_margin):
 
 
 def _with_margins(man, full, am: float, tm: float):
-    from .maneuvers import ManeuverLimits
+    from ..planning.maneuvers import ManeuverLimits
 
     if am >= 1.0 and tm >= 1.0:
         return man
@@ -202,7 +202,7 @@ def _plan_margined(vehicle, man, full, am: float, tm: float):
     (IPOPT stalls from the generic guess on some tight-margin problems that it solves from
     a nearby solution in a few dozen iterations).  Returns (trajectory, continuation path:
     [] for a cold solve, else the margin pairs solved)."""
-    from .planner import PlanningError, plan
+    from ..planning.planner import PlanningError, plan
 
     try:
         return plan(vehicle, _with_margins(man, full, am, tm)), []
@@ -233,7 +233,7 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
     thrust limits scaled by the thrust margin (both in (0, 1]; the joint torques are left
     alone), so that the feedback has authority left (the seed paper kept such a margin for
     its TVLQR).  ``margin`` / ``thrust_margin`` given: for every maneuver; None: each
-    maneuver's own (:attr:`~deepleng_ctrl.maneuvers.Maneuver.angle_margin`,
+    maneuver's own (:attr:`~deepleng_ctrl.planning.maneuvers.Maneuver.angle_margin`,
     ``thrust_margin``), else :data:`DEFAULT_PLAN_MARGIN` / :data:`DEFAULT_THRUST_MARGIN`.
     If the solve with the margins fails, they are reached by continuation (warm-started
     solves with the margins tightened in steps of 0.1, recorded as ``continuation``).
@@ -251,7 +251,7 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
     ------
     ValueError for a margin outside (0, 1].
     """
-    from .maneuvers import load_maneuver
+    from ..planning.maneuvers import load_maneuver
 
     for what, val in (("plan margin", margin), ("thrust margin", thrust_margin)):
         if val is not None and not (0.0 < float(val) <= 1.0):
@@ -291,11 +291,11 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
 
 def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
     """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily)
-    or ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.tvlqr.IntegralTVLQR`).
+    or ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`).
 
-    Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.mpc` is not there.
+    Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.control.qp_tracker` is not there.
     """
-    from .tvlqr import TVLQR, IntegralTVLQR, OpenLoop
+    from ..control.tvlqr import TVLQR, IntegralTVLQR, OpenLoop
 
     if name == "open_loop":
         return OpenLoop(ref, dt)
@@ -304,7 +304,7 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
     if name == "tvlqr_i":
         return IntegralTVLQR(vehicle, ref, dt, lin=None if tvlqr is None else tvlqr.lin)
     if name == "mpc":
-        from .mpc import QPTracker  # lazily: another module, optional
+        from ..control.qp_tracker import QPTracker  # lazily: another module, optional
 
         return QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
@@ -403,7 +403,7 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from .plots import save_figure
+    from ..viz.figures import save_figure
 
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     FigureCanvasAgg(fig)
@@ -456,7 +456,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     plot = None
     if out is not None and figures != "none":
         try:
-            from .plots import plot_trajectory as plot
+            from ..viz.figures import plot_trajectory as plot
         except ImportError as exc:
             print(f"deepleng compare: figures skipped: {exc}", file=sys.stderr)
             plot = None
@@ -488,7 +488,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         results["controllers"][man] = {}
         tv = None
         if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i")):
-            from .tvlqr import TVLQR
+            from ..control.tvlqr import TVLQR
 
             t0 = time.perf_counter()
             tv = TVLQR(veh, ref, dt)
@@ -498,7 +498,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
             try:
                 ctrl = build_controller(c, veh, ref, dt=dt, horizon=horizon, tvlqr=tv)
             except ImportError as exc:
-                reason = f"deepleng_ctrl.mpc is not available ({exc})"
+                reason = f"deepleng_ctrl.control.qp_tracker is not available ({exc})"
                 results["skipped"].append({"maneuver": man, "controller": c, "reason": reason})
                 print(f"deepleng compare: skipping {c} on {man}: {reason}", file=sys.stderr)
                 continue
@@ -545,7 +545,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                 plot(res.log, out / "figures" / f"{stem}.png", reference=ref, title=title, overwrite=overwrite)
                 rec["figure"] = f"figures/{stem}.png"
             if html == "all" or (html == "first" and seed == 0):
-                from .viewer import Playback  # lazily: meshcat
+                from ..viz.playback import Playback  # lazily: meshcat
 
                 (out / "playback").mkdir(exist_ok=True)
                 Playback(veh, ref, res.log).save_html(out / "playback" / f"{stem}.html", overwrite=overwrite)
@@ -561,125 +561,3 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                           f"{man}, scenario {scn}, seed 0", overwrite)
     results["summary"] = summarize(results["runs"], goal_tolerance)
     return results
-
-
-# ---------------------------------------------------------------------------- CLI
-def _csv(text: str) -> list:
-    return [t.strip() for t in text.split(",") if t.strip()]
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--maneuvers", default=",".join(DEFAULT_MANEUVERS),
-                   help="comma-separated maneuver names or TOML files (default: %(default)s)")
-    p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
-                   help="comma-separated from open_loop,tvlqr,mpc,tvlqr_i (default: %(default)s)")
-    p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
-                   help=f"comma-separated from {','.join(SCENARIOS)} (default: %(default)s)")
-    p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default 3)")
-    p.add_argument("--out", default="compare_out", help="output folder (default: %(default)s)")
-    p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
-    p.add_argument("--trajectories", default=None,
-                   help="folder with <maneuver>.npz references (default: plan them with the planner)")
-    p.add_argument("--plan-margin", type=float, default=None,
-                   help="plan with thruster angle and rate limits scaled by this factor for every maneuver, "
-                        f"simulate with the full ones (default: each maneuver's angle_margin, else "
-                        f"{DEFAULT_PLAN_MARGIN})")
-    p.add_argument("--thrust-margin", type=float, default=None,
-                   help="plan with the thrust limits scaled by this factor for every maneuver (default: each "
-                        f"maneuver's thrust_margin, else {DEFAULT_THRUST_MARGIN})")
-    p.add_argument("--scheme", default=DEFAULT_SCHEME,
-                   help="transcription scheme to plan with ('maneuver' = each maneuver's own; on failure the "
-                        "maneuver's own is tried) (default %(default)s)")
-    p.add_argument("--dt", type=float, default=0.05, help="control period [s] (default 0.05)")
-    p.add_argument("--horizon", type=int, default=20, help="QP tracker horizon in steps (default 20)")
-    p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default 0.002)")
-    p.add_argument("--settle", type=float, default=0.0, help="simulate this long after the reference ends [s]")
-    p.add_argument("--goal-tolerance", type=float, default=0.5, help="success radius [m] (default 0.5)")
-    p.add_argument("--html", choices=("none", "first", "all"), default="none",
-                   help="self-contained meshcat playback page per run: none (default), first (seed 0) or all "
-                        "(about 1.5 MB each)")
-    p.add_argument("--figures", choices=("none", "first", "all"), default="first",
-                   help="per-run figures: none, first (seed 0, default) or all")
-    p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def register(subparsers) -> None:
-    """Add the ``compare`` sub-command to the ``deepleng`` parser."""
-    p = subparsers.add_parser("compare", help="compare open-loop, TVLQR and QP-tracker execution of maneuvers",
-                              description=__doc__.split("\n\n")[0])
-    add_arguments(p)
-    p.set_defaults(func=run)
-
-
-def _load_references(vehicle, names, folder, margin, thrust_margin, scheme):
-    if folder is None:
-        refs, info, failed = plan_references(vehicle, names, margin=margin, thrust_margin=thrust_margin,
-                                             scheme=scheme)
-        if not refs:
-            raise ValueError("no maneuver could be planned: " + "; ".join(f["reason"] for f in failed))
-        return refs, info, failed
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"--trajectories folder not found: {folder}")
-    refs, info = {}, {}
-    for name in names:
-        key = Path(name).stem if name.endswith(".toml") else name
-        path = folder / f"{key}.npz"
-        if not path.is_file():
-            raise FileNotFoundError(f"no reference {path} for maneuver {name!r}")
-        refs[key] = Trajectory.load(path)
-        info[key] = {"source": "loaded", "loaded_from": str(path), "plan_time": None,
-                     "plan_margin": refs[key].metadata.get("plan_margin"),
-                     "thrust_margin": refs[key].metadata.get("thrust_margin")}
-    return refs, info, []
-
-
-def run(args) -> int:
-    from . import load_vehicle
-
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise FileExistsError(f"output folder {out} exists and is not empty; pass --force to write into it")
-    controllers = _csv(args.controllers)
-    for c in controllers:
-        if c not in CONTROLLER_NAMES:
-            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
-    scenarios = [get_scenario(s) for s in _csv(args.scenarios)]
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    if not (args.dt > 0 and math.isfinite(args.dt)):
-        raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
-    vehicle = load_vehicle(args.urdf)
-    refs, info, failed = _load_references(vehicle, _csv(args.maneuvers), args.trajectories, args.plan_margin,
-                                          args.thrust_margin, None if args.scheme == "maneuver" else args.scheme)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,
-                             horizon=args.horizon, step=args.step, settle=args.settle,
-                             goal_tolerance=args.goal_tolerance, out=out, overwrite=args.force,
-                             figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info)
-    results["wall_time"] = time.perf_counter() - t0
-    results["skipped"] = failed + results["skipped"]
-    table = format_table(results["summary"])
-    print(table)
-    for s in results["skipped"]:
-        print(f"skipped: {s['controller'] or 'maneuver'} on {s['maneuver']}: {s['reason']}")
-    atomic_write_text(out / "table.txt", table + "\n", overwrite=args.force)
-    atomic_write_json(out / "results.json", results, overwrite=args.force)
-    print(f"wrote {out / 'results.json'} ({len(results['runs'])} runs, {results['wall_time']:.0f} s)")
-    return 0
-
-
-def main(argv=None) -> int:
-    """Stand-alone entry point (``apps/compare_controllers.py``)."""
-    parser = argparse.ArgumentParser(prog="compare_controllers", description=__doc__.split("\n\n")[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
-        print(f"compare: error: {exc}", file=sys.stderr)
-        return 2

@@ -10,7 +10,7 @@
 drawn as the executed run.  With ``--html`` the scene is written to one self-contained HTML
 file (no server needed to view it; refuses to overwrite without ``--force``); otherwise a
 live meshcat server on 127.0.0.1 prints its URL and runs until Ctrl-C (or ``--seconds``).
-See :mod:`deepleng_ctrl.viewer` for what is drawn.
+See :mod:`deepleng_ctrl.viz.playback` for what is drawn.
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ def _sigterm_interrupts():
 
 
 def run(args) -> int:
-    from . import load_vehicle
-    from .trajectory import Trajectory
-    from .viewer import Playback, serve
+    from .. import load_vehicle
+    from ..trajectory import Trajectory
+    from ..viz.playback import Playback, serve
 
     if args.seconds is not None and not (args.seconds > 0):
         raise ValueError(f"--seconds must be positive, got {args.seconds}")

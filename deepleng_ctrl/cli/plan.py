@@ -23,7 +23,7 @@ __all__ = ["register", "run"]
 
 def register(subparsers) -> None:
     """Add the ``plan`` sub-command to ``deepleng``'s sub-parsers."""
-    from .maneuvers import BUILTIN_MANEUVERS, SCHEMES
+    from ..planning.maneuvers import BUILTIN_MANEUVERS, SCHEMES
 
     p = subparsers.add_parser(
         "plan", help="plan a maneuver by trajectory optimization (CasADi + IPOPT)",
@@ -57,10 +57,10 @@ def _check_output(path: Path, force: bool, what: str) -> None:
 
 def run(args) -> int:
     """Run ``deepleng plan``; returns the exit status."""
-    from . import load_vehicle
-    from .maneuvers import load_maneuver
-    from .planner import PlanningError, plan, validation_summary
-    from .trajectory import Trajectory
+    from .. import load_vehicle
+    from ..planning.maneuvers import load_maneuver
+    from ..planning.planner import PlanningError, plan, validation_summary
+    from ..trajectory import Trajectory
 
     out = Path(args.out)
     if out.suffix != ".npz":
@@ -102,7 +102,7 @@ def run(args) -> int:
     report = meta["validation"]
     print(validation_summary(report))
     if args.repeat > 1:
-        from .maneuvers import concatenate_quarters
+        from ..planning.maneuvers import concatenate_quarters
 
         traj = concatenate_quarters(traj, args.repeat, tol=1e-6)
         print(f"chained {args.repeat} copies: {traj.n} knots, {traj.duration:.3f} s, end position "
@@ -111,7 +111,7 @@ def run(args) -> int:
     if plot_path is not None:
         import io
 
-        from .plots import plot_trajectory
+        from ..viz.figures import plot_trajectory
 
         fig = plot_trajectory(traj)
         buf = io.BytesIO()
@@ -120,7 +120,7 @@ def run(args) -> int:
     traj.save(out, overwrite=args.force)
     print(f"wrote {out}")
     if fig_bytes is not None:
-        from .io import atomic_write_bytes
+        from ..io import atomic_write_bytes
 
         try:
             atomic_write_bytes(plot_path, fig_bytes, overwrite=args.force)

@@ -17,8 +17,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .io import atomic_write_bytes
-from .rotations import elevation, quat_to_rpy
+from ..io import atomic_write_bytes
+from ..rotations import elevation, quat_to_rpy
 
 __all__ = ["plot_trajectory", "save_figure"]
 

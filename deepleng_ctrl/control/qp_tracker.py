@@ -4,7 +4,7 @@ Model
 -----
 The tracker works on the error state ``e = Vehicle.difference(x_ref, x)`` (16,) in the
 package's one tangent chart and on the input deviation ``du = u - u_ff`` (3,), with the
-TVLQR's discrete error dynamics (:mod:`deepleng_ctrl.tvlqr`: exact zero-order-hold
+TVLQR's discrete error dynamics (:mod:`deepleng_ctrl.control.tvlqr`: exact zero-order-hold
 discretization of ``Vehicle.linearize_error``, hydrodynamics included)
 ``e_{k+1} = A_k e_k + B_k du_k``.  The reference is linearized ``horizon`` steps past its
 final knot, so late horizons run along the trim continuation of
@@ -213,14 +213,14 @@ class QPTracker:
 
     Parameters
     ----------
-    vehicle : :class:`deepleng_ctrl.vehicle.Vehicle` (the controller's model; its
+    vehicle : :class:`deepleng_ctrl.model.vehicle.Vehicle` (the controller's model; its
         ``limits`` are the constraints).
     traj : :class:`deepleng_ctrl.trajectory.Trajectory`, the reference.
     dt : control period [s] (also the discretization step).
     horizon : number of steps ``N`` (>= 1).
     Q, R : (16, 16) and (3, 3) stage weights on the tangent error and the input deviation;
         default the TVLQR's.  The terminal weight is always the TVLQR's ``S``.
-    tvlqr : a :class:`deepleng_ctrl.tvlqr.TVLQR` with the same ``dt``; supplies ``S``, the
+    tvlqr : a :class:`deepleng_ctrl.control.tvlqr.TVLQR` with the same ``dt``; supplies ``S``, the
         default weights and the fallback controller.  Built here (with ``Q``, ``R``,
         ``current``) when ``None``.
     current : (3,) world-frame water velocity [m/s] assumed by the linearization, or None.

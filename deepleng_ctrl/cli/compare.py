@@ -1,0 +1,140 @@
+"""``deepleng compare``: the controller comparison's command line (the study itself is
+:func:`deepleng_ctrl.studies.compare.run_comparison`)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+from ..io import atomic_write_json, atomic_write_text
+from ..sim import DEFAULT_STEP, SCENARIOS, get_scenario
+from ..studies.compare import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, DEFAULT_MANEUVERS, DEFAULT_PLAN_MARGIN,
+                               DEFAULT_SCENARIOS, DEFAULT_SCHEME, DEFAULT_THRUST_MARGIN, format_table,
+                               plan_references, run_comparison)
+from ..studies import compare as _study
+from ..trajectory import Trajectory
+
+__all__ = ["add_arguments", "register", "run", "main", "csv_list"]
+
+def csv_list(text: str) -> list:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--maneuvers", default=",".join(DEFAULT_MANEUVERS),
+                   help="comma-separated maneuver names or TOML files (default: %(default)s)")
+    p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
+                   help="comma-separated from open_loop,tvlqr,mpc,tvlqr_i (default: %(default)s)")
+    p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
+                   help=f"comma-separated from {','.join(SCENARIOS)} (default: %(default)s)")
+    p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default 3)")
+    p.add_argument("--out", default="compare_out", help="output folder (default: %(default)s)")
+    p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
+    p.add_argument("--trajectories", default=None,
+                   help="folder with <maneuver>.npz references (default: plan them with the planner)")
+    p.add_argument("--plan-margin", type=float, default=None,
+                   help="plan with thruster angle and rate limits scaled by this factor for every maneuver, "
+                        f"simulate with the full ones (default: each maneuver's angle_margin, else "
+                        f"{DEFAULT_PLAN_MARGIN})")
+    p.add_argument("--thrust-margin", type=float, default=None,
+                   help="plan with the thrust limits scaled by this factor for every maneuver (default: each "
+                        f"maneuver's thrust_margin, else {DEFAULT_THRUST_MARGIN})")
+    p.add_argument("--scheme", default=DEFAULT_SCHEME,
+                   help="transcription scheme to plan with ('maneuver' = each maneuver's own; on failure the "
+                        "maneuver's own is tried) (default %(default)s)")
+    p.add_argument("--dt", type=float, default=0.05, help="control period [s] (default 0.05)")
+    p.add_argument("--horizon", type=int, default=20, help="QP tracker horizon in steps (default 20)")
+    p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default 0.002)")
+    p.add_argument("--settle", type=float, default=0.0, help="simulate this long after the reference ends [s]")
+    p.add_argument("--goal-tolerance", type=float, default=0.5, help="success radius [m] (default 0.5)")
+    p.add_argument("--html", choices=("none", "first", "all"), default="none",
+                   help="self-contained meshcat playback page per run: none (default), first (seed 0) or all "
+                        "(about 1.5 MB each)")
+    p.add_argument("--figures", choices=("none", "first", "all"), default="first",
+                   help="per-run figures: none, first (seed 0, default) or all")
+    p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def register(subparsers) -> None:
+    """Add the ``compare`` sub-command to the ``deepleng`` parser."""
+    p = subparsers.add_parser("compare", help="compare open-loop, TVLQR and QP-tracker execution of maneuvers",
+                              description=_study.__doc__.split("\n\n")[0])
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _load_references(vehicle, names, folder, margin, thrust_margin, scheme):
+    if folder is None:
+        refs, info, failed = plan_references(vehicle, names, margin=margin, thrust_margin=thrust_margin,
+                                             scheme=scheme)
+        if not refs:
+            raise ValueError("no maneuver could be planned: " + "; ".join(f["reason"] for f in failed))
+        return refs, info, failed
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"--trajectories folder not found: {folder}")
+    refs, info = {}, {}
+    for name in names:
+        key = Path(name).stem if name.endswith(".toml") else name
+        path = folder / f"{key}.npz"
+        if not path.is_file():
+            raise FileNotFoundError(f"no reference {path} for maneuver {name!r}")
+        refs[key] = Trajectory.load(path)
+        info[key] = {"source": "loaded", "loaded_from": str(path), "plan_time": None,
+                     "plan_margin": refs[key].metadata.get("plan_margin"),
+                     "thrust_margin": refs[key].metadata.get("thrust_margin")}
+    return refs, info, []
+
+
+def run(args) -> int:
+    from .. import load_vehicle
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise FileExistsError(f"output folder {out} exists and is not empty; pass --force to write into it")
+    controllers = csv_list(args.controllers)
+    for c in controllers:
+        if c not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
+    scenarios = [get_scenario(s) for s in csv_list(args.scenarios)]
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if not (args.dt > 0 and math.isfinite(args.dt)):
+        raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
+    vehicle = load_vehicle(args.urdf)
+    refs, info, failed = _load_references(vehicle, csv_list(args.maneuvers), args.trajectories, args.plan_margin,
+                                          args.thrust_margin, None if args.scheme == "maneuver" else args.scheme)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,
+                             horizon=args.horizon, step=args.step, settle=args.settle,
+                             goal_tolerance=args.goal_tolerance, out=out, overwrite=args.force,
+                             figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info)
+    results["wall_time"] = time.perf_counter() - t0
+    results["skipped"] = failed + results["skipped"]
+    table = format_table(results["summary"])
+    print(table)
+    for s in results["skipped"]:
+        print(f"skipped: {s['controller'] or 'maneuver'} on {s['maneuver']}: {s['reason']}")
+    atomic_write_text(out / "table.txt", table + "\n", overwrite=args.force)
+    atomic_write_json(out / "results.json", results, overwrite=args.force)
+    print(f"wrote {out / 'results.json'} ({len(results['runs'])} runs, {results['wall_time']:.0f} s)")
+    return 0
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry point (``apps/compare_controllers.py``)."""
+    parser = argparse.ArgumentParser(prog="compare_controllers", description=_study.__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"compare: error: {exc}", file=sys.stderr)
+        return 2

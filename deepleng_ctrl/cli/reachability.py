@@ -1,0 +1,192 @@
+"""``deepleng reachability``: the command line of the reachability oracle
+(:mod:`deepleng_ctrl.studies.reachability`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from ..io import atomic_write_json
+from ..studies.reachability import (KNOWLEDGE, RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
+                                    recorded_scenario, select_runs, ablation_text)
+from ..trajectory import Trajectory
+from .compare import csv_list
+
+__all__ = ["add_arguments", "register", "run", "main"]
+
+_APP_DOC = """Reachability of missed Monte-Carlo runs: physics or controller?
+
+Reads a ``deepleng compare`` output folder (``results.json`` and ``trajectories/``), takes
+the runs that missed the goal tolerance (or every run with ``--all``), and for each distinct
+(maneuver, scenario, seed) runs :func:`deepleng_ctrl.studies.reachability.best_achievable`: the
+smallest final position error any admissible input achieves on that run's true plant
+(mismatched added mass and damping, the constant current) with perfect knowledge, the
+planner's hard-goal status, and a closed-loop check (TVLQR on the true model).  Prints a
+table and writes a JSON file (never overwriting one without ``--force``)::
+
+    python apps/reachability.py /tmp/reach_mc                 # failed runs of any controller
+    python apps/reachability.py /tmp/reach_mc --controllers mpc --out reach.json --force
+
+Output JSON: ``format = "deepleng_ctrl.reachability"``, ``version = 1``, ``source`` (the
+results folder), ``settings`` (tolerance, knots, hard_goal, refine, max_iter,
+closed_loop_dt, selection), ``runs`` (one per (maneuver, scenario, seed): the oracle's dict
+without the plan trajectory, plus ``tracker_errors`` {controller: final position error [m]}
+and ``tracker_success`` {controller: bool} from ``results.json``), ``summary`` (per
+maneuver: runs, reachable, unreachable), ``wall_time`` [s].
+"""
+
+
+
+def _csv(text):
+    return None if text is None else csv_list(text)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The app's options (``apps/reachability.py``; also usable as a ``deepleng`` sub-command)."""
+    p.add_argument("results", help="a deepleng compare output folder (results.json, trajectories/)")
+    p.add_argument("--all", action="store_true", help="every run, not only the failed ones")
+    p.add_argument("--controllers", default=None,
+                   help="comma-separated controllers whose failures count (default: all in the results)")
+    p.add_argument("--maneuvers", default=None, help="comma-separated maneuvers (default: all)")
+    p.add_argument("--tolerance", type=float, default=None,
+                   help="success radius [m] (default: the comparison's goal_tolerance)")
+    p.add_argument("--knots", type=int, default=None, help="oracle knots (default: the reference's)")
+    p.add_argument("--no-hard-goal", action="store_true", help="skip the planner's hard-goal check")
+    p.add_argument("--no-refine", action="store_true", help="only the start from the reference")
+    p.add_argument("--no-closed-loop", action="store_true", help="skip the TVLQR-on-the-true-model checks")
+    p.add_argument("--no-thrust-search", action="store_true",
+                   help="skip the bisection for the smallest thrust limit that still reaches")
+    p.add_argument("--current-search", action="store_true",
+                   help="also search the largest current speed (realized direction) that still reaches")
+    p.add_argument("--ablation", action="store_true",
+                   help="also re-plan and track knowing only the current / only the mismatch / neither "
+                        "(knowledge_ablation)")
+    p.add_argument("--max-iter", type=int, default=500, help="IPOPT iteration cap per solve (default 500)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many runs (the first ones)")
+    p.add_argument("--out", default=None, help="output JSON (default: RESULTS/reachability.json)")
+    p.add_argument("--force", action="store_true", help="overwrite the output JSON")
+    p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
+
+
+def register(subparsers) -> None:
+    """Add a ``reachability`` sub-command to the ``deepleng`` parser."""
+    p = subparsers.add_parser("reachability", help="could the missed Monte-Carlo runs have reached the goal?",
+                              description=_APP_DOC)
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry point (``apps/reachability.py``); returns the exit code."""
+    p = argparse.ArgumentParser(prog="reachability", description=_APP_DOC)
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"reachability: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def run(args) -> int:
+    """Run the app on parsed arguments (see :func:`add_arguments`); returns 0."""
+    from .. import load_vehicle
+
+    folder = Path(args.results)
+    res_path = folder / "results.json"
+    if not res_path.is_file():
+        raise FileNotFoundError(f"no results.json in {folder}")
+    out = Path(args.out) if args.out else folder / "reachability.json"
+    if out.exists() and not args.force:
+        raise FileExistsError(f"{out} exists; pass --force to overwrite it")
+    results = json.loads(res_path.read_text())
+    if results.get("format") != "deepleng_ctrl.compare":
+        raise ValueError(f"{res_path} is not a deepleng compare results file (format {results.get('format')!r})")
+    tol = args.tolerance if args.tolerance is not None else results.get("settings", {}).get("goal_tolerance", 0.5)
+    if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        raise ValueError(f"--tolerance must be a positive number of metres, got {tol}")
+    if args.limit is not None and args.limit < 1:
+        raise ValueError(f"--limit must be >= 1, got {args.limit}")
+    selected = select_runs(results, all_runs=args.all, controllers=_csv(args.controllers),
+                           maneuvers=_csv(args.maneuvers))
+    if args.limit is not None:
+        selected = selected[:args.limit]
+    if not selected:
+        print(f"reachability: no {'' if args.all else 'failed '}runs selected in {res_path}; nothing to check"
+              + ("" if args.all else " (--all checks every run)"), file=sys.stderr)
+    vehicle = load_vehicle(args.urdf)
+    refs: dict = {}
+    rows, t_all = [], time.perf_counter()
+    for i, ((man, scn, seed), ent) in enumerate(selected):
+        if man not in refs:
+            info = results.get("references", {}).get(man) or {}
+            rel = info.get("file") or f"trajectories/{man}.npz"
+            path = folder / rel
+            if not path.is_file():
+                raise FileNotFoundError(f"reference {path} of maneuver {man!r} not found")
+            refs[man] = Trajectory.load(path)
+        t0 = time.perf_counter()
+        r = best_achievable(vehicle, refs[man], recorded_scenario(results, scn), seed, tolerance=float(tol), knots=args.knots,
+                            hard_goal=not args.no_hard_goal, refine=not args.no_refine, max_iter=args.max_iter,
+                            thrust_search=not args.no_thrust_search, current_search=args.current_search,
+                            closed_loop_dt=None if args.no_closed_loop else float(results["settings"].get("dt", 0.05)))
+        r.pop("trajectory", None)
+        r["maneuver"] = man
+        r["tracker_errors"], r["tracker_success"] = ent["errors"], ent["success"]
+        r["ablation"] = None
+        if args.ablation:
+            r["ablation"] = knowledge_ablation(vehicle, refs[man], recorded_scenario(results, scn), seed,
+                                               knowledge=("current", "mismatch", "none"), tolerance=float(tol),
+                                               dt=float(results["settings"].get("dt", 0.05)), max_iter=args.max_iter)
+        rows.append(r)
+        errs = ", ".join(f"{c} {e:.3f}" for c, e in ent["errors"].items() if e is not None)
+        cl = r.get("closed_loop") or {}
+        tn = (r.get("thrust_needed") or {}).get("thrust_needed")
+        print(f"[{i + 1}/{len(selected)}] {man} {scn} s{seed}: trackers {errs} m; oracle min "
+              f"{r['min_error'] if r['min_error'] is None else round(r['min_error'], 4)} m ({r['status']}), "
+              f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, true-model TVLQR on the plan "
+              f"{cl.get('final_error_to_goal', float('nan')):.3f} m, thrust needed "
+              f"{'-' if tn is None else f'{tn:.1f} N'}{ablation_text(r.get('ablation'))} "
+              f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    table_rows = []
+    for r in rows:
+        for c, e in r["tracker_errors"].items():
+            if args.all or not r["tracker_success"][c]:
+                table_rows.append({**r, "controller": c, "tracker_error": e})
+    print(format_table(table_rows))
+    summary: dict = {}
+    for r in rows:
+        s = summary.setdefault(r["maneuver"], {"runs": 0, "reachable": 0, "unreachable": 0,
+                                               "closed_loop_within_tolerance": 0})
+        s["runs"] += 1
+        s["reachable" if r["reachable"] else "unreachable"] += 1
+        cl = r.get("closed_loop")
+        if cl and cl["status"] == "ok" and cl["final_error_to_goal"] <= tol:
+            s["closed_loop_within_tolerance"] += 1
+        for lv, a in (r.get("ablation") or {}).items():
+            if lv in KNOWLEDGE:
+                s[f"within_tolerance_knowing_{lv}"] = s.get(f"within_tolerance_knowing_{lv}", 0) + a["within_tolerance"]
+    for man, s in summary.items():
+        print(f"{man}: {s['runs']} runs, {s['reachable']} reachable with perfect knowledge, {s['unreachable']} not; "
+              f"TVLQR on the true model within {tol} m in {s['closed_loop_within_tolerance']}")
+        abl = {k[len("within_tolerance_knowing_"):]: v for k, v in s.items()
+               if k.startswith("within_tolerance_knowing_")}
+        if abl:
+            print("  re-planned and tracked knowing only: " + ", ".join(f"{k} {v}/{s['runs']}" for k, v in abl.items())
+                  + f" within {tol} m")
+    doc = {"format": RESULTS_FORMAT, "version": 1, "source": str(folder),
+           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": list(sys.argv),
+           "settings": {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,
+                        "refine": not args.no_refine, "max_iter": args.max_iter,
+                        "closed_loop": not args.no_closed_loop, "thrust_search": not args.no_thrust_search,
+                        "current_search": bool(args.current_search), "ablation": bool(args.ablation),
+                        "all": bool(args.all),
+                        "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
+           "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}
+    atomic_write_json(out, doc, overwrite=args.force)
+    print(f"wrote {out} ({len(rows)} runs, {doc['wall_time']:.0f} s)")
+    return 0

@@ -1,0 +1,104 @@
+"""The main job, ``deepleng run`` (what ``bash run.sh`` does).
+
+1. Load the vehicle, print its parameters and a short passive-drift simulation.
+2. Plan the maneuvers (pole balancing, quarter helix, the monotonic and the rest-to-rest
+   steep elevation) with the planner, with a margin on the limits (each maneuver's own
+   ``angle_margin`` / ``thrust_margin`` or the defaults, see
+   :func:`deepleng_ctrl.studies.compare.plan_references`).
+3. Track them with every controller (open-loop feedforward, TVLQR, the proxsuite QP tracker)
+   in every scenario (nominal, model mismatch, current, noise, and the combined
+   mismatch-plus-current robustness scenario) with Monte-Carlo seeds
+   (:func:`deepleng_ctrl.studies.compare.run_comparison`).
+4. Write the output folder: everything ``deepleng compare`` writes (``results.json``,
+   ``table.txt``, ``trajectories/``, ``runs/``, ``figures/``), plus ``figures/plan__<m>.png``
+   (the paper's Figures 3-5), ``playback/<m>__<controller>__<scenario>.html`` (self-contained
+   meshcat playback of seed 0, reference as ghost) and ``report.md`` (a readable summary).
+
+The output folder is never overwritten silently: an existing non-empty folder is refused
+unless ``--force``.  Every option of ``deepleng compare`` is accepted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import time
+from contextlib import redirect_stdout
+from pathlib import Path
+
+from ..io import atomic_write_text
+from ..model import load_vehicle
+from ..trajectory import Trajectory
+from ..studies.report import main_job_report, plan_rows
+from .compare import add_arguments, run as run_compare
+from .info import passive_drift
+
+__all__ = ["register", "run", "DEFAULT_RUN_SCENARIOS", "DEFAULT_RUN_SEEDS"]
+
+DEFAULT_RUN_SCENARIOS = ("nominal", "mismatch", "current", "noise", "combined")
+DEFAULT_RUN_SEEDS = 5
+_PLAYBACK_CONTROLLERS = ("mpc", "tvlqr")
+_PLAYBACK_SCENARIOS = ("nominal", "combined")
+
+
+def register(subparsers) -> None:
+    """Add the ``run`` sub-command to the ``deepleng`` parser."""
+    p = subparsers.add_parser("run", help="the main job: plan, track, compare, write the report and figures",
+                              description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    p.set_defaults(func=run, out="deepleng_out", scenarios=",".join(DEFAULT_RUN_SCENARIOS),
+                   seeds=DEFAULT_RUN_SEEDS)
+    p.add_argument("--no-html", action="store_true",
+                   help="skip the curated HTML playback pages (TVLQR and QP tracker, nominal and combined, seed 0)")
+
+
+def _drift_summary(vehicle) -> str:
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        passive_drift(vehicle, pitch_deg=10.0, seconds=20.0)
+    return buf.getvalue().rstrip()
+
+
+def run(args: argparse.Namespace) -> int:
+
+    t_start = time.perf_counter()
+    out = Path(args.out)
+    if out.is_dir() and any(out.iterdir()) and not args.force:
+        raise FileExistsError(f"output folder {out} exists and is not empty; pass --force to write into it")
+    vehicle = load_vehicle(args.urdf)
+    summary = vehicle.summary()
+    print(summary)
+    drift = _drift_summary(vehicle)
+    print(drift)
+    status = run_compare(args)
+    if status != 0:
+        return status
+    results = json.loads((out / "results.json").read_text())
+    trajectories = {m: Trajectory.load(out / info["file"]) for m, info in results["references"].items()}
+
+    from ..viz.figures import plot_trajectory  # lazily: matplotlib
+
+    for name, traj in trajectories.items():
+        plot_trajectory(traj, out / "figures" / f"plan__{name}.png", title=f"{name}: planned reference",
+                        overwrite=args.force)
+    pages = []
+    if not args.no_html:
+        from ..viz.playback import Playback  # lazily: meshcat
+
+        (out / "playback").mkdir(exist_ok=True)
+        for rec in results["runs"]:
+            if rec.get("playback"):  # already written by the comparison (--html)
+                pages.append(rec["playback"])
+            elif (rec["seed"] == 0 and rec["controller"] in _PLAYBACK_CONTROLLERS
+                    and rec["scenario"] in _PLAYBACK_SCENARIOS and rec["log"]):
+                log = Trajectory.load(out / rec["log"])
+                rel = f"playback/{rec['maneuver']}__{rec['controller']}__{rec['scenario']}.html"
+                Playback(vehicle, trajectories[rec["maneuver"]], log).save_html(out / rel, overwrite=args.force)
+                pages.append(rel)
+    table = (out / "table.txt").read_text().rstrip()
+    report = main_job_report(summary, drift, plan_rows(results, trajectories), results, table, pages,
+                     time.perf_counter() - t_start)
+    atomic_write_text(out / "report.md", report, overwrite=args.force)
+    print(f"wrote {out / 'report.md'} ({len(pages)} playback pages, {time.perf_counter() - t_start:.0f} s in all)")
+    return 0

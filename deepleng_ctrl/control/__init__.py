@@ -1,0 +1,10 @@
+"""Trackers that stabilize a planned :class:`~deepleng_ctrl.trajectory.Trajectory`.
+
+Every controller has ``u = controller(t, x)`` (3,), ``reset()``, ``dt`` [s], ``info`` (dict
+of the last step) and ``name``.
+
+* :mod:`.tvlqr`       open loop, TVLQR, TVLQR with integral action, the linearization
+* :mod:`.qp_tracker`  the proxsuite QP tracker (linear time-varying MPC)
+
+Notes and measurements: ``docs/control.md``.
+"""

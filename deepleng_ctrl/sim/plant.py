@@ -1,0 +1,164 @@
+"""The truth plant: the full vehicle dynamics integrated with RK4 on the chart, with the
+actuator limits enforced physically.
+
+Integration
+-----------
+The plant is the full :class:`~deepleng_ctrl.model.vehicle.Vehicle` dynamics (Fossen 2021
+eq. 10.7: rigid multibody + added mass, Munk moments, linear and quadratic damping with the
+*exact* ``|x|``, buoyancy, current), integrated with the classical 4th-order Runge-Kutta
+scheme on the package's chart: stage states ``integrate(x, c h k_i)`` and the step
+``integrate(x, h/6 (k1 + 2 k2 + 2 k3 + k4))`` (RK4 with frozen-frame tangent increments, in
+the style of Runge-Kutta-Munthe-Kaas).  The default fine step, 2 ms, and why it suffices:
+``docs/simulation.md``.
+
+Actuator limits
+---------------
+* thrust ``f`` and joint torques ``tau_psi, tau_phi`` saturate at ``Vehicle.limits``
+  (:meth:`Plant.saturate`);
+* thruster angles have hard stops at ``limits.angle_lower/upper``: after every fine step an
+  angle beyond a stop is set onto it and a joint rate pushing further out is zeroed (an
+  inelastic stop);
+* angle rates are clamped to ``|rate| <= limits.rate`` after every fine step (the
+  actuators' top speed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+
+from ..model import dynamics as _dyn
+
+__all__ = ["DEFAULT_STEP", "Plant", "PlantFailure", "rk4_step"]
+
+DEFAULT_STEP = 0.002  # fine integration step [s] (docs/simulation.md)
+
+
+def _rk4(vehicle, model, q, v, u, h, current):
+    """One RK4 step on the chart with the unchecked internals; returns (q, v)."""
+    acc = _dyn.acceleration
+    a1 = acc(vehicle, q, v, u, current)
+    v2 = v + (0.5 * h) * a1
+    a2 = acc(vehicle, pin.integrate(model, q, (0.5 * h) * v), v2, u, current)
+    v3 = v + (0.5 * h) * a2
+    a3 = acc(vehicle, pin.integrate(model, q, (0.5 * h) * v2), v3, u, current)
+    v4 = v + h * a3
+    a4 = acc(vehicle, pin.integrate(model, q, h * v3), v4, u, current)
+    q_new = pin.integrate(model, q, (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4))
+    v_new = v + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    return q_new, v_new
+
+
+def rk4_step(vehicle, x, u, dt: float, current=None) -> np.ndarray:
+    """One classical RK4 step of ``vehicle.dynamics`` on the chart (no actuator limits).
+
+    Parameters
+    ----------
+    vehicle : Vehicle.  x : (17,) state.  u : (3,) input, held over the step.
+    dt : step [s].  current : (3,) world-frame current [m/s] or None.
+
+    Returns
+    -------
+    (17,) state at ``t + dt``.
+    """
+    x = vehicle.check_x(x)
+    u = vehicle.check_u(u)
+    current = vehicle.check_current(current)
+    if not math.isfinite(dt) or dt <= 0.0:
+        raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+    q, v = _rk4(vehicle, vehicle.model, x[:vehicle.nq], x[vehicle.nq:], u, float(dt), current)
+    return np.concatenate([q, v])
+
+
+class PlantFailure(RuntimeError):
+    """The plant could not be stepped: ``dynamics`` (an evaluation failed; ``detail`` says
+    why) or ``non_finite`` (the state is no longer finite)."""
+
+    def __init__(self, kind: str, detail: str = ""):
+        super().__init__(f"{kind}: {detail}" if detail else kind)
+        self.kind, self.detail = kind, detail
+
+    def describe(self, t: float) -> str:
+        """The run's stop message for a failure in the control period starting at ``t`` [s]."""
+        if self.kind == "dynamics":
+            return f"dynamics failed at t = {t:.3f} s: {self.detail}"
+        return f"non-finite state after t = {t:.3f} s"
+
+
+class Plant:
+    """The truth vehicle's state ``(q, v)`` and its stepping under the actuator limits.
+
+    Parameters
+    ----------
+    vehicle : the truth Vehicle (its ``limits`` are the actuator limits).
+    x0 : (17,) initial state.
+    fine_step : RK4 step ``h`` [s].
+
+    Counters (for the metrics): ``fine_steps``, ``stop_steps`` (fine steps that ended with an
+    angle on a stop), ``clamp_steps`` (fine steps with a rate clamp).
+    """
+
+    def __init__(self, vehicle, x0, fine_step: float):
+        self.vehicle = vehicle
+        lim = vehicle.limits
+        self.limits = lim
+        self._u_lo, self._u_hi = lim.u_lower, lim.u_upper
+        self._a_lo = [float(a) for a in lim.angle_lower]
+        self._a_hi = [float(a) for a in lim.angle_upper]
+        self._rate = [float(r) for r in lim.rate]
+        self.h = float(fine_step)
+        x0 = np.asarray(x0, dtype=float)
+        self.q, self.v = x0[:vehicle.nq].copy(), x0[vehicle.nq:].copy()
+        self.fine_steps = self.stop_steps = self.clamp_steps = 0
+
+    def state(self) -> np.ndarray:
+        """(17,) the current state ``[q; v]`` (a copy)."""
+        return np.concatenate([self.q, self.v])
+
+    def saturate(self, u_cmd: np.ndarray) -> np.ndarray:
+        """(3,) the applied input: ``u_cmd`` clipped to the input box."""
+        return np.minimum(np.maximum(u_cmd, self._u_lo), self._u_hi)
+
+    def _enforce_joint_limits(self) -> None:
+        q, v = self.q, self.v
+        hit = clamped = False
+        for j in (0, 1):
+            ang, w = q[7 + j], v[6 + j]
+            if ang > self._a_hi[j]:
+                q[7 + j], hit = self._a_hi[j], True
+                if w > 0.0:
+                    v[6 + j] = w = 0.0
+            elif ang < self._a_lo[j]:
+                q[7 + j], hit = self._a_lo[j], True
+                if w < 0.0:
+                    v[6 + j] = w = 0.0
+            if w > self._rate[j]:
+                v[6 + j], clamped = self._rate[j], True
+            elif w < -self._rate[j]:
+                v[6 + j], clamped = -self._rate[j], True
+        self.stop_steps += hit
+        self.clamp_steps += clamped
+
+    def advance(self, u_app: np.ndarray, current: np.ndarray | None, n_steps: int) -> None:
+        """``n_steps`` fine RK4 steps with ``u_app`` (3,) held and the world-frame ``current``
+        (3,) [m/s] or None; the joint stops and rate clamps after each.
+
+        Raises PlantFailure (the state is then NaN) if the dynamics fail or the state is no
+        longer finite; the quaternion is renormalized after the last step.
+        """
+        vehicle, model = self.vehicle, self.vehicle.model
+        try:
+            for _ in range(n_steps):
+                self.q, self.v = _rk4(vehicle, model, self.q, self.v, u_app, self.h, current)
+                self.fine_steps += 1
+                self._enforce_joint_limits()
+        except (RuntimeError, ValueError, FloatingPointError) as exc:
+            self.q = np.full(vehicle.nq, np.nan)
+            raise PlantFailure("dynamics", str(exc)) from exc
+        q = self.q
+        qn = math.sqrt(q[3] * q[3] + q[4] * q[4] + q[5] * q[5] + q[6] * q[6])
+        if not math.isfinite(qn) or not math.isfinite(float(self.v @ self.v)):
+            raise PlantFailure("non_finite")
+        q[3:7] /= qn

@@ -1,0 +1,189 @@
+"""Disturbances of a closed-loop run: :class:`Scenario`, the built-in :data:`SCENARIOS`, and
+the current that a scenario makes (:class:`CurrentProcess`).
+
+Every random draw comes from ``numpy.random.SeedSequence(seed)``, one independent child
+stream per kind (parameters, current direction, initial offset, estimate noise, the
+slowly varying current), so a seed reproduces a run exactly and adding a kind of
+disturbance does not change the draws of the others.
+
+* current: constant world-frame ``current`` plus ``current_speed`` in a random horizontal
+  direction, plus a slowly varying horizontal Ornstein-Uhlenbeck part (stationary std
+  ``current_ou_sigma``, correlation time ``current_ou_tau``, starting at 0), updated at the
+  control rate and held in between;
+* model mismatch: the plant is ``vehicle.modified(added_mass_scale, damping_scale,
+  buoyancy_scale, fluid_density, com_shift)`` while the controller keeps its own (nominal)
+  model; with ``mismatch = m > 0`` the added-mass and damping scales are each drawn
+  uniformly from ``[1 - m, 1 + m]`` per seed (multiplying the fixed scales);
+* state-estimate noise: the controller sees ``integrate(x, n)``, ``n ~ N(0, diag(noise_std^2))``
+  in the tangent chart, drawn fresh every control step;
+* initial offset: ``x(t0) = integrate(x_ref(t0), offset)``, ``offset = initial_offset +
+  N(0, diag(initial_offset_std^2))``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+__all__ = ["DEFAULT_NOISE_STD", "SCENARIOS", "Scenario", "CurrentProcess", "get_scenario", "run_streams"]
+
+# the order of the child streams of SeedSequence(seed); never reorder (it would change every run)
+_STREAMS = ("parameters", "current", "offset", "noise", "current_ou")
+
+
+def run_streams(seed: int) -> dict:
+    """The independent random generators of one run, by kind (see the module docstring)."""
+    children = np.random.SeedSequence(int(seed)).spawn(len(_STREAMS))
+    return {name: np.random.default_rng(child) for name, child in zip(_STREAMS, children)}
+
+
+# state-estimate noise (tangent chart): position 2 cm, attitude 0.01 rad, thruster angles
+# 0.005 rad, linear velocity 0.02 m/s, angular velocity 0.01 rad/s, thruster rates 0.02 rad/s
+DEFAULT_NOISE_STD = np.array([0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.005, 0.005,
+                              0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.02, 0.02])
+
+
+def _vec(value, n, name):
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"Scenario.{name} must be {n} finite numbers, got {value}")
+    return arr
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Disturbances of one closed-loop run (see the module docstring for their meaning).
+
+    Attributes
+    ----------
+    name : label.
+    current : (3,) constant world-frame current [m/s].
+    current_speed : extra current [m/s] in a random horizontal direction (drawn per seed).
+    current_ou_sigma, current_ou_tau : stationary std [m/s] and correlation time [s] of the
+        slowly varying horizontal part (0 = none).
+    added_mass_scale, damping_scale, buoyancy_scale : fixed plant parameter factors.
+    mismatch : if > 0, added-mass and damping factors drawn from U[1 - m, 1 + m] per seed.
+    fluid_density : plant fluid density [kg/m^3] (None = the vehicle's).
+    com_shift : (3,) plant CG shift in hull axes [m].
+    noise_std : (16,) std of the state-estimate noise in the tangent chart (None = exact).
+    initial_offset : (16,) fixed tangent offset of the initial state.
+    initial_offset_std : (16,) std of a random tangent offset of the initial state.
+    divergence_threshold : position error [m] that ends a run as diverged.
+    """
+
+    name: str = "nominal"
+    current: tuple = (0.0, 0.0, 0.0)
+    current_speed: float = 0.0
+    current_ou_sigma: float = 0.0
+    current_ou_tau: float = 30.0
+    added_mass_scale: float = 1.0
+    damping_scale: float = 1.0
+    buoyancy_scale: float = 1.0
+    mismatch: float = 0.0
+    fluid_density: float | None = None
+    com_shift: tuple | None = None
+    noise_std: tuple | None = None
+    initial_offset: tuple | None = None
+    initial_offset_std: tuple | None = None
+    divergence_threshold: float = 5.0
+
+    def __post_init__(self):
+        _vec(self.current, 3, "current")
+        _vec(self.com_shift, 3, "com_shift")
+        for name in ("noise_std", "initial_offset", "initial_offset_std"):
+            _vec(getattr(self, name), 16, name)
+        for name in ("current_speed", "current_ou_sigma", "mismatch"):
+            val = float(getattr(self, name))
+            if not math.isfinite(val) or val < 0.0:
+                raise ValueError(f"Scenario.{name} must be >= 0, got {val}")
+        for name in ("current_ou_tau", "added_mass_scale", "damping_scale", "buoyancy_scale",
+                     "divergence_threshold"):
+            val = float(getattr(self, name))
+            if not math.isfinite(val) or val <= 0.0:
+                raise ValueError(f"Scenario.{name} must be > 0, got {val}")
+        if self.mismatch >= 1.0:
+            raise ValueError(f"Scenario.mismatch must be below 1 (scales stay positive), got {self.mismatch}")
+        if self.noise_std is not None and np.any(np.asarray(self.noise_std) < 0):
+            raise ValueError("Scenario.noise_std must be >= 0")
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, (tuple, np.ndarray)) else v) for k, v in asdict(self).items()}
+
+    def realize(self, seed: int = 0) -> dict:
+        """The per-seed draws: ``added_mass_scale``, ``damping_scale``, ``current`` (3,),
+        ``initial_offset`` (16,) (plain floats/lists, JSON-ready)."""
+        rngs = run_streams(seed)
+        rng_param, rng_current, rng_offset = rngs["parameters"], rngs["current"], rngs["offset"]
+        am, dmp = self.added_mass_scale, self.damping_scale
+        if self.mismatch > 0.0:
+            am *= float(rng_param.uniform(1.0 - self.mismatch, 1.0 + self.mismatch))
+            dmp *= float(rng_param.uniform(1.0 - self.mismatch, 1.0 + self.mismatch))
+        cur = np.array(self.current, dtype=float)
+        if self.current_speed > 0.0:
+            ang = float(rng_current.uniform(0.0, 2.0 * np.pi))
+            cur = cur + self.current_speed * np.array([np.cos(ang), np.sin(ang), 0.0])
+        off = np.zeros(16) if self.initial_offset is None else np.array(self.initial_offset, dtype=float)
+        if self.initial_offset_std is not None:
+            off = off + rng_offset.normal(0.0, 1.0, 16) * np.asarray(self.initial_offset_std)
+        return {"seed": int(seed), "added_mass_scale": am, "damping_scale": dmp, "current": cur.tolist(),
+                "initial_offset": off.tolist()}
+
+    def plant(self, vehicle, realization: dict):
+        """The truth vehicle for a realization (the nominal one if nothing is changed)."""
+        am, dmp = realization["added_mass_scale"], realization["damping_scale"]
+        if (am == 1.0 and dmp == 1.0 and self.buoyancy_scale == 1.0 and self.fluid_density is None
+                and self.com_shift is None):
+            return vehicle
+        return vehicle.modified(added_mass_scale=am, damping_scale=dmp, buoyancy_scale=self.buoyancy_scale,
+                                fluid_density=self.fluid_density, com_shift=self.com_shift)
+
+
+SCENARIOS = {
+    "nominal": Scenario("nominal"),
+    "mismatch": Scenario("mismatch", mismatch=0.3),
+    "current": Scenario("current", current_speed=0.1, current_ou_sigma=0.02, current_ou_tau=30.0),
+    "noise": Scenario("noise", noise_std=tuple(DEFAULT_NOISE_STD),
+                      initial_offset_std=(0.1, 0.1, 0.1, 0.03, 0.03, 0.03, 0.02, 0.02) + (0.0,) * 8),
+    # the issue's robustness target: +-30 % added mass and damping, 0.1 m/s random horizontal current
+    "combined": Scenario("combined", mismatch=0.3, current_speed=0.1),
+    # a fixed initial offset (0.2 m per axis, 0.03-0.05 rad): convergence from a wrong start
+    "offset": Scenario("offset", initial_offset=(0.2, -0.2, 0.2, 0.03, 0.03, -0.05) + (0.0,) * 10),
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    """A predefined scenario by name (see :data:`SCENARIOS`)."""
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; choose from {sorted(SCENARIOS)}") from None
+
+
+class CurrentProcess:
+    """The world-frame current of a run: a constant part plus a horizontal Ornstein-Uhlenbeck
+    part, advanced once per control period ``dt`` [s] and held in between.
+
+    ``ou_{k+1} = a ou_k + sigma sqrt(1 - a^2) n_k``, ``a = exp(-dt / tau)``, ``n_k ~ N(0, I_2)``:
+    the exact discretization of an OU process with stationary std ``sigma`` [m/s] and
+    correlation time ``tau`` [s], started at 0.
+    """
+
+    def __init__(self, constant, sigma: float, tau: float, dt: float, rng: np.random.Generator):
+        self.constant = np.asarray(constant, dtype=float)
+        self._ou = np.zeros(3)
+        self._decay = math.exp(-dt / tau)
+        self._gain = sigma * math.sqrt(1.0 - self._decay ** 2)
+        self._rng = rng
+
+    def value(self) -> np.ndarray:
+        """(3,) current [m/s] in the world frame now."""
+        return self.constant + self._ou
+
+    def advance(self) -> None:
+        """Move the slowly varying part on by one control period."""
+        if self._gain > 0.0:
+            self._ou = self._decay * self._ou + self._gain * np.array([*self._rng.standard_normal(2), 0.0])
