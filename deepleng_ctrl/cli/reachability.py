@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 
 from ..io import atomic_write_json
-from ..studies.reachability import (KNOWLEDGE, RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
-                                    recorded_scenario, select_runs, ablation_text)
+from ..studies.reachability import (RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
+                                    recorded_scenario, select_runs, summarize_reachability, ablation_text)
 from ..trajectory import Trajectory
 from .compare import csv_list
 
@@ -92,10 +92,8 @@ def main(argv=None) -> int:
         return 2
 
 
-def run(args) -> int:
-    """Run the app on parsed arguments (see :func:`add_arguments`); returns 0."""
-    from .. import load_vehicle
-
+def _load_results(args) -> tuple:
+    """The comparison's folder, its ``results.json``, the output path and the tolerance [m]."""
     folder = Path(args.results)
     res_path = folder / "results.json"
     if not res_path.is_file():
@@ -111,6 +109,70 @@ def run(args) -> int:
         raise ValueError(f"--tolerance must be a positive number of metres, got {tol}")
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
+    return folder, res_path, out, results, float(tol)
+
+
+def _reference(refs: dict, results: dict, folder: Path, man: str) -> Trajectory:
+    """The comparison's reference of maneuver ``man`` (loaded once, cached in ``refs``)."""
+    if man not in refs:
+        info = results.get("references", {}).get(man) or {}
+        path = folder / (info.get("file") or f"trajectories/{man}.npz")
+        if not path.is_file():
+            raise FileNotFoundError(f"reference {path} of maneuver {man!r} not found")
+        refs[man] = Trajectory.load(path)
+    return refs[man]
+
+
+def _check_run(vehicle, ref: Trajectory, results: dict, key: tuple, ent: dict, tol: float, args) -> dict:
+    """The oracle's row of one (maneuver, scenario, seed), with the trackers' errors."""
+    man, scn, seed = key
+    dt = float(results["settings"].get("dt", 0.05))
+    scenario = recorded_scenario(results, scn)
+    r = best_achievable(vehicle, ref, scenario, seed, tolerance=tol, knots=args.knots,
+                        hard_goal=not args.no_hard_goal, refine=not args.no_refine, max_iter=args.max_iter,
+                        thrust_search=not args.no_thrust_search, current_search=args.current_search,
+                        closed_loop_dt=None if args.no_closed_loop else dt)
+    r.pop("trajectory", None)
+    r["maneuver"] = man
+    r["tracker_errors"], r["tracker_success"] = ent["errors"], ent["success"]
+    r["ablation"] = None
+    if args.ablation:
+        r["ablation"] = knowledge_ablation(vehicle, ref, scenario, seed, knowledge=("current", "mismatch", "none"),
+                                           tolerance=tol, dt=dt, max_iter=args.max_iter)
+    return r
+
+
+def _progress_line(i: int, n: int, key: tuple, ent: dict, r: dict, seconds: float) -> str:
+    man, scn, seed = key
+    errs = ", ".join(f"{c} {e:.3f}" for c, e in ent["errors"].items() if e is not None)
+    cl = r.get("closed_loop") or {}
+    tn = (r.get("thrust_needed") or {}).get("thrust_needed")
+    return (f"[{i + 1}/{n}] {man} {scn} s{seed}: trackers {errs} m; oracle min "
+            f"{r['min_error'] if r['min_error'] is None else round(r['min_error'], 4)} m ({r['status']}), "
+            f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, true-model TVLQR on the plan "
+            f"{cl.get('final_error_to_goal', float('nan')):.3f} m, thrust needed "
+            f"{'-' if tn is None else f'{tn:.1f} N'}{ablation_text(r.get('ablation'))} ({seconds:.1f} s)")
+
+
+def _print_summary(rows: list, summary: dict, tol: float, all_runs: bool) -> None:
+    table_rows = [{**r, "controller": c, "tracker_error": e}
+                  for r in rows for c, e in r["tracker_errors"].items() if all_runs or not r["tracker_success"][c]]
+    print(format_table(table_rows))
+    for man, s in summary.items():
+        print(f"{man}: {s['runs']} runs, {s['reachable']} reachable with perfect knowledge, {s['unreachable']} not; "
+              f"TVLQR on the true model within {tol} m in {s['closed_loop_within_tolerance']}")
+        abl = {k[len("within_tolerance_knowing_"):]: v for k, v in s.items()
+               if k.startswith("within_tolerance_knowing_")}
+        if abl:
+            print("  re-planned and tracked knowing only: " + ", ".join(f"{k} {v}/{s['runs']}" for k, v in abl.items())
+                  + f" within {tol} m")
+
+
+def run(args) -> int:
+    """Run the app on parsed arguments (see :func:`add_arguments`); returns 0."""
+    from .. import load_vehicle
+
+    folder, res_path, out, results, tol = _load_results(args)
     selected = select_runs(results, all_runs=args.all, controllers=_csv(args.controllers),
                            maneuvers=_csv(args.maneuvers))
     if args.limit is not None:
@@ -121,63 +183,12 @@ def run(args) -> int:
     vehicle = load_vehicle(args.urdf)
     refs: dict = {}
     rows, t_all = [], time.perf_counter()
-    for i, ((man, scn, seed), ent) in enumerate(selected):
-        if man not in refs:
-            info = results.get("references", {}).get(man) or {}
-            rel = info.get("file") or f"trajectories/{man}.npz"
-            path = folder / rel
-            if not path.is_file():
-                raise FileNotFoundError(f"reference {path} of maneuver {man!r} not found")
-            refs[man] = Trajectory.load(path)
+    for i, (key, ent) in enumerate(selected):
         t0 = time.perf_counter()
-        r = best_achievable(vehicle, refs[man], recorded_scenario(results, scn), seed, tolerance=float(tol), knots=args.knots,
-                            hard_goal=not args.no_hard_goal, refine=not args.no_refine, max_iter=args.max_iter,
-                            thrust_search=not args.no_thrust_search, current_search=args.current_search,
-                            closed_loop_dt=None if args.no_closed_loop else float(results["settings"].get("dt", 0.05)))
-        r.pop("trajectory", None)
-        r["maneuver"] = man
-        r["tracker_errors"], r["tracker_success"] = ent["errors"], ent["success"]
-        r["ablation"] = None
-        if args.ablation:
-            r["ablation"] = knowledge_ablation(vehicle, refs[man], recorded_scenario(results, scn), seed,
-                                               knowledge=("current", "mismatch", "none"), tolerance=float(tol),
-                                               dt=float(results["settings"].get("dt", 0.05)), max_iter=args.max_iter)
-        rows.append(r)
-        errs = ", ".join(f"{c} {e:.3f}" for c, e in ent["errors"].items() if e is not None)
-        cl = r.get("closed_loop") or {}
-        tn = (r.get("thrust_needed") or {}).get("thrust_needed")
-        print(f"[{i + 1}/{len(selected)}] {man} {scn} s{seed}: trackers {errs} m; oracle min "
-              f"{r['min_error'] if r['min_error'] is None else round(r['min_error'], 4)} m ({r['status']}), "
-              f"hard goal {(r.get('hard_goal') or {}).get('status', '-')}, true-model TVLQR on the plan "
-              f"{cl.get('final_error_to_goal', float('nan')):.3f} m, thrust needed "
-              f"{'-' if tn is None else f'{tn:.1f} N'}{ablation_text(r.get('ablation'))} "
-              f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
-    table_rows = []
-    for r in rows:
-        for c, e in r["tracker_errors"].items():
-            if args.all or not r["tracker_success"][c]:
-                table_rows.append({**r, "controller": c, "tracker_error": e})
-    print(format_table(table_rows))
-    summary: dict = {}
-    for r in rows:
-        s = summary.setdefault(r["maneuver"], {"runs": 0, "reachable": 0, "unreachable": 0,
-                                               "closed_loop_within_tolerance": 0})
-        s["runs"] += 1
-        s["reachable" if r["reachable"] else "unreachable"] += 1
-        cl = r.get("closed_loop")
-        if cl and cl["status"] == "ok" and cl["final_error_to_goal"] <= tol:
-            s["closed_loop_within_tolerance"] += 1
-        for lv, a in (r.get("ablation") or {}).items():
-            if lv in KNOWLEDGE:
-                s[f"within_tolerance_knowing_{lv}"] = s.get(f"within_tolerance_knowing_{lv}", 0) + a["within_tolerance"]
-    for man, s in summary.items():
-        print(f"{man}: {s['runs']} runs, {s['reachable']} reachable with perfect knowledge, {s['unreachable']} not; "
-              f"TVLQR on the true model within {tol} m in {s['closed_loop_within_tolerance']}")
-        abl = {k[len("within_tolerance_knowing_"):]: v for k, v in s.items()
-               if k.startswith("within_tolerance_knowing_")}
-        if abl:
-            print("  re-planned and tracked knowing only: " + ", ".join(f"{k} {v}/{s['runs']}" for k, v in abl.items())
-                  + f" within {tol} m")
+        rows.append(_check_run(vehicle, _reference(refs, results, folder, key[0]), results, key, ent, tol, args))
+        print(_progress_line(i, len(selected), key, ent, rows[-1], time.perf_counter() - t0), file=sys.stderr)
+    summary = summarize_reachability(rows, tol)
+    _print_summary(rows, summary, tol, args.all)
     doc = {"format": RESULTS_FORMAT, "version": 1, "source": str(folder),
            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": list(sys.argv),
            "settings": {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,

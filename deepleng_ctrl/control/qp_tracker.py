@@ -1,18 +1,13 @@
 """Constraint-aware linearized tracker: a linear time-varying MPC solved with proxsuite.
 
-Model
------
 The tracker works on the error state ``e = Vehicle.difference(x_ref, x)`` (16,) in the
 package's one tangent chart and on the input deviation ``du = u - u_ff`` (3,), with the
 TVLQR's discrete error dynamics (:mod:`deepleng_ctrl.control.tvlqr`: exact zero-order-hold
 discretization of ``Vehicle.linearize_error``, hydrodynamics included)
-``e_{k+1} = A_k e_k + B_k du_k``.  The reference is linearized ``horizon`` steps past its
-final knot, so late horizons run along the trim continuation of
-:class:`~deepleng_ctrl.trajectory.Trajectory`.
-
-At knot ``k`` the QP over the horizon ``N`` is the finite-horizon LQR problem (Bryson & Ho,
-*Applied Optimal Control*, ch. 2) with constraints, in condensed form (Borrelli, Bemporad &
-Morari, *Predictive Control for Linear and Hybrid Systems*, sec. 11.3)::
+``e_{k+1} = A_k e_k + B_k du_k``.  At knot ``k`` the QP over the horizon ``N`` is the
+finite-horizon LQR problem (Bryson & Ho, *Applied Optimal Control*, ch. 2) with
+constraints, condensed (Borrelli, Bemporad & Morari, *Predictive Control for Linear and
+Hybrid Systems*, sec. 11.3)::
 
     min  1/2 sum_{j<N} (e_j' Q e_j + du_j' R du_j) + 1/2 e_N' S_{k+N} e_N + w1 sum(s) + 1/2 w2 |s|^2
     s.t. e_0 = e (measured),  e_{j+1} = A_{k+j} e_j + B_{k+j} du_j
@@ -20,87 +15,24 @@ Morari, *Predictive Control for Linear and Hybrid Systems*, sec. 11.3)::
          lo_c - s_c <= x_ref_{k+j}[c] + e_j[c] <= hi_c + s_c,   s >= 0
                  (soft, j in soft_steps; c = psi, phi: angle limits; psi_dot, phi_dot: rate limits)
 
-``S_{k+N}`` is the TVLQR's cost-to-go (``S_inf`` past the final knot).  Without active
-constraints the QP's first input is therefore exactly the TVLQR's (the backward Riccati
-recursion solves this unconstrained problem): tested to 1e-6.  One slack per soft component,
-shared over the horizon, widens that component's window: a linear exact penalty ``w1`` (the
-slack stays 0 whenever the bounds can be met) plus a quadratic ``w2``; the QP is always
-feasible.  The angles and rates are constrained at ``soft_steps`` (default
-:func:`default_soft_steps`: 7 of the 20 steps, dense near the start, whose inputs are the
-ones applied; ``"all"`` constrains every step).  Each constrained step adds 8 rows, and a
-solver iteration costs about 0.35 us per row.  Fewer steps were measured and not taken:
-``[1, 2, 4, 9, 20]`` made the monotonic climb's closed-loop step about 20 % faster with the
-same final errors on the planned maneuvers, but under tight limits (thrust 0..50 N, rate
-0.8 rad/s, the test below) the thruster then sat on its angle stops 11 % of the time
-instead of 0.5 % (the near steps 3 and 4 matter; ``[1, 2, 3, 4, 6, 20]`` kept 0.5 %).
+``S_{k+N}`` is the TVLQR's cost-to-go, so without active constraints the first input is
+exactly the TVLQR's (tested to 1e-6).  One slack per soft component keeps the QP feasible.
 
-Condensing eliminates the states: ``e_j = Phi_j e + Gamma_j dU`` (``Phi`` the products of
-``A``, ``Gamma`` the stacked input responses, :func:`condense`), in Jacobi-scaled inputs
-``dU = D z`` (``D`` from the Hessian's mean diagonal per input: the joint torques act on a
-~0.01 kg m^2 thruster, so their natural unit is ~1e-2 N m and the unscaled Hessian spans
-seven decades).  The cost is ``1/2 z' H_k z + (G_k e)' z`` with ``H_k = D (Gamma' Qbar Gamma
-+ Rbar) D`` and ``G_k = D Gamma' Qbar Phi``.
+Innovation variables (default): with the unconstrained minimizer ``z* = M_k e`` and the
+reverse Cholesky factor ``H_k = L' L``, ``T_k = L^-1``, the inputs are ``z = M_k e + T_k w``:
+the Hessian is the identity, the linear term constant, the measured error moves only the
+bounds, and ``w = 0`` is the TVLQR's plan.  Everything independent of the measured state is
+precomputed per start knot; a control step is one ``difference``, one matrix-vector product
+and a warm-started proxsuite ``update`` + ``solve``.  ``variables="input"`` keeps the plain
+condensed form.
 
-Innovation variables (default, ``variables="innovation"``).  The unconstrained minimizer
-is ``z* = M_k e`` with ``M_k = -H_k^-1 G_k`` (the TVLQR's plan), and with the reverse
-Cholesky factor ``H_k = L' L`` (``L`` lower triangular), ``T_k = L^-1``, the substitution
-``z = M_k e + T_k w`` turns the cost into ``1/2 |w|^2`` plus a constant.  ``T_k`` is lower
-triangular, so the input at step ``j`` depends on ``w_0 .. w_j`` only: ``w`` plays the role
-of the Riccati form's whitened deviation from the feedback, ``W_j^(1/2) (du_j + K_j e_j)``
-with ``W_j = R + B' S_{j+1} B``, and ``w = 0`` is the TVLQR's plan for any ``e``.  The QP
-then has the identity Hessian (``w2`` on the
-slacks), a constant linear term (``w1`` on the slacks), and the measured error enters its
-bounds only; every row of ``C_k`` (input bounds ``T_k`` rows, soft rows ``Gc_k T_k``) is
-scaled to unit length.  Everything that does not depend on the measured state (``M_k``,
-``T_k``, ``C_k``, the bound offsets ``l0, u0`` and their error map ``W_k``) is computed for
-every start knot before the run.  A control step is one ``difference``, one matrix-vector
-product ``W_k e`` for the bounds, a proxsuite ``update`` (the new knot's ``C`` and the
-bounds; cheaper than a fresh ``init``, which recomputes the preconditioner) and a
-``solve`` warm-started from the previous solution and its multipliers; the applied input is
-``u_ff + D_0 (M_k e + T_k w)_0`` (three rows: ``T`` is triangular).  ``variables="input"``
-keeps ``z`` itself (the knot's ``H_k`` and ``G_k e`` change every step; the earlier
-formulation, for comparison).
+Two solver settings are needed for correctness: ``check_duality_gap`` (warm-started stale
+multipliers otherwise pass the residual tests at iteration 0) and a vanishing
+``eps_primal_inf`` (proxsuite's infeasibility heuristic flags these feasible QPs).  A QP
+that is not solved is replaced by the TVLQR's input for that step and counted in ``info``.
 
-Solver notes (proxsuite 0.8 dense, ``PrimalDualLDLT``; measured here, ``bench/bench_mpc.py``
-and the README): a warm-started solve costs about 50-60 us before its first iteration (data
-copy, equilibration with the kept preconditioner, factorization) and 20 us (60 rows) to
-40 us (120 rows) per inner iteration, so the step time is set by the iteration count.  On
-an earlier plan of the monotonic climb (11 s, whose combined-scenario closed loop rode the
-thruster's angle stop, 40 of 120 rows active) the solve needed a median 8 inner iterations
-in 5 outer (multiplier) updates although the active set changed by only 1-2 constraints a
-step: the innovation variables cut the median from 11 to 8 and the maximum from 57 to 42
-against ``"input"``, the step 1.5x; on the current plans the constraints are rarely active
-(median 0-1 iterations) and the step is 1.0-1.5x faster than with ``"input"``.  Under the
-tight limits of the tests (thrust 0..50 N, rate 0.8 rad/s) ``"input"`` needed fewer
-iterations (median 3 against 5, max 31 against 16) and was about 20 % faster at the median.
-Settings that did not help (each measured on recorded closed-loop QPs):
-``PrimalLDLT`` (2-3x slower per iteration), ``default_mu_in`` 1e-5..3e-2, ``rho``,
-the BCL/Martinez updates, the iterative-refinement count, proxsuite's per-knot
-preconditioner update (440 us), no preconditioner, row or cost rescaling, a looser
-``eps_abs`` or an ``eps_rel``, ``WARM_START_WITH_PREVIOUS_RESULT``, a diagonal Hessian type,
-and outer-iteration caps (they add fallbacks without bounding the inner iterations).  The
-dense box-constraint mode works when its multipliers are warm-started (proxsuite 0.8's
-``solve(x, y, z)`` only takes ``n_in`` multipliers, so the box part must be written into
-``qp.results.z`` in place; it then needed the same iterations as bound rows, 7 % faster in
-the ``"input"`` form), but the innovation form has no variable bounds.  Two settings are
-needed for correctness: ``check_duality_gap`` (with the previous solution as warm start, the
-primal and dual residuals alone passed at iteration 0 with stale multipliers on bounds that
-were no longer active: the first input was off by up to 0.1 of its range; tested), and a
-vanishing ``eps_primal_inf`` (the QP is feasible by construction, and proxsuite's one-step
-infeasibility heuristic flagged feasible QPs: the fallbacks seen earlier).  The worst case
-is bounded by ``max_iter``/``max_iter_in``; a QP that is not solved (any status but
-``PROXQP_SOLVED``) is replaced by the TVLQR's input for that step, and recorded in ``info``
-and ``stats``.
-
-Against OSQP (``bench/bench_mpc.py``, same QPs, same tolerance, warm-started, termination
-checked every iteration): the well-conditioned innovation QPs are easy for OSQP too (median
-1 iteration; its time is the refactorization after each knot's new ``C``), so the step is
-only 1.8-2.3x faster than OSQP (proxsuite's update + solve alone 2.8-3.3x; on the
-``"input"`` form's QPs OSQP needs a median 24-62 iterations and the step is 2.4-3.6x
-faster).  About 50 us of a step is Python around the solver (``difference``, bounds,
-bookkeeping) with the caches cold from the simulator (TVLQR's whole step: 14 us).  On the
-current plans the TVLQR plan meets every row on 53-99 % of the steps:
-``certify_unconstrained`` returns those without a solve (step median 30-80 us).
+Derivation, solver notes, the settings measured and dropped, and the comparison with OSQP:
+``docs/control.md``.
 """
 
 from __future__ import annotations

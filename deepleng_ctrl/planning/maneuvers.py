@@ -31,51 +31,9 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     far easier to track under model mismatch (see :func:`steep_elevation`); its tracking
     reference keeps 0.7 of the thruster angle limits.
 
-TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
--------------------------------------------------------------------------------------------
-Top level keys::
-
-    name = "my_maneuver"          # required
-    description = "..."           # optional
-    knots = 40                    # number of knots N (states x_0 .. x_{N-1})
-    h_min = 0.05                  # time-step bounds [s]
-    h_max = 0.5
-    scheme = "implicit_euler"     # or "trapezoidal"
-    duration_guess = 8.0          # optional [s], initial guess of N-1 steps
-    current = [0.0, 0.0, 0.0]     # optional constant world-frame water velocity [m/s]
-    target = [x, y, z]            # cost target position [m]; default goal.position
-    monotonic_climb = false       # optional: z non-decreasing from knot to knot
-    initial_guess = "interpolate" # optional: or "tail_first" (a tail-first climb)
-    angle_margin = 0.7            # optional: fraction of the thruster angle/rate limits a
-    thrust_margin = 0.75          #   reference planned for tracking may use (deepleng compare)
-
-``[start]`` (every key optional, defaults = level at the origin, at rest; SI units):
-``position`` (3) m, ``quaternion`` (4, x y z w, unit), ``thruster`` (2) psi, phi rad,
-``linear_velocity`` (3) m/s body axes, ``angular_velocity`` (3) rad/s body axes,
-``thruster_rates`` (2) rad/s, ``trim`` (bool, default true: initial acceleration zero).
-Instead of ``quaternion`` you may give *degrees* under explicitly named keys
-``heading_deg`` (about world +z, counter-clockwise, 0 = +x), ``elevation_deg``
-(nose-up positive) and ``roll_deg`` (about the body x axis); they are converted to a
-quaternion ``Rz(heading) Ry(-elevation) Rx(roll)`` at load time.
-
-``[goal]``: the same keys plus ``height`` (final z [m] with x and y free; not together with
-``position``); a key that is left out is *free* at the final knot.  ``trim``
-(default true) demands zero final acceleration, i.e. the maneuver ends in a steady motion.
-
-``[limits]`` (optional; each key left out keeps the vehicle's URDF limit): ``thrust``
-(min, max) N, ``angle_lower`` / ``angle_upper`` (2) rad, ``rate`` (2) rad/s, ``torque`` (2) N m.
-
-``[weights]`` (optional): ``position`` (1/m^2), ``input`` (3, per N^2 and (N m)^2),
-``input_rate`` (3, on the knot-to-knot change of u), ``duration`` (1/s^2),
-``thruster_rate`` (2, on psi_dot^2 and phi_dot^2, s^2/rad^2), ``thruster_angle`` (2, on psi^2 and
-phi^2, 1/rad^2, default 0), ``final_position`` (on |p_{N-1} - target|^2 at the last knot
-only, 1/m^2, default 0).
-
-``[box]`` (optional): ``lower`` and ``upper`` (3) m on the hull origin; use ``inf`` /
-``-inf`` for an open side.
-
-Unknown keys, missing required keys, wrong shapes, NaN and non-unit quaternions raise
-``ValueError`` naming the key.
+Maneuvers also load from TOML files (:func:`load_maneuver` with a ``.toml`` path; the format
+is in ``docs/planning.md`` and ``examples/maneuver_example.toml``).  Unknown keys, missing
+required keys, wrong shapes, NaN and non-unit quaternions raise ``ValueError`` naming the key.
 """
 
 from __future__ import annotations
@@ -549,7 +507,7 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     of thrust alone puts the pitch on its bound wherever a moment is needed: the largest
     lever per newton), so the trackers had no pitch authority left: the thruster sat on
     its 30 deg stop in 42-59 % of the fine steps of the combined-scenario runs, 7 of 50
-    ended within 0.5 m, and TVLQR from the ``offset`` start of ``tests/test_sim.py``
+    ended within 0.5 m, and TVLQR from the ``offset`` start of ``tests/sim/test_sim.py``
     ended 0.40 m off.  The duration weight has a threshold: 0.02 and above still give the
     fast climb (at 0.02, with a thruster-angle weight of 20: 13.5 s, QP tracker 12 %
     and TVLQR 54 % within 0.5 m), 0.01 a slow one.  With the current weights the pitch touches its planned bound at 2 of 40 knots, TVLQR from the

@@ -54,27 +54,9 @@ Scaling: positions by 5 m, thrust by the vehicle's thrust limit, the inverse-dyn
 residuals by the diagonal of the mass matrix (so they read as accelerations); IPOPT's own
 gradient-based scaling is kept on top.
 
-Solver settings and what they fix (measured on the three built-in maneuvers, 20-80 knots):
-
-* ``linear_solver = mumps``: SPRAL (also in casadi's wheel) needs ``OMP_NUM_THREADS=1``
-  on this 2-core machine (otherwise > 100x slower) and is still 3-10x slower than MUMPS.
-* ``mu_strategy = monotone``: the adaptive strategy drove mu to 1e-11 early and then
-  crawled (hundreds of iterations with a regularized Hessian).
-* ``tol = 1e-6`` (optimality) with ``constr_viol_tol = 1e-9``: the defects end at
-  1e-10 - 1e-14 while the optimality error does not have to be pushed to 1e-8 along the
-  flat valleys of bang-bang solutions.
-* The thruster's inertia is tiny (0.013 kg m^2), so the joint torques barely cost anything
-  at the default of ``W_u`` for f; the default torque weight (1e3) and thruster-rate weight
-  regularize the otherwise nearly free zig-zag of accelerations (trapezoidal) that kept
-  IPOPT from converging.
-* The initial guess keeps the interior thrust at >= 30 % of its limit: with f = 0 the
-  thruster angles have no effect, the constraint Jacobian loses rank and rest-to-rest
-  maneuvers never converged.
-* ``Maneuver.initial_guess = "tail_first"`` (the monotonic ``steep_elevation``): a
-  stern-first climb guess (:meth:`Planner._tail_first_guess`).  From the straight-up,
-  level-hull guess the multipliers of the monotonic-climb constraints blow up (dual
-  infeasibility ~1e10) and IPOPT hits the iteration limit in about half of the cases;
-  from the tail-first guess it converges in 17-47 iterations.
+IPOPT settings (MUMPS, monotone mu, ``tol = 1e-6`` with ``constr_viol_tol = 1e-9``), the
+torque and thruster-rate regularization, the initial guesses, and what each fixes:
+``docs/planning.md``.
 
 The NLP (casadi Functions and the nlpsol object) is built once per vehicle, knot count,
 scheme and constraint structure (:class:`Planner`); new maneuver numbers (start, goal,

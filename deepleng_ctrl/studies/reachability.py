@@ -61,30 +61,10 @@ first solution re-solved with twice the knots (finer input steps).  Neither dist
 nor noise beyond the constant current enters: a slowly varying (Ornstein-Uhlenbeck) current
 and state-estimate noise are reported as ignored.
 
-Diagnostics (to show *why* with numbers): the peak thrust used against the limit, the
-fraction of knots with the thrust, a thruster angle or an angle rate on its limit (within
-1 %), the reference's own peak thrust, and the open-loop final error (the reference's
-inputs replayed on the true plant).  Optionally (``thrust_search``) the smallest thrust
-limit at which the goal stays reachable, by bisection on a factor of the thrust limits
-(7 halvings, about 0.5 N at 70 N), and (``current_search``) the largest current speed in
-the realized direction at which it stays reachable (doubling, then 6 bisections).
-
-Closed-loop check (``closed_loop_dt``): a TVLQR that KNOWS the true model and current
-tracks the oracle's plan in :func:`deepleng_ctrl.sim.simulate` on the true plant
-(zero-order hold, thrust saturation, angle stops, rate clamps).  This turns "a transcribed
-plan exists" into "the simulator's plant gets there": the plan's inputs replayed open loop
-can drift (the trapezoidal plan is off the continuous dynamics by O(h^2), and pole
-balancing is unstable open loop); the closed loop does not.  (Tracking the ORIGINAL
-reference with true-model gains is no such test: its feedforward is still the nominal
-plant's input, and on ``steep_elevation_rest`` seed 43 it ended 1.30 m off against 0.82 m
-with nominal gains.)
-
-Which knowledge closes the gap (:func:`knowledge_ablation`): the same problem solved on a
-*partially* known plant (only the current, only the added-mass/damping mismatch, or
-neither), tracked by a TVLQR built on that same partial model, and flown on the true plant.
-The ``"none"`` level is a re-plan of the goal on the nominal plant in still water: it shows
-how much of a miss comes from the reference's own constraints (box, monotonic climb, the
-planning margins) rather than from what the controller does not know.
+Also reported: limit usage, the smallest thrust limit and the largest current that still
+reach (bisection), a closed-loop check (a TVLQR that knows the true model flies the plan in
+:func:`deepleng_ctrl.sim.simulate`), and :func:`knowledge_ablation` (which knowledge closes
+the gap).  Details and findings: ``docs/studies.md``.
 """
 
 from __future__ import annotations
@@ -111,15 +91,14 @@ __all__ = [
     "KNOWLEDGE",
     "REGULARIZATION",
     "RESULTS_FORMAT",
-    "add_arguments",
+    "ablation_text",
     "best_achievable",
     "format_table",
     "knowledge_ablation",
-    "main",
     "plant_for",
-    "register",
-    "run",
+    "recorded_scenario",
     "select_runs",
+    "summarize_reachability",
 ]
 
 DEFAULT_TOLERANCE = 0.5  # [m], the comparison's goal tolerance
@@ -712,3 +691,22 @@ def select_runs(results: dict, *, all_runs: bool = False, controllers=None, mane
         if all_runs or not r["success"]:
             ent["selected"] = True
     return [(k, v) for k, v in sorted(by_key.items()) if v["selected"]]
+
+
+def summarize_reachability(rows: list, tolerance: float) -> dict:
+    """Per maneuver: ``runs``, ``reachable``, ``unreachable``, ``closed_loop_within_tolerance``
+    (the true-model TVLQR ended within ``tolerance`` [m]) and, with an ablation,
+    ``within_tolerance_knowing_<level>``, from the rows of :func:`best_achievable`."""
+    summary: dict = {}
+    for r in rows:
+        s = summary.setdefault(r["maneuver"], {"runs": 0, "reachable": 0, "unreachable": 0,
+                                               "closed_loop_within_tolerance": 0})
+        s["runs"] += 1
+        s["reachable" if r["reachable"] else "unreachable"] += 1
+        cl = r.get("closed_loop")
+        if cl and cl["status"] == "ok" and cl["final_error_to_goal"] <= tolerance:
+            s["closed_loop_within_tolerance"] += 1
+        for lv, a in (r.get("ablation") or {}).items():
+            if lv in KNOWLEDGE:
+                s[f"within_tolerance_knowing_{lv}"] = s.get(f"within_tolerance_knowing_{lv}", 0) + a["within_tolerance"]
+    return summary

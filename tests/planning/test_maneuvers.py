@@ -23,7 +23,7 @@ from deepleng_ctrl.planning.maneuvers import (
 from deepleng_ctrl.rotations import elevation, quat_to_rpy, rpy_to_quat
 from deepleng_ctrl.trajectory import Trajectory
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "maneuver_example.toml"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "maneuver_example.toml"
 
 
 def _minimal(**extra) -> dict:
