@@ -137,6 +137,49 @@ def _fixed_pattern_csc(mat: np.ndarray, pattern: np.ndarray):
     return _sparse.csc_matrix((mat[rows, cols], (rows, cols)), shape=mat.shape)
 
 
+def _soft_steps(soft_steps, horizon: int) -> np.ndarray:
+    """The horizon steps (1..N) with soft angle and rate rows: ``"all"``, ``"thinned"``
+    (:func:`default_soft_steps`) or a list."""
+    if isinstance(soft_steps, str):
+        if soft_steps == "all":
+            soft_steps = np.arange(1, horizon + 1)
+        elif soft_steps == "thinned":
+            soft_steps = default_soft_steps(horizon)
+        else:
+            raise ValueError(f"soft_steps must be 'all', 'thinned' or a list of steps, got {soft_steps!r}")
+    soft_steps = np.unique(np.asarray(soft_steps, dtype=int))
+    if soft_steps.size == 0 or soft_steps[0] < 1 or soft_steps[-1] > horizon:
+        raise ValueError(f"soft_steps must be horizon steps in 1..{horizon}, got {soft_steps.tolist()}")
+    return soft_steps
+
+
+def _check_options(*, dt, horizon, backend, variables, warm_start, certify_unconstrained, max_iter, max_iter_in,
+                   eps_abs, slack_weight, slack_linear_weight) -> tuple[float, int]:
+    """Validate :class:`QPTracker`'s scalar options; returns ``(dt, horizon)`` as float, int."""
+    dt = float(dt)
+    if not (math.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+    if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be a positive integer number of steps, got {horizon!r}")
+    horizon = int(horizon)
+    if backend not in ("dense", "sparse"):
+        raise ValueError(f"backend must be 'dense' or 'sparse', got {backend!r}")
+    if variables not in ("innovation", "input"):
+        raise ValueError(f"variables must be 'innovation' or 'input', got {variables!r}")
+    if warm_start not in ("previous", "shifted"):
+        raise ValueError(f"warm_start must be 'previous' or 'shifted', got {warm_start!r}")
+    if certify_unconstrained and variables != "innovation":
+        raise ValueError("certify_unconstrained needs variables='innovation' (w = 0 is the unconstrained minimizer there)")
+    for name, val in (("max_iter", max_iter), ("max_iter_in", max_iter_in)):
+        if isinstance(val, bool) or int(val) != val or val < 1:
+            raise ValueError(f"{name} must be a positive integer, got {val!r}")
+    for name, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
+                      ("slack_linear_weight", slack_linear_weight)):
+        if not (math.isfinite(float(val)) and float(val) > 0.0):
+            raise ValueError(f"{name} must be a positive number, got {val!r}")
+    return dt, horizon
+
+
 class QPTracker:
     """Linear time-varying MPC around a reference trajectory, solved with proxsuite.
 
@@ -225,27 +268,10 @@ class QPTracker:
                  max_iter_in: int = 50, eps_abs: float = 1e-5, slack_weight: float = 1e6,
                  slack_linear_weight: float = 1e4, state_bounds: bool = True, soft_steps="thinned", lin=None,
                  variables: str = "innovation", warm_start: str = "previous", certify_unconstrained: bool = False):
-        dt = float(dt)
-        if not (math.isfinite(dt) and dt > 0.0):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
-        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer number of steps, got {horizon!r}")
-        horizon = int(horizon)
-        if backend not in ("dense", "sparse"):
-            raise ValueError(f"backend must be 'dense' or 'sparse', got {backend!r}")
-        if variables not in ("innovation", "input"):
-            raise ValueError(f"variables must be 'innovation' or 'input', got {variables!r}")
-        if warm_start not in ("previous", "shifted"):
-            raise ValueError(f"warm_start must be 'previous' or 'shifted', got {warm_start!r}")
-        if certify_unconstrained and variables != "innovation":
-            raise ValueError("certify_unconstrained needs variables='innovation' (w = 0 is the unconstrained minimizer there)")
-        for name, val in (("max_iter", max_iter), ("max_iter_in", max_iter_in)):
-            if isinstance(val, bool) or int(val) != val or val < 1:
-                raise ValueError(f"{name} must be a positive integer, got {val!r}")
-        for name, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
-                          ("slack_linear_weight", slack_linear_weight)):
-            if not (math.isfinite(float(val)) and float(val) > 0.0):
-                raise ValueError(f"{name} must be a positive number, got {val!r}")
+        dt, horizon = _check_options(dt=dt, horizon=horizon, backend=backend, variables=variables,
+                                     warm_start=warm_start, certify_unconstrained=certify_unconstrained,
+                                     max_iter=max_iter, max_iter_in=max_iter_in, eps_abs=eps_abs,
+                                     slack_weight=slack_weight, slack_linear_weight=slack_linear_weight)
         current = vehicle.check_current(current)
 
         if lin is None:
@@ -287,17 +313,7 @@ class QPTracker:
         n_u = vehicle.nu * horizon
         ns = _NS if self.state_bounds else 0
         self.n_u, self.n_s, self.n = n_u, ns, n_u + ns
-        if isinstance(soft_steps, str):
-            if soft_steps == "all":
-                soft_steps = np.arange(1, horizon + 1)
-            elif soft_steps == "thinned":
-                soft_steps = default_soft_steps(horizon)
-            else:
-                raise ValueError(f"soft_steps must be 'all', 'thinned' or a list of steps, got {soft_steps!r}")
-        soft_steps = np.unique(np.asarray(soft_steps, dtype=int))
-        if soft_steps.size == 0 or soft_steps[0] < 1 or soft_steps[-1] > horizon:
-            raise ValueError(f"soft_steps must be horizon steps in 1..{horizon}, got {soft_steps.tolist()}")
-        self.soft_steps = soft_steps
+        self.soft_steps = soft_steps = _soft_steps(soft_steps, horizon)
         self.n_soft = _NS * soft_steps.size if self.state_bounds else 0  # rows per side
         # rows: [input bounds (n_u) | slacks >= 0 (ns) | soft upper (n_soft) | soft lower (n_soft)]
         self.m = self.n + 2 * self.n_soft
@@ -316,19 +332,37 @@ class QPTracker:
     # ------------------------------------------------------------------ before the run
     def _precompute(self, tvlqr, w2: float) -> None:
         """Condensed matrices for every start knot (they depend on the reference only)."""
-        lin, N, nk = self.lin, self.horizon, self.nk
+        N, nk = self.horizon, self.nk
         nx, nu = self.vehicle.ndx, self.vehicle.nu
-        n_u, ns, n, n_soft, m = self.n_u, self.n_s, self.n, self.n_soft, self.m
         S = np.asarray(tvlqr.S, dtype=float)
         S_inf = np.asarray(tvlqr.S_inf, dtype=float)
         if S.ndim != 3 or S.shape[1:] != (nx, nx) or S_inf.shape != (nx, nx):
             raise ValueError(f"tvlqr.S must be (K+1, {nx}, {nx}) and S_inf ({nx}, {nx}); got {S.shape}, "
                              f"{S_inf.shape}")
-        lo_soft = np.concatenate([self.vehicle.limits.angle_lower, -self.vehicle.limits.rate])
-        hi_soft = np.concatenate([self.vehicle.limits.angle_upper, self.vehicle.limits.rate])
-        r_bar = np.kron(np.eye(N), self.R)
+        h_u_all, g_all, gc_all, p_all = self._condense_knots(S, S_inf)
+        # Jacobi scale per input component (du = D z): the joint torques act on tiny
+        # thruster inertias, so their natural unit is far below their limit and the
+        # unscaled Hessian spans ~7 decades
+        diag = np.einsum("kii->ki", h_u_all).reshape(nk, N, nu)
+        self._scale = 1.0 / np.sqrt(diag.mean(axis=(0, 1)))
+        d_all = np.tile(self._scale, N)
+        self._d_all = d_all
+        self.H = d_all[None, :, None] * h_u_all * d_all[None, None, :]
+        self.G = d_all[None, :, None] * g_all
+        C, W, l0, u0 = self._scaled_rows(gc_all, p_all)
+        self._h_slack = w2
+        if self._innovation:
+            self._to_innovation(C, W, l0, u0)
+        else:
+            self.T = self.M = None
+        self.C, self._W, self._l0, self._u0 = C, W, l0, u0
 
-        # pass 1: unscaled condensed Hessians, linear maps and soft-constraint rows
+    def _condense_knots(self, S: np.ndarray, S_inf: np.ndarray) -> tuple:
+        """Pass 1: per start knot, the unscaled condensed Hessian ``(nk, 3N, 3N)``, linear map
+        ``(nk, 3N, 16)``, and the soft rows' input and error maps (``Gc``, ``P``)."""
+        lin, N, nk = self.lin, self.horizon, self.nk
+        nx, n_u = self.vehicle.ndx, self.n_u
+        r_bar = np.kron(np.eye(N), self.R)
         h_u_all = np.empty((nk, n_u, n_u))
         g_all = np.empty((nk, n_u, nx))
         sj = self.soft_steps - 1  # block rows of the constrained predictions e_j
@@ -348,18 +382,18 @@ class QPTracker:
             g_all[k] = qg2.T @ phi.reshape(N * nx, nx)
             gc_all[k] = gamma[sj][:, _SOFT_TANGENT, :].reshape(n_sj, n_u)
             p_all[k] = phi[sj][:, _SOFT_TANGENT, :].reshape(n_sj, nx)
-        # Jacobi scale per input component (du = D z): the joint torques act on tiny
-        # thruster inertias, so their natural unit is far below their limit and the
-        # unscaled Hessian spans ~7 decades
-        diag = np.einsum("kii->ki", h_u_all).reshape(nk, N, nu)
-        self._scale = 1.0 / np.sqrt(diag.mean(axis=(0, 1)))
-        d_all = np.tile(self._scale, N)
-        self._d_all = d_all
+        return h_u_all, g_all, gc_all, p_all
 
-        # pass 2: the QP in the scaled input deviations z = du / D:
-        #   min 1/2 z'Hz + (G e)'z + QP slack terms,  l0 - W e <= C [z; s] <= u0 - W e
-        self.H = d_all[None, :, None] * h_u_all * d_all[None, None, :]
-        self.G = d_all[None, :, None] * g_all
+    def _scaled_rows(self, gc_all: np.ndarray, p_all: np.ndarray) -> tuple:
+        """Pass 2: the QP's rows in the scaled input deviations ``z = du / D`` and the slacks,
+        ``l0 - W e <= C [z; s] <= u0 - W e``, per start knot: ``C (nk, m, n)``, ``W (nk, m, 16)``,
+        ``l0, u0 (nk, m)``."""
+        lin, N, nk = self.lin, self.horizon, self.nk
+        nx, n_u, ns, n, n_soft, m = self.vehicle.ndx, self.n_u, self.n_s, self.n, self.n_soft, self.m
+        d_all = self._d_all
+        sj = self.soft_steps - 1
+        lo_soft = np.concatenate([self.vehicle.limits.angle_lower, -self.vehicle.limits.rate])
+        hi_soft = np.concatenate([self.vehicle.limits.angle_upper, self.vehicle.limits.rate])
         C = np.zeros((nk, m, n))
         C[:, :n, :] = np.eye(n)
         W = np.zeros((nk, m, nx))  # the error's effect on the rows' bounds
@@ -384,29 +418,28 @@ class QPTracker:
             x_ref = lin.x[1 + sj[None, :] + np.arange(nk)[:, None]][..., _SOFT_STATE].reshape(nk, -1)
             u0[:, up] = np.tile(hi_soft, sj.size)[None, :] - x_ref
             l0[:, lo] = np.tile(lo_soft, sj.size)[None, :] - x_ref
-        self._h_slack = w2
+        return C, W, l0, u0
 
-        if self._innovation:
-            # z = M e + T w: M e is the unconstrained minimizer (TVLQR's plan), T whitens H
-            T = _reverse_cholesky_inverse(self.H)
-            M = np.empty_like(self.G)
-            for k in range(nk):  # 2-D products (BLAS); batched matmul on strided views is slow
-                M[k] = -(T[k] @ (T[k].T @ self.G[k]))
-                c_z = np.ascontiguousarray(C[k, :, :n_u])
-                W[k] += c_z @ M[k]
-                C[k, :, :n_u] = c_z @ T[k]
-            # unit rows (the input-bound rows of T span the inputs' scales; slack rows are unit)
-            norm = np.linalg.norm(C, axis=2)
-            C /= norm[:, :, None]
-            W /= norm[:, :, None]
-            l0 /= norm
-            u0 /= norm
-            self.T, self.M = T, M
-            self._first = np.ascontiguousarray(self._d_all[None, :3, None] * T[:, :3, :3])  # du_0 from w_0
-            self._first_e = np.ascontiguousarray(self._d_all[None, :3, None] * M[:, :3, :])  # du_0 from e
-        else:
-            self.T = self.M = None
-        self.C, self._W, self._l0, self._u0 = C, W, l0, u0
+    def _to_innovation(self, C: np.ndarray, W: np.ndarray, l0: np.ndarray, u0: np.ndarray) -> None:
+        """Rewrite the rows (in place) for ``z = M e + T w``: ``M e`` is the unconstrained
+        minimizer (TVLQR's plan), ``T`` whitens ``H``; rows scaled to unit length."""
+        nk, n_u = self.nk, self.n_u
+        T = _reverse_cholesky_inverse(self.H)
+        M = np.empty_like(self.G)
+        for k in range(nk):  # 2-D products (BLAS); batched matmul on strided views is slow
+            M[k] = -(T[k] @ (T[k].T @ self.G[k]))
+            c_z = np.ascontiguousarray(C[k, :, :n_u])
+            W[k] += c_z @ M[k]
+            C[k, :, :n_u] = c_z @ T[k]
+        # unit rows (the input-bound rows of T span the inputs' scales; slack rows are unit)
+        norm = np.linalg.norm(C, axis=2)
+        C /= norm[:, :, None]
+        W /= norm[:, :, None]
+        l0 /= norm
+        u0 /= norm
+        self.T, self.M = T, M
+        self._first = np.ascontiguousarray(self._d_all[None, :3, None] * T[:, :3, :3])  # du_0 from w_0
+        self._first_e = np.ascontiguousarray(self._d_all[None, :3, None] * M[:, :3, :])  # du_0 from e
 
     def _qp_hessian(self, k: int) -> np.ndarray:
         """The QP's Hessian at start knot ``k`` in its own variables."""
@@ -552,8 +585,42 @@ class QPTracker:
         self._u = self._u0[k] - w
         if self.certify_unconstrained and np.all(self._l <= 0.0) and np.all(self._u >= 0.0):
             return self._certified(t_start, c_start, k, e)
-        qp = self.qp
         t_qp = time.perf_counter()
+        shifted = self._update_qp(k, e)
+        self._warm_solve(shifted)
+        solve_time = time.perf_counter() - t_qp
+
+        res = self.qp.results
+        info = res.info
+        status = info.status
+        ok = status == proxqp.PROXQP_SOLVED
+        iters = int(info.iter)
+        st = self.stats
+        st["calls"] += 1
+        st["iterations"] += iters
+        st["max_iterations"] = max(st["max_iterations"], iters)
+        if ok:
+            u, u_qp, slack = self._accept(k, e, res)
+        else:
+            st["fallbacks"] += 1
+            u_qp = None
+            u = np.minimum(np.maximum(np.asarray(self.tvlqr(t, x), dtype=float), self._u_lo), self._u_hi)
+            self._have_prev = False  # a failed iterate is no warm start
+            slack = np.full(_NS, np.nan)
+        self.info = {
+            "k": k, "status": _STATUS_NAMES.get(status, str(status)), "iterations": iters,
+            "solve_time": solve_time, "fallback": not ok, "pri_res": float(info.pri_res),
+            "dua_res": float(info.dua_res), "slack": slack, "u_qp": u_qp,
+            "certified": False,
+            "step_time": time.perf_counter() - t_start, "step_cpu_time": time.thread_time() - c_start,
+        }
+        return u
+
+    def _update_qp(self, k: int, e: np.ndarray) -> bool:
+        """Hand start knot ``k``'s data and the error's bounds (and, in the ``"input"`` form,
+        its linear term) to proxsuite; the matrices only on a knot change.  Returns whether
+        the knot moved on by exactly one (the ``"shifted"`` warm start applies)."""
+        qp = self.qp
         new_knot = k != self._qp_k
         if self._innovation:
             if new_knot:
@@ -574,49 +641,32 @@ class QPTracker:
                 qp.update(g=self._g, l=self._l, u=self._u)
         shifted = new_knot and k == self._qp_k + 1
         self._qp_k = k
+        return shifted
+
+    def _warm_solve(self, shifted: bool) -> None:
+        """Solve, warm-started from the previous solution (shifted one step if asked)."""
         if self._have_prev:
             if shifted and self.warm_start == "shifted":
-                qp.solve(self._x_prev[self._shift_x], None, self._z_prev[self._shift_z])
+                self.qp.solve(self._x_prev[self._shift_x], None, self._z_prev[self._shift_z])
             else:
-                qp.solve(self._x_prev, None, self._z_prev)
+                self.qp.solve(self._x_prev, None, self._z_prev)
         else:
-            qp.solve(None, None, None)
-        solve_time = time.perf_counter() - t_qp
+            self.qp.solve(None, None, None)
 
-        res = qp.results
-        info = res.info
-        status = info.status
-        ok = status == proxqp.PROXQP_SOLVED
-        iters = int(info.iter)
-        st = self.stats
-        st["calls"] += 1
-        st["iterations"] += iters
-        st["max_iterations"] = max(st["max_iterations"], iters)
-        if ok:
-            sol = res.x
-            if self._innovation:
-                u_qp = lin.u[k] + self._first_e[k] @ e + self._first[k] @ sol[:3]
-            else:
-                u_qp = lin.u[k] + self._d_all[:3] * sol[:3]
-            u = np.minimum(np.maximum(u_qp, self._u_lo), self._u_hi)  # removes tolerance-size excursions
-            self._x_prev = sol.copy()
-            self._z_prev = res.z.copy()
-            self._have_prev = True
-            slack = sol[self.n_u:].copy() if self.n_s else np.zeros(_NS)
+    def _accept(self, k: int, e: np.ndarray, res) -> tuple:
+        """The applied input of a solved QP (clipped), the QP's input and the slacks; keeps
+        the solution and its multipliers as the next warm start."""
+        sol = res.x
+        if self._innovation:
+            u_qp = self.lin.u[k] + self._first_e[k] @ e + self._first[k] @ sol[:3]
         else:
-            st["fallbacks"] += 1
-            u_qp = None
-            u = np.minimum(np.maximum(np.asarray(self.tvlqr(t, x), dtype=float), self._u_lo), self._u_hi)
-            self._have_prev = False  # a failed iterate is no warm start
-            slack = np.full(_NS, np.nan)
-        self.info = {
-            "k": k, "status": _STATUS_NAMES.get(status, str(status)), "iterations": iters,
-            "solve_time": solve_time, "fallback": not ok, "pri_res": float(info.pri_res),
-            "dua_res": float(info.dua_res), "slack": slack, "u_qp": u_qp,
-            "certified": False,
-            "step_time": time.perf_counter() - t_start, "step_cpu_time": time.thread_time() - c_start,
-        }
-        return u
+            u_qp = self.lin.u[k] + self._d_all[:3] * sol[:3]
+        u = np.minimum(np.maximum(u_qp, self._u_lo), self._u_hi)  # removes tolerance-size excursions
+        self._x_prev = sol.copy()
+        self._z_prev = res.z.copy()
+        self._have_prev = True
+        slack = sol[self.n_u:].copy() if self.n_s else np.zeros(_NS)
+        return u, u_qp, slack
 
     def _certified(self, t_start: float, c_start: float, k: int, e: np.ndarray) -> np.ndarray:
         """The step's QP solved in closed form: its unconstrained minimizer is feasible."""

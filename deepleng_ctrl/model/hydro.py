@@ -322,4 +322,3 @@ def hydro_force_derivatives(params: HydroParams, quat, nu, current=None):
     dh_dtheta += (ma3 @ s_w - jac[:, :3]) @ s_c
     jac[:, 3:] -= ma3 @ s_c
     return dh_dtheta, jac
-from ..sim import rk4_step

@@ -78,7 +78,6 @@ wall_time           [s] of the whole comparison (CLI only)
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -86,8 +85,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write_json, atomic_write_text
-from ..sim import DEFAULT_STEP, SCENARIOS, Scenario, get_scenario, simulate
+from ..sim import DEFAULT_STEP, Scenario, get_scenario, simulate
 from ..trajectory import Trajectory
 
 __all__ = [

@@ -69,18 +69,13 @@ the gap).  Details and findings: ``docs/studies.md``.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import time
 from numbers import Integral, Real
-from pathlib import Path
 
 import numpy as np
 
 from .compare import reference_plant_limits, vehicle_with_limits
-from ..io import atomic_write_json
 from ..planning.maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
 from ..sim import SCENARIOS, Scenario, get_scenario
 from ..trajectory import Trajectory
