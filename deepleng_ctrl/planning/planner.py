@@ -442,24 +442,8 @@ class Planner:
             raise ValueError(f"maneuver {man.name!r} does not have this planner's constraint structure {st}")
         vehicle = self.vehicle
         limits = man.limits.resolve(vehicle.limits)
-        u_start = u_end = None
-        if man.start_trim:
-            u_start, resid = trim_input(vehicle, man.x0, man.current)
-            if resid > 1e-7:
-                raise ValueError(f"maneuver {man.name!r}: the start state is not a trim (residual acceleration "
-                                 f"{resid:.3g}); give a trim start or set start trim = false")
-            _check_input(u_start, limits, f"maneuver {man.name!r}: the start trim input")
+        u_start, u_end = _trim_inputs(vehicle, man, limits)
         goal = man.goal
-        if goal.trim and goal.tangent_mask()[3:].all():
-            xf = np.zeros(_NX)
-            xf[0:3] = goal.position if goal.position is not None else 0.0
-            xf[3:7], xf[7:9], xf[9:12] = goal.quaternion, goal.thruster, goal.linear_velocity
-            xf[12:15], xf[15:17] = goal.angular_velocity, goal.thruster_rates
-            u_end, resid = trim_input(vehicle, xf, man.current)
-            if resid > 1e-7:
-                raise ValueError(f"maneuver {man.name!r}: the goal state is not a trim (residual acceleration "
-                                 f"{resid:.3g}); free part of the goal or set goal trim = false")
-            _check_input(u_end, limits, f"maneuver {man.name!r}: the goal trim input")
         lbx, ubx, lbg, ubg = self._bounds(man, limits, u_start, u_end)
         if warm_start is not None:
             if not isinstance(warm_start, Trajectory):
@@ -479,10 +463,7 @@ class Planner:
         stats = self._solver.stats()
         w_opt = np.asarray(sol["x"]).ravel()
         g_opt = np.asarray(sol["g"]).ravel()
-        viol = float(max(np.max(np.maximum(lbg - g_opt, 0.0), initial=0.0),
-                         np.max(np.maximum(g_opt - ubg, 0.0), initial=0.0),
-                         np.max(np.maximum(lbx - w_opt, 0.0), initial=0.0),
-                         np.max(np.maximum(w_opt - ubx, 0.0), initial=0.0)))
+        viol = _violation(w_opt, g_opt, lbx, ubx, lbg, ubg)
         status = str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
         success = bool(stats.get("success", False))
@@ -533,6 +514,37 @@ class Planner:
             report["quat_norm_error_raw"] = quat_err
             traj.metadata["validation"] = report
         return traj
+
+
+def _trim_inputs(vehicle, man, limits) -> tuple:
+    """The trim inputs (3,) that a trimmed start and a fully fixed trimmed goal impose (None
+    where the maneuver leaves them free); ValueError if such a state is not a trim or its
+    trim input lies outside the limits."""
+    u_start = u_end = None
+    if man.start_trim:
+        u_start, resid = trim_input(vehicle, man.x0, man.current)
+        if resid > 1e-7:
+            raise ValueError(f"maneuver {man.name!r}: the start state is not a trim (residual acceleration "
+                             f"{resid:.3g}); give a trim start or set start trim = false")
+        _check_input(u_start, limits, f"maneuver {man.name!r}: the start trim input")
+    goal = man.goal
+    if goal.trim and goal.tangent_mask()[3:].all():
+        xf = np.zeros(_NX)
+        xf[0:3] = goal.position if goal.position is not None else 0.0
+        xf[3:7], xf[7:9], xf[9:12] = goal.quaternion, goal.thruster, goal.linear_velocity
+        xf[12:15], xf[15:17] = goal.angular_velocity, goal.thruster_rates
+        u_end, resid = trim_input(vehicle, xf, man.current)
+        if resid > 1e-7:
+            raise ValueError(f"maneuver {man.name!r}: the goal state is not a trim (residual acceleration "
+                             f"{resid:.3g}); free part of the goal or set goal trim = false")
+        _check_input(u_end, limits, f"maneuver {man.name!r}: the goal trim input")
+    return u_start, u_end
+
+
+def _violation(w, g, lbx, ubx, lbg, ubg) -> float:
+    """The largest violation of the NLP's bounds at ``w`` with constraint values ``g`` (scaled units)."""
+    return float(max(np.max(np.maximum(lbg - g, 0.0), initial=0.0), np.max(np.maximum(g - ubg, 0.0), initial=0.0),
+                     np.max(np.maximum(lbx - w, 0.0), initial=0.0), np.max(np.maximum(w - ubx, 0.0), initial=0.0)))
 
 
 def _check_input(u, limits, what: str) -> None:
