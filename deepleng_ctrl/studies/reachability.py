@@ -358,27 +358,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     oracle = _Oracle(plant, x0, goal, duration, scheme, current, limits, regularization, max_iter)
     oracle.planner(n)  # build first: build_time apart from the solve times
     h = duration / (n - 1)
-
-    attempts, best = [], None
-
-    def attempt(label, guess, nn):
-        nonlocal best
-        r = oracle.solve(guess, nn)
-        attempts.append({"start": label, "knots": nn, "status": r["status"], "success": r["success"],
-                         "iterations": r["iterations"], "final_error": r["final_error"],
-                         "solve_time": r["solve_time"], "constraint_violation": r["constraint_violation"]})
-        # a point IPOPT did not accept counts only if it is (nearly) feasible
-        feasible = r["success"] or r["constraint_violation"] <= 1e-6
-        if feasible and (best is None or r["final_error"] < best["final_error"]):
-            best = r
-        return r
-
-    attempt("reference", _guess(reference), n)
-    if refine and (best is None or best["final_error"] > tolerance):
-        attempt("reference shifted by -current * t", _guess(reference, shift=-current), n)
-        n2 = 2 * n - 1
-        src = best["trajectory"] if best is not None else reference
-        attempt(f"best solution on {n2} knots", _guess(src), n2)
+    attempts, best = _soft_solves(oracle, reference, current, n, tolerance, refine)
 
     out = {
         "maneuver": reference.metadata.get("maneuver"), "scenario": env["scenario"].name, "seed": int(seed),
@@ -390,12 +370,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
         "ignored": env["ignored"], "attempts": attempts, "build_time": oracle.build_time,
     }
     ref_usage = _limit_usage(reference, limits)
-    open_loop = None
-    if replay_dt is not None:
-        from ..planning.planner import validate
-
-        rep = validate(plant, reference, limits, scheme=scheme, current=current, replay_dt=replay_dt)
-        open_loop = rep.get("replay_final_position_error")
+    open_loop = _open_loop_error(plant, reference, limits, scheme, current, replay_dt)
     if best is None:
         out.update({"reachable": False, "min_error": None, "status": attempts[-1]["status"],
                     "iterations": attempts[-1]["iterations"], "solve_time": attempts[-1]["solve_time"],
@@ -413,16 +388,64 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                 "status": best["status"], "iterations": best["iterations"], "solve_time": best["solve_time"],
                 "best_knots": traj.n, "diagnostics": diag,
                 "validation": _validation(plant, traj, limits, current, goal, replay_dt), "trajectory": traj})
-    out["hard_goal"] = _hard_goal(oracle, traj, replay_dt) if hard_goal else None
+    out.update(_checks_of_best(oracle, env, plant, traj, goal, current, tolerance, replay_dt=replay_dt,
+                               hard_goal=hard_goal, closed_loop_dt=closed_loop_dt, thrust_search=thrust_search,
+                               current_search=current_search, reachable=out["reachable"]))
+    return out
+
+
+def _soft_solves(oracle: _Oracle, reference: Trajectory, current: np.ndarray, n: int, tolerance: float,
+                 refine: bool) -> tuple[list, dict | None]:
+    """The soft-goal solves from the starts of the module docstring: the reference, and if it
+    misses (``refine``) the current-shifted reference and the best plan on ``2n - 1`` knots.
+    Returns the attempts' records and the best (nearly) feasible solve (None if none was)."""
+    attempts, best = [], None
+
+    def attempt(label, guess, nn):
+        nonlocal best
+        r = oracle.solve(guess, nn)
+        attempts.append({"start": label, "knots": nn, "status": r["status"], "success": r["success"],
+                         "iterations": r["iterations"], "final_error": r["final_error"],
+                         "solve_time": r["solve_time"], "constraint_violation": r["constraint_violation"]})
+        # a point IPOPT did not accept counts only if it is (nearly) feasible
+        feasible = r["success"] or r["constraint_violation"] <= 1e-6
+        if feasible and (best is None or r["final_error"] < best["final_error"]):
+            best = r
+
+    attempt("reference", _guess(reference), n)
+    if refine and (best is None or best["final_error"] > tolerance):
+        attempt("reference shifted by -current * t", _guess(reference, shift=-current), n)
+        n2 = 2 * n - 1
+        src = best["trajectory"] if best is not None else reference
+        attempt(f"best solution on {n2} knots", _guess(src), n2)
+    return attempts, best
+
+
+def _open_loop_error(plant, reference: Trajectory, limits, scheme: str, current, replay_dt) -> float | None:
+    """Final position error [m] of the reference's inputs replayed open loop on the true plant."""
+    if replay_dt is None:
+        return None
+    from ..planning.planner import validate
+
+    rep = validate(plant, reference, limits, scheme=scheme, current=current, replay_dt=replay_dt)
+    return rep.get("replay_final_position_error")
+
+
+def _checks_of_best(oracle: _Oracle, env: dict, plant, traj: Trajectory, goal, current, tolerance: float, *,
+                    replay_dt, hard_goal: bool, closed_loop_dt, thrust_search: bool, current_search: bool,
+                    reachable: bool) -> dict:
+    """The optional checks of the best plan: ``hard_goal``, ``closed_loop`` and ``verified``,
+    ``thrust_needed``, ``current_tolerated`` (None where skipped)."""
+    out = {"hard_goal": _hard_goal(oracle, traj, replay_dt) if hard_goal else None}
     out["closed_loop"] = out["verified"] = None
     if closed_loop_dt is not None:
         cl = out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt)
         out["verified"] = bool(cl["status"] == "ok" and cl["final_error_to_goal"] <= tolerance)
     out["thrust_needed"] = None
-    if thrust_search and out["reachable"]:
+    if thrust_search and reachable:
         out["thrust_needed"] = _thrust_needed(oracle, traj, tolerance)
     out["current_tolerated"] = None
-    if current_search and out["reachable"] and np.linalg.norm(current) > 0.0:
+    if current_search and reachable and np.linalg.norm(current) > 0.0:
         out["current_tolerated"] = _current_tolerated(oracle, traj, tolerance)
     return out
 
