@@ -40,16 +40,9 @@ symmetrized at every step.  The Joseph form is a sum of positive semi-definite t
 cannot fail the way the seed paper's continuous Riccati ODE with the infinite-horizon
 terminal cost did (Discussion).
 
-Final-trim DARE.  A trim at rest (``f = 0``) is not stabilizable: with no thrust the
-linearized thruster cannot push sideways or up, so the hull's lateral and vertical
-positions are uncontrollable integrators (discrete eigenvalue 1).  ``solve_discrete_are``
-then returns a non-stabilizing, huge ``S`` (about 1e13 with Bryson weights) or fails.  This
-module detects it (closed-loop spectral radius ``>= 1`` or a bad residual) and falls back to
-the *discounted* DARE (``A, B`` scaled by ``sqrt(gamma)``, ``gamma`` = 0.999, 0.99, 0.95, 0.9:
-the infinite-horizon cost ``sum gamma^k (e^T Q e + du^T R du)``), which has a finite
-solution because the marginal modes scaled by ``sqrt(gamma)`` lie inside the unit circle.
-What happened is recorded in ``TVLQR.terminal`` (status, gamma, spectral radius, max|S|):
-the paper's failure is reported with numbers, never hidden.
+A trim at rest is not stabilizable (no thrust, no lateral authority): where the final DARE
+has no stabilizing solution this is detected and a discounted DARE is used, recorded in
+``TVLQR.terminal`` (``docs/control.md``).
 
 Controller protocol (shared by every controller the simulator runs): ``u = ctrl(t, x)``,
 ``ctrl.reset()``, ``ctrl.dt`` (control period [s]), ``ctrl.info`` (dict of the last call),

@@ -37,22 +37,8 @@ flyer):
   SE(3) this is the trapezoidal rule in the Lie algebra, whose error against the Magnus
   expansion is O(h^3) per step.
 
-Why integration on the manifold instead of the paper's norm band ``0.999 <= |q| <= 1.001``:
-``q_{k+1} = q_k * exp(h w / 2)`` preserves the quaternion norm exactly, so with a unit
-``q_0`` every knot's quaternion is unit up to the solver's constraint tolerance, with no
-extra constraints and no band for the solver to exploit.  The goal orientation is imposed
-through the 3 vector components of ``conj(q_goal) * q_{N-1}`` (4 component equations would
-be rank deficient on the unit sphere).
-
-Start and end trims: if the end's attitude, thruster angles and velocities are all fixed,
-"trim" fixes the input to the trim input computed from the numeric vehicle (the 8
-equations ``a = 0`` in 3 unknowns would otherwise be redundant); if some of them are free,
-"trim" fixes ``a = 0`` and leaves the free parts to the solver (e.g. pole balancing ends in
-whatever steady nose-up climb is cheapest).
-
-Scaling: positions by 5 m, thrust by the vehicle's thrust limit, the inverse-dynamics
-residuals by the diagonal of the mass matrix (so they read as accelerations); IPOPT's own
-gradient-based scaling is kept on top.
+Integration on the manifold keeps every quaternion unit without the paper's norm band; the
+start and end trims and the scaling are explained in ``docs/planning.md``.
 
 IPOPT settings (MUMPS, monotone mu, ``tol = 1e-6`` with ``constr_viol_tol = 1e-9``), the
 torque and thruster-rate regularization, the initial guesses, and what each fixes:

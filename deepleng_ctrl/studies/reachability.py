@@ -44,22 +44,8 @@ and fixed time step, warm-started from the best soft plan; IPOPT's status is rep
 (``Solve_Succeeded`` proves reachability; ``Infeasible_Problem_Detected`` is IPOPT's local
 certificate that it is not).
 
-Honesty about what the numbers mean
------------------------------------
-IPOPT finds a *local* optimum.  "reachable" (``min_error <= tolerance``) is constructive:
-a plan exists, it is checked with the numeric model (:func:`deepleng_ctrl.planning.planner.validate`:
-dynamics defects, bounds, and an open-loop RK4 replay of the planned inputs on the true
-plant), and the closed-loop check below flies it on the simulator's plant.  "unreachable"
-means the best plan found from the starts tried, with perfect knowledge of the plant,
-misses; a better local optimum may exist.  A solve that stops at the iteration cap still
-counts if its point is feasible (constraint violation <= 1e-6): its error is then only an
-upper bound of what that start leads to, and the status says so.  The starts tried are
-recorded: the reference itself (resampled at the knots, accelerations from the true plant),
-and, if that misses, the reference's path shifted against the current's drift (the
-vehicle has to fly ``-v_c t`` relative to the water to stay on the reference) and the
-first solution re-solved with twice the knots (finer input steps).  Neither disturbance
-nor noise beyond the constant current enters: a slowly varying (Ornstein-Uhlenbeck) current
-and state-estimate noise are reported as ignored.
+IPOPT finds a *local* optimum: "reachable" is constructive (a validated plan), "unreachable"
+means only that the best plan found from the starts tried misses (``docs/studies.md``).
 
 Also reported: limit usage, the smallest thrust limit and the largest current that still
 reach (bisection), a closed-loop check (a TVLQR that knows the true model flies the plan in
