@@ -194,3 +194,57 @@ def test_cb_offset_on_the_armature_path(tmp_path):
     a_mat, b_mat = v.linearize(x, u, None)
     a_fd, b_fd = fd_jacobians(v, x, u, None)
     assert_close(a_mat, a_fd, rtol=0.0, atol=_scale_tol(a_fd), what="A (CB offset)")
+
+
+# ---------------------------------------------------------------- parameters and current
+from deepleng_ctrl.model.parameters import ParametricDynamics, modified_kwargs  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def parametric(vehicle):
+    return ParametricDynamics(vehicle)
+
+
+def _random_theta(rng):
+    return np.array([rng.uniform(-0.5, 0.4), rng.uniform(-0.5, 0.4), rng.uniform(-0.005, 0.005)])
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_parametric_dynamics_is_the_modified_vehicle(vehicle, parametric, seed):
+    """Two implementations: scaled terms on one model vs. Vehicle.modified (a rebuilt model)."""
+    rng = np.random.default_rng(200 + seed)
+    x, u = random_state(vehicle, rng), random_input(vehicle, rng)
+    current, theta = rng.normal(scale=0.2, size=3), _random_theta(rng)
+    plant = vehicle.modified(**modified_kwargs(theta))
+    assert_close(parametric.dynamics(x, u, current, theta), plant.dynamics(x, u, current), rtol=1e-10,
+                 atol=1e-10, what="dynamics(theta)")
+    assert_close(parametric.dynamics(x, u, current, np.zeros(3)), vehicle.dynamics(x, u, current), rtol=1e-10,
+                 atol=1e-10, what="dynamics(0)")
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_parametric_derivatives_match_central_differences(vehicle, parametric, seed):
+    rng = np.random.default_rng(300 + seed)
+    x, u = random_state(vehicle, rng), random_input(vehicle, rng)
+    current, theta = rng.normal(scale=0.2, size=3), _random_theta(rng)
+    f, a_mat, b_mat, g_c, g_p = parametric.linearize(x, u, current, theta)
+    dyn = parametric.dynamics
+    assert_close(f, dyn(x, u, current, theta), rtol=1e-12, atol=1e-12, what="f")
+    checks = {
+        "A": (a_mat, central(lambda e: dyn(vehicle.integrate(x, e), u, current, theta), 16, 1e-4)),
+        "B": (b_mat, central(lambda e: dyn(x, u + e, current, theta), 3, 1e-4)),
+        "G_c (current)": (g_c, central(lambda e: dyn(x, u, current + e, theta), 3, 1e-4)),
+        "G_p (parameters)": (g_p, central(lambda e: dyn(x, u, current, theta + e), 3, 1e-4)),
+    }
+    for what, (exact, fd) in checks.items():
+        assert_close(exact, fd, rtol=0.0, atol=_scale_tol(fd), what=what)
+    # at theta = 0 the state Jacobians are the Vehicle's
+    _, a0, b0, _, _ = parametric.linearize(x, u, current, np.zeros(3), error=True)
+    a_ref, b_ref = vehicle.linearize_error(x, u, current)
+    assert_close(a0, a_ref, rtol=1e-9, atol=1e-9, what="A_err(theta = 0)")
+    assert_close(b0, b_ref, rtol=1e-9, atol=1e-9, what="B(theta = 0)")
+
+
+def test_parametric_dynamics_rejects_general_added_mass(general_vehicle):
+    with pytest.raises(ValueError, match="diagonal added-mass"):
+        ParametricDynamics(general_vehicle)

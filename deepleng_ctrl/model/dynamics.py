@@ -38,7 +38,7 @@ from .hydro import hydro_force_derivatives, hydro_force_terms
 from ..rotations import skew
 
 __all__ = ["prepare", "mass_matrix", "acceleration", "linearize", "acceleration_general",
-           "linearize_general", "se3_ad"]
+           "linearize_general", "se3_ad", "enforce_joint_limits"]
 
 
 def prepare(vehicle) -> None:
@@ -161,6 +161,28 @@ def linearize_general(vehicle, x, u, current=None):
     b_mat = np.zeros((2 * nv, 3))
     b_mat[nv:] = -sol[:, 2 * nv:]
     return a_mat, b_mat
+
+
+def enforce_joint_limits(q: np.ndarray, v: np.ndarray, a_lo, a_hi, rate) -> tuple[bool, bool]:
+    """The thruster's inelastic angle stops and rate clamps, in place on ``q`` (9,) and ``v``
+    (8,): an angle beyond a stop is set onto it and a rate pushing further out is zeroed;
+    rates are clamped to ``|rate|``.  Returns (an angle was on a stop, a rate was clamped)."""
+    hit = clamped = False
+    for j in (0, 1):
+        ang, w = q[7 + j], v[6 + j]
+        if ang > a_hi[j]:
+            q[7 + j], hit = a_hi[j], True
+            if w > 0.0:
+                v[6 + j] = w = 0.0
+        elif ang < a_lo[j]:
+            q[7 + j], hit = a_lo[j], True
+            if w < 0.0:
+                v[6 + j] = w = 0.0
+        if w > rate[j]:
+            v[6 + j], clamped = rate[j], True
+        elif w < -rate[j]:
+            v[6 + j], clamped = -rate[j], True
+    return hit, clamped
 
 
 def se3_ad(nu: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 
-__all__ = ["HydroParams", "hydro_force", "hydro_force_terms", "hydro_force_derivatives", "rotate_to_body", "smooth_abs"]
+__all__ = ["HydroParams", "buoyancy_derivative", "buoyancy_terms", "hydro_force", "hydro_force_terms", "hydro_force_derivatives", "rotate_to_body", "smooth_abs"]
 
 
 def _as_matrix6(value, name: str, *, require_psd: bool) -> np.ndarray:
@@ -239,6 +239,36 @@ def hydro_force_terms(params: HydroParams, quat, nu, current=None) -> tuple:
     )
 
 
+def buoyancy_terms(params: HydroParams, quat) -> np.ndarray:
+    """The hydrostatic part ``h_B = -(f_B, r_B x f_B)`` (6,) of :func:`hydro_force`, with
+    ``f_B = B R^T e_z`` (buoyancy along world +z, in hull axes)."""
+    quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
+    bx, by, bz = _body_up(quat)
+    bb = params._buoyancy
+    fx, fy, fz = bb * bx, bb * by, bb * bz
+    rx, ry, rz = params._r_b
+    return np.array((-fx, -fy, -fz, -(ry * fz - rz * fy), -(rz * fx - rx * fz), -(rx * fy - ry * fx)))
+
+
+def buoyancy_derivative(params: HydroParams, quat) -> np.ndarray:
+    """(6, 3) ``d h_B / d theta`` of :func:`buoyancy_terms` for a right rotation perturbation
+    ``R Exp(theta)``: ``d f_B/d theta = S(f_B)``, rows ``-S(f_B)`` and
+    ``-S(r_B) S(f_B) = (r_B . f_B) I - f_B r_B^T``."""
+    quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
+    bx, by, bz = _body_up(quat)
+    bb = params._buoyancy
+    fx, fy, fz = bb * bx, bb * by, bb * bz
+    rx, ry, rz = params._r_b
+    return np.array([
+        [0.0, fz, -fy],
+        [-fz, 0.0, fx],
+        [fy, -fx, 0.0],
+        [ry * fy + rz * fz, -ry * fx, -rz * fx],
+        [-rx * fy, rx * fx + rz * fz, -rz * fy],
+        [-rx * fz, -ry * fz, rx * fx + ry * fy],
+    ])
+
+
 def hydro_force_derivatives(params: HydroParams, quat, nu, current=None):
     """Exact partial derivatives of :func:`hydro_force`.
 
@@ -298,20 +328,7 @@ def hydro_force_derivatives(params: HydroParams, quat, nu, current=None):
         jac += lever @ ma
         jac += params.linear_damping
         jac[_DIAG6] += params.quadratic_damping * np.array([g0, g1, g2, g3, g4, g5])
-    # buoyancy: -(f_B, r_B x f_B) with f_B = B R^T e_z, d f_B/d theta = S(f_B):
-    # rows -S(f_B) and -S(r_B) S(f_B) = (r_B . f_B) I - f_B r_B^T
-    bx, by, bz = _body_up(quat)
-    bb = params.buoyancy
-    fx, fy, fz = bb * bx, bb * by, bb * bz
-    rx, ry, rz = params._r_b
-    dh_dtheta = np.array([
-        [0.0, fz, -fy],
-        [-fz, 0.0, fx],
-        [fy, -fx, 0.0],
-        [ry * fy + rz * fz, -ry * fx, -rz * fx],
-        [-rx * fy, rx * fx + rz * fz, -rz * fy],
-        [-rx * fz, -ry * fz, rx * fx + ry * fy],
-    ])
+    dh_dtheta = buoyancy_derivative(params, quat)
     if current is None:
         return dh_dtheta, jac
     s_c = np.array([[0.0, -c2, c1], [c2, 0.0, -c0], [-c1, c0, 0.0]])

@@ -50,6 +50,36 @@ class RunLog:
         if info is not None:
             self.infos.append(info)
 
+    def record_estimate(self, i: int, est_time: float, estimate, theta, error=None, nees=None) -> None:
+        """The estimator part of row ``i``: its time [s], ``current_est`` (3,), ``params_est``
+        (the filter's ``theta`` (3,), :data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`), ``est_std`` (n,) the square roots of ``diag(cov)``, and with
+        the truth known, ``est_error`` (n,) = truth - estimate in the filter's coordinates and
+        ``nees`` = ``est_error' cov^-1 est_error``.  Arrays are allocated at the first call."""
+        if not hasattr(self, "est_time"):
+            n_rows, n = self.t.shape[0], estimate.cov.shape[0]
+            self.est_time = np.full(n_rows, np.nan)
+            self.current_est = np.full((n_rows, 3), np.nan)
+            self.params_est = np.full((n_rows, 3), np.nan)
+            self.est_std = np.full((n_rows, n), np.nan)
+            self.est_error = np.full((n_rows, n), np.nan)
+            self.nees = np.full(n_rows, np.nan)
+            self.est_names = tuple(estimate.names)
+        self.est_time[i] = est_time
+        self.current_est[i] = estimate.current
+        self.params_est[i] = theta
+        self.est_std[i] = np.sqrt(np.maximum(np.diag(estimate.cov), 0.0))
+        if error is not None:
+            self.est_error[i] = error
+            self.nees[i] = nees
+
+    def estimator_rows(self, n_valid: int) -> dict:
+        """The estimator series of the first ``n_valid`` rows ({} if none was recorded)."""
+        if not hasattr(self, "est_time"):
+            return {}
+        sl = slice(0, n_valid)
+        return {"est_time": self.est_time[sl], "current_est": self.current_est[sl], "params_est": self.params_est[sl],
+                "est_std": self.est_std[sl], "est_error": self.est_error[sl], "nees": self.nees[sl]}
+
     def rows(self, n_valid: int) -> dict:
         """The first ``n_valid`` rows of every series, by name."""
         sl = slice(0, n_valid)
@@ -64,7 +94,7 @@ class RunLog:
         r = self.rows(n_valid)
         t_log, x_log, ua = r["t"], r["x"], r["u_app"]
         extra = {"x_ref": r["x_ref"], "x_est": r["x_est"], "u_cmd": r["u_cmd"], "current": r["current"],
-                 "ctrl_time": r["ctrl_time"], **extra}
+                 "ctrl_time": r["ctrl_time"], **self.estimator_rows(n_valid), **extra}
         extra.update(_numeric_info(self.infos[:n_valid]) if self.infos else {})
         for k in list(extra):
             if k.startswith("info_") and extra[k].shape[0] != n_valid:

@@ -5,10 +5,17 @@ One control period, in order (each part is its own object, testable alone):
 1. **log** the truth: time, state, reference state, current (:class:`~.log.RunLog`);
 2. **check** divergence: a non-finite state or a position error above
    ``Scenario.divergence_threshold`` ends the run with ``status = "diverged"``;
-3. **sense and estimate**: the controller's view of the state (:class:`~.sensors.StateSensor`);
-4. **control**: ``u_cmd = controller(t, x_est)``, timed, zero-order hold over the period;
+3. **sense and estimate**: an :class:`~deepleng_ctrl.estimation.estimate.Estimate` from the
+   run's observer (:mod:`~.observers`): with ``Scenario.sensors == "state"`` and a controller
+   without ``needs_estimator = True``, the :class:`~.sensors.StateSensor` (exact state plus
+   optional noise); with ``"navigation"`` sensors, or for a controller with
+   ``needs_estimator = True``, the navigation filter fed by the sensors (or by one
+   full-state reading per step under ``"state"``) and by the applied input;
+4. **adapt and control**: ``controller.adapt(estimate)`` if the controller has ``adapt``,
+   then ``u_cmd = controller(t, estimate.x)``, timed, zero-order hold over the period;
 5. **actuate**: ``u_app`` = ``u_cmd`` saturated, the plant stepped with the joint stops and
-   rate clamps (:class:`~.plant.Plant`);
+   rate clamps (:class:`~.plant.Plant`), in chunks ending on the sensors' sample times
+   under ``"navigation"``;
 6. **disturb**: the slowly varying current moves on (:class:`~.scenarios.CurrentProcess`).
 
 The controller runs at its own period ``controller.dt``; the fine step is shrunk so that it
@@ -27,10 +34,11 @@ import numpy as np
 
 from ..trajectory import Trajectory
 from .log import RunLog
-from .metrics import SimResult, run_metrics
+from .metrics import SimResult, estimator_metrics, run_metrics
 from .plant import DEFAULT_STEP, Plant, PlantFailure
+from .observers import FilterObserver, StateObserver
 from .scenarios import SCENARIOS, CurrentProcess, Scenario, run_streams
-from .sensors import StateSensor
+from .sensors import NavigationSensors, SensorConfig, StateSensor
 
 __all__ = ["simulate"]
 
@@ -51,6 +59,40 @@ def _divergence(x, x_ref, t: float, threshold: float) -> str:
             else f"non-finite state at t = {t:.3f} s")
 
 
+def _observer(vehicle_nominal, scenario: Scenario, controller, real: dict, rngs: dict, state_sensor,
+              x0: np.ndarray, t0: float, fine_step: float):
+    """The run's observer (module docstring, step 3)."""
+    navigation = scenario.sensors == "navigation"
+    if not navigation and not getattr(controller, "needs_estimator", False):
+        return StateObserver(state_sensor)
+    from ..estimation.ekf import NavigationFilter  # the filter only where it is used
+
+    err_std = scenario.estimate_error_std
+    x_hat0 = x0 if "estimate_error" not in real else vehicle_nominal.integrate(x0, np.asarray(real["estimate_error"]))
+    std0 = np.asarray(err_std, dtype=float) if err_std is not None else np.full(16, 1e-3)
+    filt = NavigationFilter(vehicle_nominal, x_hat0, np.maximum(std0, 1e-6), t0=t0, config=scenario.estimator,
+                            gyro_bias=navigation)
+    if not navigation:
+        return FilterObserver(filt, state_sensor=state_sensor, state_std=scenario.noise_std)
+    sensors = NavigationSensors(scenario.sensor_config or SensorConfig(), rngs, fine_step, t0)
+    obs = FilterObserver(filt, sensors)
+    obs.start(x0)
+    return obs
+
+
+def _estimate(observer, log: RunLog, i: int, t: float, x, c, u_prev, theta_true):
+    """Step 3: the estimate at ``t`` (logged with its error against the truth when filtered)."""
+    tic = time.perf_counter()
+    est = observer.estimate(t, x, u_prev)
+    est_time = time.perf_counter() - tic
+    if observer.uses_filter:
+        filt = observer.filter
+        bias = observer.sensors.gyro_bias if observer.sensors is not None else None
+        err = filt.mean_vector_error(x, c, theta_true, bias)
+        log.record_estimate(i, est_time, est, filt.theta, err, filt.nees(err))
+    return est
+
+
 def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenario | None = None,
              duration: float | None = None, seed: int = 0, *, step: float = DEFAULT_STEP) -> SimResult:
     """Run ``controller`` on the plant built from ``vehicle_plant`` and ``scenario``.
@@ -60,7 +102,7 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     vehicle_plant : Vehicle the truth plant is built from (the scenario's parameter mismatch
         is applied on top of it; the controller keeps whatever model it was built with).
     controller : object with ``__call__(t, x) -> u (3,)``, ``reset()``, ``dt``, ``info``,
-        ``name``.
+        ``name``; optionally ``adapt(estimate)`` and ``needs_estimator`` (module docstring).
     reference : Trajectory; the run starts at ``reference.t0`` from ``x_ref(t0)`` (plus the
         scenario's initial offset) and errors are measured against it.
     scenario : Scenario (default nominal).
@@ -88,6 +130,9 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     t0 = reference.t0
     plant = Plant(vehicle, vehicle.integrate(reference.state(t0), np.asarray(real["initial_offset"])),
                   dt_c / n_sub)
+    observer = _observer(vehicle_plant, scenario, controller, real, rngs, sensor, plant.state(), t0, dt_c / n_sub)
+    theta_true = scenario.truth_parameters(real)
+    adapt = getattr(controller, "adapt", None)
     controller.reset()
     log = RunLog(n_ctrl + 1)
     status, message = "ok", ""
@@ -101,10 +146,15 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         message = _divergence(x, log.x_ref[i], t, scenario.divergence_threshold)
         if message or i == n_ctrl:  # diverged, or the final state: no new command
             status = "diverged" if message else status
+            if observer.uses_filter and not message:
+                _estimate(observer, log, i, t, x, c, u_app, theta_true)
             log.record_control(i, x, u_app, u_app)
             break
-        x_est = sensor.estimate(t, x)
+        est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
+        x_est = est.x
         tic = time.perf_counter()
+        if adapt is not None:
+            adapt(est)
         u_cmd = np.asarray(controller(t, x_est), dtype=float)
         ctrl_time = time.perf_counter() - tic
         info = dict(getattr(controller, "info", {}) or {})
@@ -115,23 +165,27 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         u_app = plant.saturate(u_cmd)
         log.record_control(i, x_est, u_cmd, u_app, ctrl_time, info)
         try:
-            plant.advance(u_app, c if c.any() else None, n_sub)
+            observer.advance(plant, u_app, c if c.any() else None, n_sub)
         except PlantFailure as exc:
             status, message = "diverged", exc.describe(t)
             break  # row i holds the last finite state
         current.advance()
     wall = time.perf_counter() - wall0
-    return _result(log, i + 1, status, message, plant, controller, reference, scenario, real, seed, dt_c, wall)
+    return _result(log, i + 1, status, message, plant, controller, reference, scenario, real, seed, dt_c, wall,
+                   observer)
 
 
 def _result(log: RunLog, n_valid: int, status: str, message: str, plant: Plant, controller, reference,
-            scenario: Scenario, real: dict, seed: int, dt_c: float, wall: float) -> SimResult:
+            scenario: Scenario, real: dict, seed: int, dt_c: float, wall: float, observer=None) -> SimResult:
     """Metrics and the log Trajectory of a finished (or stopped) run."""
     r = log.rows(n_valid)
     metrics, pos_err, att_err = run_metrics(r["t"], r["x"], r["x_ref"], r["u_app"], r["u_cmd"], r["ctrl_time"],
                                             t0=reference.t0, tf_ref=reference.tf, dt_c=dt_c, plant=plant,
                                             wall=wall)
     metrics = {"status": status, "controller": getattr(controller, "name", type(controller).__name__), **metrics}
+    if observer is not None and observer.uses_filter:
+        metrics.update(estimator_metrics(log.estimator_rows(n_valid), r["t"], r["current"],
+                                         scenario.truth_parameters(real), observer.counters(), t0=reference.t0))
     meta = {"kind": "simulation", "status": status, "message": message, "controller": metrics["controller"],
             "scenario": scenario.to_dict(), "realization": real, "metrics": metrics,
             "reference": dict(reference.metadata), "seed": int(seed), "limits": plant.limits.to_dict()}

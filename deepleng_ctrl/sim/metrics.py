@@ -12,6 +12,15 @@ reached), ``worst_attitude_error`` [rad], ``final_attitude_error`` [rad], ``thru
 and ``rate_clamp_fraction`` (fine steps at an angle stop / with a rate clamp),
 ``controller_time_median_ms``, ``controller_time_p99_ms``, ``wall_time`` [s],
 ``real_time_factor`` (simulated / wall-clock seconds), ``status``.
+
+Runs with the navigation filter add (:func:`estimator_metrics`): ``estimator_time_median_ms``,
+``estimator_time_p99_ms`` (one observer step: sensor readings and filter), the filter's
+counters as ``estimator_<name>`` (``updates``, ``rejected``, ``gated``, ``repaired``,
+``clones_dropped``, ``skipped`` ...), ``current_error_rms_after_5s`` [m/s] (RMS of
+``|v_c - v_c_hat|`` over ``t >= t0 + 5 s``), ``current_error_final`` [m/s],
+``damping_scale_error_final`` and ``added_mass_scale_error_final`` (relative: estimated
+scale / true scale - 1), ``damping_scale_std_final`` (the filter's std of the log damping
+scale, i.e. relative), ``buoyancy_surplus_error_final``, ``nees_mean`` (mean NEES over the run).
 """
 
 from __future__ import annotations
@@ -22,7 +31,7 @@ import numpy as np
 
 from ..trajectory import Trajectory
 
-__all__ = ["SimResult", "attitude_error", "run_metrics"]
+__all__ = ["SimResult", "attitude_error", "estimator_metrics", "run_metrics"]
 
 
 def attitude_error(quat_ref: np.ndarray, quat: np.ndarray) -> np.ndarray:
@@ -99,3 +108,30 @@ class SimResult:
     metrics: dict
     realization: dict
     info: list = field(default_factory=list)
+
+
+def estimator_metrics(est: dict, t_log, current_true, theta_true, counters: dict, *, t0: float) -> dict:
+    """The estimator's metrics of one run (module docstring) from
+    :meth:`~deepleng_ctrl.sim.log.RunLog.estimator_rows`, the true current (N, 3) and the true
+    parameters ``theta`` (3,)."""
+    out = {}
+    et = est["est_time"][np.isfinite(est["est_time"])]
+    out["estimator_time_median_ms"] = float(np.median(et) * 1e3) if et.size else None
+    out["estimator_time_p99_ms"] = float(np.percentile(et, 99) * 1e3) if et.size else None
+    out.update({f"estimator_{k}": int(v) for k, v in counters.items()})
+    ok = np.isfinite(est["current_est"][:, 0])
+    cerr = np.linalg.norm(est["current_est"] - current_true, axis=1)
+    late = ok & (t_log >= t0 + 5.0 - 1e-9)
+    out["current_error_rms_after_5s"] = float(np.sqrt(np.mean(cerr[late] ** 2))) if late.any() else None
+    last = np.flatnonzero(ok)
+    if last.size:
+        j = last[-1]
+        th = est["params_est"][j]
+        out["current_error_final"] = float(cerr[j])
+        out["added_mass_scale_error_final"] = float(np.exp(th[0] - theta_true[0]) - 1.0)
+        out["damping_scale_error_final"] = float(np.exp(th[1] - theta_true[1]) - 1.0)
+        out["damping_scale_std_final"] = float(est["est_std"][j, 20])
+        out["buoyancy_surplus_error_final"] = float(th[2] - theta_true[2])
+    nees = est["nees"][np.isfinite(est["nees"])]
+    out["nees_mean"] = float(np.mean(nees)) if nees.size else None
+    return out

@@ -30,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..model import dynamics as _dyn
+from ..model.dynamics import enforce_joint_limits
 
 __all__ = ["DEFAULT_STEP", "Plant", "PlantFailure", "rk4_step"]
 
@@ -122,22 +123,7 @@ class Plant:
         return np.minimum(np.maximum(u_cmd, self._u_lo), self._u_hi)
 
     def _enforce_joint_limits(self) -> None:
-        q, v = self.q, self.v
-        hit = clamped = False
-        for j in (0, 1):
-            ang, w = q[7 + j], v[6 + j]
-            if ang > self._a_hi[j]:
-                q[7 + j], hit = self._a_hi[j], True
-                if w > 0.0:
-                    v[6 + j] = w = 0.0
-            elif ang < self._a_lo[j]:
-                q[7 + j], hit = self._a_lo[j], True
-                if w < 0.0:
-                    v[6 + j] = w = 0.0
-            if w > self._rate[j]:
-                v[6 + j], clamped = self._rate[j], True
-            elif w < -self._rate[j]:
-                v[6 + j], clamped = -self._rate[j], True
+        hit, clamped = enforce_joint_limits(self.q, self.v, self._a_lo, self._a_hi, self._rate)
         self.stop_steps += hit
         self.clamp_steps += clamped
 

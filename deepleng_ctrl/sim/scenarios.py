@@ -17,7 +17,16 @@ disturbance does not change the draws of the others.
 * state-estimate noise: the controller sees ``integrate(x, n)``, ``n ~ N(0, diag(noise_std^2))``
   in the tangent chart, drawn fresh every control step;
 * initial offset: ``x(t0) = integrate(x_ref(t0), offset)``, ``offset = initial_offset +
-  N(0, diag(initial_offset_std^2))``.
+  N(0, diag(initial_offset_std^2))``;
+* buoyancy surplus: with ``buoyancy_surplus = s > 0`` the plant's buoyancy is multiplied by
+  ``1 + U[-s, s]`` (a fraction of the weight for the neutral default), on top of
+  ``buoyancy_scale``;
+* CG shift: with ``com_shift_max = d > 0`` the hull's CG moves by ``U[-d, d]`` along the
+  hull's x axis (on top of ``com_shift``);
+* sensors: ``"state"`` (the exact state plus optional ``noise_std``) or ``"navigation"``
+  (:class:`~deepleng_ctrl.sim.sensors.NavigationSensors` with ``sensor_config`` and the
+  navigation filter, started at ``integrate(x(t0), N(0, diag(estimate_error_std^2)))``);
+  ``estimator`` configures that filter (:class:`~deepleng_ctrl.estimation.ekf.FilterConfig`).
 """
 
 from __future__ import annotations
@@ -27,10 +36,17 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["DEFAULT_NOISE_STD", "SCENARIOS", "Scenario", "CurrentProcess", "get_scenario", "run_streams"]
+from ..estimation.ekf import FilterConfig
+from .sensors import SensorConfig
+
+__all__ = ["DEFAULT_NOISE_STD", "EUROPA_ESTIMATE_ERROR_STD", "SCENARIOS", "SENSOR_MODES", "Scenario", "CurrentProcess", "get_scenario", "run_streams"]
 
 # the order of the child streams of SeedSequence(seed); never reorder (it would change every run)
-_STREAMS = ("parameters", "current", "offset", "noise", "current_ou")
+_STREAMS = ("parameters", "current", "offset", "noise", "current_ou",
+            # issue 10 (estimation): the navigation sensors, the initial estimate error, the
+            # buoyancy surplus and the CG shift
+            "imu", "dvl", "depth", "usbl", "encoders", "estimate", "buoyancy", "com_shift")
+SENSOR_MODES = ("state", "navigation")
 
 
 def run_streams(seed: int) -> dict:
@@ -43,6 +59,24 @@ def run_streams(seed: int) -> dict:
 # 0.005 rad, linear velocity 0.02 m/s, angular velocity 0.01 rad/s, thruster rates 0.02 rad/s
 DEFAULT_NOISE_STD = np.array([0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.005, 0.005,
                               0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.02, 0.02])
+
+
+# initial estimate error of the europa scenario (tangent chart): 0.3 m, 2 deg, thruster
+# angles 0.01 rad, 0.05 m/s, 0.01 rad/s, thruster rates 0.02 rad/s
+EUROPA_ESTIMATE_ERROR_STD = (0.3, 0.3, 0.3) + (math.radians(2.0),) * 3 + (0.01, 0.01, 0.05, 0.05, 0.05) + (
+    0.01,) * 3 + (0.02, 0.02)
+
+
+def _config(value, cls, name):
+    """A config dataclass from itself, a dict (as ``to_dict``/JSON give it back) or None."""
+    if value is None or isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+        except TypeError as exc:
+            raise ValueError(f"Scenario.{name} is malformed: {exc}") from exc
+    raise ValueError(f"Scenario.{name} must be a {cls.__name__}, a dict or None, got {type(value).__name__}")
 
 
 def _vec(value, n, name):
@@ -73,6 +107,12 @@ class Scenario:
     initial_offset : (16,) fixed tangent offset of the initial state.
     initial_offset_std : (16,) std of a random tangent offset of the initial state.
     divergence_threshold : position error [m] that ends a run as diverged.
+    buoyancy_surplus : half-width of the uniform buoyancy surplus draw (fraction, 0 = none).
+    com_shift_max : half-width [m] of the uniform CG shift draw along the hull x axis.
+    sensors : ``"state"`` or ``"navigation"`` (module docstring).
+    sensor_config : SensorConfig (or its dict) of the navigation sensors (None = defaults).
+    estimate_error_std : (16,) std of the filter's initial state error (None = 1e-3 floor).
+    estimator : FilterConfig (or its dict) of the navigation filter (None = defaults).
     """
 
     name: str = "nominal"
@@ -90,13 +130,26 @@ class Scenario:
     initial_offset: tuple | None = None
     initial_offset_std: tuple | None = None
     divergence_threshold: float = 5.0
+    buoyancy_surplus: float = 0.0
+    com_shift_max: float = 0.0
+    sensors: str = "state"
+    sensor_config: SensorConfig | None = None
+    estimate_error_std: tuple | None = None
+    estimator: FilterConfig | None = None
 
     def __post_init__(self):
+        if self.sensors not in SENSOR_MODES:
+            raise ValueError(f"Scenario.sensors must be one of {SENSOR_MODES}, got {self.sensors!r}")
+        object.__setattr__(self, "sensor_config", _config(self.sensor_config, SensorConfig, "sensor_config"))
+        object.__setattr__(self, "estimator", _config(self.estimator, FilterConfig, "estimator"))
+        est = _vec(self.estimate_error_std, 16, "estimate_error_std")
+        if est is not None and np.any(est < 0):
+            raise ValueError("Scenario.estimate_error_std must be >= 0")
         _vec(self.current, 3, "current")
         _vec(self.com_shift, 3, "com_shift")
         for name in ("noise_std", "initial_offset", "initial_offset_std"):
             _vec(getattr(self, name), 16, name)
-        for name in ("current_speed", "current_ou_sigma", "mismatch"):
+        for name in ("current_speed", "current_ou_sigma", "mismatch", "buoyancy_surplus", "com_shift_max"):
             val = float(getattr(self, name))
             if not math.isfinite(val) or val < 0.0:
                 raise ValueError(f"Scenario.{name} must be >= 0, got {val}")
@@ -105,13 +158,20 @@ class Scenario:
             val = float(getattr(self, name))
             if not math.isfinite(val) or val <= 0.0:
                 raise ValueError(f"Scenario.{name} must be > 0, got {val}")
+        if self.buoyancy_surplus >= 1.0:
+            raise ValueError(f"Scenario.buoyancy_surplus must be below 1, got {self.buoyancy_surplus}")
         if self.mismatch >= 1.0:
             raise ValueError(f"Scenario.mismatch must be below 1 (scales stay positive), got {self.mismatch}")
         if self.noise_std is not None and np.any(np.asarray(self.noise_std) < 0):
             raise ValueError("Scenario.noise_std must be >= 0")
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, (tuple, np.ndarray)) else v) for k, v in asdict(self).items()}
+        """JSON-ready fields (``Scenario(**d)`` rebuilds it, lists as tuples)."""
+        def plain(v):
+            if isinstance(v, dict):
+                return {k: plain(x) for k, x in v.items()}
+            return list(v) if isinstance(v, (tuple, np.ndarray)) else v
+        return {k: plain(v) for k, v in asdict(self).items()}
 
     def realize(self, seed: int = 0) -> dict:
         """The per-seed draws: ``added_mass_scale``, ``damping_scale``, ``current`` (3,),
@@ -129,17 +189,36 @@ class Scenario:
         off = np.zeros(16) if self.initial_offset is None else np.array(self.initial_offset, dtype=float)
         if self.initial_offset_std is not None:
             off = off + rng_offset.normal(0.0, 1.0, 16) * np.asarray(self.initial_offset_std)
-        return {"seed": int(seed), "added_mass_scale": am, "damping_scale": dmp, "current": cur.tolist(),
-                "initial_offset": off.tolist()}
+        out = {"seed": int(seed), "added_mass_scale": am, "damping_scale": dmp, "current": cur.tolist(),
+               "initial_offset": off.tolist()}
+        # the draws of issue 10 only appear where a scenario uses them (older results unchanged)
+        if self.buoyancy_surplus > 0.0:
+            out["buoyancy_scale"] = self.buoyancy_scale * (
+                1.0 + float(rngs["buoyancy"].uniform(-self.buoyancy_surplus, self.buoyancy_surplus)))
+        if self.com_shift_max > 0.0:
+            shift = np.zeros(3) if self.com_shift is None else np.array(self.com_shift, dtype=float)
+            shift[0] += float(rngs["com_shift"].uniform(-self.com_shift_max, self.com_shift_max))
+            out["com_shift"] = shift.tolist()
+        if self.estimate_error_std is not None:
+            out["estimate_error"] = (rngs["estimate"].normal(0.0, 1.0, 16)
+                                     * np.asarray(self.estimate_error_std)).tolist()
+        return out
+
+    def truth_parameters(self, realization: dict) -> np.ndarray:
+        """(3,) the plant's ``theta`` (:data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`):
+        log added-mass scale, log damping scale, buoyancy surplus (relative to the nominal)."""
+        return np.array([math.log(realization["added_mass_scale"]), math.log(realization["damping_scale"]),
+                         realization.get("buoyancy_scale", self.buoyancy_scale) - 1.0])
 
     def plant(self, vehicle, realization: dict):
         """The truth vehicle for a realization (the nominal one if nothing is changed)."""
         am, dmp = realization["added_mass_scale"], realization["damping_scale"]
-        if (am == 1.0 and dmp == 1.0 and self.buoyancy_scale == 1.0 and self.fluid_density is None
-                and self.com_shift is None):
+        buoy = realization.get("buoyancy_scale", self.buoyancy_scale)
+        shift = realization.get("com_shift", self.com_shift)
+        if am == 1.0 and dmp == 1.0 and buoy == 1.0 and self.fluid_density is None and shift is None:
             return vehicle
-        return vehicle.modified(added_mass_scale=am, damping_scale=dmp, buoyancy_scale=self.buoyancy_scale,
-                                fluid_density=self.fluid_density, com_shift=self.com_shift)
+        return vehicle.modified(added_mass_scale=am, damping_scale=dmp, buoyancy_scale=buoy,
+                                fluid_density=self.fluid_density, com_shift=shift)
 
 
 SCENARIOS = {
@@ -152,6 +231,14 @@ SCENARIOS = {
     "combined": Scenario("combined", mismatch=0.3, current_speed=0.1),
     # a fixed initial offset (0.2 m per axis, 0.03-0.05 rad): convergence from a wrong start
     "offset": Scenario("offset", initial_offset=(0.2, -0.2, 0.2, 0.03, 0.03, -0.05) + (0.0,) * 10),
+    # issue 10: the ocean under the ice. Added mass and damping each x U[0.5, 1.5], buoyancy
+    # surplus U[-0.5 %, 0.5 %] of the weight, CG up to 3 mm along the hull, 0.1 m/s current in a
+    # random horizontal direction plus the slowly varying part, navigation sensors and filter
+    "europa": Scenario("europa", mismatch=0.5, buoyancy_surplus=0.005, com_shift_max=0.003, current_speed=0.1,
+                       current_ou_sigma=0.02, current_ou_tau=30.0, sensors="navigation",
+                       estimate_error_std=EUROPA_ESTIMATE_ERROR_STD),
+    # a constant 0.1 m/s current in a random horizontal direction, exact state
+    "current_steady": Scenario("current_steady", current_speed=0.1),
 }
 
 

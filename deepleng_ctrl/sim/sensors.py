@@ -1,16 +1,65 @@
-"""What the controller sees of the truth state.
+"""What the vehicle sees of the truth state.
 
-:class:`StateSensor` (a scenario's ``sensors = "state"``) hands the controller the exact
-state, optionally perturbed in the tangent chart: ``x_est = integrate(x, n)``,
-``n ~ N(0, diag(noise_std^2))``, drawn fresh at every control step from the run's
-``noise`` stream (:func:`~deepleng_ctrl.sim.scenarios.run_streams`).
+Two kinds (a scenario's ``sensors``):
+
+* ``"state"``: :class:`StateSensor` hands the controller the exact state, optionally
+  perturbed in the tangent chart: ``x_est = integrate(x, n)``, ``n ~ N(0, diag(noise_std^2))``,
+  drawn fresh at every control step from the run's ``noise`` stream
+  (:func:`~deepleng_ctrl.sim.scenarios.run_streams`).
+* ``"navigation"``: :class:`NavigationSensors`, the suite a vehicle under ice carries, each
+  sensor at its own rate with its own noise and its own random stream, in this package's
+  frames (world z up, hull FLU, ``x = [q; v]``):
+
+  ============  ===========================================  =====  ======================
+  kind          measures                                     rate   noise (1 sigma)
+  ============  ===========================================  =====  ======================
+  ``ahrs``      attitude ``R_WB Exp(n)`` as a quaternion      100    0.2 deg per axis
+  ``gyro``      ``w_B + b_g + n`` (bias random walk)         100    0.07 deg/s per sample
+  ``dvl``       ``v_B`` over ground, body axes (dropouts)    5      1 cm/s
+  ``depth``     ``-z`` of the hull origin                    5      2 cm
+  ``usbl``      ``p_WB`` world, latency 0.5 s, dropouts      1      0.3 m
+  ``encoders``  thruster ``(psi, phi, psi_dot, phi_dot)``    100    5e-4 rad, 5e-3 rad/s
+  ============  ===========================================  =====  ======================
+
+  Defaults and their sources (datasheet figures of common AUV hardware):
+
+  - AHRS/IMU: Xsens MTi-300 AHRS (roll/pitch 0.2 deg RMS dynamic; gyro noise density
+    0.01 deg/s/sqrt(Hz), bias instability 10 deg/h) -- 0.2 deg is used on all three axes,
+    since under ice heading comes from a north-seeking FOG (e.g. iXblue Phins: 0.01 deg
+    heading) rather than a magnetometer, and 0.2 deg is the pessimistic figure; gyro white
+    noise 0.07 deg/s per 100 Hz sample (0.007 deg/s/sqrt(Hz)); bias: initial std 0.05 deg/s,
+    random walk 1e-4 rad/s/sqrt(s).
+  - DVL: Nortek DVL1000 / Teledyne RDI Workhorse Navigator (single-ping std about 0.5-1 cm/s
+    at 1 m/s, 2-8 Hz), bottom (or ice-ceiling) lock with 5 % independent dropouts per ping.
+  - Pressure depth: Keller Series 33X (0.01-0.02 % of full scale: 2 cm on a 100 m range).
+  - USBL: Sonardyne Ranger 2 / Evologics S2C R USBL (0.1-1 % of the slant range: 0.3 m at
+    about 30-100 m), 1 Hz interrogation, fix delivered 0.5 s after the ping (acoustic travel
+    plus processing), 10 % dropouts.  The vehicle interrogates, so it knows the ping times.
+  - Thruster encoders: 12-bit absolute magnetic encoders (quantum 1.5e-3 rad, std
+    quantum / sqrt(12) = 4.4e-4 rad); rates from their differences.
+
+  Simplifications (stated, not hidden): all sensors sit at the hull origin (no lever arms);
+  the DVL sees the ground velocity (bottom or ice track, not water track); the AHRS output
+  is modelled as the true attitude plus white noise (its internal filter is not simulated).
+
+Sample times are multiples of each sensor's period from the run's start, on the plant's
+fine-step grid (a period is rounded to a whole number of fine steps; the effective rate is
+``1 / (n h)``).  A measurement is a :class:`Measurement` (kind, the time the quantity refers
+to, the value, the noise std).
 """
 
 from __future__ import annotations
 
-import numpy as np
+import math
+from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
-__all__ = ["StateSensor"]
+import numpy as np
+import pinocchio as pin
+
+__all__ = ["StateSensor", "Measurement", "SensorConfig", "NavigationSensors", "SENSOR_KINDS"]
+
+SENSOR_KINDS = ("ahrs", "gyro", "dvl", "depth", "usbl", "encoders")
 
 
 class StateSensor:
@@ -33,3 +82,183 @@ class StateSensor:
         if self._std is None:
             return x
         return self._vehicle.integrate(x, self._std * self._rng.standard_normal(16))
+
+
+class Measurement(NamedTuple):
+    """One sensor reading.
+
+    kind : one of :data:`SENSOR_KINDS` or ``"usbl_ping"`` (the vehicle interrogated the
+        station at ``t``; its fix, if any, follows as ``"usbl"`` with the same ``t``) or
+        ``"state"`` (a full-state reading).
+    t : time [s] the measured quantity refers to.
+    z : the value (shape per kind: ahrs (4,) quaternion (x, y, z, w); gyro (3,) [rad/s];
+        dvl (3,) [m/s]; depth (1,) [m]; usbl (3,) [m]; encoders (4,) [rad, rad/s];
+        state (17,)); None for a ping.
+    std : noise std, one per residual component (ahrs 3 [rad], state 16), None for a ping.
+    """
+
+    kind: str
+    t: float
+    z: np.ndarray | None
+    std: np.ndarray | None
+
+
+def _positive(value, what):
+    value = float(value)
+    if not math.isfinite(value) or value <= 0.0:
+        raise ValueError(f"SensorConfig.{what} must be a positive finite number, got {value}")
+    return value
+
+
+def _nonneg(value, what):
+    value = float(value)
+    if not math.isfinite(value) or value < 0.0:
+        raise ValueError(f"SensorConfig.{what} must be a finite number >= 0, got {value}")
+    return value
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Rates [Hz], noise std, dropout probabilities and latency of the navigation suite
+    (defaults and their sources: module docstring).  Every field is validated: a rate of
+    zero or below, a NaN or negative std, a dropout outside [0, 1) raise ValueError."""
+
+    imu_rate: float = 100.0
+    attitude_std: float = math.radians(0.2)          # [rad] per axis
+    gyro_std: float = math.radians(0.07)             # [rad/s] per sample
+    gyro_bias_std: float = math.radians(0.05)        # [rad/s] initial bias per axis
+    gyro_bias_walk: float = 1e-4                     # [rad/s/sqrt(s)]
+    dvl_rate: float = 5.0
+    dvl_std: float = 0.01                            # [m/s] per axis
+    dvl_dropout: float = 0.05
+    depth_rate: float = 5.0
+    depth_std: float = 0.02                          # [m]
+    usbl_rate: float = 1.0
+    usbl_std: float = 0.3                            # [m] per axis
+    usbl_latency: float = 0.5                        # [s]
+    usbl_dropout: float = 0.1
+    encoder_rate: float = 100.0
+    encoder_angle_std: float = 5e-4                  # [rad]
+    encoder_rate_std: float = 5e-3                   # [rad/s]
+
+    def __post_init__(self):
+        for name in ("imu_rate", "dvl_rate", "depth_rate", "usbl_rate", "encoder_rate"):
+            _positive(getattr(self, name), name)
+        for name in ("attitude_std", "gyro_std", "gyro_bias_std", "gyro_bias_walk", "dvl_std", "depth_std",
+                     "usbl_std", "usbl_latency", "encoder_angle_std", "encoder_rate_std"):
+            _nonneg(getattr(self, name), name)
+        for name in ("dvl_dropout", "usbl_dropout"):
+            p = _nonneg(getattr(self, name), name)
+            if p >= 1.0:
+                raise ValueError(f"SensorConfig.{name} must be below 1, got {p}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict | None) -> "SensorConfig":
+        """The inverse of :meth:`to_dict` (None = the defaults); unknown keys raise ValueError."""
+        if data is None:
+            return cls()
+        unknown = set(data) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"SensorConfig: unknown fields {sorted(unknown)}")
+        return cls(**data)
+
+
+def _period_steps(rate: float, fine_step: float) -> int:
+    return max(1, int(round(1.0 / (rate * fine_step))))
+
+
+def _quat_mul_exp(quat, rotvec) -> np.ndarray:
+    """``R Exp(rotvec)`` as a quaternion (x, y, z, w), normalized."""
+    r = pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
+    out = pin.Quaternion(r @ pin.exp3(rotvec))
+    out.normalize()
+    return np.array([out.x, out.y, out.z, out.w])
+
+
+class NavigationSensors:
+    """The navigation suite of a run, sampled on the plant's fine-step grid.
+
+    Parameters
+    ----------
+    config : SensorConfig.
+    rngs : dict of numpy Generators with keys ``imu``, ``dvl``, ``depth``, ``usbl``,
+        ``encoders`` (the run's streams, :func:`~deepleng_ctrl.sim.scenarios.run_streams`).
+    fine_step : the plant's RK4 step h [s]; sample periods are whole multiples of it.
+    t0 : start time [s] of the run (step 0).
+
+    Attributes
+    ----------
+    gyro_bias : (3,) the gyro's true bias now [rad/s] (the truth, for NEES).
+    periods : dict kind -> period in fine steps.
+    """
+
+    def __init__(self, config: SensorConfig, rngs: dict, fine_step: float, t0: float = 0.0):
+        self.config = config
+        self.h = _positive(fine_step, "fine_step")
+        self.t0 = float(t0)
+        c = config
+        self.periods = {"imu": _period_steps(c.imu_rate, self.h), "dvl": _period_steps(c.dvl_rate, self.h),
+                        "depth": _period_steps(c.depth_rate, self.h), "usbl": _period_steps(c.usbl_rate, self.h),
+                        "encoders": _period_steps(c.encoder_rate, self.h)}
+        self._latency_steps = int(round(c.usbl_latency / self.h))
+        self._rng = {k: rngs[k] for k in ("imu", "dvl", "depth", "usbl", "encoders")}
+        self.gyro_bias = c.gyro_bias_std * self._rng["imu"].standard_normal(3)
+        self._pending = []  # (arrival step, Measurement) of USBL fixes in flight
+        self._std = {"ahrs": np.full(3, c.attitude_std), "gyro": np.full(3, c.gyro_std),
+                     "dvl": np.full(3, c.dvl_std), "depth": np.array([c.depth_std]),
+                     "usbl": np.full(3, c.usbl_std),
+                     "encoders": np.array([c.encoder_angle_std] * 2 + [c.encoder_rate_std] * 2)}
+
+    def is_due(self, k: int) -> bool:
+        """Whether any sensor samples (or a USBL fix arrives) at fine step ``k``."""
+        return any(k % p == 0 for p in self.periods.values()) or any(a == k for a, _ in self._pending)
+
+    def next_due(self, k: int) -> int:
+        """The first fine step after ``k`` at which :meth:`sample` returns something."""
+        nxt = min((k // p + 1) * p for p in self.periods.values())
+        for arrival, _ in self._pending:
+            if k < arrival < nxt:
+                nxt = arrival
+        return nxt
+
+    def sample(self, k: int, x: np.ndarray) -> list:
+        """The measurements at fine step ``k`` (time ``t0 + k h``) of the true state ``x`` (17,),
+        in a fixed order (imu, encoders, dvl, depth, usbl ping, usbl fixes arriving)."""
+        t = self.t0 + k * self.h
+        out = []
+        per = self.periods
+        if k % per["imu"] == 0:
+            out.extend(self._imu(t, x, per["imu"] * self.h, first=(k == 0)))
+        if k % per["encoders"] == 0:
+            out.append(self._noisy("encoders", t, np.concatenate([x[7:9], x[15:17]])))
+        if k % per["dvl"] == 0 and self._rng["dvl"].random() >= self.config.dvl_dropout:
+            out.append(self._noisy("dvl", t, x[9:12]))
+        if k % per["depth"] == 0:
+            out.append(self._noisy("depth", t, np.array([-x[2]])))
+        if k % per["usbl"] == 0:
+            out.append(Measurement("usbl_ping", t, None, None))
+            rng = self._rng["usbl"]
+            noise = self._std["usbl"] * rng.standard_normal(3)
+            if rng.random() >= self.config.usbl_dropout:
+                self._pending.append((k + self._latency_steps, Measurement("usbl", t, x[:3] + noise,
+                                                                           self._std["usbl"])))
+        arrived = [m for a, m in self._pending if a <= k]
+        if arrived:
+            self._pending = [(a, m) for a, m in self._pending if a > k]
+            out.extend(arrived)
+        return out
+
+    def _noisy(self, kind: str, t: float, value: np.ndarray) -> Measurement:
+        std = self._std[kind]
+        return Measurement(kind, t, value + std * self._rng[kind].standard_normal(value.shape[0]), std)
+
+    def _imu(self, t: float, x: np.ndarray, period: float, first: bool) -> list:
+        c, rng = self.config, self._rng["imu"]
+        if not first:  # the bias walks between samples
+            self.gyro_bias = self.gyro_bias + c.gyro_bias_walk * math.sqrt(period) * rng.standard_normal(3)
+        att = _quat_mul_exp(x[3:7], self._std["ahrs"] * rng.standard_normal(3))
+        gyro = x[12:15] + self.gyro_bias + self._std["gyro"] * rng.standard_normal(3)
+        return [Measurement("ahrs", t, att, self._std["ahrs"]), Measurement("gyro", t, gyro, self._std["gyro"])]

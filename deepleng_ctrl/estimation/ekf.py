@@ -1,0 +1,422 @@
+"""Error-state extended Kalman filter of the vehicle, the water current and the hydrodynamic
+unknowns, on the package's tangent chart.
+
+Filter state (mean, and the error its covariance ``P`` describes)
+-----------------------------------------------------------------
+===============  ======  =============================================================
+block            size    error
+===============  ======  =============================================================
+state ``x``      16      ``e_x = difference(x_hat, x)`` (``x = integrate(x_hat, e_x)``)
+current ``v_c``  3       ``v_c - v_c_hat`` [m/s], world frame; random walk
+parameters       3       ``theta - theta_hat`` (:data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`:
+                         log added-mass scale, log damping scale, buoyancy surplus); random walk
+gyro bias        0 or 3  ``b_g - b_g_hat`` [rad/s]; random walk (only with an IMU)
+USBL clones      3 each  world position at a pending ping (stochastic cloning)
+===============  ======  =============================================================
+
+Prediction (from ``t`` to ``t + dt`` with the input ``u`` held)
+--------------------------------------------------------------
+Mean: one classical RK4 step of :class:`~deepleng_ctrl.model.parameters.ParametricDynamics`
+(the filter's own nominal vehicle with the estimated ``v_c`` and ``theta``), on the chart
+as in :func:`~deepleng_ctrl.sim.plant.rk4_step`.  Covariance: with ``F`` the exact Jacobian of
+the error dynamics at the start of the step (``A`` of the error form, ``G_c``, ``G_p``,
+zeros for bias and clones),
+``Phi = I + F dt + (F dt)^2 / 2`` and ``P <- Phi P Phi' + (Phi Q_c Phi' + Q_c) dt / 2``
+(trapezoidal discretization of white process noise of spectral density ``Q_c``).  The
+prediction runs at the control rate (0.05 s) by default; the measurement models below
+relate each reading to the state at its own time, and a reading between filter steps
+makes the filter predict to it first.
+
+Measurement models (``r`` the residual, ``H`` its Jacobian in the error)
+-----------------------------------------------------------------------
+* ``ahrs``: ``z = R Exp(n)``; ``r = Log(R_hat' R_z)``, ``H = [I]`` on the rotation error.
+* ``gyro``: ``z = w_B + b_g + n``; ``H = [I]`` on ``w_B`` and on the bias.
+* ``dvl``: ``z = v_B + n`` (ground velocity, body axes).
+* ``depth``: ``z = -p_z + n``; ``H = -e_z' R_hat`` on the body-frame position error.
+* ``usbl_ping``: clone ``p_WB`` (mean ``p_hat``, error ``R_hat e_p``) into the state;
+  ``usbl``: ``z = p_WB(t_ping) + n``, ``H = [I]`` on that clone, which is then dropped.
+  Exact for a latency of any length (Roumeliotis and Burdick 2002, stochastic cloning).
+* ``encoders``: ``z = (psi, phi, psi_dot, phi_dot) + n``.
+* ``state``: ``z = x`` (a full-state reading); ``r = difference(x_hat, z)``, ``H = [I]``.
+
+Updates use the Joseph form ``P <- (I - K H) P (I - K H)' + K R K'``.  Every reading is
+gated: ``r' S^-1 r`` above the chi-square quantile ``gate_probability`` of its dimension is
+not used and counted in ``counters["gated"]``; a non-finite reading or std is not used and
+counted in ``counters["rejected"]``.  If ``S`` is not positive definite (Cholesky fails) the
+covariance is repaired once (symmetrized, eigenvalues clipped to ``min_eigenvalue``,
+``counters["repaired"]``); if it still fails the reading is rejected.  A non-finite
+covariance after a prediction raises ``FloatingPointError`` naming the step.  The reset of
+the error after injecting a correction is the identity (first order).
+
+Why an EKF and not a UKF or MHE: the exact Jacobians of the dynamics with respect to the
+state, the current and the parameters are available in closed form (about 0.1-0.2 ms per
+linearization), so one linearization per control step gives a filter well inside the compute
+budget; a UKF over 25 states needs 51 sigma-point propagations per step (about 51 x 4
+accelerations), and MHE a nonlinear solve per step.  Notes and measurements:
+``docs/estimation.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from scipy.linalg.lapack import dpotrf, dpotrs
+from scipy.stats import chi2
+
+from ..model.dynamics import enforce_joint_limits
+
+from ..model.parameters import PARAMETER_NAMES, ParametricDynamics, modified_kwargs
+from .estimate import Estimate
+
+__all__ = ["FilterConfig", "NavigationFilter", "STATE_NAMES"]
+
+STATE_NAMES = ("px", "py", "pz", "rx", "ry", "rz", "psi", "phi",
+               "vx", "vy", "vz", "wx", "wy", "wz", "psi_dot", "phi_dot")
+_X, _C, _P = slice(0, 16), slice(16, 19), slice(19, 22)
+
+
+def _vec(value, n: int, what: str, *, positive: bool = False) -> np.ndarray:
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (positive and np.any(arr <= 0.0)):
+        raise ValueError(f"FilterConfig.{what} must be {n} finite numbers >= 0{' (> 0)' if positive else ''}, "
+                         f"got {value}")
+    return arr
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Process noise, priors and gating of :class:`NavigationFilter` (SI units).
+
+    Attributes
+    ----------
+    accel_noise : (8,) spectral density std of white noise on the generalized accelerations
+        [m/s^2/sqrt(Hz), rad/s^2/sqrt(Hz)]: model error the parameters do not explain
+        (a CG offset, linearization, the slowly varying current).
+    current_walk : (3,) random walk of the world current [m/s/sqrt(s)].
+    param_walk : (3,) random walk of the parameters [1/sqrt(s)].
+    gyro_bias_walk : random walk of the gyro bias [rad/s/sqrt(s)].
+    current_std, param_std, gyro_bias_std : prior std (3,) each.
+    gate_probability : chi-square gate of every reading.
+    min_eigenvalue : floor of the eigenvalues when a covariance is repaired.
+    """
+
+    accel_noise: tuple = (0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.5, 0.5)
+    current_walk: tuple = (0.005, 0.005, 0.001)
+    param_walk: tuple = (1e-3, 1e-3, 1e-5)
+    gyro_bias_walk: float = 1e-4
+    current_std: tuple = (0.1, 0.1, 0.02)
+    param_std: tuple = (0.3, 0.3, 0.003)
+    gyro_bias_std: float = math.radians(0.05)
+    gate_probability: float = 0.9999
+    min_eigenvalue: float = 1e-12
+
+    def __post_init__(self):
+        _vec(self.accel_noise, 8, "accel_noise")
+        _vec(self.current_walk, 3, "current_walk")
+        _vec(self.param_walk, 3, "param_walk")
+        _vec(self.gyro_bias_walk, 1, "gyro_bias_walk")
+        _vec(self.current_std, 3, "current_std", positive=True)
+        _vec(self.param_std, 3, "param_std", positive=True)
+        _vec(self.gyro_bias_std, 1, "gyro_bias_std", positive=True)
+        if not 0.0 < float(self.gate_probability) < 1.0:
+            raise ValueError(f"FilterConfig.gate_probability must be in (0, 1), got {self.gate_probability}")
+        _vec(self.min_eigenvalue, 1, "min_eigenvalue", positive=True)
+
+
+def _rotation(quat) -> np.ndarray:
+    return pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
+
+
+@dataclass
+class _Clone:
+    t: float
+    p: np.ndarray  # (3,) world position at the ping
+
+
+class NavigationFilter:
+    """Error-state EKF (module docstring).
+
+    Parameters
+    ----------
+    vehicle : the filter's nominal Vehicle (diagonal added mass).
+    x0 : (17,) initial state estimate.
+    state_std : (16,) prior std of the state error (tangent chart).
+    t0 : initial time [s].
+    config : FilterConfig.
+    gyro_bias : whether the gyro bias is a filter state (True with an IMU).
+    current0, theta0 : initial current (3,) and parameter (3,) estimates (default 0).
+
+    Attributes
+    ----------
+    t, x, current, theta, gyro_bias : the mean.  P : the covariance (n, n).
+    counters : dict ``updates``, ``rejected``, ``gated``, ``repaired``, ``clones_dropped``,
+        ``predictions``.
+    names : labels of the error components (without clones).
+    """
+
+    def __init__(self, vehicle, x0, state_std, *, t0: float = 0.0, config: FilterConfig | None = None,
+                 gyro_bias: bool = False, current0=None, theta0=None):
+        self.config = FilterConfig() if config is None else config
+        cfg = self.config
+        self.vehicle = vehicle
+        self.dyn = ParametricDynamics(vehicle)
+        self.t = float(t0)
+        self.x = vehicle.check_x(x0, "x0").copy()
+        self.current = np.zeros(3) if current0 is None else vehicle.check_current(current0).copy()
+        self.theta = np.zeros(3) if theta0 is None else np.asarray(theta0, dtype=float).copy()
+        self.has_bias = bool(gyro_bias)
+        self.gyro_bias = np.zeros(3)
+        self.n = 22 + (3 if self.has_bias else 0)
+        std0 = np.concatenate([_vec(state_std, 16, "state_std", positive=True), _vec(cfg.current_std, 3, "c"),
+                               _vec(cfg.param_std, 3, "p")] + ([np.full(3, float(cfg.gyro_bias_std))]
+                                                                 if self.has_bias else []))
+        self.P = np.diag(std0 ** 2)
+        self.prior_std = std0
+        qc = np.zeros(self.n)
+        qc[8:16] = _vec(cfg.accel_noise, 8, "accel_noise") ** 2
+        qc[_C] = _vec(cfg.current_walk, 3, "current_walk") ** 2
+        qc[_P] = _vec(cfg.param_walk, 3, "param_walk") ** 2
+        if self.has_bias:
+            qc[22:25] = float(cfg.gyro_bias_walk) ** 2
+        self._qc = qc
+        self.names = STATE_NAMES + ("current_x", "current_y", "current_z") + PARAMETER_NAMES + (
+            ("gyro_bias_x", "gyro_bias_y", "gyro_bias_z") if self.has_bias else ())
+        lim = vehicle.limits
+        self._limits = (lim.angle_lower.tolist(), lim.angle_upper.tolist(), lim.rate.tolist())
+        self.clones: list[_Clone] = []
+        self.counters = {"predictions": 0, "updates": 0, "rejected": 0, "gated": 0, "repaired": 0,
+                         "clones_dropped": 0}
+        self._gate = {m: float(chi2.ppf(cfg.gate_probability, m)) for m in range(1, 17)}
+        self._models = {"ahrs": self._h_ahrs, "gyro": self._h_gyro, "dvl": self._h_dvl, "depth": self._h_depth,
+                        "usbl": self._h_usbl, "encoders": self._h_encoders, "state": self._h_state}
+
+    # ------------------------------------------------------------------ output
+    def estimate(self) -> Estimate:
+        """The current :class:`Estimate` (copies; ``cov`` without the clones)."""
+        n = self.n
+        return Estimate(t=self.t, x=self.x.copy(), current=self.current.copy(), params=modified_kwargs(self.theta),
+                        cov=self.P[:n, :n].copy(), names=self.names)
+
+    def mean_vector_error(self, x_true, current_true, theta_true, bias_true=None) -> np.ndarray:
+        """(n,) the error ``truth - estimate`` in the filter's coordinates (for NEES)."""
+        parts = [self.vehicle.difference(self.x, x_true), np.asarray(current_true, float) - self.current,
+                 np.asarray(theta_true, float) - self.theta]
+        if self.has_bias:
+            parts.append(np.asarray(bias_true, float) - self.gyro_bias)
+        return np.concatenate(parts)
+
+    def nees(self, error: np.ndarray) -> float:
+        """``e' P^-1 e`` for an error (n,) from :meth:`mean_vector_error`."""
+        n = self.n
+        return float(error @ np.linalg.solve(self.P[:n, :n], error))
+
+    # ------------------------------------------------------------------ prediction
+    def predict(self, t: float, u) -> None:
+        """Propagate the mean and covariance to time ``t`` [s] with the input ``u`` (3,) held."""
+        dt = float(t) - self.t
+        if dt <= 1e-12:
+            return
+        u = np.asarray(u, dtype=float)
+        dyn, cur, th = self.dyn, self.current, self.theta
+        f1, a_mat, _, g_c, g_p = dyn.linearize(self.x, u, cur, th, error=True)
+        self.x = self._rk4(f1, u, dt)
+        enforce_joint_limits(self.x[:9], self.x[9:], *self._limits)  # the plant's stops and rate clamps
+        n_all = self.P.shape[0]
+        fm = np.zeros((n_all, n_all))
+        fm[:16, :16] = a_mat
+        fm[:16, _C] = g_c
+        fm[:16, _P] = g_p
+        fdt = fm * dt
+        phi = np.eye(n_all) + fdt + 0.5 * (fdt @ fdt)
+        qc = np.zeros(n_all)
+        qc[:self.n] = self._qc
+        pq = phi * qc  # Phi diag(qc)
+        self.P = phi @ self.P @ phi.T + (0.5 * dt) * (pq @ phi.T + np.diag(qc))
+        if not np.isfinite(self.P).all():
+            raise FloatingPointError(f"NavigationFilter: covariance became non-finite predicting to t = {t:.3f} s")
+        self.t = float(t)
+        self.counters["predictions"] += 1
+
+    def _rk4(self, f1, u, h) -> np.ndarray:
+        model, acc = self.vehicle.model, self.dyn.acceleration
+        cur, th = self.current, self.theta
+        q, v = self.x[:9], self.x[9:]
+        a1 = f1[8:]
+        v2 = v + (0.5 * h) * a1
+        a2 = acc(pin.integrate(model, q, (0.5 * h) * v), v2, u, cur, th)
+        v3 = v + (0.5 * h) * a2
+        a3 = acc(pin.integrate(model, q, (0.5 * h) * v2), v3, u, cur, th)
+        v4 = v + h * a3
+        a4 = acc(pin.integrate(model, q, h * v3), v4, u, cur, th)
+        out = np.empty(17)
+        qn = pin.integrate(model, q, (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4))
+        out[:9] = qn
+        out[3:7] /= math.sqrt(qn[3:7] @ qn[3:7])
+        out[9:] = v + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        return out
+
+    # ------------------------------------------------------------------ measurements
+    def process(self, meas, u) -> bool:
+        """Predict to the reading's time (if later than the filter's) and use it.
+
+        Returns True if the reading changed the estimate (a ping always returns True)."""
+        if meas.t > self.t + 1e-12 and meas.kind != "usbl":
+            self.predict(meas.t, u)
+        if meas.kind == "usbl_ping":
+            self._clone(meas.t)
+            return True
+        return self.update(meas)
+
+    def update(self, meas) -> bool:
+        """Use one reading (a :class:`~deepleng_ctrl.sim.sensors.Measurement`) at the filter's
+        time; returns False if it was rejected or gated (and counts it)."""
+        model = self._models.get(meas.kind)
+        if model is None:
+            raise ValueError(f"NavigationFilter: unknown measurement kind {meas.kind!r}")
+        z = None if meas.z is None else np.asarray(meas.z, dtype=float)
+        std = None if meas.std is None else np.asarray(meas.std, dtype=float)
+        if z is None or std is None or not np.isfinite(z).all() or not np.isfinite(std).all() or np.any(std <= 0):
+            self.counters["rejected"] += 1
+            return False
+        out = model(meas, z)
+        if out is None:  # e.g. a USBL fix without its clone
+            self.counters["rejected"] += 1
+            return False
+        r, h_mat, drop_clone = out
+        ok = self._kalman(r, h_mat, std)
+        if drop_clone is not None:
+            self._drop_clone(drop_clone)
+        return ok
+
+    def _innovation(self, h_mat, var):
+        """``P H'`` and the Cholesky factor of ``S = H P H' + R`` (None if S is not PD)."""
+        ph = self.P @ h_mat.T
+        s = h_mat @ ph
+        s.flat[::s.shape[0] + 1] += var
+        chol, info = dpotrf(s, lower=1, clean=1)
+        return ph, (chol if info == 0 else None)
+
+    def _kalman(self, r, h_mat, std) -> bool:
+        """Gate, then the Joseph-form update; LAPACK directly (numpy.linalg costs ~8 us a call)."""
+        var = std * std
+        ph, chol = self._innovation(h_mat, var)
+        if chol is None:
+            self._repair()
+            ph, chol = self._innovation(h_mat, var)
+            if chol is None:
+                self.counters["rejected"] += 1
+                return False
+        # S^-1 [r, H P] in one solve: the gate statistic and the gain K' = S^-1 H P
+        sol, _ = dpotrs(chol, np.column_stack([r, ph.T]), lower=1)
+        if r @ sol[:, 0] > self._gate[min(r.shape[0], 16)]:
+            self.counters["gated"] += 1
+            return False
+        k = sol[:, 1:].T
+        a = -(k @ h_mat)
+        a.flat[::a.shape[0] + 1] += 1.0
+        self.P = a @ self.P @ a.T + (k * var) @ k.T
+        self._inject(k @ r)
+        self.counters["updates"] += 1
+        return True
+
+    def _repair(self) -> None:
+        p = 0.5 * (self.P + self.P.T)
+        if not np.isfinite(p).all():
+            raise FloatingPointError("NavigationFilter: the covariance is not finite")
+        vals, vecs = np.linalg.eigh(p)
+        self.P = (vecs * np.maximum(vals, float(self.config.min_eigenvalue))) @ vecs.T
+        self.counters["repaired"] += 1
+
+    def _inject(self, dx) -> None:
+        self.x = self.vehicle.integrate(self.x, dx[:16])
+        self.current = self.current + dx[_C]
+        self.theta = self.theta + dx[_P]
+        base = 22
+        if self.has_bias:
+            self.gyro_bias = self.gyro_bias + dx[22:25]
+            base = 25
+        for i, c in enumerate(self.clones):
+            c.p = c.p + dx[base + 3 * i: base + 3 * i + 3]
+
+    def _h(self, m: int) -> np.ndarray:
+        return np.zeros((m, self.P.shape[0]))
+
+    def _h_ahrs(self, meas, z):
+        rz = _rotation(z / np.linalg.norm(z))
+        r = pin.log3(_rotation(self.x[3:7]).T @ rz)
+        h = self._h(3)
+        h[:, 3:6] = np.eye(3)
+        return r, h, None
+
+    def _h_gyro(self, meas, z):
+        if not self.has_bias:
+            raise ValueError("NavigationFilter: a gyro reading needs gyro_bias=True")
+        r = z - self.x[12:15] - self.gyro_bias
+        h = self._h(3)
+        h[:, 11:14] = np.eye(3)
+        h[:, 22:25] = np.eye(3)
+        return r, h, None
+
+    def _h_dvl(self, meas, z):
+        h = self._h(3)
+        h[:, 8:11] = np.eye(3)
+        return z - self.x[9:12], h, None
+
+    def _h_depth(self, meas, z):
+        h = self._h(1)
+        h[0, 0:3] = -_rotation(self.x[3:7])[2]
+        return z + self.x[2:3], h, None
+
+    def _h_encoders(self, meas, z):
+        h = self._h(4)
+        h[[0, 1, 2, 3], [6, 7, 14, 15]] = 1.0
+        return z - self.x[[7, 8, 15, 16]], h, None
+
+    def _h_state(self, meas, z):
+        r = self.vehicle.difference(self.x, z)
+        h = self._h(16)
+        h[:, :16] = np.eye(16)
+        return r, h, None
+
+    # ------------------------------------------------------------------ USBL clones
+    def _clone(self, t: float) -> None:
+        """Append the world position now as a clone (augments P)."""
+        n_all = self.P.shape[0]
+        j = np.zeros((3, n_all))
+        j[:, 0:3] = _rotation(self.x[3:7])
+        pj = self.P @ j.T
+        p_new = np.empty((n_all + 3, n_all + 3))
+        p_new[:n_all, :n_all] = self.P
+        p_new[:n_all, n_all:] = pj
+        p_new[n_all:, :n_all] = pj.T
+        p_new[n_all:, n_all:] = j @ pj
+        self.P = p_new
+        self.clones.append(_Clone(float(t), self.x[:3].copy()))
+
+    def _h_usbl(self, meas, z):
+        for i, c in enumerate(self.clones):
+            if abs(c.t - meas.t) < 1e-9:
+                h = self._h(3)
+                col = self.n + 3 * i
+                h[:, col:col + 3] = np.eye(3)
+                return z - c.p, h, i
+        return None
+
+    def _drop_clone(self, i: int) -> None:
+        col = self.n + 3 * i
+        keep = np.r_[0:col, col + 3:self.P.shape[0]]
+        self.P = self.P[np.ix_(keep, keep)]
+        del self.clones[i]
+
+    def drop_clones_before(self, t: float) -> None:
+        """Forget pings older than ``t`` whose fix never came (a dropout)."""
+        i = 0
+        while i < len(self.clones):
+            if self.clones[i].t < t - 1e-9:
+                self._drop_clone(i)
+                self.counters["clones_dropped"] += 1
+            else:
+                i += 1

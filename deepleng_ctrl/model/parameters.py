@@ -1,0 +1,235 @@
+"""The vehicle dynamics as a function of the hydrodynamic unknowns and the current, with
+exact derivatives (what an estimator of the ocean and of the vehicle needs).
+
+Parameters (the vector ``theta``, order :data:`PARAMETER_NAMES`)
+------------------------------------------------------------------
+* ``log_added_mass_scale`` ``l_a``: ``M_A -> s_a M_A`` with ``s_a = exp(l_a)``;
+* ``log_damping_scale`` ``l_d``: ``D_lin, D_quad -> s_d D_lin, s_d D_quad``, ``s_d = exp(l_d)``
+  (one scale for the linear and the quadratic terms and all six axes: the scenarios perturb
+  them together, and the built-in maneuvers excite mostly surge, heave and pitch; see
+  ``docs/estimation.md`` for the identifiability measured per maneuver);
+* ``buoyancy_surplus`` ``b``: ``B -> (1 + b) B``, i.e. a fraction of the nominal buoyancy
+  (of the weight for the neutrally buoyant default).
+
+``theta = 0`` is the nominal vehicle; :func:`modified_kwargs` maps ``theta`` to the keywords
+of :meth:`~deepleng_ctrl.model.vehicle.Vehicle.modified` that build the same plant.
+
+Equations
+---------
+The hull term of :mod:`~deepleng_ctrl.model.hydro` is linear in each scale::
+
+    h(theta) = s_a h_A + s_d h_D + (1 + b) h_B
+    h_A = C_A(nu_r) nu_r - M_A nu_c_dot      (added mass, Fossen 2021 eq. 6.43)
+    h_D = D(nu_r) nu_r                        (damping, eq. 6.59-6.62)
+    h_B = -(f_B, r_B x f_B)                   (buoyancy, eq. 4.5 with z up)
+
+and the equations of motion (Fossen eq. 10.7; module :mod:`.dynamics`) are
+``(M_RB(q) + s_a S' M_A S) a = tau(q, v, u) - S' h(theta)`` with ``S`` the selection of the
+hull's six free-flyer coordinates.  Differentiating at fixed ``(q, v, u)``::
+
+    da/dl_a = -s_a M^-1 S' (M_A a_hull + h_A)      (M_A sits inside the mass matrix)
+    da/dl_d = -s_d M^-1 S' h_D
+    da/db   = -M^-1 S' h_B
+
+The current enters only through ``nu_r = nu - (R^T v_c, 0)`` and ``nu_c_dot =
+(-w x R^T v_c, 0)``: with ``J_r = dh/dnu_r`` and ``c_B = R^T v_c``,
+``dh/dv_c = (-J_r[:, :3] + s_a M_A[:, :3] S(w)) R^T`` and ``da/dv_c = -M^-1 S' dh/dv_c``.
+The state derivatives are those of :func:`~deepleng_ctrl.model.dynamics.linearize` with
+the scaled parameters.  All derivatives are exact (tested against central differences in
+``tests/test_dynamics.py``).
+
+Implementation: a private copy of the Pinocchio model whose armature holds ``s_a diag(M_A)``
+(updated only when ``l_a`` changes), a fixed added-mass-only :class:`~.hydro.HydroParams` and
+the diagonal damping in closed form, whose terms are scaled, so nothing is rebuilt per call:
+no :meth:`Vehicle.modified` in the hot loop.  Diagonal ``M_A`` and ``D_lin`` only (the
+armature path; the default vehicle).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+
+from .dynamics import se3_ad
+from .hydro import (buoyancy_derivative, buoyancy_terms, hydro_force_derivatives, hydro_force_terms,
+                    rotate_to_body, smooth_abs)
+
+__all__ = ["PARAMETER_NAMES", "ParametricDynamics", "modified_kwargs"]
+
+PARAMETER_NAMES = ("log_added_mass_scale", "log_damping_scale", "buoyancy_surplus")
+_DIAG6 = np.diag_indices(6)
+_DIAG3 = np.diag_indices(3)
+
+
+def modified_kwargs(theta) -> dict:
+    """``Vehicle.modified`` keywords of the plant with parameters ``theta`` (3,):
+    ``added_mass_scale = exp(l_a)``, ``damping_scale = exp(l_d)``, ``buoyancy_scale = 1 + b``."""
+    la, ld, b = (float(t) for t in theta)
+    return {"added_mass_scale": math.exp(la), "damping_scale": math.exp(ld), "buoyancy_scale": 1.0 + b}
+
+
+def _skew(w0, w1, w2) -> np.ndarray:
+    return np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+
+
+class ParametricDynamics:
+    """``[v; a(q, v, u; v_c, theta)]`` of a vehicle and its exact Jacobians.
+
+    Parameters
+    ----------
+    vehicle : the nominal Vehicle (diagonal added mass).  Its current keywords and
+        behaviour are untouched: this object owns a copy of the Pinocchio model.
+
+    Raises
+    ------
+    ValueError if the vehicle's added mass is not diagonal.
+    """
+
+    n_params = len(PARAMETER_NAMES)
+
+    def __init__(self, vehicle):
+        if vehicle._am is None:
+            raise ValueError("ParametricDynamics needs a diagonal added-mass matrix (the armature path)")
+        self.vehicle = vehicle
+        self._model = pin.Model(vehicle.model)
+        self._data = self._model.createData()
+        self._arm0 = np.array(vehicle.model.armature, dtype=float)
+        hydro = vehicle.hydro
+        self._ma = np.diag(hydro.added_mass).copy()
+        self._ma3 = np.ascontiguousarray(hydro.added_mass[:, :3])
+        if not np.array_equal(hydro.linear_damping, np.diag(np.diag(hydro.linear_damping))):
+            raise ValueError("ParametricDynamics needs a diagonal linear damping matrix")
+        self._hp_a = hydro.replace(linear_damping=np.zeros(6), quadratic_damping=np.zeros(6))
+        self._dlin = np.diag(hydro.linear_damping).copy()
+        self._dquad = hydro.quadratic_damping.copy()
+        self._eps = hydro.abs_eps
+        self._hydro = hydro
+        self._fext = pin.StdVec_Force()
+        for _ in range(self._model.njoints):
+            self._fext.append(pin.Force.Zero())
+        self._thrust_joint = vehicle._thrust_joint
+        self._thrust_unit = vehicle._thrust_unit
+        self._frame = vehicle.thruster_frame_id
+        self._la = None
+        self._set_added_mass(0.0)
+
+    # ------------------------------------------------------------------ internals
+    def _set_added_mass(self, la: float) -> None:
+        if la != self._la:
+            arm = self._arm0.copy()
+            arm[:6] += math.exp(la) * self._ma
+            self._model.armature = arm
+            self._la = la
+
+    def _relative_velocity(self, quat, nu, current) -> np.ndarray:
+        nu_r = np.array(nu, dtype=float)
+        if current is not None:
+            nu_r[:3] -= rotate_to_body(quat, current)
+        return nu_r
+
+    def _damping(self, nu_r):
+        """``h_D = D_lin nu_r + D_quad |nu_r| nu_r`` (6,) and its diagonal Jacobian (6,) in ``nu_r``."""
+        eps = self._eps
+        mag = smooth_abs(nu_r, eps)
+        slope = 2.0 * mag if eps == 0.0 else mag + nu_r * nu_r / mag
+        return self._dlin * nu_r + self._dquad * mag * nu_r, self._dlin + self._dquad * slope
+
+    def hydro_parts(self, quat, nu, current):
+        """``h_A, h_D, h_B`` (6,) each at the nominal parameters (module docstring)."""
+        h_b = buoyancy_terms(self._hydro, quat)
+        h_a = np.array(hydro_force_terms(self._hp_a, quat, nu, current)) - h_b
+        h_d, _ = self._damping(self._relative_velocity(quat, nu, current))
+        return h_a, h_d, h_b
+
+    def _tau(self, q, v, u, current, theta):
+        """The scales, the hull parts ``h_A, h_D, h_B``, the generalized input (8,) and the thrust."""
+        la, ld, b = float(theta[0]), float(theta[1]), float(theta[2])
+        self._set_added_mass(la)
+        s_a, s_d = math.exp(la), math.exp(ld)
+        h_a, h_d, h_b = self.hydro_parts(q[3:7], v[:6], current)
+        tau = np.empty(8)
+        tau[:6] = -(s_a * h_a + s_d * h_d + (1.0 + b) * h_b)
+        tau[6:] = u[1:]
+        self._fext[self._thrust_joint] = self._thrust_unit * float(u[0])
+        return (s_a, s_d, b), (h_a, h_d, h_b), tau
+
+    # ------------------------------------------------------------------ public
+    def acceleration(self, q, v, u, current, theta) -> np.ndarray:
+        """Generalized acceleration (8,) of the plant with parameters ``theta`` (3,) in the
+        world-frame ``current`` (3,) [m/s]; inputs are not validated (hot path)."""
+        _, _, tau = self._tau(q, v, u, current, theta)
+        return pin.aba(self._model, self._data, q, v, tau, self._fext).copy()
+
+    def dynamics(self, x, u, current, theta) -> np.ndarray:
+        """Tangent-space state derivative (16,) ``[v; a]`` (as :meth:`Vehicle.dynamics`)."""
+        out = np.empty(16)
+        out[:8] = x[9:]
+        out[8:] = self.acceleration(x[:9], x[9:], u, current, theta)
+        return out
+
+    def linearize(self, x, u, current, theta, *, error: bool = False):
+        """Exact Jacobians of :meth:`dynamics`.
+
+        Parameters
+        ----------
+        x : (17,) state.  u : (3,) input.  current : (3,) world current [m/s].
+        theta : (3,) parameters (:data:`PARAMETER_NAMES`).
+        error : if True, ``A`` is that of the error dynamics along a solution (the block
+            ``A[:6, :6] = -ad(nu)`` of :meth:`Vehicle.linearize_error`).
+
+        Returns
+        -------
+        f : (16,) ``dynamics(x, u, current, theta)``.
+        A : (16, 16) w.r.t. the tangent of ``x`` (perturbed with ``Vehicle.integrate``).
+        B : (16, 3) w.r.t. ``u``.
+        G_c : (16, 3) w.r.t. the world-frame current.
+        G_p : (16, 3) w.r.t. ``theta``.
+        """
+        q, v = x[:9], x[9:]
+        (s_a, s_d, _b), (h_a, h_d, h_b), tau = self._tau(q, v, u, current, theta)
+        beta = 1.0 + float(theta[2])
+        model, data = self._model, self._data
+        ddq_dq, ddq_dv, minv = pin.computeABADerivatives(model, data, q, v, tau, self._fext)
+        acc = data.ddq.copy()
+        ddq_dq, ddq_dv, minv = ddq_dq.copy(), ddq_dv.copy(), minv.copy()
+        quat, nu = q[3:7], v[:6]
+        dth_a, jac_a = hydro_force_derivatives(self._hp_a, quat, nu, current)
+        dth_b = buoyancy_derivative(self._hydro, quat)
+        _, jd = self._damping(self._relative_velocity(quat, nu, current))
+        cb = (0.0, 0.0, 0.0) if current is None else rotate_to_body(quat, current)
+        # damping: d h_D/d nu = diag(jd); nu_r[:3] = nu[:3] - R^T v_c, d(R^T v_c)/d theta = S(c_B)
+        dh_dtheta = s_a * (dth_a - dth_b) + beta * dth_b
+        dh_dtheta[:3] -= s_d * (jd[:3, None] * _skew(*cb))
+        dh_dnu = s_a * jac_a
+        dh_dnu[_DIAG6] += s_d * jd
+        m6 = minv[:, :6]
+        a_mat = np.zeros((16, 16))
+        a_mat[:8, 8:] = np.eye(8)
+        a_mat[8:, :8] = ddq_dq
+        a_mat[8:, 8:] = ddq_dv
+        a_mat[8:, 3:6] -= m6 @ dh_dtheta
+        a_mat[8:, 8:14] -= m6 @ dh_dnu
+        if error:
+            a_mat[:6, :6] = -se3_ad(nu)
+        b_mat = np.zeros((16, 3))
+        b_mat[8:, 1:] = minv[:, 6:]
+        jac = pin.computeFrameJacobian(model, data, q, self._frame, pin.LOCAL)
+        b_mat[8:, 0] = minv @ jac[0]
+        # current: d(c_B)/d(v_c) = R^T; jac_*[:, :3] are d h / d nu_r[:3]
+        rot = pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
+        w = nu[3:6].tolist()
+        dh_dcb = s_a * (self._ma3 @ _skew(*w) - jac_a[:, :3])
+        dh_dcb[_DIAG3] -= s_d * jd[:3]
+        g_c = np.zeros((16, 3))
+        g_c[8:] = -m6 @ (dh_dcb @ rot.T)
+        g_p = np.zeros((16, 3))
+        h_acc = self._ma * acc[:6] + h_a
+        g_p[8:, 0] = -s_a * (m6 @ h_acc)
+        g_p[8:, 1] = -s_d * (m6 @ h_d)
+        g_p[8:, 2] = -(m6 @ h_b)
+        f = np.empty(16)
+        f[:8] = v
+        f[8:] = acc
+        return f, a_mat, b_mat, g_c, g_p
