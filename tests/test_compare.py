@@ -183,3 +183,28 @@ def test_plan_references_uses_the_maneuvers_margins_and_continuation(monkeypatch
                               constraint_violation=1e-11)))
     refs, _, failed = plan_references(v, [man.replace(scheme="trapezoidal")], scheme="trapezoidal")
     assert not refs and "continuation from margins 0.9/0.75 failed" in failed[0]["reason"]
+
+
+def test_first_seed_runs_the_seeds_from_there():
+    v = load_vehicle()
+    ref = smooth_reference(v, 1.0)
+    sc = Scenario("cur", current_speed=0.1)
+    res = run_comparison(v, {"w": ref}, ["tvlqr"], [sc, "nominal"], seeds=2, first_seed=1000, progress=False)
+    assert res["settings"]["first_seed"] == 1000 and res["settings"]["seeds"] == 2
+    seeds = sorted(r["seed"] for r in res["runs"] if r["scenario"] == "cur")
+    assert seeds == [1000, 1001]
+    by_seed = {r["seed"]: r for r in res["runs"] if r["scenario"] == "cur"}
+    assert by_seed[1001]["realization"] == sc.realize(1001)  # the draws of that seed, not of seed 1
+    with pytest.raises(ValueError, match="first_seed"):
+        run_comparison(v, {"w": ref}, ["tvlqr"], [sc], first_seed=-1, progress=False)
+
+
+def test_steep_elevation_fast_has_the_papers_cost():
+    from deepleng_ctrl.planning.maneuvers import BUILTIN_MANEUVERS, load_maneuver
+
+    fast, slow = load_maneuver("steep_elevation_fast"), load_maneuver("steep_elevation")
+    assert "steep_elevation_fast" in BUILTIN_MANEUVERS and fast.name == "steep_elevation_fast"
+    assert fast.weights.position == 0.3 and fast.weights.duration == 0.1
+    assert np.all(fast.weights.thruster_angle == 0.0)  # the paper's cost: no angle term
+    assert fast.monotonic_climb and fast.goal.height == slow.goal.height
+    assert np.all(fast.box_lower == slow.box_lower) and fast.initial_guess == "tail_first"

@@ -31,6 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
                    help=f"comma-separated from {','.join(SCENARIOS)} (default: %(default)s)")
     p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default 3)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="run seeds FIRST_SEED .. FIRST_SEED + SEEDS - 1 (default 0; seeds >= 1000 are held out "
+                        "from tuning)"),
     p.add_argument("--out", default="compare_out", help="output folder (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="write into an existing non-empty output folder")
     p.add_argument("--trajectories", default=None,
@@ -51,10 +54,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--settle", type=float, default=0.0, help="simulate this long after the reference ends [s]")
     p.add_argument("--goal-tolerance", type=float, default=0.5, help="success radius [m] (default 0.5)")
     p.add_argument("--html", choices=("none", "first", "all"), default="none",
-                   help="self-contained meshcat playback page per run: none (default), first (seed 0) or all "
+                   help="self-contained meshcat playback page per run: none (default), first (the first seed) or all "
                         "(about 1.5 MB each)")
     p.add_argument("--figures", choices=("none", "first", "all"), default="first",
-                   help="per-run figures: none, first (seed 0, default) or all")
+                   help="per-run figures: none, first (the first seed, default) or all")
     p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -105,6 +108,8 @@ def run(args) -> int:
     scenarios = [get_scenario(s) for s in csv_list(args.scenarios)]
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.first_seed < 0:
+        raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
     if not (args.dt > 0 and math.isfinite(args.dt)):
         raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
     vehicle = load_vehicle(args.urdf)
@@ -115,7 +120,8 @@ def run(args) -> int:
     results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,
                              horizon=args.horizon, step=args.step, settle=args.settle,
                              goal_tolerance=args.goal_tolerance, out=out, overwrite=args.force,
-                             figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info)
+                             figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info,
+                             first_seed=args.first_seed)
     results["wall_time"] = time.perf_counter() - t0
     results["skipped"] = failed + results["skipped"]
     table = format_table(results["summary"])

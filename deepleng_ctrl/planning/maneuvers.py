@@ -30,6 +30,9 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     The same climb rest to rest, not monotonic (it overshoots 0.3-0.8 m and sinks back):
     far easier to track under model mismatch (see :func:`steep_elevation`); its tracking
     reference keeps 0.7 of the thruster angle limits.
+``steep_elevation_fast``
+    The monotonic climb with the seed paper's time-optimal cost (the former weights of
+    ``steep_elevation``): about 12.2 s, thruster pitch on its planned bound most of the climb.
 
 TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
 -------------------------------------------------------------------------------------------
@@ -105,6 +108,7 @@ __all__ = [
     "pole_balancing",
     "quarter_helix",
     "steep_elevation",
+    "steep_elevation_fast",
     "steep_elevation_rest",
 ]
 
@@ -636,11 +640,33 @@ def steep_elevation_rest(**kwargs) -> Maneuver:
     return steep_elevation(monotonic=False, **kwargs)
 
 
+def steep_elevation_fast(**kwargs) -> Maneuver:
+    """The seed paper's time-optimal monotonic climb: :func:`steep_elevation` with the cost
+    it had before the tracking-friendly weights (commit 7d49005): position pull 0.3,
+    duration weight 0.1, no thruster-angle term (``Weights.thruster_angle = 0``, the
+    paper's cost), initial-guess duration 11 s.
+
+    Planned as ``deepleng compare`` plans it (trapezoidal, 40 knots, thrust x 0.75 and
+    angle/rate x 0.9) it climbs in about 12.2 s with the thruster pitch on its planned
+    bound for most of the climb (3.5 s to 10.5 s in the measurement recorded in
+    :func:`steep_elevation`), so a tracker has little pitch authority left: the non-adaptive
+    trackers ended 7 of 50 combined-scenario runs within 0.5 m.  It is the hard case that
+    the adaptive trackers (:mod:`deepleng_ctrl.control.adaptive`) are measured on.
+    ``kwargs`` as :func:`steep_elevation` (``monotonic`` is always True).
+    """
+    kwargs.pop("monotonic", None)
+    man = steep_elevation(monotonic=True, **kwargs)
+    return man.replace(name="steep_elevation_fast",
+                       description=man.description.replace("monotonic", "time-optimal monotonic", 1),
+                       duration_guess=11.0, weights=Weights(position=0.3, duration=0.1))
+
+
 BUILTIN_MANEUVERS = {
     "pole_balancing": pole_balancing,
     "quarter_helix": quarter_helix,
     "steep_elevation": steep_elevation,
     "steep_elevation_rest": steep_elevation_rest,
+    "steep_elevation_fast": steep_elevation_fast,
 }
 
 

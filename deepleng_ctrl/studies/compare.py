@@ -31,8 +31,8 @@ files of the same name and leaves other files alone)::
     runs/<maneuver>__<controller>__<scenario>__s<seed>.npz    simulation logs (Trajectory,
                                   metadata kind "simulation"; see deepleng_ctrl.sim.SimResult)
     figures/<same stem>.png       position, orientation, thruster angles and thrust against
-                                  the reference (paper Figures 6-8); by default for seed 0
-    figures/errors__<maneuver>__<scenario>.png   position error of every controller, seed 0
+                                  the reference (paper Figures 6-8); by default for the first seed
+    figures/errors__<maneuver>__<scenario>.png   position error of every controller, first seed
     playback/<same stem>.html     with --html: self-contained meshcat playback of the run
                                   against its reference (deepleng_ctrl.viz.playback.Playback)
 
@@ -44,7 +44,7 @@ key                 content
 format, version     ``"deepleng_ctrl.compare"``, ``1``
 created             UTC time stamp; ``command``: the argument list
 settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), ``step``
-                    [s] fine integration step, ``seeds``, ``settle`` [s] simulated past
+                    [s] fine integration step, ``seeds``, ``first_seed``, ``settle`` [s] simulated past
                     the reference's end, ``goal_tolerance`` [m], ``maneuvers``,
                     ``controllers``, ``scenarios`` (name -> Scenario fields)
 vehicle             ``source``, ``urdf_sha256``
@@ -422,7 +422,7 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
 def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
                    horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
                    out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
-                   progress: bool = True, reference_info: dict | None = None) -> dict:
+                   progress: bool = True, reference_info: dict | None = None, first_seed: int = 0) -> dict:
     """Run the comparison and return the ``results.json`` dictionary (module docstring).
 
     Parameters
@@ -431,14 +431,16 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     references : maneuver name -> Trajectory.
     controllers : names from ``("open_loop", "tvlqr", "mpc")``.
     scenarios : Scenario objects or names.
-    seeds : Monte-Carlo seeds per random scenario (0 .. seeds-1).
+    seeds : Monte-Carlo seeds per random scenario (``first_seed .. first_seed + seeds - 1``).
     dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
     settle : extra simulated time after the reference's end [s].
     goal_tolerance : success radius on the final position error [m].
     out : output folder (created; must be prepared by the caller) or None for no files.
     overwrite : overwrite files in ``out``.
-    figures : "none", "first" (seed 0 of each combination) or "all".
+    figures : "none", "first" (the first seed of each combination) or "all".
     reference_info : maneuver -> dict merged into ``results["references"]``.
+    first_seed : the first Monte-Carlo seed (seeds >= 1000 are the project's held-out ones;
+        a scenario without random elements runs once, with seed ``first_seed``).
     """
     controllers = list(controllers)
     for c in controllers:
@@ -447,6 +449,9 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
     if int(seeds) != seeds or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds}")
+    if isinstance(first_seed, bool) or int(first_seed) != first_seed or first_seed < 0:
+        raise ValueError(f"first_seed must be a non-negative integer, got {first_seed}")
+    first_seed = int(first_seed)
     if html not in ("none", "first", "all"):
         raise ValueError(f"html must be 'none', 'first' or 'all', got {html!r}")
     if figures not in ("none", "first", "all"):
@@ -468,7 +473,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         "format": RESULTS_FORMAT, "version": 1,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "command": list(sys.argv),
-        "settings": {"dt": dt, "horizon": horizon, "step": step, "seeds": int(seeds), "settle": settle,
+        "settings": {"dt": dt, "horizon": horizon, "step": step, "seeds": int(seeds), "first_seed": first_seed,
+                     "settle": settle,
                      "goal_tolerance": goal_tolerance, "maneuvers": list(references), "controllers": controllers,
                      "scenarios": {s.name: s.to_dict() for s in scenarios}},
         "vehicle": {"source": vehicle.source, "urdf_sha256": vehicle.urdf_sha256},
@@ -519,7 +525,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     jobs = []
     for man, ref in references.items():
         for sc in scenarios:
-            for seed in (range(int(seeds)) if _is_random(sc) else (0,)):
+            for seed in (range(first_seed, first_seed + int(seeds)) if _is_random(sc) else (first_seed,)):
                 for c in controllers:
                     if (man, c) in built:
                         jobs.append((man, c, sc, seed))
@@ -539,18 +545,18 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         if out is not None:
             res.log.save(out / "runs" / f"{stem}.npz", overwrite=overwrite)
             rec["log"] = f"runs/{stem}.npz"
-            if plot is not None and (figures == "all" or seed == 0):
+            if plot is not None and (figures == "all" or seed == first_seed):
                 title = (f"{man}: {c}, scenario {sc.name}, seed {seed} ({res.status}, final error "
                          f"{res.metrics['final_position_error']:.3f} m)")
                 plot(res.log, out / "figures" / f"{stem}.png", reference=ref, title=title, overwrite=overwrite)
                 rec["figure"] = f"figures/{stem}.png"
-            if html == "all" or (html == "first" and seed == 0):
+            if html == "all" or (html == "first" and seed == first_seed):
                 from ..viz.playback import Playback  # lazily: meshcat
 
                 (out / "playback").mkdir(exist_ok=True)
                 Playback(veh, ref, res.log).save_html(out / "playback" / f"{stem}.html", overwrite=overwrite)
                 rec["playback"] = f"playback/{stem}.html"
-        if seed == 0:
+        if seed == first_seed:
             first_logs.setdefault((man, sc.name), {})[c] = res.log
         results["runs"].append(rec)
         if bar is not None:
@@ -558,6 +564,6 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     if out is not None and plot is not None:
         for (man, scn), logs in first_logs.items():
             _error_figure(logs, out / "figures" / f"errors__{man}__{scn}.png",
-                          f"{man}, scenario {scn}, seed 0", overwrite)
+                          f"{man}, scenario {scn}, seed {first_seed}", overwrite)
     results["summary"] = summarize(results["runs"], goal_tolerance)
     return results
