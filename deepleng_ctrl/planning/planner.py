@@ -431,7 +431,7 @@ class Planner:
 
     # ------------------------------------------------------------------ solve
     def solve(self, maneuver, *, warm_start: Trajectory | None = None, validate_result: bool = True,
-              replay_dt: float = 1e-3, raise_on_failure: bool = True) -> Trajectory:
+              replay_dt: float = 1e-3, raise_on_failure: bool = True, initial_input=None) -> Trajectory:
         """Solve the NLP for ``maneuver`` and return the planned :class:`Trajectory`.
 
         Parameters
@@ -448,6 +448,10 @@ class Planner:
             quaternions are normalized (the raw error is in ``quat_norm_error_raw``).  For
             studies that need the best point of a solve that may not converge (the
             reachability oracle); a plan for tracking should keep the default.
+        initial_input : (3,) input fixed at the first knot (replaces the start trim's input);
+            a re-plan that starts where a controller is (its commanded input) hands over
+            without a jump (:mod:`deepleng_ctrl.control.adaptive`).  None: free, or the start
+            trim's input if the maneuver starts in a trim.
 
         Raises
         ------
@@ -467,6 +471,11 @@ class Planner:
                 raise ValueError(f"maneuver {man.name!r}: the start state is not a trim (residual acceleration "
                                  f"{resid:.3g}); give a trim start or set start trim = false")
             _check_input(u_start, limits, f"maneuver {man.name!r}: the start trim input")
+        if initial_input is not None:
+            u_start = np.asarray(initial_input, dtype=float)
+            if u_start.shape != (_NU,) or not np.all(np.isfinite(u_start)):
+                raise ValueError(f"initial_input must be {_NU} finite numbers, got {initial_input!r}")
+            _check_input(u_start, limits, f"maneuver {man.name!r}: initial_input")
         goal = man.goal
         if goal.trim and goal.tangent_mask()[3:].all():
             xf = np.zeros(_NX)

@@ -6,6 +6,10 @@ One control period, in order (each part is its own object, testable alone):
 2. **check** divergence: a non-finite state or a position error above
    ``Scenario.divergence_threshold`` ends the run with ``status = "diverged"``;
 3. **sense and estimate**: the controller's view of the state (:class:`~.sensors.StateSensor`);
+   a controller with an ``adapt(estimate)`` method (the adaptive trackers) is handed an
+   :class:`~deepleng_ctrl.estimation.Estimate` first; until a navigation filter exists this
+   is the :class:`~deepleng_ctrl.estimation.OracleObserver`'s (the sensed state with the
+   TRUE current and plant parameters);
 4. **control**: ``u_cmd = controller(t, x_est)``, timed, zero-order hold over the period;
 5. **actuate**: ``u_app`` = ``u_cmd`` saturated, the plant stepped with the joint stops and
    rate clamps (:class:`~.plant.Plant`);
@@ -25,6 +29,7 @@ import time
 
 import numpy as np
 
+from ..estimation.oracle import OracleObserver
 from ..trajectory import Trajectory
 from .log import RunLog
 from .metrics import SimResult, run_metrics
@@ -89,6 +94,7 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     plant = Plant(vehicle, vehicle.integrate(reference.state(t0), np.asarray(real["initial_offset"])),
                   dt_c / n_sub)
     controller.reset()
+    observer = OracleObserver.for_run(scenario, real) if hasattr(controller, "adapt") else None
     log = RunLog(n_ctrl + 1)
     status, message = "ok", ""
     u_app = np.zeros(3)
@@ -104,6 +110,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
             log.record_control(i, x, u_app, u_app)
             break
         x_est = sensor.estimate(t, x)
+        if observer is not None:
+            controller.adapt(observer.estimate(t, x_est, c))
         tic = time.perf_counter()
         u_cmd = np.asarray(controller(t, x_est), dtype=float)
         ctrl_time = time.perf_counter() - tic

@@ -126,7 +126,10 @@ DEFAULT_THRUST_MARGIN = 0.75
 # O(h) and TVLQR's nominal final error was 7-9 cm, with trapezoidal 1-3 mm (quarter helix,
 # pole balancing; see the README)
 DEFAULT_SCHEME = "trapezoidal"
-CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i")
+CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i", "tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle",
+                    "mpc_adaptive_oracle")
+# the adaptive trackers (deepleng_ctrl.control.adaptive); "_oracle": fed the true current and parameters
+ADAPTIVE_NAMES = ("tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle", "mpc_adaptive_oracle")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -290,8 +293,10 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
 
 
 def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
-    """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily)
-    or ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`).
+    """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily),
+    ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`),
+    or the adaptive trackers ``tvlqr_adaptive``, ``mpc_adaptive`` and their ``*_oracle``
+    variants (:mod:`deepleng_ctrl.control.adaptive`; built on ``tvlqr`` when given).
 
     Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.control.qp_tracker` is not there.
     """
@@ -307,7 +312,29 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
         from ..control.qp_tracker import QPTracker  # lazily: another module, optional
 
         return QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
+    if name in ADAPTIVE_NAMES:
+        from ..control.adaptive import AdaptiveQPTracker, AdaptiveTVLQR
+
+        oracle = name.endswith("_oracle")
+        if name.startswith("tvlqr"):
+            base = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
+            return AdaptiveTVLQR(vehicle, ref, dt, tracker=base, oracle=oracle)
+        from ..control.qp_tracker import QPTracker
+
+        base = QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
+        return AdaptiveQPTracker(vehicle, ref, dt, horizon, tracker=base, oracle=oracle)
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
+
+
+def _adaptation_record(stats: dict) -> dict:
+    """What an adaptive tracker's run record keeps of its ``stats``: the counters, and per
+    background job its request/usable times, compute time [s] and whether it overran."""
+    keep = ("rejected_estimates", "held_steps", "adopted", "replans", "replan_failures", "overruns", "sim_wait")
+    rec = {k: stats.get(k) for k in keep}
+    rec["jobs"] = [{k: j[k] for k in ("t_request", "t_usable", "compute_time", "overrun", "error")}
+                   for j in stats.get("jobs", [])]
+    rec["failures"] = list(stats.get("failures", []))
+    return rec
 
 
 def _stats(values) -> dict:
@@ -493,7 +520,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         results["references"][man] = info
         results["controllers"][man] = {}
         tv = None
-        if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i")):
+        if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i") + ADAPTIVE_NAMES):
             from ..control.tvlqr import TVLQR
 
             t0 = time.perf_counter()
@@ -542,6 +569,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                "log": None, "figure": None, "playback": None}
         if c == "mpc":
             rec["fallbacks"] = int(sum(bool(d.get("fallback")) for d in res.info))
+        if c in ADAPTIVE_NAMES:
+            rec["adaptation"] = _adaptation_record(ctrl.stats)
         if out is not None:
             res.log.save(out / "runs" / f"{stem}.npz", overwrite=overwrite)
             rec["log"] = f"runs/{stem}.npz"

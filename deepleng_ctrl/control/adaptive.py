@@ -1,0 +1,592 @@
+"""Adaptive trackers: TVLQR and the QP tracker on the *estimated* plant, with receding-horizon
+re-planning in a worker beside the control loop.
+
+``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive`` (:class:`AdaptiveQPTracker`)
+compose the non-adaptive trackers (:class:`~deepleng_ctrl.control.tvlqr.TVLQR`,
+:class:`~deepleng_ctrl.control.qp_tracker.QPTracker`); they add three things.
+
+1. **Feedback on the estimate.**  Every control period the simulator (or the vehicle) first
+   calls ``adapt(estimate)`` with an :class:`~deepleng_ctrl.estimation.Estimate` (state,
+   world current ``c``, ``Vehicle.modified`` parameters ``theta``), then ``u = ctrl(t, x)``
+   with the estimated state.  An estimate with a non-finite or malformed part is rejected
+   and counted (``stats["rejected_estimates"]``), the last good one is kept; a call with a
+   non-finite state holds the last command (``stats["held_steps"]``).
+
+2. **The estimated plant in the model.**  When the estimate has moved (current by more than
+   ``current_tolerance`` [m/s], a parameter by more than ``param_tolerance`` relative) the
+   tracker of the rest of the maneuver is re-synthesized for the model ``vehicle.modified(
+   **theta)`` with current ``c``: the linearization (exact Jacobians, Fossen 2021 eq. 10.7,
+   at the estimated current) and the feedforward.  The feedforward is made consistent with
+   the estimated plant knot by knot (:func:`consistent_feedforward`): the planned
+   acceleration ``a_ref,k`` (what the reference needs) and the estimated plant's
+   ``a(x_k, u; theta, c)`` are compared in generalized forces, ``r_k(u) = M_theta(q_k)
+   (a(x_k, u; theta, c) - a_ref,k)``; ``a`` is affine in ``u`` (the thrust direction depends
+   on the state only), so one Gauss-Newton step ``u_k <- u_k - (M J_k)^+ r_k(u_k)`` with
+   ``J_k = da/du`` (the input block of the exact linearization) is the exact least-squares
+   solution.  What no input can supply at the reference state (for example the cross-flow
+   drag of a current on a hull that does not crab into it) remains a residual; re-planning
+   (3) removes it by changing the reference itself.
+
+3. **Receding-horizon re-planning** (``replan=True``).  Every ``replan_period`` [s] (and
+   whenever the estimate has moved, see 2) while at least ``min_remaining`` [s] of the
+   maneuver remain, a job is handed to a worker thread (:class:`LatencyWorker`): predict the
+   state at ``t_a = t_request + latency`` (rounded up to the control grid) by rolling the
+   current tracker's TVLQR law out on the estimated model; plan the rest of the maneuver
+   from that state to the reference's final position at the reference's end time (fixed
+   step, ``knots`` knots, trapezoidal; the goal's final attitude kept if it has one, the
+   final position a soft cost ``final_position_weight |p_N - p_ref(t_f)|^2``, the other goal
+   parts, the box and the monotonic constraint dropped: a plan from a perturbed state must
+   stay feasible; ``replan_margin`` of the plant's limits) with the
+   estimated model and current, warm-started from the reference being tracked, its first
+   input fixed to the predicted command; then synthesize the tracker of that plan.  A
+   planning failure is recorded with IPOPT's status and the tracker is re-synthesized on the
+   old reference instead.
+
+Charged latency (reproducible whatever the load).  A job's result becomes usable at the
+first control step ``t >= t_request + max(L, R)``: ``L = latency`` is a fixed budget (a
+parameter: the measured worst case with margin), ``R`` the job's real compute time (the
+worker thread's CPU time, which load on other cores does not inflate the way it does wall
+time).  While ``R <= L`` the run is therefore a function of (maneuver, controller,
+scenario, seed) only; a job with ``R > L`` is counted (``stats["overruns"]``) and used only
+from ``t_request + R`` on.  Because the simulator runs faster than real time, the step at
+``t_request + L`` waits (in ``adapt``, never inside ``ctrl(t, x)``) until the job is done,
+so that ``R`` is known; on the vehicle, where simulated time is real time, that wait is
+zero by construction: a control step never waits for the worker (``bench/bench_adaptive.py``
+measures it).  Every job is recorded in ``stats["jobs"]`` (request and usable times,
+compute time, planner status).
+
+Hand-over without a jump (bumpless transfer).  The new plan's first input is the predicted
+command, and at the switch the difference ``du = u_prev - u_new(t_switch)`` between the
+last command and the new tracker's first one is added to the new tracker's output with a
+weight falling linearly from 1 to 0 over ``blend_time`` [s].
+
+With the nominal model, zero current and no re-planning, an adaptive tracker's commands are
+its non-adaptive counterpart's (tested).  Notes and measurements: ``docs/control.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from ..trajectory import Trajectory
+from .tvlqr import TVLQR, linearize_along
+
+__all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
+           "consistent_feedforward", "remaining"]
+
+_NQ, _NU = 9, 3
+
+
+# ---------------------------------------------------------------------------- helpers
+def check_estimate(estimate, nx: int = 17) -> str:
+    """Why ``estimate`` cannot be used ("" if it can): the time, state (``nx``,), current
+    (3,) and every parameter must be finite, the quaternion unit (to 1e-6 after the
+    estimator's normalization), scale parameters positive."""
+    try:
+        t = float(estimate.t)
+        x = np.asarray(estimate.x, dtype=float)
+        c = np.asarray(estimate.current, dtype=float)
+    except (TypeError, ValueError, AttributeError) as exc:
+        return f"malformed estimate ({exc})"
+    if not math.isfinite(t):
+        return f"non-finite time {t}"
+    if x.shape != (nx,) or not np.all(np.isfinite(x)):
+        return f"state not {nx} finite numbers"
+    if abs(float(np.linalg.norm(x[3:7])) - 1.0) > 1e-6:
+        return f"quaternion norm {np.linalg.norm(x[3:7]):.9g} is not 1"
+    if c.shape != (3,) or not np.all(np.isfinite(c)):
+        return "current not 3 finite numbers"
+    for key, val in dict(estimate.params or {}).items():
+        arr = np.asarray(val, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            return f"parameter {key} = {val} is not finite"
+        if key.endswith("_scale") and np.any(arr <= 0.0):
+            return f"parameter {key} = {val} must be > 0"
+    return ""
+
+
+def remaining(traj: Trajectory, t: float) -> Trajectory:
+    """The part of ``traj`` from time ``t`` on (``t0 <= t < tf``): the same states, inputs
+    and trim continuation (the state at ``t`` is the interpolated one, which lies on the
+    segment between its neighbouring knots, so interpolation is unchanged)."""
+    if not traj.t0 <= t < traj.tf:
+        raise ValueError(f"t = {t} is outside the reference's [{traj.t0}, {traj.tf})")
+    keep = traj.t > t + 1e-9
+    x0, u0 = traj.state(t), traj.input(t)
+    return Trajectory(np.concatenate([[t], traj.t[keep]]), np.vstack([x0, traj.x[keep]]),
+                      np.vstack([u0, traj.u[keep]]), metadata=dict(traj.metadata))
+
+
+def consistent_feedforward(model, traj: Trajectory, current, ref_model, ref_current=None) -> Trajectory:
+    """``traj`` with its knot inputs replaced by those that best reproduce its accelerations
+    on ``model`` with ``current`` (module docstring, item 2).
+
+    Parameters
+    ----------
+    model : Vehicle, the estimated plant.  current : (3,) world current [m/s] or None.
+    traj : Trajectory, the reference.
+    ref_model, ref_current : the model and current the reference was planned with (its
+        accelerations ``a_ref,k = ref_model.acceleration(x_k, u_k, ref_current)``).
+
+    Returns
+    -------
+    Trajectory with the corrected inputs (clipped to ``model.limits``) and
+    ``metadata["feedforward_residual"]``: the max generalized-force residual left [N, N m].
+    """
+    u_new = np.empty_like(traj.u)
+    worst = 0.0
+    lo, hi = model.limits.u_lower, model.limits.u_upper
+    for k, (xk, uk) in enumerate(zip(traj.x, traj.u)):
+        q, v = xk[:_NQ], xk[_NQ:]
+        a_ref = ref_model.acceleration(q, v, uk, ref_current)
+        mass = model.mass_matrix(q)
+        resid = mass @ (model.acceleration(q, v, uk, current) - a_ref)
+        jac = mass @ model.linearize(xk, uk, current)[1][model.nv:]
+        u_new[k] = np.clip(uk - np.linalg.lstsq(jac, resid, rcond=None)[0], lo, hi)
+        left = mass @ (model.acceleration(q, v, u_new[k], current) - a_ref)
+        worst = max(worst, float(np.abs(left).max()))
+    meta = dict(traj.metadata, feedforward_residual=worst)
+    return Trajectory(traj.t.copy(), traj.x.copy(), u_new, metadata=meta, extra=dict(traj.extra))
+
+
+def _rk4(model, x, u, dt: float, current):
+    """One RK4 step of ``model.dynamics`` on the chart (the plant's integrator, for predictions)."""
+    k1 = model.dynamics(x, u, current)
+    k2 = model.dynamics(model.integrate(x, 0.5 * dt * k1), u, current)
+    k3 = model.dynamics(model.integrate(x, 0.5 * dt * k2), u, current)
+    k4 = model.dynamics(model.integrate(x, dt * k3), u, current)
+    return model.integrate(x, dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+
+
+def _law(tv: TVLQR, t: float, x) -> np.ndarray:
+    """TVLQR's input ``u_ff - K e`` without touching its ``info`` (safe from another thread)."""
+    k, _, u_ff, e = tv._reference_and_error(t, x)
+    return u_ff - tv.K[k] @ e
+
+
+# ---------------------------------------------------------------------------- the worker
+class LatencyWorker:
+    """One background job at a time, usable at ``t_request + max(latency, compute time)``.
+
+    See the module docstring ("Charged latency").  ``submit`` starts a job at simulated time
+    ``t_request``; ``poll(t)`` returns its result at the first ``t`` where it is usable
+    (once), else None.
+
+    Parameters
+    ----------
+    latency : the charged budget ``L`` [s] (>= 0).
+
+    Attributes
+    ----------
+    stats : ``jobs`` (list of dicts: ``t_request``, ``t_usable``, ``compute_time`` [s, the
+        worker thread's CPU time], ``wall_time`` [s], ``overrun`` (compute time > L),
+        ``error``), ``overruns``, ``sim_wait`` [s] (wall time the simulation waited for
+        jobs, see the module docstring).
+    """
+
+    def __init__(self, latency: float):
+        latency = float(latency)
+        if not math.isfinite(latency) or latency < 0.0:
+            raise ValueError(f"latency must be >= 0 s, got {latency}")
+        self.latency = latency
+        self._pool: ThreadPoolExecutor | None = None
+        self._future = None
+        self._t_request = 0.0
+        self.reset_stats()
+
+    def reset_stats(self) -> None:
+        self.stats = {"jobs": [], "overruns": 0, "sim_wait": 0.0}
+
+    @property
+    def busy(self) -> bool:
+        return self._future is not None
+
+    def submit(self, fn, t_request: float) -> None:
+        """Run ``fn()`` in the worker thread from simulated time ``t_request`` [s]."""
+        if self._future is not None:
+            raise RuntimeError("LatencyWorker.submit: a job is still running")
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deepleng-adapt")
+
+        def timed():
+            c0, w0 = time.thread_time(), time.perf_counter()
+            try:
+                return fn(), None, time.thread_time() - c0, time.perf_counter() - w0
+            except Exception as exc:  # reported in the job record, never swallowed silently
+                return None, f"{type(exc).__name__}: {exc}", time.thread_time() - c0, time.perf_counter() - w0
+
+        self._t_request = float(t_request)
+        self._future = self._pool.submit(timed)
+
+    def poll(self, t: float):
+        """The job's result if it is usable at simulated time ``t`` [s] (else None); a job
+        that raised is recorded (``error``) and yields None."""
+        fut = self._future
+        if fut is None or t < self._t_request + self.latency - 1e-9:
+            return None
+        if not fut.done():
+            w0 = time.perf_counter()
+            fut.result()  # the simulation waits (faster than real time); see the module docstring
+            self.stats["sim_wait"] += time.perf_counter() - w0
+        result, error, cpu, wall = fut.result()
+        if t < self._t_request + cpu - 1e-9:
+            return None  # an overrun: usable only once its compute time has passed
+        self._future = None
+        overrun = cpu > self.latency
+        self.stats["overruns"] += int(overrun)
+        self.stats["jobs"].append({"t_request": self._t_request, "t_usable": float(t), "compute_time": cpu,
+                                   "wall_time": wall, "overrun": overrun, "error": error})
+        return None if error else result
+
+    def drain(self) -> None:
+        """Wait for a running job and discard it (between runs)."""
+        if self._future is not None:
+            self._future.result()
+            self._future = None
+
+    def close(self) -> None:
+        self.drain()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+# ---------------------------------------------------------------------------- the trackers
+class AdaptiveTracker:
+    """The shared machinery of :class:`AdaptiveTVLQR` and :class:`AdaptiveQPTracker`
+    (module docstring); subclasses say how a tracker is synthesized (``_synthesize``).
+
+    Parameters
+    ----------
+    vehicle : Vehicle, the nominal model (with the plant's actuator limits).
+    traj : Trajectory, the reference (planned with ``vehicle`` and its metadata's current).
+    dt : control period [s].
+    tracker : the non-adaptive tracker of ``traj`` for the nominal model, to reuse (built
+        if None).
+    replan : re-plan the rest of the maneuver in the worker (item 3).
+    latency : charged latency budget ``L`` of a job [s].
+    replan_period : time between re-plan requests [s].
+    min_remaining : no re-plan when less than this is left of the maneuver [s].
+    knots : knots of a re-plan.
+    blend_time : bumpless-transfer time [s] (0 = switch at once).
+    current_tolerance : [m/s], param_tolerance : relative; an estimate that moved further
+        than this from the one the running tracker was built for triggers a job.
+    final_position_weight : soft final-position weight of a re-plan [1/m^2].
+    replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
+        may use (the rest is left to the feedback).  Not the reference's planning margins:
+        the re-plan knows the current, which can need more thrust than the reference's
+        margin allowed (a 0.1 m/s head current on the quarter helix: 59 N of 52.5).
+    oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
+        hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
+
+    Attributes
+    ----------
+    stats : counters since ``reset()``: ``rejected_estimates``, ``held_steps``, ``adopted``
+        (trackers switched to), ``replans``, ``replan_failures`` (with ``failures``: their
+        statuses), plus the worker's ``jobs``, ``overruns``, ``sim_wait``.
+    info : the inner tracker's info of the last call plus ``plan`` (number of trackers
+        adopted so far) and ``blend`` (weight of the bumpless term).
+    """
+
+    needs_estimator = True
+    name = "adaptive"
+
+    def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
+                 latency: float = 1.0, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
+                 blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
+                 final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False):
+        for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
+                          ("blend_time", blend_time), ("current_tolerance", current_tolerance),
+                          ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight)):
+            if not math.isfinite(float(val)) or float(val) < 0.0:
+                raise ValueError(f"{what} must be a finite number >= 0, got {val}")
+        if isinstance(knots, bool) or int(knots) != knots or knots < 3:
+            raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
+        self.vehicle, self.reference, self.dt = vehicle, traj, float(dt)
+        self.replan, self.knots = bool(replan), int(knots)
+        self.replan_period, self.min_remaining = float(replan_period), float(min_remaining)
+        self.blend_time, self.final_position_weight = float(blend_time), float(final_position_weight)
+        self.current_tolerance, self.param_tolerance = float(current_tolerance), float(param_tolerance)
+        self.oracle = bool(oracle)
+        if not 0.0 < float(replan_margin) <= 1.0:
+            raise ValueError(f"replan_margin must be in (0, 1], got {replan_margin}")
+        self.replan_margin = float(replan_margin)
+        if oracle:
+            self.name = f"{self.name}_oracle"
+        self._ref_current = vehicle.check_current(traj.metadata.get("current"))
+        self._base = tracker if tracker is not None else self._synthesize(vehicle, traj, None)
+        self._worker = LatencyWorker(latency)
+        self._models: OrderedDict = OrderedDict()  # params key -> Vehicle
+        self._planners: OrderedDict = OrderedDict()  # (params key, goal orientation) -> Planner
+        self._lock = threading.Lock()  # guards the two caches (main thread and worker)
+        if self.replan:  # the nominal model's planner is built now, not charged to a run
+            goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
+            self._planner(*self._model({}), goal_spec.get("quaternion") is not None)
+        self.reset()
+
+    # ------------------------------------------------------------------ subclass hooks
+    def _synthesize(self, model, traj: Trajectory, current):
+        """The non-adaptive tracker of ``traj`` on ``model`` with ``current``."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _tvlqr_of(tracker) -> TVLQR:
+        return getattr(tracker, "tvlqr", tracker)
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def latency(self) -> float:
+        return self._worker.latency
+
+    def reset(self) -> None:
+        """Back to the nominal tracker of the reference; forget the estimate and the counters."""
+        self._worker.drain()
+        self._worker.reset_stats()
+        self._inner, self._tracked = self._base, self.reference
+        self._inner.reset()
+        self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
+        self._estimate = None
+        self._last_request = -math.inf
+        self._u_prev = None
+        self._blend = None  # (t_switch, du) of the bumpless transfer
+        self._pending_blend = False
+        self.info: dict = {}
+        self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
+                      "failures": [], **self._worker.stats}
+
+    def adapt(self, estimate) -> bool:
+        """Take an estimate (see the module docstring); False if it was rejected."""
+        why = check_estimate(estimate, self.vehicle.nx)
+        if why:
+            self.stats["rejected_estimates"] += 1
+            self.stats.setdefault("last_rejection", why)
+            return False
+        self._estimate = estimate
+        t = float(estimate.t)
+        result = self._worker.poll(t)
+        if result is not None:
+            self._adopt(result)
+        self._sync_stats()
+        if not self._worker.busy and self._job_due(t, estimate):
+            self._request(t, estimate)
+        return True
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """``u (3,)`` for the estimated state ``x (17,)`` at time ``t`` [s]."""
+        x = np.asarray(x, dtype=float)
+        if not np.all(np.isfinite(x)):
+            self.stats["held_steps"] += 1
+            u = np.zeros(_NU) if self._u_prev is None else self._u_prev.copy()
+            self.info = {"held": True, "plan": self.stats["adopted"]}
+            return u
+        u = np.asarray(self._inner(t, x), dtype=float)
+        if self._pending_blend:
+            self._pending_blend = False
+            if self._u_prev is not None and self.blend_time > 0.0:
+                self._blend = (float(t), self._u_prev - u)
+        weight = 0.0
+        if self._blend is not None:
+            weight = 1.0 - (float(t) - self._blend[0]) / self.blend_time
+            if weight > 0.0:
+                u = u + weight * self._blend[1]
+            else:
+                self._blend, weight = None, 0.0
+        self._u_prev = u.copy()
+        self.info = {**dict(getattr(self._inner, "info", {}) or {}), "plan": self.stats["adopted"], "blend": weight}
+        return u
+
+    # ------------------------------------------------------------------ internals
+    def _sync_stats(self) -> None:
+        self.stats.update(jobs=self._worker.stats["jobs"], overruns=self._worker.stats["overruns"],
+                          sim_wait=self._worker.stats["sim_wait"])
+
+    def _moved(self, estimate) -> bool:
+        params, current = self._built_for
+        if np.max(np.abs(np.asarray(estimate.current, dtype=float) - current)) > self.current_tolerance:
+            return True
+        keys = set(params) | set(estimate.params or {})
+        for key in keys:
+            a = np.asarray(params.get(key, 1.0 if key.endswith("_scale") else 0.0), dtype=float)
+            b = np.asarray((estimate.params or {}).get(key, 1.0 if key.endswith("_scale") else 0.0), dtype=float)
+            if np.max(np.abs(b - a) / np.maximum(np.abs(a), 1e-3)) > self.param_tolerance:
+                return True
+        return False
+
+    def _grid_time(self, t: float) -> float:
+        """The first control-grid time ``t0 + k dt`` at or after ``t``."""
+        t0 = self.reference.t0
+        return t0 + math.ceil((t - t0) / self.dt - 1e-9) * self.dt
+
+    def _job_due(self, t: float, estimate) -> bool:
+        t_a = self._grid_time(t + self.latency)
+        if t_a + self.dt >= self.reference.tf:
+            return False  # nothing left to re-synthesize
+        can_plan = self.replan and self.reference.tf - t_a >= self.min_remaining
+        periodic = can_plan and t - self._last_request >= self.replan_period - 1e-9
+        return periodic or self._moved(estimate)
+
+    def _request(self, t: float, estimate) -> None:
+        self._last_request = t
+        snapshot = {"t": t, "x": np.array(estimate.x, dtype=float), "current": np.array(estimate.current, dtype=float),
+                    "params": dict(estimate.params or {}), "inner": self._inner, "tracked": self._tracked,
+                    "t_a": self._grid_time(t + self.latency)}
+        self._worker.submit(lambda: self._job(snapshot), t)
+
+    def _adopt(self, result: dict) -> None:
+        self._inner, self._tracked = result["tracker"], result["reference"]
+        self._built_for = (result["params"], result["current"])
+        self._inner.reset()
+        self._pending_blend = True
+        self.stats["adopted"] += 1
+        if result.get("replanned"):
+            self.stats["replans"] += 1
+        if result.get("failure"):
+            self.stats["replan_failures"] += 1
+            self.stats["failures"].append(result["failure"])
+
+    def _model(self, params: dict):
+        key = tuple(sorted((k, tuple(np.atleast_1d(np.asarray(v, dtype=float)).round(9))) for k, v in params.items()))
+        with self._lock:
+            model = self._models.get(key)
+            if model is None:
+                # always a private copy: Vehicle.dynamics works in the vehicle's pinocchio
+                # Data, and the simulator may step a plant that is ``self.vehicle`` itself
+                model = self.vehicle.modified(**params)
+                self._models[key] = model
+                while len(self._models) > 8:
+                    self._models.popitem(last=False)
+            return model, key
+
+    def _job(self, snap: dict) -> dict:
+        """The worker's job (module docstring, items 2-3); runs in the worker thread."""
+        model, key = self._model(snap["params"])
+        current = snap["current"] if np.any(snap["current"]) else None
+        t_a, ref = snap["t_a"], self.reference
+        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None}
+        new_ref = None
+        if self.replan and ref.tf - t_a >= self.min_remaining:
+            try:
+                new_ref = self._replan(model, key, current, snap)
+                out["replanned"] = True
+            except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
+                out["failure"] = {"t_request": snap["t"], "status": getattr(exc, "status", type(exc).__name__),
+                                  "message": str(exc)[:300]}
+        if new_ref is None:
+            seg = remaining(snap["tracked"], t_a)
+            if snap["tracked"] is ref:  # the original plan: planned with the nominal model
+                nominal = self._model({})[0]
+                seg = consistent_feedforward(model, seg, current, nominal, self._ref_current)
+            new_ref = seg
+        out["reference"] = new_ref
+        out["tracker"] = self._synthesize(model, new_ref, current)
+        return out
+
+    def _planner(self, model, key, goal_orientation: bool):
+        """The re-planning NLP for ``model`` (built once per model and goal structure)."""
+        from ..planning.planner import Planner
+
+        pkey = (key, bool(goal_orientation))
+        with self._lock:
+            planner = self._planners.get(pkey)
+        if planner is None:
+            planner = Planner(model, self.knots, "trapezoidal", goal_orientation=pkey[1])
+            with self._lock:
+                self._planners[pkey] = planner
+                while len(self._planners) > 4:
+                    self._planners.popitem(last=False)
+        return planner
+
+    def _replan(self, model, key, current, snap) -> Trajectory:
+        """Plan from the predicted state at ``t_a`` to the reference's end (module docstring)."""
+
+        t_a, ref = snap["t_a"], self.reference
+        x_a, u_a = self._predict(model, current, snap)
+        man = self._replan_maneuver(x_a, t_a, current)
+        planner = self._planner(model, key, man.goal.quaternion is not None)
+        tracked = snap["tracked"]
+        warm = remaining(tracked, t_a) if t_a < tracked.tf else None
+        if warm is not None:
+            warm = Trajectory(warm.t - t_a, warm.x, warm.u)
+        u0 = np.clip(u_a, man.limits.resolve(model.limits).u_lower, man.limits.resolve(model.limits).u_upper)
+        plan = planner.solve(man, warm_start=warm, validate_result=False, initial_input=u0)
+        meta = dict(plan.metadata, replanned_at=t_a, reference=ref.metadata.get("maneuver"))
+        return Trajectory(plan.t + t_a, plan.x, plan.u, metadata=meta, extra=dict(plan.extra))
+
+    def _predict(self, model, current, snap):
+        """The state at ``t_a`` and the command there: the running tracker's TVLQR law
+        rolled out on the estimated model from the estimate (RK4, 4 steps per period)."""
+        tv = self._tvlqr_of(snap["inner"])
+        t, x = snap["t"], snap["x"]
+        t_a = snap["t_a"]
+        while t < t_a - 1e-9:
+            step = min(self.dt, t_a - t)
+            u = np.clip(_law(tv, t, x), model.limits.u_lower, model.limits.u_upper)
+            for _ in range(4):
+                x = _rk4(model, x, u, step / 4.0, current)
+            t += step
+        return x, _law(tv, t_a, x)
+
+    def _replan_maneuver(self, x_a, t_a: float, current):
+        """The re-plan as a :class:`~deepleng_ctrl.planning.maneuvers.Maneuver`."""
+        from ..planning.maneuvers import Goal, Maneuver, ManeuverLimits, Weights
+
+        ref = self.reference
+        spec = ref.metadata.get("maneuver_spec") or {}
+        goal_spec = spec.get("goal") or {}
+        xf = ref.x[-1]
+        # only the final attitude stays a hard goal (if the maneuver fixes it): with the final
+        # velocities and thruster angles fixed too, a re-plan into a head current was
+        # infeasible even at the full thrust limit (quarter helix, 0.1 m/s), while with the
+        # attitude alone it converged in ~11 iterations
+        goal = Goal(trim=False, quaternion=xf[3:7] if goal_spec.get("quaternion") is not None else None)
+        w = spec.get("weights") or {}
+        defaults = Weights()
+        weights = Weights(position=0.0, duration=0.0, final_position=self.final_position_weight,
+                          input=w.get("input", defaults.input), input_rate=w.get("input_rate", defaults.input_rate),
+                          thruster_rate=w.get("thruster_rate", defaults.thruster_rate),
+                          thruster_angle=w.get("thruster_angle", defaults.thruster_angle))
+        full, m = self.vehicle.limits, self.replan_margin  # the plant's limits, with a margin
+        limits = ManeuverLimits(thrust=np.asarray(full.thrust) * m, angle_lower=full.angle_lower * m,
+                                angle_upper=full.angle_upper * m, rate=full.rate * m)
+        x0 = np.array(x_a, dtype=float)
+        x0[3:7] /= np.linalg.norm(x0[3:7])
+        h = (ref.tf - t_a) / (self.knots - 1)
+        return Maneuver(name=f"{ref.metadata.get('maneuver', 'reference')}_replan", x0=x0, goal=goal,
+                        target=xf[:3], limits=limits, knots=self.knots, h_min=h, h_max=h, weights=weights,
+                        scheme="trapezoidal", start_trim=False,
+                        current=np.zeros(3) if current is None else current)
+
+
+class AdaptiveTVLQR(AdaptiveTracker):
+    """``tvlqr_adaptive``: :class:`~deepleng_ctrl.control.tvlqr.TVLQR` on the estimated plant
+    (see :class:`AdaptiveTracker` for the parameters)."""
+
+    name = "tvlqr_adaptive"
+
+    def _synthesize(self, model, traj, current):
+        return TVLQR(model, traj, self.dt, current=current)
+
+
+class AdaptiveQPTracker(AdaptiveTracker):
+    """``mpc_adaptive``: the proxsuite :class:`~deepleng_ctrl.control.qp_tracker.QPTracker` on
+    the estimated plant.  ``horizon`` [steps] as the QP tracker's; ``tracker`` may be a
+    QPTracker of the reference to reuse.  Other parameters: :class:`AdaptiveTracker`."""
+
+    name = "mpc_adaptive"
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
+        self.horizon = int(horizon)
+        super().__init__(vehicle, traj, dt, **kwargs)
+
+    def _synthesize(self, model, traj, current):
+        from .qp_tracker import QPTracker
+
+        lin = linearize_along(model, traj, self.dt, extra_steps=self.horizon, current=current)
+        tv = TVLQR(model, traj, self.dt, current=current, lin=lin)
+        return QPTracker(model, traj, dt=self.dt, horizon=self.horizon, tvlqr=tv, current=current, lin=lin)
