@@ -35,8 +35,9 @@ compose the non-adaptive trackers (:class:`~deepleng_ctrl.control.tvlqr.TVLQR`,
    from that state to the reference's final position at the reference's end time (fixed
    step, ``knots`` knots, trapezoidal; the goal's final attitude kept if it has one, the
    final position a soft cost ``final_position_weight |p_N - p_ref(t_f)|^2``, the other goal
-   parts, the box and the monotonic constraint dropped: a plan from a perturbed state must
-   stay feasible; ``replan_margin`` of the plant's limits) with the
+   parts and the monotonic constraint dropped and the maneuver's box widened to hold the
+   start, so that a plan from a perturbed state stays feasible; ``replan_margin`` of the
+   plant's limits) with the
    estimated model and current, warm-started from the reference being tracked, its first
    input fixed to the predicted command; then synthesize the tracker of that plan.  A
    planning failure is recorded with IPOPT's status and the tracker is re-synthesized on the
@@ -298,7 +299,7 @@ class AdaptiveTracker:
     name = "adaptive"
 
     def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
-                 latency: float = 1.0, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
+                 latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
@@ -557,10 +558,14 @@ class AdaptiveTracker:
         x0 = np.array(x_a, dtype=float)
         x0[3:7] /= np.linalg.norm(x0[3:7])
         h = (ref.tf - t_a) / (self.knots - 1)
+        box = {}
+        if spec.get("box_lower") is not None:  # the maneuver's box, widened to hold the start
+            box = {"box_lower": np.minimum(np.asarray(spec["box_lower"], dtype=float), x0[:3] - 0.05),
+                   "box_upper": np.maximum(np.asarray(spec["box_upper"], dtype=float), x0[:3] + 0.05)}
         return Maneuver(name=f"{ref.metadata.get('maneuver', 'reference')}_replan", x0=x0, goal=goal,
                         target=xf[:3], limits=limits, knots=self.knots, h_min=h, h_max=h, weights=weights,
                         scheme="trapezoidal", start_trim=False,
-                        current=np.zeros(3) if current is None else current)
+                        current=np.zeros(3) if current is None else current, **box)
 
 
 class AdaptiveTVLQR(AdaptiveTracker):

@@ -152,6 +152,8 @@ SCENARIOS = {
     "combined": Scenario("combined", mismatch=0.3, current_speed=0.1),
     # a fixed initial offset (0.2 m per axis, 0.03-0.05 rad): convergence from a wrong start
     "offset": Scenario("offset", initial_offset=(0.2, -0.2, 0.2, 0.03, 0.03, -0.05) + (0.0,) * 10),
+    # only a constant 0.1 m/s current in a random horizontal direction, exact state (issue 10)
+    "current_steady": Scenario("current_steady", current_speed=0.1),
 }
 
 

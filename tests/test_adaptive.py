@@ -1,0 +1,186 @@
+"""Adaptive trackers (deepleng_ctrl.control.adaptive): offset-free tracking of a steady
+current, bumpless re-planning hand-over, rejected estimates, agreement with the
+non-adaptive trackers, the charged-latency worker."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.control.adaptive import (AdaptiveQPTracker, AdaptiveTVLQR, LatencyWorker, check_estimate,
+                                            consistent_feedforward, remaining)
+from deepleng_ctrl.control.qp_tracker import QPTracker
+from deepleng_ctrl.control.tvlqr import TVLQR
+from deepleng_ctrl.estimation import Estimate
+from deepleng_ctrl.sim import Scenario, simulate, smooth_reference, trim_reference
+
+CURRENT = Scenario("current_steady_test", current_speed=0.1)  # as current_steady: 0.1 m/s, random direction
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    return load_vehicle()
+
+
+@pytest.fixture(scope="module")
+def cruise(vehicle):
+    return trim_reference(vehicle, thrust=30.0, duration=10.0)
+
+
+@pytest.fixture(scope="module")
+def current_runs(vehicle, cruise):
+    """TVLQR and tvlqr_adaptive (oracle estimates, re-planning) on a steady cross current."""
+    tv = TVLQR(vehicle, cruise, 0.05)
+    adaptive = AdaptiveTVLQR(vehicle, cruise, 0.05, tracker=tv)
+    plain = simulate(vehicle, tv, cruise, CURRENT, seed=SEED)
+    runs = [simulate(vehicle, adaptive, cruise, CURRENT, seed=SEED) for _ in range(2)]
+    return plain, runs, adaptive
+
+
+def test_offset_free_tracking_of_a_steady_current(current_runs):
+    plain, (run, _), adaptive = current_runs
+    e_plain = plain.metrics["final_position_error"]
+    e_adapt = run.metrics["final_position_error"]
+    # the non-adaptive tracker is pushed off by the current; a physical bound for the adaptive
+    # one: less than the current carries the vehicle in two control periods (0.1 m/s x 0.1 s)
+    assert e_plain > 0.05
+    assert e_adapt < 0.1 * 2 * 0.05, (e_adapt, e_plain)
+    assert e_adapt < 0.2 * e_plain
+    st = adaptive.stats
+    assert st["replans"] >= 3 and st["replan_failures"] == 0 and st["rejected_estimates"] == 0
+
+
+def test_replanned_run_is_reproducible(current_runs):
+    _, (a, b), adaptive = current_runs
+    assert adaptive.stats["overruns"] == 0  # within the budget, so the run cannot depend on load
+    np.testing.assert_array_equal(a.log.x, b.log.x)
+    np.testing.assert_array_equal(a.log.extra["u_cmd"], b.log.extra["u_cmd"])
+
+
+def _switch_jumps(res):
+    """Largest input change at the steps where a new tracker was adopted, and elsewhere."""
+    u = res.log.extra["u_cmd"][:-1]
+    plan = res.log.extra["info_plan"][:-1]
+    du = np.abs(np.diff(u, axis=0)) / np.array([70.0, 10.0, 10.0])  # per unit of each limit
+    switch = np.diff(plan) > 0
+    return du[switch].max(axis=1), du[~switch].max(axis=1)
+
+
+def test_replanning_hands_over_without_a_jump(vehicle, cruise, current_runs):
+    _, (run, _), _ = current_runs
+    at_switch, elsewhere = _switch_jumps(run)
+    assert at_switch.size >= 3
+    # no switch moves the command more than the largest ordinary step-to-step change
+    assert at_switch.max() <= elsewhere.max() + 1e-12, (at_switch, elsewhere.max())
+
+
+def test_bumpless_transfer_to_a_different_tracker(vehicle, cruise):
+    """The switch itself: a tracker of a reference with 10 N more thrust is adopted; the first
+    command equals the last one, the new tracker's own command is reached after blend_time
+    (without the transfer the command would jump by 10 N)."""
+    ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, blend_time=0.5)
+    x = cruise.state(1.0)
+    assert ctrl.adapt(_estimate(1.0, x))
+    u_prev = ctrl(1.0, x)
+    pushed = type(cruise)(cruise.t, cruise.x, cruise.u + np.array([10.0, 0.0, 0.0]))
+    other = TVLQR(vehicle, pushed, 0.05)
+    ctrl._adopt({"tracker": other, "reference": pushed, "params": {}, "current": np.zeros(3)})
+    u = [ctrl(1.05 + 0.05 * k, cruise.state(1.05 + 0.05 * k)) for k in range(12)]
+    np.testing.assert_allclose(u[0], u_prev, atol=1e-12)
+    assert abs(other(1.05, cruise.state(1.05))[0] - u_prev[0] - 10.0) < 1e-6  # what a raw switch would do
+    steps = np.abs(np.diff(np.array(u)[:, 0]))
+    assert steps.max() <= 10.0 * 0.05 / 0.5 + 1e-9  # spread linearly over blend_time
+    np.testing.assert_allclose(u[-1], other(1.05 + 0.55, cruise.state(1.6)), atol=1e-12)
+
+
+def _estimate(t, x, current=(0.0, 0.0, 0.0), **params):
+    return Estimate(t=t, x=x, current=np.array(current, dtype=float), params=params)
+
+
+def test_a_nan_estimate_is_rejected_and_counted(vehicle, cruise):
+    ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False)
+    x = cruise.state(0.0)
+    assert ctrl.adapt(_estimate(0.0, x))
+    u0 = ctrl(0.0, x)
+    bad_x = x.copy()
+    bad_x[9] = np.nan
+    assert not ctrl.adapt(_estimate(0.05, bad_x))
+    assert not ctrl.adapt(_estimate(0.05, x, current=(np.nan, 0.0, 0.0)))
+    assert not ctrl.adapt(_estimate(0.05, x, damping_scale=-1.0))
+    assert ctrl.stats["rejected_estimates"] == 3
+    held = ctrl(0.05, bad_x)  # a non-finite state: the last command is held, counted
+    np.testing.assert_array_equal(held, u0)
+    assert ctrl.stats["held_steps"] == 1
+    assert np.all(np.isfinite(ctrl(0.1, cruise.state(0.1))))
+    assert "state" in check_estimate(_estimate(0.0, bad_x)) and check_estimate(_estimate(0.0, x)) == ""
+
+
+@pytest.mark.parametrize("kind", ["tvlqr", "mpc"])
+def test_with_the_nominal_model_the_adaptive_tracker_is_its_counterpart(vehicle, kind):
+    ref = smooth_reference(vehicle, 3.0)
+    tv = TVLQR(vehicle, ref, 0.05)
+    if kind == "tvlqr":
+        plain, adaptive = tv, AdaptiveTVLQR(vehicle, ref, 0.05, replan=False)
+    else:
+        plain = QPTracker(vehicle, ref, dt=0.05, horizon=20, tvlqr=tv)
+        adaptive = AdaptiveQPTracker(vehicle, ref, 0.05, 20, replan=False)  # its own, independent build
+    rng = np.random.default_rng(7)
+    plain.reset()
+    adaptive.reset()
+    for k in range(40):
+        t = 0.05 * k
+        x = vehicle.integrate(ref.state(t), rng.normal(0.0, 0.05, 16))
+        assert adaptive.adapt(_estimate(t, x))  # the true (nominal) model, zero current
+        np.testing.assert_allclose(adaptive(t, x), plain(t, x), rtol=0, atol=1e-9)
+    assert adaptive.stats["adopted"] == 0  # nothing moved: no re-synthesis
+
+
+def test_consistent_feedforward_is_exact_on_the_planned_model(vehicle):
+    ref = smooth_reference(vehicle, 2.0)
+    same = consistent_feedforward(vehicle, ref, None, vehicle)
+    np.testing.assert_allclose(same.u, ref.u, atol=1e-9)
+    assert same.metadata["feedforward_residual"] < 1e-8
+    # a heavier-damped plant needs more thrust along a forward cruise
+    cruise = trim_reference(vehicle, thrust=30.0, duration=4.0)
+    draggy = consistent_feedforward(vehicle.modified(damping_scale=1.3), cruise, None, vehicle)
+    assert np.all(draggy.u[:, 0] > cruise.u[:, 0] + 1.0)
+
+
+def test_remaining_keeps_the_reference(vehicle):
+    ref = smooth_reference(vehicle, 2.0)
+    seg = remaining(ref, 0.73)
+    for t in (0.73, 0.9, 1.5, 2.0, 2.4):
+        np.testing.assert_allclose(seg.state(t), ref.state(t), atol=1e-12)
+        np.testing.assert_allclose(seg.input(t), ref.input(t), atol=1e-12)
+    with pytest.raises(ValueError, match="outside"):
+        remaining(ref, 2.0)
+
+
+def _burn(seconds):
+    t0 = time.thread_time()
+    while time.thread_time() - t0 < seconds:
+        pass
+    return "done"
+
+
+def test_latency_worker_charges_the_budget_and_counts_overruns():
+    w = LatencyWorker(0.5)
+    w.submit(lambda: _burn(0.01), 1.0)
+    assert w.poll(1.45) is None  # before t_request + L: never, however early it finished
+    assert w.poll(1.5) == "done" and not w.busy
+    job = w.stats["jobs"][-1]
+    assert not job["overrun"] and job["t_usable"] == 1.5 and w.stats["overruns"] == 0
+    w = LatencyWorker(0.01)
+    w.submit(lambda: _burn(0.05), 2.0)
+    assert w.poll(2.02) is None  # over budget: usable only after its compute time
+    cpu = w._future.result()[2]
+    assert w.poll(2.0 + cpu + 1e-6) == "done"
+    assert w.stats["overruns"] == 1 and w.stats["jobs"][-1]["overrun"]
+    w.submit(lambda: 1 / 0, 3.0)
+    assert w.poll(3.1) is None and "ZeroDivisionError" in w.stats["jobs"][-1]["error"]
+    with pytest.raises(ValueError):
+        LatencyWorker(math.nan)
+    w.close()
