@@ -11,6 +11,9 @@ One control period, in order (each part is its own object, testable alone):
    optional noise); with ``"navigation"`` sensors, or for a controller with
    ``needs_estimator = True``, the navigation filter fed by the sensors (or by one
    full-state reading per step under ``"state"``) and by the applied input;
+   A controller with ``oracle = True`` (the ``*_oracle`` adaptive trackers, an upper-bound
+   baseline) gets :class:`~deepleng_ctrl.estimation.oracle.OracleObserver`'s estimate instead:
+   the sensed state with the TRUE current and plant parameters;
 4. **adapt and control**: ``controller.adapt(estimate)`` if the controller has ``adapt``,
    then ``u_cmd = controller(t, estimate.x)``, timed, zero-order hold over the period;
 5. **actuate**: ``u_app`` = ``u_cmd`` saturated, the plant stepped with the joint stops and
@@ -32,6 +35,7 @@ import time
 
 import numpy as np
 
+from ..estimation.oracle import OracleObserver
 from ..trajectory import Trajectory
 from .log import RunLog
 from .metrics import SimResult, estimator_metrics, run_metrics
@@ -60,8 +64,10 @@ def _divergence(x, x_ref, t: float, threshold: float) -> str:
 
 
 def _observer(vehicle_nominal, scenario: Scenario, controller, real: dict, rngs: dict, state_sensor,
-              x0: np.ndarray, t0: float, fine_step: float):
+              x0: np.ndarray, t0: float, fine_step: float, current: CurrentProcess):
     """The run's observer (module docstring, step 3)."""
+    if getattr(controller, "oracle", False):  # an upper-bound baseline: told the truth
+        return OracleObserver.for_run(scenario, real, state_sensor, current.value)
     navigation = scenario.sensors == "navigation"
     if not navigation and not getattr(controller, "needs_estimator", False):
         return StateObserver(state_sensor)
@@ -130,7 +136,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     t0 = reference.t0
     plant = Plant(vehicle, vehicle.integrate(reference.state(t0), np.asarray(real["initial_offset"])),
                   dt_c / n_sub)
-    observer = _observer(vehicle_plant, scenario, controller, real, rngs, sensor, plant.state(), t0, dt_c / n_sub)
+    observer = _observer(vehicle_plant, scenario, controller, real, rngs, sensor, plant.state(), t0, dt_c / n_sub,
+                         current)
     theta_true = scenario.truth_parameters(real)
     adapt = getattr(controller, "adapt", None)
     controller.reset()
