@@ -86,8 +86,7 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     current = CurrentProcess(real["current"], scenario.current_ou_sigma, scenario.current_ou_tau, dt_c,
                              rngs["current_ou"])
     t0 = reference.t0
-    plant = Plant(vehicle, vehicle.integrate(reference.state(t0), np.asarray(real["initial_offset"])),
-                  dt_c / n_sub)
+    plant = Plant(vehicle, scenario.initial_state(vehicle, reference.state(t0), real), dt_c / n_sub)
     controller.reset()
     log = RunLog(n_ctrl + 1)
     status, message = "ok", ""
@@ -103,6 +102,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
             status = "diverged" if message else status
             log.record_control(i, x, u_app, u_app)
             break
+        if scenario.thrust_limit_schedule is not None:
+            plant.set_thrust_limit(scenario.thrust_limit(t - t0))
         x_est = sensor.estimate(t, x)
         tic = time.perf_counter()
         u_cmd = np.asarray(controller(t, x_est), dtype=float)

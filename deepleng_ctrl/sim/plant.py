@@ -117,6 +117,17 @@ class Plant:
         """(17,) the current state ``[q; v]`` (a copy)."""
         return np.concatenate([self.q, self.v])
 
+    def set_thrust_limit(self, f_max: float | None) -> None:
+        """Limit the thrust to ``|f| <= f_max`` [N] within the vehicle's own limits (None:
+        the vehicle's limits again).  A degraded thruster (``Scenario.thrust_limit_schedule``)."""
+        lo, hi = self.limits.u_lower.copy(), self.limits.u_upper.copy()
+        if f_max is not None:
+            f_max = float(f_max)
+            if not (math.isfinite(f_max) and f_max > 0.0):
+                raise ValueError(f"f_max must be a positive thrust [N], got {f_max}")
+            lo[0], hi[0] = max(lo[0], -f_max), min(hi[0], f_max)
+        self._u_lo, self._u_hi = lo, hi
+
     def saturate(self, u_cmd: np.ndarray) -> np.ndarray:
         """(3,) the applied input: ``u_cmd`` clipped to the input box."""
         return np.minimum(np.maximum(u_cmd, self._u_lo), self._u_hi)

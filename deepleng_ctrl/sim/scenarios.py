@@ -17,7 +17,14 @@ disturbance does not change the draws of the others.
 * state-estimate noise: the controller sees ``integrate(x, n)``, ``n ~ N(0, diag(noise_std^2))``
   in the tangent chart, drawn fresh every control step;
 * initial offset: ``x(t0) = integrate(x_ref(t0), offset)``, ``offset = initial_offset +
-  N(0, diag(initial_offset_std^2))``.
+  N(0, diag(initial_offset_std^2))`` (body-frame tangent of the reference's start), then
+  the world-frame offset ``initial_world_offset = (forward, left, up, yaw)`` in the heading
+  frame of the reference's start (world z up, x the horizontal projection of the hull's
+  nose): the position moves by ``R_h (forward, left, up)``, the attitude turns by ``yaw``
+  about the world vertical (:meth:`Scenario.initial_state`);
+* thruster degradation: ``thrust_limit_schedule = ((t, f_max), ...)``, from ``t`` [s] after
+  the run's start on, the plant's thrust is limited to ``|f| <= f_max`` [N] (intersected
+  with the vehicle's limits; :meth:`Scenario.thrust_limit`).  The controllers are not told.
 """
 
 from __future__ import annotations
@@ -43,6 +50,39 @@ def run_streams(seed: int) -> dict:
 # 0.005 rad, linear velocity 0.02 m/s, angular velocity 0.01 rad/s, thruster rates 0.02 rad/s
 DEFAULT_NOISE_STD = np.array([0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.005, 0.005,
                               0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.02, 0.02])
+
+
+def _heading_frame(quat) -> np.ndarray:
+    """(3, 3) world-from-heading rotation: z world up, x the horizontal projection of the
+    body x axis of ``quat`` (x, y, z, w) (world x if the nose points straight up or down)."""
+    x, y, z, w = (float(c) for c in quat)
+    nose = np.array([1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z)])  # first column of R, (x, y)
+    n = math.hypot(*nose)
+    c, s = (nose / n) if n > 1e-9 else (1.0, 0.0)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _quat_yaw(quat, yaw: float) -> np.ndarray:
+    """``quat`` (x, y, z, w) turned by ``yaw`` [rad] about the world z axis (left-multiplied)."""
+    x, y, z, w = (float(c) for c in quat)
+    cz, sz = math.cos(0.5 * yaw), math.sin(0.5 * yaw)  # q_z = (0, 0, sz, cz)
+    out = np.array([cz * x - sz * y, cz * y + sz * x, cz * z + sz * w, cz * w - sz * z])
+    return out / np.linalg.norm(out)
+
+
+def _schedule(value):
+    if value is None:
+        return None
+    try:
+        pairs = [(float(t), float(f)) for t, f in value]
+    except (TypeError, ValueError):
+        raise ValueError(f"Scenario.thrust_limit_schedule must be (time [s], thrust [N]) pairs, got {value!r}") from None
+    times = [t for t, _ in pairs]
+    if not pairs or any(not (math.isfinite(t) and t >= 0.0) for t in times) or times != sorted(set(times)):
+        raise ValueError(f"Scenario.thrust_limit_schedule needs strictly increasing times >= 0 [s], got {value!r}")
+    if any(not (math.isfinite(f) and f > 0.0) for _, f in pairs):
+        raise ValueError(f"Scenario.thrust_limit_schedule thrust limits must be > 0 [N], got {value!r}")
+    return pairs
 
 
 def _vec(value, n, name):
@@ -72,6 +112,10 @@ class Scenario:
     noise_std : (16,) std of the state-estimate noise in the tangent chart (None = exact).
     initial_offset : (16,) fixed tangent offset of the initial state.
     initial_offset_std : (16,) std of a random tangent offset of the initial state.
+    initial_world_offset : (4,) ``(forward, left, up)`` [m] and ``yaw`` [rad] in the
+        heading frame of the reference's start (see the module docstring), or None.
+    thrust_limit_schedule : ``((t, f_max), ...)`` times [s] after the start (increasing)
+        and thrust limits ``|f| <= f_max`` [N] from then on, or None.
     divergence_threshold : position error [m] that ends a run as diverged.
     """
 
@@ -89,10 +133,14 @@ class Scenario:
     noise_std: tuple | None = None
     initial_offset: tuple | None = None
     initial_offset_std: tuple | None = None
+    initial_world_offset: tuple | None = None
+    thrust_limit_schedule: tuple | None = None
     divergence_threshold: float = 5.0
 
     def __post_init__(self):
         _vec(self.current, 3, "current")
+        _vec(self.initial_world_offset, 4, "initial_world_offset")
+        _schedule(self.thrust_limit_schedule)
         _vec(self.com_shift, 3, "com_shift")
         for name in ("noise_std", "initial_offset", "initial_offset_std"):
             _vec(getattr(self, name), 16, name)
@@ -111,7 +159,33 @@ class Scenario:
             raise ValueError("Scenario.noise_std must be >= 0")
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, (tuple, np.ndarray)) else v) for k, v in asdict(self).items()}
+        def plain(v):
+            if isinstance(v, (tuple, list, np.ndarray)):
+                return [plain(e) for e in v]
+            return float(v) if isinstance(v, np.floating) else v
+        return {k: plain(v) for k, v in asdict(self).items()}
+
+    def initial_state(self, vehicle, x_ref0, realization: dict) -> np.ndarray:
+        """The run's start state (17,): ``integrate(x_ref0, realization["initial_offset"])``,
+        then :attr:`initial_world_offset` applied in the heading frame of ``x_ref0`` (the
+        world z axis, so "up" and "left" keep their world meaning for any start pose)."""
+        x0 = vehicle.integrate(np.asarray(x_ref0, dtype=float), np.asarray(realization["initial_offset"], dtype=float))
+        if self.initial_world_offset is not None:
+            off = np.asarray(self.initial_world_offset, dtype=float)
+            frame = _heading_frame(np.asarray(x_ref0, dtype=float)[3:7])
+            x0[:3] += frame @ off[:3]
+            x0[3:7] = _quat_yaw(x0[3:7], float(off[3]))
+        return x0
+
+    def thrust_limit(self, t_rel: float) -> float | None:
+        """The scheduled thrust limit [N] at ``t_rel`` [s] after the start (None: the vehicle's)."""
+        if self.thrust_limit_schedule is None:
+            return None
+        out = None
+        for t, f in _schedule(self.thrust_limit_schedule):
+            if t_rel >= t - 1e-9:
+                out = f
+        return out
 
     def realize(self, seed: int = 0) -> dict:
         """The per-seed draws: ``added_mass_scale``, ``damping_scale``, ``current`` (3,),
@@ -152,6 +226,19 @@ SCENARIOS = {
     "combined": Scenario("combined", mismatch=0.3, current_speed=0.1),
     # a fixed initial offset (0.2 m per axis, 0.03-0.05 rad): convergence from a wrong start
     "offset": Scenario("offset", initial_offset=(0.2, -0.2, 0.2, 0.03, 0.03, -0.05) + (0.0,) * 10),
+    # recovery: 1.5 m to the left of the start's heading, 1 m deeper, the nose turned 25 deg
+    # further left (away from the path), 0.3 m/s slower along the body x axis
+    "recovery": Scenario("recovery", initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
+                         initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
+    # the thruster loses authority: |f| <= 45 N from 5 s after the start (the plan and the
+    # trackers are not told)
+    "thruster_degraded": Scenario("thruster_degraded", thrust_limit_schedule=((5.0, 45.0),)),
+    # the same two with the combined scenario's random mismatch and current (seeds matter)
+    "recovery_combined": Scenario("recovery_combined", mismatch=0.3, current_speed=0.1,
+                                  initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
+                                  initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
+    "thruster_degraded_combined": Scenario("thruster_degraded_combined", mismatch=0.3, current_speed=0.1,
+                                           thrust_limit_schedule=((5.0, 45.0),)),
 }
 
 

@@ -126,7 +126,7 @@ DEFAULT_THRUST_MARGIN = 0.75
 # O(h) and TVLQR's nominal final error was 7-9 cm, with trapezoidal 1-3 mm (quarter helix,
 # pole balancing; see the README)
 DEFAULT_SCHEME = "trapezoidal"
-CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i")
+CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i", "nmpc")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -290,8 +290,8 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
 
 
 def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
-    """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily)
-    or ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`).
+    """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily),
+    ``nmpc`` (:class:`~deepleng_ctrl.control.nmpc.NMPC`, falling back to the QP tracker) or ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`).
 
     Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.control.qp_tracker` is not there.
     """
@@ -307,6 +307,13 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
         from ..control.qp_tracker import QPTracker  # lazily: another module, optional
 
         return QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
+    if name == "nmpc":  # its own horizon (20 intervals of 2 periods); the QP tracker as its fallback
+        from ..control.nmpc import NMPC
+        from ..control.qp_tracker import QPTracker
+
+        tvlqr = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
+        return NMPC(vehicle, ref, dt=dt, tvlqr=tvlqr,
+                    qp_tracker=QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr))
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
 
 

@@ -181,11 +181,18 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
         source = "argument"
     else:
         raise ValueError(f"limits must be VehicleLimits or None, got {type(limits).__name__}")
+    ignored = []
+    if scenario.thrust_limit_schedule is not None:
+        # a time-varying thrust limit is not in the planner: the lowest scheduled limit for the
+        # whole run (a sufficient test: reachable under it means reachable under the schedule)
+        f_min = min(f for _, f in scenario.thrust_limit_schedule)
+        lo, hi = limits.thrust
+        limits = limits.replace(thrust=(max(float(lo), -f_min), min(float(hi), f_min)))
+        ignored.append(f"thrust limit schedule: |f| <= {f_min:g} N over the whole run")
     base = vehicle_with_limits(vehicle, limits)
     real = scenario.realize(seed)
     plant = scenario.plant(base, real)
-    x0 = plant.integrate(reference.state(reference.t0), np.asarray(real["initial_offset"], dtype=float))
-    ignored = []
+    x0 = scenario.initial_state(plant, reference.state(reference.t0), real)
     if scenario.current_ou_sigma > 0.0:
         ignored.append("slowly varying (OU) current")
     if scenario.noise_std is not None:
@@ -610,7 +617,9 @@ def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, k
                             damping_scale=float(real["damping_scale"]) if know_par else 1.0,
                             buoyancy_scale=sc.buoyancy_scale if know_par else 1.0,
                             fluid_density=sc.fluid_density if know_par else None,
-                            com_shift=sc.com_shift if know_par else None, initial_offset=offset)
+                            com_shift=sc.com_shift if know_par else None, initial_offset=offset,
+                            initial_world_offset=sc.initial_world_offset,
+                            thrust_limit_schedule=sc.thrust_limit_schedule)
         r = best_achievable(base, reference, model_sc, 0, tolerance=tolerance, hard_goal=False, max_iter=max_iter,
                             replay_dt=None, closed_loop_dt=None, plant_limits=base.limits)
         if r["trajectory"] is None:

@@ -1,0 +1,672 @@
+"""Nonlinear MPC on the full vehicle model with real-time iterations (RTI), QPs by proxsuite.
+
+Problem (multiple shooting on the chart; Diehl, Bock & Schloeder 2005, "A real-time
+iteration scheme for nonlinear optimization in optimal feedback control"; Gros et al. 2020,
+"From linear to nonlinear MPC: bridging the gap via the real-time iteration")::
+
+    min  1/2 sum_{j=1}^{N-1} w_j |e_j|^2_Q + 1/2 |e_N|^2_{S(tau_N)} + 1/2 sum_{j=0}^{N-1} w_j |u_j - ur_j|^2_R
+         + w1 sum(s) + 1/2 w2 |s|^2
+    s.t. x_0 = x (measured),  x_{j+1} = F(x_j, u_j, h_j; p)               (RK4 on the chart)
+         u_lo <= u_j <= u_hi                                            (hard)
+         lo_c - s_c <= x_j[c] <= hi_c + s_c, s >= 0, j in soft_steps     (soft: thruster angles, rates)
+
+with ``e_j = difference(xr(tau_j), x_j)`` (the TVLQR's error), ``w_j = h_j / dt`` (the TVLQR's
+per-period weights Q, R of :func:`deepleng_ctrl.control.tvlqr.bryson`, summed over the
+interval), ``S`` the TVLQR's cost-to-go at the terminal node's time (``S_inf`` past the
+reference's end) and ``ur_j`` the mean reference input over interval ``j``.  ``p`` = current
+and hydrodynamic factors (:mod:`.nmpc_model`), CasADi parameters set by :meth:`NMPC.adapt`.
+
+Grid.  The control period is ``dt`` (0.05 s); the shooting interval ``h = interval_steps dt``
+(default 2: 0.1 s, so ``N = 20`` spans 2 s).  The node times are anchored on the absolute
+grid ``t_0 + k h``: node 0 is the current time, node 1 the next grid time (``h_0 = h`` on the
+grid, ``dt`` half way), so that between two control periods the nodes 1..N either stay (half
+way) or move by one (on the grid), and the shift is exact.
+
+One SQP iteration per period, Gauss-Newton Hessian.  The guess ``(xb_j, ub_j)`` is the last
+solution shifted in time (the new last node: one RK4 step from the old one).  Linearizing
+(:meth:`~.nmpc_model.NMPCModel.intervals`: all ``N`` intervals in one call of compiled C)
+gives ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j`` exactly to first order, and
+``e_j ~ e_j(xb) + J_j dx_j``.  Condensing (:func:`deepleng_ctrl.control.qp_tracker.condense`)
+with ``dX = Phi dx_0 + Gamma dU + c`` eliminates the nodes; the QP in the Jacobi-scaled input
+step ``z = dU / D`` and the slacks is::
+
+    min 1/2 z' (D H D) z + (g0 + G dx_0)' z + slack terms,   l0 - W dx_0 <= C [z; s] <= u0 - W dx_0
+    H = Gamma' Qt Gamma + Rbar,  Qt_j = J_j' W_j J_j  (Gauss-Newton),  G = Gamma' Qt Phi
+
+Preparation (after the previous input went out, before the state arrives): shift, linearize,
+condense, hand ``H`` and ``C`` to proxsuite.  Feedback (the state arrived): ``dx_0 =
+difference(xb_0, x)``, two matrix-vector products for ``g`` and the bounds, a proxsuite update
+and warm-started solve (previous multipliers shifted; the step itself starts at 0, the
+shifted solution), the input ``ub_0 + D_0 z_0``.  Only the initial-state value changes in the
+feedback; its time is ``info["feedback_time"]``.  The full step is taken (no globalization:
+the RTI contracts when the guess is shifted from a converged solution).  The first call (and
+the first after a fallback) does ``cold_iterations`` SQP iterations from the reference.
+
+Safeguards.  proxsuite's status is checked every step (``check_duality_gap`` on and the
+infeasibility heuristic off, as measured for the QP tracker: :mod:`.qp_tracker`); iteration
+caps ``max_iter``/``max_iter_in``.  A QP that is not solved, a non-finite linearization or an
+exception falls back along ``fallback``: the QP tracker (itself falling back to TVLQR), then
+TVLQR, then the reference input, recorded in ``info["fallback"]`` (False or the name used)
+and ``info["status"]``; the next call starts cold.
+
+``solver="ipopt"`` solves the same NLP (exact constraints and costs, no linearization) to
+convergence with IPOPT every period, warm-started with the shifted solution: the upper bound
+on quality and time (bench/bench_nmpc.py).  Measurements: ``docs/control.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import casadi as ca
+import numpy as np
+from proxsuite import proxqp
+
+from .nmpc_model import NP, BufferedFunction, NMPCModel, params_vector
+from .qp_tracker import _STATUS_NAMES, _check_weight, condense, default_soft_steps
+from .tvlqr import _hold_mean_inputs, _states_at
+
+__all__ = ["NMPC"]
+
+_SOFT_TANGENT = np.array([6, 7, 14, 15])  # psi, phi, psi_dot, phi_dot in the tangent (16,)
+_SOFT_STATE = np.array([7, 8, 15, 16])    # the same in the state (17,)
+_NS = 4
+_FAILURES = (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError)
+_MODELS: dict = {}  # NMPCModel per (vehicle id, compiled): the compiled library is loaded once
+
+
+def _model_for(vehicle, compiled: bool) -> NMPCModel:
+    key = (id(vehicle), bool(compiled))
+    hit = _MODELS.get(key)
+    if hit is None or hit[0] is not vehicle:
+        if len(_MODELS) > 16:
+            _MODELS.clear()
+        hit = (vehicle, NMPCModel(vehicle, compiled=compiled))
+        _MODELS[key] = hit
+    return hit[1]
+
+
+class NMPC:
+    """Real-time-iteration nonlinear MPC tracking ``traj`` (see the module docstring).
+
+    Parameters
+    ----------
+    vehicle : the controller's Vehicle (its ``limits`` are the constraints).
+    traj : Trajectory, the reference.
+    dt : control period [s].
+    horizon : number of shooting intervals ``N``.
+    interval_steps : shooting interval in control periods (``h = interval_steps dt``).
+    Q, R : stage weights per control period (default the TVLQR's).
+    tvlqr : TVLQR with the same ``dt`` (terminal cost ``S``, default weights, fallback);
+        built here when None.
+    current : (3,) world-frame current [m/s] the model assumes (default 0); params :
+        ``Vehicle.modified`` factors (default nominal).  Both changeable later: :meth:`adapt`.
+    fallback : ``"qp_tracker"`` (default: a :class:`~.qp_tracker.QPTracker` built here or
+        ``qp_tracker``) or ``"tvlqr"``.
+    solver : ``"rti"`` (default) or ``"ipopt"`` (the NLP to convergence every step).
+    max_iter, max_iter_in, eps_abs : proxsuite caps and tolerance (in the scaled variables).
+    slack_weight, slack_linear_weight : ``w2``, ``w1`` on the soft-limit slacks.
+    soft_steps : nodes (1..N) with soft angle/rate limits: ``"thinned"``
+        (:func:`~.qp_tracker.default_soft_steps`), ``"all"`` or a sequence.
+    cold_iterations : SQP iterations of a cold start (first call, after a fallback).
+    compiled : use the compiled C interval Function (False: CasADi's SX VM, ~15x slower).
+    ipopt_options : IPOPT options for ``solver="ipopt"``.
+
+    Attributes
+    ----------
+    info : dict of the last call: ``status`` (proxsuite status name or ``"ipopt:<status>"``),
+        ``fallback`` (False or ``"qp_tracker"``/``"tvlqr"``/``"feedforward"``), ``iterations``
+        (QP inner iterations), ``feedback_time``, ``preparation_time`` (of this call, for
+        the next step), ``step_time`` [s], ``cold`` (bool), ``slack`` (4,), ``u_nmpc`` (3,)
+        or None, ``error`` (message of a caught failure or "").
+    stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
+    """
+
+    name = "nmpc"
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, interval_steps: int = 2,
+                 Q=None, R=None, *, tvlqr=None, current=None, params=None, fallback: str = "qp_tracker",
+                 qp_tracker=None, solver: str = "rti", max_iter: int = 100, max_iter_in: int = 50,
+                 eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
+                 soft_steps="thinned", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None):
+        dt = float(dt)
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        for nm, val, lo in (("horizon", horizon, 1), ("interval_steps", interval_steps, 1),
+                            ("max_iter", max_iter, 0), ("max_iter_in", max_iter_in, 0),
+                            ("cold_iterations", cold_iterations, 1)):
+            if isinstance(val, bool) or int(val) != val or val < lo:
+                raise ValueError(f"{nm} must be an integer >= {lo}, got {val!r}")
+        if fallback not in ("qp_tracker", "tvlqr"):
+            raise ValueError(f"fallback must be 'qp_tracker' or 'tvlqr', got {fallback!r}")
+        if solver not in ("rti", "ipopt"):
+            raise ValueError(f"solver must be 'rti' or 'ipopt', got {solver!r}")
+        for nm, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
+                        ("slack_linear_weight", slack_linear_weight)):
+            if not (math.isfinite(float(val)) and float(val) > 0.0):
+                raise ValueError(f"{nm} must be a positive number, got {val!r}")
+        self.vehicle, self.traj, self.dt = vehicle, traj, dt
+        self.horizon, self.m = int(horizon), int(interval_steps)
+        self.solver, self.fallback_kind = solver, fallback
+        self.cold_iterations = int(cold_iterations)
+        if tvlqr is None:
+            from .tvlqr import TVLQR
+            tvlqr = TVLQR(vehicle, traj, dt, Q, R)
+        elif abs(float(tvlqr.dt) - dt) > 1e-12:
+            raise ValueError(f"tvlqr.dt = {tvlqr.dt} differs from dt = {dt}")
+        self.tvlqr = tvlqr
+        self.Q = _check_weight(tvlqr.Q if Q is None else Q, vehicle.ndx, "Q", definite=False)
+        self.R = _check_weight(tvlqr.R if R is None else R, vehicle.nu, "R", definite=True)
+        self._S, self._S_inf = np.asarray(tvlqr.S), np.asarray(tvlqr.S_inf)
+        self._qp_tracker = qp_tracker
+        if fallback == "qp_tracker" and qp_tracker is None:
+            from .qp_tracker import QPTracker
+            self._qp_tracker = QPTracker(vehicle, traj, dt=dt, horizon=20, tvlqr=tvlqr)
+        self.p = params_vector(vehicle, current, params)
+        self.model = _model_for(vehicle, compiled)
+        self._fun = self.model.intervals_buffered(self.horizon)
+        self._step = BufferedFunction(self.model.step)
+        lim = vehicle.limits
+        self._u_lo, self._u_hi = lim.u_lower.astype(float), lim.u_upper.astype(float)
+        self._soft_lo = np.concatenate([lim.angle_lower, -lim.rate])
+        self._soft_hi = np.concatenate([lim.angle_upper, lim.rate])
+        N = self.horizon
+        if isinstance(soft_steps, str):
+            if soft_steps not in ("thinned", "all"):
+                raise ValueError(f"soft_steps must be 'thinned', 'all' or a list of nodes, got {soft_steps!r}")
+            soft_steps = default_soft_steps(N) if soft_steps == "thinned" else np.arange(1, N + 1)
+        soft_steps = np.unique(np.asarray(soft_steps, dtype=int))
+        if soft_steps.size == 0 or soft_steps[0] < 1 or soft_steps[-1] > N:
+            raise ValueError(f"soft_steps must be nodes in 1..{N}, got {soft_steps.tolist()}")
+        self.soft_steps = soft_steps
+        self.n_u = 3 * N
+        self.n = self.n_u + _NS
+        self.n_soft = _NS * soft_steps.size
+        self.m_rows = self.n + 2 * self.n_soft  # [inputs | slacks >= 0 | soft upper | soft lower]
+        self._w1, self._w2 = float(slack_linear_weight), float(slack_weight)
+        self._t0 = float(traj.t0)
+        self._ticks_x = np.empty((0, vehicle.nx))
+        self._ticks_u = np.empty((0, 3))
+        self._extend_reference(max(int(tvlqr.lin.n_knots), 1) + self.m * (N + 2))
+        self._max_iter, self._max_iter_in, self._eps_abs = int(max_iter), int(max_iter_in), float(eps_abs)
+        self._scale = self._input_scale()
+        self._d_all = np.tile(self._scale, N)
+        if solver == "ipopt":
+            self._build_nlp(ipopt_options)
+        else:
+            self._build_qp()
+        self.reset()
+
+    # ------------------------------------------------------------------ reference and grid
+    def _extend_reference(self, n_ticks: int) -> None:
+        """Reference states and hold-mean inputs at the control ticks ``t_0 + i dt``, i < n_ticks."""
+        have = self._ticks_x.shape[0]
+        if n_ticks <= have:
+            return
+        n_ticks = max(n_ticks, 2 * have)
+        times = self._t0 + self.dt * np.arange(have, n_ticks)
+        self._ticks_x = np.vstack([self._ticks_x, _states_at(self.traj, times)])
+        self._ticks_u = np.vstack([self._ticks_u, _hold_mean_inputs(self.traj, times, self.dt)])
+
+    def node_ticks(self, tick: int) -> np.ndarray:
+        """Control ticks (N+1,) of the nodes for a call at tick ``tick`` (node 0 = ``tick``)."""
+        m, N = self.m, self.horizon
+        first = (tick // m + 1) * m
+        return np.concatenate([[tick], first + m * np.arange(N)])
+
+    def _grid(self, tick: int):
+        """(node ticks, h (N,), reference at nodes 1..N (N, 17), mean reference input per interval (N, 3))."""
+        nodes = self.node_ticks(tick)
+        self._extend_reference(int(nodes[-1]) + self.m + 1)
+        h = np.diff(nodes) * self.dt
+        csum = np.vstack([np.zeros(3), np.cumsum(self._ticks_u[:nodes[-1]], axis=0)])
+        ur = (csum[nodes[1:]] - csum[nodes[:-1]]) / np.diff(nodes)[:, None]
+        return nodes, h, self._ticks_x[nodes[1:]], ur
+
+    def _terminal_weight(self, tick: int) -> np.ndarray:
+        return self._S[tick] if tick < self._S.shape[0] else self._S_inf
+
+    def _input_scale(self) -> np.ndarray:
+        """Jacobi scale per input component from the Gauss-Newton Hessian of a cold start at
+        ``t_0`` (fixed for the run, so that warm starts stay consistent): the joint torques
+        act on ~0.01 kg m^2, their natural unit is far below their limit."""
+        tick = 0
+        nodes, h, xr, ur = self._grid(tick)
+        xb = np.vstack([self._ticks_x[0], xr])
+        lin = self._linearize(xb, ur.copy(), h, xr)
+        H = self._condensed(lin, nodes, h, ur, ur)[0]
+        diag = np.diag(H).reshape(self.horizon, 3)
+        return 1.0 / np.sqrt(np.maximum(diag.mean(axis=0), 1e-12))
+
+    # ------------------------------------------------------------------ model parameters
+    def adapt(self, estimate) -> None:
+        """Use an :class:`~deepleng_ctrl.estimation.estimate.Estimate`'s current and
+        parameters from the next preparation on (CasADi parameters: nothing is rebuilt)."""
+        self.set_params(current=estimate.current, params=estimate.params)
+
+    def set_params(self, current=None, params=None) -> None:
+        """Set the model's world current (3,) [m/s] and ``Vehicle.modified`` factors."""
+        self.p = params_vector(self.vehicle, current, params)
+
+    # ------------------------------------------------------------------ linearization
+    def _linearize(self, xb, ub, h, xr) -> dict:
+        """All intervals' linearization about the guess ``xb (N+1, 17), ub (N, 3)``."""
+        N = self.horizon
+        # column-major buffers: a (r, N) input is the C-order (N, r) array; the (16, 16 N)
+        # output of N blocks is, C-ordered, (N, 16 columns, 16 rows): the blocks transposed
+        gap, A, B, e, J = self._fun(xb[:-1].T, ub.T, xb[1:].T, h, xr.T, self.p)
+        lin = {"gap": gap.reshape(N, 16).copy(), "A": A.reshape(N, 16, 16).transpose(0, 2, 1).copy(),
+               "B": B.reshape(N, 3, 16).transpose(0, 2, 1).copy(), "e": e.reshape(N, 16).copy(),
+               "J": J.reshape(N, 16, 16).transpose(0, 2, 1).copy(), "xb": xb, "ub": ub}
+        if not all(np.all(np.isfinite(lin[k])) for k in ("gap", "A", "B", "e", "J")):
+            raise FloatingPointError("the linearization about the guess is not finite")
+        return lin
+
+    def _condensed(self, lin, nodes, h, ur, ub):
+        """Condensed Gauss-Newton QP data in the unscaled input step dU (see module docstring)."""
+        N = self.horizon
+        A, B = lin["A"], lin["B"]
+        phi, gamma = condense(A, B)
+        c = np.empty((N, 16))
+        c[0] = lin["gap"][0]
+        for j in range(1, N):
+            c[j] = A[j] @ c[j - 1] + lin["gap"][j]
+        w = h / self.dt
+        W = np.empty((N, 16, 16))
+        W[:-1] = w[1:, None, None] * self.Q  # node j (1..N-1) weighs interval j
+        W[-1] = self._terminal_weight(int(nodes[-1]))
+        J, e = lin["J"], lin["e"]
+        WJ = W @ J
+        Qt = np.swapaxes(J, 1, 2) @ WJ
+        qt = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
+        QG = Qt @ gamma
+        g2 = gamma.reshape(N * 16, self.n_u)
+        Hm = g2.T @ QG.reshape(N * 16, self.n_u)
+        Rbar = np.kron(np.diag(w), self.R)
+        Hm = 0.5 * (Hm + Hm.T) + Rbar
+        qc = np.einsum("jab,jb->ja", Qt, c) + qt
+        g0 = g2.T @ qc.reshape(-1) + Rbar @ (ub - ur).reshape(-1)
+        G = g2.T @ (Qt @ phi).reshape(N * 16, 16)
+        return Hm, g0, G, phi, gamma, c
+
+    # ------------------------------------------------------------------ QP
+    def _proxsuite_settings(self, qp) -> None:
+        s = qp.settings
+        s.max_iter = self._max_iter
+        s.max_iter_in = self._max_iter_in
+        s.eps_abs = self._eps_abs
+        s.eps_rel = 0.0
+        s.initial_guess = proxqp.WARM_START
+        s.check_duality_gap = True  # stale multipliers pass the residual test alone (qp_tracker)
+        s.eps_primal_inf = 1e-14    # the QP is feasible by construction (soft bounds)
+        s.eps_dual_inf = 1e-14
+        s.compute_timings = False
+        s.verbose = False
+
+    def _build_qp(self) -> None:
+        qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, proxqp.dense.HessianType.Dense,
+                             proxqp.dense.DenseBackend.PrimalDualLDLT)
+        self._proxsuite_settings(qp)
+        self.qp = qp
+        # set up once with a cold start's data at t_0, so that every step is an update
+        prep = self._prepare(0, *self._cold_guess(0, self._ticks_x[0]))
+        qp.init(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        self._prep = None
+
+    def _qp_data(self, lin, nodes, h, ur) -> dict:
+        """The QP of one preparation (scaled variables ``[z; s]``)."""
+        N, n_u, n = self.horizon, self.n_u, self.n
+        Hm, g0, G, phi, gamma, c = self._condensed(lin, nodes, h, ur, lin["ub"])
+        d = self._d_all
+        H = np.zeros((n, n))
+        H[:n_u, :n_u] = d[:, None] * Hm * d[None, :]
+        H[n_u:, n_u:] = self._w2 * np.eye(_NS)
+        g = np.empty(n)
+        g[:n_u] = d * g0
+        g[n_u:] = self._w1
+        Gz = np.zeros((n, 16))
+        Gz[:n_u] = d[:, None] * G
+        m = self.m_rows
+        C = np.zeros((m, n))
+        C[:n_u, :n_u] = np.eye(n_u)
+        C[n_u:n, n_u:] = np.eye(_NS)
+        l0 = np.full(m, -np.inf)
+        u0 = np.full(m, np.inf)
+        ub = lin["ub"].reshape(-1)
+        l0[:n_u] = (np.tile(self._u_lo, N) - ub) / d
+        u0[:n_u] = (np.tile(self._u_hi, N) - ub) / d
+        l0[n_u:n] = 0.0
+        Wm = np.zeros((m, 16))
+        sj = self.soft_steps - 1  # rows of the predictions dX_j, nodes 1..N
+        ns = self.n_soft
+        up, lo = slice(n, n + ns), slice(n + ns, m)
+        gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) * d[None, :]
+        pc = phi[sj][:, _SOFT_TANGENT, :].reshape(ns, 16)
+        base = (lin["xb"][1:][sj][:, _SOFT_STATE] + c[sj][:, _SOFT_TANGENT]).reshape(-1)
+        smap = np.tile(np.eye(_NS), (sj.size, 1))
+        C[up, :n_u], C[up, n_u:] = gc, -smap
+        C[lo, :n_u], C[lo, n_u:] = gc, smap
+        Wm[up], Wm[lo] = pc, pc
+        u0[up] = np.tile(self._soft_hi, sj.size) - base
+        l0[lo] = np.tile(self._soft_lo, sj.size) - base
+        norm = np.linalg.norm(C, axis=1)
+        C /= norm[:, None]
+        Wm /= norm[:, None]
+        l0 /= norm
+        u0 /= norm
+        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "phi": phi, "gamma": gamma,
+                "c": c, "lin": lin, "nodes": nodes, "h": h}
+
+    # ------------------------------------------------------------------ guesses
+    def _cold_guess(self, tick: int, x):
+        """Guess from the reference (node 0 = ``x``)."""
+        nodes, h, xr, ur = self._grid(tick)
+        xb = np.vstack([np.asarray(x, dtype=float), xr])
+        return xb, ur.copy()
+
+    def _shifted_guess(self, tick: int):
+        """The last solution moved to the nodes of ``tick`` (exact on the anchored grid)."""
+        old_nodes, X, U = self._sol_nodes, self._X, self._U
+        nodes = self.node_ticks(tick)
+        N = self.horizon
+        xb = np.empty((N + 1, self.vehicle.nx))
+        ub = np.empty((N, 3))
+        pos = np.searchsorted(old_nodes, nodes)
+        found = (pos <= N) & (old_nodes[np.minimum(pos, N)] == nodes)
+        for j in range(N + 1):
+            if found[j]:
+                xb[j] = X[pos[j]]
+            elif j == 0:  # half way through the old first interval: predict
+                xb[0] = self._predict(X[0], U[0], (nodes[0] - old_nodes[0]) * self.dt)
+            else:  # past the old horizon: one step from the previous node with the last input
+                xb[j] = self._predict(xb[j - 1], U[-1], (nodes[j] - nodes[j - 1]) * self.dt)
+        k_old = np.clip(np.searchsorted(old_nodes, nodes[:-1], side="right") - 1, 0, N - 1)
+        ub[:] = U[k_old]
+        self._shift_map = (k_old, pos, found)
+        return xb, ub
+
+    def _predict(self, x, u, h: float) -> np.ndarray:
+        out = self._step(x, u, h, self.p)[0].copy()
+        out[3:7] /= np.linalg.norm(out[3:7])
+        return out
+
+    def _shifted_multipliers(self) -> np.ndarray:
+        """Previous multipliers moved with the shift (input rows per interval, soft rows per node)."""
+        z_old = self._z
+        k_old, pos, found = self._shift_map
+        z = np.zeros(self.m_rows)
+        z[:self.n_u] = z_old[:self.n_u].reshape(self.horizon, 3)[k_old].reshape(-1)
+        z[self.n_u:self.n] = z_old[self.n_u:self.n]
+        steps = self.soft_steps
+        for side in (0, 1):
+            base = self.n + side * self.n_soft
+            old = z_old[base:base + self.n_soft].reshape(-1, _NS)
+            for i, node in enumerate(steps):
+                if found[node]:
+                    r = np.searchsorted(steps, pos[node])
+                    if r < steps.size and steps[r] == pos[node]:
+                        z[base + _NS * i:base + _NS * (i + 1)] = old[r]
+        return z
+
+    # ------------------------------------------------------------------ protocol
+    def reset(self) -> None:
+        """Forget the guess, the warm start and the counters (before a new run)."""
+        self.info: dict = {}
+        self.stats = {"calls": 0, "fallbacks": 0, "cold_starts": 0}
+        self._prep = None
+        self._X = self._U = self._sol_nodes = None
+        self._z = np.zeros(self.m_rows)
+        self._slack = np.zeros(_NS)
+        self._next_tick = None
+        for c in (self.tvlqr, self._qp_tracker):
+            if c is not None and hasattr(c, "reset"):
+                c.reset()
+
+    def tick(self, t: float) -> int:
+        """Control tick ``floor((t - t_0) / dt)`` of time ``t`` (>= 0)."""
+        return max(0, math.floor((float(t) - self._t0) / self.dt + 1e-9))
+
+    def _prepare(self, tick: int, xb, ub) -> dict:
+        nodes, h, xr, ur = self._grid(tick)
+        lin = self._linearize(xb, ub, h, xr)
+        prep = self._qp_data(lin, nodes, h, ur)
+        prep["tick"] = tick
+        return prep
+
+    def _load_qp(self, prep) -> None:
+        self.qp.update(H=prep["H"], C=prep["C"])
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
+        t_start = time.perf_counter()
+        self.stats["calls"] += 1
+        tick = self.tick(t)
+        x = np.asarray(x, dtype=float)
+        cold = self._prep is None or self._prep["tick"] != tick or self._X is None
+        info = {"status": "", "fallback": False, "iterations": 0, "cold": cold, "error": "", "u_nmpc": None,
+                "slack": np.full(_NS, np.nan), "feedback_time": 0.0, "preparation_time": 0.0}
+        try:
+            if self.solver == "ipopt":
+                u = self._ipopt_step(tick, x, info)
+            else:
+                u = self._rti_step(tick, x, cold, info, t_start)
+        except _FAILURES as exc:
+            info["error"] = f"{type(exc).__name__}: {exc}"
+            info["status"] = info["status"] or "error"
+            u = None
+        if u is None:
+            u = self._fall_back(t, x, info)
+            info["feedback_time"] = time.perf_counter() - t_start
+        else:
+            try:
+                t_prep = time.perf_counter()
+                if self.solver == "rti":
+                    self._prepare_next(tick + 1)
+                info["preparation_time"] = time.perf_counter() - t_prep
+            except _FAILURES as exc:  # the next call starts cold
+                self._prep = None
+                info["error"] = f"preparation for the next step: {type(exc).__name__}: {exc}"
+        info["step_time"] = time.perf_counter() - t_start
+        self.info = info
+        return u
+
+    def _rti_step(self, tick: int, x, cold: bool, info: dict, t_start: float):
+        """Feedback (after a preparation); a cold start iterates ``cold_iterations`` times."""
+        if cold:
+            self.stats["cold_starts"] += 1
+            xb, ub = self._cold_guess(tick, self.vehicle.check_x(x, "x"))
+            self._z = np.zeros(self.m_rows)
+            self._slack = np.zeros(_NS)
+            self._prep = self._prepare(tick, xb, ub)
+            self._load_qp(self._prep)
+            iters = self.cold_iterations
+        else:
+            iters = 1
+        u = None
+        for it in range(iters):
+            if it > 0:  # another SQP iteration about the new solution, same nodes
+                self._prep = self._prepare(tick, self._X.copy(), self._U.copy())
+                self._load_qp(self._prep)
+            u = self._feedback(x, info)
+            if u is None:
+                return None
+        info["feedback_time"] = self._t_feedback_done - t_start
+        return u
+
+    def _feedback(self, x, info: dict):
+        prep = self._prep
+        xb0 = prep["lin"]["xb"][0]
+        dx0 = self.vehicle.difference(xb0, x)
+        g = prep["g0"] + prep["G"] @ dx0
+        wx = prep["W"] @ dx0
+        lo, hi = prep["l0"] - wx, prep["u0"] - wx
+        qp = self.qp
+        qp.update(g=g, l=lo, u=hi)
+        x_ws = np.zeros(self.n)
+        x_ws[self.n_u:] = self._slack
+        qp.solve(x_ws, None, self._z)
+        res = qp.results
+        status = res.info.status
+        info["status"] = _STATUS_NAMES.get(status, str(status))
+        info["iterations"] += int(res.info.iter)
+        info["pri_res"], info["dua_res"] = float(res.info.pri_res), float(res.info.dua_res)
+        if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
+            return None
+        sol = res.x
+        dU = self._d_all * sol[:self.n_u]
+        u_nmpc = prep["lin"]["ub"][0] + dU[:3]
+        u = np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
+        self._t_feedback_done = time.perf_counter()
+        info["u_nmpc"] = u_nmpc
+        info["slack"] = sol[self.n_u:].copy()
+        self._store_solution(prep, x, dx0, dU, sol, res.z.copy())
+        return u
+
+    def _store_solution(self, prep, x, dx0, dU, sol, z) -> None:
+        N = self.horizon
+        dX = (prep["phi"] @ dx0) + (prep["gamma"] @ dU) + prep["c"]
+        xb = prep["lin"]["xb"]
+        X = np.empty_like(xb)
+        X[0] = x
+        for j in range(N):
+            X[j + 1] = self.vehicle.integrate(xb[j + 1], dX[j])
+        self._X = X
+        self._U = prep["lin"]["ub"] + dU.reshape(N, 3)
+        self._sol_nodes = prep["nodes"]
+        self._slack = sol[self.n_u:].copy()
+        self._z = z
+
+    def _prepare_next(self, tick: int) -> None:
+        xb, ub = self._shifted_guess(tick)
+        z = self._shifted_multipliers()
+        self._prep = self._prepare(tick, xb, ub)
+        self._z = z
+        self._load_qp(self._prep)
+
+    def _fall_back(self, t: float, x, info: dict) -> np.ndarray:
+        """QP tracker (which falls back to TVLQR itself), TVLQR, the reference input."""
+        self.stats["fallbacks"] += 1
+        self._prep = None
+        self._X = None
+        errors = [info["error"]] if info["error"] else []
+        if self._qp_tracker is not None:
+            try:
+                u = np.asarray(self._qp_tracker(t, x), dtype=float)
+                if np.all(np.isfinite(u)):
+                    info["fallback"] = "tvlqr" if self._qp_tracker.info.get("fallback") else "qp_tracker"
+                    info["error"] = "; ".join(errors)
+                    return u
+            except _FAILURES as exc:
+                errors.append(f"qp_tracker: {type(exc).__name__}: {exc}")
+        try:
+            u = np.asarray(self.tvlqr(t, x), dtype=float)
+            if np.all(np.isfinite(u)):
+                info["fallback"] = "tvlqr"
+                info["error"] = "; ".join(errors)
+                return np.minimum(np.maximum(u, self._u_lo), self._u_hi)
+        except _FAILURES as exc:
+            errors.append(f"tvlqr: {type(exc).__name__}: {exc}")
+        info["fallback"] = "feedforward"
+        info["error"] = "; ".join(errors)
+        tick = min(self.tick(t), self._ticks_u.shape[0] - 1)
+        return np.minimum(np.maximum(self._ticks_u[tick], self._u_lo), self._u_hi)
+
+    # ------------------------------------------------------------------ diagnostics
+    def qp_data(self) -> dict:
+        """The QP of the last feedback, ``min 1/2 y'Hy + g'y, l <= C y <= u`` (copies), its
+        solution ``y`` and multipliers ``z`` (proxsuite's sign convention)."""
+        qp = self.qp
+        return {"H": qp.model.H.copy(), "g": qp.model.g.copy(), "C": qp.model.C.copy(), "l": qp.model.l.copy(),
+                "u": qp.model.u.copy(), "y": qp.results.x.copy(), "z": qp.results.z.copy()}
+
+    def plan(self) -> tuple[np.ndarray, np.ndarray]:
+        """The last solution: node states (N+1, 17) and inputs (N, 3) (None before a solve)."""
+        return (None, None) if self._X is None else (self._X.copy(), self._U.copy())
+
+    # ------------------------------------------------------------------ IPOPT: the NLP to convergence
+    def _build_nlp(self, ipopt_options) -> None:
+        """The same NLP in tangent deviations about the guess (exact constraints, exact cost)."""
+        N, nx = self.horizon, self.vehicle.nx
+        core = self.model.core.map(N, [False] * 5 + [True, False, False, False], [False, False], {})
+        dX = ca.MX.sym("dX", 16, N)
+        dU = ca.MX.sym("dU", 3, N)
+        s = ca.MX.sym("s", _NS)
+        XB = ca.MX.sym("XB", nx, N + 1)
+        UB = ca.MX.sym("UB", 3, N)
+        Hh = ca.MX.sym("h", 1, N)
+        XR = ca.MX.sym("XR", nx, N)
+        UR = ca.MX.sym("UR", 3, N)
+        P = ca.MX.sym("p", NP)
+        S = ca.MX.sym("S", 16, 16)
+        dx0 = ca.MX.zeros(16, 1)
+        dxs = ca.horzcat(dx0, dX)
+        gap, e = core(XB[:, :-1], UB, XB[:, 1:], Hh, XR, P, dxs[:, :-1], dU, dX)
+        w = Hh / self.dt
+        Qd = ca.DM(self.Q)
+        cost = 0
+        for j in range(N - 1):
+            cost += 0.5 * w[j + 1] * ca.bilin(Qd, e[:, j], e[:, j])
+        cost += 0.5 * ca.bilin(S, e[:, N - 1], e[:, N - 1])
+        du_ref = UB + dU - UR
+        for j in range(N):
+            cost += 0.5 * w[j] * ca.bilin(ca.DM(self.R), du_ref[:, j], du_ref[:, j])
+        cost += self._w1 * ca.sum1(s) + 0.5 * self._w2 * ca.sumsqr(s)
+        g_dyn = ca.vec(gap - dX)
+        soft = []
+        for node in self.soft_steps:
+            xs = XB[_SOFT_STATE, node] + dX[_SOFT_TANGENT, node - 1]
+            soft += [xs - s, xs + s]
+        g_all = ca.vertcat(g_dyn, *soft)
+        wvar = ca.vertcat(ca.vec(dX), ca.vec(dU), s)
+        par = ca.vertcat(ca.vec(XB), ca.vec(UB), ca.vec(Hh), ca.vec(XR), ca.vec(UR), P, ca.vec(S))
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-8, "ipopt.max_iter": 200,
+                "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4}
+        opts.update(ipopt_options or {})
+        self._nlp = ca.nlpsol("nmpc_ipopt", "ipopt", {"x": wvar, "f": cost, "g": g_all, "p": par}, opts)
+        inf = np.inf
+        self._nlp_lbg = np.concatenate([np.zeros(16 * N)] + [np.r_[-inf * np.ones(_NS), self._soft_lo]
+                                                             for _ in self.soft_steps])
+        self._nlp_ubg = np.concatenate([np.zeros(16 * N)] + [np.r_[self._soft_hi, inf * np.ones(_NS)]
+                                                             for _ in self.soft_steps])
+        self._nlp_lam = None
+        self.qp = None
+
+    def _ipopt_step(self, tick: int, x, info: dict):
+        N = self.horizon
+        x = self.vehicle.check_x(x, "x")
+        t0 = time.perf_counter()
+        if self._X is None or self._sol_nodes is None:
+            xb, ub = self._cold_guess(tick, x)
+            info["cold"] = True
+            self.stats["cold_starts"] += 1
+        else:
+            xb, ub = self._shifted_guess(tick)
+            xb[0] = x
+        nodes, h, xr, ur = self._grid(tick)
+        lbx = np.concatenate([np.full(16 * N, -np.inf), (self._u_lo[None, :] - ub).reshape(-1), np.zeros(_NS)])
+        ubx = np.concatenate([np.full(16 * N, np.inf), (self._u_hi[None, :] - ub).reshape(-1), np.full(_NS, np.inf)])
+        # decision vector order: vec(dX) is column-major (node by node), vec(dU) likewise
+        par = np.concatenate([xb.reshape(-1), ub.reshape(-1), h, xr.reshape(-1), ur.reshape(-1), self.p,
+                              self._terminal_weight(int(nodes[-1])).reshape(-1, order="F")])
+        w0 = np.zeros(16 * N + 3 * N + _NS)
+        args = {"x0": w0, "p": par, "lbx": lbx, "ubx": ubx, "lbg": self._nlp_lbg, "ubg": self._nlp_ubg}
+        sol = self._nlp(**args)
+        st = self._nlp.stats()
+        info["status"] = f"ipopt:{st['return_status']}"
+        info["iterations"] = int(st.get("iter_count", 0))
+        if not st["success"]:
+            return None
+        wopt = np.asarray(sol["x"]).ravel()
+        dX = wopt[:16 * N].reshape(N, 16)
+        dU = wopt[16 * N:16 * N + 3 * N].reshape(N, 3)
+        X = np.empty_like(xb)
+        X[0] = x
+        for j in range(N):
+            X[j + 1] = self.vehicle.integrate(xb[j + 1], dX[j])
+        self._X, self._U, self._sol_nodes = X, ub + dU, nodes
+        info["slack"] = wopt[-_NS:].copy()
+        u_nmpc = self._U[0].copy()
+        info["u_nmpc"] = u_nmpc
+        info["feedback_time"] = time.perf_counter() - t0
+        return np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)

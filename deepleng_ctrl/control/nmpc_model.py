@@ -1,0 +1,258 @@
+"""The NMPC's CasADi model: parametric dynamics, the RK4 shooting map on the chart, and the
+batched linearization of all shooting intervals (built once per vehicle).
+
+Parameters ``p = (v_c (3), s_AM, s_D, s_B)``: the world-frame current [m/s] and factors on
+the added mass, on both damping terms and on the buoyancy (``Vehicle.modified``'s
+``added_mass_scale``, ``damping_scale``, ``buoyancy_scale``).  Every hydrodynamic term is
+linear in its coefficient matrix (Fossen 2021 eq. 6.43 ``C_A`` is linear in ``M_A``, eq.
+6.59-6.62 damping in ``D``, eq. 4.5 buoyancy in ``V``), so with the nominal terms split by
+:func:`deepleng_ctrl.model.symbolic.hydro_expr` evaluated on zeroed coefficients::
+
+    r(q, v, a, u; p) = r_nom(q, v, a, u, v_c) + (s_AM - 1) (M_A a + h_AM) + (s_D - 1) h_D + (s_B - 1) h_B
+    M(q; p) = M_RB(q) + s_AM M_A
+
+and ``a = -M^-1 r(q, v, 0, u; p)``.  ``p`` is a CasADi parameter: estimated values change no
+Function.
+
+Shooting map ``F(x, u, h; p)``: one classical RK4 step on the chart, the same stages as the
+truth plant (:func:`deepleng_ctrl.sim.plant.rk4_step`).  Interval function (one per shooting
+interval ``j``; :meth:`NMPCModel.intervals` maps it over ``N`` intervals in one call)::
+
+    gap_j   = difference(xb_{j+1}, F(xb_j (+) dx_j, ub_j + du_j, h_j; p))     (16,)
+    A_j, B_j = d gap_j / d (dx_j, du_j) at 0                                 exact (AD)
+    e_{j+1}  = difference(xr_{j+1}, xb_{j+1} (+) dx_{j+1}),  J_{j+1} = d e / d dx_{j+1} at 0
+
+The node ``x_{j+1} = xb_{j+1} (+) dx_{j+1}`` is the chart coordinate about the guess, so the
+continuity ``x_{j+1} = F(x_j, u_j)`` is exactly ``dx_{j+1} = gap_j(dx_j, du_j)`` (``integrate(x,
+difference(x, y)) = y``): its Jacobian in ``dx_{j+1}`` is exactly ``-I``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from ..model.symbolic import SymbolicVehicle, hydro_expr
+
+__all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "compile_function", "params_vector"]
+
+_CC_FLAGS = ("-O1", "-shared", "-fPIC")
+
+PARAM_NAMES = ("current_x", "current_y", "current_z", "added_mass_scale", "damping_scale", "buoyancy_scale")
+NP = len(PARAM_NAMES)
+_SUPPORTED_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density")
+
+
+def params_vector(vehicle, current=None, params: dict | None = None) -> np.ndarray:
+    """The NMPC parameter vector (6,) from a world current (3,) [m/s] and ``Vehicle.modified``
+    keyword arguments (``added_mass_scale``, ``damping_scale``, ``buoyancy_scale``,
+    ``fluid_density`` [kg/m^3]: folded into the buoyancy factor).  Anything else (e.g.
+    ``com_shift``, which changes the rigid body) is not a parameter: ValueError."""
+    cur = np.zeros(3) if current is None else np.asarray(current, dtype=float)
+    if cur.shape != (3,) or not np.all(np.isfinite(cur)):
+        raise ValueError(f"current must be 3 finite numbers [m/s], got {current!r}")
+    params = dict(params or {})
+    unknown = sorted(set(params) - set(_SUPPORTED_PARAMS))
+    if unknown:
+        raise ValueError(f"NMPC parameters are {_SUPPORTED_PARAMS}; {unknown} would need a model rebuild")
+    scales = []
+    for name in _SUPPORTED_PARAMS[:3]:
+        val = float(params.get(name, 1.0))
+        if not (np.isfinite(val) and val > 0.0):
+            raise ValueError(f"{name} must be a positive number, got {val!r}")
+        scales.append(val)
+    rho = params.get("fluid_density")
+    if rho is not None:
+        rho = float(rho)
+        if not (np.isfinite(rho) and rho > 0.0):
+            raise ValueError(f"fluid_density must be a positive number [kg/m^3], got {rho!r}")
+        scales[2] *= rho / vehicle.hydro.fluid_density
+    return np.concatenate([cur, scales])
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("DEEPLENG_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME") or
+                                                             os.path.expanduser("~/.cache"), "deepleng_ctrl")
+    return Path(base) / "casadi"
+
+
+def compile_function(fun: ca.Function, cache_dir=None) -> ca.Function:
+    """``fun`` compiled to C (CasADi code generation, ``cc -O1``) and loaded as an external.
+
+    The shared library is cached under ``cache_dir`` (default ``$DEEPLENG_CACHE/casadi`` or
+    ``~/.cache/deepleng_ctrl/casadi``) by the SHA-256 of the generated source and the flags,
+    written atomically (compile to a temporary name, then rename), so a vehicle with other
+    numbers gets another file and concurrent processes never load a half-written one.
+    Measured (bench/bench_nmpc.py): the interval Function of the default vehicle has ~167k SX
+    instructions; CasADi's SX virtual machine evaluates 20 of them in ~22 ms, the compiled
+    code in ~1.3 ms; compiling takes ~20 s once.  Raises RuntimeError with the compiler's
+    output if no C compiler is found or compilation fails.
+    """
+    name = fun.name()
+    cg = ca.CodeGenerator(name, {"with_header": False})
+    cg.add(fun)
+    src = cg.dump()
+    digest = hashlib.sha256((src + " ".join(_CC_FLAGS)).encode()).hexdigest()[:20]
+    root = Path(cache_dir) if cache_dir is not None else _cache_dir()
+    lib = root / f"{name}_{digest}.so"
+    if not lib.exists():
+        cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+        if cc is None:
+            raise RuntimeError("compile_function: no C compiler (cc/gcc) found; set CC")
+        root.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=root) as tmp:
+            c_file = Path(tmp) / f"{name}.c"
+            c_file.write_text(src)
+            out = Path(tmp) / lib.name
+            proc = subprocess.run([cc, *_CC_FLAGS, "-o", str(out), str(c_file), "-lm"], capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"compile_function: {cc} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+            os.replace(out, lib)
+    return ca.external(name, str(lib))
+
+
+class BufferedFunction:
+    """A ``casadi.Function`` evaluated through its buffer API (``Function.buffer``): inputs and
+    outputs live in preallocated numpy arrays, so a call converts nothing.  (Converting a
+    16 x 740 DM result to numpy costs ~1 ms here, as much as evaluating 20 compiled
+    intervals.)
+
+    ``__call__(*args)`` copies each argument into its input buffer in column-major order
+    (``np.asarray(arg).reshape(-1, order="F")`` must have ``nnz_in(i)`` entries: dense inputs)
+    and returns the output buffers, flat (column-major), overwritten by the next call.
+    """
+
+    def __init__(self, fun: ca.Function):
+        for i in range(fun.n_in()):
+            if not fun.sparsity_in(i).is_dense():
+                raise ValueError(f"BufferedFunction needs dense inputs; input {i} of {fun.name()} is sparse")
+        self.fun = fun
+        self._buf, self._eval = fun.buffer()
+        self.args = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        self.res = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        for i, a in enumerate(self.args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self.res):
+            self._buf.set_res(i, memoryview(r))
+
+    def __call__(self, *args):
+        if len(args) != len(self.args):
+            raise ValueError(f"{self.fun.name()} takes {len(self.args)} inputs, got {len(args)}")
+        for dst, a in zip(self.args, args):
+            dst[:] = np.asarray(a, dtype=float).reshape(-1, order="F")
+        self._eval()
+        return self.res
+
+
+class NMPCModel:
+    """CasADi Functions of the NMPC (SX, built once; see the module docstring).
+
+    Attributes
+    ----------
+    acceleration : ``(q (9), v (8), u (3), p (6)) -> a (8)``.
+    step : ``(x (17), u (3), h, p (6)) -> x_next (17)``, RK4 on the chart.
+    compiled : whether ``interval`` and ``step`` are compiled C (:func:`compile_function`).
+    interval : ``(xb, ub, xb_next, h, xr_next, p) -> (gap (16), A (16x16), B (16x3), e (16), J (16x16))``.
+    core : ``(xb, ub, xb_next, h, xr_next, p, dx, du, dx_next) -> (gap, e)`` the unlinearized
+        interval (for a full NLP, :class:`~deepleng_ctrl.control.nmpc.NMPC` with ``solver="ipopt"``).
+    symbolic : the :class:`~deepleng_ctrl.model.symbolic.SymbolicVehicle`.
+    """
+
+    def __init__(self, vehicle, symbolic=None, *, compiled: bool = True, cache_dir=None):
+        self.vehicle = vehicle
+        self.compiled = bool(compiled)
+        sym = SymbolicVehicle(vehicle) if symbolic is None else symbolic
+        self.symbolic = sym
+        nq, nv, nx, ndx = vehicle.nq, vehicle.nv, vehicle.nx, vehicle.ndx
+        q, v, u = ca.SX.sym("q", nq), ca.SX.sym("v", nv), ca.SX.sym("u", 3)
+        p = ca.SX.sym("p", NP)
+        self.acceleration = ca.Function("acc_p", [q, v, u, p], [self._acceleration_expr(q, v, u, p)],
+                                        ["q", "v", "u", "p"], ["a"])
+        x, h = ca.SX.sym("x", nx), ca.SX.sym("h")
+        self.step = ca.Function("rk4", [x, u, h, p], [self._rk4_expr(x, u, h, p)], ["x", "u", "h", "p"], ["x_next"])
+
+        xb, xbn, xrn = ca.SX.sym("xb", nx), ca.SX.sym("xbn", nx), ca.SX.sym("xrn", nx)
+        ub = ca.SX.sym("ub", 3)
+        dx, du, dxn = ca.SX.sym("dx", ndx), ca.SX.sym("du", 3), ca.SX.sym("dxn", ndx)
+        x_j = sym.integrate(xb, dx)
+        x_n = sym.integrate(xbn, dxn)
+        gap = sym.difference(xbn, self.step(x_j, ub + du, h, p))
+        e = sym.difference(xrn, x_n)
+        self.core = ca.Function("interval_core", [xb, ub, xbn, h, xrn, p, dx, du, dxn], [gap, e],
+                                ["xb", "ub", "xbn", "h", "xrn", "p", "dx", "du", "dxn"], ["gap", "e"])
+        jac_ab = ca.jacobian(gap, ca.vertcat(dx, du))
+        jac_e = ca.jacobian(e, dxn)
+        outs = [gap, jac_ab[:, :ndx], jac_ab[:, ndx:], e, jac_e]
+        outs = ca.substitute(outs, [dx, du, dxn], [ca.SX.zeros(ndx), ca.SX.zeros(3), ca.SX.zeros(ndx)])
+        outs = [ca.densify(o) for o in outs]  # dense results: fixed layouts for the buffers
+        self.interval = ca.Function("nmpc_interval", [xb, ub, xbn, h, xrn, p], outs,
+                                    ["xb", "ub", "xbn", "h", "xrn", "p"], ["gap", "A", "B", "e", "J"])
+        if self.compiled:
+            self.interval = compile_function(self.interval, cache_dir)
+            self.step = compile_function(ca.Function("nmpc_rk4", [x, u, h, p], [self.step(x, u, h, p)],
+                                                     ["x", "u", "h", "p"], ["x_next"]), cache_dir)
+        self._mapped: dict = {}
+
+    def intervals_buffered(self, n: int) -> BufferedFunction:
+        """:meth:`intervals` behind a :class:`BufferedFunction` (a new buffer per call of this
+        method: one per controller)."""
+        return BufferedFunction(self.intervals(n))
+
+    def intervals(self, n: int) -> ca.Function:
+        """:attr:`interval` mapped over ``n`` intervals (serial; built once per ``n``): inputs
+        column-stacked ``xb (17, n), ub (3, n), xbn (17, n), h (1, n), xrn (17, n), p (6, 1)``;
+        outputs ``gap (16, n)``, ``A (16, 16 n)``, ``B (16, 3 n)``, ``e (16, n)``, ``J (16, 16 n)``."""
+        n = int(n)
+        if n not in self._mapped:
+            self._mapped[n] = self.interval.map(n, [False] * 5 + [True], [False] * 5, {})
+        return self._mapped[n]
+
+    # ------------------------------------------------------------------ expressions
+    def _acceleration_expr(self, q, v, u, p):
+        veh, sym = self.vehicle, self.symbolic
+        nv = veh.nv
+        hp = veh.hydro
+        zero6 = np.zeros((6, 6))
+        h_b_only = hp.replace(added_mass=zero6, linear_damping=zero6, quadratic_damping=np.zeros(6))
+        h_no_am = hp.replace(added_mass=zero6)
+        cur, s_am, s_d, s_b = p[0:3], p[3], p[4], p[5]
+        quat, nu = q[3:7], v[0:6]
+        hb = hydro_expr(h_b_only, quat, nu, cur)
+        hd = hydro_expr(h_no_am, quat, nu, cur) - hb
+        ham = hydro_expr(hp, quat, nu, cur) - hydro_expr(h_no_am, quat, nu, cur)
+        ma = ca.DM(hp.added_mass)
+        b_nom = sym.bias(q, v, u, cur)
+        extra6 = (s_am - 1.0) * ham + (s_d - 1.0) * hd + (s_b - 1.0) * hb
+        b = b_nom + ca.vertcat(extra6, ca.SX(nv - 6, 1))
+        m = sym.mass_matrix(q)
+        m[0:6, 0:6] = m[0:6, 0:6] + (s_am - 1.0) * ma
+        return ca.solve(m, -b)
+
+    def _rk4_expr(self, x, u, h, p):
+        """Classical RK4 on the chart, the stages of :func:`deepleng_ctrl.sim.plant.rk4_step`."""
+        veh = self.vehicle
+        nq, nv = veh.nq, veh.nv
+        q, v = x[:nq], x[nq:]
+        zv = ca.SX.zeros(nv)
+
+        def move(dq):  # pin.integrate on the configuration only
+            return self.symbolic.integrate(ca.vertcat(q, zv), ca.vertcat(dq, zv))[:nq]
+
+        acc = self.acceleration
+        a1 = acc(q, v, u, p)
+        v2 = v + 0.5 * h * a1
+        a2 = acc(move(0.5 * h * v), v2, u, p)
+        v3 = v + 0.5 * h * a2
+        a3 = acc(move(0.5 * h * v2), v3, u, p)
+        v4 = v + h * a3
+        a4 = acc(move(h * v3), v4, u, p)
+        q_new = move(h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4))
+        v_new = v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        return ca.vertcat(q_new, v_new)
