@@ -134,8 +134,7 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     current = CurrentProcess(real["current"], scenario.current_ou_sigma, scenario.current_ou_tau, dt_c,
                              rngs["current_ou"])
     t0 = reference.t0
-    plant = Plant(vehicle, vehicle.integrate(reference.state(t0), np.asarray(real["initial_offset"])),
-                  dt_c / n_sub)
+    plant = Plant(vehicle, scenario.initial_state(vehicle, reference.state(t0), real), dt_c / n_sub)
     observer = _observer(vehicle_plant, scenario, controller, real, rngs, sensor, plant.state(), t0, dt_c / n_sub,
                          current)
     theta_true = scenario.truth_parameters(real)
@@ -157,6 +156,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
                 _estimate(observer, log, i, t, x, c, u_app, theta_true)
             log.record_control(i, x, u_app, u_app)
             break
+        if scenario.thrust_limit_schedule is not None:
+            plant.set_thrust_limit(scenario.thrust_limit(t - t0))
         est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
         x_est = est.x
         tic = time.perf_counter()
