@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -17,7 +18,8 @@ from ..studies.compare import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, DEFAULT_MA
 from ..studies import compare as _study
 from ..trajectory import Trajectory
 
-__all__ = ["add_arguments", "register", "run", "main", "csv_list"]
+__all__ = ["add_arguments", "add_campaign_arguments", "check_output_folder", "execution_from_args", "execute",
+           "register", "run", "main", "csv_list"]
 
 def csv_list(text: str) -> list:
     return [t.strip() for t in text.split(",") if t.strip()]
@@ -57,6 +59,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="per-run figures: none, first (seed 0, default) or all")
     p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--keep-logs", choices=("none", "failed", "all"), default="all",
+                   help="which run logs to write to runs/: none, failed (not a success) or all (default)")
+    add_campaign_arguments(p)
+
+
+def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the runs execute and how a campaign resumes (shared by compare, run and sweep)."""
+    g = p.add_argument_group("execution (dask.distributed)")
+    g.add_argument("--workers", type=int, default=None,
+                   help="worker processes of the local dask cluster (default: one per core; 1 = serial)")
+    g.add_argument("--serial", action="store_true", help="run in this process, one run after another")
+    g.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="use an existing dask scheduler (e.g. tcp://10.0.0.5:8786) instead of a local cluster")
+    g.add_argument("--dashboard-host", default="127.0.0.1",
+                   help="interface the local cluster's dashboard binds to (default %(default)s)")
+    g.add_argument("--retries", type=int, default=2, help="re-runs of a task that raised (default 2)")
+    g.add_argument("--resume", action="store_true",
+                   help="continue an interrupted campaign in --out: finished runs are kept, the settings must match")
 
 
 def register(subparsers) -> None:
@@ -90,14 +110,61 @@ def _load_references(vehicle, names, folder, margin, thrust_margin, scheme):
     return refs, info, []
 
 
-def run(args) -> int:
-    from .. import load_vehicle
+def execution_from_args(args):
+    """The :class:`~deepleng_ctrl.studies.campaign.Execution` of the command-line options."""
+    from ..studies.campaign import Execution
 
+    if args.retries < 0:
+        raise ValueError(f"--retries must be >= 0, got {args.retries}")
+    return Execution(workers=args.workers, serial=args.serial, scheduler=args.scheduler,
+                     dashboard_host=args.dashboard_host, progress=not args.quiet, retries=args.retries)
+
+
+def check_output_folder(args) -> Path:
+    """``--out`` as a Path; refused if it is a file, or a non-empty folder without --force or
+    --resume; with --resume it must hold a campaign."""
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise FileExistsError(f"output folder {out} exists and is not empty; pass --force to write into it")
+    if args.resume and not (out / "campaign.json").is_file():
+        raise FileNotFoundError(f"--resume: {out / 'campaign.json'} not found (nothing to resume in {out})")
+    if out.is_dir() and any(out.iterdir()) and not (args.force or args.resume):
+        raise FileExistsError(f"output folder {out} exists and is not empty; pass --force to write into it "
+                              "or --resume to continue its campaign")
+    return out
+
+
+def resumed_references(out: Path, names) -> tuple[dict, dict, list]:
+    """The references and their info saved by the interrupted campaign in ``out``."""
+    info = json.loads((out / "references.json").read_text())
+    refs = {}
+    for name in names:
+        key = Path(name).stem if name.endswith(".toml") else name
+        if key not in info["references"]:
+            raise ValueError(f"--resume: maneuver {key!r} is not in the campaign in {out}")
+        refs[key] = Trajectory.load(out / "trajectories" / f"{key}.npz")
+    return refs, {k: info["references"][k] for k in refs}, info["failed"]
+
+
+def prepared_references(args, vehicle, out: Path) -> tuple[dict, dict, list]:
+    """Planned or loaded references (or, with --resume, the campaign's own), their info and
+    the maneuvers that failed; the info is kept in ``out/references.json`` for a resume."""
+    names = csv_list(args.maneuvers)
+    if args.resume:
+        return resumed_references(out, names)
+    refs, info, failed = _load_references(vehicle, names, args.trajectories, args.plan_margin,
+                                          args.thrust_margin, None if args.scheme == "maneuver" else args.scheme)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "references.json", {"references": info, "failed": failed}, overwrite=args.force)
+    return refs, info, failed
+
+
+def execute(args) -> tuple[Path, dict]:
+    """Run the comparison of the options ``args`` (on the execution they choose); returns
+    the output folder and the results (results.json, table.txt written)."""
+    from .. import load_vehicle
+
+    out = check_output_folder(args)
     controllers = csv_list(args.controllers)
     for c in controllers:
         if c not in CONTROLLER_NAMES:
@@ -107,24 +174,30 @@ def run(args) -> int:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     if not (args.dt > 0 and math.isfinite(args.dt)):
         raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
+    execution = execution_from_args(args)
     vehicle = load_vehicle(args.urdf)
-    refs, info, failed = _load_references(vehicle, csv_list(args.maneuvers), args.trajectories, args.plan_margin,
-                                          args.thrust_margin, None if args.scheme == "maneuver" else args.scheme)
-    out.mkdir(parents=True, exist_ok=True)
+    refs, info, failed = prepared_references(args, vehicle, out)
     t0 = time.perf_counter()
     results = run_comparison(vehicle, refs, controllers, scenarios, seeds=args.seeds, dt=args.dt,
                              horizon=args.horizon, step=args.step, settle=args.settle,
                              goal_tolerance=args.goal_tolerance, out=out, overwrite=args.force,
-                             figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info)
+                             figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info,
+                             first_seed=getattr(args, "first_seed", 0), keep_logs=args.keep_logs,
+                             execution=execution, resume=args.resume)
     results["wall_time"] = time.perf_counter() - t0
     results["skipped"] = failed + results["skipped"]
     table = format_table(results["summary"])
     print(table)
     for s in results["skipped"]:
         print(f"skipped: {s['controller'] or 'maneuver'} on {s['maneuver']}: {s['reason']}")
-    atomic_write_text(out / "table.txt", table + "\n", overwrite=args.force)
-    atomic_write_json(out / "results.json", results, overwrite=args.force)
+    atomic_write_text(out / "table.txt", table + "\n", overwrite=args.force or args.resume)
+    atomic_write_json(out / "results.json", results, overwrite=args.force or args.resume)
     print(f"wrote {out / 'results.json'} ({len(results['runs'])} runs, {results['wall_time']:.0f} s)")
+    return out, results
+
+
+def run(args) -> int:
+    execute(args)
     return 0
 
 

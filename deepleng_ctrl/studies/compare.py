@@ -78,7 +78,6 @@ wall_time           [s] of the whole comparison (CLI only)
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -86,9 +85,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write_json, atomic_write_text
-from ..sim import DEFAULT_STEP, SCENARIOS, Scenario, get_scenario, simulate
+from ..sim import DEFAULT_STEP, get_scenario
 from ..trajectory import Trajectory
+from .campaign import (Execution, RunSettings, content_hash, enumerate_runs, execute_runs, open_executor,
+                       prepare_folder, ship, synthesize)
 
 __all__ = [
     "DEFAULT_CONTROLLERS",
@@ -98,14 +98,12 @@ __all__ = [
     "DEFAULT_SCHEME",
     "DEFAULT_THRUST_MARGIN",
     "RESULTS_FORMAT",
-    "add_arguments",
     "build_controller",
+    "campaign_settings",
     "format_table",
-    "main",
     "plan_references",
     "reference_plant_limits",
-    "register",
-    "run",
+    "run_campaign",
     "run_comparison",
     "summarize",
     "vehicle_with_limits",
@@ -130,11 +128,6 @@ CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i")
 
 
 # ---------------------------------------------------------------------------- helpers
-def _is_random(sc: Scenario) -> bool:
-    return bool(sc.mismatch > 0 or sc.current_speed > 0 or sc.current_ou_sigma > 0 or sc.noise_std is not None
-                or sc.initial_offset_std is not None)
-
-
 def reference_plant_limits(vehicle, ref: Trajectory):
     """The actuator limits of the plant that flies ``ref``, and where they came from:
     ``(limits, "plant_limits")`` from ``metadata["plant_limits"]`` (written when the plan kept
@@ -373,33 +366,8 @@ def format_table(summary: list) -> str:
     return "\n".join(lines)
 
 
-class _Progress:
-    """Plain-text progress on stderr: one rewritten line on a terminal, else every ~5 %."""
-
-    def __init__(self, total: int, stream=None):
-        self.total, self.done, self.t0 = max(total, 1), 0, time.perf_counter()
-        self.stream = sys.stderr if stream is None else stream
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last_pct = -100.0
-
-    def step(self, text: str) -> None:
-        self.done += 1
-        el = time.perf_counter() - self.t0
-        eta = el / self.done * (self.total - self.done)
-        pct = 100.0 * self.done / self.total
-        bar = "#" * int(pct / 5) + "." * (20 - int(pct / 5))
-        line = f"[{bar}] {self.done}/{self.total} {text}  ({el:.0f} s, eta {eta:.0f} s)"
-        if self.tty:
-            self.stream.write("\r" + line[:150].ljust(150))
-            if self.done == self.total:
-                self.stream.write("\n")
-        elif pct - self._last_pct >= 5.0 or self.done == self.total:
-            self.stream.write(line + "\n")
-            self._last_pct = pct
-        self.stream.flush()
-
-
 def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -> None:
+    """Position error against time of each controller (``controller -> {t, position_error}``)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -408,8 +376,8 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots()
-    for ctrl, log in runs_by_ctrl.items():
-        ax.semilogy(log.t, np.maximum(log.extra["position_error"], 1e-4), label=ctrl)
+    for ctrl, series in runs_by_ctrl.items():
+        ax.semilogy(series["t"], np.maximum(series["position_error"], 1e-4), label=ctrl)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("position error |p - p_ref| [m]")
     ax.grid(True, which="both", alpha=0.3)
@@ -419,62 +387,43 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
 
 
 # ---------------------------------------------------------------------------- the run
-def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
-                   horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
-                   out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
-                   progress: bool = True, reference_info: dict | None = None) -> dict:
-    """Run the comparison and return the ``results.json`` dictionary (module docstring).
-
-    Parameters
-    ----------
-    vehicle : Vehicle (nominal model; the plant and the controllers take the reference's limits).
-    references : maneuver name -> Trajectory.
-    controllers : names from ``("open_loop", "tvlqr", "mpc")``.
-    scenarios : Scenario objects or names.
-    seeds : Monte-Carlo seeds per random scenario (0 .. seeds-1).
-    dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
-    settle : extra simulated time after the reference's end [s].
-    goal_tolerance : success radius on the final position error [m].
-    out : output folder (created; must be prepared by the caller) or None for no files.
-    overwrite : overwrite files in ``out``.
-    figures : "none", "first" (seed 0 of each combination) or "all".
-    reference_info : maneuver -> dict merged into ``results["references"]``.
-    """
+def _check_comparison(controllers, scenarios, seeds, settle) -> tuple[list, list]:
+    """Validated controller names and Scenario objects (ValueError naming the problem)."""
     controllers = list(controllers)
     for c in controllers:
         if c not in CONTROLLER_NAMES:
             raise ValueError(f"unknown controller {c!r}; choose from {CONTROLLER_NAMES}")
     scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
+    if len({s.name for s in scenarios}) != len(scenarios):
+        raise ValueError(f"scenario names must be unique, got {[s.name for s in scenarios]}")
     if int(seeds) != seeds or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds}")
-    if html not in ("none", "first", "all"):
-        raise ValueError(f"html must be 'none', 'first' or 'all', got {html!r}")
-    if figures not in ("none", "first", "all"):
-        raise ValueError(f"figures must be 'none', 'first' or 'all', got {figures!r}")
     if not math.isfinite(settle) or settle < 0.0:
         raise ValueError(f"settle must be >= 0 s, got {settle}")
-    plot = None
-    if out is not None and figures != "none":
-        try:
-            from ..viz.figures import plot_trajectory as plot
-        except ImportError as exc:
-            print(f"deepleng compare: figures skipped: {exc}", file=sys.stderr)
-            plot = None
-    if out is not None:
-        for sub in ("trajectories", "runs", "figures"):
-            (out / sub).mkdir(parents=True, exist_ok=True)
+    return controllers, scenarios
 
-    results = {
+
+def _results_header(vehicle, references: dict, controllers: list, scenarios: list, seeds: int,
+                    settings: RunSettings) -> dict:
+    """The ``results.json`` dictionary before any run (module docstring)."""
+    return {
         "format": RESULTS_FORMAT, "version": 1,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "command": list(sys.argv),
-        "settings": {"dt": dt, "horizon": horizon, "step": step, "seeds": int(seeds), "settle": settle,
-                     "goal_tolerance": goal_tolerance, "maneuvers": list(references), "controllers": controllers,
-                     "scenarios": {s.name: s.to_dict() for s in scenarios}},
+        "settings": {"dt": settings.dt, "horizon": settings.horizon, "step": settings.step, "seeds": int(seeds),
+                     "first_seed": settings.first_seed, "settle": settings.settle,
+                     "goal_tolerance": settings.goal_tolerance, "maneuvers": list(references),
+                     "controllers": controllers, "scenarios": {s.name: s.to_dict() for s in scenarios},
+                     "keep_logs": settings.keep_logs},
         "vehicle": {"source": vehicle.source, "urdf_sha256": vehicle.urdf_sha256},
         "references": {}, "controllers": {}, "skipped": [], "runs": [],
     }
-    built: dict = {}
+
+
+def _reference_entries(vehicle, references: dict, reference_info: dict | None, out: Path | None,
+                       overwrite: bool) -> dict:
+    """maneuver -> its ``results["references"]`` entry; the references saved to ``out/trajectories``."""
+    entries = {}
     for man, ref in references.items():
         veh = _vehicle_for(vehicle, ref)
         info = {"duration": ref.duration, "knots": ref.n, "goal_position": ref.x[-1, :3].tolist(),
@@ -482,82 +431,114 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                 "file": None}
         info.update((reference_info or {}).get(man, {}))
         if out is not None:
+            (out / "trajectories").mkdir(parents=True, exist_ok=True)
             ref.save(out / "trajectories" / f"{man}.npz", overwrite=overwrite)
             info["file"] = f"trajectories/{man}.npz"
-        results["references"][man] = info
-        results["controllers"][man] = {}
-        tv = None
-        if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i")):
-            from ..control.tvlqr import TVLQR
+        entries[man] = info
+    return entries
 
-            t0 = time.perf_counter()
-            tv = TVLQR(veh, ref, dt)
-            tv_time = time.perf_counter() - t0
-        for c in controllers:
-            t0 = time.perf_counter()
-            try:
-                ctrl = build_controller(c, veh, ref, dt=dt, horizon=horizon, tvlqr=tv)
-            except ImportError as exc:
-                reason = f"deepleng_ctrl.control.qp_tracker is not available ({exc})"
-                results["skipped"].append({"maneuver": man, "controller": c, "reason": reason})
-                print(f"deepleng compare: skipping {c} on {man}: {reason}", file=sys.stderr)
-                continue
-            except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
-                reason = f"{type(exc).__name__}: {exc}"
-                results["skipped"].append({"maneuver": man, "controller": c, "reason": reason})
-                print(f"deepleng compare: skipping {c} on {man}: {reason}", file=sys.stderr)
-                continue
-            syn = time.perf_counter() - t0 + (tv_time if c == "tvlqr" else 0.0)
-            cinfo = {"class": type(ctrl).__name__, "synthesis_time": syn}
-            if c in ("tvlqr", "tvlqr_i"):
-                cinfo["terminal"] = ctrl.terminal
-            if c == "tvlqr_i":
-                cinfo["terminal_integral"] = ctrl.terminal_i
-            results["controllers"][man][c] = cinfo
-            built[(man, c)] = (veh, ctrl)
 
-    jobs = []
-    for man, ref in references.items():
-        for sc in scenarios:
-            for seed in (range(int(seeds)) if _is_random(sc) else (0,)):
-                for c in controllers:
-                    if (man, c) in built:
-                        jobs.append((man, c, sc, seed))
-    bar = _Progress(len(jobs)) if progress else None
-    first_logs: dict = {}
-    for man, c, sc, seed in jobs:
-        ref = references[man]
-        veh, ctrl = built[(man, c)]
-        res = simulate(veh, ctrl, ref, sc, duration=ref.duration + settle, seed=seed, step=step)
-        stem = f"{man}__{c}__{sc.name}__s{seed}"
-        rec = {"maneuver": man, "controller": c, "scenario": sc.name, "seed": int(seed), "status": res.status,
-               "message": res.message, "realization": res.realization, "metrics": res.metrics,
-               "success": res.status == "ok" and res.metrics["final_position_error"] <= goal_tolerance,
-               "log": None, "figure": None, "playback": None}
-        if c == "mpc":
-            rec["fallbacks"] = int(sum(bool(d.get("fallback")) for d in res.info))
-        if out is not None:
-            res.log.save(out / "runs" / f"{stem}.npz", overwrite=overwrite)
-            rec["log"] = f"runs/{stem}.npz"
-            if plot is not None and (figures == "all" or seed == 0):
-                title = (f"{man}: {c}, scenario {sc.name}, seed {seed} ({res.status}, final error "
-                         f"{res.metrics['final_position_error']:.3f} m)")
-                plot(res.log, out / "figures" / f"{stem}.png", reference=ref, title=title, overwrite=overwrite)
-                rec["figure"] = f"figures/{stem}.png"
-            if html == "all" or (html == "first" and seed == 0):
-                from ..viz.playback import Playback  # lazily: meshcat
+def _controller_entries(infos: dict, references: dict, stream=None) -> tuple[dict, list]:
+    """``results["controllers"]`` and the skip records from the synthesis infos."""
+    stream = sys.stderr if stream is None else stream
+    controllers, skipped = {man: {} for man in references}, []
+    for (man, c), info in infos.items():
+        if "skipped" in info:
+            skipped.append({"maneuver": man, "controller": c, "reason": info["skipped"]})
+            print(f"deepleng compare: skipping {c} on {man}: {info['skipped']}", file=stream)
+        else:
+            controllers[man][c] = info
+    return controllers, skipped
 
-                (out / "playback").mkdir(exist_ok=True)
-                Playback(veh, ref, res.log).save_html(out / "playback" / f"{stem}.html", overwrite=overwrite)
-                rec["playback"] = f"playback/{stem}.html"
-        if seed == 0:
-            first_logs.setdefault((man, sc.name), {})[c] = res.log
-        results["runs"].append(rec)
-        if bar is not None:
-            bar.step(f"{man} {c} {sc.name} s{seed}: {res.status}, final {res.metrics['final_position_error']:.3f} m")
-    if out is not None and plot is not None:
-        for (man, scn), logs in first_logs.items():
-            _error_figure(logs, out / "figures" / f"errors__{man}__{scn}.png",
-                          f"{man}, scenario {scn}, seed 0", overwrite)
+
+def campaign_settings(kind: str, vehicle, references: dict, controllers: list, scenarios: list, seeds: int,
+                      settings: RunSettings, extra: dict | None = None) -> dict:
+    """What a campaign's records depend on (its fingerprint, checked by ``--resume``)."""
+    from dataclasses import asdict
+
+    return {"kind": kind, "run_settings": asdict(settings), "seeds": int(seeds), "controllers": list(controllers),
+            "scenarios": {s.name: s.to_dict() for s in scenarios},
+            "references": {m: content_hash(r) for m, r in references.items()},
+            "vehicle": content_hash(vehicle), **(extra or {})}
+
+
+def run_campaign(kind: str, vehicle, references: dict, controllers: list, scenarios: list, seeds: int,
+                 settings: RunSettings, *, out: Path | None = None, execution: Execution | None = None,
+                 resume: bool = False, overwrite: bool = False, extra_settings: dict | None = None,
+                 stream=None) -> tuple[dict, list, list]:
+    """The runs of a comparison or a sweep, on ``execution`` (serial by default), stored in
+    ``out`` as they finish (:mod:`deepleng_ctrl.studies.campaign`).
+
+    Returns ``(synthesis infos, specs in canonical order, records by key)``.
+    """
+    execution = Execution(serial=True) if execution is None else execution
+    if out is not None:
+        prepare_folder(out, campaign_settings(kind, vehicle, references, controllers, scenarios, seeds, settings,
+                                              extra_settings), resume=resume, overwrite=overwrite or resume)
+    with open_executor(execution, stream) as ex:
+        shipped = ship(ex, vehicle, references)
+        infos = synthesize(ex, shipped, controllers, settings)
+        built = {pair for pair, info in infos.items() if "skipped" not in info}
+        specs = enumerate_runs({m: controllers for m in references}, built, scenarios, seeds, settings.first_seed)
+        records = execute_runs(ex, specs, shipped, settings, out=out, resume=resume, overwrite=overwrite,
+                               progress=execution.progress, stream=stream)
+    return infos, specs, records
+
+
+def _error_figures(records: list, out: Path, overwrite: bool) -> None:
+    """``figures/errors__<maneuver>__<scenario>.png``: every controller's position error on
+    the first seed (from the series the runs carry when figures are made)."""
+    groups: dict = {}
+    for rec in records:
+        series = rec.get("_series")
+        if series is not None:
+            groups.setdefault((rec["maneuver"], rec["scenario"], rec["seed"]), {})[rec["controller"]] = series
+    for (man, scn, seed), by_ctrl in groups.items():
+        _error_figure(by_ctrl, out / "figures" / f"errors__{man}__{scn}.png", f"{man}, scenario {scn}, seed {seed}",
+                      overwrite)
+
+
+def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
+                   horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
+                   out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
+                   progress: bool = True, reference_info: dict | None = None, first_seed: int = 0,
+                   keep_logs: str = "all", execution: Execution | None = None, resume: bool = False) -> dict:
+    """Run the comparison and return the ``results.json`` dictionary (module docstring).
+
+    Parameters
+    ----------
+    vehicle : Vehicle (nominal model; the plant and the controllers take the reference's limits).
+    references : maneuver name -> Trajectory.
+    controllers : names from :data:`CONTROLLER_NAMES`.
+    scenarios : Scenario objects or names (unique names).
+    seeds : Monte-Carlo seeds per random scenario (``first_seed .. first_seed + seeds - 1``).
+    dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
+    settle : extra simulated time after the reference's end [s].
+    goal_tolerance : success radius on the final position error [m].
+    out : output folder (created; must be prepared by the caller) or None for no files.
+    overwrite : overwrite files in ``out``.
+    figures, html : "none", "first" (the first seed of each combination) or "all".
+    keep_logs : which run logs are written to ``out/runs``: "none", "failed" or "all".
+    reference_info : maneuver -> dict merged into ``results["references"]``.
+    execution : where the runs execute (:class:`~deepleng_ctrl.studies.campaign.Execution`;
+        default serial, in this process); ``progress`` switches its progress bar.
+    resume : continue the campaign in ``out`` (finished runs kept, the settings must match).
+    """
+    controllers, scenarios = _check_comparison(controllers, scenarios, seeds, settle)
+    RunSettings(figures=figures, html=html, keep_logs=keep_logs)  # ValueError naming a bad option
+    files = out is not None
+    settings = RunSettings(dt=dt, horizon=horizon, step=step, settle=settle, goal_tolerance=goal_tolerance,
+                           first_seed=first_seed, figures=figures if files else "none",
+                           html=html if files else "none", keep_logs=keep_logs if files else "none")
+    execution = Execution(serial=True, progress=progress) if execution is None else execution
+    results = _results_header(vehicle, references, controllers, scenarios, seeds, settings)
+    results["references"] = _reference_entries(vehicle, references, reference_info, out, overwrite or resume)
+    infos, specs, records = run_campaign("compare", vehicle, references, controllers, scenarios, seeds, settings,
+                                         out=out, execution=execution, resume=resume, overwrite=overwrite)
+    results["controllers"], results["skipped"] = _controller_entries(infos, references)
+    runs = [records[s.key] for s in specs]
+    if files and settings.figures != "none":
+        _error_figures(runs, out, overwrite or resume)
+    results["runs"] = [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs]
     results["summary"] = summarize(results["runs"], goal_tolerance)
     return results

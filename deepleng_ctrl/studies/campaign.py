@@ -1,0 +1,590 @@
+"""Monte-Carlo campaigns on ``dask.distributed``: every core by default, an existing cluster
+when given, resumable, loss-free, with bounded driver memory.
+
+A campaign is a list of runs, each named by its :class:`RunSpec` ``(maneuver, controller,
+scenario, seed)``.  A run depends on nothing else: the plant, the disturbances and the
+controller's model are functions of the spec and of the campaign's :class:`RunSettings`
+(every random draw comes from ``SeedSequence(seed)``, see :mod:`deepleng_ctrl.sim.scenarios`,
+and a controller is reset before each run), so the records are identical, figure for
+figure, serial or on any number of workers and in any completion order.  Only the timing
+fields (:data:`TIMING_FIELDS`: wall-clock and controller times) differ.
+
+Execution (:class:`Execution`)
+------------------------------
+* default: a ``distributed.LocalCluster`` with one single-threaded worker *process* per core
+  (``n_workers = os.cpu_count(), threads_per_worker = 1, processes = True``), BLAS pinned to
+  one thread in the workers (``OPENBLAS/OMP/MKL_NUM_THREADS=1``), scheduler, workers and the
+  dashboard bound to 127.0.0.1 (``dashboard_host`` to expose the dashboard elsewhere); the
+  dashboard address is printed;
+* ``workers=1`` (or ``serial=True``): a plain loop in this process (debuggers, profilers);
+* ``scheduler="tcp://host:8786"``: an existing cluster, e.g. started with
+  ``dask scheduler`` and ``dask worker tcp://host:8786 --nthreads 1 --nworkers N`` (the
+  workers need this package installed).
+
+Shipping.  The nominal vehicle and the references are sent to the workers once
+(``client.scatter(..., broadcast=True)``); each worker builds a controller once per
+(vehicle, reference, controller, dt, horizon) and keeps it in a process-level cache keyed by
+content hashes (:func:`content_hash`), resetting it before every run.  The driver first
+asks for one *synthesis* task per (maneuver, controller) (the controllers' info and the
+skipped ones), then streams the runs: at most ``max_in_flight`` tasks are submitted at a
+time and results are consumed with ``distributed.as_completed``, so neither the scheduler
+nor the driver holds the whole campaign.  A worker that dies mid-run loses its task to the
+scheduler, which reschedules it on another worker (``distributed.scheduler.allowed-failures``);
+a task that raises is retried ``retries`` times before the campaign stops with the error.
+
+Files (``out`` given).  The worker returns the run's record and the bytes of the files it
+made (its log per ``keep_logs``, its figure, its playback page); the driver writes those
+atomically, then the record ``records/<key>.json`` (:func:`record_path`), which marks the
+run done.  ``campaign.json`` holds the settings and their fingerprint; a ``resume`` checks
+them (:func:`prepare_folder`: a clear error naming every differing setting), keeps the
+finished runs and runs only the others, so none is lost or duplicated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import sys
+import tempfile
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..io import atomic_write_bytes, atomic_write_json, json_ready
+from ..sim import DEFAULT_STEP, Scenario, simulate
+
+__all__ = [
+    "CAMPAIGN_FORMAT",
+    "KEEP_LOGS",
+    "TIMING_FIELDS",
+    "WORKER_ENV",
+    "Execution",
+    "RunSettings",
+    "RunSpec",
+    "Shipment",
+    "content_hash",
+    "enumerate_runs",
+    "execute_runs",
+    "is_random",
+    "load_records",
+    "open_executor",
+    "prepare_folder",
+    "record_path",
+    "scenario_seeds",
+    "ship",
+    "strip_timing",
+    "synthesize",
+]
+
+CAMPAIGN_FORMAT = "deepleng_ctrl.campaign"
+KEEP_LOGS = ("none", "failed", "all")
+# metrics that measure the machine, not the run: excluded when runs are compared
+TIMING_FIELDS = ("wall_time", "controller_time_median_ms", "controller_time_p99_ms", "real_time_factor")
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+# ---------------------------------------------------------------------------- specs
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a campaign: ``maneuver`` (reference name), ``controller`` name, the
+    :class:`~deepleng_ctrl.sim.Scenario` and the ``seed`` of its random draws."""
+
+    maneuver: str
+    controller: str
+    scenario: Scenario
+    seed: int
+
+    @property
+    def key(self) -> str:
+        """``<maneuver>__<controller>__<scenario>__s<seed>``: the stem of its record and files."""
+        return f"{self.maneuver}__{self.controller}__{self.scenario.name}__s{self.seed}"
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What every run of a campaign shares.
+
+    dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
+    settle : simulated time after the reference's end [s].
+    goal_tolerance : success radius on the final position error [m].
+    first_seed : the first Monte-Carlo seed (seeds ``first_seed .. first_seed + seeds - 1``).
+    figures, html : "none", "first" (the first seed) or "all": per-run figure / playback page.
+    keep_logs : "none", "failed" (runs that are not a success) or "all": which logs are saved.
+    """
+
+    dt: float = 0.05
+    horizon: int = 20
+    step: float = DEFAULT_STEP
+    settle: float = 0.0
+    goal_tolerance: float = 0.5
+    first_seed: int = 0
+    figures: str = "none"
+    html: str = "none"
+    keep_logs: str = "all"
+
+    def __post_init__(self):
+        for name in ("figures", "html"):
+            if getattr(self, name) not in ("none", "first", "all"):
+                raise ValueError(f"{name} must be 'none', 'first' or 'all', got {getattr(self, name)!r}")
+        if self.keep_logs not in KEEP_LOGS:
+            raise ValueError(f"keep_logs must be one of {KEEP_LOGS}, got {self.keep_logs!r}")
+        if int(self.first_seed) != self.first_seed or self.first_seed < 0:
+            raise ValueError(f"first_seed must be a non-negative integer, got {self.first_seed}")
+
+
+@dataclass(frozen=True)
+class Execution:
+    """Where the runs execute (see the module docstring).
+
+    workers : worker processes of the local cluster (None: ``os.cpu_count()``; 1: serial).
+    serial : a plain loop in this process, whatever ``workers`` says.
+    scheduler : address of an existing scheduler (then ``workers`` is ignored).
+    dashboard_host : interface the local dashboard binds to (default loopback).
+    progress : show a progress bar (rich) on stderr.
+    retries : re-runs of a task that raised before the campaign stops.
+    max_in_flight : tasks submitted at a time (None: 4 per worker + 8).
+    """
+
+    workers: int | None = None
+    serial: bool = False
+    scheduler: str | None = None
+    dashboard_host: str = "127.0.0.1"
+    progress: bool = True
+    retries: int = 2
+    max_in_flight: int | None = None
+
+    def __post_init__(self):
+        if self.workers is not None and (int(self.workers) != self.workers or self.workers < 1):
+            raise ValueError(f"workers must be a positive integer, got {self.workers}")
+
+    @property
+    def in_process(self) -> bool:
+        return self.scheduler is None and (self.serial or self.workers == 1)
+
+
+def is_random(sc: Scenario) -> bool:
+    """Whether a scenario draws anything from its seed (a deterministic one runs once)."""
+    return bool(sc.mismatch > 0 or sc.current_speed > 0 or sc.current_ou_sigma > 0 or sc.noise_std is not None
+                or sc.initial_offset_std is not None)
+
+
+def scenario_seeds(sc: Scenario, seeds: int, first_seed: int = 0) -> range:
+    """The seeds a scenario runs with: ``first_seed .. first_seed + seeds - 1``, or only
+    ``first_seed`` for a deterministic scenario."""
+    return range(int(first_seed), int(first_seed) + (int(seeds) if is_random(sc) else 1))
+
+
+def enumerate_runs(maneuvers, pairs, scenarios, seeds: int, first_seed: int = 0) -> list:
+    """Every :class:`RunSpec`, in the canonical order (maneuver, scenario, seed, controller);
+    ``pairs`` is the set of (maneuver, controller) that were built."""
+    return [RunSpec(man, c, sc, seed) for man, ctrls in maneuvers.items() for sc in scenarios
+            for seed in scenario_seeds(sc, seeds, first_seed) for c in ctrls if (man, c) in pairs]
+
+
+def content_hash(obj) -> str:
+    """sha256 (hex, 16 digits) of what a run takes from ``obj``: a Trajectory's arrays and
+    metadata; a Vehicle's URDF, hydrodynamic parameters, limits and link inertias (its
+    pickle is not used: lazily built caches inside it change it); else the pickle."""
+    h = hashlib.sha256()
+    if hasattr(obj, "t") and hasattr(obj, "x") and hasattr(obj, "u") and hasattr(obj, "metadata"):
+        for arr in (obj.t, obj.x, obj.u):
+            h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
+        h.update(json.dumps(json_ready(obj.metadata), sort_keys=True).encode())
+    elif hasattr(obj, "urdf_text") and hasattr(obj, "hydro"):
+        from dataclasses import asdict
+
+        inertias = [[i.mass, *np.asarray(i.lever).tolist(), *np.asarray(i.inertia).ravel().tolist()]
+                    for i in obj.model.inertias]
+        h.update(json.dumps(json_ready({"urdf": obj.urdf_text, "hydro": asdict(obj.hydro),
+                                        "limits": obj.limits.to_dict(), "thruster": obj.thruster_frame,
+                                        "inertias": inertias}), sort_keys=True).encode())
+    else:
+        h.update(pickle.dumps(obj, protocol=4))
+    return h.hexdigest()[:16]
+
+
+def strip_timing(record: dict) -> dict:
+    """A run record without its timing fields (:data:`TIMING_FIELDS` of its metrics): what
+    must agree between two executions of one spec."""
+    out = dict(record)
+    out["metrics"] = {k: v for k, v in record["metrics"].items() if k not in TIMING_FIELDS}
+    return out
+
+
+# ---------------------------------------------------------------------------- workers
+# per process: (kind, content hashes, ...) -> (object, build seconds); a worker builds each
+# controller once and resets it per run
+_CACHE: dict = {}
+
+
+def _cached(key, build):
+    if key not in _CACHE:
+        t0 = time.perf_counter()
+        obj = build()
+        _CACHE[key] = (obj, time.perf_counter() - t0)
+    return _CACHE[key]
+
+
+@dataclass(frozen=True)
+class Shipment:
+    """The data of one maneuver as the workers get it: the nominal vehicle and the reference
+    (values in process, futures of scattered data on a cluster) and their content hashes."""
+
+    vehicle: object
+    reference: object
+    vehicle_hash: str
+    reference_hash: str
+
+
+def _plant_vehicle(vehicle, vh, ref, rh):
+    from .compare import _vehicle_for
+
+    return _cached(("plant", vh, rh), lambda: _vehicle_for(vehicle, ref))[0]
+
+
+def _controller(vehicle, vh, ref, rh, name: str, dt: float, horizon: int):
+    """(plant vehicle, controller, synthesis seconds) from the worker's cache."""
+    from .compare import build_controller
+
+    veh = _plant_vehicle(vehicle, vh, ref, rh)
+    tv, tv_time = None, 0.0
+    if name != "open_loop":
+        from ..control.tvlqr import TVLQR
+
+        tv, tv_time = _cached(("tvlqr", vh, rh, dt), lambda: TVLQR(veh, ref, dt))
+    ctrl, syn = _cached(("controller", vh, rh, name, dt, horizon),
+                        lambda: build_controller(name, veh, ref, dt=dt, horizon=horizon, tvlqr=tv))
+    return veh, ctrl, syn + (tv_time if name == "tvlqr" else 0.0)
+
+
+def synthesis_task(vehicle, vh: str, ref, rh: str, name: str, dt: float, horizon: int) -> dict:
+    """Build (and cache) one controller; its info ``{class, synthesis_time, terminal...}`` or
+    ``{"skipped": reason}`` if it cannot be built."""
+    try:
+        _, ctrl, syn = _controller(vehicle, vh, ref, rh, name, dt, horizon)
+    except ImportError as exc:
+        return {"skipped": f"deepleng_ctrl.control.qp_tracker is not available ({exc})"}
+    except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+        return {"skipped": f"{type(exc).__name__}: {exc}"}
+    info = {"class": type(ctrl).__name__, "synthesis_time": syn}
+    if name in ("tvlqr", "tvlqr_i"):
+        info["terminal"] = ctrl.terminal
+    if name == "tvlqr_i":
+        info["terminal_integral"] = ctrl.terminal_i
+    return info
+
+
+def _file_bytes(write, suffix: str) -> bytes:
+    """The bytes a writer ``write(path)`` puts in a file (a temporary one named ``*suffix``)."""
+    with tempfile.TemporaryDirectory(prefix="deepleng-run-") as tmp:
+        path = Path(tmp) / f"file{suffix}"
+        write(path)
+        return path.read_bytes()
+
+
+def _wanted(option: str, first: bool) -> bool:
+    return option == "all" or (option == "first" and first)
+
+
+def _run_files(spec: RunSpec, settings: RunSettings, veh, ref, res, record: dict) -> dict:
+    """relative path -> bytes of the files of a finished run (and their paths in ``record``)."""
+    files, stem = {}, spec.key
+    first = spec.seed == settings.first_seed
+    keep = settings.keep_logs == "all" or (settings.keep_logs == "failed" and not record["success"])
+    if keep:
+        record["log"] = f"runs/{stem}.npz"
+        files[record["log"]] = _file_bytes(res.log.save, ".npz")
+    if _wanted(settings.figures, first):
+        try:
+            from ..viz.figures import plot_trajectory
+        except ImportError:
+            plot_trajectory = None
+        if plot_trajectory is not None:
+            title = (f"{spec.maneuver}: {spec.controller}, scenario {spec.scenario.name}, seed {spec.seed} "
+                     f"({res.status}, final error {res.metrics['final_position_error']:.3f} m)")
+            record["figure"] = f"figures/{stem}.png"
+            files[record["figure"]] = _file_bytes(
+                lambda p: plot_trajectory(res.log, p, reference=ref, title=title), ".png")
+    if _wanted(settings.html, first):
+        from ..viz.playback import Playback  # lazily: meshcat
+
+        record["playback"] = f"playback/{stem}.html"
+        files[record["playback"]] = Playback(veh, ref, res.log).to_html().encode("utf-8")
+    return files
+
+
+def run_task(spec: RunSpec, settings: RunSettings, vehicle, vh: str, ref, rh: str) -> tuple:
+    """Execute one run (in a worker or in process): ``(record, files)``, the run record (see
+    :mod:`deepleng_ctrl.studies.compare`) and relative path -> bytes of its files."""
+    veh, ctrl, _ = _controller(vehicle, vh, ref, rh, spec.controller, settings.dt, settings.horizon)
+    res = simulate(veh, ctrl, ref, spec.scenario, duration=ref.duration + settings.settle, seed=spec.seed,
+                   step=settings.step)
+    record = {"maneuver": spec.maneuver, "controller": spec.controller, "scenario": spec.scenario.name,
+              "seed": int(spec.seed), "status": res.status, "message": res.message,
+              "realization": res.realization, "metrics": res.metrics,
+              "success": bool(res.status == "ok" and res.metrics["final_position_error"] <= settings.goal_tolerance),
+              "log": None, "figure": None, "playback": None}
+    if spec.controller == "mpc":
+        record["fallbacks"] = int(sum(bool(d.get("fallback")) for d in res.info))
+    if spec.seed == settings.first_seed and settings.figures != "none":  # for the error figures
+        record["_series"] = {"t": res.log.t.tolist(), "position_error": res.log.extra["position_error"].tolist()}
+    files = _run_files(spec, settings, veh, ref, res, record)
+    return json_ready(record), files
+
+
+# ---------------------------------------------------------------------------- executors
+class _InProcess:
+    """The serial executor: the same tasks, called one after another in this process."""
+
+    workers = 1
+    dashboard = None
+
+    def scatter(self, obj):
+        return obj
+
+    def map(self, fn, calls):
+        return [fn(*args) for _, args in calls]
+
+    def stream(self, fn, calls):
+        for key, args in calls:
+            yield key, fn(*args)
+
+
+class _Dask:
+    """Tasks on a ``distributed.Client``, streamed with ``as_completed``."""
+
+    def __init__(self, client, retries: int, max_in_flight: int | None):
+        self.client, self.retries = client, int(retries)
+        self.workers = max(1, len(client.scheduler_info(n_workers=-1)["workers"]))
+        self.max_in_flight = max_in_flight or 4 * self.workers + 8
+        self.dashboard = getattr(client, "dashboard_link", None)
+
+    def scatter(self, obj):
+        return self.client.scatter(obj, broadcast=True, hash=False)
+
+    def _submit(self, fn, key, args):
+        return self.client.submit(fn, *args, key=f"{key}-{uuid.uuid4().hex[:8]}", pure=False, retries=self.retries)
+
+    def map(self, fn, calls):
+        futures = [self._submit(fn, key, args) for key, args in calls]
+        return self.client.gather(futures)
+
+    def stream(self, fn, calls):
+        """Yield ``(key, result)`` as tasks finish, keeping at most ``max_in_flight`` submitted."""
+        from distributed import as_completed
+
+        pending = iter(calls)
+        keys, ac = {}, as_completed()
+
+        def submit_next() -> bool:
+            item = next(pending, None)
+            if item is None:
+                return False
+            fut = self._submit(fn, *item)
+            keys[fut.key] = item[0]
+            ac.add(fut)
+            return True
+
+        for _ in range(self.max_in_flight):
+            if not submit_next():
+                break
+        try:
+            for fut in ac:
+                key = keys.pop(fut.key)
+                try:
+                    result = fut.result()
+                except Exception as exc:
+                    raise RuntimeError(f"run {key} failed after {self.retries} retries: "
+                                       f"{type(exc).__name__}: {exc}") from exc
+                fut.release()
+                submit_next()
+                yield key, result
+        finally:
+            for fut in list(ac.futures):
+                fut.cancel()
+
+
+def _local_cluster(execution: Execution, stream):
+    from distributed import LocalCluster
+    import logging
+
+    n = execution.workers or os.cpu_count() or 1
+    return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address=f"{execution.dashboard_host}:0", env=dict(WORKER_ENV),
+                        silence_logs=logging.ERROR)
+
+
+@contextmanager
+def open_executor(execution: Execution | None = None, stream=None):
+    """The executor of ``execution`` (serial, a local cluster started here and shut down on
+    exit, or a client of an existing scheduler); prints where the dashboard is."""
+    execution = Execution() if execution is None else execution
+    stream = sys.stderr if stream is None else stream
+    if execution.in_process:
+        yield _InProcess()
+        return
+    from distributed import Client
+
+    t0 = time.perf_counter()
+    cluster = None if execution.scheduler else _local_cluster(execution, stream)
+    client = Client(execution.scheduler if cluster is None else cluster)
+    try:
+        ex = _Dask(client, execution.retries, execution.max_in_flight)
+        ex.start_time = time.perf_counter() - t0
+        where = execution.scheduler or f"a local cluster of {ex.workers} single-threaded worker processes"
+        print(f"deepleng: running on {where} (started in {ex.start_time:.1f} s); dashboard: {ex.dashboard}",
+              file=stream)
+        yield ex
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def ship(executor, vehicle, references: dict) -> dict:
+    """maneuver -> :class:`Shipment`: the vehicle and each reference sent to the workers once."""
+    vh = content_hash(vehicle)
+    veh = executor.scatter(vehicle)
+    return {man: Shipment(veh, executor.scatter(ref), vh, content_hash(ref)) for man, ref in references.items()}
+
+
+def synthesize(executor, shipped: dict, controllers, settings: RunSettings) -> dict:
+    """(maneuver, controller) -> info of :func:`synthesis_task`, the controllers built in
+    parallel (each worker that later runs one builds it once more, from the same data)."""
+    calls = [((man, c), (s.vehicle, s.vehicle_hash, s.reference, s.reference_hash, c, settings.dt,
+                         settings.horizon)) for man, s in shipped.items() for c in controllers]
+    infos = executor.map(synthesis_task, [(f"synthesis-{m}-{c}", args) for (m, c), args in calls])
+    return {pair: info for (pair, _), info in zip(calls, infos)}
+
+
+# ---------------------------------------------------------------------------- folders
+def record_path(out: Path, key: str) -> Path:
+    return Path(out) / "records" / f"{key}.json"
+
+
+def _settings_diff(old: dict, new: dict, prefix: str = "") -> list:
+    diffs = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            diffs += _settings_diff(a, b, f"{prefix}{k}.")
+        elif a != b:
+            diffs.append(f"{prefix}{k} ({json.dumps(a)[:80]} there, {json.dumps(b)[:80]} now)")
+    return diffs
+
+
+def prepare_folder(out: Path, settings: dict, *, resume: bool, overwrite: bool = False) -> dict:
+    """Create ``out/records`` and write ``out/campaign.json`` (settings and fingerprint), or
+    with ``resume`` check that the stored settings equal ``settings``.
+
+    Raises
+    ------
+    FileNotFoundError : resume without a ``campaign.json``.
+    ValueError : resume with other settings (the message names each difference).
+    """
+    out = Path(out)
+    settings = json_ready(settings)
+    fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+    path = out / "campaign.json"
+    if resume:
+        if not path.is_file():
+            raise FileNotFoundError(f"--resume: {path} not found (nothing to resume in {out})")
+        stored = json.loads(path.read_text())
+        if stored.get("format") != CAMPAIGN_FORMAT:
+            raise ValueError(f"--resume: {path} is not a {CAMPAIGN_FORMAT} file")
+        if stored["fingerprint"] != fingerprint:
+            diffs = _settings_diff(stored["settings"], settings)
+            raise ValueError(f"--resume: the settings differ from those of the campaign in {out}: "
+                             + ("; ".join(diffs) or "(fingerprint only)"))
+        (out / "records").mkdir(parents=True, exist_ok=True)
+        return stored
+    (out / "records").mkdir(parents=True, exist_ok=True)
+    doc = {"format": CAMPAIGN_FORMAT, "version": 1, "fingerprint": fingerprint, "settings": settings,
+           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    atomic_write_json(path, doc, overwrite=overwrite)
+    return doc
+
+
+def load_records(out: Path, keys) -> dict:
+    """key -> record of the finished runs among ``keys`` (``records/<key>.json`` present)."""
+    done = {}
+    for key in keys:
+        path = record_path(out, key)
+        if path.is_file():
+            done[key] = json.loads(path.read_text())
+    return done
+
+
+def _store(out: Path, key: str, record: dict, files: dict, overwrite: bool) -> None:
+    """Write a run's files, then its record (which marks it done), each atomically."""
+    for rel, data in files.items():
+        path = out / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, data, overwrite=overwrite)
+    atomic_write_json(record_path(out, key), record, overwrite=overwrite)
+
+
+# ---------------------------------------------------------------------------- the runs
+class _Bar:
+    """A rich progress bar with runs per second and the ETA (nothing if disabled)."""
+
+    def __init__(self, total: int, done: int, enabled: bool):
+        self.progress = None
+        if not enabled:
+            return
+        from rich.console import Console
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn,
+                                   TimeElapsedColumn, TimeRemainingColumn)
+        from rich.text import Text
+
+        class RateColumn(ProgressColumn):
+            def render(self, task):
+                return Text("- runs/s" if not task.speed else f"{task.speed:.2f} runs/s")
+
+        self.progress = Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(), RateColumn(),
+                                 TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                                 TextColumn("{task.description}"), console=Console(stderr=True),
+                                 speed_estimate_period=60.0)
+        self.progress.start()
+        self.task = self.progress.add_task("", total=total, completed=done)
+
+    def advance(self, text: str) -> None:
+        if self.progress is not None:
+            self.progress.update(self.task, advance=1, description=text[:60])
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
+def execute_runs(executor, specs: list, shipped: dict, settings: RunSettings, *, out: Path | None = None,
+                 resume: bool = False, overwrite: bool = False, progress: bool = True, stream=None) -> dict:
+    """Run ``specs`` (all, or with ``resume`` those without a record in ``out``), storing
+    each as it finishes; returns key -> record of every spec (finished before or now)."""
+    stream = sys.stderr if stream is None else stream
+    keys = [s.key for s in specs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("two runs of the campaign have the same key (scenario names must be unique)")
+    records = load_records(out, keys) if (resume and out is not None) else {}
+    todo = [s for s in specs if s.key not in records]
+    if resume:
+        print(f"deepleng: resuming: {len(records)} of {len(specs)} runs already done, {len(todo)} to run",
+              file=stream)
+    calls = ((s.key, (s, settings, shipped[s.maneuver].vehicle, shipped[s.maneuver].vehicle_hash,
+                      shipped[s.maneuver].reference, shipped[s.maneuver].reference_hash)) for s in todo)
+    bar = _Bar(len(specs), len(records), progress)
+    try:
+        for key, (record, files) in executor.stream(run_task, calls):
+            if out is not None:
+                _store(Path(out), key, record, files, overwrite or resume)
+            records[key] = record
+            bar.advance(f"{key}: {record['status']}, final {record['metrics']['final_position_error']:.3f} m")
+    finally:
+        bar.close()
+    return records

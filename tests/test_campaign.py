@@ -1,0 +1,231 @@
+"""Campaigns on dask.distributed: the same records serial or on 1 or 2 workers in any order,
+resume after the driver is SIGKILLed, a killed worker's task retried elsewhere, settings
+checked on resume.
+
+Records are compared exactly, field by field, except the timing fields
+(:data:`deepleng_ctrl.studies.campaign.TIMING_FIELDS`: wall-clock and controller times),
+which measure the machine and are removed by ``strip_timing``.  Every cluster here binds to
+127.0.0.1 and is shut down by its fixture or context.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from deepleng_ctrl.cli.compare import main as compare_main
+from deepleng_ctrl.sim import Scenario, get_scenario, smooth_reference, trim_reference
+from deepleng_ctrl.studies.campaign import (TIMING_FIELDS, WORKER_ENV, Execution, RunSettings, content_hash,
+                                            enumerate_runs, execute_runs, open_executor, prepare_folder, ship,
+                                            strip_timing, synthesize)
+from deepleng_ctrl.studies.compare import run_comparison
+
+CONTROLLERS = ["open_loop", "tvlqr"]
+NOISY = Scenario("noisy", initial_offset_std=(0.1, 0.1, 0.1) + (0.0,) * 13, mismatch=0.2)
+SCENARIOS = [NOISY, "combined"]
+SEEDS = 3
+
+
+@pytest.fixture(scope="module")
+def refs(vehicle):
+    return {"wig": smooth_reference(vehicle, 1.5), "trim": trim_reference(vehicle, duration=1.5)}
+
+
+@pytest.fixture(scope="module")
+def traj_dir(refs, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("refs")
+    for name, ref in refs.items():
+        ref.save(folder / f"{name}.npz")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address="127.0.0.1:0", env=dict(WORKER_ENV)) as lc:
+        yield lc
+
+
+@pytest.fixture(scope="module")
+def serial(vehicle, refs):
+    """The reference answer: every run in this process, one after another."""
+    res = run_comparison(vehicle, refs, CONTROLLERS, SCENARIOS, seeds=SEEDS, progress=False)
+    return {_key(r): strip_timing(r) for r in res["runs"]}
+
+
+def _key(r) -> str:
+    return f"{r['maneuver']}__{r['controller']}__{r['scenario']}__s{r['seed']}"
+
+
+def _same_as(serial: dict, runs, ignore=()) -> None:
+    got = {_key(r): strip_timing(r) for r in runs}
+    assert sorted(got) == sorted(serial)
+    paths = ("log", "figure", "playback", "_series", *ignore)  # file paths: only where files are written
+    for key, rec in got.items():
+        have = {k: v for k, v in rec.items() if k not in paths}
+        want = {k: v for k, v in serial[key].items() if k not in paths}
+        assert have == want, f"{key} differs"
+
+
+def test_timing_fields_are_the_only_ones_removed(serial):
+    rec = next(iter(serial.values()))
+    assert not set(TIMING_FIELDS) & set(rec["metrics"])
+    assert {"final_position_error", "rms_position_error", "thrust_energy", "saturated_fraction"} <= set(rec["metrics"])
+
+
+def test_same_records_on_two_local_workers_with_keep_logs_failed(vehicle, refs, serial, tmp_path):
+    out = tmp_path / "two"
+    out.mkdir()
+    lines = []
+
+    class Stream:
+        def write(self, text):
+            lines.append(text)
+
+        def flush(self):
+            pass
+
+    import contextlib
+
+    with contextlib.redirect_stderr(Stream()):
+        res = run_comparison(vehicle, refs, CONTROLLERS, SCENARIOS, seeds=SEEDS, out=out, figures="none",
+                             keep_logs="failed", goal_tolerance=0.12,
+                             execution=Execution(workers=2, progress=False))
+    printed = "".join(lines)
+    assert "2 single-threaded worker processes" in printed and "dashboard: http://127.0.0.1:" in printed
+    _same_as(serial, res["runs"], ignore=("success",))  # another goal tolerance
+    assert all(r["success"] == (r["metrics"]["final_position_error"] <= 0.12) for r in res["runs"])
+    failed = [r for r in res["runs"] if not r["success"]]
+    assert 0 < len(failed) < len(res["runs"]), "the tolerance should make some runs fail"
+    for r in res["runs"]:
+        assert (r["log"] is not None) == (not r["success"])
+        assert (out / "records" / f"{_key(r)}.json").is_file()
+    assert sorted(p.stem for p in (out / "runs").iterdir()) == sorted(_key(r) for r in failed)
+
+
+def test_same_records_on_one_worker_of_an_existing_cluster_and_in_reverse_order(vehicle, refs, serial):
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address="127.0.0.1:0", env=dict(WORKER_ENV)) as lc:
+        res = run_comparison(vehicle, refs, CONTROLLERS, SCENARIOS, seeds=SEEDS,
+                             execution=Execution(scheduler=lc.scheduler_address, progress=False))
+    _same_as(serial, res["runs"])
+    # in process, the runs in the opposite order (the controllers' state is reset per run)
+    settings = RunSettings()
+    with open_executor(Execution(serial=True)) as ex:
+        shipped = ship(ex, vehicle, refs)
+        synthesize(ex, shipped, CONTROLLERS, settings)
+        specs = enumerate_runs({m: CONTROLLERS for m in refs}, {(m, c) for m in refs for c in CONTROLLERS},
+                               [NOISY, get_scenario("combined")], SEEDS)
+        records = execute_runs(ex, specs[::-1], shipped, settings, progress=False)
+    _same_as(serial, records.values())
+
+
+_CLI = "import sys; from deepleng_ctrl.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def _records(out):
+    return {p.stem: p.read_bytes() for p in (out / "records").glob("*.json")}
+
+
+def _compare_argv(traj_dir, out, *extra):
+    return ["--maneuvers", "wig,trim", "--trajectories", str(traj_dir), "--controllers", ",".join(CONTROLLERS),
+            "--scenarios", "combined", "--seeds", "6", "--figures", "none", "--out", str(out), "--quiet", *extra]
+
+
+def test_driver_killed_then_resumed_runs_each_run_once(cluster, traj_dir, tmp_path, capsys):
+    out = tmp_path / "killed"
+    argv = _compare_argv(traj_dir, out)
+    total = 2 * 2 * 6
+    proc = subprocess.Popen([sys.executable, "-c", _CLI, "compare", *argv, "--workers", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if (out / "records").is_dir() and len(list((out / "records").glob("*.json"))) >= 4:
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, f"the campaign ended before it could be killed: {proc.stderr.read()[-2000:]}"
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and its local cluster's processes
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.stderr.close()
+    before = _records(out)
+    assert 4 <= len(before) < total, len(before)
+    assert not (out / "results.json").exists()
+    # a resume with other settings is refused, naming them, and changes nothing
+    other = list(argv)
+    other[other.index("--seeds") + 1] = "5"
+    assert compare_main(other + ["--dt", "0.04", "--resume", "--scheduler", cluster.scheduler_address]) == 2
+    err = capsys.readouterr().err
+    assert "seeds (6 there, 5 now)" in err and "run_settings.dt (0.05 there, 0.04 now)" in err, err
+    assert _records(out) == before
+    # the resume: the finished runs kept byte for byte, the others run once
+    assert compare_main(argv + ["--resume", "--scheduler", cluster.scheduler_address]) == 0
+    assert f"{len(before)} of {total} runs already done, {total - len(before)} to run" in capsys.readouterr().err
+    after = _records(out)
+    assert len(after) == total and all(after[k] == v for k, v in before.items())
+    res = json.loads((out / "results.json").read_text())
+    keys = [_key(r) for r in res["runs"]]
+    assert len(keys) == total == len(set(keys)) and set(keys) == set(after)
+    assert all((out / r["log"]).is_file() for r in res["runs"])
+
+
+def test_worker_killed_mid_run_its_task_runs_elsewhere(vehicle, refs, serial, cluster, tmp_path):
+    from distributed import Client
+
+    with Client(cluster.scheduler_address) as client:
+        pids = client.run(os.getpid)
+    out = tmp_path / "workerkill"
+    out.mkdir()
+    killed = []
+
+    def kill_one_worker():
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if len(list((out / "records").glob("*.json"))) >= 3:
+                pid = sorted(pids.values())[0]
+                os.kill(pid, signal.SIGKILL)  # a worker process of this test's cluster, busy with a run
+                killed.append(pid)
+                return
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=kill_one_worker)
+    thread.start()
+    res = run_comparison(vehicle, refs, CONTROLLERS, SCENARIOS, seeds=SEEDS, out=out, figures="none",
+                         execution=Execution(scheduler=cluster.scheduler_address, progress=False))
+    thread.join()
+    assert killed, "no worker was killed"
+    _same_as(serial, res["runs"])
+    assert len(list((out / "records").glob("*.json"))) == len(serial)
+    with Client(cluster.scheduler_address) as client:
+        client.wait_for_workers(2, timeout=60)
+        assert killed[0] not in client.run(os.getpid).values()  # the nanny started a new worker
+
+
+def test_prepare_folder_names_the_differences(tmp_path, vehicle, refs):
+    base = {"kind": "compare", "seeds": 3, "run_settings": {"dt": 0.05, "keep_logs": "all"},
+            "references": {m: content_hash(r) for m, r in refs.items()}, "vehicle": content_hash(vehicle)}
+    prepare_folder(tmp_path, base, resume=False)
+    assert prepare_folder(tmp_path, dict(base), resume=True)["settings"]["seeds"] == 3
+    other = dict(base, seeds=4, run_settings={"dt": 0.05, "keep_logs": "none"})
+    with pytest.raises(ValueError, match=r"run_settings.keep_logs \("):
+        prepare_folder(tmp_path, other, resume=True)
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        prepare_folder(tmp_path / "empty", base, resume=True)
+    # the vehicle's content hash is the same in another process
+    code = ("from deepleng_ctrl import load_vehicle; from deepleng_ctrl.studies.campaign import content_hash; "
+            "print(content_hash(load_vehicle()))")
+    assert subprocess.check_output([sys.executable, "-c", code], text=True).strip() == content_hash(vehicle)
