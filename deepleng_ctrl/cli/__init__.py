@@ -9,6 +9,7 @@ that adds a parser whose ``func(args) -> int`` runs it.
 * ``compare``       controller comparison (:mod:`.compare`)
 * ``run``           the main job: plan, track, compare, report (:mod:`.run`)
 * ``reachability``  could the missed runs of a comparison have reached the goal (:mod:`.reachability`)
+* ``sweep``         robustness map over a grid of mismatch x current x ... (:mod:`.sweep`)
 """
 
 from __future__ import annotations
@@ -16,11 +17,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import compare, info, plan, reachability, run, view
+from . import compare, info, plan, reachability, run, sweep, view
 
 __all__ = ["main", "build_parser"]
 
-_SUBCOMMANDS = (info, plan, view, compare, run, reachability)
+_SUBCOMMANDS = (info, plan, view, compare, run, reachability, sweep)
 
 
 def build_parser() -> argparse.ArgumentParser:

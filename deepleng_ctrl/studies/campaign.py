@@ -535,7 +535,7 @@ class _Bar:
     """A rich progress bar with runs per second and the ETA (nothing if disabled)."""
 
     def __init__(self, total: int, done: int, enabled: bool):
-        self.progress = None
+        self.progress, self.counts, self.success = None, {}, 0
         if not enabled:
             return
         from rich.console import Console
@@ -547,16 +547,19 @@ class _Bar:
             def render(self, task):
                 return Text("- runs/s" if not task.speed else f"{task.speed:.2f} runs/s")
 
-        self.progress = Progress(TextColumn("[bold]runs"), BarColumn(), MofNCompleteColumn(), RateColumn(),
+        self.progress = Progress(TextColumn("[bold]runs"), BarColumn(bar_width=20), MofNCompleteColumn(), RateColumn(),
                                  TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
                                  TextColumn("{task.description}"), console=Console(stderr=True),
                                  speed_estimate_period=60.0)
         self.progress.start()
         self.task = self.progress.add_task("", total=total, completed=done)
 
-    def advance(self, text: str) -> None:
+    def advance(self, record: dict) -> None:
+        self.counts[record["status"]] = self.counts.get(record["status"], 0) + 1
+        self.success += bool(record["success"])
         if self.progress is not None:
-            self.progress.update(self.task, advance=1, description=text[:60])
+            text = f"{self.success} success, " + ", ".join(f"{n} {s}" for s, n in sorted(self.counts.items()))
+            self.progress.update(self.task, advance=1, description=text)
 
     def close(self) -> None:
         if self.progress is not None:
@@ -584,7 +587,7 @@ def execute_runs(executor, specs: list, shipped: dict, settings: RunSettings, *,
             if out is not None:
                 _store(Path(out), key, record, files, overwrite or resume)
             records[key] = record
-            bar.advance(f"{key}: {record['status']}, final {record['metrics']['final_position_error']:.3f} m")
+            bar.advance(record)
     finally:
         bar.close()
     return records

@@ -1,0 +1,81 @@
+"""``deepleng sweep``: a robustness map over a grid of scenario fields (the study is
+:func:`deepleng_ctrl.studies.sweep.run_sweep`).
+
+Every option of ``deepleng compare`` applies (references, simulation, execution, --resume)
+except ``--scenarios``: the scenarios are the cells of ``--grid`` around ``--base-scenario``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from ..sim import SCENARIOS, get_scenario
+from ..studies import sweep as _study
+from ..studies.campaign import RunSettings
+from .compare import (CONTROLLER_NAMES, add_arguments, check_output_folder, csv_list, execution_from_args,
+                      prepared_references)
+
+__all__ = ["register", "run", "DEFAULT_GRID"]
+
+DEFAULT_GRID = ("mismatch=0,0.1,0.2,0.3", "current_speed=0,0.05,0.1")
+
+
+def register(subparsers) -> None:
+    """Add the ``sweep`` sub-command to the ``deepleng`` parser."""
+    p = subparsers.add_parser("sweep", help="success rate and final errors over a grid of mismatch x current x ...",
+                              description=_study.__doc__.split("\n\n")[0])
+    add_arguments(p)
+    p.add_argument("--grid", action="append", default=None, metavar="FIELD=v1,v2,...",
+                   help=f"values of a Scenario field, repeatable (fields: {', '.join(_study.GRID_FIELDS)}; "
+                        f"default: {' '.join(DEFAULT_GRID)})")
+    p.add_argument("--base-scenario", default="nominal",
+                   help=f"the scenario the grid changes, from {','.join(SCENARIOS)} (default %(default)s)")
+    p.set_defaults(func=run, out="sweep_out", controllers="tvlqr,mpc", seeds=20, scenarios=None, figures="none",
+                   keep_logs="failed")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import load_vehicle
+
+    if args.scenarios is not None:
+        raise ValueError("deepleng sweep takes --grid and --base-scenario, not --scenarios")
+    grid = _study.parse_grid(args.grid or DEFAULT_GRID)
+    base = get_scenario(args.base_scenario)
+    controllers = csv_list(args.controllers)
+    for c in controllers:
+        if c not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
+    _study.grid_scenarios(base, grid)  # invalid values fail here, before anything is planned
+    out = check_output_folder(args)
+    execution = execution_from_args(args)
+    settings = RunSettings(dt=args.dt, horizon=args.horizon, step=args.step, settle=args.settle,
+                           goal_tolerance=args.goal_tolerance, first_seed=getattr(args, "first_seed", 0),
+                           figures=args.figures, html=args.html, keep_logs=args.keep_logs)
+    vehicle = load_vehicle(args.urdf)
+    refs, info, failed = prepared_references(args, vehicle, out)
+    t0 = time.perf_counter()
+    doc = _study.run_sweep(vehicle, refs, controllers, grid, base=base, seeds=args.seeds, settings=settings,
+                           out=out, execution=execution, resume=args.resume, overwrite=args.force,
+                           reference_info=info)
+    doc["skipped"] = failed + doc["skipped"]
+    print(_table(doc))
+    print(f"wrote {out / 'sweep.json'} ({doc['runs']} runs in {len(doc['cells'])} cells, "
+          f"{time.perf_counter() - t0:.0f} s) and {len(doc['figures'])} figures")
+    return 0
+
+
+def _table(doc: dict) -> str:
+    fields = list(doc["grid"])
+    head = ["maneuver", "controller", *fields, "runs", "success", "final p50 [m]", "final p95 [m]", "sat mean %"]
+    rows = [[c["maneuver"], c["controller"], *(f"{c['cell'][f]:g}" for f in fields), str(c["runs"]),
+             f"{100 * c['success_rate']:.0f}%", _fmt(c["final_position_error"]["p50"]),
+             _fmt(c["final_position_error"]["p95"]), f"{100 * c['saturated_fraction']['mean']:.0f}"]
+            for c in doc["cells"]]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
+    lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
+    return "\n".join(lines + [" | ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows])
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
