@@ -57,10 +57,10 @@ def test_sweep_on_two_workers_matches_serial_and_resumes(vehicle, traj_dir, tmp_
     assert cells[("tvlqr", 0.0, 0.0)]["success_rate"] == 1.0
     for m in (0.0, 0.3):  # a current the controllers do not know pushes the final error up
         for c in ("open_loop", "tvlqr"):
-            assert cells[(c, m, 0.15)]["final_position_error"]["p50"] > cells[(c, m, 0.0)]["final_position_error"]["p50"]
+            assert cells[(c, m, 0.15)]["final_position_error"]["median"] > cells[(c, m, 0.0)]["final_position_error"]["median"]
         # feedback beats the open loop under mismatch and current
-        assert (cells[("tvlqr", m, 0.15)]["final_position_error"]["p50"]
-                < cells[("open_loop", m, 0.15)]["final_position_error"]["p50"])
+        assert (cells[("tvlqr", m, 0.15)]["final_position_error"]["median"]
+                < cells[("open_loop", m, 0.15)]["final_position_error"]["median"])
     for rel in doc["figures"]:
         assert (out / rel).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(doc["figures"]) == ["figures/sweep__wig__open_loop.png", "figures/sweep__wig__tvlqr.png"]

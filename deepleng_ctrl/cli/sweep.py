@@ -67,9 +67,9 @@ def run(args: argparse.Namespace) -> int:
 
 def _table(doc: dict) -> str:
     fields = list(doc["grid"])
-    head = ["maneuver", "controller", *fields, "runs", "success", "final p50 [m]", "final p95 [m]", "sat mean %"]
+    head = ["maneuver", "controller", *fields, "runs", "success", "final median [m]", "final p95 [m]", "sat mean %"]
     rows = [[c["maneuver"], c["controller"], *(f"{c['cell'][f]:g}" for f in fields), str(c["runs"]),
-             f"{100 * c['success_rate']:.0f}%", _fmt(c["final_position_error"]["p50"]),
+             f"{100 * c['success_rate']:.0f}%", _fmt(c["final_position_error"]["median"]),
              _fmt(c["final_position_error"]["p95"]), f"{100 * c['saturated_fraction']['mean']:.0f}"]
             for c in doc["cells"]]
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]

@@ -101,6 +101,7 @@ __all__ = [
     "build_controller",
     "campaign_settings",
     "format_table",
+    "group_runs",
     "plan_references",
     "reference_plant_limits",
     "run_campaign",
@@ -303,21 +304,29 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
 
 
-def _stats(values) -> dict:
+def _stats(values, percentiles=(95,)) -> dict:
+    """``median``, ``mean``, ``max`` and ``p<q>`` for each of ``percentiles`` of the finite
+    values (all None if there are none)."""
     arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    keys = ["median", "mean", *(f"p{q:g}" for q in percentiles), "max"]
     if arr.size == 0:
-        return {"median": None, "mean": None, "p95": None, "max": None}
-    return {"median": float(np.median(arr)), "mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)),
-            "max": float(arr.max())}
+        return dict.fromkeys(keys)
+    return {"median": float(np.median(arr)), "mean": float(arr.mean()),
+            **{f"p{q:g}": float(np.percentile(arr, q)) for q in percentiles}, "max": float(arr.max())}
+
+
+def group_runs(runs: list) -> dict:
+    """(maneuver, controller, scenario) -> its run records, in first-seen order."""
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((r["maneuver"], r["controller"], r["scenario"]), []).append(r)
+    return groups
 
 
 def summarize(runs: list, goal_tolerance: float = 0.5) -> list:
     """Aggregate run records (see the module docstring) per (maneuver, controller, scenario)."""
-    groups: dict = {}
-    for r in runs:
-        groups.setdefault((r["maneuver"], r["controller"], r["scenario"]), []).append(r)
     out = []
-    for (man, ctrl, sc), rs in groups.items():
+    for (man, ctrl, sc), rs in group_runs(runs).items():
         m = [r["metrics"] for r in rs]
         ok = sum(r["status"] == "ok" for r in rs)
         succ = sum(bool(r["success"]) for r in rs)

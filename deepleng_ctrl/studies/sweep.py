@@ -11,8 +11,8 @@ current, runs once).  The runs are a campaign like ``deepleng compare``'s
 ``--resume``).
 
 Per (maneuver, controller, cell): ``runs``, ``ok``, ``success_rate`` (status ok and final
-position error <= goal tolerance), ``final_position_error`` quantiles (p50, p90, p95, max,
-mean) [m], ``saturated_fraction`` mean and p95 (control steps whose command left the
+position error <= goal tolerance), ``final_position_error`` statistics (median, mean,
+p90, p95, max) [m], ``saturated_fraction`` mean and p95 (control steps whose command left the
 input box), ``angle_stop_fraction_mean``.
 
 Output folder: ``sweep.json`` (format ``"deepleng_ctrl.sweep"``, version 1: settings,
@@ -37,7 +37,7 @@ import numpy as np
 from ..io import atomic_write_json
 from ..sim import Scenario, get_scenario
 from .campaign import Execution, RunSettings
-from .compare import _check_comparison, _controller_entries, _reference_entries, run_campaign
+from .compare import _check_comparison, _controller_entries, _reference_entries, _stats, group_runs, run_campaign
 
 __all__ = ["SWEEP_FORMAT", "GRID_FIELDS", "cell_name", "grid_scenarios", "parse_grid", "run_sweep",
            "summarize_cells", "heatmap_figure"]
@@ -90,29 +90,18 @@ def grid_scenarios(base: Scenario, grid: dict) -> list:
     return out
 
 
-def _quantiles(values) -> dict:
-    arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
-    if arr.size == 0:
-        return {"p50": None, "p90": None, "p95": None, "max": None, "mean": None}
-    return {"p50": float(np.median(arr)), "p90": float(np.percentile(arr, 90)),
-            "p95": float(np.percentile(arr, 95)), "max": float(arr.max()), "mean": float(arr.mean())}
-
-
 def summarize_cells(runs: list, cells: list) -> list:
     """The numbers of every (maneuver, controller, cell) (module docstring); ``cells`` is
     :func:`grid_scenarios`' list."""
     by_name = {sc.name: cell for cell, sc in cells}
-    groups: dict = {}
-    for r in runs:
-        groups.setdefault((r["maneuver"], r["controller"], r["scenario"]), []).append(r)
     out = []
-    for (man, ctrl, scn), rs in groups.items():
+    for (man, ctrl, scn), rs in group_runs(runs).items():
         m = [r["metrics"] for r in rs]
         sat = [x["saturated_fraction"] for x in m]
         out.append({"maneuver": man, "controller": ctrl, "cell": by_name[scn], "scenario": scn, "runs": len(rs),
                     "ok": sum(r["status"] == "ok" for r in rs),
                     "success_rate": sum(bool(r["success"]) for r in rs) / len(rs),
-                    "final_position_error": _quantiles(x["final_position_error"] for x in m),
+                    "final_position_error": _stats((x["final_position_error"] for x in m), (90, 95)),
                     "saturated_fraction": {"mean": float(np.mean(sat)), "p95": float(np.percentile(sat, 95))},
                     "angle_stop_fraction_mean": float(np.mean([x["angle_stop_fraction"] for x in m]))})
     return out
