@@ -183,7 +183,7 @@ def execute(args) -> tuple[Path, dict]:
                              goal_tolerance=args.goal_tolerance, out=out, overwrite=args.force,
                              figures=args.figures, html=args.html, progress=not args.quiet, reference_info=info,
                              first_seed=getattr(args, "first_seed", 0), keep_logs=args.keep_logs,
-                             execution=execution, resume=args.resume)
+                             execution=execution, resume=args.resume, html_only=getattr(args, "html_only", ()))
     results["wall_time"] = time.perf_counter() - t0
     results["skipped"] = failed + results["skipped"]
     table = format_table(results["summary"])
@@ -197,7 +197,13 @@ def execute(args) -> tuple[Path, dict]:
 
 
 def run(args) -> int:
-    execute(args)
+    from ..studies.report import comparison_blocks, header_blocks, write_reports
+
+    out, results = execute(args)
+    blocks = header_blocks(f"deepleng compare: {out.name}", results, results["wall_time"]) + comparison_blocks(
+        results, out)
+    write_reports(blocks, out, title=f"deepleng compare: {out.name}", overwrite=args.force or args.resume)
+    print(f"wrote {out / 'report.html'} and {out / 'report.md'}")
     return 0
 
 

@@ -11,27 +11,29 @@
    (:func:`deepleng_ctrl.studies.compare.run_comparison`).
 4. Write the output folder: everything ``deepleng compare`` writes (``results.json``,
    ``table.txt``, ``trajectories/``, ``runs/``, ``figures/``), plus ``figures/plan__<m>.png``
-   (the paper's Figures 3-5), ``playback/<m>__<controller>__<scenario>.html`` (self-contained
-   meshcat playback of seed 0, reference as ghost) and ``report.md`` (a readable summary).
+   (the paper's Figures 3-5), ``playback/<m>__<controller>__<scenario>__s0.html`` (self-contained
+   meshcat playback of seed 0 of TVLQR and the QP tracker, nominal and combined, reference as
+   ghost, made by the workers with their runs) and ``report.md`` / ``report.html`` (a readable
+   summary; the page is self-contained, figures embedded).
+5. The runs execute on every core (a local dask cluster, see
+   :mod:`deepleng_ctrl.studies.campaign`; ``--serial`` for one process) and an interrupted job
+   continues with ``--resume``.
 
 The output folder is never overwritten silently: an existing non-empty folder is refused
-unless ``--force``.  Every option of ``deepleng compare`` is accepted.
+unless ``--force`` (or ``--resume``).  Every option of ``deepleng compare`` is accepted.
 """
 
 from __future__ import annotations
 
 import argparse
 import io
-import json
 import time
 from contextlib import redirect_stdout
-from pathlib import Path
 
-from ..io import atomic_write_text
 from ..model import load_vehicle
 from ..trajectory import Trajectory
-from ..studies.report import main_job_report, plan_rows
-from .compare import add_arguments, run as run_compare
+from ..studies.report import main_job_blocks, plan_rows, write_reports
+from .compare import add_arguments, check_output_folder, execute as execute_comparison
 from .info import passive_drift
 
 __all__ = ["register", "run", "DEFAULT_RUN_SCENARIOS", "DEFAULT_RUN_SEEDS"]
@@ -61,44 +63,28 @@ def _drift_summary(vehicle) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-
     t_start = time.perf_counter()
-    out = Path(args.out)
-    if out.is_dir() and any(out.iterdir()) and not args.force:
-        raise FileExistsError(f"output folder {out} exists and is not empty; pass --force to write into it")
+    check_output_folder(args)
     vehicle = load_vehicle(args.urdf)
     summary = vehicle.summary()
     print(summary)
     drift = _drift_summary(vehicle)
     print(drift)
-    status = run_compare(args)
-    if status != 0:
-        return status
-    results = json.loads((out / "results.json").read_text())
+    if not args.no_html and args.html == "none":  # the curated pages, made by the workers with their runs
+        args.html = "first"
+        args.html_only = tuple((c, s) for c in _PLAYBACK_CONTROLLERS for s in _PLAYBACK_SCENARIOS)
+    out, results = execute_comparison(args)
     trajectories = {m: Trajectory.load(out / info["file"]) for m, info in results["references"].items()}
 
     from ..viz.figures import plot_trajectory  # lazily: matplotlib
 
     for name, traj in trajectories.items():
         plot_trajectory(traj, out / "figures" / f"plan__{name}.png", title=f"{name}: planned reference",
-                        overwrite=args.force)
-    pages = []
-    if not args.no_html:
-        from ..viz.playback import Playback  # lazily: meshcat
-
-        (out / "playback").mkdir(exist_ok=True)
-        for rec in results["runs"]:
-            if rec.get("playback"):  # already written by the comparison (--html)
-                pages.append(rec["playback"])
-            elif (rec["seed"] == 0 and rec["controller"] in _PLAYBACK_CONTROLLERS
-                    and rec["scenario"] in _PLAYBACK_SCENARIOS and rec["log"]):
-                log = Trajectory.load(out / rec["log"])
-                rel = f"playback/{rec['maneuver']}__{rec['controller']}__{rec['scenario']}.html"
-                Playback(vehicle, trajectories[rec["maneuver"]], log).save_html(out / rel, overwrite=args.force)
-                pages.append(rel)
-    table = (out / "table.txt").read_text().rstrip()
-    report = main_job_report(summary, drift, plan_rows(results, trajectories), results, table, pages,
-                     time.perf_counter() - t_start)
-    atomic_write_text(out / "report.md", report, overwrite=args.force)
-    print(f"wrote {out / 'report.md'} ({len(pages)} playback pages, {time.perf_counter() - t_start:.0f} s in all)")
+                        overwrite=args.force or args.resume)
+    pages = [rec["playback"] for rec in results["runs"] if rec.get("playback")]
+    blocks = main_job_blocks(summary, drift, plan_rows(results, trajectories), results, out, pages,
+                             time.perf_counter() - t_start)
+    write_reports(blocks, out, title="deepleng_ctrl run report", overwrite=args.force or args.resume)
+    print(f"wrote {out / 'report.md'} and {out / 'report.html'} ({len(pages)} playback pages, "
+          f"{time.perf_counter() - t_start:.0f} s in all)")
     return 0

@@ -13,6 +13,7 @@ import time
 from ..sim import SCENARIOS, get_scenario
 from ..studies import sweep as _study
 from ..studies.campaign import RunSettings
+from ..studies.compare import text_table
 from .compare import (CONTROLLER_NAMES, add_arguments, check_output_folder, csv_list, execution_from_args,
                       prepared_references)
 
@@ -66,16 +67,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _table(doc: dict) -> str:
-    fields = list(doc["grid"])
-    head = ["maneuver", "controller", *fields, "runs", "success", "final median [m]", "final p95 [m]", "sat mean %"]
-    rows = [[c["maneuver"], c["controller"], *(f"{c['cell'][f]:g}" for f in fields), str(c["runs"]),
-             f"{100 * c['success_rate']:.0f}%", _fmt(c["final_position_error"]["median"]),
-             _fmt(c["final_position_error"]["p95"]), f"{100 * c['saturated_fraction']['mean']:.0f}"]
-            for c in doc["cells"]]
-    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
-    lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
-    return "\n".join(lines + [" | ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows])
+    from ..studies.sweep import cell_table
 
-
-def _fmt(v) -> str:
-    return "-" if v is None else f"{v:.3f}"
+    return text_table(*cell_table(doc))

@@ -116,6 +116,7 @@ class RunSettings:
     first_seed : the first Monte-Carlo seed (seeds ``first_seed .. first_seed + seeds - 1``).
     figures, html : "none", "first" (the first seed) or "all": per-run figure / playback page.
     keep_logs : "none", "failed" (runs that are not a success) or "all": which logs are saved.
+    html_only : (controller, scenario) pairs that get playback pages (empty: all of them).
     """
 
     dt: float = 0.05
@@ -127,6 +128,7 @@ class RunSettings:
     figures: str = "none"
     html: str = "none"
     keep_logs: str = "all"
+    html_only: tuple = ()
 
     def __post_init__(self):
         for name in ("figures", "html"):
@@ -311,7 +313,8 @@ def _run_files(spec: RunSpec, settings: RunSettings, veh, ref, res, record: dict
             record["figure"] = f"figures/{stem}.png"
             files[record["figure"]] = _file_bytes(
                 lambda p: plot_trajectory(res.log, p, reference=ref, title=title), ".png")
-    if _wanted(settings.html, first):
+    if _wanted(settings.html, first) and (not settings.html_only or
+                                          (spec.controller, spec.scenario.name) in settings.html_only):
         from ..viz.playback import Playback  # lazily: meshcat
 
         record["playback"] = f"playback/{stem}.html"

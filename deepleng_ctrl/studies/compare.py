@@ -101,6 +101,8 @@ __all__ = [
     "build_controller",
     "campaign_settings",
     "format_table",
+    "summary_table",
+    "text_table",
     "group_runs",
     "plan_references",
     "reference_plant_limits",
@@ -356,8 +358,8 @@ def _fmt(v, spec=".3f"):
     return "-" if v is None else format(v, spec)
 
 
-def format_table(summary: list) -> str:
-    """The summary as a plain-text table."""
+def summary_table(summary: list) -> tuple[list, list]:
+    """The summary as (column heads, rows of strings): the table of ``table.txt`` and the reports."""
     head = ["maneuver", "controller", "scenario", "runs", "ok", "success", "final med [m]", "final max [m]",
             "rms med [m]", "att max [deg]", "sat %", "stop %", "ctrl med/p99 [ms]", "RTF"]
     rows = []
@@ -369,10 +371,20 @@ def format_table(summary: list) -> str:
                      f"{100 * s['angle_stop_fraction_mean']:.0f}",
                      f"{_fmt(s['controller_time_median_ms'])}/{_fmt(s['controller_time_p99_ms'])}",
                      _fmt(s["real_time_factor_median"], ".0f")])
+    return head, rows
+
+
+def text_table(head: list, rows: list) -> str:
+    """Columns of strings as a plain-text table, ``|``-separated and padded."""
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
     return "\n".join(lines)
+
+
+def format_table(summary: list) -> str:
+    """The summary as a plain-text table."""
+    return text_table(*summary_table(summary))
 
 
 def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -> None:
@@ -393,6 +405,39 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
     ax.legend()
     ax.set_title(title)
     save_figure(fig, path, overwrite=overwrite)
+
+
+def _robustness_figures(summary: list, out: Path, overwrite: bool) -> None:
+    """``figures/robustness__<maneuver>.png``: success rate (bars) and median final position
+    error (dots, log scale) of each controller in each scenario."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from ..viz.figures import save_figure
+
+    for man in dict.fromkeys(s["maneuver"] for s in summary):
+        rows = [s for s in summary if s["maneuver"] == man]
+        scen = list(dict.fromkeys(s["scenario"] for s in rows))
+        ctrls = list(dict.fromkeys(s["controller"] for s in rows))
+        fig = Figure(figsize=(max(6.0, 1.3 * len(scen) + 2.0), 5.5), layout="constrained")
+        FigureCanvasAgg(fig)
+        top, bottom = fig.subplots(2, 1, sharex=True)
+        width = 0.8 / max(len(ctrls), 1)
+        for j, c in enumerate(ctrls):
+            by = {s["scenario"]: s for s in rows if s["controller"] == c}
+            xs = [i - 0.4 + (j + 0.5) * width for i, sc in enumerate(scen) if sc in by]
+            top.bar(xs, [100 * by[sc]["success_rate"] for sc in scen if sc in by], width, label=c)
+            med = [by[sc]["final_position_error"]["median"] for sc in scen if sc in by]
+            bottom.semilogy(xs, [max(m, 1e-4) if m is not None else np.nan for m in med], "o", label=c)
+        top.set_ylabel(f"success [%] (<= {rows[0]['goal_tolerance']:g} m)")
+        top.set_ylim(0, 105)
+        top.legend(fontsize=8, ncols=min(len(ctrls), 4))
+        bottom.set_ylabel("median final error [m]")
+        bottom.set_xticks(range(len(scen)), scen)
+        for ax in (top, bottom):
+            ax.grid(True, axis="y", alpha=0.3)
+        top.set_title(f"{man}: robustness per scenario")
+        save_figure(fig, out / "figures" / f"robustness__{man}.png", overwrite=overwrite)
 
 
 # ---------------------------------------------------------------------------- the run
@@ -511,7 +556,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                    horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
                    out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
                    progress: bool = True, reference_info: dict | None = None, first_seed: int = 0,
-                   keep_logs: str = "all", execution: Execution | None = None, resume: bool = False) -> dict:
+                   keep_logs: str = "all", execution: Execution | None = None, resume: bool = False,
+                   html_only=()) -> dict:
     """Run the comparison and return the ``results.json`` dictionary (module docstring).
 
     Parameters
@@ -527,6 +573,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     out : output folder (created; must be prepared by the caller) or None for no files.
     overwrite : overwrite files in ``out``.
     figures, html : "none", "first" (the first seed of each combination) or "all".
+    html_only : (controller, scenario) pairs whose runs get playback pages (empty: every pair).
     keep_logs : which run logs are written to ``out/runs``: "none", "failed" or "all".
     reference_info : maneuver -> dict merged into ``results["references"]``.
     execution : where the runs execute (:class:`~deepleng_ctrl.studies.campaign.Execution`;
@@ -538,7 +585,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     files = out is not None
     settings = RunSettings(dt=dt, horizon=horizon, step=step, settle=settle, goal_tolerance=goal_tolerance,
                            first_seed=first_seed, figures=figures if files else "none",
-                           html=html if files else "none", keep_logs=keep_logs if files else "none")
+                           html=html if files else "none", keep_logs=keep_logs if files else "none",
+                           html_only=tuple(tuple(p) for p in html_only))
     execution = Execution(serial=True, progress=progress) if execution is None else execution
     results = _results_header(vehicle, references, controllers, scenarios, seeds, settings)
     results["references"] = _reference_entries(vehicle, references, reference_info, out, overwrite or resume)
@@ -550,4 +598,6 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         _error_figures(runs, out, overwrite or resume)
     results["runs"] = [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs]
     results["summary"] = summarize(results["runs"], goal_tolerance)
+    if files and settings.figures != "none":
+        _robustness_figures(results["summary"], out, overwrite or resume)
     return results

@@ -37,10 +37,10 @@ import numpy as np
 from ..io import atomic_write_json
 from ..sim import Scenario, get_scenario
 from .campaign import Execution, RunSettings
-from .compare import _check_comparison, _controller_entries, _reference_entries, _stats, group_runs, run_campaign
+from .compare import _check_comparison, _controller_entries, _fmt, _reference_entries, _stats, group_runs, run_campaign
 
 __all__ = ["SWEEP_FORMAT", "GRID_FIELDS", "cell_name", "grid_scenarios", "parse_grid", "run_sweep",
-           "summarize_cells", "heatmap_figure"]
+           "summarize_cells", "cell_table", "heatmap_figure"]
 
 SWEEP_FORMAT = "deepleng_ctrl.sweep"
 # the numeric Scenario fields a grid may range over
@@ -105,6 +105,17 @@ def summarize_cells(runs: list, cells: list) -> list:
                     "saturated_fraction": {"mean": float(np.mean(sat)), "p95": float(np.percentile(sat, 95))},
                     "angle_stop_fraction_mean": float(np.mean([x["angle_stop_fraction"] for x in m]))})
     return out
+
+
+def cell_table(doc: dict) -> tuple[list, list]:
+    """The cells of a ``sweep.json`` dictionary as (column heads, rows of strings)."""
+    names = list(doc["grid"])
+    head = ["maneuver", "controller", *names, "runs", "success", "final median [m]", "final p95 [m]", "sat mean %"]
+    rows = [[c["maneuver"], c["controller"], *(f"{c['cell'][f]:g}" for f in names), str(c["runs"]),
+             f"{100 * c['success_rate']:.0f}%", _fmt(c["final_position_error"]["median"]),
+             _fmt(c["final_position_error"]["p95"]), f"{100 * c['saturated_fraction']['mean']:.0f}"]
+            for c in doc["cells"]]
+    return head, rows
 
 
 def heatmap_figure(cells: list, grid: dict, path: Path, title: str, overwrite: bool = False) -> None:
