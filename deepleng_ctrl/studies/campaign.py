@@ -25,8 +25,9 @@ Shipping.  The nominal vehicle and the references are sent to the workers once
 (``client.scatter(..., broadcast=True)``); each worker builds a controller once per
 (vehicle, reference, controller, dt, horizon) and keeps it in a process-level cache keyed by
 content hashes (:func:`content_hash`), resetting it before every run.  The driver first
-asks for one *synthesis* task per (maneuver, controller) (the controllers' info and the
-skipped ones), then streams the runs: at most ``max_in_flight`` tasks are submitted at a
+has every worker run one *synthesis* task per (maneuver, controller) (filling its cache;
+the first worker's answers are the controllers' info and the skipped ones), then streams
+the runs: at most ``max_in_flight`` tasks are submitted at a
 time and results are consumed with ``distributed.as_completed``, so neither the scheduler
 nor the driver holds the whole campaign.  A worker that dies mid-run loses its task to the
 scheduler, which reschedules it on another worker (``distributed.scheduler.allowed-failures``);
@@ -351,7 +352,7 @@ class _InProcess:
     def scatter(self, obj):
         return obj
 
-    def map(self, fn, calls):
+    def map(self, fn, calls, everywhere: bool = False):
         return [fn(*args) for _, args in calls]
 
     def stream(self, fn, calls):
@@ -374,9 +375,18 @@ class _Dask:
     def _submit(self, fn, key, args):
         return self.client.submit(fn, *args, key=f"{key}-{uuid.uuid4().hex[:8]}", pure=False, retries=self.retries)
 
-    def map(self, fn, calls):
-        futures = [self._submit(fn, key, args) for key, args in calls]
-        return self.client.gather(futures)
+    def map(self, fn, calls, everywhere: bool = False):
+        """``fn(*args)`` of each call; with ``everywhere`` on every worker (the results of the
+        first worker returned), e.g. to fill every worker's cache before the runs."""
+        calls = list(calls)
+        if not everywhere:
+            return self.client.gather([self._submit(fn, key, args) for key, args in calls])
+        workers = sorted(self.client.scheduler_info(n_workers=-1)["workers"])
+        futures = {w: [self.client.submit(fn, *args, key=f"{key}-{uuid.uuid4().hex[:8]}", pure=False,
+                                          workers=[w], allow_other_workers=False) for key, args in calls]
+                   for w in workers}
+        results = {w: self.client.gather(fs) for w, fs in futures.items()}
+        return results[workers[0]]
 
     def stream(self, fn, calls):
         """Yield ``(key, result)`` as tasks finish, keeping at most ``max_in_flight`` submitted."""
@@ -458,11 +468,12 @@ def ship(executor, vehicle, references: dict) -> dict:
 
 
 def synthesize(executor, shipped: dict, controllers, settings: RunSettings) -> dict:
-    """(maneuver, controller) -> info of :func:`synthesis_task`, the controllers built in
-    parallel (each worker that later runs one builds it once more, from the same data)."""
+    """(maneuver, controller) -> info of :func:`synthesis_task`: every worker builds every
+    controller once, before the runs (their cache; a worker that joins later, e.g. one the
+    nanny restarted, builds them on its first runs)."""
     calls = [((man, c), (s.vehicle, s.vehicle_hash, s.reference, s.reference_hash, c, settings.dt,
                          settings.horizon)) for man, s in shipped.items() for c in controllers]
-    infos = executor.map(synthesis_task, [(f"synthesis-{m}-{c}", args) for (m, c), args in calls])
+    infos = executor.map(synthesis_task, [(f"synthesis-{m}-{c}", args) for (m, c), args in calls], everywhere=True)
     return {pair: info for (pair, _), info in zip(calls, infos)}
 
 
