@@ -223,3 +223,42 @@ def test_live_page_draws_and_plays(chromium, vehicle, demo, tmp_path):
     assert diff.sum() > 2000
     shift = centroid(yellow(late)) - centroid(yellow(early))
     assert (yellow(early) ^ yellow(late)).sum() > 1000 and shift[0] > 30, f"live playback did not move: {shift}"
+
+
+def _dom(chromium, url: str, budget_ms: int = 3000) -> str:
+    """The page's DOM after ``budget_ms`` of virtual time (``--dump-dom``)."""
+    with tempfile.TemporaryDirectory(prefix="deepleng-chromium-") as profile:
+        cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+               "--disable-background-networking", "--enable-unsafe-swiftshader", "--use-gl=angle",
+               "--use-angle=swiftshader", f"--user-data-dir={profile}", f"--virtual-time-budget={budget_ms}",
+               "--dump-dom", url]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=_ATTEMPT_TIMEOUT, start_new_session=True)
+    return out.stdout
+
+
+def test_overlay_shows_the_playback_time(chromium, vehicle, demo, tmp_path):
+    reference, executed = demo
+    url = write(tmp_path, "t.html", Playback(vehicle, reference, executed, speed=2.0).to_html())
+    for t in ("0.5", "4.25"):
+        dom = _dom(chromium, url + f"#t={t}")
+        assert f'<span id="deepleng-time">t = {float(t):.2f} s / 6.00 s</span>' in dom, dom[-600:]
+
+
+def test_camera_frames_the_whole_path_or_follows_the_vehicle(chromium, vehicle, tmp_path):
+    from deepleng_ctrl.sim import trim_reference
+
+    ref = trim_reference(vehicle, duration=20.0)  # a straight cruise of about 20 m
+    assert np.linalg.norm(ref.x[-1, :3] - ref.x[0, :3]) > 15.0
+    url = write(tmp_path, "long.html", Playback(vehicle, ref).to_html())
+    shots = {f"{mode}{t}": yellow(screenshot(chromium, url + f"#follow={mode}&t={t}", tmp_path / f"{mode}{t}.png"))
+             for mode in (0, 1) for t in (0.5, 19.5)}
+    centre = np.array([WIDTH / 2, HEIGHT / 2])
+    for t in (0.5, 19.5):  # the overview: the hull well inside the image at both ends of the path
+        rows, cols = np.nonzero(shots[f"0{t}"])
+        assert rows.size > 100 and cols.min() > 10 and cols.max() < WIDTH - 10, (t, cols.min(), cols.max())
+    travel = centroid(shots["019.5"])[0] - centroid(shots["00.5"])[0]
+    assert travel > 0.4 * WIDTH, f"the overview does not show the whole path: the hull moved {travel:.0f} px"
+    for t in (0.5, 19.5):  # following: the hull stays at the centre, much larger
+        off = np.linalg.norm(centroid(shots[f"1{t}"]) - centre)
+        assert off < 0.12 * WIDTH, f"t = {t}: the followed hull is {off:.0f} px from the centre"
+        assert shots[f"1{t}"].sum() > 4 * shots[f"0{t}"].sum(), (shots[f"1{t}"].sum(), shots[f"0{t}"].sum())

@@ -29,9 +29,10 @@ clip ``fps = fps * speed``), so one second of trajectory plays in ``1 / speed`` 
 meshcat's "Animations" panel (top right, "Open Controls") has play, pause, reset, a time
 scrubber (in playback seconds) and ``timeScale`` for changing the speed again.
 
-The exported page adds one hook of its own: ``window.deeplengSeek(t)`` pauses and shows
+The exported page adds hooks of its own: ``window.deeplengSeek(t)`` pauses and shows
 trajectory time ``t`` [s], and a URL fragment ``#t=2.5`` does the same when the page loads
-(used by the browser test to take screenshots at chosen times).
+(used by the browser test to take screenshots at chosen times).  An overlay (top left)
+shows the playback time in trajectory seconds, ``t = 3.20 s / 12.00 s``, every frame.
 
 Camera
 ------
@@ -39,7 +40,14 @@ meshcat 0.3.2's orbit camera always turns about the viewer's origin, so the scen
 ``/meshcat/deepleng`` and meshcat's ``/Grid`` and ``/Axes`` are translated by minus the
 centre of the run's bounding box (the world stays consistent: the grid is world z = 0, the
 axes the world origin), and the camera looks at the run from -y, slightly behind and above:
-world +x is to the right of the image, +z up.
+world +x is to the right of the image, +z up.  At the start it frames the whole run (its
+distance 0.8 x the largest extent of the bounding box plus a vehicle length).
+
+The page's "camera follows the vehicle" toggle (or ``window.deeplengFollow(true)``, or
+``follow=1`` in the URL fragment, e.g. ``#follow=1&t=4``) moves the camera to 5 m from the
+vehicle (or the overview distance if that is closer) in the same direction and, every frame, shifts the world so that the executed
+vehicle (the reference one without a run) is at the orbit pivot: the hull stays centred and
+large while the user can still orbit and zoom; unticked, the overview comes back.
 
 Conventions
 -----------
@@ -104,6 +112,7 @@ _TRAIL_COLOR = (1.0, 0.45, 0.1)
 _GHOST_OPACITY = 0.3
 _MAX_TRAIL_SEGMENTS = 120  # trail pieces that appear one after another (keeps the page small)
 _MAX_FRAMES = 200_000
+_FOLLOW_DISTANCE = 5.0  # [m] camera to vehicle when following it (the hull is about 2.3 m long)
 _ROOT = ("meshcat", "deepleng")
 
 
@@ -129,6 +138,11 @@ def _rot_x(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     m[1:3, 1:3] = [[c, -s], [s, c]]
     return m
+
+
+def _y_up(p) -> list:
+    """World (x, y, z) in meshcat's camera frame (y up, rotated by Rx(pi/2)): (x, z, -y)."""
+    return [float(p[0]), float(p[2]), float(-p[1])]
 
 
 def _translation(p) -> np.ndarray:
@@ -303,6 +317,7 @@ class Playback:
         self.times = self.t_start + frames / self.fps
         self._visuals = _vehicle_visuals(vehicle)
         self._commands = None
+        self._view: dict = {}
 
     # -------------------------------------------------------------------- sampling
     def _frame_poses(self, traj: Trajectory):
@@ -397,10 +412,13 @@ class Playback:
                 mc.SetTransform(shift, _path("Axes", root=()))]
         # side view from -y, a little behind and above; meshcat's camera sits in a y-up frame
         # rotated by Rx(pi/2) from the world, so world (a, b, c) is (a, c, -b) there
-        offset = np.array([-0.25, -1.0, 0.35])
-        offset *= 0.8 * extent / np.linalg.norm(offset)
+        direction = np.array([-0.25, -1.0, 0.35]) / np.linalg.norm([-0.25, -1.0, 0.35])
+        overview = 0.8 * extent * direction
+        follow = min(_FOLLOW_DISTANCE, 0.8 * extent) * direction
+        self._view = {"centre": centre.tolist(), "overview_camera": _y_up(overview),
+                      "follow_camera": _y_up(follow)}
         obj = _path("Cameras", "default", "rotated", "<object>", root=())
-        return cmds + [mc.SetProperty("position", [float(offset[0]), float(offset[2]), float(-offset[1])], obj),
+        return cmds + [mc.SetProperty("position", _y_up(overview), obj),
                        mc.SetProperty("far", float(max(100.0, 10.0 * extent)), obj)]
 
     def commands(self) -> list:
@@ -423,6 +441,7 @@ class Playback:
             cmds += self._trail_commands(exe_poses[hull][:, :3, 3], clips)
             all_positions.append(exe_poses[hull][:, :3, 3])
         cmds += self._camera_commands(np.vstack(all_positions))
+        self._view["follow_path"] = list(_path("reference" if self.executed is None else "executed", hull).entries)
         cmds.append(_SetAnimation(clips, fps=self.fps * self.speed, play=True))
         self._commands = cmds
         return list(cmds)
@@ -457,7 +476,9 @@ class Playback:
         """The scene and its animation as one self-contained HTML page (no server, no network).
 
         The page defines ``window.deeplengSeek(t)`` (pause at trajectory time ``t`` [s]) and
-        honours a ``#t=<seconds>`` URL fragment on load.
+        ``window.deeplengFollow(on)`` (camera follows the vehicle, or frames the whole run),
+        honours ``#t=<seconds>`` and ``follow=1`` in the URL fragment, and shows the playback
+        time in an overlay.
         """
         meta = self.reference.metadata
         title = f"deepleng playback: {meta.get('maneuver', 'trajectory')}"
@@ -470,7 +491,9 @@ class Playback:
                    + " &middot; <span style='color:#e61a1a'>&#10148;</span> thrust force on the vehicle "
                    f"({1.0 / self.thrust_scale:.0f} N per m), drawn behind the thruster"
                    "<br>Open Controls &rarr; Animations: play, pause, time, timeScale")
-        return _page_html(self.commands(), title=title, caption=caption, t0=self.t_start, speed=self.speed)
+        commands = self.commands()
+        return _page_html(commands, title=title, caption=caption, t0=self.t_start, speed=self.speed,
+                          view=self._view, t_end=self.t_end)
 
     def save_html(self, path, overwrite: bool = False) -> _FsPath:
         """Write :meth:`to_html` to ``path`` atomically; refuses to overwrite an existing file
@@ -483,13 +506,21 @@ class Playback:
                 f"{len(self.times)} key frames)")
 
 
-def _page_html(commands, *, title: str, caption: str, t0: float, speed: float) -> str:
-    """A self-contained meshcat page that runs ``commands`` (objects with ``.lower()``)."""
+def _page_html(commands, *, title: str, caption: str, t0: float, speed: float, view: dict | None = None,
+               t_end: float | None = None) -> str:
+    """A self-contained meshcat page that runs ``commands`` (objects with ``.lower()``).
+
+    ``view`` (from :meth:`Playback.commands`): the scene centre, the overview and follow camera
+    positions and the scene path of the vehicle to follow; without it the page has no
+    follow toggle.  The overlay shows the playback time (trajectory seconds, of ``t_end``)."""
     import umsgpack
 
     blobs = [base64.b64encode(umsgpack.packb(c.lower())).decode("ascii") for c in commands]
-    return _PAGE.format(title=_html_escape(title), mainminjs=_viewer_js(), caption=caption,
-                        commands=json.dumps(blobs), seek=json.dumps({"t0": float(t0), "speed": float(speed)}))
+    timing = {"t0": float(t0), "speed": float(speed), "t_end": None if t_end is None else float(t_end)}
+    follow = ("" if not view else '<label id="deepleng-follow-label"><input type="checkbox" id="deepleng-follow"> '
+              "camera follows the vehicle</label>")
+    return _PAGE.format(title=_html_escape(title), mainminjs=_viewer_js(), caption=caption, follow=follow,
+                        commands=json.dumps(blobs), seek=json.dumps(timing), view=json.dumps(view or None))
 
 
 def _html_escape(text: str) -> str:
@@ -515,10 +546,14 @@ body {{ margin: 0; }}
 #meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}
 #deepleng-caption {{ position: absolute; left: 8px; bottom: 8px; max-width: 70vw; padding: 4px 8px;
   font: 12px sans-serif; color: #eeeeee; background: rgba(0, 0, 0, 0.45); border-radius: 4px; }}
+#deepleng-hud {{ position: absolute; left: 8px; top: 8px; padding: 4px 8px; font: 14px monospace;
+  color: #ffffff; background: rgba(0, 0, 0, 0.5); border-radius: 4px; }}
+#deepleng-hud label {{ font: 12px sans-serif; margin-left: 10px; cursor: pointer; }}
 </style></head>
 <body>
 <div id="meshcat-pane"></div>
 <div id="deepleng-caption">{caption}</div>
+<div id="deepleng-hud"><span id="deepleng-time">t = -</span>{follow}</div>
 <script>
 {mainminjs}
 </script>
@@ -541,12 +576,50 @@ var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
     a.seek(clip);
     a.display_progress(Math.min(clip, a.duration));
   }};
+  // the camera: the overview frames the whole run (the scene shifted so that its centre is
+  // at the orbit camera's pivot); following, the scene is shifted every frame so that the
+  // vehicle is at the pivot and the camera is brought close
+  var view = {view};
+  var followBox = document.getElementById("deepleng-follow");
+  function node(path) {{ return viewer.scene_tree.find(path).object; }}
+  function shiftWorld(p) {{
+    [["meshcat", "deepleng"], ["Grid"], ["Axes"]].forEach(function (path) {{
+      node(path).position.set(-p[0], -p[1], -p[2]);
+    }});
+  }}
+  function setCamera(pos) {{
+    viewer.camera.position.set(pos[0], pos[1], pos[2]);
+    if (viewer.controls) viewer.controls.update();
+  }}
+  window.deeplengFollow = function (on) {{
+    if (!view) return;
+    followBox.checked = !!on;
+    setCamera(on ? view.follow_camera : view.overview_camera);
+    if (!on) shiftWorld(view.centre);
+    viewer.set_dirty();
+  }};
+  if (followBox) followBox.addEventListener("change", function () {{ window.deeplengFollow(followBox.checked); }});
+  var timeText = document.getElementById("deepleng-time");
+  var end = timing.t_end === null ? "" : " / " + timing.t_end.toFixed(2) + " s";
+  function tick() {{
+    var t = timing.t0 + viewer.animator.time * timing.speed;
+    timeText.textContent = "t = " + t.toFixed(2) + " s" + end;
+    if (view && followBox.checked) {{
+      var p = node(view.follow_path).position;
+      shiftWorld([p.x, p.y, p.z]);
+      viewer.set_dirty();
+    }}
+    window.requestAnimationFrame(tick);
+  }}
   function fromHash() {{
+    var f = /(?:^|[#&])follow=([01])/.exec(window.location.hash);
+    if (f) window.deeplengFollow(f[1] === "1");
     var m = /(?:^|[#&])t=([-+0-9.eE]+)/.exec(window.location.hash);
     if (m) window.deeplengSeek(parseFloat(m[1]));
   }}
   window.addEventListener("hashchange", fromHash);
   fromHash();
+  tick();
 }})();
 </script>
 </body>
