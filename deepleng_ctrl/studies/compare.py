@@ -6,6 +6,9 @@ them from ``--trajectories DIR/<maneuver>.npz``), builds each controller once pe
 integral action on the position), runs every scenario
 (:data:`deepleng_ctrl.sim.SCENARIOS`) with ``--seeds`` Monte-Carlo seeds (a scenario without
 random elements, e.g. ``nominal``, runs once), prints a table and writes an output folder.
+The runs are a campaign (:mod:`deepleng_ctrl.studies.campaign`): tasks on dask.distributed
+(every core by default, an existing cluster with ``--scheduler``, in process with
+``--serial``), each stored as it finishes, resumable with ``--resume``.
 
 Scheme.  Maneuvers are planned with trapezoidal collocation by default (``--scheme``), which
 matches the piecewise-linear reference input the controllers and the plant see; a plan
@@ -35,6 +38,11 @@ files of the same name and leaves other files alone)::
     figures/errors__<maneuver>__<scenario>.png   position error of every controller, seed 0
     playback/<same stem>.html     with --html: self-contained meshcat playback of the run
                                   against its reference (deepleng_ctrl.viz.playback.Playback)
+    records/<same stem>.json      the run's record (as in ``runs`` below), written when it finished
+    campaign.json                 the campaign's settings and their fingerprint (``--resume``)
+    references.json               the references' info (``--resume``)
+    figures/robustness__<maneuver>.png   success rate and median final error per scenario
+    report.md, report.html        summary table, figures, playback links (studies.report)
 
 ``results.json`` schema (format "deepleng_ctrl.compare", version 1)
 -------------------------------------------------------------------
@@ -44,9 +52,10 @@ key                 content
 format, version     ``"deepleng_ctrl.compare"``, ``1``
 created             UTC time stamp; ``command``: the argument list
 settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), ``step``
-                    [s] fine integration step, ``seeds``, ``settle`` [s] simulated past
-                    the reference's end, ``goal_tolerance`` [m], ``maneuvers``,
-                    ``controllers``, ``scenarios`` (name -> Scenario fields)
+                    [s] fine integration step, ``seeds``, ``first_seed``, ``settle`` [s]
+                    simulated past the reference's end, ``goal_tolerance`` [m],
+                    ``maneuvers``, ``controllers``, ``scenarios`` (name -> Scenario
+                    fields), ``keep_logs``
 vehicle             ``source``, ``urdf_sha256``
 references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``duration``
                     [s], ``knots``, ``plan_time`` [s] or null, ``plan_margin``,
@@ -64,7 +73,8 @@ runs                list of ``{maneuver, controller, scenario, seed, status, mes
                     the QP tracker's steps that fell back to TVLQR); ``metrics`` as in
                     deepleng_ctrl.sim (SI units, angles in rad), ``success`` = status ok
                     and final position error <= goal_tolerance, ``log``/``figure``/``playback``
-                    paths relative to the folder (figure, playback null if not written)
+                    paths relative to the folder (null if not written, e.g. a log that
+                    ``--keep-logs`` did not keep)
 summary             list of ``{maneuver, controller, scenario, runs, ok, diverged,
                     success_rate, final_position_error {median, mean, p95, max},
                     rms_position_error {median, max}, worst_attitude_error_deg {median,
