@@ -23,67 +23,12 @@ controllers get the full limits (the maneuver's own, e.g. a raised thrust limit)
 time-optimal plan rides its limits, and a reference at the plant's limits leaves the
 feedback nothing to correct with (the seed paper kept such a margin).  For loaded references the plant limits
 are ``metadata["plant_limits"]`` if present, else ``metadata["limits"]``.  The controllers
-keep the nominal model and know neither the current nor the mismatch.
+keep the nominal model and know neither the current nor the mismatch (the adaptive
+trackers estimate both).
 
-Output folder (refused if it exists and is not empty, unless ``--force``, which overwrites
-files of the same name and leaves other files alone)::
-
-    results.json                  the schema below
-    table.txt                     the printed table
-    trajectories/<maneuver>.npz   the references (Trajectory files)
-    runs/<maneuver>__<controller>__<scenario>__s<seed>.npz    simulation logs (Trajectory,
-                                  metadata kind "simulation"; see deepleng_ctrl.sim.SimResult)
-    figures/<same stem>.png       position, orientation, thruster angles and thrust against
-                                  the reference (paper Figures 6-8); by default for the first seed
-    figures/errors__<maneuver>__<scenario>.png   position error of every controller, first seed
-    playback/<same stem>.html     with --html: self-contained meshcat playback of the run
-                                  against its reference (deepleng_ctrl.viz.playback.Playback)
-    records/<same stem>.json      the run's record (as in ``runs`` below), written when it finished
-    campaign.json                 the campaign's settings and their fingerprint (``--resume``)
-    references.json               the references' info (``--resume``)
-    figures/robustness__<maneuver>.png   success rate and median final error per scenario
-    report.md, report.html        summary table, figures, playback links (studies.report)
-
-``results.json`` schema (format "deepleng_ctrl.compare", version 1)
--------------------------------------------------------------------
-==================  ===============================================================
-key                 content
-==================  ===============================================================
-format, version     ``"deepleng_ctrl.compare"``, ``1``
-created             UTC time stamp; ``command``: the argument list
-settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), ``step``
-                    [s] fine integration step, ``seeds``, ``first_seed``, ``settle`` [s]
-                    simulated past the reference's end, ``goal_tolerance`` [m],
-                    ``maneuvers``, ``controllers``, ``scenarios`` (name -> Scenario
-                    fields), ``keep_logs``
-vehicle             ``source``, ``urdf_sha256``
-references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``duration``
-                    [s], ``knots``, ``plan_time`` [s] or null, ``plan_margin``,
-                    ``thrust_margin``, ``margin_source`` ({angle, thrust} ->
-                    "given"/"maneuver"/"default"), ``continuation`` ([] or the
-                    [angle, thrust] margin pairs solved in turn), ``scheme``,
-                    ``goal_position`` (3,), ``plant_limits`` (the simulated actuator
-                    limits), ``planned_limits`` (those the planner used)
-controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s], and for
-                    TVLQR ``terminal`` (the final-trim DARE status, see
-                    deepleng_ctrl.control.tvlqr.dlqr)
-skipped             list of ``{maneuver, controller, reason}`` (e.g. mpc not available)
-runs                list of ``{maneuver, controller, scenario, seed, status, message,
-                    success, realization, metrics, log, figure, playback}`` (plus ``fallbacks``,
-                    the QP tracker's steps that fell back to TVLQR); ``metrics`` as in
-                    deepleng_ctrl.sim (SI units, angles in rad), ``success`` = status ok
-                    and final position error <= goal_tolerance, ``log``/``figure``/``playback``
-                    paths relative to the folder (null if not written, e.g. a log that
-                    ``--keep-logs`` did not keep)
-summary             list of ``{maneuver, controller, scenario, runs, ok, diverged,
-                    success_rate, final_position_error {median, mean, p95, max},
-                    rms_position_error {median, max}, worst_attitude_error_deg {median,
-                    max}, thrust_energy_median [N^2 s], saturated_fraction_mean,
-                    angle_stop_fraction_mean, controller_time_median_ms (median over
-                    runs), controller_time_p99_ms (max over runs), real_time_factor_median,
-                    fallbacks (QP tracker steps that fell back to TVLQR)}``
-wall_time           [s] of the whole comparison (CLI only)
-==================  ===============================================================
+The output folder (refused if it exists and is not empty, unless ``--force``), the
+``results.json`` schema (format ``"deepleng_ctrl.compare"``, version 1) and each field's
+units: ``docs/file_formats.md``.
 """
 
 from __future__ import annotations

@@ -19,56 +19,14 @@ What is drawn
   trail of the hull origin that grows with time.  Without an executed run the reference
   vehicle is drawn solid with the reference thrust.
 
-Time
-----
-Both trajectories are sampled on one grid ``t_k = t_start + k / fps`` from the earlier start
-to the later end (:meth:`deepleng_ctrl.trajectory.Trajectory.state` holds before a start and
-continues the final trim after an end).  The samples become meshcat animation key frames
-(``meshcat.animation``-style clips: three.js ``AnimationClip`` JSON, key times in frames,
-clip ``fps = fps * speed``), so one second of trajectory plays in ``1 / speed`` seconds.
-meshcat's "Animations" panel (top right, "Open Controls") has play, pause, reset, a time
-scrubber (in playback seconds) and ``timeScale`` for changing the speed again.
-
-The exported page adds hooks of its own: ``window.deeplengSeek(t)`` pauses and shows
-trajectory time ``t`` [s], and a URL fragment ``#t=2.5`` does the same when the page loads
-(used by the browser test to take screenshots at chosen times).  An overlay (top left)
-shows the playback time in trajectory seconds, ``t = 3.20 s / 12.00 s``, every frame.
-
-Camera
-------
-meshcat 0.3.2's orbit camera always turns about the viewer's origin, so the scene root
-``/meshcat/deepleng`` and meshcat's ``/Grid`` and ``/Axes`` are translated by minus the
-centre of the run's bounding box (the world stays consistent: the grid is world z = 0, the
-axes the world origin), and the camera looks at the run from -y, slightly behind and above:
-world +x is to the right of the image, +z up.  At the start it frames the whole run (its
-distance 0.8 x the largest extent of the bounding box plus a vehicle length).
-
-The page's "camera follows the vehicle" toggle (or ``window.deeplengFollow(true)``, or
-``follow=1`` in the URL fragment, e.g. ``#follow=1&t=4``) moves the camera to 5 m from the
-vehicle (or the overview distance if that is closer) in the same direction and, every frame, shifts the world so that the executed
-vehicle (the reference one without a run) is at the orbit pivot: the hull stays centred and
-large while the user can still orbit and zoom; unticked, the overview comes back.
-
-Conventions
------------
-Transforms are sent to meshcat as 4x4 homogeneous matrices (from ``pinocchio.SE3``), so no
-quaternion crosses the boundary there.  Animation tracks carry quaternions in three.js'
-order ``(x, y, z, w)``, which is Pinocchio's order used throughout this package (see
-:mod:`deepleng_ctrl.rotations`; meshcat's *Python* helpers in ``meshcat.transformations`` use
-``(w, x, y, z)`` and are not used here).  Quaternion keys are made sign-continuous so that
-three.js' slerp between keys takes the short way.
-
-Live server
------------
-:func:`serve` starts meshcat's ZMQ/WebSocket bridge in a subprocess.  meshcat 0.3.2's
-``ZMQWebSocketBridge(host="127.0.0.1")`` binds its ZMQ socket to ``host`` but its web server
-with ``app.listen(port)``, i.e. on ALL interfaces; the bridge here passes ``host`` to
-``listen`` as well, so by default nothing listens outside loopback.
-
-The HTML export (:meth:`Playback.to_html`) needs no server: it is meshcat's own static-page
-format (the viewer's bundled ``main.min.js`` inline, then the msgpack-encoded scene commands),
-except that commands are decoded synchronously from base64 instead of through ``fetch`` of
-data URLs.  No network access is needed to view it.
+Both trajectories are sampled on one time grid and become meshcat animation key frames
+(one second of trajectory plays in ``1 / speed`` seconds); the exported page pauses at
+``#t=<seconds>``, shows the playback time, frames the whole run at the start and has a
+"camera follows the vehicle" toggle (``#follow=1``).  Transforms cross to meshcat as 4x4
+matrices; animation quaternions are ``(x, y, z, w)`` as everywhere in this package.
+:func:`serve` binds meshcat's web server to loopback by default (meshcat 0.3.2's own binds
+all interfaces); :meth:`Playback.to_html` needs no server and no network.  Details: the
+time grid, the camera, the conventions and the live server in ``docs/playback.md``.
 """
 
 from __future__ import annotations
