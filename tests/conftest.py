@@ -13,6 +13,22 @@ def vehicle():
     return load_vehicle()
 
 
+@pytest.fixture(scope="module")
+def smooth(vehicle):
+    """A smooth 12 s reference on the exact dynamics (:func:`deepleng_ctrl.sim.smooth_reference`)."""
+    from deepleng_ctrl.sim import smooth_reference
+
+    return smooth_reference(vehicle, 12.0)
+
+
+@pytest.fixture(scope="module")
+def tvlqr(vehicle, smooth):
+    """TVLQR on :func:`smooth` at 0.05 s."""
+    from deepleng_ctrl.control.tvlqr import TVLQR
+
+    return TVLQR(vehicle, smooth, 0.05)
+
+
 def random_state(vehicle, rng: np.random.Generator, *, speed: float = 1.0) -> np.ndarray:
     """A random state: arbitrary position and orientation, thruster within its limits,
     hull speeds of order ``speed``, moving joints."""

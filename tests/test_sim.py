@@ -13,7 +13,6 @@ from deepleng_ctrl.sim import (
     get_scenario,
     rk4_step,
     simulate,
-    smooth_reference,
     trim_reference,
 )
 from deepleng_ctrl.trajectory import Trajectory
@@ -23,16 +22,6 @@ from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop
 @pytest.fixture(scope="module")
 def vehicle():
     return load_vehicle()
-
-
-@pytest.fixture(scope="module")
-def smooth(vehicle):
-    return smooth_reference(vehicle, 12.0)
-
-
-@pytest.fixture(scope="module")
-def tvlqr(vehicle, smooth):
-    return TVLQR(vehicle, smooth, 0.05)
 
 
 class _Const:

@@ -1,10 +1,15 @@
 """State, current and parameter estimation on the package's tangent chart.
 
-* :mod:`.estimate`  :class:`Estimate`, what an estimator hands the controllers
+* :mod:`.estimate`        :class:`Estimate`, what an estimator hands the controllers
+* :mod:`.ekf`             :class:`NavigationFilter`, the error-state EKF of the state, the
+  world current, the hydrodynamic parameters and the gyro bias (:class:`FilterConfig`)
+* :mod:`.identifiability` what a run makes identifiable (the parameter covariance at its end)
 
+The parameter model and its exact derivatives: :mod:`deepleng_ctrl.model.parameters`.
 Notes: ``docs/estimation.md``.
 """
 
+from .ekf import STATE_NAMES, FilterConfig, NavigationFilter
 from .estimate import Estimate
 
-__all__ = ["Estimate"]
+__all__ = ["Estimate", "FilterConfig", "NavigationFilter", "STATE_NAMES"]

@@ -16,9 +16,12 @@ USBL clones      3 each  world position at a pending ping (stochastic cloning)
 
 Prediction (from ``t`` to ``t + dt`` with the input ``u`` held)
 --------------------------------------------------------------
-Mean: one classical RK4 step of :class:`~deepleng_ctrl.model.parameters.ParametricDynamics`
-(the filter's own nominal vehicle with the estimated ``v_c`` and ``theta``), on the chart
-as in :func:`~deepleng_ctrl.sim.plant.rk4_step`.  Covariance: with ``F`` the exact Jacobian of
+Mean: the dynamics of :class:`~deepleng_ctrl.model.parameters.ParametricDynamics` (the
+filter's own nominal vehicle with the estimated ``v_c`` and ``theta``), integrated on the
+chart with a second-order Taylor step built from the step's linearization
+(``integrate(x, dt f + dt^2/2 [a; A f])``, default) or one classical RK4 step as in
+:func:`~deepleng_ctrl.sim.plant.rk4_step` (``FilterConfig.integrator``), then the plant's
+thruster stops and rate clamps.  Covariance: with ``F`` the exact Jacobian of
 the error dynamics at the start of the step (``A`` of the error form, ``G_c``, ``G_p``,
 zeros for bias and clones),
 ``Phi = I + F dt + (F dt)^2 / 2`` and ``P <- Phi P Phi' + (Phi Q_c Phi' + Q_c) dt / 2``
@@ -101,6 +104,8 @@ class FilterConfig:
     current_std, param_std, gyro_bias_std : prior std (3,) each.
     gate_probability : chi-square gate of every reading.
     min_eigenvalue : floor of the eigenvalues when a covariance is repaired.
+    integrator : mean propagation, ``"taylor2"`` (second-order Taylor from the step's
+        linearization, no further dynamics calls) or ``"rk4"`` (three more calls).
     """
 
     accel_noise: tuple = (0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.5, 0.5)
@@ -112,6 +117,7 @@ class FilterConfig:
     gyro_bias_std: float = math.radians(0.05)
     gate_probability: float = 0.9999
     min_eigenvalue: float = 1e-12
+    integrator: str = "taylor2"
 
     def __post_init__(self):
         _vec(self.accel_noise, 8, "accel_noise")
@@ -124,6 +130,8 @@ class FilterConfig:
         if not 0.0 < float(self.gate_probability) < 1.0:
             raise ValueError(f"FilterConfig.gate_probability must be in (0, 1), got {self.gate_probability}")
         _vec(self.min_eigenvalue, 1, "min_eigenvalue", positive=True)
+        if self.integrator not in ("taylor2", "rk4"):
+            raise ValueError(f"FilterConfig.integrator must be 'taylor2' or 'rk4', got {self.integrator!r}")
 
 
 def _rotation(quat) -> np.ndarray:
@@ -222,7 +230,7 @@ class NavigationFilter:
         u = np.asarray(u, dtype=float)
         dyn, cur, th = self.dyn, self.current, self.theta
         f1, a_mat, _, g_c, g_p = dyn.linearize(self.x, u, cur, th, error=True)
-        self.x = self._rk4(f1, u, dt)
+        self.x = self._rk4(f1, u, dt) if self.config.integrator == "rk4" else self._taylor2(f1, a_mat, dt)
         enforce_joint_limits(self.x[:9], self.x[9:], *self._limits)  # the plant's stops and rate clamps
         n_all = self.P.shape[0]
         fm = np.zeros((n_all, n_all))
@@ -239,6 +247,21 @@ class NavigationFilter:
             raise FloatingPointError(f"NavigationFilter: covariance became non-finite predicting to t = {t:.3f} s")
         self.t = float(t)
         self.counters["predictions"] += 1
+
+    def _taylor2(self, f1, a_mat, h) -> np.ndarray:
+        """Second-order Taylor step on the chart from the linearization already computed:
+        ``x <- integrate(x, h f + h^2/2 f')`` with ``f' = [a; A[8:] f]`` (no further dynamics
+        evaluations; the BCH terms of the SE(3) increment enter at O(h^3))."""
+        fdot = np.empty(16)
+        fdot[:8] = f1[8:]
+        fdot[8:] = a_mat[8:] @ f1
+        dx = h * f1 + (0.5 * h * h) * fdot
+        out = np.empty(17)
+        qn = pin.integrate(self.vehicle.model, self.x[:9], dx[:8])
+        out[:9] = qn
+        out[3:7] /= math.sqrt(qn[3:7] @ qn[3:7])
+        out[9:] = self.x[9:] + dx[8:]
+        return out
 
     def _rk4(self, f1, u, h) -> np.ndarray:
         model, acc = self.vehicle.model, self.dyn.acceleration
@@ -270,26 +293,87 @@ class NavigationFilter:
             return True
         return self.update(meas)
 
-    def update(self, meas) -> bool:
-        """Use one reading (a :class:`~deepleng_ctrl.sim.sensors.Measurement`) at the filter's
-        time; returns False if it was rejected or gated (and counts it)."""
+    def process_all(self, readings, u) -> None:
+        """:meth:`process` a time-ordered list of readings, those of one time (other than
+        USBL pings and fixes) in one stacked update (:meth:`update_batch`)."""
+        i, n = 0, len(readings)
+        while i < n:
+            m = readings[i]
+            if m.kind in ("usbl", "usbl_ping"):
+                self.process(m, u)
+                i += 1
+                continue
+            j = i + 1
+            while j < n and readings[j].t == m.t and readings[j].kind not in ("usbl", "usbl_ping"):
+                j += 1
+            if m.t > self.t + 1e-12:
+                self.predict(m.t, u)
+            if j == i + 1:
+                self.update(m)
+            else:
+                self.update_batch(readings[i:j])
+            i = j
+
+    def _residual(self, meas):
+        """``(r, H, std, clone index or None)`` of a reading, or None if it is unusable (counted)."""
         model = self._models.get(meas.kind)
         if model is None:
             raise ValueError(f"NavigationFilter: unknown measurement kind {meas.kind!r}")
         z = None if meas.z is None else np.asarray(meas.z, dtype=float)
         std = None if meas.std is None else np.asarray(meas.std, dtype=float)
-        if z is None or std is None or not np.isfinite(z).all() or not np.isfinite(std).all() or np.any(std <= 0):
+        if z is None or std is None or not math.isfinite(z @ z + std @ std) or std.min() <= 0.0:
             self.counters["rejected"] += 1
-            return False
+            return None
         out = model(meas, z)
         if out is None:  # e.g. a USBL fix without its clone
             self.counters["rejected"] += 1
+            return None
+        return out[0], out[1], std, out[2]
+
+    def update(self, meas) -> bool:
+        """Use one reading (a :class:`~deepleng_ctrl.sim.sensors.Measurement`) at the filter's
+        time; returns False if it was rejected or gated (and counts it)."""
+        res = self._residual(meas)
+        if res is None:
             return False
-        r, h_mat, drop_clone = out
+        r, h_mat, std, drop_clone = res
         ok = self._kalman(r, h_mat, std)
         if drop_clone is not None:
             self._drop_clone(drop_clone)
         return ok
+
+    def update_batch(self, readings) -> int:
+        """Use several readings of the filter's time (no USBL) in one Joseph update, each
+        gated on its own marginal innovation ``r_i' S_ii^-1 r_i``; returns how many were used."""
+        parts = [res for res in map(self._residual, readings) if res is not None]
+        if not parts:
+            return 0
+        r = np.concatenate([p[0] for p in parts])
+        h_mat = np.vstack([p[1] for p in parts])
+        std = np.concatenate([p[2] for p in parts])
+        var = std * std
+        s_mat = h_mat @ self.P @ h_mat.T
+        s_mat.flat[::s_mat.shape[0] + 1] += var
+        keep, start, used = [], 0, 0
+        for p in parts:
+            m = p[0].shape[0]
+            blk = slice(start, start + m)
+            c_b, info = dpotrf(s_mat[blk, blk], lower=1, clean=1)
+            if info != 0:
+                self.counters["rejected"] += 1
+            else:
+                w, _ = dpotrs(c_b, r[blk], lower=1)
+                if r[blk] @ w > self._gate[min(m, 16)]:
+                    self.counters["gated"] += 1
+                else:
+                    keep.extend(range(start, start + m))
+                    used += 1
+            start += m
+        if not used:
+            return 0
+        if len(keep) < r.shape[0]:
+            r, h_mat, std = r[keep], h_mat[keep], std[keep]
+        return used if self._kalman(r, h_mat, std, gate=False, count=used) else 0
 
     def _innovation(self, h_mat, var):
         """``P H'`` and the Cholesky factor of ``S = H P H' + R`` (None if S is not PD)."""
@@ -299,27 +383,31 @@ class NavigationFilter:
         chol, info = dpotrf(s, lower=1, clean=1)
         return ph, (chol if info == 0 else None)
 
-    def _kalman(self, r, h_mat, std) -> bool:
-        """Gate, then the Joseph-form update; LAPACK directly (numpy.linalg costs ~8 us a call)."""
+    def _kalman(self, r, h_mat, std, *, gate: bool = True, count: int = 1) -> bool:
+        """Gate (unless ``gate`` is False), then the Joseph-form update; LAPACK directly
+        (numpy.linalg costs ~8 us a call).  ``count`` readings are counted as used."""
         var = std * std
         ph, chol = self._innovation(h_mat, var)
         if chol is None:
             self._repair()
             ph, chol = self._innovation(h_mat, var)
             if chol is None:
-                self.counters["rejected"] += 1
+                self.counters["rejected"] += count
                 return False
         # S^-1 [r, H P] in one solve: the gate statistic and the gain K' = S^-1 H P
-        sol, _ = dpotrs(chol, np.column_stack([r, ph.T]), lower=1)
-        if r @ sol[:, 0] > self._gate[min(r.shape[0], 16)]:
-            self.counters["gated"] += 1
+        rhs = np.empty((r.shape[0], ph.shape[0] + 1))
+        rhs[:, 0] = r
+        rhs[:, 1:] = ph.T
+        sol, _ = dpotrs(chol, rhs, lower=1)
+        if gate and r @ sol[:, 0] > self._gate[min(r.shape[0], 16)]:
+            self.counters["gated"] += count
             return False
         k = sol[:, 1:].T
         a = -(k @ h_mat)
         a.flat[::a.shape[0] + 1] += 1.0
         self.P = a @ self.P @ a.T + (k * var) @ k.T
         self._inject(k @ r)
-        self.counters["updates"] += 1
+        self.counters["updates"] += count
         return True
 
     def _repair(self) -> None:
@@ -331,7 +419,12 @@ class NavigationFilter:
         self.counters["repaired"] += 1
 
     def _inject(self, dx) -> None:
-        self.x = self.vehicle.integrate(self.x, dx[:16])
+        x = np.empty(17)
+        x[:9] = pin.integrate(self.vehicle.model, self.x[:9], dx[:8])
+        x[9:] = self.x[9:] + dx[8:16]
+        if not math.isfinite(x @ x):
+            raise FloatingPointError("NavigationFilter: a correction made the state non-finite")
+        self.x = x
         self.current = self.current + dx[_C]
         self.theta = self.theta + dx[_P]
         base = 22

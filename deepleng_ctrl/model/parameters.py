@@ -54,7 +54,7 @@ import pinocchio as pin
 
 from .dynamics import se3_ad
 from .hydro import (buoyancy_derivative, buoyancy_terms, hydro_force_derivatives, hydro_force_terms,
-                    rotate_to_body, smooth_abs)
+                    rotate_to_body)
 
 __all__ = ["PARAMETER_NAMES", "ParametricDynamics", "modified_kwargs"]
 
@@ -102,8 +102,8 @@ class ParametricDynamics:
         if not np.array_equal(hydro.linear_damping, np.diag(np.diag(hydro.linear_damping))):
             raise ValueError("ParametricDynamics needs a diagonal linear damping matrix")
         self._hp_a = hydro.replace(linear_damping=np.zeros(6), quadratic_damping=np.zeros(6))
-        self._dlin = np.diag(hydro.linear_damping).copy()
-        self._dquad = hydro.quadratic_damping.copy()
+        self._dlin = tuple(np.diag(hydro.linear_damping).tolist())
+        self._dquad = tuple(hydro.quadratic_damping.tolist())
         self._eps = hydro.abs_eps
         self._hydro = hydro
         self._fext = pin.StdVec_Force()
@@ -123,25 +123,36 @@ class ParametricDynamics:
             self._model.armature = arm
             self._la = la
 
-    def _relative_velocity(self, quat, nu, current) -> np.ndarray:
-        nu_r = np.array(nu, dtype=float)
+    def _damping(self, quat, nu, current):
+        """``h_D = D_lin nu_r + D_quad |nu_r| nu_r`` (6,) and its diagonal Jacobian (6,) in
+        ``nu_r``, in float arithmetic (numpy costs ~1 us per operation on 6-vectors)."""
+        nr = list(nu)
         if current is not None:
-            nu_r[:3] -= rotate_to_body(quat, current)
-        return nu_r
-
-    def _damping(self, nu_r):
-        """``h_D = D_lin nu_r + D_quad |nu_r| nu_r`` (6,) and its diagonal Jacobian (6,) in ``nu_r``."""
+            c0, c1, c2 = rotate_to_body(quat, current)
+            nr[0] -= c0
+            nr[1] -= c1
+            nr[2] -= c2
         eps = self._eps
-        mag = smooth_abs(nu_r, eps)
-        slope = 2.0 * mag if eps == 0.0 else mag + nu_r * nu_r / mag
-        return self._dlin * nu_r + self._dquad * mag * nu_r, self._dlin + self._dquad * slope
+        h, jac = [], []
+        for n, dl, dq in zip(nr, self._dlin, self._dquad):
+            if eps == 0.0:
+                mag = abs(n)
+                slope = 2.0 * mag
+            else:
+                mag = math.sqrt(n * n + eps * eps)
+                slope = mag + n * n / mag
+            h.append(dl * n + dq * mag * n)
+            jac.append(dl + dq * slope)
+        return h, jac
 
     def hydro_parts(self, quat, nu, current):
         """``h_A, h_D, h_B`` (6,) each at the nominal parameters (module docstring)."""
+        quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
+        nu = nu.tolist() if isinstance(nu, np.ndarray) else nu
         h_b = buoyancy_terms(self._hydro, quat)
-        h_a = np.array(hydro_force_terms(self._hp_a, quat, nu, current)) - h_b
-        h_d, _ = self._damping(self._relative_velocity(quat, nu, current))
-        return h_a, h_d, h_b
+        h_ab = hydro_force_terms(self._hp_a, quat, nu, current)
+        h_d, _ = self._damping(quat, nu, current)
+        return np.array(h_ab) - h_b, np.array(h_d), h_b
 
     def _tau(self, q, v, u, current, theta):
         """The scales, the hull parts ``h_A, h_D, h_B``, the generalized input (8,) and the thrust."""
@@ -197,7 +208,8 @@ class ParametricDynamics:
         quat, nu = q[3:7], v[:6]
         dth_a, jac_a = hydro_force_derivatives(self._hp_a, quat, nu, current)
         dth_b = buoyancy_derivative(self._hydro, quat)
-        _, jd = self._damping(self._relative_velocity(quat, nu, current))
+        _, jd = self._damping(quat.tolist(), nu.tolist(), current)
+        jd = np.array(jd)
         cb = (0.0, 0.0, 0.0) if current is None else rotate_to_body(quat, current)
         # damping: d h_D/d nu = diag(jd); nu_r[:3] = nu[:3] - R^T v_c, d(R^T v_c)/d theta = S(c_B)
         dh_dtheta = s_a * (dth_a - dth_b) + beta * dth_b

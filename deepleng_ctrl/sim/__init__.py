@@ -2,7 +2,8 @@
 
 * :mod:`.scenarios`   disturbances of a run (:class:`Scenario`, :data:`SCENARIOS`)
 * :mod:`.plant`       the truth plant and its actuator limits (:class:`Plant`, :func:`rk4_step`)
-* :mod:`.sensors`     what the controller sees of the state
+* :mod:`.sensors`     what the vehicle sees of the state (exact state, navigation suite)
+* :mod:`.observers`   sensors + estimator as the loop uses them
 * :mod:`.loop`        :func:`simulate`: one run of a controller on a scenario
 * :mod:`.log`         the run's log; :mod:`.metrics` its metrics and :class:`SimResult`
 * :mod:`.references`  exact references for tests and benchmarks
@@ -14,8 +15,10 @@ from .metrics import SimResult, attitude_error, run_metrics
 from .plant import DEFAULT_STEP, Plant, PlantFailure, rk4_step
 from .references import cruise_at_thrust, smooth_reference, trim_reference
 from .scenarios import DEFAULT_NOISE_STD, SCENARIOS, CurrentProcess, Scenario, get_scenario, run_streams
-from .sensors import StateSensor
+from .observers import FilterObserver, StateObserver
+from .sensors import Measurement, NavigationSensors, SensorConfig, StateSensor
 
-__all__ = ["DEFAULT_NOISE_STD", "DEFAULT_STEP", "SCENARIOS", "CurrentProcess", "Plant", "PlantFailure", "RunLog",
-           "Scenario", "SimResult", "StateSensor", "attitude_error", "cruise_at_thrust", "get_scenario", "rk4_step",
+__all__ = ["DEFAULT_NOISE_STD", "DEFAULT_STEP", "SCENARIOS", "CurrentProcess", "FilterObserver", "Measurement",
+           "NavigationSensors", "Plant", "PlantFailure", "RunLog", "Scenario", "SensorConfig", "SimResult",
+           "StateObserver", "StateSensor", "attitude_error", "cruise_at_thrust", "get_scenario", "rk4_step",
            "run_metrics", "run_streams", "simulate", "smooth_reference", "trim_reference"]

@@ -92,8 +92,7 @@ class FilterObserver:
 
     def estimate(self, t: float, x: np.ndarray, u_prev: np.ndarray) -> Estimate:
         filt = self.filter
-        for m in self._readings(t, x):
-            filt.process(m, u_prev)
+        filt.process_all(self._readings(t, x), u_prev)
         filt.predict(t, u_prev)
         if self.sensors is not None:
             filt.drop_clones_before(t - self._max_age)

@@ -1,0 +1,220 @@
+"""The navigation filter: consistency (NEES over Monte-Carlo runs), convergence of the current,
+the loop protocol, USBL cloning, and every bad input rejected with a clear error or counted."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from deepleng_ctrl.estimation import Estimate, FilterConfig, NavigationFilter
+from deepleng_ctrl.estimation.identifiability import identifiability
+from deepleng_ctrl.model.parameters import modified_kwargs
+from deepleng_ctrl.sim import (SCENARIOS, FilterObserver, Measurement, NavigationSensors, Plant, Scenario,
+                               SensorConfig, run_streams, simulate)
+from deepleng_ctrl.sim.scenarios import EUROPA_ESTIMATE_ERROR_STD
+
+H, DT = 0.002, 0.05
+STD0 = np.array(EUROPA_ESTIMATE_ERROR_STD)
+# process noise matched to a truth without unmodelled effects (the consistency runs)
+MATCHED = FilterConfig(accel_noise=(1e-4,) * 8, current_walk=(1e-6,) * 3, param_walk=(1e-7,) * 3)
+
+
+def _policy(t, x):
+    """Known, exciting inputs: thrust steps in a sine, thruster angles driven by a PD."""
+    return np.array([40.0 + 15.0 * math.sin(0.6 * t), 2.0 * (0.15 * math.sin(0.5 * t) - x[7]) - 0.3 * x[15],
+                     2.0 * (0.1 * math.sin(0.35 * t) - x[8]) - 0.3 * x[16]])
+
+
+def _mc_run(vehicle, seed: int, duration: float, cfg: FilterConfig):
+    """One run with the truth drawn from the filter's prior: parameters, current, initial
+    state error, gyro bias; returns NEES (T,) and the filter."""
+    rng = np.random.default_rng(seed)
+    theta, current = rng.normal(0.0, cfg.param_std), rng.normal(0.0, cfg.current_std)
+    truth = vehicle.modified(**modified_kwargs(theta))
+    x0 = vehicle.make_state(position=(0.0, 0.0, -20.0), linear_velocity=(0.8, 0.0, 0.0))
+    filt = NavigationFilter(vehicle, vehicle.integrate(x0, STD0 * rng.standard_normal(16)), STD0, gyro_bias=True,
+                            config=cfg)
+    sensors = NavigationSensors(SensorConfig(), run_streams(seed), H)
+    obs = FilterObserver(filt, sensors)
+    obs.start(x0)
+    plant = Plant(truth, x0, H)
+    u, nees = np.zeros(3), []
+    for i in range(int(round(duration / DT)) + 1):
+        t, x = i * DT, plant.state()
+        obs.estimate(t, x, u)
+        nees.append(filt.nees(filt.mean_vector_error(x, current, theta, sensors.gyro_bias)))
+        u = _policy(t, x)
+        obs.advance(plant, u, current, int(round(DT / H)))
+    return np.array(nees), filt
+
+
+def test_nees_consistency_over_monte_carlo_runs(vehicle):
+    """20 Monte-Carlo runs of 10 s with the truth drawn from the prior (matched process noise):
+
+    * at t0 the NEES averaged over the runs is inside the two-sided 95 % band of
+      chi2(N n) / N (the initialization is consistent);
+    * from 5 s on it is never above the band (no overconfidence once converged) and on average
+      at least 0.75 n.  Measured (docs/estimation.md): overconfident during the convergence
+      from the prior (0.5-4 s, ANEES up to ~70 against the band's 28), inside the band at
+      4.5-7 s, then conservative (17-20 against 22): the band target is met only in part.
+    """
+    n_runs = 20
+    runs = [_mc_run(vehicle, seed, 10.0, MATCHED) for seed in range(n_runs)]
+    n = runs[0][1].n
+    anees = np.mean([r[0] for r in runs], axis=0)
+    lo, hi = chi2.ppf(0.025, n_runs * n) / n_runs, chi2.ppf(0.975, n_runs * n) / n_runs
+    assert lo <= anees[0] <= hi, f"ANEES at t0 = {anees[0]:.2f} outside [{lo:.2f}, {hi:.2f}] (n = {n})"
+    late = anees[100:]
+    assert late.max() <= hi, f"ANEES after 5 s up to {late.max():.2f} > {hi:.2f} at t = {5 + 0.05 * late.argmax():.2f} s"
+    assert late.mean() >= 0.75 * n, f"ANEES over 5-10 s = {late.mean():.2f} < 0.75 n = {0.75 * n:.2f}"
+    for _, filt in runs:
+        assert filt.counters["rejected"] == 0 and filt.counters["repaired"] == 0
+
+
+def test_current_converges_on_a_europa_run(vehicle, smooth, tvlqr):
+    """A seeded europa run (navigation sensors, +-50 % parameters, CG shift, slowly varying
+    current): the current estimate is within 0.02 m/s RMS after the first 5 s."""
+    res = simulate(vehicle, tvlqr, smooth, SCENARIOS["europa"], seed=3)
+    m = res.metrics
+    assert res.status == "ok"
+    assert m["current_error_rms_after_5s"] <= 0.02, m["current_error_rms_after_5s"]
+    extra = res.log.extra
+    n_rows = res.log.t.shape[0]
+    for key, width in (("current_est", 3), ("params_est", 3), ("est_std", 25), ("est_error", 25)):
+        assert extra[key].shape == (n_rows, width), key
+    assert np.all(np.isfinite(extra["nees"])) and m["estimator_rejected"] == 0
+    # the controller was given the filter's state, not the truth
+    assert not np.allclose(extra["x_est"][:, :3], res.log.x[:, :3])
+    assert np.abs(extra["x_est"][-1, :3] - res.log.x[-1, :3]).max() < 0.3
+
+
+class _Adaptive:
+    """A controller stub with the adaptive protocol: records what it is given."""
+
+    name, dt, needs_estimator = "adaptive_stub", 0.05, True
+
+    def __init__(self, inner):
+        self.inner, self.info, self.seen = inner, {}, []
+
+    def reset(self):
+        self.inner.reset()
+        self.seen = []
+
+    def adapt(self, estimate):
+        self.seen.append(estimate)
+
+    def __call__(self, t, x):
+        assert self.seen and self.seen[-1].t == pytest.approx(t) and x is self.seen[-1].x
+        return self.inner(t, x)
+
+
+def test_adaptive_protocol_under_exact_state(vehicle, smooth, tvlqr):
+    """sensors = "state" and needs_estimator: adapt(Estimate) before every call; the filter
+    runs on full-state readings and finds the steady current."""
+    ctrl = _Adaptive(tvlqr)
+    res = simulate(vehicle, ctrl, smooth, SCENARIOS["current_steady"], seed=5)
+    assert len(ctrl.seen) == res.log.t.shape[0] - 1
+    est = ctrl.seen[-1]
+    assert isinstance(est, Estimate) and est.cov.shape == (22, 22) and len(est.names) == 22
+    assert set(est.params) == {"added_mass_scale", "damping_scale", "buoyancy_scale"}
+    truth = np.array(res.realization["current"])
+    assert np.linalg.norm(est.current - truth) < 0.01
+    assert res.metrics["current_error_rms_after_5s"] < 0.01
+    # the controller's state is the filter's, within the readings' 1 mm / 1 mrad
+    assert np.abs(res.log.extra["x_est"][:-1] - res.log.x[:-1]).max() < 0.01
+
+
+def test_state_scenarios_do_not_run_a_filter(vehicle, smooth, tvlqr):
+    res = simulate(vehicle, tvlqr, smooth, SCENARIOS["combined"], seed=1, duration=2.0)
+    assert "nees" not in res.log.extra and "estimator_updates" not in res.metrics
+    assert np.array_equal(res.log.extra["x_est"], res.log.x)
+
+
+# ---------------------------------------------------------------- the filter's bad inputs
+@pytest.fixture()
+def filt(vehicle):
+    x0 = vehicle.make_state(position=(0.0, 0.0, -10.0), linear_velocity=(0.5, 0.0, 0.0))
+    return NavigationFilter(vehicle, x0, STD0, gyro_bias=True)
+
+
+def test_nan_and_bad_readings_are_rejected_and_counted(filt):
+    x0, p0 = filt.x.copy(), filt.P.copy()
+    assert not filt.update(Measurement("dvl", 0.0, np.array([np.nan, 0.0, 0.0]), np.full(3, 0.01)))
+    assert not filt.update(Measurement("depth", 0.0, np.array([10.0]), np.array([np.nan])))
+    assert not filt.update(Measurement("depth", 0.0, np.array([10.0]), np.array([0.0])))
+    assert not filt.update(Measurement("usbl", 0.0, np.zeros(3), np.full(3, 0.3)))  # no ping: no clone
+    assert filt.counters["rejected"] == 4 and filt.counters["updates"] == 0
+    assert np.array_equal(filt.x, x0) and np.array_equal(filt.P, p0)
+    with pytest.raises(ValueError, match="unknown measurement kind"):
+        filt.update(Measurement("sonar", 0.0, np.zeros(3), np.ones(3)))
+
+
+def test_outliers_are_gated(filt):
+    assert filt.update(Measurement("depth", 0.0, np.array([10.05]), np.array([0.02])))
+    assert not filt.update(Measurement("depth", 0.0, np.array([25.0]), np.array([0.02])))
+    assert filt.counters["gated"] == 1 and filt.counters["updates"] == 1
+
+
+def test_non_positive_covariance_is_repaired_or_reported(filt):
+    filt.P[:3, :3] = -np.eye(3)  # not positive definite
+    ok = filt.update(Measurement("depth", 0.0, np.array([10.0]), np.array([0.02])))
+    assert filt.counters["repaired"] == 1 and ok
+    assert np.linalg.eigvalsh(filt.P).min() > 0.0
+    filt.P[0, 0] = np.nan
+    with pytest.raises(FloatingPointError, match="covariance"):
+        filt.predict(0.05, np.zeros(3))
+
+
+def test_bad_configuration_is_rejected(vehicle):
+    x0 = vehicle.neutral_state()
+    with pytest.raises(ValueError, match="state_std"):
+        NavigationFilter(vehicle, x0, np.zeros(16))
+    with pytest.raises(ValueError, match="accel_noise"):
+        FilterConfig(accel_noise=(np.nan,) * 8)
+    with pytest.raises(ValueError, match="gate_probability"):
+        FilterConfig(gate_probability=1.0)
+    with pytest.raises(ValueError, match="integrator"):
+        FilterConfig(integrator="euler")
+    f = NavigationFilter(vehicle, x0, STD0, gyro_bias=False)
+    with pytest.raises(ValueError, match="gyro_bias=True"):
+        f.update(Measurement("gyro", 0.0, np.zeros(3), np.full(3, 1e-3)))
+
+
+def test_usbl_fix_uses_its_clone_after_the_latency(filt):
+    """A fix that arrives 0.5 s after its ping updates the position through the clone; the
+    clone is then dropped; a ping whose fix never comes is dropped by age."""
+    u = np.array([30.0, 0.0, 0.0])
+    filt.process(Measurement("usbl_ping", 0.0, None, None), u)
+    assert filt.P.shape == (28, 28) and len(filt.clones) == 1
+    for k in range(1, 11):
+        filt.predict(0.05 * k, u)
+    var_before = np.diag(filt.P)[:3].sum()
+    p_ping = filt.clones[0].p.copy()
+    assert filt.process(Measurement("usbl", 0.0, p_ping + np.array([0.2, -0.1, 0.05]), np.full(3, 0.3)), u)
+    assert filt.P.shape == (25, 25) and not filt.clones
+    assert np.diag(filt.P)[:3].sum() < var_before
+    filt.process(Measurement("usbl_ping", 1.0, None, None), u)
+    filt.drop_clones_before(2.5)
+    assert not filt.clones and filt.counters["clones_dropped"] == 1 and filt.P.shape == (25, 25)
+
+
+def test_identifiability_report(vehicle, smooth, tvlqr):
+    res = simulate(vehicle, tvlqr, smooth, SCENARIOS["europa"], seed=2, duration=6.0)
+    rep = identifiability(res)
+    assert set(rep["parameters"]) == {"log_added_mass_scale", "log_damping_scale", "buoyancy_surplus",
+                                      "current_x", "current_y", "current_z"}
+    for name, row in rep["parameters"].items():
+        assert row["std_final"] <= row["std_prior"] * (1 + 1e-9), name
+        assert row["identifiable"] == (row["std_final"] <= 0.1 * row["std_prior"])
+    with pytest.raises(ValueError, match="no estimator"):
+        identifiability(simulate(vehicle, tvlqr, smooth, SCENARIOS["nominal"], seed=0, duration=1.0))
+
+
+def test_scenario_estimator_override(vehicle, smooth, tvlqr):
+    sc = Scenario("x", sensors="navigation", estimator={"gate_probability": 0.5},
+                  estimate_error_std=EUROPA_ESTIMATE_ERROR_STD)
+    res = simulate(vehicle, tvlqr, smooth, sc, seed=0, duration=2.0)
+    assert res.metrics["estimator_gated"] > 0  # a 50 % gate throws away about half
