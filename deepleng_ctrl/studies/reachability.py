@@ -595,10 +595,14 @@ def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, k
     env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
     real, cur, sc = env["realization"], env["current"], env["scenario"]
     offset = tuple(float(o) for o in real["initial_offset"])
-    # the truth as a fixed scenario; no initial offset: the plans start at the run's start state
+    # the truth as a fixed scenario; no initial offset: the plans start at the run's start state;
+    # buoyancy and CG shift as drawn for this seed where the scenario draws them (europa)
+    buoy = float(real.get("buoyancy_scale", sc.buoyancy_scale))
+    shift = real.get("com_shift", sc.com_shift)
+    shift = None if shift is None else tuple(float(s) for s in shift)
     truth = Scenario("truth", current=tuple(float(c) for c in cur), added_mass_scale=float(real["added_mass_scale"]),
-                     damping_scale=float(real["damping_scale"]), buoyancy_scale=sc.buoyancy_scale,
-                     fluid_density=sc.fluid_density, com_shift=sc.com_shift)
+                     damping_scale=float(real["damping_scale"]), buoyancy_scale=buoy,
+                     fluid_density=sc.fluid_density, com_shift=shift)
     base = env["base"]
     out = {"scenario": sc.name, "seed": int(seed), "realization": real, "current": cur.tolist(),
            "goal": reference.x[-1, :3].tolist(), "tolerance": tolerance, "dt": dt}
@@ -608,9 +612,9 @@ def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, k
         model_sc = Scenario(lv, current=tuple(float(c) for c in cur) if know_cur else (0.0, 0.0, 0.0),
                             added_mass_scale=float(real["added_mass_scale"]) if know_par else 1.0,
                             damping_scale=float(real["damping_scale"]) if know_par else 1.0,
-                            buoyancy_scale=sc.buoyancy_scale if know_par else 1.0,
+                            buoyancy_scale=buoy if know_par else 1.0,
                             fluid_density=sc.fluid_density if know_par else None,
-                            com_shift=sc.com_shift if know_par else None, initial_offset=offset)
+                            com_shift=shift if know_par else None, initial_offset=offset)
         r = best_achievable(base, reference, model_sc, 0, tolerance=tolerance, hard_goal=False, max_iter=max_iter,
                             replay_dt=None, closed_loop_dt=None, plant_limits=base.limits)
         if r["trajectory"] is None:
