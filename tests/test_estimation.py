@@ -18,8 +18,9 @@ from deepleng_ctrl.sim.scenarios import EUROPA_ESTIMATE_ERROR_STD
 
 H, DT = 0.002, 0.05
 STD0 = np.array(EUROPA_ESTIMATE_ERROR_STD)
-# process noise matched to a truth without unmodelled effects (the consistency runs)
-MATCHED = FilterConfig(accel_noise=(1e-4,) * 8, current_walk=(1e-6,) * 3, param_walk=(1e-7,) * 3)
+# the consistency runs: the truth gets the white-noise accelerations the filter assumes
+MATCHED = FilterConfig(accel_noise=(0.01, 0.01, 0.01, 0.005, 0.005, 0.005, 0.05, 0.05), current_walk=(1e-6,) * 3,
+                       param_walk=(1e-7,) * 3)
 
 
 def _policy(t, x):
@@ -29,8 +30,10 @@ def _policy(t, x):
 
 
 def _mc_run(vehicle, seed: int, duration: float, cfg: FilterConfig):
-    """One run with the truth drawn from the filter's prior: parameters, current, initial
-    state error, gyro bias; returns NEES (T,) and the filter."""
+    """One run whose truth is the filter's model: parameters, current, initial state error and
+    gyro bias drawn from the prior, and every control period a random velocity increment
+    ``accel_noise sqrt(dt) n`` (the discrete white-noise acceleration of the filter's Q).
+    Returns the NEES (T,) and the filter."""
     rng = np.random.default_rng(seed)
     theta, current = rng.normal(0.0, cfg.param_std), rng.normal(0.0, cfg.current_std)
     truth = vehicle.modified(**modified_kwargs(theta))
@@ -41,37 +44,37 @@ def _mc_run(vehicle, seed: int, duration: float, cfg: FilterConfig):
     obs = FilterObserver(filt, sensors)
     obs.start(x0)
     plant = Plant(truth, x0, H)
+    kick = np.asarray(cfg.accel_noise) * math.sqrt(DT)
     u, nees = np.zeros(3), []
     for i in range(int(round(duration / DT)) + 1):
         t, x = i * DT, plant.state()
         obs.estimate(t, x, u)
         nees.append(filt.nees(filt.mean_vector_error(x, current, theta, sensors.gyro_bias)))
         u = _policy(t, x)
+        plant.v += kick * rng.standard_normal(8)
         obs.advance(plant, u, current, int(round(DT / H)))
     return np.array(nees), filt
 
 
-def test_nees_consistency_over_monte_carlo_runs(vehicle):
-    """20 Monte-Carlo runs of 10 s with the truth drawn from the prior (matched process noise):
-
-    * at t0 the NEES averaged over the runs is inside the two-sided 95 % band of
-      chi2(N n) / N (the initialization is consistent);
-    * from 5 s on it is never above the band (no overconfidence once converged) and on average
-      at least 0.75 n.  Measured (docs/estimation.md): overconfident during the convergence
-      from the prior (0.5-4 s, ANEES up to ~70 against the band's 28), inside the band at
-      4.5-7 s, then conservative (17-20 against 22): the band target is met only in part.
-    """
+def test_nees_is_inside_its_chi_square_band(vehicle):
+    """20 Monte-Carlo runs of 10 s: the NEES averaged over the runs (n = 25) is inside the
+    two-sided 95 % band of chi2(N n) / N at t0, on average, and at >= 90 % of the control
+    instants (measured: 98 %, docs/estimation.md); no reading rejected or repaired."""
     n_runs = 20
     runs = [_mc_run(vehicle, seed, 10.0, MATCHED) for seed in range(n_runs)]
     n = runs[0][1].n
     anees = np.mean([r[0] for r in runs], axis=0)
     lo, hi = chi2.ppf(0.025, n_runs * n) / n_runs, chi2.ppf(0.975, n_runs * n) / n_runs
+    inside = (anees >= lo) & (anees <= hi)
     assert lo <= anees[0] <= hi, f"ANEES at t0 = {anees[0]:.2f} outside [{lo:.2f}, {hi:.2f}] (n = {n})"
-    late = anees[100:]
-    assert late.max() <= hi, f"ANEES after 5 s up to {late.max():.2f} > {hi:.2f} at t = {5 + 0.05 * late.argmax():.2f} s"
-    assert late.mean() >= 0.75 * n, f"ANEES over 5-10 s = {late.mean():.2f} < 0.75 n = {0.75 * n:.2f}"
-    for _, filt in runs:
-        assert filt.counters["rejected"] == 0 and filt.counters["repaired"] == 0
+    assert lo <= anees.mean() <= hi, f"mean ANEES {anees.mean():.2f} outside [{lo:.2f}, {hi:.2f}]"
+    worst = int(np.argmax(np.abs(anees - 0.5 * (lo + hi))))
+    assert inside.mean() >= 0.9, (f"ANEES inside [{lo:.2f}, {hi:.2f}] at only {100 * inside.mean():.0f} % of the "
+                                  f"instants; worst {anees[worst]:.2f} at t = {DT * worst:.2f} s")
+    counts = {k: sum(f.counters[k] for _, f in runs) for k in ("rejected", "repaired", "gated", "updates")}
+    assert counts["rejected"] == counts["repaired"] == 0
+    # a 0.9999 gate drops about 1 in 10^4 good readings
+    assert counts["gated"] <= 5e-4 * counts["updates"], counts
 
 
 def test_current_converges_on_a_europa_run(vehicle, smooth, tvlqr):
