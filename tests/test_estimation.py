@@ -221,3 +221,12 @@ def test_scenario_estimator_override(vehicle, smooth, tvlqr):
                   estimate_error_std=EUROPA_ESTIMATE_ERROR_STD)
     res = simulate(vehicle, tvlqr, smooth, sc, seed=0, duration=2.0)
     assert res.metrics["estimator_gated"] > 0  # a 50 % gate throws away about half
+
+
+def test_an_estimator_failure_ends_the_run_as_diverged(vehicle, smooth, tvlqr, monkeypatch):
+    def broken(self, t, u):
+        raise FloatingPointError("NavigationFilter: covariance became non-finite")
+
+    monkeypatch.setattr(NavigationFilter, "predict", broken)
+    res = simulate(vehicle, tvlqr, smooth, SCENARIOS["europa"], seed=0, duration=1.0)
+    assert res.status == "diverged" and "estimator failed at t = 0.000 s" in res.message

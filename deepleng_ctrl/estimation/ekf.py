@@ -229,7 +229,7 @@ class NavigationFilter:
             return
         u = np.asarray(u, dtype=float)
         dyn, cur, th = self.dyn, self.current, self.theta
-        f1, a_mat, _, g_c, g_p = dyn.linearize(self.x, u, cur, th, error=True)
+        f1, a_mat, _, g_c, g_p = dyn.linearize(self.x, u, cur, th, error=True, inputs=False)
         self.x = self._rk4(f1, u, dt) if self.config.integrator == "rk4" else self._taylor2(f1, a_mat, dt)
         enforce_joint_limits(self.x[:9], self.x[9:], *self._limits)  # the plant's stops and rate clamps
         n_all = self.P.shape[0]

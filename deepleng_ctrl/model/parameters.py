@@ -180,7 +180,7 @@ class ParametricDynamics:
         out[8:] = self.acceleration(x[:9], x[9:], u, current, theta)
         return out
 
-    def linearize(self, x, u, current, theta, *, error: bool = False):
+    def linearize(self, x, u, current, theta, *, error: bool = False, inputs: bool = True):
         """Exact Jacobians of :meth:`dynamics`.
 
         Parameters
@@ -189,6 +189,7 @@ class ParametricDynamics:
         theta : (3,) parameters (:data:`PARAMETER_NAMES`).
         error : if True, ``A`` is that of the error dynamics along a solution (the block
             ``A[:6, :6] = -ad(nu)`` of :meth:`Vehicle.linearize_error`).
+        inputs : if False, ``B`` is left zero (not computed: the filter does not need it).
 
         Returns
         -------
@@ -204,43 +205,47 @@ class ParametricDynamics:
         model, data = self._model, self._data
         ddq_dq, ddq_dv, minv = pin.computeABADerivatives(model, data, q, v, tau, self._fext)
         acc = data.ddq.copy()
-        ddq_dq, ddq_dv, minv = ddq_dq.copy(), ddq_dv.copy(), minv.copy()
+        a_mat = np.zeros((16, 16))
+        a_mat[:8, 8:] = np.eye(8)
+        a_mat[8:, :8] = ddq_dq  # copies out of Pinocchio's data
+        a_mat[8:, 8:] = ddq_dv
+        minv = minv.copy()
         quat, nu = q[3:7], v[:6]
         dth_a, jac_a = hydro_force_derivatives(self._hp_a, quat, nu, current)
         dth_b = buoyancy_derivative(self._hydro, quat)
         _, jd = self._damping(quat.tolist(), nu.tolist(), current)
         jd = np.array(jd)
         cb = (0.0, 0.0, 0.0) if current is None else rotate_to_body(quat, current)
+        rot = pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
+        # every hull-force derivative side by side, mapped through M^-1 S' in one product:
+        # [dh/dtheta (3) | dh/dnu (6) | dh/dv_c (3) | dh/dl_a, dh/dl_d, dh/db (3)]
+        rhs = np.empty((6, 15))
         # damping: d h_D/d nu = diag(jd); nu_r[:3] = nu[:3] - R^T v_c, d(R^T v_c)/d theta = S(c_B)
-        dh_dtheta = s_a * (dth_a - dth_b) + beta * dth_b
-        dh_dtheta[:3] -= s_d * (jd[:3, None] * _skew(*cb))
-        dh_dnu = s_a * jac_a
-        dh_dnu[_DIAG6] += s_d * jd
-        m6 = minv[:, :6]
-        a_mat = np.zeros((16, 16))
-        a_mat[:8, 8:] = np.eye(8)
-        a_mat[8:, :8] = ddq_dq
-        a_mat[8:, 8:] = ddq_dv
-        a_mat[8:, 3:6] -= m6 @ dh_dtheta
-        a_mat[8:, 8:14] -= m6 @ dh_dnu
+        rhs[:, 0:3] = s_a * (dth_a - dth_b) + beta * dth_b
+        rhs[:3, 0:3] -= s_d * (jd[:3, None] * _skew(*cb))
+        rhs[:, 3:9] = s_a * jac_a
+        rhs[:, 3:9][_DIAG6] += s_d * jd
+        # current: d(c_B)/d(v_c) = R^T; jac_a[:, :3] is d h_A / d nu_r[:3]
+        dh_dcb = s_a * (self._ma3 @ _skew(*nu[3:6].tolist()) - jac_a[:, :3])
+        dh_dcb[_DIAG3] -= s_d * jd[:3]
+        rhs[:, 9:12] = dh_dcb @ rot.T
+        rhs[:, 12] = s_a * (self._ma * acc[:6] + h_a)
+        rhs[:, 13] = s_d * h_d
+        rhs[:, 14] = h_b
+        sol = minv[:, :6] @ rhs
+        a_mat[8:, 3:6] -= sol[:, 0:3]
+        a_mat[8:, 8:14] -= sol[:, 3:9]
         if error:
             a_mat[:6, :6] = -se3_ad(nu)
         b_mat = np.zeros((16, 3))
-        b_mat[8:, 1:] = minv[:, 6:]
-        jac = pin.computeFrameJacobian(model, data, q, self._frame, pin.LOCAL)
-        b_mat[8:, 0] = minv @ jac[0]
-        # current: d(c_B)/d(v_c) = R^T; jac_*[:, :3] are d h / d nu_r[:3]
-        rot = pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
-        w = nu[3:6].tolist()
-        dh_dcb = s_a * (self._ma3 @ _skew(*w) - jac_a[:, :3])
-        dh_dcb[_DIAG3] -= s_d * jd[:3]
+        if inputs:
+            b_mat[8:, 1:] = minv[:, 6:]
+            jac = pin.computeFrameJacobian(model, data, q, self._frame, pin.LOCAL)
+            b_mat[8:, 0] = minv @ jac[0]
         g_c = np.zeros((16, 3))
-        g_c[8:] = -m6 @ (dh_dcb @ rot.T)
+        g_c[8:] = -sol[:, 9:12]
         g_p = np.zeros((16, 3))
-        h_acc = self._ma * acc[:6] + h_a
-        g_p[8:, 0] = -s_a * (m6 @ h_acc)
-        g_p[8:, 1] = -s_d * (m6 @ h_d)
-        g_p[8:, 2] = -(m6 @ h_b)
+        g_p[8:] = -sol[:, 12:15]
         f = np.empty(16)
         f[:8] = v
         f[8:] = acc

@@ -20,7 +20,7 @@ One control period, in order (each part is its own object, testable alone):
 
 The controller runs at its own period ``controller.dt``; the fine step is shrunk so that it
 divides the control period.  Divergence (a non-finite state, a failing dynamics evaluation,
-a non-finite command, a position error above the threshold) stops the run with ``status =
+a non-finite command, a failing estimator, a position error above the threshold) stops the run with ``status =
 "diverged"`` and the reason in ``SimResult.message``; nothing is raised.  Metrics:
 :mod:`~deepleng_ctrl.sim.metrics`; the design notes: ``docs/simulation.md``.
 """
@@ -150,7 +150,12 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
                 _estimate(observer, log, i, t, x, c, u_app, theta_true)
             log.record_control(i, x, u_app, u_app)
             break
-        est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
+        try:
+            est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
+        except FloatingPointError as exc:  # the filter's covariance or state became non-finite
+            status, message = "diverged", f"estimator failed at t = {t:.3f} s: {exc}"
+            log.record_control(i, x, np.full(3, np.nan), u_app)
+            break
         x_est = est.x
         tic = time.perf_counter()
         if adapt is not None:

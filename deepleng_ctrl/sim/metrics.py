@@ -114,11 +114,12 @@ def estimator_metrics(est: dict, t_log, current_true, theta_true, counters: dict
     """The estimator's metrics of one run (module docstring) from
     :meth:`~deepleng_ctrl.sim.log.RunLog.estimator_rows`, the true current (N, 3) and the true
     parameters ``theta`` (3,)."""
-    out = {}
+    out = {f"estimator_{k}": int(v) for k, v in counters.items()}
+    if not est:  # the run stopped before the first estimate
+        return out
     et = est["est_time"][np.isfinite(est["est_time"])]
     out["estimator_time_median_ms"] = float(np.median(et) * 1e3) if et.size else None
     out["estimator_time_p99_ms"] = float(np.percentile(et, 99) * 1e3) if et.size else None
-    out.update({f"estimator_{k}": int(v) for k, v in counters.items()})
     ok = np.isfinite(est["current_est"][:, 0])
     cerr = np.linalg.norm(est["current_est"] - current_true, axis=1)
     late = ok & (t_log >= t0 + 5.0 - 1e-9)
