@@ -62,7 +62,7 @@ accelerations), and MHE a nonlinear solve per step.  Notes and measurements:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin

@@ -54,7 +54,7 @@ class FilterObserver:
     filt : NavigationFilter (its ``t`` is the run's start).
     sensors : NavigationSensors, or None for full-state readings from ``state_sensor``.
     state_sensor : StateSensor of the full-state readings (used when ``sensors`` is None).
-    state_std : (16,) std given to a full-state reading.
+    state_std : (16,) std given to a full-state reading (floored at :data:`FULL_STATE_STD_FLOOR`).
     decimate : kinds taken once per control step (the newest reading of the period).
     """
 
@@ -65,7 +65,9 @@ class FilterObserver:
         self.filter = filt
         self.sensors = sensors
         self.state_sensor = state_sensor
-        self.state_std = FULL_STATE_STD_FLOOR if state_std is None else np.asarray(state_std, dtype=float)
+        # a reading's std is at least the floor (a zero std would reject every reading)
+        self.state_std = (FULL_STATE_STD_FLOOR if state_std is None
+                          else np.maximum(np.asarray(state_std, dtype=float), FULL_STATE_STD_FLOOR))
         self.decimate = tuple(decimate)
         self._buffer: list = []
         self._k = 0  # fine step of the plant
