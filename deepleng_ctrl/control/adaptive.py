@@ -68,6 +68,7 @@ its non-adaptive counterpart's (tested).  Notes and measurements: ``docs/control
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -82,6 +83,8 @@ __all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWork
            "consistent_feedforward", "remaining"]
 
 _NQ, _NU = 9, 3
+_SWITCH_DEFAULT = sys.getswitchinterval()
+_SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -182,6 +185,17 @@ class LatencyWorker:
     Parameters
     ----------
     latency : the charged budget ``L`` [s] (>= 0).
+    realtime : simulated time is wall-clock time (on the vehicle, ``bench_adaptive``):
+        ``poll`` never waits; a job not finished at ``t_request + L`` is an overrun and is
+        used once it has finished.  False (simulation, faster than real time): ``poll``
+        waits for a job at ``t_request + L`` so that its compute time is known and the run
+        reproducible.
+
+    While a job runs, the interpreter's thread switch interval is 0.5 ms instead of 5 ms, so
+    that the control thread gets the GIL back sooner when the job is in Python code (IPOPT
+    itself runs without the GIL).  A lower OS priority for the worker was tried and made it
+    worse on a loaded single core: a preempted low-priority thread holding the GIL blocks
+    the control thread (priority inversion).
 
     Attributes
     ----------
@@ -191,7 +205,8 @@ class LatencyWorker:
         jobs, see the module docstring).
     """
 
-    def __init__(self, latency: float):
+    def __init__(self, latency: float, realtime: bool = False):
+        self.realtime = bool(realtime)
         latency = float(latency)
         if not math.isfinite(latency) or latency < 0.0:
             raise ValueError(f"latency must be >= 0 s, got {latency}")
@@ -221,8 +236,11 @@ class LatencyWorker:
                 return fn(), None, time.thread_time() - c0, time.perf_counter() - w0
             except Exception as exc:  # reported in the job record, never swallowed silently
                 return None, f"{type(exc).__name__}: {exc}", time.thread_time() - c0, time.perf_counter() - w0
+            finally:
+                sys.setswitchinterval(_SWITCH_DEFAULT)
 
         self._t_request = float(t_request)
+        sys.setswitchinterval(_SWITCH_BUSY)
         self._future = self._pool.submit(timed)
 
     def poll(self, t: float):
@@ -232,14 +250,17 @@ class LatencyWorker:
         if fut is None or t < self._t_request + self.latency - 1e-9:
             return None
         if not fut.done():
+            if self.realtime:
+                return None  # never wait in real time: an overrun, used once it is done
             w0 = time.perf_counter()
             fut.result()  # the simulation waits (faster than real time); see the module docstring
             self.stats["sim_wait"] += time.perf_counter() - w0
         result, error, cpu, wall = fut.result()
-        if t < self._t_request + cpu - 1e-9:
+        spent = wall if self.realtime else cpu
+        if t < self._t_request + spent - 1e-9:
             return None  # an overrun: usable only once its compute time has passed
         self._future = None
-        overrun = cpu > self.latency
+        overrun = spent > self.latency
         self.stats["overruns"] += int(overrun)
         self.stats["jobs"].append({"t_request": self._t_request, "t_usable": float(t), "compute_time": cpu,
                                    "wall_time": wall, "overrun": overrun, "error": error})
@@ -283,6 +304,7 @@ class AdaptiveTracker:
         may use (the rest is left to the feedback).  Not the reference's planning margins:
         the re-plan knows the current, which can need more thrust than the reference's
         margin allowed (a 0.1 m/s head current on the quarter helix: 59 N of 52.5).
+    realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
         hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
 
@@ -301,7 +323,8 @@ class AdaptiveTracker:
     def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
                  latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
-                 final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False):
+                 final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
+                 realtime: bool = False):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight)):
@@ -322,7 +345,7 @@ class AdaptiveTracker:
             self.name = f"{self.name}_oracle"
         self._ref_current = vehicle.check_current(traj.metadata.get("current"))
         self._base = tracker if tracker is not None else self._synthesize(vehicle, traj, None)
-        self._worker = LatencyWorker(latency)
+        self._worker = LatencyWorker(latency, realtime)
         self._models: OrderedDict = OrderedDict()  # params key -> Vehicle
         self._planners: OrderedDict = OrderedDict()  # (params key, goal orientation) -> Planner
         self._lock = threading.Lock()  # guards the two caches (main thread and worker)
