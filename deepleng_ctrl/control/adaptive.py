@@ -1,68 +1,25 @@
-"""Adaptive trackers: TVLQR and the QP tracker on the *estimated* plant, with receding-horizon
-re-planning in a worker beside the control loop.
+"""Adaptive trackers ``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive``
+(:class:`AdaptiveQPTracker`): TVLQR and the QP tracker on the *estimated* plant, with
+receding-horizon re-planning in a worker thread beside the control loop.
 
-``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive`` (:class:`AdaptiveQPTracker`)
-compose the non-adaptive trackers (:class:`~deepleng_ctrl.control.tvlqr.TVLQR`,
-:class:`~deepleng_ctrl.control.qp_tracker.QPTracker`); they add three things.
+Each control period the caller hands ``adapt(estimate)`` an
+:class:`~deepleng_ctrl.estimation.Estimate` (state, world current ``c``, ``Vehicle.modified``
+parameters ``theta``; a non-finite one is rejected and counted), then asks ``u = ctrl(t, x)``.
+When the estimate has moved, or every ``replan_period`` while ``min_remaining`` of the maneuver
+is left, a job goes to the worker (:class:`LatencyWorker`): predict the state at ``t_request +
+latency``, re-plan the rest of the maneuver from there to the reference's final position at
+its end time with the estimated model and current (warm-started from the reference being
+tracked, first input = the predicted command), and synthesize the non-adaptive tracker of the
+new plan on the estimated model (linearized at the estimated current).  Without a re-plan the
+tracker of the rest of the reference is re-synthesized with a feedforward made consistent with
+the estimated plant (:func:`consistent_feedforward`, per-knot least squares in generalized
+forces).  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
+compute time; ``R > L`` is counted as an overrun), so a run is reproducible for a given
+maneuver, controller, scenario and seed whatever the load.  The switch is bumpless (the
+command's jump is spread over ``blend_time``).  With the nominal model, zero current and no
+re-planning an adaptive tracker's commands are its non-adaptive counterpart's (tested).
 
-1. **Feedback on the estimate.**  Every control period the simulator (or the vehicle) first
-   calls ``adapt(estimate)`` with an :class:`~deepleng_ctrl.estimation.Estimate` (state,
-   world current ``c``, ``Vehicle.modified`` parameters ``theta``), then ``u = ctrl(t, x)``
-   with the estimated state.  An estimate with a non-finite or malformed part is rejected
-   and counted (``stats["rejected_estimates"]``), the last good one is kept; a call with a
-   non-finite state holds the last command (``stats["held_steps"]``).
-
-2. **The estimated plant in the model.**  When the estimate has moved (current by more than
-   ``current_tolerance`` [m/s], a parameter by more than ``param_tolerance`` relative) the
-   tracker of the rest of the maneuver is re-synthesized for the model ``vehicle.modified(
-   **theta)`` with current ``c``: the linearization (exact Jacobians, Fossen 2021 eq. 10.7,
-   at the estimated current) and the feedforward.  The feedforward is made consistent with
-   the estimated plant knot by knot (:func:`consistent_feedforward`): the planned
-   acceleration ``a_ref,k`` (what the reference needs) and the estimated plant's
-   ``a(x_k, u; theta, c)`` are compared in generalized forces, ``r_k(u) = M_theta(q_k)
-   (a(x_k, u; theta, c) - a_ref,k)``; ``a`` is affine in ``u`` (the thrust direction depends
-   on the state only), so one Gauss-Newton step ``u_k <- u_k - (M J_k)^+ r_k(u_k)`` with
-   ``J_k = da/du`` (the input block of the exact linearization) is the exact least-squares
-   solution.  What no input can supply at the reference state (for example the cross-flow
-   drag of a current on a hull that does not crab into it) remains a residual; re-planning
-   (3) removes it by changing the reference itself.
-
-3. **Receding-horizon re-planning** (``replan=True``).  Every ``replan_period`` [s] (and
-   whenever the estimate has moved, see 2) while at least ``min_remaining`` [s] of the
-   maneuver remain, a job is handed to a worker thread (:class:`LatencyWorker`): predict the
-   state at ``t_a = t_request + latency`` (rounded up to the control grid) by rolling the
-   current tracker's TVLQR law out on the estimated model; plan the rest of the maneuver
-   from that state to the reference's final position at the reference's end time (fixed
-   step, ``knots`` knots, trapezoidal; the goal's final attitude kept if it has one, the
-   final position a soft cost ``final_position_weight |p_N - p_ref(t_f)|^2``, the other goal
-   parts and the monotonic constraint dropped and the maneuver's box widened to hold the
-   start, so that a plan from a perturbed state stays feasible; ``replan_margin`` of the
-   plant's limits) with the
-   estimated model and current, warm-started from the reference being tracked, its first
-   input fixed to the predicted command; then synthesize the tracker of that plan.  A
-   planning failure is recorded with IPOPT's status and the tracker is re-synthesized on the
-   old reference instead.
-
-Charged latency (reproducible whatever the load).  A job's result becomes usable at the
-first control step ``t >= t_request + max(L, R)``: ``L = latency`` is a fixed budget (a
-parameter: the measured worst case with margin), ``R`` the job's real compute time (the
-worker thread's CPU time, which load on other cores does not inflate the way it does wall
-time).  While ``R <= L`` the run is therefore a function of (maneuver, controller,
-scenario, seed) only; a job with ``R > L`` is counted (``stats["overruns"]``) and used only
-from ``t_request + R`` on.  Because the simulator runs faster than real time, the step at
-``t_request + L`` waits (in ``adapt``, never inside ``ctrl(t, x)``) until the job is done,
-so that ``R`` is known; on the vehicle, where simulated time is real time, that wait is
-zero by construction: a control step never waits for the worker (``bench/bench_adaptive.py``
-measures it).  Every job is recorded in ``stats["jobs"]`` (request and usable times,
-compute time, planner status).
-
-Hand-over without a jump (bumpless transfer).  The new plan's first input is the predicted
-command, and at the switch the difference ``du = u_prev - u_new(t_switch)`` between the
-last command and the new tracker's first one is added to the new tracker's output with a
-weight falling linearly from 1 to 0 over ``blend_time`` [s].
-
-With the nominal model, zero current and no re-planning, an adaptive tracker's commands are
-its non-adaptive counterpart's (tested).  Notes and measurements: ``docs/control.md``.
+Derivations, the latency rule and measurements: ``docs/control.md`` ("Adaptive trackers").
 """
 
 from __future__ import annotations
