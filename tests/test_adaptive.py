@@ -184,3 +184,14 @@ def test_latency_worker_charges_the_budget_and_counts_overruns():
     with pytest.raises(ValueError):
         LatencyWorker(math.nan)
     w.close()
+
+
+def test_quantized_parameters_share_a_model():
+    from deepleng_ctrl.control.adaptive import quantize_params
+
+    a = quantize_params({"damping_scale": 1.2034, "added_mass_scale": 0.7, "buoyancy_scale": 1.00305})
+    b = quantize_params({"damping_scale": 1.2041, "added_mass_scale": 0.7001, "buoyancy_scale": 1.00308})
+    assert a == b  # within one cell
+    assert abs(a["damping_scale"] / 1.2034 - 1.0) <= 0.01 + 1e-12  # half a 2 % step at most
+    assert abs(a["buoyancy_scale"] - 1.00305) <= 1e-4 + 1e-12
+    assert quantize_params({"damping_scale": 1.0}) == {"damping_scale": 1.0}

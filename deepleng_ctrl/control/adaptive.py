@@ -37,7 +37,7 @@ from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
 __all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
-           "consistent_feedforward", "remaining"]
+           "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
 _SWITCH_DEFAULT = sys.getswitchinterval()
@@ -70,6 +70,29 @@ def check_estimate(estimate, nx: int = 17) -> str:
         if key.endswith("_scale") and np.any(arr <= 0.0):
             return f"parameter {key} = {val} must be > 0"
     return ""
+
+
+# grids of the parameters the worker's models are built for: an estimate that wanders
+# within a cell reuses the cell's model and re-planning NLP (about 0.6-1 s to build)
+_LOG_GRID = math.log(1.02)  # added-mass and damping scales: 2 % steps
+_ABS_GRID = {"buoyancy_scale": 2e-4, "com_shift": 5e-4, "fluid_density": 0.5}
+
+
+def quantize_params(params: dict) -> dict:
+    """``params`` (``Vehicle.modified`` keywords) on the worker's grids: scales in 2 % steps
+    (log), buoyancy scale 2e-4 (0.02 % of the displaced volume, 0.2 N), CG shift 0.5 mm,
+    density 0.5 kg/m^3; other keywords unchanged."""
+    out = {}
+    for key, val in params.items():
+        arr = np.asarray(val, dtype=float)
+        if key in _ABS_GRID:
+            q = np.round(arr / _ABS_GRID[key]) * _ABS_GRID[key]
+        elif key.endswith("_scale"):
+            q = np.exp(np.round(np.log(arr) / _LOG_GRID) * _LOG_GRID)
+        else:
+            q = arr
+        out[key] = float(q) if q.ndim == 0 else tuple(float(v) for v in q)
+    return out
 
 
 def remaining(traj: Trajectory, t: float) -> Trajectory:
@@ -306,9 +329,10 @@ class AdaptiveTracker:
         self._models: OrderedDict = OrderedDict()  # params key -> Vehicle
         self._planners: OrderedDict = OrderedDict()  # (params key, goal orientation) -> Planner
         self._lock = threading.Lock()  # guards the two caches (main thread and worker)
+        goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
+        self._goal_orientation = goal_spec.get("quaternion") is not None
         if self.replan:  # the nominal model's planner is built now, not charged to a run
-            goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
-            self._planner(*self._model({}), goal_spec.get("quaternion") is not None)
+            self._planner(*self._model({}), self._goal_orientation)
         self.reset()
 
     # ------------------------------------------------------------------ subclass hooks
@@ -430,6 +454,8 @@ class AdaptiveTracker:
         if result.get("failure"):
             self.stats["replan_failures"] += 1
             self.stats["failures"].append(result["failure"])
+        if result.get("prepared"):
+            self._last_request = -math.inf  # the NLP is ready: re-plan at the next step
 
     def _model(self, params: dict):
         key = tuple(sorted((k, tuple(np.atleast_1d(np.asarray(v, dtype=float)).round(9))) for k, v in params.items()))
@@ -445,13 +471,19 @@ class AdaptiveTracker:
             return model, key
 
     def _job(self, snap: dict) -> dict:
-        """The worker's job (module docstring, items 2-3); runs in the worker thread."""
-        model, key = self._model(snap["params"])
+        """The worker's job (module docstring); runs in the worker thread.  A job whose model
+        has no re-planning NLP yet builds it and only re-synthesizes (the re-plan follows at
+        once in the next job): each stays within the latency budget."""
+        model, key = self._model(quantize_params(snap["params"]))
         current = snap["current"] if np.any(snap["current"]) else None
         t_a, ref = snap["t_a"], self.reference
-        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None}
+        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None,
+               "prepared": False}
         new_ref = None
-        if self.replan and ref.tf - t_a >= self.min_remaining:
+        if self.replan and ref.tf - t_a >= self.min_remaining and not self._has_planner(key):
+            self._planner(model, key, self._goal_orientation)
+            out["prepared"] = True
+        elif self.replan and ref.tf - t_a >= self.min_remaining:
             try:
                 new_ref = self._replan(model, key, current, snap)
                 out["replanned"] = True
@@ -467,6 +499,10 @@ class AdaptiveTracker:
         out["reference"] = new_ref
         out["tracker"] = self._synthesize(model, new_ref, current)
         return out
+
+    def _has_planner(self, key) -> bool:
+        with self._lock:
+            return (key, self._goal_orientation) in self._planners
 
     def _planner(self, model, key, goal_orientation: bool):
         """The re-planning NLP for ``model`` (built once per model and goal structure)."""
@@ -489,7 +525,7 @@ class AdaptiveTracker:
         t_a, ref = snap["t_a"], self.reference
         x_a, u_a = self._predict(model, current, snap)
         man = self._replan_maneuver(x_a, t_a, current)
-        planner = self._planner(model, key, man.goal.quaternion is not None)
+        planner = self._planner(model, key, self._goal_orientation)
         tracked = snap["tracked"]
         warm = remaining(tracked, t_a) if t_a < tracked.tf else None
         if warm is not None:
