@@ -33,16 +33,30 @@ class OracleObserver:
     """
 
     name = "oracle"
+    uses_filter = False
 
-    def __init__(self, params: dict):
+    def __init__(self, params: dict, state_sensor=None, current=None):
         self.params = {k: v for k, v in params.items() if k in PLANT_PARAMETERS and v is not None
                        and not (np.isscalar(v) and v == PLANT_PARAMETERS[k])}
+        self._sensor = state_sensor
+        self._current = current
 
     @classmethod
-    def for_run(cls, scenario, realization: dict) -> "OracleObserver":
-        """The oracle of one run: a realization's draws win over the scenario's fixed values."""
-        return cls({k: realization.get(k, getattr(scenario, k, None)) for k in PLANT_PARAMETERS})
+    def for_run(cls, scenario, realization: dict, state_sensor=None, current=None) -> "OracleObserver":
+        """The oracle of one run: a realization's draws win over the scenario's fixed values.
+        ``state_sensor`` (``estimate(t, x)``) gives the state handed over (None: the exact
+        state); ``current`` () -> (3,) the simulator's current now [m/s] (None: still water)."""
+        return cls({k: realization.get(k, getattr(scenario, k, None)) for k in PLANT_PARAMETERS},
+                   state_sensor, current)
 
-    def estimate(self, t: float, x: np.ndarray, current: np.ndarray) -> Estimate:
-        """The estimate at time ``t`` [s]: state ``x`` (17,), world current (3,) [m/s]."""
-        return Estimate(t=float(t), x=x, current=np.array(current, dtype=float), params=dict(self.params))
+    def estimate(self, t: float, x: np.ndarray, u_prev=None) -> Estimate:
+        """The estimate at time ``t`` [s] for the true state ``x`` (17,): the sensed state,
+        the true world current (3,) [m/s] and the true parameters (the loop's observer
+        protocol, :mod:`deepleng_ctrl.sim.observers`; ``u_prev`` is not needed)."""
+        x_est = x if self._sensor is None else self._sensor.estimate(t, x)
+        current = np.zeros(3) if self._current is None else np.array(self._current(), dtype=float)
+        return Estimate(t=float(t), x=x_est, current=current, params=dict(self.params))
+
+    def advance(self, plant, u_app, current, n_sub: int) -> None:
+        """Step the plant in one piece per control period (no sensors to serve)."""
+        plant.advance(u_app, current, n_sub)

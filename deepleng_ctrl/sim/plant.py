@@ -30,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..model import dynamics as _dyn
+from ..model.dynamics import enforce_joint_limits
 
 __all__ = ["DEFAULT_STEP", "Plant", "PlantFailure", "rk4_step"]
 
@@ -117,27 +118,23 @@ class Plant:
         """(17,) the current state ``[q; v]`` (a copy)."""
         return np.concatenate([self.q, self.v])
 
+    def set_thrust_limit(self, f_max: float | None) -> None:
+        """Limit the thrust to ``|f| <= f_max`` [N] within the vehicle's own limits (None:
+        the vehicle's limits again).  A degraded thruster (``Scenario.thrust_limit_schedule``)."""
+        lo, hi = self.limits.u_lower.copy(), self.limits.u_upper.copy()
+        if f_max is not None:
+            f_max = float(f_max)
+            if not (math.isfinite(f_max) and f_max > 0.0):
+                raise ValueError(f"f_max must be a positive thrust [N], got {f_max}")
+            lo[0], hi[0] = max(lo[0], -f_max), min(hi[0], f_max)
+        self._u_lo, self._u_hi = lo, hi
+
     def saturate(self, u_cmd: np.ndarray) -> np.ndarray:
         """(3,) the applied input: ``u_cmd`` clipped to the input box."""
         return np.minimum(np.maximum(u_cmd, self._u_lo), self._u_hi)
 
     def _enforce_joint_limits(self) -> None:
-        q, v = self.q, self.v
-        hit = clamped = False
-        for j in (0, 1):
-            ang, w = q[7 + j], v[6 + j]
-            if ang > self._a_hi[j]:
-                q[7 + j], hit = self._a_hi[j], True
-                if w > 0.0:
-                    v[6 + j] = w = 0.0
-            elif ang < self._a_lo[j]:
-                q[7 + j], hit = self._a_lo[j], True
-                if w < 0.0:
-                    v[6 + j] = w = 0.0
-            if w > self._rate[j]:
-                v[6 + j], clamped = self._rate[j], True
-            elif w < -self._rate[j]:
-                v[6 + j], clamped = -self._rate[j], True
+        hit, clamped = enforce_joint_limits(self.q, self.v, self._a_lo, self._a_hi, self._rate)
         self.stop_steps += hit
         self.clamp_steps += clamped
 

@@ -121,9 +121,9 @@ DEFAULT_THRUST_MARGIN = 0.75
 # pole balancing; see the README)
 DEFAULT_SCHEME = "trapezoidal"
 CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i", "tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle",
-                    "mpc_adaptive_oracle")
+                    "mpc_adaptive_oracle", "nmpc")
 # the adaptive trackers (deepleng_ctrl.control.adaptive); "_oracle": fed the true current and parameters
-ADAPTIVE_NAMES = ("tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle", "mpc_adaptive_oracle")
+ADAPTIVE_NAMES = ("tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle", "mpc_adaptive_oracle", "nmpc")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -289,6 +289,7 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
 def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
     """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily),
     ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`),
+    ``nmpc`` (:class:`~deepleng_ctrl.control.nmpc.NMPC`, falling back to the QP tracker),
     or the adaptive trackers ``tvlqr_adaptive``, ``mpc_adaptive`` and their ``*_oracle``
     variants (:mod:`deepleng_ctrl.control.adaptive`; built on ``tvlqr`` when given).
 
@@ -317,6 +318,13 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
 
         base = QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
         return AdaptiveQPTracker(vehicle, ref, dt, horizon, tracker=base, oracle=oracle)
+    if name == "nmpc":  # its own horizon (20 intervals of 2 periods); the QP tracker as its fallback
+        from ..control.nmpc import NMPC
+        from ..control.qp_tracker import QPTracker
+
+        tvlqr = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
+        return NMPC(vehicle, ref, dt=dt, tvlqr=tvlqr,
+                    qp_tracker=QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr))
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
 
 
