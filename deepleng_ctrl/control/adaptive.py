@@ -95,6 +95,25 @@ def quantize_params(params: dict) -> dict:
     return out
 
 
+def _params_close(a: dict, b: dict) -> bool:
+    """Whether two parameter sets are within the planning tolerance (see ``_near_planner``)."""
+    for key in set(a) | set(b):
+        default = 1.0 if key.endswith("_scale") else 0.0
+        va = np.asarray(a.get(key, default), dtype=float)
+        vb = np.asarray(b.get(key, default), dtype=float)
+        if key == "buoyancy_scale":
+            tol = 2e-3
+        elif key == "com_shift":
+            tol = 2e-3
+        elif key.endswith("_scale"):
+            tol = 0.1 * float(np.max(np.abs(va)))
+        else:
+            tol = 1e-3 * max(1.0, float(np.max(np.abs(va))))
+        if np.max(np.abs(va - vb)) > tol:
+            return False
+    return True
+
+
 def remaining(traj: Trajectory, t: float) -> Trajectory:
     """The part of ``traj`` from time ``t`` on (``t0 <= t < tf``): the same states, inputs
     and trim continuation (the state at ``t`` is the interpolated one, which lies on the
@@ -327,12 +346,12 @@ class AdaptiveTracker:
         self._base = tracker if tracker is not None else self._synthesize(vehicle, traj, None)
         self._worker = LatencyWorker(latency, realtime)
         self._models: OrderedDict = OrderedDict()  # params key -> Vehicle
-        self._planners: OrderedDict = OrderedDict()  # (params key, goal orientation) -> Planner
+        self._planners: list = []  # (params, Planner), most recent last
         self._lock = threading.Lock()  # guards the two caches (main thread and worker)
         goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
         self._goal_orientation = goal_spec.get("quaternion") is not None
         if self.replan:  # the nominal model's planner is built now, not charged to a run
-            self._planner(*self._model({}), self._goal_orientation)
+            self._planner(self._model({})[0], {})
         self.reset()
 
     # ------------------------------------------------------------------ subclass hooks
@@ -474,18 +493,19 @@ class AdaptiveTracker:
         """The worker's job (module docstring); runs in the worker thread.  A job whose model
         has no re-planning NLP yet builds it and only re-synthesizes (the re-plan follows at
         once in the next job): each stays within the latency budget."""
-        model, key = self._model(quantize_params(snap["params"]))
+        params = quantize_params(snap["params"])
+        model, key = self._model(params)
         current = snap["current"] if np.any(snap["current"]) else None
         t_a, ref = snap["t_a"], self.reference
         out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None,
                "prepared": False}
         new_ref = None
-        if self.replan and ref.tf - t_a >= self.min_remaining and not self._has_planner(key):
-            self._planner(model, key, self._goal_orientation)
+        if self.replan and ref.tf - t_a >= self.min_remaining and self._near_planner(params) is None:
+            self._planner(model, params)
             out["prepared"] = True
         elif self.replan and ref.tf - t_a >= self.min_remaining:
             try:
-                new_ref = self._replan(model, key, current, snap)
+                new_ref = self._replan(model, params, current, snap)
                 out["replanned"] = True
             except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
                 out["failure"] = {"t_request": snap["t"], "status": getattr(exc, "status", type(exc).__name__),
@@ -500,32 +520,37 @@ class AdaptiveTracker:
         out["tracker"] = self._synthesize(model, new_ref, current)
         return out
 
-    def _has_planner(self, key) -> bool:
+    def _near_planner(self, params: dict):
+        """A cached re-planning NLP built for parameters within the planning tolerance of
+        ``params`` (10 % on the scales, 0.2 % of the volume on the buoyancy, 2 mm on the CG),
+        or None.  The tracker always gets the estimate's own (2 %-grid) model; the plan is
+        made with the nearest NLP's, so a filter's wandering estimate does not rebuild the
+        NLP (0.6-1 s) at every step."""
         with self._lock:
-            return (key, self._goal_orientation) in self._planners
+            for built, planner in reversed(self._planners):
+                if _params_close(built, params):
+                    return planner
+        return None
 
-    def _planner(self, model, key, goal_orientation: bool):
-        """The re-planning NLP for ``model`` (built once per model and goal structure)."""
+    def _planner(self, model, params: dict):
+        """The re-planning NLP for ``params`` (the nearest cached one, else built for ``model``)."""
         from ..planning.planner import Planner
 
-        pkey = (key, bool(goal_orientation))
-        with self._lock:
-            planner = self._planners.get(pkey)
+        planner = self._near_planner(params)
         if planner is None:
-            planner = Planner(model, self.knots, "trapezoidal", goal_orientation=pkey[1])
+            planner = Planner(model, self.knots, "trapezoidal", goal_orientation=self._goal_orientation)
             with self._lock:
-                self._planners[pkey] = planner
-                while len(self._planners) > 4:
-                    self._planners.popitem(last=False)
+                self._planners.append((dict(params), planner))
+                del self._planners[:-4]
         return planner
 
-    def _replan(self, model, key, current, snap) -> Trajectory:
+    def _replan(self, model, params, current, snap) -> Trajectory:
         """Plan from the predicted state at ``t_a`` to the reference's end (module docstring)."""
 
         t_a, ref = snap["t_a"], self.reference
         x_a, u_a = self._predict(model, current, snap)
         man = self._replan_maneuver(x_a, t_a, current)
-        planner = self._planner(model, key, self._goal_orientation)
+        planner = self._planner(model, params)
         tracked = snap["tracked"]
         warm = remaining(tracked, t_a) if t_a < tracked.tf else None
         if warm is not None:

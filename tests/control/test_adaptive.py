@@ -32,7 +32,8 @@ def cruise(vehicle):
 
 @pytest.fixture(scope="module")
 def current_runs(vehicle, cruise):
-    """TVLQR and tvlqr_adaptive (oracle estimates, re-planning) on a steady cross current."""
+    """TVLQR and tvlqr_adaptive (the navigation filter fed by full-state readings, re-planning)
+    on a steady cross current."""
     tv = TVLQR(vehicle, cruise, 0.05)
     adaptive = AdaptiveTVLQR(vehicle, cruise, 0.05, tracker=tv)
     plain = simulate(vehicle, tv, cruise, CURRENT, seed=SEED)
