@@ -213,6 +213,7 @@ class LatencyWorker:
         self._pool: ThreadPoolExecutor | None = None
         self._future = None
         self._t_request = 0.0
+        self.last_wait = 0.0  # [s] the wait of the last poll
         self.reset_stats()
 
     def reset_stats(self) -> None:
@@ -246,6 +247,7 @@ class LatencyWorker:
         """The job's result if it is usable at simulated time ``t`` [s] (else None); a job
         that raised is recorded (``error``) and yields None."""
         fut = self._future
+        self.last_wait = 0.0
         if fut is None or t < self._t_request + self.latency - 1e-9:
             return None
         if not fut.done():
@@ -253,7 +255,8 @@ class LatencyWorker:
                 return None  # never wait in real time: an overrun, used once it is done
             w0 = time.perf_counter()
             fut.result()  # the simulation waits (faster than real time); see the module docstring
-            self.stats["sim_wait"] += time.perf_counter() - w0
+            self.last_wait = time.perf_counter() - w0
+            self.stats["sim_wait"] += self.last_wait
         result, error, cpu, wall = fut.result()
         spent = wall if self.realtime else cpu
         if t < self._t_request + spent - 1e-9:
@@ -313,7 +316,9 @@ class AdaptiveTracker:
         (trackers switched to), ``replans``, ``replan_failures`` (with ``failures``: their
         statuses), plus the worker's ``jobs``, ``overruns``, ``sim_wait``.
     info : the inner tracker's info of the last call plus ``plan`` (number of trackers
-        adopted so far) and ``blend`` (weight of the bumpless term).
+        adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
+        simulation's wait for the worker in this step's ``adapt``, which the loop leaves
+        out of the control time).
     """
 
     needs_estimator = True
@@ -422,7 +427,8 @@ class AdaptiveTracker:
             else:
                 self._blend, weight = None, 0.0
         self._u_prev = u.copy()
-        self.info = {**dict(getattr(self._inner, "info", {}) or {}), "plan": self.stats["adopted"], "blend": weight}
+        self.info = {**dict(getattr(self._inner, "info", {}) or {}), "plan": self.stats["adopted"], "blend": weight,
+                     "sim_wait": self._worker.last_wait}
         return u
 
     # ------------------------------------------------------------------ internals

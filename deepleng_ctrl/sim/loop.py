@@ -166,6 +166,9 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         u_cmd = np.asarray(controller(t, x_est), dtype=float)
         ctrl_time = time.perf_counter() - tic
         info = dict(getattr(controller, "info", {}) or {})
+        # the simulation's wait for a background job (it runs faster than real time; zero
+        # on the vehicle, see docs/control.md "Charged latency") is not control time
+        ctrl_time -= float(info.get("sim_wait", 0.0) or 0.0)
         if u_cmd.shape != (3,) or not np.all(np.isfinite(u_cmd)):
             status, message = "diverged", f"controller returned {u_cmd!r} at t = {t:.3f} s"
             log.record_control(i, x_est, np.full(3, np.nan), u_app, ctrl_time, info)
