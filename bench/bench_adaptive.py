@@ -1,31 +1,31 @@
-"""Benchmark one adaptive control step (``mpc_adaptive``: estimate in, command out) in a loop
-paced in real time, with the receding-horizon re-planning running beside it, and the plain
-QP tracker's step in the same run.
+"""Benchmark one adaptive control step (``mpc_adaptive``: the navigation filter's estimate,
+``adapt``, the command) in a loop paced in real time, with the receding-horizon re-planning
+running beside it, and the plain QP tracker's step (same filter) in the same run.
 
 The loop runs at the controller's period in wall-clock time (the simulated time *is* real
-time here, as on the vehicle): before step ``k`` it sleeps until ``t_wall0 + k dt``, then
-times ``controller.adapt(estimate)`` + ``controller(t, x)`` (wall clock and thread CPU
-time), applies the command to the plant (``deepleng_ctrl.sim.Plant``, a steady 0.1 m/s
-cross current) and goes on.  The estimate is the oracle's (the true state, current and
-parameters: ``deepleng_ctrl.estimation.OracleObserver``); the navigation filter's own update
-cost is measured by its benchmark and adds to these figures.
+time here, as on the vehicle; the tracker's worker runs with ``realtime=True``): before step
+``k`` it sleeps until ``t_wall0 + k dt``, then times the observer's estimate (the simulator's
+own choice, ``deepleng_ctrl.sim.loop._observer``: under the ``europa`` scenario's
+``"navigation"`` sensors the error-state EKF fed by the sensor suite, for both controllers;
+under ``current_steady`` the oracle's estimate for ``mpc_adaptive_oracle``, i.e. the
+tracker's own step, and the exact state for the QP tracker) + ``adapt(estimate)`` +
+``controller(t, x)`` (wall clock and thread CPU time), applies the command to the truth plant
+of the scenario's seed (its constant current) and goes on.
 
 What it shows:
 
-* the step's median and p99 (target p99 <= 1 ms), overall and split into steps during
-  which a re-plan job was running in the worker thread and steps without one;
-* that re-planning never delays a control step: the time the step spent waiting for the
-  worker (``stats["sim_wait"]``: nonzero only when simulated time runs ahead of the job's
-  real compute time, which cannot happen in real time unless a job overruns its budget),
-  the jobs' compute times against the budget, and missed deadlines (a step that started
-  more than one period late);
-* baseline in the same run: the plain QP tracker (``QPTracker``) on the same reference and
-  plant, paced the same way.
+* the step's median and p99 (target p99 <= 1 ms for estimator + tracker), overall and split
+  into steps during which a re-plan job was running in the worker thread and steps without;
+* that re-planning never delays a control step: in real time the worker is never waited
+  for (``sim_wait`` stays 0; a job not done at ``t_request + L`` is an overrun), the jobs'
+  compute times against the budget, and steps that started more than a period late;
+* baseline in the same run: the plain QP tracker (``QPTracker``) with the same filter.
 
 Usage (from the repository root)::
 
     python -m bench.bench_adaptive [--out bench/results/adaptive.json] [--repeats 2]
-                                   [--maneuver pole_balancing]
+                                   [--maneuver pole_balancing] [--scenarios current_steady,europa]
+                                   [--seed 1000]
 """
 
 from __future__ import annotations
@@ -41,22 +41,32 @@ from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.adaptive import AdaptiveQPTracker
 from deepleng_ctrl.control.qp_tracker import QPTracker
 from deepleng_ctrl.control.tvlqr import TVLQR
-from deepleng_ctrl.estimation import OracleObserver
-from deepleng_ctrl.sim import Plant
+from deepleng_ctrl.sim import CurrentProcess, Plant, StateSensor, get_scenario, run_streams
 from deepleng_ctrl.studies.compare import _vehicle_for, plan_references
 
-CURRENT = np.array([0.0, 0.1, 0.0])  # m/s, world: a steady cross current
 
+def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25) -> dict:
+    """One real-time paced closed loop (see the module docstring); per-step records.  The
+    observer is the simulator's for this controller and scenario (the navigation filter
+    under ``"navigation"`` sensors, for either controller)."""
+    from deepleng_ctrl.sim.loop import _observer  # the loop's own observer choice
 
-def paced_run(vehicle, controller, ref, *, n_sub: int = 25) -> dict:
-    """One real-time paced closed loop (see the module docstring); per-step records."""
     dt = controller.dt
     n = int(round(ref.duration / dt))
-    plant = Plant(vehicle, ref.state(ref.t0), dt / n_sub)
-    oracle = OracleObserver({})
+    real = scenario.realize(seed)
+    truth = scenario.plant(vehicle, real)
+    rngs = run_streams(seed)
+    current = CurrentProcess(real["current"], 0.0, 30.0, dt, rngs["current_ou"])  # the constant part
+    plant = Plant(truth, truth.integrate(ref.state(ref.t0), np.asarray(real["initial_offset"])), dt / n_sub)
+    sensor = StateSensor(truth, scenario.noise_std, rngs["noise"])
+    observer = _observer(vehicle, scenario, controller, real, rngs, sensor, plant.state(), ref.t0, dt / n_sub,
+                         current)
     controller.reset()
     adaptive = hasattr(controller, "adapt")
-    wall, cpu, busy, late = np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n)
+    wall, cpu, est_wall = np.zeros(n), np.zeros(n), np.zeros(n)
+    busy, late = np.zeros(n, dtype=bool), np.zeros(n)
+    u_app = np.zeros(3)
+    c = current.value()
     t_wall0 = time.perf_counter()
     for k in range(n):
         t = ref.t0 + k * dt
@@ -66,16 +76,19 @@ def paced_run(vehicle, controller, ref, *, n_sub: int = 25) -> dict:
         late[k] = max(0.0, -pause)
         x = plant.state()
         w0, c0 = time.perf_counter(), time.thread_time()
+        est = observer.estimate(t, x, u_app)
+        est_wall[k] = time.perf_counter() - w0
         if adaptive:
             busy[k] = controller._worker.busy
-            controller.adapt(oracle.estimate(t, x, CURRENT))
-        u = controller(t, x)
+            controller.adapt(est)
+        u = controller(t, est.x)
         cpu[k], wall[k] = time.thread_time() - c0, time.perf_counter() - w0
         if adaptive:
             busy[k] |= controller._worker.busy  # a job in flight at the start or the end of the step
-        plant.advance(plant.saturate(np.asarray(u, dtype=float)), CURRENT, n_sub)
+        u_app = plant.saturate(np.asarray(u, dtype=float))
+        observer.advance(plant, u_app, c, n_sub)
     final = float(np.linalg.norm(plant.state()[:3] - ref.state(ref.t0 + n * dt)[:3]))
-    return {"wall": wall, "cpu": cpu, "busy": busy, "late": late, "final_error": final,
+    return {"wall": wall, "cpu": cpu, "est_wall": est_wall, "busy": busy, "late": late, "final_error": final,
             "stats": dict(getattr(controller, "stats", {}))}
 
 
@@ -84,14 +97,14 @@ def _pct(a, q):
 
 
 def summarize(runs: list) -> dict:
-    wall = np.concatenate([r["wall"] for r in runs])
-    cpu = np.concatenate([r["cpu"] for r in runs])
-    busy = np.concatenate([r["busy"] for r in runs])
-    late = np.concatenate([r["late"] for r in runs])
-    dt_missed = int(np.sum(late > 0.05))
+    """Medians and p99 [ms] over every step of the runs, split by whether a job was running."""
+    cat = {k: np.concatenate([r[k] for r in runs]) for k in ("wall", "cpu", "est_wall", "busy", "late")}
+    wall, cpu, busy = cat["wall"], cat["cpu"], cat["busy"]
     out = {"steps": int(wall.size), "wall_median_ms": _pct(wall, 50), "wall_p99_ms": _pct(wall, 99),
            "wall_max_ms": float(wall.max()) * 1e3, "cpu_median_ms": _pct(cpu, 50), "cpu_p99_ms": _pct(cpu, 99),
-           "steps_started_late_by_a_period": dt_missed, "final_errors_m": [r["final_error"] for r in runs]}
+           "estimator_wall_median_ms": _pct(cat["est_wall"], 50), "estimator_wall_p99_ms": _pct(cat["est_wall"], 99),
+           "steps_started_late_by_a_period": int(np.sum(cat["late"] > 0.05)),
+           "final_errors_m": [r["final_error"] for r in runs]}
     if busy.any():
         out.update(steps_with_job_running=int(busy.sum()), wall_p99_ms_job_running=_pct(wall[busy], 99),
                    wall_p99_ms_no_job=_pct(wall[~busy], 99), cpu_p99_ms_job_running=_pct(cpu[busy], 99),
@@ -105,12 +118,30 @@ def summarize(runs: list) -> dict:
     return out
 
 
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _row(name: str, r: dict) -> list:
+    job = "jobs" in r
+    return [name, r["steps"], f"{r['wall_median_ms']:.3f}/{r['wall_p99_ms']:.3f}",
+            f"{r['estimator_wall_median_ms']:.3f}/{r['estimator_wall_p99_ms']:.3f}",
+            f"{r['cpu_median_ms']:.3f}/{r['cpu_p99_ms']:.3f}",
+            f"{_fmt(r['wall_p99_ms_job_running'])}/{_fmt(r['wall_p99_ms_no_job'])}" if job else "-",
+            r["steps_started_late_by_a_period"], r.get("jobs", "-"), r.get("overruns", "-"),
+            f"{r['sim_wait_s']:.3f}" if job else "-"]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="bench/results/adaptive.json")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--maneuver", default="pole_balancing")
     parser.add_argument("--horizon", type=int, default=20)
+    parser.add_argument("--scenarios", default="current_steady,europa",
+                        help="comma-separated; under a scenario with 'state' sensors the adaptive tracker is fed the "
+                             "oracle's estimate (the tracker's own step), under 'navigation' the filter's")
+    parser.add_argument("--seed", type=int, default=1000)
     args = parser.parse_args(argv)
     base = load_vehicle()
     refs, _, failed = plan_references(base, [args.maneuver])
@@ -120,25 +151,26 @@ def main(argv=None) -> int:
     vehicle = _vehicle_for(base, ref)
     tv = TVLQR(vehicle, ref, 0.05)
     plain = QPTracker(vehicle, ref, dt=0.05, horizon=args.horizon, tvlqr=tv)
-    adaptive = AdaptiveQPTracker(vehicle, ref, 0.05, args.horizon, tracker=plain, realtime=True)
     load0 = os.getloadavg()
-    results = {"mpc_adaptive": [], "mpc": []}
-    for _ in range(args.repeats):
-        results["mpc_adaptive"].append(paced_run(vehicle, adaptive, ref))
-        results["mpc"].append(paced_run(vehicle, plain, ref))
-    rows = {name: summarize(runs) for name, runs in results.items()}
+    rows = {}
+    for name in args.scenarios.split(","):
+        scenario = get_scenario(name.strip())
+        oracle = scenario.sensors != "navigation"
+        adaptive = AdaptiveQPTracker(vehicle, ref, 0.05, args.horizon, tracker=plain, realtime=True, oracle=oracle)
+        results = {adaptive.name: [], "mpc": []}
+        for _ in range(args.repeats):
+            results[adaptive.name].append(paced_run(vehicle, adaptive, ref, scenario, args.seed))
+            results["mpc"].append(paced_run(vehicle, plain, ref, scenario, args.seed))
+        rows.update({f"{n} {scenario.name}": summarize(runs) for n, runs in results.items()})
     doc = {"benchmark": "adaptive", "maneuver": args.maneuver, "duration_s": ref.duration,
            "repeats": args.repeats, "horizon": args.horizon, "latency_budget_s": adaptive.latency,
-           "replan_period_s": adaptive.replan_period, "current": CURRENT.tolist(), "results": rows,
-           "load_average": {"before": load0, "after": os.getloadavg()}, "machine": machine_info()}
+           "replan_period_s": adaptive.replan_period, "scenarios": args.scenarios, "seed": args.seed,
+           "results": rows, "load_average": {"before": load0, "after": os.getloadavg()}, "machine": machine_info()}
     write_results(args.out, doc)
-    headers = ["controller", "steps", "wall med/p99 [ms]", "cpu med/p99 [ms]", "p99 job running/none [ms]",
-               "late", "jobs", "overruns", "sim wait [s]"]
-    print_table([[n, r["steps"], f"{r['wall_median_ms']:.3f}/{r['wall_p99_ms']:.3f}",
-                  f"{r['cpu_median_ms']:.3f}/{r['cpu_p99_ms']:.3f}",
-                  (f"{r['wall_p99_ms_job_running']:.3f}/{r['wall_p99_ms_no_job']:.3f}" if "jobs" in r else "-"),
-                  r["steps_started_late_by_a_period"], r.get("jobs", "-"), r.get("overruns", "-"),
-                  (f"{r['sim_wait_s']:.3f}" if "jobs" in r else "-")] for n, r in rows.items()], headers)
+    headers = ["controller", "steps", "step wall med/p99 [ms]", "estimator med/p99 [ms]", "cpu med/p99 [ms]",
+               "p99 job running/none [ms]", "late", "jobs", "overruns", "sim wait [s]"]
+    print_table([_row(n, r) for n, r in rows.items()], headers)
+    print(f"load average before/after: {load0} / {os.getloadavg()}")
     print(f"wrote {args.out}")
     return 0
 
