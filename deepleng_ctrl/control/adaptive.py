@@ -303,7 +303,8 @@ class AdaptiveTracker:
         than this from the one the running tracker was built for triggers a job.
     final_position_weight : soft final-position weight of a re-plan [1/m^2].
     replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
-        may use (the rest is left to the feedback).  Not the reference's planning margins:
+        may use (the rest is left to the feedback); at least the reference's own margins
+        (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
         the re-plan knows the current, which can need more thrust than the reference's
         margin allowed (a 0.1 m/s head current on the quarter helix: 59 N of 52.5).
     realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
@@ -599,9 +600,14 @@ class AdaptiveTracker:
                           input=w.get("input", defaults.input), input_rate=w.get("input_rate", defaults.input_rate),
                           thruster_rate=w.get("thruster_rate", defaults.thruster_rate),
                           thruster_angle=w.get("thruster_angle", defaults.thruster_angle))
-        full, m = self.vehicle.limits, self.replan_margin  # the plant's limits, with a margin
-        limits = ManeuverLimits(thrust=np.asarray(full.thrust) * m, angle_lower=full.angle_lower * m,
-                                angle_upper=full.angle_upper * m, rate=full.rate * m)
+        # the plant's limits with a margin, but never less than the reference itself used (a
+        # reference planned to the full limits cannot be re-planned within 0.9 of them: pole
+        # balancing, combined, seed 1000: the plans ended 0.5 m short)
+        full, m = self.vehicle.limits, self.replan_margin
+        m_angle = max(m, float(ref.metadata.get("plan_margin") or 0.0))
+        m_thrust = max(m, float(ref.metadata.get("thrust_margin") or 0.0))
+        limits = ManeuverLimits(thrust=np.asarray(full.thrust) * m_thrust, angle_lower=full.angle_lower * m_angle,
+                                angle_upper=full.angle_upper * m_angle, rate=full.rate * m_angle)
         x0 = np.array(x_a, dtype=float)
         x0[3:7] /= np.linalg.norm(x0[3:7])
         h = (ref.tf - t_a) / (self.knots - 1)
