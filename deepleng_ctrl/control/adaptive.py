@@ -1,73 +1,31 @@
-"""Adaptive trackers: TVLQR and the QP tracker on the *estimated* plant, with receding-horizon
-re-planning in a worker beside the control loop.
+"""Adaptive trackers ``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive``
+(:class:`AdaptiveQPTracker`): TVLQR and the QP tracker on the *estimated* plant, with
+receding-horizon re-planning in a worker thread beside the control loop.
 
-``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive`` (:class:`AdaptiveQPTracker`)
-compose the non-adaptive trackers (:class:`~deepleng_ctrl.control.tvlqr.TVLQR`,
-:class:`~deepleng_ctrl.control.qp_tracker.QPTracker`); they add three things.
+Each control period the caller hands ``adapt(estimate)`` an
+:class:`~deepleng_ctrl.estimation.Estimate` (state, world current ``c``, ``Vehicle.modified``
+parameters ``theta``; a non-finite one is rejected and counted), then asks ``u = ctrl(t, x)``.
+When the estimate has moved, or every ``replan_period`` while ``min_remaining`` of the maneuver
+is left, a job goes to the worker (:class:`LatencyWorker`): predict the state at ``t_request +
+latency``, re-plan the rest of the maneuver from there to the reference's final position at
+its end time with the estimated model and current (warm-started from the reference being
+tracked, first input = the predicted command), and synthesize the non-adaptive tracker of the
+new plan on the estimated model (linearized at the estimated current).  Without a re-plan the
+tracker of the rest of the reference is re-synthesized with a feedforward made consistent with
+the estimated plant (:func:`consistent_feedforward`, per-knot least squares in generalized
+forces).  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
+compute time; ``R > L`` is counted as an overrun), so a run is reproducible for a given
+maneuver, controller, scenario and seed whatever the load.  The switch is bumpless (the
+command's jump is spread over ``blend_time``).  With the nominal model, zero current and no
+re-planning an adaptive tracker's commands are its non-adaptive counterpart's (tested).
 
-1. **Feedback on the estimate.**  Every control period the simulator (or the vehicle) first
-   calls ``adapt(estimate)`` with an :class:`~deepleng_ctrl.estimation.Estimate` (state,
-   world current ``c``, ``Vehicle.modified`` parameters ``theta``), then ``u = ctrl(t, x)``
-   with the estimated state.  An estimate with a non-finite or malformed part is rejected
-   and counted (``stats["rejected_estimates"]``), the last good one is kept; a call with a
-   non-finite state holds the last command (``stats["held_steps"]``).
-
-2. **The estimated plant in the model.**  When the estimate has moved (current by more than
-   ``current_tolerance`` [m/s], a parameter by more than ``param_tolerance`` relative) the
-   tracker of the rest of the maneuver is re-synthesized for the model ``vehicle.modified(
-   **theta)`` with current ``c``: the linearization (exact Jacobians, Fossen 2021 eq. 10.7,
-   at the estimated current) and the feedforward.  The feedforward is made consistent with
-   the estimated plant knot by knot (:func:`consistent_feedforward`): the planned
-   acceleration ``a_ref,k`` (what the reference needs) and the estimated plant's
-   ``a(x_k, u; theta, c)`` are compared in generalized forces, ``r_k(u) = M_theta(q_k)
-   (a(x_k, u; theta, c) - a_ref,k)``; ``a`` is affine in ``u`` (the thrust direction depends
-   on the state only), so one Gauss-Newton step ``u_k <- u_k - (M J_k)^+ r_k(u_k)`` with
-   ``J_k = da/du`` (the input block of the exact linearization) is the exact least-squares
-   solution.  What no input can supply at the reference state (for example the cross-flow
-   drag of a current on a hull that does not crab into it) remains a residual; re-planning
-   (3) removes it by changing the reference itself.
-
-3. **Receding-horizon re-planning** (``replan=True``).  Every ``replan_period`` [s] (and
-   whenever the estimate has moved, see 2) while at least ``min_remaining`` [s] of the
-   maneuver remain, a job is handed to a worker thread (:class:`LatencyWorker`): predict the
-   state at ``t_a = t_request + latency`` (rounded up to the control grid) by rolling the
-   current tracker's TVLQR law out on the estimated model; plan the rest of the maneuver
-   from that state to the reference's final position at the reference's end time (fixed
-   step, ``knots`` knots, trapezoidal; the goal's final attitude kept if it has one, the
-   final position a soft cost ``final_position_weight |p_N - p_ref(t_f)|^2``, the other goal
-   parts and the monotonic constraint dropped and the maneuver's box widened to hold the
-   start, so that a plan from a perturbed state stays feasible; ``replan_margin`` of the
-   plant's limits) with the
-   estimated model and current, warm-started from the reference being tracked, its first
-   input fixed to the predicted command; then synthesize the tracker of that plan.  A
-   planning failure is recorded with IPOPT's status and the tracker is re-synthesized on the
-   old reference instead.
-
-Charged latency (reproducible whatever the load).  A job's result becomes usable at the
-first control step ``t >= t_request + max(L, R)``: ``L = latency`` is a fixed budget (a
-parameter: the measured worst case with margin), ``R`` the job's real compute time (the
-worker thread's CPU time, which load on other cores does not inflate the way it does wall
-time).  While ``R <= L`` the run is therefore a function of (maneuver, controller,
-scenario, seed) only; a job with ``R > L`` is counted (``stats["overruns"]``) and used only
-from ``t_request + R`` on.  Because the simulator runs faster than real time, the step at
-``t_request + L`` waits (in ``adapt``, never inside ``ctrl(t, x)``) until the job is done,
-so that ``R`` is known; on the vehicle, where simulated time is real time, that wait is
-zero by construction: a control step never waits for the worker (``bench/bench_adaptive.py``
-measures it).  Every job is recorded in ``stats["jobs"]`` (request and usable times,
-compute time, planner status).
-
-Hand-over without a jump (bumpless transfer).  The new plan's first input is the predicted
-command, and at the switch the difference ``du = u_prev - u_new(t_switch)`` between the
-last command and the new tracker's first one is added to the new tracker's output with a
-weight falling linearly from 1 to 0 over ``blend_time`` [s].
-
-With the nominal model, zero current and no re-planning, an adaptive tracker's commands are
-its non-adaptive counterpart's (tested).  Notes and measurements: ``docs/control.md``.
+Derivations, the latency rule and measurements: ``docs/control.md`` ("Adaptive trackers").
 """
 
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -79,9 +37,11 @@ from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
 __all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
-           "consistent_feedforward", "remaining"]
+           "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
+_SWITCH_DEFAULT = sys.getswitchinterval()
+_SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -110,6 +70,48 @@ def check_estimate(estimate, nx: int = 17) -> str:
         if key.endswith("_scale") and np.any(arr <= 0.0):
             return f"parameter {key} = {val} must be > 0"
     return ""
+
+
+# grids of the parameters the worker's models are built for: an estimate that wanders
+# within a cell reuses the cell's model and re-planning NLP (about 0.6-1 s to build)
+_LOG_GRID = math.log(1.02)  # added-mass and damping scales: 2 % steps
+_ABS_GRID = {"buoyancy_scale": 2e-4, "com_shift": 5e-4, "fluid_density": 0.5}
+
+
+def quantize_params(params: dict) -> dict:
+    """``params`` (``Vehicle.modified`` keywords) on the worker's grids: scales in 2 % steps
+    (log), buoyancy scale 2e-4 (0.02 % of the displaced volume, 0.2 N), CG shift 0.5 mm,
+    density 0.5 kg/m^3; other keywords unchanged."""
+    out = {}
+    for key, val in params.items():
+        arr = np.asarray(val, dtype=float)
+        if key in _ABS_GRID:
+            q = np.round(arr / _ABS_GRID[key]) * _ABS_GRID[key]
+        elif key.endswith("_scale"):
+            q = np.exp(np.round(np.log(arr) / _LOG_GRID) * _LOG_GRID)
+        else:
+            q = arr
+        out[key] = float(q) if q.ndim == 0 else tuple(float(v) for v in q)
+    return out
+
+
+def _params_close(a: dict, b: dict) -> bool:
+    """Whether two parameter sets are within the planning tolerance (see ``_near_planner``)."""
+    for key in set(a) | set(b):
+        default = 1.0 if key.endswith("_scale") else 0.0
+        va = np.asarray(a.get(key, default), dtype=float)
+        vb = np.asarray(b.get(key, default), dtype=float)
+        if key == "buoyancy_scale":
+            tol = 2e-3
+        elif key == "com_shift":
+            tol = 2e-3
+        elif key.endswith("_scale"):
+            tol = 0.1 * float(np.max(np.abs(va)))
+        else:
+            tol = 1e-3 * max(1.0, float(np.max(np.abs(va))))
+        if np.max(np.abs(va - vb)) > tol:
+            return False
+    return True
 
 
 def remaining(traj: Trajectory, t: float) -> Trajectory:
@@ -182,6 +184,17 @@ class LatencyWorker:
     Parameters
     ----------
     latency : the charged budget ``L`` [s] (>= 0).
+    realtime : simulated time is wall-clock time (on the vehicle, ``bench_adaptive``):
+        ``poll`` never waits; a job not finished at ``t_request + L`` is an overrun and is
+        used once it has finished.  False (simulation, faster than real time): ``poll``
+        waits for a job at ``t_request + L`` so that its compute time is known and the run
+        reproducible.
+
+    While a job runs, the interpreter's thread switch interval is 0.5 ms instead of 5 ms, so
+    that the control thread gets the GIL back sooner when the job is in Python code (IPOPT
+    itself runs without the GIL).  A lower OS priority for the worker was tried and made it
+    worse on a loaded single core: a preempted low-priority thread holding the GIL blocks
+    the control thread (priority inversion).
 
     Attributes
     ----------
@@ -191,7 +204,8 @@ class LatencyWorker:
         jobs, see the module docstring).
     """
 
-    def __init__(self, latency: float):
+    def __init__(self, latency: float, realtime: bool = False):
+        self.realtime = bool(realtime)
         latency = float(latency)
         if not math.isfinite(latency) or latency < 0.0:
             raise ValueError(f"latency must be >= 0 s, got {latency}")
@@ -199,6 +213,7 @@ class LatencyWorker:
         self._pool: ThreadPoolExecutor | None = None
         self._future = None
         self._t_request = 0.0
+        self.last_wait = 0.0  # [s] the wait of the last poll
         self.reset_stats()
 
     def reset_stats(self) -> None:
@@ -221,25 +236,33 @@ class LatencyWorker:
                 return fn(), None, time.thread_time() - c0, time.perf_counter() - w0
             except Exception as exc:  # reported in the job record, never swallowed silently
                 return None, f"{type(exc).__name__}: {exc}", time.thread_time() - c0, time.perf_counter() - w0
+            finally:
+                sys.setswitchinterval(_SWITCH_DEFAULT)
 
         self._t_request = float(t_request)
+        sys.setswitchinterval(_SWITCH_BUSY)
         self._future = self._pool.submit(timed)
 
     def poll(self, t: float):
         """The job's result if it is usable at simulated time ``t`` [s] (else None); a job
         that raised is recorded (``error``) and yields None."""
         fut = self._future
+        self.last_wait = 0.0
         if fut is None or t < self._t_request + self.latency - 1e-9:
             return None
         if not fut.done():
+            if self.realtime:
+                return None  # never wait in real time: an overrun, used once it is done
             w0 = time.perf_counter()
             fut.result()  # the simulation waits (faster than real time); see the module docstring
-            self.stats["sim_wait"] += time.perf_counter() - w0
+            self.last_wait = time.perf_counter() - w0
+            self.stats["sim_wait"] += self.last_wait
         result, error, cpu, wall = fut.result()
-        if t < self._t_request + cpu - 1e-9:
+        spent = wall if self.realtime else cpu
+        if t < self._t_request + spent - 1e-9:
             return None  # an overrun: usable only once its compute time has passed
         self._future = None
-        overrun = cpu > self.latency
+        overrun = spent > self.latency
         self.stats["overruns"] += int(overrun)
         self.stats["jobs"].append({"t_request": self._t_request, "t_usable": float(t), "compute_time": cpu,
                                    "wall_time": wall, "overrun": overrun, "error": error})
@@ -280,9 +303,11 @@ class AdaptiveTracker:
         than this from the one the running tracker was built for triggers a job.
     final_position_weight : soft final-position weight of a re-plan [1/m^2].
     replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
-        may use (the rest is left to the feedback).  Not the reference's planning margins:
+        may use (the rest is left to the feedback); at least the reference's own margins
+        (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
         the re-plan knows the current, which can need more thrust than the reference's
         margin allowed (a 0.1 m/s head current on the quarter helix: 59 N of 52.5).
+    realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
         hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
 
@@ -292,7 +317,9 @@ class AdaptiveTracker:
         (trackers switched to), ``replans``, ``replan_failures`` (with ``failures``: their
         statuses), plus the worker's ``jobs``, ``overruns``, ``sim_wait``.
     info : the inner tracker's info of the last call plus ``plan`` (number of trackers
-        adopted so far) and ``blend`` (weight of the bumpless term).
+        adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
+        simulation's wait for the worker in this step's ``adapt``, which the loop leaves
+        out of the control time).
     """
 
     needs_estimator = True
@@ -301,7 +328,8 @@ class AdaptiveTracker:
     def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
                  latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
-                 final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False):
+                 final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
+                 realtime: bool = False):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight)):
@@ -322,13 +350,14 @@ class AdaptiveTracker:
             self.name = f"{self.name}_oracle"
         self._ref_current = vehicle.check_current(traj.metadata.get("current"))
         self._base = tracker if tracker is not None else self._synthesize(vehicle, traj, None)
-        self._worker = LatencyWorker(latency)
+        self._worker = LatencyWorker(latency, realtime)
         self._models: OrderedDict = OrderedDict()  # params key -> Vehicle
-        self._planners: OrderedDict = OrderedDict()  # (params key, goal orientation) -> Planner
+        self._planners: list = []  # (params, Planner), most recent last
         self._lock = threading.Lock()  # guards the two caches (main thread and worker)
+        goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
+        self._goal_orientation = goal_spec.get("quaternion") is not None
         if self.replan:  # the nominal model's planner is built now, not charged to a run
-            goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
-            self._planner(*self._model({}), goal_spec.get("quaternion") is not None)
+            self._planner(self._model({})[0], {})
         self.reset()
 
     # ------------------------------------------------------------------ subclass hooks
@@ -399,7 +428,8 @@ class AdaptiveTracker:
             else:
                 self._blend, weight = None, 0.0
         self._u_prev = u.copy()
-        self.info = {**dict(getattr(self._inner, "info", {}) or {}), "plan": self.stats["adopted"], "blend": weight}
+        self.info = {**dict(getattr(self._inner, "info", {}) or {}), "plan": self.stats["adopted"], "blend": weight,
+                     "sim_wait": self._worker.last_wait}
         return u
 
     # ------------------------------------------------------------------ internals
@@ -450,6 +480,8 @@ class AdaptiveTracker:
         if result.get("failure"):
             self.stats["replan_failures"] += 1
             self.stats["failures"].append(result["failure"])
+        if result.get("prepared"):
+            self._last_request = -math.inf  # the NLP is ready: re-plan at the next step
 
     def _model(self, params: dict):
         key = tuple(sorted((k, tuple(np.atleast_1d(np.asarray(v, dtype=float)).round(9))) for k, v in params.items()))
@@ -465,15 +497,22 @@ class AdaptiveTracker:
             return model, key
 
     def _job(self, snap: dict) -> dict:
-        """The worker's job (module docstring, items 2-3); runs in the worker thread."""
-        model, key = self._model(snap["params"])
+        """The worker's job (module docstring); runs in the worker thread.  A job whose model
+        has no re-planning NLP yet builds it and only re-synthesizes (the re-plan follows at
+        once in the next job): each stays within the latency budget."""
+        params = quantize_params(snap["params"])
+        model, key = self._model(params)
         current = snap["current"] if np.any(snap["current"]) else None
         t_a, ref = snap["t_a"], self.reference
-        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None}
+        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None,
+               "prepared": False}
         new_ref = None
-        if self.replan and ref.tf - t_a >= self.min_remaining:
+        if self.replan and ref.tf - t_a >= self.min_remaining and self._near_planner(params) is None:
+            self._planner(model, params)
+            out["prepared"] = True
+        elif self.replan and ref.tf - t_a >= self.min_remaining:
             try:
-                new_ref = self._replan(model, key, current, snap)
+                new_ref = self._replan(model, params, current, snap)
                 out["replanned"] = True
             except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
                 out["failure"] = {"t_request": snap["t"], "status": getattr(exc, "status", type(exc).__name__),
@@ -488,28 +527,37 @@ class AdaptiveTracker:
         out["tracker"] = self._synthesize(model, new_ref, current)
         return out
 
-    def _planner(self, model, key, goal_orientation: bool):
-        """The re-planning NLP for ``model`` (built once per model and goal structure)."""
+    def _near_planner(self, params: dict):
+        """A cached re-planning NLP built for parameters within the planning tolerance of
+        ``params`` (10 % on the scales, 0.2 % of the volume on the buoyancy, 2 mm on the CG),
+        or None.  The tracker always gets the estimate's own (2 %-grid) model; the plan is
+        made with the nearest NLP's, so a filter's wandering estimate does not rebuild the
+        NLP (0.6-1 s) at every step."""
+        with self._lock:
+            for built, planner in reversed(self._planners):
+                if _params_close(built, params):
+                    return planner
+        return None
+
+    def _planner(self, model, params: dict):
+        """The re-planning NLP for ``params`` (the nearest cached one, else built for ``model``)."""
         from ..planning.planner import Planner
 
-        pkey = (key, bool(goal_orientation))
-        with self._lock:
-            planner = self._planners.get(pkey)
+        planner = self._near_planner(params)
         if planner is None:
-            planner = Planner(model, self.knots, "trapezoidal", goal_orientation=pkey[1])
+            planner = Planner(model, self.knots, "trapezoidal", goal_orientation=self._goal_orientation)
             with self._lock:
-                self._planners[pkey] = planner
-                while len(self._planners) > 4:
-                    self._planners.popitem(last=False)
+                self._planners.append((dict(params), planner))
+                del self._planners[:-4]
         return planner
 
-    def _replan(self, model, key, current, snap) -> Trajectory:
+    def _replan(self, model, params, current, snap) -> Trajectory:
         """Plan from the predicted state at ``t_a`` to the reference's end (module docstring)."""
 
         t_a, ref = snap["t_a"], self.reference
         x_a, u_a = self._predict(model, current, snap)
         man = self._replan_maneuver(x_a, t_a, current)
-        planner = self._planner(model, key, man.goal.quaternion is not None)
+        planner = self._planner(model, params)
         tracked = snap["tracked"]
         warm = remaining(tracked, t_a) if t_a < tracked.tf else None
         if warm is not None:
@@ -552,9 +600,14 @@ class AdaptiveTracker:
                           input=w.get("input", defaults.input), input_rate=w.get("input_rate", defaults.input_rate),
                           thruster_rate=w.get("thruster_rate", defaults.thruster_rate),
                           thruster_angle=w.get("thruster_angle", defaults.thruster_angle))
-        full, m = self.vehicle.limits, self.replan_margin  # the plant's limits, with a margin
-        limits = ManeuverLimits(thrust=np.asarray(full.thrust) * m, angle_lower=full.angle_lower * m,
-                                angle_upper=full.angle_upper * m, rate=full.rate * m)
+        # the plant's limits with a margin, but never less than the reference itself used (a
+        # reference planned to the full limits cannot be re-planned within 0.9 of them: pole
+        # balancing, combined, seed 1000: the plans ended 0.5 m short)
+        full, m = self.vehicle.limits, self.replan_margin
+        m_angle = max(m, float(ref.metadata.get("plan_margin") or 0.0))
+        m_thrust = max(m, float(ref.metadata.get("thrust_margin") or 0.0))
+        limits = ManeuverLimits(thrust=np.asarray(full.thrust) * m_thrust, angle_lower=full.angle_lower * m_angle,
+                                angle_upper=full.angle_upper * m_angle, rate=full.rate * m_angle)
         x0 = np.array(x_a, dtype=float)
         x0[3:7] /= np.linalg.norm(x0[3:7])
         h = (ref.tf - t_a) / (self.knots - 1)

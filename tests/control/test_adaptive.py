@@ -32,7 +32,8 @@ def cruise(vehicle):
 
 @pytest.fixture(scope="module")
 def current_runs(vehicle, cruise):
-    """TVLQR and tvlqr_adaptive (oracle estimates, re-planning) on a steady cross current."""
+    """TVLQR and tvlqr_adaptive (the navigation filter fed by full-state readings, re-planning)
+    on a steady cross current."""
     tv = TVLQR(vehicle, cruise, 0.05)
     adaptive = AdaptiveTVLQR(vehicle, cruise, 0.05, tracker=tv)
     plain = simulate(vehicle, tv, cruise, CURRENT, seed=SEED)
@@ -184,3 +185,14 @@ def test_latency_worker_charges_the_budget_and_counts_overruns():
     with pytest.raises(ValueError):
         LatencyWorker(math.nan)
     w.close()
+
+
+def test_quantized_parameters_share_a_model():
+    from deepleng_ctrl.control.adaptive import quantize_params
+
+    a = quantize_params({"damping_scale": 1.2034, "added_mass_scale": 0.7, "buoyancy_scale": 1.00305})
+    b = quantize_params({"damping_scale": 1.2041, "added_mass_scale": 0.7001, "buoyancy_scale": 1.00308})
+    assert a == b  # within one cell
+    assert abs(a["damping_scale"] / 1.2034 - 1.0) <= 0.01 + 1e-12  # half a 2 % step at most
+    assert abs(a["buoyancy_scale"] - 1.00305) <= 1e-4 + 1e-12
+    assert quantize_params({"damping_scale": 1.0}) == {"damping_scale": 1.0}
