@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maneuvers", default=",".join(DEFAULT_MANEUVERS),
                    help="comma-separated maneuver names or TOML files (default: %(default)s)")
     p.add_argument("--controllers", default=",".join(DEFAULT_CONTROLLERS),
-                   help="comma-separated from open_loop,tvlqr,mpc,tvlqr_i (default: %(default)s)")
+                   help=f"comma-separated from {','.join(CONTROLLER_NAMES)} (default: %(default)s)")
     p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
                    help=f"comma-separated from {','.join(SCENARIOS)} (default: %(default)s)")
     p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default 3)")

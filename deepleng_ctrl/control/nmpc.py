@@ -46,7 +46,7 @@ Safeguards.  proxsuite's status is checked every step (``check_duality_gap`` on 
 infeasibility heuristic off, as measured for the QP tracker: :mod:`.qp_tracker`); iteration
 caps ``max_iter``/``max_iter_in``.  A QP that is not solved, a non-finite linearization or an
 exception falls back along ``fallback``: the QP tracker (itself falling back to TVLQR), then
-TVLQR, then the reference input, recorded in ``info["fallback"]`` (False or the name used)
+TVLQR, then the reference input, recorded in ``info["fallback"]`` (bool), ``info["fallback_to"]`` (the name used)
 and ``info["status"]``; the next call starts cold.
 
 ``solver="ipopt"`` solves the same NLP (exact constraints and costs, no linearization) to
@@ -116,7 +116,8 @@ class NMPC:
     Attributes
     ----------
     info : dict of the last call: ``status`` (proxsuite status name or ``"ipopt:<status>"``),
-        ``fallback`` (False or ``"qp_tracker"``/``"tvlqr"``/``"feedforward"``), ``iterations``
+        ``fallback`` (bool), ``fallback_to`` (``""`` or the controller whose input was used:
+        ``"qp_tracker"``, ``"tvlqr"``, ``"feedforward"``), ``iterations``
         (QP inner iterations), ``feedback_time``, ``preparation_time`` (of this call, for
         the next step), ``step_time`` [s], ``cold`` (bool), ``slack`` (4,), ``u_nmpc`` (3,)
         or None, ``error`` (message of a caught failure or "").
@@ -129,7 +130,8 @@ class NMPC:
                  Q=None, R=None, *, tvlqr=None, current=None, params=None, fallback: str = "qp_tracker",
                  qp_tracker=None, solver: str = "rti", max_iter: int = 100, max_iter_in: int = 50,
                  eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
-                 soft_steps="thinned", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None):
+                 soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
+                 whiten: bool = True):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -148,7 +150,7 @@ class NMPC:
                 raise ValueError(f"{nm} must be a positive number, got {val!r}")
         self.vehicle, self.traj, self.dt = vehicle, traj, dt
         self.horizon, self.m = int(horizon), int(interval_steps)
-        self.solver, self.fallback_kind = solver, fallback
+        self.solver, self.fallback_kind, self.whiten = solver, fallback, bool(whiten)
         self.cold_iterations = int(cold_iterations)
         if tvlqr is None:
             from .tvlqr import TVLQR
@@ -320,16 +322,26 @@ class NMPC:
         Hm, g0, G, phi, gamma, c = self._condensed(lin, nodes, h, ur, lin["ub"])
         d = self._d_all
         H = np.zeros((n, n))
-        H[:n_u, :n_u] = d[:, None] * Hm * d[None, :]
+        # whitened input step: D Hm D = L L' (Cholesky), z = T w with T = L'^-1, so the input
+        # block of the Hessian is the identity (the condensed Hessian's condition number was
+        # 1e6-1e12 on the recovery runs and proxsuite then hit its iteration caps)
+        hz = d[:, None] * Hm * d[None, :]
+        if self.whiten:
+            T = np.linalg.inv(np.linalg.cholesky(hz)).T  # upper triangular
+            H[:n_u, :n_u] = np.eye(n_u)
+        else:
+            T = np.eye(n_u)
+            H[:n_u, :n_u] = hz
+        dT = d[:, None] * T  # dU = D T w
         H[n_u:, n_u:] = self._w2 * np.eye(_NS)
         g = np.empty(n)
-        g[:n_u] = d * g0
+        g[:n_u] = dT.T @ g0
         g[n_u:] = self._w1
         Gz = np.zeros((n, 16))
-        Gz[:n_u] = d[:, None] * G
+        Gz[:n_u] = dT.T @ G
         m = self.m_rows
         C = np.zeros((m, n))
-        C[:n_u, :n_u] = np.eye(n_u)
+        C[:n_u, :n_u] = T  # rows of z = dU / D = T w (the input bounds are in z)
         C[n_u:n, n_u:] = np.eye(_NS)
         l0 = np.full(m, -np.inf)
         u0 = np.full(m, np.inf)
@@ -341,7 +353,7 @@ class NMPC:
         sj = self.soft_steps - 1  # rows of the predictions dX_j, nodes 1..N
         ns = self.n_soft
         up, lo = slice(n, n + ns), slice(n + ns, m)
-        gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) * d[None, :]
+        gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) @ dT
         pc = phi[sj][:, _SOFT_TANGENT, :].reshape(ns, 16)
         base = (lin["xb"][1:][sj][:, _SOFT_STATE] + c[sj][:, _SOFT_TANGENT]).reshape(-1)
         smap = np.tile(np.eye(_NS), (sj.size, 1))
@@ -350,12 +362,15 @@ class NMPC:
         Wm[up], Wm[lo] = pc, pc
         u0[up] = np.tile(self._soft_hi, sj.size) - base
         l0[lo] = np.tile(self._soft_lo, sj.size) - base
+        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g)) and np.all(np.isfinite(Gz))
+                and np.all(np.isfinite(C)) and not np.any(np.isnan(l0)) and not np.any(np.isnan(u0))):
+            raise FloatingPointError("the condensed QP is not finite (the guess diverged)")
         norm = np.linalg.norm(C, axis=1)
         C /= norm[:, None]
         Wm /= norm[:, None]
         l0 /= norm
         u0 /= norm
-        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "phi": phi, "gamma": gamma,
+        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "phi": phi, "gamma": gamma, "dT": dT,
                 "c": c, "lin": lin, "nodes": nodes, "h": h}
 
     # ------------------------------------------------------------------ guesses
@@ -429,8 +444,9 @@ class NMPC:
 
     def _prepare(self, tick: int, xb, ub) -> dict:
         nodes, h, xr, ur = self._grid(tick)
-        lin = self._linearize(xb, ub, h, xr)
-        prep = self._qp_data(lin, nodes, h, ur)
+        with np.errstate(over="ignore", invalid="ignore"):  # non-finite data raise below
+            lin = self._linearize(xb, ub, h, xr)
+            prep = self._qp_data(lin, nodes, h, ur)
         prep["tick"] = tick
         return prep
 
@@ -443,9 +459,15 @@ class NMPC:
         self.stats["calls"] += 1
         tick = self.tick(t)
         x = np.asarray(x, dtype=float)
-        cold = self._prep is None or self._prep["tick"] != tick or self._X is None
-        info = {"status": "", "fallback": False, "iterations": 0, "cold": cold, "error": "", "u_nmpc": None,
-                "slack": np.full(_NS, np.nan), "feedback_time": 0.0, "preparation_time": 0.0}
+        ready = self._prep is not None and self._prep["tick"] == tick and self._X is not None
+        # not prepared (the last step fell back, or an irregular call): shift the last solution
+        # now if it is recent, else start cold
+        late = (not ready and self._X is not None and self._sol_nodes is not None
+                and 0 < tick - int(self._sol_nodes[0]) <= self.m * self.horizon // 2)
+        cold = not (ready or late)
+        info = {"status": "", "fallback": False, "fallback_to": "", "iterations": 0, "cold": cold, "late": late,
+                "error": "", "u_nmpc": None, "slack": np.full(_NS, np.nan), "feedback_time": 0.0,
+                "preparation_time": 0.0}
         try:
             if self.solver == "ipopt":
                 u = self._ipopt_step(tick, x, info)
@@ -482,6 +504,8 @@ class NMPC:
             self._load_qp(self._prep)
             iters = self.cold_iterations
         else:
+            if self._prep is None or self._prep["tick"] != tick:  # late: prepare now
+                self._prepare_next(tick)
             iters = 1
         u = None
         for it in range(iters):
@@ -507,14 +531,15 @@ class NMPC:
         x_ws[self.n_u:] = self._slack
         qp.solve(x_ws, None, self._z)
         res = qp.results
+        self._last_qp = (prep, g, lo, hi, res.x.copy(), res.z.copy())
         status = res.info.status
         info["status"] = _STATUS_NAMES.get(status, str(status))
         info["iterations"] += int(res.info.iter)
         info["pri_res"], info["dua_res"] = float(res.info.pri_res), float(res.info.dua_res)
         if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
             return None
-        sol = res.x
-        dU = self._d_all * sol[:self.n_u]
+        sol = res.x.copy()
+        dU = prep["dT"] @ sol[:self.n_u]
         u_nmpc = prep["lin"]["ub"][0] + dU[:3]
         u = np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
         self._t_feedback_done = time.perf_counter()
@@ -548,13 +573,15 @@ class NMPC:
         """QP tracker (which falls back to TVLQR itself), TVLQR, the reference input."""
         self.stats["fallbacks"] += 1
         self._prep = None
-        self._X = None
+        if info["error"]:  # an exception (non-finite data): the last solution is no guess
+            self._X = None
         errors = [info["error"]] if info["error"] else []
         if self._qp_tracker is not None:
             try:
                 u = np.asarray(self._qp_tracker(t, x), dtype=float)
                 if np.all(np.isfinite(u)):
-                    info["fallback"] = "tvlqr" if self._qp_tracker.info.get("fallback") else "qp_tracker"
+                    info["fallback"] = True
+                    info["fallback_to"] = "tvlqr" if self._qp_tracker.info.get("fallback") else "qp_tracker"
                     info["error"] = "; ".join(errors)
                     return u
             except _FAILURES as exc:
@@ -562,12 +589,12 @@ class NMPC:
         try:
             u = np.asarray(self.tvlqr(t, x), dtype=float)
             if np.all(np.isfinite(u)):
-                info["fallback"] = "tvlqr"
+                info["fallback"], info["fallback_to"] = True, "tvlqr"
                 info["error"] = "; ".join(errors)
                 return np.minimum(np.maximum(u, self._u_lo), self._u_hi)
         except _FAILURES as exc:
             errors.append(f"tvlqr: {type(exc).__name__}: {exc}")
-        info["fallback"] = "feedforward"
+        info["fallback"], info["fallback_to"] = True, "feedforward"
         info["error"] = "; ".join(errors)
         tick = min(self.tick(t), self._ticks_u.shape[0] - 1)
         return np.minimum(np.maximum(self._ticks_u[tick], self._u_lo), self._u_hi)
@@ -576,9 +603,9 @@ class NMPC:
     def qp_data(self) -> dict:
         """The QP of the last feedback, ``min 1/2 y'Hy + g'y, l <= C y <= u`` (copies), its
         solution ``y`` and multipliers ``z`` (proxsuite's sign convention)."""
-        qp = self.qp
-        return {"H": qp.model.H.copy(), "g": qp.model.g.copy(), "C": qp.model.C.copy(), "l": qp.model.l.copy(),
-                "u": qp.model.u.copy(), "y": qp.results.x.copy(), "z": qp.results.z.copy()}
+        prep, g, lo, hi, y, z = self._last_qp
+        return {"H": prep["H"].copy(), "g": g.copy(), "C": prep["C"].copy(), "l": lo.copy(), "u": hi.copy(),
+                "y": y.copy(), "z": z.copy()}
 
     def plan(self) -> tuple[np.ndarray, np.ndarray]:
         """The last solution: node states (N+1, 17) and inputs (N, 3) (None before a solve)."""

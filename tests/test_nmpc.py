@@ -1,0 +1,295 @@
+"""Tests of the real-time-iteration NMPC (deepleng_ctrl.control.nmpc) and of the scenarios
+built for it (recovery, thruster_degraded)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from proxsuite import proxqp
+
+from deepleng_ctrl import sim
+from deepleng_ctrl.control.nmpc import NMPC
+from deepleng_ctrl.control.nmpc_model import params_vector
+from deepleng_ctrl.control.tvlqr import TVLQR
+from deepleng_ctrl.estimation.estimate import Estimate
+from deepleng_ctrl.model.vehicle import load_vehicle
+from deepleng_ctrl.sim.plant import rk4_step
+from deepleng_ctrl.trajectory import Trajectory
+
+DT = 0.05
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    return load_vehicle()
+
+
+@pytest.fixture(scope="module")
+def reference(vehicle):
+    return sim.smooth_reference(vehicle, duration=6.0)
+
+
+@pytest.fixture(scope="module")
+def tvlqr(vehicle, reference):
+    return TVLQR(vehicle, reference, DT)
+
+
+@pytest.fixture(scope="module")
+def nmpc(vehicle, reference, tvlqr):
+    return NMPC(vehicle, reference, DT, tvlqr=tvlqr)
+
+
+def _perturbation(scale=1.0):
+    return scale * np.r_[0.3, -0.2, 0.15, 0.02, -0.03, 0.08, 0.05, -0.05, 0.1, 0.05, -0.05, 0.02, 0.02, -0.03,
+                         0.1, -0.1]
+
+
+def test_model_step_is_the_plants_rk4_with_parameters(vehicle, nmpc, reference):
+    """The shooting map with parameters p = (current, scales) equals the truth plant's RK4
+    on Vehicle.modified(...) in that current (two implementations)."""
+    x, u = reference.state(2.0), reference.input(2.0)
+    cur = np.array([0.1, -0.05, 0.02])
+    kw = {"added_mass_scale": 1.2, "damping_scale": 0.8, "buoyancy_scale": 1.01}
+    p = params_vector(vehicle, cur, kw)
+    got = np.asarray(nmpc.model.step(x, u, 0.1, p)).ravel()
+    want = rk4_step(vehicle.modified(**kw), x, u, 0.1, cur)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="com_shift"):
+        params_vector(vehicle, cur, {"com_shift": (0.0, 0.0, 0.01)})
+
+
+def test_interval_jacobians_against_central_differences(vehicle, nmpc, reference):
+    """A, B of the gap (exact AD of the compiled RK4) against central differences in the chart."""
+    xb, ub = reference.state(1.0), reference.input(1.0)
+    xbn = vehicle.integrate(reference.state(1.1), 0.01 * _perturbation())
+    xrn = reference.state(1.1)
+    p = params_vector(vehicle, [0.05, 0.0, 0.0], {"damping_scale": 1.1})
+    gap, A, B, e, J = (np.asarray(o) for o in nmpc.model.interval(xb, ub, xbn, 0.1, xrn, p))
+
+    def gap_at(dx, du):
+        xn = rk4_step(vehicle.modified(damping_scale=1.1), vehicle.integrate(xb, dx), ub + du, 0.1, [0.05, 0, 0])
+        return vehicle.difference(xbn, xn)
+
+    np.testing.assert_allclose(gap.ravel(), gap_at(np.zeros(16), np.zeros(3)), atol=1e-12)
+    eps = 1e-6
+    fd_a = np.column_stack([(gap_at(eps * d, np.zeros(3)) - gap_at(-eps * d, np.zeros(3))) / (2 * eps)
+                            for d in np.eye(16)])
+    fd_b = np.column_stack([(gap_at(np.zeros(16), eps * d) - gap_at(np.zeros(16), -eps * d)) / (2 * eps)
+                            for d in np.eye(3)])
+    scale_a = max(1.0, np.abs(fd_a).max())
+    assert np.abs(A - fd_a).max() < 1e-6 * scale_a, np.unravel_index(np.abs(A - fd_a).argmax(), A.shape)
+    assert np.abs(B - fd_b).max() < 1e-6 * max(1.0, np.abs(fd_b).max())
+    # the residual's Jacobian: e(dx) = difference(xr, xbn (+) dx)
+    fd_j = np.column_stack([(vehicle.difference(xrn, vehicle.integrate(xbn, eps * d))
+                             - vehicle.difference(xrn, vehicle.integrate(xbn, -eps * d))) / (2 * eps)
+                            for d in np.eye(16)])
+    np.testing.assert_allclose(e.ravel(), vehicle.difference(xrn, xbn), atol=1e-12)
+    assert np.abs(J - fd_j).max() < 1e-7
+
+
+def test_unconstrained_long_horizon_agrees_with_tvlqr(vehicle, reference, tvlqr):
+    """With one control period per interval, a 3 s horizon, TVLQR's weights and S as terminal
+    cost, and no active constraint, the NMPC's feedback about the reference is TVLQR's:
+    ``u(x_ref (+) d) - u(x_ref) ~ -K d`` for a small ``d``.  What separates them: the NMPC
+    linearizes the RK4 map about the actual nodes (TVLQR: the exact hold discretization of
+    the continuous Jacobian at the knot, O(dt^2) apart per step) and its horizon is 60
+    periods instead of the whole remaining reference (its terminal S makes that exact up to
+    the same discretization difference).  Measured: 2e-4 of |K d| (N = 20 or 60); with
+    two periods per interval (the default grid) 5 %.  Tolerance 1e-3."""
+    ctrl = NMPC(vehicle, reference, DT, horizon=60, interval_steps=1, tvlqr=tvlqr, fallback="tvlqr",
+                cold_iterations=6, eps_abs=1e-10)
+    k = 20
+    t = float(tvlqr.lin.times[k])
+    d = _perturbation(2e-3)
+    u0 = ctrl(t, tvlqr.lin.x[k])
+    assert ctrl.info["fallback"] is False and ctrl.info["status"] == "solved"
+    ctrl.reset()
+    u1 = ctrl(t, vehicle.integrate(tvlqr.lin.x[k], d))
+    assert ctrl.info["fallback"] is False
+    assert np.all(np.abs(ctrl.info["slack"]) < 1e-8)
+    want = -tvlqr.K[k] @ d
+    got = u1 - u0
+    assert np.linalg.norm(got - want) < 1e-3 * np.linalg.norm(want), (got, want)
+    # and the feedforward itself is the reference's (the reference is exact): small offset
+    assert np.abs(u0 - tvlqr.lin.u[k]).max() < 0.05 * np.abs(tvlqr.lin.u[k]).max()
+
+
+def _tight(vehicle):
+    return vehicle.modified(limits=vehicle.limits.replace(thrust=(0.0, 50.0), rate=(0.8, 0.8)))
+
+
+def test_kkt_residuals_small_with_active_limits(vehicle, reference):
+    """The last QP's KKT conditions (proxsuite's convention H y + g + C' z = 0, z > 0 on
+    upper, z < 0 on lower bounds) hold, with some constraint active."""
+    tight = _tight(vehicle)
+    ctrl = NMPC(tight, reference, DT, eps_abs=1e-9, fallback="tvlqr")
+    t = 1.0
+    x = tight.integrate(reference.state(t), np.r_[-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15, np.zeros(8)])
+    ctrl(t, x)
+    ctrl(t + DT, x)
+    assert ctrl.info["status"] == "solved"
+    q = ctrl.qp_data()
+    H, g, C, lo, hi, y, z = q["H"], q["g"], q["C"], q["l"], q["u"], q["y"], q["z"]
+    stat = H @ y + g + C.T @ z
+    assert np.abs(stat).max() < 1e-6 * max(1.0, np.abs(g).max())
+    cy = C @ y
+    assert np.all(cy <= hi + 1e-7) and np.all(cy >= lo - 1e-7)
+    gap_u = np.where(np.isfinite(hi), hi - cy, 0.0)
+    gap_l = np.where(np.isfinite(lo), cy - lo, 0.0)
+    zmax = max(1.0, float(np.abs(z).max()))  # complementarity relative to the multipliers' size
+    assert np.abs(np.maximum(z, 0.0) * gap_u).max() < 1e-6 * zmax
+    assert np.abs(np.minimum(z, 0.0) * gap_l).max() < 1e-6 * zmax
+    assert np.any(np.abs(z) > 1e-6)  # some constraint is active: a real KKT check
+
+
+def _cold_solve(q):
+    n, m = q["H"].shape[0], q["C"].shape[0]
+    qp = proxqp.dense.QP(n, 0, m)
+    qp.settings.eps_abs = 1e-11
+    qp.settings.eps_rel = 0.0
+    qp.settings.check_duality_gap = True
+    qp.settings.max_iter = 10000
+    qp.init(H=q["H"], g=q["g"], C=q["C"], l=q["l"], u=q["u"])
+    qp.solve()
+    assert qp.results.info.status == proxqp.PROXQP_SOLVED
+    return qp.results.x.copy()
+
+
+def test_shifted_warm_start_reproduces_a_cold_solve(vehicle, reference):
+    """Warm-started (shifted solution and multipliers) closed-loop QPs, on and half way
+    between the shooting grid, have the solution of a cold, tight solve of the same QP."""
+    tight = _tight(vehicle)
+    ctrl = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr")
+    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
+    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
+    plant = sim.Plant(tight, x, 0.005)
+    worst = 0.0
+    for i in range(12):
+        t = i * DT
+        u = ctrl(t, plant.state())
+        assert ctrl.info["fallback"] is False
+        if i >= 2:
+            assert not ctrl.info["cold"]
+            q = ctrl.qp_data()
+            y = _cold_solve(q)
+            worst = max(worst, float(np.abs(y - q["y"]).max() / max(1.0, np.abs(y).max())))
+        plant.advance(plant.saturate(u), None, 10)
+    assert worst < 1e-4
+
+
+def test_forced_failure_falls_back_and_says_so(vehicle, reference, tvlqr):
+    ctrl = NMPC(vehicle, reference, DT, tvlqr=tvlqr, max_iter=1, max_iter_in=1, eps_abs=1e-12)
+    t = 1.0
+    x = vehicle.integrate(reference.state(t), _perturbation(1.0))
+    u = ctrl(t, x)
+    info = ctrl.info
+    assert info["fallback"] is True and info["fallback_to"] in ("qp_tracker", "tvlqr")
+    assert info["status"] not in ("solved", "")
+    assert info["u_nmpc"] is None
+    np.testing.assert_allclose(u, np.asarray(ctrl._qp_tracker.__call__(t, x)), atol=1e-9)
+    assert ctrl.stats["fallbacks"] == 1
+    assert ctrl._prep is None and ctrl._X is None  # a cold start failed: the next call starts cold
+    # a NaN state: every level refuses it; the reference input is returned and the errors kept
+    u = ctrl(t, np.full(17, np.nan))
+    assert ctrl.info["fallback_to"] == "feedforward" and "ValueError" in ctrl.info["error"]
+    assert np.all(np.isfinite(u))
+
+
+def test_limits_hold_in_closed_loop_under_tight_limits(vehicle, reference):
+    """Under the QP tracker tests' tight limits (thrust 0..50 N, rate 0.8 rad/s) the NMPC's
+    commands stay in the box, no step falls back, and the thruster stays off its stops."""
+    tight = _tight(vehicle)
+    ctrl = NMPC(tight, reference, DT, fallback="tvlqr")
+    scen = sim.Scenario("off", initial_offset=(0.3, -0.3, 0.3, 0.0, 0.0, 0.05) + (0.0,) * 10)
+    res = sim.simulate(tight, ctrl, reference, scen, seed=0, duration=6.0)
+    assert res.status == "ok"
+    u = res.log.u[:-1]
+    lo, hi = tight.limits.u_lower, tight.limits.u_upper
+    assert np.all(u >= lo - 1e-9) and np.all(u <= hi + 1e-9)
+    assert res.metrics["saturated_fraction"] == 0.0
+    assert res.metrics["angle_stop_fraction"] < 0.02
+    assert not any(d.get("fallback") for d in res.info)
+    assert res.metrics["final_position_error"] < 0.1
+
+
+def test_adapt_sets_the_model_parameters(vehicle, reference, nmpc):
+    ctrl = nmpc
+    est = Estimate(t=0.0, x=reference.state(0.0), current=np.array([0.1, 0.0, 0.0]),
+                   params={"added_mass_scale": 1.1, "damping_scale": 0.9})
+    ctrl.adapt(est)
+    try:
+        np.testing.assert_allclose(ctrl.p, [0.1, 0.0, 0.0, 1.1, 0.9, 1.0])
+        x, u = reference.state(1.0), reference.input(1.0)
+        np.testing.assert_allclose(ctrl._predict(x, u, 0.1),
+                                   rk4_step(vehicle.modified(added_mass_scale=1.1, damping_scale=0.9), x, u, 0.1,
+                                            [0.1, 0.0, 0.0]), atol=1e-9)
+    finally:
+        ctrl.set_params()
+    np.testing.assert_allclose(ctrl.p, [0, 0, 0, 1, 1, 1])
+
+
+def test_bad_arguments(vehicle, reference, tvlqr):
+    with pytest.raises(ValueError, match="horizon"):
+        NMPC(vehicle, reference, DT, horizon=0, tvlqr=tvlqr)
+    with pytest.raises(ValueError, match="fallback"):
+        NMPC(vehicle, reference, DT, tvlqr=tvlqr, fallback="pid")
+    with pytest.raises(ValueError, match="dt"):
+        NMPC(vehicle, reference, 0.1, tvlqr=tvlqr)
+
+
+# ---------------------------------------------------------------------------- scenarios
+def _yawed_reference(vehicle, yaw):
+    """A straight, level 3 s run at 0.5 m/s with the nose at heading ``yaw``."""
+    quat = (0.0, 0.0, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
+    ts = np.linspace(0.0, 3.0, 7)
+    xs = [vehicle.make_state(position=(0.5 * t * math.cos(yaw), 0.5 * t * math.sin(yaw), -2.0), quaternion=quat,
+                             linear_velocity=(0.5, 0.0, 0.0)) for t in ts]
+    return Trajectory(ts, np.array(xs), np.zeros((ts.size, 3)))
+
+
+@pytest.mark.parametrize("yaw", [0.0, 2.0])
+def test_recovery_offset_is_where_it_should_be_in_the_world(vehicle, yaw):
+    sc = sim.SCENARIOS["recovery"]
+    ref = _yawed_reference(vehicle, yaw)
+    x_ref = ref.state(0.0)
+    x0 = sc.initial_state(vehicle, x_ref, sc.realize(0))
+    d = x0[:3] - x_ref[:3]
+    left = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+    np.testing.assert_allclose(d, 1.5 * left + np.array([0.0, 0.0, -1.0]), atol=1e-12)  # 1.5 m left, 1 m deep
+    # the nose turned 25 deg further left about the world vertical, still level
+    rot = vehicle.integrate(x0, np.zeros(16))  # (a validity check of the state)
+    qx, qy, qz, qw = rot[3:7]
+    heading = math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    assert abs((heading - yaw - math.radians(25.0) + math.pi) % (2 * math.pi) - math.pi) < 1e-12
+    assert abs(qx) < 1e-12 and abs(qy) < 1e-12
+    # 0.3 m/s slower along the body x axis, in the body frame
+    np.testing.assert_allclose(x0[9:12], [0.2, 0.0, 0.0], atol=1e-12)
+    json.dumps(sc.to_dict())
+
+
+def test_thrust_limit_drops_at_5_s(vehicle):
+    sc = sim.SCENARIOS["thruster_degraded"]
+    assert sc.thrust_limit(4.999) is None and sc.thrust_limit(5.0) == 45.0 and sc.thrust_limit(9.0) == 45.0
+    ref = _yawed_reference(vehicle, 0.0)
+
+    class FullThrust:
+        dt, name, info = DT, "full", {}
+
+        def reset(self):
+            pass
+
+        def __call__(self, t, x):
+            return np.array([70.0, 0.0, 0.0])
+
+    res = sim.simulate(vehicle, FullThrust(), ref, sc, seed=0, duration=8.0)
+    t, f = res.log.t[:-1], res.log.u[:-1, 0]  # the log's input is the applied one
+    assert np.all(f[t < 5.0 - 1e-9] == 70.0) and np.all(f[t >= 5.0 - 1e-9] == 45.0)
+    assert res.metrics["saturated_fraction"] == pytest.approx(np.mean(t >= 5.0 - 1e-9))
+    json.dumps(sc.to_dict())
+    with pytest.raises(ValueError, match="thrust_limit_schedule"):
+        sim.Scenario("bad", thrust_limit_schedule=((5.0, 45.0), (4.0, 30.0)))
+    with pytest.raises(ValueError, match="thrust_limit_schedule"):
+        sim.Scenario("bad", thrust_limit_schedule=((5.0, -1.0),))
+    with pytest.raises(ValueError, match="initial_world_offset"):
+        sim.Scenario("bad", initial_world_offset=(0.0, 1.0))
