@@ -31,8 +31,8 @@ files of the same name and leaves other files alone)::
     runs/<maneuver>__<controller>__<scenario>__s<seed>.npz    simulation logs (Trajectory,
                                   metadata kind "simulation"; see deepleng_ctrl.sim.SimResult)
     figures/<same stem>.png       position, orientation, thruster angles and thrust against
-                                  the reference (paper Figures 6-8); by default for seed 0
-    figures/errors__<maneuver>__<scenario>.png   position error of every controller, seed 0
+                                  the reference (paper Figures 6-8); by default for the first seed
+    figures/errors__<maneuver>__<scenario>.png   position error of every controller, first seed
     playback/<same stem>.html     with --html: self-contained meshcat playback of the run
                                   against its reference (deepleng_ctrl.viz.playback.Playback)
 
@@ -44,7 +44,7 @@ key                 content
 format, version     ``"deepleng_ctrl.compare"``, ``1``
 created             UTC time stamp; ``command``: the argument list
 settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), ``step``
-                    [s] fine integration step, ``seeds``, ``settle`` [s] simulated past
+                    [s] fine integration step, ``seeds``, ``first_seed``, ``settle`` [s] simulated past
                     the reference's end, ``goal_tolerance`` [m], ``maneuvers``,
                     ``controllers``, ``scenarios`` (name -> Scenario fields)
 vehicle             ``source``, ``urdf_sha256``
@@ -78,7 +78,6 @@ wall_time           [s] of the whole comparison (CLI only)
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -86,8 +85,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write_json, atomic_write_text
-from ..sim import DEFAULT_STEP, SCENARIOS, Scenario, get_scenario, simulate
+from ..sim import DEFAULT_STEP, Scenario, get_scenario, simulate
 from ..trajectory import Trajectory
 
 __all__ = [
@@ -98,14 +96,10 @@ __all__ = [
     "DEFAULT_SCHEME",
     "DEFAULT_THRUST_MARGIN",
     "RESULTS_FORMAT",
-    "add_arguments",
     "build_controller",
     "format_table",
-    "main",
     "plan_references",
     "reference_plant_limits",
-    "register",
-    "run",
     "run_comparison",
     "summarize",
     "vehicle_with_limits",
@@ -126,7 +120,10 @@ DEFAULT_THRUST_MARGIN = 0.75
 # O(h) and TVLQR's nominal final error was 7-9 cm, with trapezoidal 1-3 mm (quarter helix,
 # pole balancing; see the README)
 DEFAULT_SCHEME = "trapezoidal"
-CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i", "nmpc")
+CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i", "tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle",
+                    "mpc_adaptive_oracle", "nmpc")
+# the adaptive trackers (deepleng_ctrl.control.adaptive); "_oracle": fed the true current and parameters
+ADAPTIVE_NAMES = ("tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle", "mpc_adaptive_oracle")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -291,7 +288,10 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
 
 def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, horizon: int = 20, tvlqr=None):
     """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily),
-    ``nmpc`` (:class:`~deepleng_ctrl.control.nmpc.NMPC`, falling back to the QP tracker) or ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`).
+    ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`),
+    ``nmpc`` (:class:`~deepleng_ctrl.control.nmpc.NMPC`, falling back to the QP tracker),
+    or the adaptive trackers ``tvlqr_adaptive``, ``mpc_adaptive`` and their ``*_oracle``
+    variants (:mod:`deepleng_ctrl.control.adaptive`; built on ``tvlqr`` when given).
 
     Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.control.qp_tracker` is not there.
     """
@@ -314,7 +314,29 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
         tvlqr = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
         return NMPC(vehicle, ref, dt=dt, tvlqr=tvlqr,
                     qp_tracker=QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr))
+    if name in ADAPTIVE_NAMES:
+        from ..control.adaptive import AdaptiveQPTracker, AdaptiveTVLQR
+
+        oracle = name.endswith("_oracle")
+        if name.startswith("tvlqr"):
+            base = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
+            return AdaptiveTVLQR(vehicle, ref, dt, tracker=base, oracle=oracle)
+        from ..control.qp_tracker import QPTracker
+
+        base = QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
+        return AdaptiveQPTracker(vehicle, ref, dt, horizon, tracker=base, oracle=oracle)
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
+
+
+def _adaptation_record(stats: dict) -> dict:
+    """What an adaptive tracker's run record keeps of its ``stats``: the counters, and per
+    background job its request/usable times, compute time [s] and whether it overran."""
+    keep = ("rejected_estimates", "held_steps", "adopted", "replans", "replan_failures", "overruns", "sim_wait")
+    rec = {k: stats.get(k) for k in keep}
+    rec["jobs"] = [{k: j[k] for k in ("t_request", "t_usable", "compute_time", "overrun", "error")}
+                   for j in stats.get("jobs", [])]
+    rec["failures"] = list(stats.get("failures", []))
+    return rec
 
 
 def _stats(values) -> dict:
@@ -429,7 +451,7 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
 def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
                    horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
                    out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
-                   progress: bool = True, reference_info: dict | None = None) -> dict:
+                   progress: bool = True, reference_info: dict | None = None, first_seed: int = 0) -> dict:
     """Run the comparison and return the ``results.json`` dictionary (module docstring).
 
     Parameters
@@ -438,14 +460,16 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     references : maneuver name -> Trajectory.
     controllers : names from ``("open_loop", "tvlqr", "mpc")``.
     scenarios : Scenario objects or names.
-    seeds : Monte-Carlo seeds per random scenario (0 .. seeds-1).
+    seeds : Monte-Carlo seeds per random scenario (``first_seed .. first_seed + seeds - 1``).
     dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
     settle : extra simulated time after the reference's end [s].
     goal_tolerance : success radius on the final position error [m].
     out : output folder (created; must be prepared by the caller) or None for no files.
     overwrite : overwrite files in ``out``.
-    figures : "none", "first" (seed 0 of each combination) or "all".
+    figures : "none", "first" (the first seed of each combination) or "all".
     reference_info : maneuver -> dict merged into ``results["references"]``.
+    first_seed : the first Monte-Carlo seed (seeds >= 1000 are the project's held-out ones;
+        a scenario without random elements runs once, with seed ``first_seed``).
     """
     controllers = list(controllers)
     for c in controllers:
@@ -454,6 +478,9 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
     if int(seeds) != seeds or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds}")
+    if isinstance(first_seed, bool) or int(first_seed) != first_seed or first_seed < 0:
+        raise ValueError(f"first_seed must be a non-negative integer, got {first_seed}")
+    first_seed = int(first_seed)
     if html not in ("none", "first", "all"):
         raise ValueError(f"html must be 'none', 'first' or 'all', got {html!r}")
     if figures not in ("none", "first", "all"):
@@ -475,7 +502,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         "format": RESULTS_FORMAT, "version": 1,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "command": list(sys.argv),
-        "settings": {"dt": dt, "horizon": horizon, "step": step, "seeds": int(seeds), "settle": settle,
+        "settings": {"dt": dt, "horizon": horizon, "step": step, "seeds": int(seeds), "first_seed": first_seed,
+                     "settle": settle,
                      "goal_tolerance": goal_tolerance, "maneuvers": list(references), "controllers": controllers,
                      "scenarios": {s.name: s.to_dict() for s in scenarios}},
         "vehicle": {"source": vehicle.source, "urdf_sha256": vehicle.urdf_sha256},
@@ -494,7 +522,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         results["references"][man] = info
         results["controllers"][man] = {}
         tv = None
-        if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i")):
+        if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i") + ADAPTIVE_NAMES):
             from ..control.tvlqr import TVLQR
 
             t0 = time.perf_counter()
@@ -526,7 +554,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     jobs = []
     for man, ref in references.items():
         for sc in scenarios:
-            for seed in (range(int(seeds)) if _is_random(sc) else (0,)):
+            for seed in (range(first_seed, first_seed + int(seeds)) if _is_random(sc) else (first_seed,)):
                 for c in controllers:
                     if (man, c) in built:
                         jobs.append((man, c, sc, seed))
@@ -543,21 +571,23 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                "log": None, "figure": None, "playback": None}
         if c == "mpc":
             rec["fallbacks"] = int(sum(bool(d.get("fallback")) for d in res.info))
+        if c in ADAPTIVE_NAMES:
+            rec["adaptation"] = _adaptation_record(ctrl.stats)
         if out is not None:
             res.log.save(out / "runs" / f"{stem}.npz", overwrite=overwrite)
             rec["log"] = f"runs/{stem}.npz"
-            if plot is not None and (figures == "all" or seed == 0):
+            if plot is not None and (figures == "all" or seed == first_seed):
                 title = (f"{man}: {c}, scenario {sc.name}, seed {seed} ({res.status}, final error "
                          f"{res.metrics['final_position_error']:.3f} m)")
                 plot(res.log, out / "figures" / f"{stem}.png", reference=ref, title=title, overwrite=overwrite)
                 rec["figure"] = f"figures/{stem}.png"
-            if html == "all" or (html == "first" and seed == 0):
+            if html == "all" or (html == "first" and seed == first_seed):
                 from ..viz.playback import Playback  # lazily: meshcat
 
                 (out / "playback").mkdir(exist_ok=True)
                 Playback(veh, ref, res.log).save_html(out / "playback" / f"{stem}.html", overwrite=overwrite)
                 rec["playback"] = f"playback/{stem}.html"
-        if seed == 0:
+        if seed == first_seed:
             first_logs.setdefault((man, sc.name), {})[c] = res.log
         results["runs"].append(rec)
         if bar is not None:
@@ -565,6 +595,6 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     if out is not None and plot is not None:
         for (man, scn), logs in first_logs.items():
             _error_figure(logs, out / "figures" / f"errors__{man}__{scn}.png",
-                          f"{man}, scenario {scn}, seed 0", overwrite)
+                          f"{man}, scenario {scn}, seed {first_seed}", overwrite)
     results["summary"] = summarize(results["runs"], goal_tolerance)
     return results
