@@ -14,9 +14,12 @@ For each reference (an exact smooth open-loop reference, plus planned maneuvers 
   from its own previous solution taken the same way as the tracker's, ``eps_abs`` the same,
   ``eps_rel = 0``, no polishing, termination checked every iteration: OSQP's default of
   every 25 would make it run at least 25 iterations on QPs it solves in one), timed for its
-  ``update`` + ``warm_start`` + ``solve`` only (its matrices are also precomputed); the
-  ratio is OSQP's median over the tracker's whole-step median ("solver-only": over
-  proxsuite's update + solve);
+  ``update`` + ``warm_start`` + ``solve`` only (its matrices are also precomputed): a
+  baseline, reported as the ratios of OSQP's median and 99th percentile over the tracker's
+  whole-step median and p99 ("solver-only": over proxsuite's update + solve).  The earlier
+  target "3x faster than OSQP at the median" is retired (issue 12): both solvers need about
+  one iteration on these well-conditioned QPs, so the ratio measures overheads, not the
+  solver; the p99 ratio says how the worst steps compare;
 * baselines in the same run: TVLQR's step, the former formulation (``variables="input"``,
   shifted warm start) with OSQP on its QPs too, proxsuite's sparse backend on the same QPs,
   a fresh ``init`` per step instead of ``update``, the tracker with the soft angle/rate
@@ -266,6 +269,8 @@ def bench_reference(name, vehicle, ref, args, scenario):
         out["max_first_input_difference"] = float(max(diffs)) if diffs else None
         out["speedup_vs_osqp_wall"] = out["osqp_update_solve_wall_us"]["median"] / out["step_wall_us"]["median"]
         out["speedup_vs_osqp_cpu"] = out["osqp_update_solve_cpu_us"]["median"] / out["step_cpu_us"]["median"]
+        out["p99_ratio_vs_osqp_wall"] = out["osqp_update_solve_wall_us"]["p99"] / out["step_wall_us"]["p99"]
+        out["p99_ratio_vs_osqp_cpu"] = out["osqp_update_solve_cpu_us"]["p99"] / out["step_cpu_us"]["p99"]
         out["speedup_solver_only_wall"] = (out["osqp_update_solve_wall_us"]["median"]
                                            / out["proxsuite_update_solve_us"]["median"])
     return out
@@ -318,8 +323,9 @@ def main(argv=None) -> int:
     base = get_scenario(args.scenario)
     scenario = replace(base, name=base.name + "+offset", initial_offset=OFFSET)
     results = {"machine": machine_info(), "settings": {k: v for k, v in vars(args).items()},
-               "scenario": scenario.to_dict(), "targets": {"step_median_us": 250.0, "step_p99_us": 1500.0,
-                                                           "speedup_vs_osqp": 3.0},
+               "scenario": scenario.to_dict(), "targets": {"step_median_us": 250.0, "step_p99_us": 1500.0},
+               "baselines": {"osqp": "same QPs; ratios speedup_vs_osqp_* (median) and p99_ratio_vs_osqp_* "
+                                     "(the former 3x-at-the-median target is retired)"},
                "references": {}}
     rows = []
     only = None if args.only is None else set(args.only.split(","))
@@ -338,6 +344,7 @@ def main(argv=None) -> int:
                      _fmt(r.get("osqp_update_solve_wall_us", {}).get("p99")),
                      f"{r['speedup_vs_osqp_wall']:.1f}" if "speedup_vs_osqp_wall" in r else "-",
                      f"{r['speedup_vs_osqp_cpu']:.1f}" if "speedup_vs_osqp_cpu" in r else "-",
+                     f"{r['p99_ratio_vs_osqp_wall']:.1f}" if "p99_ratio_vs_osqp_wall" in r else "-",
                      f"{r['speedup_solver_only_wall']:.1f}" if "speedup_solver_only_wall" in r else "-",
                      _fmt(r["tvlqr_step_us"]["median"]), _fmt(b["input_variables"]["step_wall_us"]["median"]),
                      _fmt(b["input_variables"]["step_wall_us"]["p99"]),
@@ -352,6 +359,7 @@ def main(argv=None) -> int:
     write_results(args.out, results)
     print_table(rows, ["reference", "knots", "precomp ms", "step med us", "step p99 us", "cpu med us",
                        "cpu p99 us", "iters med/max", "fallbacks", "osqp med us", "osqp p99 us", "x vs osqp", "x vs osqp cpu",
+                       "p99 x vs osqp",
                        "solver-only x",
                        "tvlqr med us", "input-vars med us", "input-vars p99 us", "input-vars iters", "input-vars x vs osqp",
                        "sparse med us", "fresh-init med us", "all-steps med us", "all-steps p99 us",

@@ -231,3 +231,19 @@ def test_bad_arguments(vehicle, reference, tvlqr):
         NMPC(vehicle, reference, DT, tvlqr=tvlqr, fallback="pid")
     with pytest.raises(ValueError, match="dt"):
         NMPC(vehicle, reference, 0.1, tvlqr=tvlqr)
+
+
+@pytest.mark.slow
+def test_rti_iterated_to_convergence_equals_ipopt(vehicle, reference, tvlqr):
+    """Two solvers of the same NLP: the RTI's SQP iterated at one time (Gauss-Newton steps,
+    converging to the same KKT point: the residuals are small near the reference) and IPOPT
+    (exact Hessian, to convergence) give the same first input.  Short horizon (N = 5) so
+    that IPOPT's exact Hessian through CasADi's virtual machine stays cheap."""
+    x = vehicle.integrate(reference.state(1.0), _perturbation(0.5))
+    rti = NMPC(vehicle, reference, DT, horizon=5, tvlqr=tvlqr, fallback="tvlqr", cold_iterations=12, eps_abs=1e-10)
+    ipopt = NMPC(vehicle, reference, DT, horizon=5, tvlqr=tvlqr, fallback="tvlqr", solver="ipopt")
+    u_rti, u_ipopt = rti(1.0, x), ipopt(1.0, x)
+    assert rti.info["status"] == "solved" and ipopt.info["status"] == "ipopt:Solve_Succeeded"
+    # Gauss-Newton converges to the KKT point of the same NLP only up to the residual-weighted
+    # curvature it leaves out; measured difference ~1e-4 of the input range
+    np.testing.assert_allclose(u_rti, u_ipopt, atol=1e-3 * np.abs(vehicle.limits.u_upper).max())

@@ -1,0 +1,227 @@
+"""Benchmark the real-time-iteration NMPC (deepleng_ctrl.control.nmpc) in closed loop, beside
+the same NMPC solved to convergence by IPOPT every step.
+
+For each reference (the exact smooth open-loop reference, plus planned maneuvers from
+``--trajectories DIR``), in one run:
+
+* the construction time (the compiled interval Function is cached on disk: the first build
+  on a machine compiles it, ~20-30 s; later builds load it);
+* a closed-loop simulation (``deepleng_ctrl.sim.simulate``, scenario ``--scenario``, default
+  ``recovery``: 1.5 m to the side, 1 m deep, 25 deg off in heading, 0.3 m/s slow) with the
+  NMPC at N = ``--horizon`` intervals of 2 control periods.  Every step records its wall
+  times (``perf_counter``): the whole step (feedback + the preparation of the next step),
+  the feedback phase (state in -> input out: one ``difference``, two matrix-vector
+  products, the proxsuite update and warm-started solve), the preparation phase (shift,
+  the batched linearization, condensing, the QP matrices), QP iterations, fallbacks;
+* proxsuite's sparse backend on the same condensed QPs (re-solved from the recorded data
+  with the same warm start), as the QP tracker's benchmark does;
+* baselines in the same run: TVLQR's and the QP tracker's closed loops on the same scenario
+  (step times and final errors), and the NMPC with IPOPT (``solver="ipopt"``: exact costs
+  and constraints, exact Hessian, to convergence every step) on the first ``--ipopt-steps``
+  control steps of the smooth reference's run (its step time is the upper bound on time,
+  its input the bound on quality: the maximum difference to the RTI's input on the same
+  steps is reported).
+
+Medians and 99th percentiles are over all steps.  The machine is shared (2 cores): the
+1-minute load average at start and end is recorded.
+
+Usage (from the repository root)::
+
+    python -m bench.bench_nmpc [--out bench/results/nmpc.json] [--trajectories DIR] [--scenario recovery]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from proxsuite import proxqp
+import scipy.sparse as sp
+
+from bench.common import machine_info, print_table, write_results
+from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.control.nmpc import NMPC
+from deepleng_ctrl.control.qp_tracker import QPTracker
+from deepleng_ctrl.control.tvlqr import TVLQR
+from deepleng_ctrl.sim import get_scenario, simulate, smooth_reference
+from deepleng_ctrl.studies.compare import _vehicle_for
+from deepleng_ctrl.trajectory import Trajectory
+
+
+def _stats_ms(values) -> dict:
+    arr = np.asarray(list(values), dtype=float) * 1e3
+    return {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)), "max": float(arr.max()),
+            "n": int(arr.size)}
+
+
+class _Recorder:
+    """Wraps the NMPC: keeps every step's QP (for the sparse-backend replay)."""
+
+    def __init__(self, ctrl):
+        self.ctrl = ctrl
+        self.dt, self.name = ctrl.dt, ctrl.name
+        self.qps = []
+
+    def reset(self):
+        self.ctrl.reset()
+        self.qps = []
+
+    @property
+    def info(self):
+        return self.ctrl.info
+
+    def adapt(self, est):
+        self.ctrl.adapt(est)
+
+    def __call__(self, t, x):
+        u = self.ctrl(t, x)
+        if self.ctrl.info.get("status") == "solved" and not self.ctrl.info.get("fallback"):
+            q = self.ctrl.qp_data()
+            self.qps.append((q, self.ctrl._slack.copy()))
+        return u
+
+
+def _sparse_replay(qps, eps_abs: float) -> dict:
+    """proxsuite sparse on the recorded condensed QPs, warm-started from the dense solution's
+    neighbourhood the same way (zero step, previous slacks, the dense multipliers)."""
+    times, iters = [], []
+    qp = None
+    for q, _slack in qps:
+        H, C = sp.csc_matrix(q["H"]), sp.csc_matrix(q["C"])
+        t0 = time.perf_counter()
+        if qp is None:
+            qp = proxqp.sparse.QP(H.shape[0], 0, C.shape[0])
+            s = qp.settings
+            s.eps_abs, s.eps_rel, s.check_duality_gap = eps_abs, 0.0, True
+            s.eps_primal_inf = s.eps_dual_inf = 1e-14
+            s.initial_guess = proxqp.WARM_START
+            qp.init(H=H, g=q["g"], C=C, l=q["l"], u=q["u"])
+        else:
+            qp.update(H=H, g=q["g"], C=C, l=q["l"], u=q["u"])
+        x0 = np.zeros(H.shape[0])
+        x0[-4:] = _slack
+        qp.solve(x0, None, q["z"])
+        times.append(time.perf_counter() - t0)
+        iters.append(int(qp.results.info.iter))
+    return {"update_solve_ms": _stats_ms(times), "iterations_median": float(np.median(iters)) if iters else None}
+
+
+def bench_reference(name, vehicle, ref, args, scenario) -> dict:
+    t0 = time.perf_counter()
+    tvlqr = TVLQR(vehicle, ref, args.dt)
+    qp = QPTracker(vehicle, ref, dt=args.dt, horizon=20, tvlqr=tvlqr)
+    ctrl = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp)
+    t_build = time.perf_counter() - t0
+    rec = _Recorder(ctrl)
+    load0 = os.getloadavg()[0]
+    duration = ref.duration + args.tail
+    res = simulate(vehicle, rec, ref, scenario, seed=args.seed, duration=duration)
+    infos = [d for d in res.info if "step_time" in d]
+    ok = [d for d in infos if not d.get("fallback")]
+    warm = [d for d in ok if not d.get("cold") and not d.get("late")]
+    out = {
+        "build_s": t_build, "horizon": ctrl.horizon, "interval_s": ctrl.m * ctrl.dt,
+        "n_variables": ctrl.n, "n_constraints": ctrl.m_rows, "steps": len(infos),
+        "step_ms": _stats_ms(d["step_time"] for d in infos),
+        "feedback_ms": _stats_ms(d["feedback_time"] for d in infos),
+        "feedback_warm_ms": _stats_ms(d["feedback_time"] for d in warm) if warm else None,
+        "preparation_ms": _stats_ms(d["preparation_time"] for d in ok) if ok else None,
+        "qp_iterations": {"median": float(np.median([d["iterations"] for d in infos])),
+                          "max": int(max(d["iterations"] for d in infos))},
+        "fallbacks": int(sum(bool(d.get("fallback")) for d in infos)),
+        "cold_starts": int(sum(bool(d.get("cold")) for d in infos)),
+        "late_preparations": int(sum(bool(d.get("late")) for d in infos)),
+        "final_position_error": res.metrics["final_position_error"], "status": res.status,
+        "sparse_backend_same_qps": _sparse_replay(rec.qps, ctrl._eps_abs),
+    }
+    for label, base in (("tvlqr", tvlqr), ("qp_tracker", qp)):
+        r = simulate(vehicle, base, ref, scenario, seed=args.seed, duration=duration)
+        out[label] = {"final_position_error": r.metrics["final_position_error"],
+                      "step_median_ms": r.metrics["controller_time_median_ms"],
+                      "step_p99_ms": r.metrics["controller_time_p99_ms"]}
+    out["load_average_1min"] = [load0, os.getloadavg()[0]]
+    return out
+
+
+def bench_ipopt(vehicle, ref, args, scenario) -> dict:
+    """RTI and IPOPT NMPC on the first ``--ipopt-steps`` steps of the same run."""
+    tvlqr = TVLQR(vehicle, ref, args.dt)
+    duration = args.ipopt_steps * args.dt
+    runs = {}
+    for label, kw in (("rti", {}), ("ipopt", {"solver": "ipopt"})):
+        ctrl = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, fallback="tvlqr", **kw)
+        res = simulate(vehicle, ctrl, ref, scenario, seed=args.seed, duration=duration)
+        infos = [d for d in res.info if "step_time" in d]
+        runs[label] = {"step_ms": _stats_ms(d["step_time"] for d in infos),
+                       "fallbacks": int(sum(bool(d.get("fallback")) for d in infos)),
+                       "statuses": sorted({d["status"] for d in infos}),
+                       "final_position_error": float(np.linalg.norm(res.log.x[-1, :3] - ref.state(res.log.t[-1])[:3])),
+                       "u": res.log.u[:-1]}
+    du = np.abs(runs["rti"].pop("u") - runs["ipopt"].pop("u"))
+    return {**runs, "steps": args.ipopt_steps, "max_input_difference": du.max(axis=0).tolist(),
+            "step_time_ratio_ipopt_over_rti": runs["ipopt"]["step_ms"]["median"] / runs["rti"]["step_ms"]["median"]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="bench/results/nmpc.json")
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--dt", type=float, default=0.05)
+    p.add_argument("--scenario", default="recovery")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tail", type=float, default=2.0, help="seconds simulated past the reference's end")
+    p.add_argument("--trajectories", default=None, help="folder of planned Trajectory .npz files")
+    p.add_argument("--only", default=None, help="comma-separated reference names to run (default: all)")
+    p.add_argument("--ipopt-steps", type=int, default=10, help="control steps of the IPOPT baseline (0: skip)")
+    args = p.parse_args(argv)
+    nominal = load_vehicle()
+    scenario = get_scenario(args.scenario)
+    refs = {"smooth_reference": smooth_reference(nominal)}
+    if args.trajectories:
+        for path in sorted(Path(args.trajectories).glob("*.npz")):
+            refs[path.stem] = Trajectory.load(path)
+    only = None if args.only is None else set(args.only.split(","))
+    results = {"machine": machine_info(), "settings": dict(vars(args)), "scenario": scenario.to_dict(),
+               "targets": {"step_median_ms": 5.0, "step_p99_ms": 15.0, "feedback_median_ms": 1.0},
+               "references": {}}
+    rows = []
+    for name, ref in refs.items():
+        if only is not None and name not in only:
+            continue
+        print(f"bench_nmpc: {name} ({ref.duration:.1f} s) ...", file=sys.stderr, flush=True)
+        vehicle = _vehicle_for(nominal, ref)
+        r = bench_reference(name, vehicle, ref, args, scenario)
+        results["references"][name] = r
+        fw = r["feedback_warm_ms"] or {"median": float("nan")}
+        rows.append([name, r["steps"], f"{r['step_ms']['median']:.2f}", f"{r['step_ms']['p99']:.2f}",
+                     f"{r['feedback_ms']['median']:.2f}", f"{fw['median']:.2f}",
+                     f"{r['preparation_ms']['median']:.2f}" if r["preparation_ms"] else "-",
+                     f"{r['qp_iterations']['median']:.0f}/{r['qp_iterations']['max']}", r["fallbacks"],
+                     f"{r['sparse_backend_same_qps']['update_solve_ms']['median']:.2f}" if r["sparse_backend_same_qps"][
+                         "update_solve_ms"]["n"] else "-",
+                     f"{r['final_position_error']:.3f}", f"{r['tvlqr']['final_position_error']:.3f}",
+                     f"{r['qp_tracker']['final_position_error']:.3f}"])
+    if args.ipopt_steps > 0:
+        print("bench_nmpc: IPOPT baseline on the smooth reference ...", file=sys.stderr, flush=True)
+        results["ipopt"] = bench_ipopt(nominal, refs["smooth_reference"], args, scenario)
+    write_results(args.out, results)
+    print_table(rows, ["reference", "steps", "step med ms", "step p99 ms", "feedback med ms", "fb warm med ms",
+                       "prep med ms", "QP iters med/max", "fallbacks", "sparse med ms", "nmpc final m",
+                       "tvlqr final m", "qp final m"])
+    if "ipopt" in results:
+        ip = results["ipopt"]
+        print(f"IPOPT ({ip['steps']} steps): step median {ip['ipopt']['step_ms']['median']:.0f} ms "
+              f"(RTI {ip['rti']['step_ms']['median']:.2f} ms), max |u_rti - u_ipopt| = {ip['max_input_difference']}")
+    loads = [v for r in results["references"].values() for v in r["load_average_1min"]]
+    if loads:
+        print(f"1-minute load average during the run: {min(loads):.2f} .. {max(loads):.2f} ({os.cpu_count()} cores)")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
