@@ -61,6 +61,7 @@ import time
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 from proxsuite import proxqp
 
 from .nmpc_model import NP, BufferedFunction, NMPCModel, params_vector
@@ -111,6 +112,9 @@ class NMPC:
         (:func:`~.qp_tracker.default_soft_steps`), ``"all"`` or a sequence.
     cold_iterations : SQP iterations of a cold start (first call, after a fallback).
     compiled : use the compiled C interval Function (False: CasADi's SX VM, ~15x slower).
+    whiten : hand the condensed QP to proxsuite in whitened input variables (identity Hessian).
+    backend : ``"dense"`` (condensed QP, proxsuite dense; the default) or ``"sparse"`` (the
+        banded QP with the nodes and the dynamics as equalities, proxsuite sparse).
     ipopt_options : IPOPT options for ``solver="ipopt"``.
 
     Attributes
@@ -131,7 +135,7 @@ class NMPC:
                  qp_tracker=None, solver: str = "rti", max_iter: int = 100, max_iter_in: int = 50,
                  eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
                  soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
-                 whiten: bool = True):
+                 whiten: bool = True, backend: str = "dense"):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -142,6 +146,8 @@ class NMPC:
                 raise ValueError(f"{nm} must be an integer >= {lo}, got {val!r}")
         if fallback not in ("qp_tracker", "tvlqr"):
             raise ValueError(f"fallback must be 'qp_tracker' or 'tvlqr', got {fallback!r}")
+        if backend not in ("dense", "sparse"):
+            raise ValueError(f"backend must be 'dense' (condensed) or 'sparse' (banded), got {backend!r}")
         if solver not in ("rti", "ipopt"):
             raise ValueError(f"solver must be 'rti' or 'ipopt', got {solver!r}")
         for nm, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
@@ -151,6 +157,7 @@ class NMPC:
         self.vehicle, self.traj, self.dt = vehicle, traj, dt
         self.horizon, self.m = int(horizon), int(interval_steps)
         self.solver, self.fallback_kind, self.whiten = solver, fallback, bool(whiten)
+        self.backend = backend
         self.cold_iterations = int(cold_iterations)
         if tvlqr is None:
             from .tvlqr import TVLQR
@@ -307,14 +314,95 @@ class NMPC:
         s.verbose = False
 
     def _build_qp(self) -> None:
-        qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, proxqp.dense.HessianType.Dense,
-                             proxqp.dense.DenseBackend.PrimalDualLDLT)
+        if self.backend == "sparse":
+            self._sparse_pattern()
+            qp = proxqp.sparse.QP(self.n + 16 * self.horizon, 16 * self.horizon, self.m_rows)
+        else:
+            qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, proxqp.dense.HessianType.Dense,
+                                 proxqp.dense.DenseBackend.PrimalDualLDLT)
         self._proxsuite_settings(qp)
         self.qp = qp
         # set up once with a cold start's data at t_0, so that every step is an update
         prep = self._prepare(0, *self._cold_guess(0, self._ticks_x[0]))
-        qp.init(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        if self.backend == "sparse":
+            qp.init(H=prep["H"], g=prep["g0"], A=prep["A"], b=prep["b0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        else:
+            qp.init(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
         self._prep = None
+
+    # ------------------------------------------------------------------ banded (sparse) QP
+    def _sparse_pattern(self) -> None:
+        """Fixed COO index lists of the banded QP (variables ``[z (3N); s (4); dX_1..dX_N (16N)]``):
+        proxsuite's sparse ``update`` keeps the pattern given to ``init`` (explicit zeros kept)."""
+        N, n_u, n = self.horizon, self.n_u, self.n
+        blk = lambda r0, c0, nr, nc: (np.repeat(np.arange(r0, r0 + nr), nc), np.tile(np.arange(c0, c0 + nc), nr))
+        hr, hc = zip(*([blk(3 * j, 3 * j, 3, 3) for j in range(N)] + [blk(n_u, n_u, _NS, _NS)]
+                       + [blk(n + 16 * j, n + 16 * j, 16, 16) for j in range(N)]))
+        ar, ac = [], []
+        for j in range(N):
+            for r, c in (blk(16 * j, n + 16 * j, 16, 16), blk(16 * j, 3 * j, 16, 3)):
+                ar.append(r)
+                ac.append(c)
+            if j:
+                r, c = blk(16 * j, n + 16 * (j - 1), 16, 16)
+                ar.append(r)
+                ac.append(c)
+        self._sp_h = (np.concatenate(hr), np.concatenate(hc))
+        self._sp_a = (np.concatenate(ar), np.concatenate(ac))
+
+    def _qp_data_sparse(self, lin, nodes, h, ur) -> dict:
+        """The banded QP of one preparation: dynamics as equalities, no condensing."""
+        N, n_u, n = self.horizon, self.n_u, self.n
+        nv = n + 16 * N
+        d = self._scale
+        w = h / self.dt
+        W = np.empty((N, 16, 16))
+        W[:-1] = w[1:, None, None] * self.Q
+        W[-1] = self._terminal_weight(int(nodes[-1]))
+        J, e = lin["J"], lin["e"]
+        Qt = np.swapaxes(J, 1, 2) @ (W @ J)
+        qt = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
+        Rz = w[:, None, None] * (d[:, None] * self.R * d[None, :])[None]
+        hdata = np.concatenate([Rz.reshape(-1), (self._w2 * np.eye(_NS)).reshape(-1), Qt.reshape(-1)])
+        H = sp.csc_matrix((hdata, self._sp_h), shape=(nv, nv))
+        g = np.concatenate([np.einsum("jab,jb->ja", Rz, (lin["ub"] - ur) / d).reshape(-1),
+                            np.full(_NS, self._w1), qt.reshape(-1)])
+        adata = []
+        for j in range(N):
+            adata += [np.eye(16).reshape(-1), (-lin["B"][j] * d[None, :]).reshape(-1)]
+            if j:
+                adata.append(-lin["A"][j].reshape(-1))
+        A = sp.csc_matrix((np.concatenate(adata), self._sp_a), shape=(16 * N, nv))
+        b0 = lin["gap"].reshape(-1).copy()
+        E = np.zeros((16 * N, 16))
+        E[:16] = lin["A"][0]  # b = b0 + E dx_0
+        m = self.m_rows
+        sj = self.soft_steps - 1
+        ns = self.n_soft
+        rows = [np.arange(n_u), n_u + np.arange(_NS)]
+        cols = [np.arange(n_u), n_u + np.arange(_NS)]
+        vals = [np.ones(n_u), np.ones(_NS)]
+        xcols = (n + 16 * sj[:, None] + _SOFT_TANGENT[None, :]).reshape(-1)
+        scols = np.tile(n_u + np.arange(_NS), sj.size)
+        r2 = 1.0 / math.sqrt(2.0)
+        for side, sign in ((0, -1.0), (1, 1.0)):  # upper: dX - s <= hi - xb; lower: dX + s >= lo - xb
+            r0 = n + side * ns + np.arange(ns)
+            rows += [r0, r0]
+            cols += [xcols, scols]
+            vals += [np.full(ns, r2), np.full(ns, sign * r2)]
+        C = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, nv))
+        l0, u0 = np.full(m, -np.inf), np.full(m, np.inf)
+        ub = lin["ub"].reshape(-1)
+        l0[:n_u] = (np.tile(self._u_lo, N) - ub) / self._d_all
+        u0[:n_u] = (np.tile(self._u_hi, N) - ub) / self._d_all
+        l0[n_u:n] = 0.0
+        base = lin["xb"][1:][sj][:, _SOFT_STATE].reshape(-1)
+        u0[n:n + ns] = r2 * (np.tile(self._soft_hi, sj.size) - base)
+        l0[n + ns:] = r2 * (np.tile(self._soft_lo, sj.size) - base)
+        if not (np.all(np.isfinite(hdata)) and np.all(np.isfinite(g)) and np.all(np.isfinite(A.data))):
+            raise FloatingPointError("the banded QP is not finite (the guess diverged)")
+        return {"H": H, "g0": g, "A": A, "b0": b0, "E": E, "C": C, "l0": l0, "u0": u0, "lin": lin, "nodes": nodes,
+                "h": h}
 
     def _qp_data(self, lin, nodes, h, ur) -> dict:
         """The QP of one preparation (scaled variables ``[z; s]``)."""
@@ -446,12 +534,15 @@ class NMPC:
         nodes, h, xr, ur = self._grid(tick)
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite data raise below
             lin = self._linearize(xb, ub, h, xr)
-            prep = self._qp_data(lin, nodes, h, ur)
+            prep = (self._qp_data_sparse if self.backend == "sparse" else self._qp_data)(lin, nodes, h, ur)
         prep["tick"] = tick
         return prep
 
     def _load_qp(self, prep) -> None:
-        self.qp.update(H=prep["H"], C=prep["C"])
+        if self.backend == "sparse":
+            self.qp.update(H=prep["H"], A=prep["A"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        else:
+            self.qp.update(H=prep["H"], C=prep["C"])
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
@@ -522,13 +613,18 @@ class NMPC:
         prep = self._prep
         xb0 = prep["lin"]["xb"][0]
         dx0 = self.vehicle.difference(xb0, x)
-        g = prep["g0"] + prep["G"] @ dx0
-        wx = prep["W"] @ dx0
-        lo, hi = prep["l0"] - wx, prep["u0"] - wx
         qp = self.qp
-        qp.update(g=g, l=lo, u=hi)
-        x_ws = np.zeros(self.n)
-        x_ws[self.n_u:] = self._slack
+        if self.backend == "sparse":  # only the first dynamics row block sees dx_0
+            g, lo, hi = prep["g0"], prep["l0"], prep["u0"]
+            qp.update(g=g, b=prep["b0"] + prep["E"] @ dx0)
+            x_ws = np.zeros(self.n + 16 * self.horizon)
+        else:
+            g = prep["g0"] + prep["G"] @ dx0
+            wx = prep["W"] @ dx0
+            lo, hi = prep["l0"] - wx, prep["u0"] - wx
+            qp.update(g=g, l=lo, u=hi)
+            x_ws = np.zeros(self.n)
+        x_ws[self.n_u:self.n] = self._slack
         qp.solve(x_ws, None, self._z)
         res = qp.results
         self._last_qp = (prep, g, lo, hi, res.x.copy(), res.z.copy())
@@ -539,18 +635,21 @@ class NMPC:
         if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
             return None
         sol = res.x.copy()
-        dU = prep["dT"] @ sol[:self.n_u]
+        dU = self._d_all * sol[:self.n_u] if self.backend == "sparse" else prep["dT"] @ sol[:self.n_u]
         u_nmpc = prep["lin"]["ub"][0] + dU[:3]
         u = np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
         self._t_feedback_done = time.perf_counter()
         info["u_nmpc"] = u_nmpc
-        info["slack"] = sol[self.n_u:].copy()
+        info["slack"] = sol[self.n_u:self.n].copy()
         self._store_solution(prep, x, dx0, dU, sol, res.z.copy())
         return u
 
     def _store_solution(self, prep, x, dx0, dU, sol, z) -> None:
         N = self.horizon
-        dX = (prep["phi"] @ dx0) + (prep["gamma"] @ dU) + prep["c"]
+        if self.backend == "sparse":
+            dX = sol[self.n:].reshape(N, 16)
+        else:
+            dX = (prep["phi"] @ dx0) + (prep["gamma"] @ dU) + prep["c"]
         xb = prep["lin"]["xb"]
         X = np.empty_like(xb)
         X[0] = x
@@ -559,7 +658,7 @@ class NMPC:
         self._X = X
         self._U = prep["lin"]["ub"] + dU.reshape(N, 3)
         self._sol_nodes = prep["nodes"]
-        self._slack = sol[self.n_u:].copy()
+        self._slack = sol[self.n_u:self.n].copy()
         self._z = z
 
     def _prepare_next(self, tick: int) -> None:
