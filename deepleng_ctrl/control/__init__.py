@@ -5,6 +5,8 @@ of the last step) and ``name``.
 
 * :mod:`.tvlqr`       open loop, TVLQR, TVLQR with integral action, the linearization
 * :mod:`.qp_tracker`  the proxsuite QP tracker (linear time-varying MPC)
+* :mod:`.nmpc`        nonlinear MPC with real-time iterations on the full model
+  (:mod:`.nmpc_model`: its CasADi model, compiled)
 
 Notes and measurements: ``docs/control.md``.
 """

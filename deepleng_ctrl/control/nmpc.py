@@ -8,7 +8,7 @@ iteration scheme for nonlinear optimization in optimal feedback control"; Gros e
          + w1 sum(s) + 1/2 w2 |s|^2
     s.t. x_0 = x (measured),  x_{j+1} = F(x_j, u_j, h_j; p)               (RK4 on the chart)
          u_lo <= u_j <= u_hi                                            (hard)
-         lo_c - s_c <= x_j[c] <= hi_c + s_c, s >= 0, j in soft_steps     (soft: thruster angles, rates)
+         lo_c - s_c <= x_j[c] <= hi_c + s_c, s >= 0, j in soft_steps (all)  (soft: thruster angles, rates)
 
 with ``e_j = difference(xr(tau_j), x_j)`` (the TVLQR's error), ``w_j = h_j / dt`` (the TVLQR's
 per-period weights Q, R of :func:`deepleng_ctrl.control.tvlqr.bryson`, summed over the
@@ -108,8 +108,9 @@ class NMPC:
     solver : ``"rti"`` (default) or ``"ipopt"`` (the NLP to convergence every step).
     max_iter, max_iter_in, eps_abs : proxsuite caps and tolerance (in the scaled variables).
     slack_weight, slack_linear_weight : ``w2``, ``w1`` on the soft-limit slacks.
-    soft_steps : nodes (1..N) with soft angle/rate limits: ``"thinned"``
-        (:func:`~.qp_tracker.default_soft_steps`), ``"all"`` or a sequence.
+    soft_steps : nodes (1..N) with soft angle/rate limits: ``"all"`` (default), ``"thinned"``
+        (:func:`~.qp_tracker.default_soft_steps`: on the recovery runs the unconstrained nodes
+        in between drifted and proxsuite hit its caps, see docs/control.md) or a sequence.
     cold_iterations : SQP iterations of a cold start (first call, after a fallback).
     compiled : use the compiled C interval Function (False: CasADi's SX VM, ~15x slower).
     whiten : hand the condensed QP to proxsuite in whitened input variables (identity Hessian).
@@ -750,7 +751,7 @@ class NMPC:
                 "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4}
         opts.update(ipopt_options or {})
         self._nlp = ca.nlpsol("nmpc_ipopt", "ipopt", {"x": wvar, "f": cost, "g": g_all, "p": par}, opts)
-        inf = np.inf
+        inf = np.inf  # unbounded side of the soft rows
         self._nlp_lbg = np.concatenate([np.zeros(16 * N)] + [np.r_[-inf * np.ones(_NS), self._soft_lo]
                                                              for _ in self.soft_steps])
         self._nlp_ubg = np.concatenate([np.zeros(16 * N)] + [np.r_[self._soft_hi, inf * np.ones(_NS)]

@@ -173,6 +173,22 @@ def test_shifted_warm_start_reproduces_a_cold_solve(vehicle, reference):
     assert worst < 1e-4
 
 
+def test_banded_sparse_backend_agrees_with_the_condensed_dense_one(vehicle, reference, tvlqr):
+    """The banded QP (nodes and dynamics as equalities, proxsuite sparse) and the condensed
+    one (proxsuite dense, whitened) are the same QP: same first input, same plan."""
+    tight = _tight(vehicle)
+    x = tight.integrate(reference.state(1.0), np.r_[-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15, np.zeros(8)])
+    out = {}
+    for backend in ("dense", "sparse"):
+        ctrl = NMPC(tight, reference, DT, fallback="tvlqr", backend=backend, eps_abs=1e-10, cold_iterations=2)
+        u1 = ctrl(1.0, x)
+        u2 = ctrl(1.0 + DT, x)  # a warm (shifted, prepared) step too
+        assert ctrl.info["status"] == "solved" and not ctrl.info["cold"]
+        out[backend] = (u1, u2, ctrl.plan()[1])
+    for a, b in zip(out["dense"], out["sparse"]):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * 70.0)
+
+
 def test_forced_failure_falls_back_and_says_so(vehicle, reference, tvlqr):
     ctrl = NMPC(vehicle, reference, DT, tvlqr=tvlqr, max_iter=1, max_iter_in=1, eps_abs=1e-12)
     t = 1.0
