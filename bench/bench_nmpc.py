@@ -4,6 +4,8 @@ the same NMPC solved to convergence by IPOPT every step.
 For each reference (the exact smooth open-loop reference, plus planned maneuvers from
 ``--trajectories DIR``), in one run:
 
+* wall clock (``perf_counter``) and thread CPU time (``thread_time``: without the time the OS
+  gave to other processes, which on this shared machine dominates the wall-clock tails);
 * the construction time (the compiled interval Function is cached on disk: the first build
   on a machine compiles it, ~20-30 s; later builds load it);
 * a closed-loop simulation (``deepleng_ctrl.sim.simulate``, scenario ``--scenario``, default
@@ -128,6 +130,8 @@ def bench_reference(name, vehicle, ref, args, scenario) -> dict:
         "n_variables": ctrl.n, "n_constraints": ctrl.m_rows, "steps": len(infos),
         "step_ms": _stats_ms(d["step_time"] for d in infos),
         "feedback_ms": _stats_ms(d["feedback_time"] for d in infos),
+        "step_cpu_ms": _stats_ms(d["step_cpu_time"] for d in infos),
+        "feedback_cpu_ms": _stats_ms(d["feedback_cpu_time"] for d in infos),
         "feedback_warm_ms": _stats_ms(d["feedback_time"] for d in warm) if warm else None,
         "preparation_ms": _stats_ms(d["preparation_time"] for d in ok) if ok else None,
         "qp_iterations": {"median": float(np.median([d["iterations"] for d in infos])),
@@ -157,6 +161,7 @@ def bench_ipopt(vehicle, ref, args, scenario) -> dict:
         res = simulate(vehicle, ctrl, ref, scenario, seed=args.seed, duration=duration)
         infos = [d for d in res.info if "step_time" in d]
         runs[label] = {"step_ms": _stats_ms(d["step_time"] for d in infos),
+                       "step_cpu_ms": _stats_ms(d["step_cpu_time"] for d in infos),
                        "fallbacks": int(sum(bool(d.get("fallback")) for d in infos)),
                        "statuses": sorted({d["status"] for d in infos}),
                        "final_position_error": float(np.linalg.norm(res.log.x[-1, :3] - ref.state(res.log.t[-1])[:3])),
@@ -198,7 +203,8 @@ def main(argv=None) -> int:
         results["references"][name] = r
         fw = r["feedback_warm_ms"] or {"median": float("nan")}
         rows.append([name, r["steps"], f"{r['step_ms']['median']:.2f}", f"{r['step_ms']['p99']:.2f}",
-                     f"{r['feedback_ms']['median']:.2f}", f"{fw['median']:.2f}",
+                     f"{r['step_cpu_ms']['median']:.2f}", f"{r['step_cpu_ms']['p99']:.2f}",
+                     f"{r['feedback_ms']['median']:.2f}", f"{r['feedback_cpu_ms']['median']:.2f}", f"{fw['median']:.2f}",
                      f"{r['preparation_ms']['median']:.2f}" if r["preparation_ms"] else "-",
                      f"{r['qp_iterations']['median']:.0f}/{r['qp_iterations']['max']}", r["fallbacks"],
                      f"{r['sparse_backend_same_qps']['update_solve_ms']['median']:.2f}" if r["sparse_backend_same_qps"][
@@ -209,7 +215,8 @@ def main(argv=None) -> int:
         print("bench_nmpc: IPOPT baseline on the smooth reference ...", file=sys.stderr, flush=True)
         results["ipopt"] = bench_ipopt(nominal, refs["smooth_reference"], args, scenario)
     write_results(args.out, results)
-    print_table(rows, ["reference", "steps", "step med ms", "step p99 ms", "feedback med ms", "fb warm med ms",
+    print_table(rows, ["reference", "steps", "step med ms", "step p99 ms", "cpu med ms", "cpu p99 ms",
+                       "feedback med ms", "fb cpu med ms", "fb warm med ms",
                        "prep med ms", "QP iters med/max", "fallbacks", "sparse med ms", "nmpc final m",
                        "tvlqr final m", "qp final m"])
     if "ipopt" in results:

@@ -124,7 +124,9 @@ class NMPC:
         ``fallback`` (bool), ``fallback_to`` (``""`` or the controller whose input was used:
         ``"qp_tracker"``, ``"tvlqr"``, ``"feedforward"``), ``iterations``
         (QP inner iterations), ``feedback_time``, ``preparation_time`` (of this call, for
-        the next step), ``step_time`` [s], ``cold`` (bool), ``slack`` (4,), ``u_nmpc`` (3,)
+        the next step), ``step_time`` [s] (wall clock), ``step_cpu_time``,
+        ``feedback_cpu_time`` [s] (thread CPU time: without the time the OS gave to other
+        processes), ``cold`` (bool), ``late`` (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,)
         or None, ``error`` (message of a caught failure or "").
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
     """
@@ -523,6 +525,7 @@ class NMPC:
         self._z = np.zeros(self.m_rows)
         self._slack = np.zeros(_NS)
         self._next_tick = None
+        self._c_feedback_done = 0.0
         for c in (self.tvlqr, self._qp_tracker):
             if c is not None and hasattr(c, "reset"):
                 c.reset()
@@ -548,6 +551,7 @@ class NMPC:
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
         t_start = time.perf_counter()
+        c_start = time.thread_time()
         self.stats["calls"] += 1
         tick = self.tick(t)
         x = np.asarray(x, dtype=float)
@@ -582,6 +586,9 @@ class NMPC:
                 self._prep = None
                 info["error"] = f"preparation for the next step: {type(exc).__name__}: {exc}"
         info["step_time"] = time.perf_counter() - t_start
+        info["step_cpu_time"] = time.thread_time() - c_start
+        info["feedback_cpu_time"] = self._c_feedback_done - c_start if info["feedback_time"] and not info["fallback"] \
+            else info["step_cpu_time"]
         self.info = info
         return u
 
@@ -640,6 +647,7 @@ class NMPC:
         u_nmpc = prep["lin"]["ub"][0] + dU[:3]
         u = np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
         self._t_feedback_done = time.perf_counter()
+        self._c_feedback_done = time.thread_time()
         info["u_nmpc"] = u_nmpc
         info["slack"] = sol[self.n_u:self.n].copy()
         self._store_solution(prep, x, dx0, dU, sol, res.z.copy())
@@ -796,4 +804,5 @@ class NMPC:
         u_nmpc = self._U[0].copy()
         info["u_nmpc"] = u_nmpc
         info["feedback_time"] = time.perf_counter() - t0
+        self._c_feedback_done = time.thread_time()
         return np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
