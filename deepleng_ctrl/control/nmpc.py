@@ -8,7 +8,7 @@ iteration scheme for nonlinear optimization in optimal feedback control"; Gros e
          + w1 sum(s) + 1/2 w2 |s|^2
     s.t. x_0 = x (measured),  x_{j+1} = F(x_j, u_j, h_j; p)               (RK4 on the chart)
          u_lo <= u_j <= u_hi                                            (hard)
-         lo_c - s_c <= x_j[c] <= hi_c + s_c, s >= 0, j in soft_steps     (soft: thruster angles, rates)
+         lo_c - s_c <= x_j[c] <= hi_c + s_c, s >= 0, j in soft_steps (all)  (soft: thruster angles, rates)
 
 with ``e_j = difference(xr(tau_j), x_j)`` (the TVLQR's error), ``w_j = h_j / dt`` (the TVLQR's
 per-period weights Q, R of :func:`deepleng_ctrl.control.tvlqr.bryson`, summed over the
@@ -46,7 +46,7 @@ Safeguards.  proxsuite's status is checked every step (``check_duality_gap`` on 
 infeasibility heuristic off, as measured for the QP tracker: :mod:`.qp_tracker`); iteration
 caps ``max_iter``/``max_iter_in``.  A QP that is not solved, a non-finite linearization or an
 exception falls back along ``fallback``: the QP tracker (itself falling back to TVLQR), then
-TVLQR, then the reference input, recorded in ``info["fallback"]`` (False or the name used)
+TVLQR, then the reference input, recorded in ``info["fallback"]`` (bool), ``info["fallback_to"]`` (the name used)
 and ``info["status"]``; the next call starts cold.
 
 ``solver="ipopt"`` solves the same NLP (exact constraints and costs, no linearization) to
@@ -61,6 +61,7 @@ import time
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 from proxsuite import proxqp
 
 from .nmpc_model import NP, BufferedFunction, NMPCModel, params_vector
@@ -107,18 +108,25 @@ class NMPC:
     solver : ``"rti"`` (default) or ``"ipopt"`` (the NLP to convergence every step).
     max_iter, max_iter_in, eps_abs : proxsuite caps and tolerance (in the scaled variables).
     slack_weight, slack_linear_weight : ``w2``, ``w1`` on the soft-limit slacks.
-    soft_steps : nodes (1..N) with soft angle/rate limits: ``"thinned"``
-        (:func:`~.qp_tracker.default_soft_steps`), ``"all"`` or a sequence.
+    soft_steps : nodes (1..N) with soft angle/rate limits: ``"all"`` (default), ``"thinned"``
+        (:func:`~.qp_tracker.default_soft_steps`: on the recovery runs the unconstrained nodes
+        in between drifted and proxsuite hit its caps, see docs/control.md) or a sequence.
     cold_iterations : SQP iterations of a cold start (first call, after a fallback).
     compiled : use the compiled C interval Function (False: CasADi's SX VM, ~15x slower).
+    whiten : hand the condensed QP to proxsuite in whitened input variables (identity Hessian).
+    backend : ``"dense"`` (condensed QP, proxsuite dense; the default) or ``"sparse"`` (the
+        banded QP with the nodes and the dynamics as equalities, proxsuite sparse).
     ipopt_options : IPOPT options for ``solver="ipopt"``.
 
     Attributes
     ----------
     info : dict of the last call: ``status`` (proxsuite status name or ``"ipopt:<status>"``),
-        ``fallback`` (False or ``"qp_tracker"``/``"tvlqr"``/``"feedforward"``), ``iterations``
+        ``fallback`` (bool), ``fallback_to`` (``""`` or the controller whose input was used:
+        ``"qp_tracker"``, ``"tvlqr"``, ``"feedforward"``), ``iterations``
         (QP inner iterations), ``feedback_time``, ``preparation_time`` (of this call, for
-        the next step), ``step_time`` [s], ``cold`` (bool), ``slack`` (4,), ``u_nmpc`` (3,)
+        the next step), ``step_time`` [s] (wall clock), ``step_cpu_time``,
+        ``feedback_cpu_time`` [s] (thread CPU time: without the time the OS gave to other
+        processes), ``cold`` (bool), ``late`` (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,)
         or None, ``error`` (message of a caught failure or "").
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
     """
@@ -129,7 +137,8 @@ class NMPC:
                  Q=None, R=None, *, tvlqr=None, current=None, params=None, fallback: str = "qp_tracker",
                  qp_tracker=None, solver: str = "rti", max_iter: int = 100, max_iter_in: int = 50,
                  eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
-                 soft_steps="thinned", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None):
+                 soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
+                 whiten: bool = True, backend: str = "dense"):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -140,6 +149,8 @@ class NMPC:
                 raise ValueError(f"{nm} must be an integer >= {lo}, got {val!r}")
         if fallback not in ("qp_tracker", "tvlqr"):
             raise ValueError(f"fallback must be 'qp_tracker' or 'tvlqr', got {fallback!r}")
+        if backend not in ("dense", "sparse"):
+            raise ValueError(f"backend must be 'dense' (condensed) or 'sparse' (banded), got {backend!r}")
         if solver not in ("rti", "ipopt"):
             raise ValueError(f"solver must be 'rti' or 'ipopt', got {solver!r}")
         for nm, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
@@ -148,7 +159,8 @@ class NMPC:
                 raise ValueError(f"{nm} must be a positive number, got {val!r}")
         self.vehicle, self.traj, self.dt = vehicle, traj, dt
         self.horizon, self.m = int(horizon), int(interval_steps)
-        self.solver, self.fallback_kind = solver, fallback
+        self.solver, self.fallback_kind, self.whiten = solver, fallback, bool(whiten)
+        self.backend = backend
         self.cold_iterations = int(cold_iterations)
         if tvlqr is None:
             from .tvlqr import TVLQR
@@ -305,14 +317,95 @@ class NMPC:
         s.verbose = False
 
     def _build_qp(self) -> None:
-        qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, proxqp.dense.HessianType.Dense,
-                             proxqp.dense.DenseBackend.PrimalDualLDLT)
+        if self.backend == "sparse":
+            self._sparse_pattern()
+            qp = proxqp.sparse.QP(self.n + 16 * self.horizon, 16 * self.horizon, self.m_rows)
+        else:
+            qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, proxqp.dense.HessianType.Dense,
+                                 proxqp.dense.DenseBackend.PrimalDualLDLT)
         self._proxsuite_settings(qp)
         self.qp = qp
         # set up once with a cold start's data at t_0, so that every step is an update
         prep = self._prepare(0, *self._cold_guess(0, self._ticks_x[0]))
-        qp.init(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        if self.backend == "sparse":
+            qp.init(H=prep["H"], g=prep["g0"], A=prep["A"], b=prep["b0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        else:
+            qp.init(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
         self._prep = None
+
+    # ------------------------------------------------------------------ banded (sparse) QP
+    def _sparse_pattern(self) -> None:
+        """Fixed COO index lists of the banded QP (variables ``[z (3N); s (4); dX_1..dX_N (16N)]``):
+        proxsuite's sparse ``update`` keeps the pattern given to ``init`` (explicit zeros kept)."""
+        N, n_u, n = self.horizon, self.n_u, self.n
+        blk = lambda r0, c0, nr, nc: (np.repeat(np.arange(r0, r0 + nr), nc), np.tile(np.arange(c0, c0 + nc), nr))
+        hr, hc = zip(*([blk(3 * j, 3 * j, 3, 3) for j in range(N)] + [blk(n_u, n_u, _NS, _NS)]
+                       + [blk(n + 16 * j, n + 16 * j, 16, 16) for j in range(N)]))
+        ar, ac = [], []
+        for j in range(N):
+            for r, c in (blk(16 * j, n + 16 * j, 16, 16), blk(16 * j, 3 * j, 16, 3)):
+                ar.append(r)
+                ac.append(c)
+            if j:
+                r, c = blk(16 * j, n + 16 * (j - 1), 16, 16)
+                ar.append(r)
+                ac.append(c)
+        self._sp_h = (np.concatenate(hr), np.concatenate(hc))
+        self._sp_a = (np.concatenate(ar), np.concatenate(ac))
+
+    def _qp_data_sparse(self, lin, nodes, h, ur) -> dict:
+        """The banded QP of one preparation: dynamics as equalities, no condensing."""
+        N, n_u, n = self.horizon, self.n_u, self.n
+        nv = n + 16 * N
+        d = self._scale
+        w = h / self.dt
+        W = np.empty((N, 16, 16))
+        W[:-1] = w[1:, None, None] * self.Q
+        W[-1] = self._terminal_weight(int(nodes[-1]))
+        J, e = lin["J"], lin["e"]
+        Qt = np.swapaxes(J, 1, 2) @ (W @ J)
+        qt = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
+        Rz = w[:, None, None] * (d[:, None] * self.R * d[None, :])[None]
+        hdata = np.concatenate([Rz.reshape(-1), (self._w2 * np.eye(_NS)).reshape(-1), Qt.reshape(-1)])
+        H = sp.csc_matrix((hdata, self._sp_h), shape=(nv, nv))
+        g = np.concatenate([np.einsum("jab,jb->ja", Rz, (lin["ub"] - ur) / d).reshape(-1),
+                            np.full(_NS, self._w1), qt.reshape(-1)])
+        adata = []
+        for j in range(N):
+            adata += [np.eye(16).reshape(-1), (-lin["B"][j] * d[None, :]).reshape(-1)]
+            if j:
+                adata.append(-lin["A"][j].reshape(-1))
+        A = sp.csc_matrix((np.concatenate(adata), self._sp_a), shape=(16 * N, nv))
+        b0 = lin["gap"].reshape(-1).copy()
+        E = np.zeros((16 * N, 16))
+        E[:16] = lin["A"][0]  # b = b0 + E dx_0
+        m = self.m_rows
+        sj = self.soft_steps - 1
+        ns = self.n_soft
+        rows = [np.arange(n_u), n_u + np.arange(_NS)]
+        cols = [np.arange(n_u), n_u + np.arange(_NS)]
+        vals = [np.ones(n_u), np.ones(_NS)]
+        xcols = (n + 16 * sj[:, None] + _SOFT_TANGENT[None, :]).reshape(-1)
+        scols = np.tile(n_u + np.arange(_NS), sj.size)
+        r2 = 1.0 / math.sqrt(2.0)
+        for side, sign in ((0, -1.0), (1, 1.0)):  # upper: dX - s <= hi - xb; lower: dX + s >= lo - xb
+            r0 = n + side * ns + np.arange(ns)
+            rows += [r0, r0]
+            cols += [xcols, scols]
+            vals += [np.full(ns, r2), np.full(ns, sign * r2)]
+        C = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, nv))
+        l0, u0 = np.full(m, -np.inf), np.full(m, np.inf)
+        ub = lin["ub"].reshape(-1)
+        l0[:n_u] = (np.tile(self._u_lo, N) - ub) / self._d_all
+        u0[:n_u] = (np.tile(self._u_hi, N) - ub) / self._d_all
+        l0[n_u:n] = 0.0
+        base = lin["xb"][1:][sj][:, _SOFT_STATE].reshape(-1)
+        u0[n:n + ns] = r2 * (np.tile(self._soft_hi, sj.size) - base)
+        l0[n + ns:] = r2 * (np.tile(self._soft_lo, sj.size) - base)
+        if not (np.all(np.isfinite(hdata)) and np.all(np.isfinite(g)) and np.all(np.isfinite(A.data))):
+            raise FloatingPointError("the banded QP is not finite (the guess diverged)")
+        return {"H": H, "g0": g, "A": A, "b0": b0, "E": E, "C": C, "l0": l0, "u0": u0, "lin": lin, "nodes": nodes,
+                "h": h}
 
     def _qp_data(self, lin, nodes, h, ur) -> dict:
         """The QP of one preparation (scaled variables ``[z; s]``)."""
@@ -320,16 +413,26 @@ class NMPC:
         Hm, g0, G, phi, gamma, c = self._condensed(lin, nodes, h, ur, lin["ub"])
         d = self._d_all
         H = np.zeros((n, n))
-        H[:n_u, :n_u] = d[:, None] * Hm * d[None, :]
+        # whitened input step: D Hm D = L L' (Cholesky), z = T w with T = L'^-1, so the input
+        # block of the Hessian is the identity (the condensed Hessian's condition number was
+        # 1e6-1e12 on the recovery runs and proxsuite then hit its iteration caps)
+        hz = d[:, None] * Hm * d[None, :]
+        if self.whiten:
+            T = np.linalg.inv(np.linalg.cholesky(hz)).T  # upper triangular
+            H[:n_u, :n_u] = np.eye(n_u)
+        else:
+            T = np.eye(n_u)
+            H[:n_u, :n_u] = hz
+        dT = d[:, None] * T  # dU = D T w
         H[n_u:, n_u:] = self._w2 * np.eye(_NS)
         g = np.empty(n)
-        g[:n_u] = d * g0
+        g[:n_u] = dT.T @ g0
         g[n_u:] = self._w1
         Gz = np.zeros((n, 16))
-        Gz[:n_u] = d[:, None] * G
+        Gz[:n_u] = dT.T @ G
         m = self.m_rows
         C = np.zeros((m, n))
-        C[:n_u, :n_u] = np.eye(n_u)
+        C[:n_u, :n_u] = T  # rows of z = dU / D = T w (the input bounds are in z)
         C[n_u:n, n_u:] = np.eye(_NS)
         l0 = np.full(m, -np.inf)
         u0 = np.full(m, np.inf)
@@ -341,7 +444,7 @@ class NMPC:
         sj = self.soft_steps - 1  # rows of the predictions dX_j, nodes 1..N
         ns = self.n_soft
         up, lo = slice(n, n + ns), slice(n + ns, m)
-        gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) * d[None, :]
+        gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) @ dT
         pc = phi[sj][:, _SOFT_TANGENT, :].reshape(ns, 16)
         base = (lin["xb"][1:][sj][:, _SOFT_STATE] + c[sj][:, _SOFT_TANGENT]).reshape(-1)
         smap = np.tile(np.eye(_NS), (sj.size, 1))
@@ -350,12 +453,15 @@ class NMPC:
         Wm[up], Wm[lo] = pc, pc
         u0[up] = np.tile(self._soft_hi, sj.size) - base
         l0[lo] = np.tile(self._soft_lo, sj.size) - base
+        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g)) and np.all(np.isfinite(Gz))
+                and np.all(np.isfinite(C)) and not np.any(np.isnan(l0)) and not np.any(np.isnan(u0))):
+            raise FloatingPointError("the condensed QP is not finite (the guess diverged)")
         norm = np.linalg.norm(C, axis=1)
         C /= norm[:, None]
         Wm /= norm[:, None]
         l0 /= norm
         u0 /= norm
-        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "phi": phi, "gamma": gamma,
+        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "phi": phi, "gamma": gamma, "dT": dT,
                 "c": c, "lin": lin, "nodes": nodes, "h": h}
 
     # ------------------------------------------------------------------ guesses
@@ -419,6 +525,7 @@ class NMPC:
         self._z = np.zeros(self.m_rows)
         self._slack = np.zeros(_NS)
         self._next_tick = None
+        self._c_feedback_done = 0.0
         for c in (self.tvlqr, self._qp_tracker):
             if c is not None and hasattr(c, "reset"):
                 c.reset()
@@ -429,23 +536,34 @@ class NMPC:
 
     def _prepare(self, tick: int, xb, ub) -> dict:
         nodes, h, xr, ur = self._grid(tick)
-        lin = self._linearize(xb, ub, h, xr)
-        prep = self._qp_data(lin, nodes, h, ur)
+        with np.errstate(over="ignore", invalid="ignore"):  # non-finite data raise below
+            lin = self._linearize(xb, ub, h, xr)
+            prep = (self._qp_data_sparse if self.backend == "sparse" else self._qp_data)(lin, nodes, h, ur)
         prep["tick"] = tick
         return prep
 
     def _load_qp(self, prep) -> None:
-        self.qp.update(H=prep["H"], C=prep["C"])
+        if self.backend == "sparse":
+            self.qp.update(H=prep["H"], A=prep["A"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        else:
+            self.qp.update(H=prep["H"], C=prep["C"])
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
         t_start = time.perf_counter()
+        c_start = time.thread_time()
         self.stats["calls"] += 1
         tick = self.tick(t)
         x = np.asarray(x, dtype=float)
-        cold = self._prep is None or self._prep["tick"] != tick or self._X is None
-        info = {"status": "", "fallback": False, "iterations": 0, "cold": cold, "error": "", "u_nmpc": None,
-                "slack": np.full(_NS, np.nan), "feedback_time": 0.0, "preparation_time": 0.0}
+        ready = self._prep is not None and self._prep["tick"] == tick and self._X is not None
+        # not prepared (the last step fell back, or an irregular call): shift the last solution
+        # now if it is recent, else start cold
+        late = (not ready and self._X is not None and self._sol_nodes is not None
+                and 0 < tick - int(self._sol_nodes[0]) <= self.m * self.horizon // 2)
+        cold = not (ready or late)
+        info = {"status": "", "fallback": False, "fallback_to": "", "iterations": 0, "cold": cold, "late": late,
+                "error": "", "u_nmpc": None, "slack": np.full(_NS, np.nan), "feedback_time": 0.0,
+                "preparation_time": 0.0}
         try:
             if self.solver == "ipopt":
                 u = self._ipopt_step(tick, x, info)
@@ -468,6 +586,9 @@ class NMPC:
                 self._prep = None
                 info["error"] = f"preparation for the next step: {type(exc).__name__}: {exc}"
         info["step_time"] = time.perf_counter() - t_start
+        info["step_cpu_time"] = time.thread_time() - c_start
+        info["feedback_cpu_time"] = self._c_feedback_done - c_start if info["feedback_time"] and not info["fallback"] \
+            else info["step_cpu_time"]
         self.info = info
         return u
 
@@ -482,6 +603,8 @@ class NMPC:
             self._load_qp(self._prep)
             iters = self.cold_iterations
         else:
+            if self._prep is None or self._prep["tick"] != tick:  # late: prepare now
+                self._prepare_next(tick)
             iters = 1
         u = None
         for it in range(iters):
@@ -498,34 +621,44 @@ class NMPC:
         prep = self._prep
         xb0 = prep["lin"]["xb"][0]
         dx0 = self.vehicle.difference(xb0, x)
-        g = prep["g0"] + prep["G"] @ dx0
-        wx = prep["W"] @ dx0
-        lo, hi = prep["l0"] - wx, prep["u0"] - wx
         qp = self.qp
-        qp.update(g=g, l=lo, u=hi)
-        x_ws = np.zeros(self.n)
-        x_ws[self.n_u:] = self._slack
+        if self.backend == "sparse":  # only the first dynamics row block sees dx_0
+            g, lo, hi = prep["g0"], prep["l0"], prep["u0"]
+            qp.update(g=g, b=prep["b0"] + prep["E"] @ dx0)
+            x_ws = np.zeros(self.n + 16 * self.horizon)
+        else:
+            g = prep["g0"] + prep["G"] @ dx0
+            wx = prep["W"] @ dx0
+            lo, hi = prep["l0"] - wx, prep["u0"] - wx
+            qp.update(g=g, l=lo, u=hi)
+            x_ws = np.zeros(self.n)
+        x_ws[self.n_u:self.n] = self._slack
         qp.solve(x_ws, None, self._z)
         res = qp.results
+        self._last_qp = (prep, g, lo, hi, res.x.copy(), res.z.copy())
         status = res.info.status
         info["status"] = _STATUS_NAMES.get(status, str(status))
         info["iterations"] += int(res.info.iter)
         info["pri_res"], info["dua_res"] = float(res.info.pri_res), float(res.info.dua_res)
         if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
             return None
-        sol = res.x
-        dU = self._d_all * sol[:self.n_u]
+        sol = res.x.copy()
+        dU = self._d_all * sol[:self.n_u] if self.backend == "sparse" else prep["dT"] @ sol[:self.n_u]
         u_nmpc = prep["lin"]["ub"][0] + dU[:3]
         u = np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
         self._t_feedback_done = time.perf_counter()
+        self._c_feedback_done = time.thread_time()
         info["u_nmpc"] = u_nmpc
-        info["slack"] = sol[self.n_u:].copy()
+        info["slack"] = sol[self.n_u:self.n].copy()
         self._store_solution(prep, x, dx0, dU, sol, res.z.copy())
         return u
 
     def _store_solution(self, prep, x, dx0, dU, sol, z) -> None:
         N = self.horizon
-        dX = (prep["phi"] @ dx0) + (prep["gamma"] @ dU) + prep["c"]
+        if self.backend == "sparse":
+            dX = sol[self.n:].reshape(N, 16)
+        else:
+            dX = (prep["phi"] @ dx0) + (prep["gamma"] @ dU) + prep["c"]
         xb = prep["lin"]["xb"]
         X = np.empty_like(xb)
         X[0] = x
@@ -534,7 +667,7 @@ class NMPC:
         self._X = X
         self._U = prep["lin"]["ub"] + dU.reshape(N, 3)
         self._sol_nodes = prep["nodes"]
-        self._slack = sol[self.n_u:].copy()
+        self._slack = sol[self.n_u:self.n].copy()
         self._z = z
 
     def _prepare_next(self, tick: int) -> None:
@@ -548,13 +681,15 @@ class NMPC:
         """QP tracker (which falls back to TVLQR itself), TVLQR, the reference input."""
         self.stats["fallbacks"] += 1
         self._prep = None
-        self._X = None
+        if info["error"]:  # an exception (non-finite data): the last solution is no guess
+            self._X = None
         errors = [info["error"]] if info["error"] else []
         if self._qp_tracker is not None:
             try:
                 u = np.asarray(self._qp_tracker(t, x), dtype=float)
                 if np.all(np.isfinite(u)):
-                    info["fallback"] = "tvlqr" if self._qp_tracker.info.get("fallback") else "qp_tracker"
+                    info["fallback"] = True
+                    info["fallback_to"] = "tvlqr" if self._qp_tracker.info.get("fallback") else "qp_tracker"
                     info["error"] = "; ".join(errors)
                     return u
             except _FAILURES as exc:
@@ -562,12 +697,12 @@ class NMPC:
         try:
             u = np.asarray(self.tvlqr(t, x), dtype=float)
             if np.all(np.isfinite(u)):
-                info["fallback"] = "tvlqr"
+                info["fallback"], info["fallback_to"] = True, "tvlqr"
                 info["error"] = "; ".join(errors)
                 return np.minimum(np.maximum(u, self._u_lo), self._u_hi)
         except _FAILURES as exc:
             errors.append(f"tvlqr: {type(exc).__name__}: {exc}")
-        info["fallback"] = "feedforward"
+        info["fallback"], info["fallback_to"] = True, "feedforward"
         info["error"] = "; ".join(errors)
         tick = min(self.tick(t), self._ticks_u.shape[0] - 1)
         return np.minimum(np.maximum(self._ticks_u[tick], self._u_lo), self._u_hi)
@@ -576,9 +711,9 @@ class NMPC:
     def qp_data(self) -> dict:
         """The QP of the last feedback, ``min 1/2 y'Hy + g'y, l <= C y <= u`` (copies), its
         solution ``y`` and multipliers ``z`` (proxsuite's sign convention)."""
-        qp = self.qp
-        return {"H": qp.model.H.copy(), "g": qp.model.g.copy(), "C": qp.model.C.copy(), "l": qp.model.l.copy(),
-                "u": qp.model.u.copy(), "y": qp.results.x.copy(), "z": qp.results.z.copy()}
+        prep, g, lo, hi, y, z = self._last_qp
+        return {"H": prep["H"].copy(), "g": g.copy(), "C": prep["C"].copy(), "l": lo.copy(), "u": hi.copy(),
+                "y": y.copy(), "z": z.copy()}
 
     def plan(self) -> tuple[np.ndarray, np.ndarray]:
         """The last solution: node states (N+1, 17) and inputs (N, 3) (None before a solve)."""
@@ -624,7 +759,7 @@ class NMPC:
                 "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4}
         opts.update(ipopt_options or {})
         self._nlp = ca.nlpsol("nmpc_ipopt", "ipopt", {"x": wvar, "f": cost, "g": g_all, "p": par}, opts)
-        inf = np.inf
+        inf = np.inf  # unbounded side of the soft rows
         self._nlp_lbg = np.concatenate([np.zeros(16 * N)] + [np.r_[-inf * np.ones(_NS), self._soft_lo]
                                                              for _ in self.soft_steps])
         self._nlp_ubg = np.concatenate([np.zeros(16 * N)] + [np.r_[self._soft_hi, inf * np.ones(_NS)]
@@ -669,4 +804,5 @@ class NMPC:
         u_nmpc = self._U[0].copy()
         info["u_nmpc"] = u_nmpc
         info["feedback_time"] = time.perf_counter() - t0
+        self._c_feedback_done = time.thread_time()
         return np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)

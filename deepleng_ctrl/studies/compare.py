@@ -264,6 +264,13 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
         from ..control.qp_tracker import QPTracker  # lazily: another module, optional
 
         return QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
+    if name == "nmpc":  # its own horizon (20 intervals of 2 periods); the QP tracker as its fallback
+        from ..control.nmpc import NMPC
+        from ..control.qp_tracker import QPTracker
+
+        tvlqr = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
+        return NMPC(vehicle, ref, dt=dt, tvlqr=tvlqr,
+                    qp_tracker=QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr))
     if name in ADAPTIVE_NAMES:
         from ..control.adaptive import AdaptiveQPTracker, AdaptiveTVLQR
 
@@ -275,13 +282,6 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
 
         base = QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
         return AdaptiveQPTracker(vehicle, ref, dt, horizon, tracker=base, oracle=oracle)
-    if name == "nmpc":  # its own horizon (20 intervals of 2 periods); the QP tracker as its fallback
-        from ..control.nmpc import NMPC
-        from ..control.qp_tracker import QPTracker
-
-        tvlqr = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
-        return NMPC(vehicle, ref, dt=dt, tvlqr=tvlqr,
-                    qp_tracker=QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr))
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLER_NAMES}")
 
 
