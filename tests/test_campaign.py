@@ -229,3 +229,24 @@ def test_prepare_folder_names_the_differences(tmp_path, vehicle, refs):
     code = ("from deepleng_ctrl import load_vehicle; from deepleng_ctrl.studies.campaign import content_hash; "
             "print(content_hash(load_vehicle()))")
     assert subprocess.check_output([sys.executable, "-c", code], text=True).strip() == content_hash(vehicle)
+
+
+def test_resume_ignores_records_of_an_earlier_campaign_in_the_folder(vehicle, refs, tmp_path, capsys):
+    from deepleng_ctrl.studies.compare import campaign_settings
+
+    out = tmp_path / "forced"
+    out.mkdir()
+    one = {"wig": refs["wig"]}
+    run_comparison(vehicle, one, ["open_loop"], [NOISY], seeds=2, out=out, figures="none", progress=False)
+    # --force with another control period, interrupted before any run finished ...
+    settings = RunSettings(dt=0.1, figures="none")
+    prepare_folder(out, campaign_settings("compare", vehicle, one, ["open_loop"], [NOISY], 2, settings),
+                   resume=False, overwrite=True)
+    capsys.readouterr()
+    # ... then resumed: the first campaign's records are not this one's
+    res = run_comparison(vehicle, one, ["open_loop"], [NOISY], seeds=2, dt=0.1, out=out, figures="none",
+                         progress=False, resume=True)
+    assert "0 of 2 runs already done, 2 to run" in capsys.readouterr().err
+    assert all(len(json.loads((out / "records" / f"{_key(r)}.json").read_text())["_campaign"]) == 64
+               for r in res["runs"])
+    assert all(r["metrics"]["simulated_time"] == pytest.approx(1.5) for r in res["runs"])

@@ -525,13 +525,18 @@ def prepare_folder(out: Path, settings: dict, *, resume: bool, overwrite: bool =
     return doc
 
 
-def load_records(out: Path, keys) -> dict:
-    """key -> record of the finished runs among ``keys`` (``records/<key>.json`` present)."""
+def load_records(out: Path, keys, fingerprint: str | None = None) -> dict:
+    """key -> record of the finished runs among ``keys`` (``records/<key>.json`` present and,
+    if ``fingerprint`` is given, written by a campaign with that settings fingerprint: a
+    record left by an earlier campaign of other settings, e.g. before ``--force``, is not
+    one of this campaign's)."""
     done = {}
     for key in keys:
         path = record_path(out, key)
         if path.is_file():
-            done[key] = json.loads(path.read_text())
+            rec = json.loads(path.read_text())
+            if fingerprint is None or rec.get("_campaign") == fingerprint:
+                done[key] = rec
     return done
 
 
@@ -581,14 +586,17 @@ class _Bar:
 
 
 def execute_runs(executor, specs: list, shipped: dict, settings: RunSettings, *, out: Path | None = None,
-                 resume: bool = False, overwrite: bool = False, progress: bool = True, stream=None) -> dict:
-    """Run ``specs`` (all, or with ``resume`` those without a record in ``out``), storing
-    each as it finishes; returns key -> record of every spec (finished before or now)."""
+                 resume: bool = False, overwrite: bool = False, progress: bool = True, stream=None,
+                 fingerprint: str | None = None) -> dict:
+    """Run ``specs`` (all, or with ``resume`` those without a record of this campaign, i.e.
+    of ``fingerprint``, in ``out``), storing each as it finishes, stamped with
+    ``fingerprint`` (``_campaign``); returns key -> record of every spec (finished before or
+    now)."""
     stream = sys.stderr if stream is None else stream
     keys = [s.key for s in specs]
     if len(set(keys)) != len(keys):
         raise ValueError("two runs of the campaign have the same key (scenario names must be unique)")
-    records = load_records(out, keys) if (resume and out is not None) else {}
+    records = load_records(out, keys, fingerprint) if (resume and out is not None) else {}
     todo = [s for s in specs if s.key not in records]
     if resume:
         print(f"deepleng: resuming: {len(records)} of {len(specs)} runs already done, {len(todo)} to run",
@@ -598,6 +606,8 @@ def execute_runs(executor, specs: list, shipped: dict, settings: RunSettings, *,
     bar = _Bar(len(specs), len(records), progress)
     try:
         for key, (record, files) in executor.stream(run_task, calls):
+            if fingerprint is not None:
+                record["_campaign"] = fingerprint
             if out is not None:
                 _store(Path(out), key, record, files, overwrite or resume)
             records[key] = record

@@ -89,8 +89,10 @@ wall_time           [s] of the whole comparison (CLI only)
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +100,7 @@ import numpy as np
 from ..sim import DEFAULT_STEP, get_scenario
 from ..trajectory import Trajectory
 from .campaign import (Execution, RunSettings, content_hash, enumerate_runs, execute_runs, open_executor,
-                       prepare_folder, ship, synthesize)
+                       prepare_folder, scenario_seeds, ship, synthesize)
 
 __all__ = [
     "DEFAULT_CONTROLLERS",
@@ -536,16 +538,22 @@ def run_campaign(kind: str, vehicle, references: dict, controllers: list, scenar
     Returns ``(synthesis infos, specs in canonical order, records by key)``.
     """
     execution = Execution(serial=True) if execution is None else execution
+    if execution.workers is None and execution.scheduler is None:  # no more workers than runs
+        most = len(references) * len(controllers) * sum(len(scenario_seeds(s, seeds, settings.first_seed))
+                                                        for s in scenarios)
+        execution = replace(execution, workers=max(1, min(os.cpu_count() or 1, most)))
+    fingerprint = None
     if out is not None:
-        prepare_folder(out, campaign_settings(kind, vehicle, references, controllers, scenarios, seeds, settings,
-                                              extra_settings), resume=resume, overwrite=overwrite or resume)
+        fingerprint = prepare_folder(out, campaign_settings(kind, vehicle, references, controllers, scenarios, seeds,
+                                                            settings, extra_settings),
+                                     resume=resume, overwrite=overwrite or resume)["fingerprint"]
     with open_executor(execution, stream) as ex:
         shipped = ship(ex, vehicle, references)
         infos = synthesize(ex, shipped, controllers, settings)
         built = {pair for pair, info in infos.items() if "skipped" not in info}
         specs = enumerate_runs({m: controllers for m in references}, built, scenarios, seeds, settings.first_seed)
         records = execute_runs(ex, specs, shipped, settings, out=out, resume=resume, overwrite=overwrite,
-                               progress=execution.progress, stream=stream)
+                               progress=execution.progress, stream=stream, fingerprint=fingerprint)
     return infos, specs, records
 
 
