@@ -272,7 +272,8 @@ def synthesis_task(vehicle, vh: str, ref, rh: str, name: str, dt: float, horizon
     try:
         _, ctrl, syn = _controller(vehicle, vh, ref, rh, name, dt, horizon)
     except ImportError as exc:
-        return {"skipped": f"deepleng_ctrl.control.qp_tracker is not available ({exc})"}
+        what = "deepleng_ctrl.control.qp_tracker" if name == "mpc" else f"controller {name!r}"
+        return {"skipped": f"{what} is not available ({exc})"}
     except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
         return {"skipped": f"{type(exc).__name__}: {exc}"}
     info = {"class": type(ctrl).__name__, "synthesis_time": syn}
@@ -363,8 +364,13 @@ class _InProcess:
 class _Dask:
     """Tasks on a ``distributed.Client``, streamed with ``as_completed``."""
 
-    def __init__(self, client, retries: int, max_in_flight: int | None):
+    def __init__(self, client, retries: int, max_in_flight: int | None, wait: float = 60.0):
         self.client, self.retries = client, int(retries)
+        try:
+            client.wait_for_workers(1, timeout=wait)
+        except TimeoutError:
+            raise RuntimeError(f"the dask scheduler {client.scheduler.address} has no worker after {wait:g} s "
+                               "(start some: dask worker ADDRESS --nthreads 1)") from None
         self.workers = max(1, len(client.scheduler_info(n_workers=-1)["workers"]))
         self.max_in_flight = max_in_flight or 4 * self.workers + 8
         self.dashboard = getattr(client, "dashboard_link", None)
