@@ -27,6 +27,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("sweep", help="success rate and final errors over a grid of mismatch x current x ...",
                               description=_study.__doc__.split("\n\n")[0])
     add_arguments(p)
+    for action in p._actions:  # compare's --scenarios: the sweep's scenarios are the grid's cells
+        if action.dest == "scenarios":
+            action.help = argparse.SUPPRESS
     p.add_argument("--grid", action="append", default=None, metavar="FIELD=v1,v2,...",
                    help=f"values of a Scenario field, repeatable (fields: {', '.join(_study.GRID_FIELDS)}; "
                         f"default: {' '.join(DEFAULT_GRID)})")
