@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .common import run_command
 from . import compare, info, plan, reachability, run, sweep, view
 
 __all__ = ["main", "build_parser"]
@@ -34,14 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
-        print(f"deepleng {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"deepleng {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return run_command(args.func, args, f"deepleng {args.command}")
 
 
 if __name__ == "__main__":

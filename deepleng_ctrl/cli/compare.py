@@ -6,10 +6,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
+from .common import csv_list, run_command
 from ..io import atomic_write_json, atomic_write_text
 from ..sim import DEFAULT_STEP, SCENARIOS, get_scenario
 from ..studies.compare import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, DEFAULT_MANEUVERS, DEFAULT_PLAN_MARGIN,
@@ -19,11 +19,7 @@ from ..studies import compare as _study
 from ..trajectory import Trajectory
 
 __all__ = ["add_arguments", "add_campaign_arguments", "check_output_folder", "execution_from_args", "execute",
-           "register", "run", "main", "csv_list"]
-
-def csv_list(text: str) -> list:
-    return [t.strip() for t in text.split(",") if t.strip()]
-
+           "register", "run", "main"]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--maneuvers", default=",".join(DEFAULT_MANEUVERS),
@@ -216,9 +212,4 @@ def main(argv=None) -> int:
     """Stand-alone entry point (``apps/compare_controllers.py``)."""
     parser = argparse.ArgumentParser(prog="compare_controllers", description=_study.__doc__.split("\n\n")[0])
     add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
-        print(f"compare: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(run, parser.parse_args(argv), "compare")

@@ -14,7 +14,7 @@ from ..io import atomic_write_json
 from ..studies.reachability import (RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
                                     recorded_scenario, select_runs, summarize_reachability, ablation_text)
 from ..trajectory import Trajectory
-from .compare import csv_list
+from .common import csv_list, run_command
 
 __all__ = ["add_arguments", "register", "run", "main"]
 
@@ -84,12 +84,7 @@ def main(argv=None) -> int:
     """Stand-alone entry point (``apps/reachability.py``); returns the exit code."""
     p = argparse.ArgumentParser(prog="reachability", description=_APP_DOC)
     add_arguments(p)
-    args = p.parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
-        print(f"reachability: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(run, p.parse_args(argv), "reachability")
 
 
 def _load_results(args) -> tuple:

@@ -14,7 +14,8 @@ from ..sim import SCENARIOS, get_scenario
 from ..studies import sweep as _study
 from ..studies.campaign import RunSettings
 from ..studies.compare import text_table
-from .compare import (CONTROLLER_NAMES, add_arguments, check_output_folder, csv_list, execution_from_args,
+from .common import csv_list
+from .compare import (CONTROLLER_NAMES, add_arguments, check_output_folder, execution_from_args,
                       prepared_references)
 
 __all__ = ["register", "run", "DEFAULT_GRID"]

@@ -1,0 +1,26 @@
+"""Small pieces every sub-command shares: comma-separated lists and one way to run a parsed
+command (a bad input is an error message and exit status 2, never a traceback)."""
+
+from __future__ import annotations
+
+import sys
+
+__all__ = ["csv_list", "run_command"]
+
+
+def csv_list(text: str) -> list:
+    """``"a, b,,c"`` -> ``["a", "b", "c"]``."""
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def run_command(func, args, name: str) -> int:
+    """``func(args)`` as an exit status: 0 (or what it returns); 2 with ``name: error: ...``
+    on stderr for a ValueError, FileNotFoundError or FileExistsError; 130 on Ctrl-C."""
+    try:
+        return int(func(args) or 0)
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130
