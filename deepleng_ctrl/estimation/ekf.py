@@ -108,7 +108,7 @@ class FilterConfig:
         linearization, no further dynamics calls) or ``"rk4"`` (three more calls).
     """
 
-    accel_noise: tuple = (0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.5, 0.5)
+    accel_noise: tuple = (0.005, 0.005, 0.005, 0.01, 0.01, 0.01, 0.5, 0.5)
     current_walk: tuple = (0.005, 0.005, 0.001)
     param_walk: tuple = (1e-3, 1e-3, 1e-5)
     gyro_bias_walk: float = 1e-4
