@@ -48,7 +48,7 @@ def _filter(vehicle, x, bias=True):
 
 
 def _readings(f):
-    """Readings equal to the filter's own prediction (never gated, same cost every call)."""
+    """Readings equal to the filter's own prediction (never gated)."""
     x = f.x
     return {
         "dvl": Measurement("dvl", f.t, x[9:12].copy(), np.full(3, 0.01)),
@@ -95,16 +95,18 @@ def main(argv=None) -> int:
             time_cpu(lambda: f.dyn.linearize(x, u, current, theta, error=True), number=n, repeats=r),
         "predict (one 0.05 s control period)": time_cpu(predict, number=n, repeats=r),
     }
+    # readings built once (repeating a reading only pulls the estimate onto it: never gated)
     for kind in ("dvl", "depth", "ahrs", "encoders"):
         g = _filter(vehicle, x)
-        cases[f"update {kind}"] = time_cpu(lambda g=g, kind=kind: g.update(_readings(g)[kind]), number=n,
-                                            repeats=r)
+        m = _readings(g)[kind]
+        cases[f"update {kind}"] = time_cpu(lambda g=g, m=m: g.update(m), number=n, repeats=r)
     g = _filter(vehicle, x)
-    cases["stacked update ahrs + gyro + encoders (10 rows)"] = time_cpu(
-        lambda: g.update_batch([_readings(g)[k] for k in ("ahrs", "gyro", "encoders")]), number=n, repeats=r)
+    batch = [_readings(g)[k] for k in ("ahrs", "gyro", "encoders")]
+    cases["stacked update ahrs + gyro + encoders (10 rows)"] = time_cpu(lambda: g.update_batch(batch), number=n,
+                                                                        repeats=r)
     h = _filter(vehicle, x, bias=False)
-    cases["full-state update (16 rows, sensors='state')"] = time_cpu(
-        lambda: h.update(Measurement("state", h.t, h.x.copy(), np.full(16, 1e-3))), number=n, repeats=r)
+    full = Measurement("state", h.t, h.x.copy(), np.full(16, 1e-3))
+    cases["full-state update (16 rows, sensors='state')"] = time_cpu(lambda: h.update(full), number=n, repeats=r)
     med = {k: c["cpu_median_us"] for k, c in cases.items()}
     base = med["baseline: Vehicle.linearize_error"]
     loop = _closed_loop(vehicle)
