@@ -30,52 +30,13 @@ iterations here and is second order; ``implicit_euler`` is the paper's).
     The same climb rest to rest, not monotonic (it overshoots 0.3-0.8 m and sinks back):
     far easier to track under model mismatch (see :func:`steep_elevation`); its tracking
     reference keeps 0.7 of the thruster angle limits.
+``steep_elevation_fast``
+    The monotonic climb with the seed paper's time-optimal cost (the former weights of
+    ``steep_elevation``): about 12.2 s, thruster pitch on its planned bound most of the climb.
 
-TOML format (:func:`load_maneuver` with a ``.toml`` path; see ``examples/maneuver_example.toml``)
--------------------------------------------------------------------------------------------
-Top level keys::
-
-    name = "my_maneuver"          # required
-    description = "..."           # optional
-    knots = 40                    # number of knots N (states x_0 .. x_{N-1})
-    h_min = 0.05                  # time-step bounds [s]
-    h_max = 0.5
-    scheme = "implicit_euler"     # or "trapezoidal"
-    duration_guess = 8.0          # optional [s], initial guess of N-1 steps
-    current = [0.0, 0.0, 0.0]     # optional constant world-frame water velocity [m/s]
-    target = [x, y, z]            # cost target position [m]; default goal.position
-    monotonic_climb = false       # optional: z non-decreasing from knot to knot
-    initial_guess = "interpolate" # optional: or "tail_first" (a tail-first climb)
-    angle_margin = 0.7            # optional: fraction of the thruster angle/rate limits a
-    thrust_margin = 0.75          #   reference planned for tracking may use (deepleng compare)
-
-``[start]`` (every key optional, defaults = level at the origin, at rest; SI units):
-``position`` (3) m, ``quaternion`` (4, x y z w, unit), ``thruster`` (2) psi, phi rad,
-``linear_velocity`` (3) m/s body axes, ``angular_velocity`` (3) rad/s body axes,
-``thruster_rates`` (2) rad/s, ``trim`` (bool, default true: initial acceleration zero).
-Instead of ``quaternion`` you may give *degrees* under explicitly named keys
-``heading_deg`` (about world +z, counter-clockwise, 0 = +x), ``elevation_deg``
-(nose-up positive) and ``roll_deg`` (about the body x axis); they are converted to a
-quaternion ``Rz(heading) Ry(-elevation) Rx(roll)`` at load time.
-
-``[goal]``: the same keys plus ``height`` (final z [m] with x and y free; not together with
-``position``); a key that is left out is *free* at the final knot.  ``trim``
-(default true) demands zero final acceleration, i.e. the maneuver ends in a steady motion.
-
-``[limits]`` (optional; each key left out keeps the vehicle's URDF limit): ``thrust``
-(min, max) N, ``angle_lower`` / ``angle_upper`` (2) rad, ``rate`` (2) rad/s, ``torque`` (2) N m.
-
-``[weights]`` (optional): ``position`` (1/m^2), ``input`` (3, per N^2 and (N m)^2),
-``input_rate`` (3, on the knot-to-knot change of u), ``duration`` (1/s^2),
-``thruster_rate`` (2, on psi_dot^2 and phi_dot^2, s^2/rad^2), ``thruster_angle`` (2, on psi^2 and
-phi^2, 1/rad^2, default 0), ``final_position`` (on |p_{N-1} - target|^2 at the last knot
-only, 1/m^2, default 0).
-
-``[box]`` (optional): ``lower`` and ``upper`` (3) m on the hull origin; use ``inf`` /
-``-inf`` for an open side.
-
-Unknown keys, missing required keys, wrong shapes, NaN and non-unit quaternions raise
-``ValueError`` naming the key.
+Maneuvers also load from TOML files (:func:`load_maneuver` with a ``.toml`` path; the format
+is in ``docs/planning.md`` and ``examples/maneuver_example.toml``).  Unknown keys, missing
+required keys, wrong shapes, NaN and non-unit quaternions raise ``ValueError`` naming the key.
 """
 
 from __future__ import annotations
@@ -105,6 +66,7 @@ __all__ = [
     "pole_balancing",
     "quarter_helix",
     "steep_elevation",
+    "steep_elevation_fast",
     "steep_elevation_rest",
 ]
 
@@ -549,7 +511,7 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     of thrust alone puts the pitch on its bound wherever a moment is needed: the largest
     lever per newton), so the trackers had no pitch authority left: the thruster sat on
     its 30 deg stop in 42-59 % of the fine steps of the combined-scenario runs, 7 of 50
-    ended within 0.5 m, and TVLQR from the ``offset`` start of ``tests/test_sim.py``
+    ended within 0.5 m, and TVLQR from the ``offset`` start of ``tests/sim/test_sim.py``
     ended 0.40 m off.  The duration weight has a threshold: 0.02 and above still give the
     fast climb (at 0.02, with a thruster-angle weight of 20: 13.5 s, QP tracker 12 %
     and TVLQR 54 % within 0.5 m), 0.01 a slow one.  With the current weights the pitch touches its planned bound at 2 of 40 knots, TVLQR from the
@@ -636,11 +598,33 @@ def steep_elevation_rest(**kwargs) -> Maneuver:
     return steep_elevation(monotonic=False, **kwargs)
 
 
+def steep_elevation_fast(**kwargs) -> Maneuver:
+    """The seed paper's time-optimal monotonic climb: :func:`steep_elevation` with the cost
+    it had before the tracking-friendly weights (commit 7d49005): position pull 0.3,
+    duration weight 0.1, no thruster-angle term (``Weights.thruster_angle = 0``, the
+    paper's cost), initial-guess duration 11 s.
+
+    Planned as ``deepleng compare`` plans it (trapezoidal, 40 knots, thrust x 0.75 and
+    angle/rate x 0.9) it climbs in about 12.2 s with the thruster pitch on its planned
+    bound for most of the climb (3.5 s to 10.5 s in the measurement recorded in
+    :func:`steep_elevation`), so a tracker has little pitch authority left: the non-adaptive
+    trackers ended 7 of 50 combined-scenario runs within 0.5 m.  It is the hard case that
+    the adaptive trackers (:mod:`deepleng_ctrl.control.adaptive`) are measured on.
+    ``kwargs`` as :func:`steep_elevation` (``monotonic`` is always True).
+    """
+    kwargs.pop("monotonic", None)
+    man = steep_elevation(monotonic=True, **kwargs)
+    return man.replace(name="steep_elevation_fast",
+                       description=man.description.replace("monotonic", "time-optimal monotonic", 1),
+                       duration_guess=11.0, weights=Weights(position=0.3, duration=0.1))
+
+
 BUILTIN_MANEUVERS = {
     "pole_balancing": pole_balancing,
     "quarter_helix": quarter_helix,
     "steep_elevation": steep_elevation,
     "steep_elevation_rest": steep_elevation_rest,
+    "steep_elevation_fast": steep_elevation_fast,
 }
 
 

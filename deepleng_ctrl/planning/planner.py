@@ -37,44 +37,12 @@ flyer):
   SE(3) this is the trapezoidal rule in the Lie algebra, whose error against the Magnus
   expansion is O(h^3) per step.
 
-Why integration on the manifold instead of the paper's norm band ``0.999 <= |q| <= 1.001``:
-``q_{k+1} = q_k * exp(h w / 2)`` preserves the quaternion norm exactly, so with a unit
-``q_0`` every knot's quaternion is unit up to the solver's constraint tolerance, with no
-extra constraints and no band for the solver to exploit.  The goal orientation is imposed
-through the 3 vector components of ``conj(q_goal) * q_{N-1}`` (4 component equations would
-be rank deficient on the unit sphere).
+Integration on the manifold keeps every quaternion unit without the paper's norm band; the
+start and end trims and the scaling are explained in ``docs/planning.md``.
 
-Start and end trims: if the end's attitude, thruster angles and velocities are all fixed,
-"trim" fixes the input to the trim input computed from the numeric vehicle (the 8
-equations ``a = 0`` in 3 unknowns would otherwise be redundant); if some of them are free,
-"trim" fixes ``a = 0`` and leaves the free parts to the solver (e.g. pole balancing ends in
-whatever steady nose-up climb is cheapest).
-
-Scaling: positions by 5 m, thrust by the vehicle's thrust limit, the inverse-dynamics
-residuals by the diagonal of the mass matrix (so they read as accelerations); IPOPT's own
-gradient-based scaling is kept on top.
-
-Solver settings and what they fix (measured on the three built-in maneuvers, 20-80 knots):
-
-* ``linear_solver = mumps``: SPRAL (also in casadi's wheel) needs ``OMP_NUM_THREADS=1``
-  on this 2-core machine (otherwise > 100x slower) and is still 3-10x slower than MUMPS.
-* ``mu_strategy = monotone``: the adaptive strategy drove mu to 1e-11 early and then
-  crawled (hundreds of iterations with a regularized Hessian).
-* ``tol = 1e-6`` (optimality) with ``constr_viol_tol = 1e-9``: the defects end at
-  1e-10 - 1e-14 while the optimality error does not have to be pushed to 1e-8 along the
-  flat valleys of bang-bang solutions.
-* The thruster's inertia is tiny (0.013 kg m^2), so the joint torques barely cost anything
-  at the default of ``W_u`` for f; the default torque weight (1e3) and thruster-rate weight
-  regularize the otherwise nearly free zig-zag of accelerations (trapezoidal) that kept
-  IPOPT from converging.
-* The initial guess keeps the interior thrust at >= 30 % of its limit: with f = 0 the
-  thruster angles have no effect, the constraint Jacobian loses rank and rest-to-rest
-  maneuvers never converged.
-* ``Maneuver.initial_guess = "tail_first"`` (the monotonic ``steep_elevation``): a
-  stern-first climb guess (:meth:`Planner._tail_first_guess`).  From the straight-up,
-  level-hull guess the multipliers of the monotonic-climb constraints blow up (dual
-  infeasibility ~1e10) and IPOPT hits the iteration limit in about half of the cases;
-  from the tail-first guess it converges in 17-47 iterations.
+IPOPT settings (MUMPS, monotone mu, ``tol = 1e-6`` with ``constr_viol_tol = 1e-9``), the
+torque and thruster-rate regularization, the initial guesses, and what each fixes:
+``docs/planning.md``.
 
 The NLP (casadi Functions and the nlpsol object) is built once per vehicle, knot count,
 scheme and constraint structure (:class:`Planner`); new maneuver numbers (start, goal,
@@ -431,7 +399,7 @@ class Planner:
 
     # ------------------------------------------------------------------ solve
     def solve(self, maneuver, *, warm_start: Trajectory | None = None, validate_result: bool = True,
-              replay_dt: float = 1e-3, raise_on_failure: bool = True) -> Trajectory:
+              replay_dt: float = 1e-3, raise_on_failure: bool = True, initial_input=None) -> Trajectory:
         """Solve the NLP for ``maneuver`` and return the planned :class:`Trajectory`.
 
         Parameters
@@ -448,6 +416,10 @@ class Planner:
             quaternions are normalized (the raw error is in ``quat_norm_error_raw``).  For
             studies that need the best point of a solve that may not converge (the
             reachability oracle); a plan for tracking should keep the default.
+        initial_input : (3,) input fixed at the first knot (replaces the start trim's input);
+            a re-plan that starts where a controller is (its commanded input) hands over
+            without a jump (:mod:`deepleng_ctrl.control.adaptive`).  None: free, or the start
+            trim's input if the maneuver starts in a trim.
 
         Raises
         ------
@@ -460,24 +432,13 @@ class Planner:
             raise ValueError(f"maneuver {man.name!r} does not have this planner's constraint structure {st}")
         vehicle = self.vehicle
         limits = man.limits.resolve(vehicle.limits)
-        u_start = u_end = None
-        if man.start_trim:
-            u_start, resid = trim_input(vehicle, man.x0, man.current)
-            if resid > 1e-7:
-                raise ValueError(f"maneuver {man.name!r}: the start state is not a trim (residual acceleration "
-                                 f"{resid:.3g}); give a trim start or set start trim = false")
-            _check_input(u_start, limits, f"maneuver {man.name!r}: the start trim input")
+        u_start, u_end = _trim_inputs(vehicle, man, limits)
+        if initial_input is not None:
+            u_start = np.asarray(initial_input, dtype=float)
+            if u_start.shape != (_NU,) or not np.all(np.isfinite(u_start)):
+                raise ValueError(f"initial_input must be {_NU} finite numbers, got {initial_input!r}")
+            _check_input(u_start, limits, f"maneuver {man.name!r}: initial_input")
         goal = man.goal
-        if goal.trim and goal.tangent_mask()[3:].all():
-            xf = np.zeros(_NX)
-            xf[0:3] = goal.position if goal.position is not None else 0.0
-            xf[3:7], xf[7:9], xf[9:12] = goal.quaternion, goal.thruster, goal.linear_velocity
-            xf[12:15], xf[15:17] = goal.angular_velocity, goal.thruster_rates
-            u_end, resid = trim_input(vehicle, xf, man.current)
-            if resid > 1e-7:
-                raise ValueError(f"maneuver {man.name!r}: the goal state is not a trim (residual acceleration "
-                                 f"{resid:.3g}); free part of the goal or set goal trim = false")
-            _check_input(u_end, limits, f"maneuver {man.name!r}: the goal trim input")
         lbx, ubx, lbg, ubg = self._bounds(man, limits, u_start, u_end)
         if warm_start is not None:
             if not isinstance(warm_start, Trajectory):
@@ -497,10 +458,7 @@ class Planner:
         stats = self._solver.stats()
         w_opt = np.asarray(sol["x"]).ravel()
         g_opt = np.asarray(sol["g"]).ravel()
-        viol = float(max(np.max(np.maximum(lbg - g_opt, 0.0), initial=0.0),
-                         np.max(np.maximum(g_opt - ubg, 0.0), initial=0.0),
-                         np.max(np.maximum(lbx - w_opt, 0.0), initial=0.0),
-                         np.max(np.maximum(w_opt - ubx, 0.0), initial=0.0)))
+        viol = _violation(w_opt, g_opt, lbx, ubx, lbg, ubg)
         status = str(stats.get("return_status", "unknown"))
         iters = int(stats.get("iter_count", -1))
         success = bool(stats.get("success", False))
@@ -551,6 +509,37 @@ class Planner:
             report["quat_norm_error_raw"] = quat_err
             traj.metadata["validation"] = report
         return traj
+
+
+def _trim_inputs(vehicle, man, limits) -> tuple:
+    """The trim inputs (3,) that a trimmed start and a fully fixed trimmed goal impose (None
+    where the maneuver leaves them free); ValueError if such a state is not a trim or its
+    trim input lies outside the limits."""
+    u_start = u_end = None
+    if man.start_trim:
+        u_start, resid = trim_input(vehicle, man.x0, man.current)
+        if resid > 1e-7:
+            raise ValueError(f"maneuver {man.name!r}: the start state is not a trim (residual acceleration "
+                             f"{resid:.3g}); give a trim start or set start trim = false")
+        _check_input(u_start, limits, f"maneuver {man.name!r}: the start trim input")
+    goal = man.goal
+    if goal.trim and goal.tangent_mask()[3:].all():
+        xf = np.zeros(_NX)
+        xf[0:3] = goal.position if goal.position is not None else 0.0
+        xf[3:7], xf[7:9], xf[9:12] = goal.quaternion, goal.thruster, goal.linear_velocity
+        xf[12:15], xf[15:17] = goal.angular_velocity, goal.thruster_rates
+        u_end, resid = trim_input(vehicle, xf, man.current)
+        if resid > 1e-7:
+            raise ValueError(f"maneuver {man.name!r}: the goal state is not a trim (residual acceleration "
+                             f"{resid:.3g}); free part of the goal or set goal trim = false")
+        _check_input(u_end, limits, f"maneuver {man.name!r}: the goal trim input")
+    return u_start, u_end
+
+
+def _violation(w, g, lbx, ubx, lbg, ubg) -> float:
+    """The largest violation of the NLP's bounds at ``w`` with constraint values ``g`` (scaled units)."""
+    return float(max(np.max(np.maximum(lbg - g, 0.0), initial=0.0), np.max(np.maximum(g - ubg, 0.0), initial=0.0),
+                     np.max(np.maximum(lbx - w, 0.0), initial=0.0), np.max(np.maximum(w - ubx, 0.0), initial=0.0)))
 
 
 def _check_input(u, limits, what: str) -> None:

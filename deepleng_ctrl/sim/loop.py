@@ -11,6 +11,9 @@ One control period, in order (each part is its own object, testable alone):
    optional noise); with ``"navigation"`` sensors, or for a controller with
    ``needs_estimator = True``, the navigation filter fed by the sensors (or by one
    full-state reading per step under ``"state"``) and by the applied input;
+   A controller with ``oracle = True`` (the ``*_oracle`` adaptive trackers, an upper-bound
+   baseline) gets :class:`~deepleng_ctrl.estimation.oracle.OracleObserver`'s estimate instead:
+   the sensed state with the TRUE current and plant parameters;
 4. **adapt and control**: ``controller.adapt(estimate)`` if the controller has ``adapt``,
    then ``u_cmd = controller(t, estimate.x)``, timed, zero-order hold over the period;
 5. **actuate**: ``u_app`` = ``u_cmd`` saturated, the plant stepped with the joint stops and
@@ -32,6 +35,7 @@ import time
 
 import numpy as np
 
+from ..estimation.oracle import OracleObserver
 from ..trajectory import Trajectory
 from .log import RunLog
 from .metrics import SimResult, estimator_metrics, run_metrics
@@ -60,8 +64,10 @@ def _divergence(x, x_ref, t: float, threshold: float) -> str:
 
 
 def _observer(vehicle_nominal, scenario: Scenario, controller, real: dict, rngs: dict, state_sensor,
-              x0: np.ndarray, t0: float, fine_step: float):
+              x0: np.ndarray, t0: float, fine_step: float, current: CurrentProcess):
     """The run's observer (module docstring, step 3)."""
+    if getattr(controller, "oracle", False):  # an upper-bound baseline: told the truth
+        return OracleObserver.for_run(scenario, real, state_sensor, current.value)
     navigation = scenario.sensors == "navigation"
     if not navigation and not getattr(controller, "needs_estimator", False):
         return StateObserver(state_sensor)
@@ -128,9 +134,9 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     current = CurrentProcess(real["current"], scenario.current_ou_sigma, scenario.current_ou_tau, dt_c,
                              rngs["current_ou"])
     t0 = reference.t0
-    plant = Plant(vehicle, vehicle.integrate(reference.state(t0), np.asarray(real["initial_offset"])),
-                  dt_c / n_sub)
-    observer = _observer(vehicle_plant, scenario, controller, real, rngs, sensor, plant.state(), t0, dt_c / n_sub)
+    plant = Plant(vehicle, scenario.initial_state(vehicle, reference.state(t0), real), dt_c / n_sub)
+    observer = _observer(vehicle_plant, scenario, controller, real, rngs, sensor, plant.state(), t0, dt_c / n_sub,
+                         current)
     theta_true = scenario.truth_parameters(real)
     adapt = getattr(controller, "adapt", None)
     controller.reset()
@@ -150,6 +156,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
                 _estimate(observer, log, i, t, x, c, u_app, theta_true)
             log.record_control(i, x, u_app, u_app)
             break
+        if scenario.thrust_limit_schedule is not None:
+            plant.set_thrust_limit(scenario.thrust_limit(t - t0))
         try:
             est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
         except FloatingPointError as exc:  # the filter's covariance or state became non-finite
@@ -163,6 +171,9 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         u_cmd = np.asarray(controller(t, x_est), dtype=float)
         ctrl_time = time.perf_counter() - tic
         info = dict(getattr(controller, "info", {}) or {})
+        # the simulation's wait for a background job (it runs faster than real time; zero
+        # on the vehicle, see docs/control.md "Charged latency") is not control time
+        ctrl_time -= float(info.get("sim_wait", 0.0) or 0.0)
         if u_cmd.shape != (3,) or not np.all(np.isfinite(u_cmd)):
             status, message = "diverged", f"controller returned {u_cmd!r} at t = {t:.3f} s"
             log.record_control(i, x_est, np.full(3, np.nan), u_app, ctrl_time, info)

@@ -44,63 +44,24 @@ and fixed time step, warm-started from the best soft plan; IPOPT's status is rep
 (``Solve_Succeeded`` proves reachability; ``Infeasible_Problem_Detected`` is IPOPT's local
 certificate that it is not).
 
-Honesty about what the numbers mean
------------------------------------
-IPOPT finds a *local* optimum.  "reachable" (``min_error <= tolerance``) is constructive:
-a plan exists, it is checked with the numeric model (:func:`deepleng_ctrl.planning.planner.validate`:
-dynamics defects, bounds, and an open-loop RK4 replay of the planned inputs on the true
-plant), and the closed-loop check below flies it on the simulator's plant.  "unreachable"
-means the best plan found from the starts tried, with perfect knowledge of the plant,
-misses; a better local optimum may exist.  A solve that stops at the iteration cap still
-counts if its point is feasible (constraint violation <= 1e-6): its error is then only an
-upper bound of what that start leads to, and the status says so.  The starts tried are
-recorded: the reference itself (resampled at the knots, accelerations from the true plant),
-and, if that misses, the reference's path shifted against the current's drift (the
-vehicle has to fly ``-v_c t`` relative to the water to stay on the reference) and the
-first solution re-solved with twice the knots (finer input steps).  Neither disturbance
-nor noise beyond the constant current enters: a slowly varying (Ornstein-Uhlenbeck) current
-and state-estimate noise are reported as ignored.
+IPOPT finds a *local* optimum: "reachable" is constructive (a validated plan), "unreachable"
+means only that the best plan found from the starts tried misses (``docs/studies.md``).
 
-Diagnostics (to show *why* with numbers): the peak thrust used against the limit, the
-fraction of knots with the thrust, a thruster angle or an angle rate on its limit (within
-1 %), the reference's own peak thrust, and the open-loop final error (the reference's
-inputs replayed on the true plant).  Optionally (``thrust_search``) the smallest thrust
-limit at which the goal stays reachable, by bisection on a factor of the thrust limits
-(7 halvings, about 0.5 N at 70 N), and (``current_search``) the largest current speed in
-the realized direction at which it stays reachable (doubling, then 6 bisections).
-
-Closed-loop check (``closed_loop_dt``): a TVLQR that KNOWS the true model and current
-tracks the oracle's plan in :func:`deepleng_ctrl.sim.simulate` on the true plant
-(zero-order hold, thrust saturation, angle stops, rate clamps).  This turns "a transcribed
-plan exists" into "the simulator's plant gets there": the plan's inputs replayed open loop
-can drift (the trapezoidal plan is off the continuous dynamics by O(h^2), and pole
-balancing is unstable open loop); the closed loop does not.  (Tracking the ORIGINAL
-reference with true-model gains is no such test: its feedforward is still the nominal
-plant's input, and on ``steep_elevation_rest`` seed 43 it ended 1.30 m off against 0.82 m
-with nominal gains.)
-
-Which knowledge closes the gap (:func:`knowledge_ablation`): the same problem solved on a
-*partially* known plant (only the current, only the added-mass/damping mismatch, or
-neither), tracked by a TVLQR built on that same partial model, and flown on the true plant.
-The ``"none"`` level is a re-plan of the goal on the nominal plant in still water: it shows
-how much of a miss comes from the reference's own constraints (box, monotonic climb, the
-planning margins) rather than from what the controller does not know.
+Also reported: limit usage, the smallest thrust limit and the largest current that still
+reach (bisection), a closed-loop check (a TVLQR that knows the true model flies the plan in
+:func:`deepleng_ctrl.sim.simulate`), and :func:`knowledge_ablation` (which knowledge closes
+the gap).  Details and findings: ``docs/studies.md``.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 import time
 from numbers import Integral, Real
-from pathlib import Path
 
 import numpy as np
 
 from .compare import reference_plant_limits, vehicle_with_limits
-from ..io import atomic_write_json
 from ..planning.maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
 from ..sim import SCENARIOS, Scenario, get_scenario
 from ..trajectory import Trajectory
@@ -111,15 +72,14 @@ __all__ = [
     "KNOWLEDGE",
     "REGULARIZATION",
     "RESULTS_FORMAT",
-    "add_arguments",
+    "ablation_text",
     "best_achievable",
     "format_table",
     "knowledge_ablation",
-    "main",
     "plant_for",
-    "register",
-    "run",
+    "recorded_scenario",
     "select_runs",
+    "summarize_reachability",
 ]
 
 DEFAULT_TOLERANCE = 0.5  # [m], the comparison's goal tolerance
@@ -181,11 +141,18 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
         source = "argument"
     else:
         raise ValueError(f"limits must be VehicleLimits or None, got {type(limits).__name__}")
+    ignored = []
+    if scenario.thrust_limit_schedule is not None:
+        # a time-varying thrust limit is not in the planner: the lowest scheduled limit for the
+        # whole run (a sufficient test: reachable under it means reachable under the schedule)
+        f_min = min(f for _, f in scenario.thrust_limit_schedule)
+        lo, hi = limits.thrust
+        limits = limits.replace(thrust=(max(float(lo), -f_min), min(float(hi), f_min)))
+        ignored.append(f"thrust limit schedule: |f| <= {f_min:g} N over the whole run")
     base = vehicle_with_limits(vehicle, limits)
     real = scenario.realize(seed)
     plant = scenario.plant(base, real)
-    x0 = plant.integrate(reference.state(reference.t0), np.asarray(real["initial_offset"], dtype=float))
-    ignored = []
+    x0 = scenario.initial_state(plant, reference.state(reference.t0), real)
     if scenario.current_ou_sigma > 0.0:
         ignored.append("slowly varying (OU) current")
     if scenario.noise_std is not None:
@@ -384,27 +351,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     oracle = _Oracle(plant, x0, goal, duration, scheme, current, limits, regularization, max_iter)
     oracle.planner(n)  # build first: build_time apart from the solve times
     h = duration / (n - 1)
-
-    attempts, best = [], None
-
-    def attempt(label, guess, nn):
-        nonlocal best
-        r = oracle.solve(guess, nn)
-        attempts.append({"start": label, "knots": nn, "status": r["status"], "success": r["success"],
-                         "iterations": r["iterations"], "final_error": r["final_error"],
-                         "solve_time": r["solve_time"], "constraint_violation": r["constraint_violation"]})
-        # a point IPOPT did not accept counts only if it is (nearly) feasible
-        feasible = r["success"] or r["constraint_violation"] <= 1e-6
-        if feasible and (best is None or r["final_error"] < best["final_error"]):
-            best = r
-        return r
-
-    attempt("reference", _guess(reference), n)
-    if refine and (best is None or best["final_error"] > tolerance):
-        attempt("reference shifted by -current * t", _guess(reference, shift=-current), n)
-        n2 = 2 * n - 1
-        src = best["trajectory"] if best is not None else reference
-        attempt(f"best solution on {n2} knots", _guess(src), n2)
+    attempts, best = _soft_solves(oracle, reference, current, n, tolerance, refine)
 
     out = {
         "maneuver": reference.metadata.get("maneuver"), "scenario": env["scenario"].name, "seed": int(seed),
@@ -416,12 +363,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
         "ignored": env["ignored"], "attempts": attempts, "build_time": oracle.build_time,
     }
     ref_usage = _limit_usage(reference, limits)
-    open_loop = None
-    if replay_dt is not None:
-        from ..planning.planner import validate
-
-        rep = validate(plant, reference, limits, scheme=scheme, current=current, replay_dt=replay_dt)
-        open_loop = rep.get("replay_final_position_error")
+    open_loop = _open_loop_error(plant, reference, limits, scheme, current, replay_dt)
     if best is None:
         out.update({"reachable": False, "min_error": None, "status": attempts[-1]["status"],
                     "iterations": attempts[-1]["iterations"], "solve_time": attempts[-1]["solve_time"],
@@ -439,16 +381,64 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                 "status": best["status"], "iterations": best["iterations"], "solve_time": best["solve_time"],
                 "best_knots": traj.n, "diagnostics": diag,
                 "validation": _validation(plant, traj, limits, current, goal, replay_dt), "trajectory": traj})
-    out["hard_goal"] = _hard_goal(oracle, traj, replay_dt) if hard_goal else None
+    out.update(_checks_of_best(oracle, env, plant, traj, goal, current, tolerance, replay_dt=replay_dt,
+                               hard_goal=hard_goal, closed_loop_dt=closed_loop_dt, thrust_search=thrust_search,
+                               current_search=current_search, reachable=out["reachable"]))
+    return out
+
+
+def _soft_solves(oracle: _Oracle, reference: Trajectory, current: np.ndarray, n: int, tolerance: float,
+                 refine: bool) -> tuple[list, dict | None]:
+    """The soft-goal solves from the starts of the module docstring: the reference, and if it
+    misses (``refine``) the current-shifted reference and the best plan on ``2n - 1`` knots.
+    Returns the attempts' records and the best (nearly) feasible solve (None if none was)."""
+    attempts, best = [], None
+
+    def attempt(label, guess, nn):
+        nonlocal best
+        r = oracle.solve(guess, nn)
+        attempts.append({"start": label, "knots": nn, "status": r["status"], "success": r["success"],
+                         "iterations": r["iterations"], "final_error": r["final_error"],
+                         "solve_time": r["solve_time"], "constraint_violation": r["constraint_violation"]})
+        # a point IPOPT did not accept counts only if it is (nearly) feasible
+        feasible = r["success"] or r["constraint_violation"] <= 1e-6
+        if feasible and (best is None or r["final_error"] < best["final_error"]):
+            best = r
+
+    attempt("reference", _guess(reference), n)
+    if refine and (best is None or best["final_error"] > tolerance):
+        attempt("reference shifted by -current * t", _guess(reference, shift=-current), n)
+        n2 = 2 * n - 1
+        src = best["trajectory"] if best is not None else reference
+        attempt(f"best solution on {n2} knots", _guess(src), n2)
+    return attempts, best
+
+
+def _open_loop_error(plant, reference: Trajectory, limits, scheme: str, current, replay_dt) -> float | None:
+    """Final position error [m] of the reference's inputs replayed open loop on the true plant."""
+    if replay_dt is None:
+        return None
+    from ..planning.planner import validate
+
+    rep = validate(plant, reference, limits, scheme=scheme, current=current, replay_dt=replay_dt)
+    return rep.get("replay_final_position_error")
+
+
+def _checks_of_best(oracle: _Oracle, env: dict, plant, traj: Trajectory, goal, current, tolerance: float, *,
+                    replay_dt, hard_goal: bool, closed_loop_dt, thrust_search: bool, current_search: bool,
+                    reachable: bool) -> dict:
+    """The optional checks of the best plan: ``hard_goal``, ``closed_loop`` and ``verified``,
+    ``thrust_needed``, ``current_tolerated`` (None where skipped)."""
+    out = {"hard_goal": _hard_goal(oracle, traj, replay_dt) if hard_goal else None}
     out["closed_loop"] = out["verified"] = None
     if closed_loop_dt is not None:
         cl = out["closed_loop"] = _closed_loop(env, plant, traj, goal, current, closed_loop_dt)
         out["verified"] = bool(cl["status"] == "ok" and cl["final_error_to_goal"] <= tolerance)
     out["thrust_needed"] = None
-    if thrust_search and out["reachable"]:
+    if thrust_search and reachable:
         out["thrust_needed"] = _thrust_needed(oracle, traj, tolerance)
     out["current_tolerated"] = None
-    if current_search and out["reachable"] and np.linalg.norm(current) > 0.0:
+    if current_search and reachable and np.linalg.norm(current) > 0.0:
         out["current_tolerated"] = _current_tolerated(oracle, traj, tolerance)
     return out
 
@@ -614,7 +604,9 @@ def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, k
                             damping_scale=float(real["damping_scale"]) if know_par else 1.0,
                             buoyancy_scale=buoy if know_par else 1.0,
                             fluid_density=sc.fluid_density if know_par else None,
-                            com_shift=shift if know_par else None, initial_offset=offset)
+                            com_shift=shift if know_par else None, initial_offset=offset,
+                            initial_world_offset=sc.initial_world_offset,
+                            thrust_limit_schedule=sc.thrust_limit_schedule)
         r = best_achievable(base, reference, model_sc, 0, tolerance=tolerance, hard_goal=False, max_iter=max_iter,
                             replay_dt=None, closed_loop_dt=None, plant_limits=base.limits)
         if r["trajectory"] is None:
@@ -716,3 +708,22 @@ def select_runs(results: dict, *, all_runs: bool = False, controllers=None, mane
         if all_runs or not r["success"]:
             ent["selected"] = True
     return [(k, v) for k, v in sorted(by_key.items()) if v["selected"]]
+
+
+def summarize_reachability(rows: list, tolerance: float) -> dict:
+    """Per maneuver: ``runs``, ``reachable``, ``unreachable``, ``closed_loop_within_tolerance``
+    (the true-model TVLQR ended within ``tolerance`` [m]) and, with an ablation,
+    ``within_tolerance_knowing_<level>``, from the rows of :func:`best_achievable`."""
+    summary: dict = {}
+    for r in rows:
+        s = summary.setdefault(r["maneuver"], {"runs": 0, "reachable": 0, "unreachable": 0,
+                                               "closed_loop_within_tolerance": 0})
+        s["runs"] += 1
+        s["reachable" if r["reachable"] else "unreachable"] += 1
+        cl = r.get("closed_loop")
+        if cl and cl["status"] == "ok" and cl["final_error_to_goal"] <= tolerance:
+            s["closed_loop_within_tolerance"] += 1
+        for lv, a in (r.get("ablation") or {}).items():
+            if lv in KNOWLEDGE:
+                s[f"within_tolerance_knowing_{lv}"] = s.get(f"within_tolerance_knowing_{lv}", 0) + a["within_tolerance"]
+    return summary

@@ -1,0 +1,650 @@
+"""Adaptive trackers ``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive``
+(:class:`AdaptiveQPTracker`): TVLQR and the QP tracker on the *estimated* plant, with
+receding-horizon re-planning in a worker thread beside the control loop.
+
+Each control period the caller hands ``adapt(estimate)`` an
+:class:`~deepleng_ctrl.estimation.Estimate` (state, world current ``c``, ``Vehicle.modified``
+parameters ``theta``; a non-finite one is rejected and counted), then asks ``u = ctrl(t, x)``.
+When the estimate has moved, or every ``replan_period`` while ``min_remaining`` of the maneuver
+is left, a job goes to the worker (:class:`LatencyWorker`): predict the state at ``t_request +
+latency``, re-plan the rest of the maneuver from there to the reference's final position at
+its end time with the estimated model and current (warm-started from the reference being
+tracked, first input = the predicted command), and synthesize the non-adaptive tracker of the
+new plan on the estimated model (linearized at the estimated current).  Without a re-plan the
+tracker of the rest of the reference is re-synthesized with a feedforward made consistent with
+the estimated plant (:func:`consistent_feedforward`, per-knot least squares in generalized
+forces).  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
+compute time; ``R > L`` is counted as an overrun), so a run is reproducible for a given
+maneuver, controller, scenario and seed whatever the load.  The switch is bumpless (the
+command's jump is spread over ``blend_time``).  With the nominal model, zero current and no
+re-planning an adaptive tracker's commands are its non-adaptive counterpart's (tested).
+
+Derivations, the latency rule and measurements: ``docs/control.md`` ("Adaptive trackers").
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from ..trajectory import Trajectory
+from .tvlqr import TVLQR, linearize_along
+
+__all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
+           "consistent_feedforward", "quantize_params", "remaining"]
+
+_NQ, _NU = 9, 3
+_SWITCH_DEFAULT = sys.getswitchinterval()
+_SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
+
+
+# ---------------------------------------------------------------------------- helpers
+def check_estimate(estimate, nx: int = 17) -> str:
+    """Why ``estimate`` cannot be used ("" if it can): the time, state (``nx``,), current
+    (3,) and every parameter must be finite, the quaternion unit (to 1e-6 after the
+    estimator's normalization), scale parameters positive."""
+    try:
+        t = float(estimate.t)
+        x = np.asarray(estimate.x, dtype=float)
+        c = np.asarray(estimate.current, dtype=float)
+    except (TypeError, ValueError, AttributeError) as exc:
+        return f"malformed estimate ({exc})"
+    if not math.isfinite(t):
+        return f"non-finite time {t}"
+    if x.shape != (nx,) or not np.all(np.isfinite(x)):
+        return f"state not {nx} finite numbers"
+    if abs(float(np.linalg.norm(x[3:7])) - 1.0) > 1e-6:
+        return f"quaternion norm {np.linalg.norm(x[3:7]):.9g} is not 1"
+    if c.shape != (3,) or not np.all(np.isfinite(c)):
+        return "current not 3 finite numbers"
+    for key, val in dict(estimate.params or {}).items():
+        arr = np.asarray(val, dtype=float)
+        if not np.all(np.isfinite(arr)):
+            return f"parameter {key} = {val} is not finite"
+        if key.endswith("_scale") and np.any(arr <= 0.0):
+            return f"parameter {key} = {val} must be > 0"
+    return ""
+
+
+# grids of the parameters the worker's models are built for: an estimate that wanders
+# within a cell reuses the cell's model and re-planning NLP (about 0.6-1 s to build)
+_LOG_GRID = math.log(1.02)  # added-mass and damping scales: 2 % steps
+_ABS_GRID = {"buoyancy_scale": 2e-4, "com_shift": 5e-4, "fluid_density": 0.5}
+
+
+def quantize_params(params: dict) -> dict:
+    """``params`` (``Vehicle.modified`` keywords) on the worker's grids: scales in 2 % steps
+    (log), buoyancy scale 2e-4 (0.02 % of the displaced volume, 0.2 N), CG shift 0.5 mm,
+    density 0.5 kg/m^3; other keywords unchanged."""
+    out = {}
+    for key, val in params.items():
+        arr = np.asarray(val, dtype=float)
+        if key in _ABS_GRID:
+            q = np.round(arr / _ABS_GRID[key]) * _ABS_GRID[key]
+        elif key.endswith("_scale"):
+            q = np.exp(np.round(np.log(arr) / _LOG_GRID) * _LOG_GRID)
+        else:
+            q = arr
+        out[key] = float(q) if q.ndim == 0 else tuple(float(v) for v in q)
+    return out
+
+
+def _params_close(a: dict, b: dict) -> bool:
+    """Whether two parameter sets are within the planning tolerance (see ``_near_planner``)."""
+    for key in set(a) | set(b):
+        default = 1.0 if key.endswith("_scale") else 0.0
+        va = np.asarray(a.get(key, default), dtype=float)
+        vb = np.asarray(b.get(key, default), dtype=float)
+        if key == "buoyancy_scale":
+            tol = 2e-3
+        elif key == "com_shift":
+            tol = 2e-3
+        elif key.endswith("_scale"):
+            tol = 0.1 * float(np.max(np.abs(va)))
+        else:
+            tol = 1e-3 * max(1.0, float(np.max(np.abs(va))))
+        if np.max(np.abs(va - vb)) > tol:
+            return False
+    return True
+
+
+def remaining(traj: Trajectory, t: float) -> Trajectory:
+    """The part of ``traj`` from time ``t`` on (``t0 <= t < tf``): the same states, inputs
+    and trim continuation (the state at ``t`` is the interpolated one, which lies on the
+    segment between its neighbouring knots, so interpolation is unchanged)."""
+    if not traj.t0 <= t < traj.tf:
+        raise ValueError(f"t = {t} is outside the reference's [{traj.t0}, {traj.tf})")
+    keep = traj.t > t + 1e-9
+    x0, u0 = traj.state(t), traj.input(t)
+    return Trajectory(np.concatenate([[t], traj.t[keep]]), np.vstack([x0, traj.x[keep]]),
+                      np.vstack([u0, traj.u[keep]]), metadata=dict(traj.metadata))
+
+
+def consistent_feedforward(model, traj: Trajectory, current, ref_model, ref_current=None) -> Trajectory:
+    """``traj`` with its knot inputs replaced by those that best reproduce its accelerations
+    on ``model`` with ``current`` (module docstring, item 2).
+
+    Parameters
+    ----------
+    model : Vehicle, the estimated plant.  current : (3,) world current [m/s] or None.
+    traj : Trajectory, the reference.
+    ref_model, ref_current : the model and current the reference was planned with (its
+        accelerations ``a_ref,k = ref_model.acceleration(x_k, u_k, ref_current)``).
+
+    Returns
+    -------
+    Trajectory with the corrected inputs (clipped to ``model.limits``) and
+    ``metadata["feedforward_residual"]``: the max generalized-force residual left [N, N m].
+    """
+    u_new = np.empty_like(traj.u)
+    worst = 0.0
+    lo, hi = model.limits.u_lower, model.limits.u_upper
+    for k, (xk, uk) in enumerate(zip(traj.x, traj.u)):
+        q, v = xk[:_NQ], xk[_NQ:]
+        a_ref = ref_model.acceleration(q, v, uk, ref_current)
+        mass = model.mass_matrix(q)
+        resid = mass @ (model.acceleration(q, v, uk, current) - a_ref)
+        jac = mass @ model.linearize(xk, uk, current)[1][model.nv:]
+        u_new[k] = np.clip(uk - np.linalg.lstsq(jac, resid, rcond=None)[0], lo, hi)
+        left = mass @ (model.acceleration(q, v, u_new[k], current) - a_ref)
+        worst = max(worst, float(np.abs(left).max()))
+    meta = dict(traj.metadata, feedforward_residual=worst)
+    return Trajectory(traj.t.copy(), traj.x.copy(), u_new, metadata=meta, extra=dict(traj.extra))
+
+
+def _rk4(model, x, u, dt: float, current):
+    """One RK4 step of ``model.dynamics`` on the chart (the plant's integrator, for predictions)."""
+    k1 = model.dynamics(x, u, current)
+    k2 = model.dynamics(model.integrate(x, 0.5 * dt * k1), u, current)
+    k3 = model.dynamics(model.integrate(x, 0.5 * dt * k2), u, current)
+    k4 = model.dynamics(model.integrate(x, dt * k3), u, current)
+    return model.integrate(x, dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+
+
+def _law(tv: TVLQR, t: float, x) -> np.ndarray:
+    """TVLQR's input ``u_ff - K e`` without touching its ``info`` (safe from another thread)."""
+    k, _, u_ff, e = tv._reference_and_error(t, x)
+    return u_ff - tv.K[k] @ e
+
+
+# ---------------------------------------------------------------------------- the worker
+class LatencyWorker:
+    """One background job at a time, usable at ``t_request + max(latency, compute time)``.
+
+    See the module docstring ("Charged latency").  ``submit`` starts a job at simulated time
+    ``t_request``; ``poll(t)`` returns its result at the first ``t`` where it is usable
+    (once), else None.
+
+    Parameters
+    ----------
+    latency : the charged budget ``L`` [s] (>= 0).
+    realtime : simulated time is wall-clock time (on the vehicle, ``bench_adaptive``):
+        ``poll`` never waits; a job not finished at ``t_request + L`` is an overrun and is
+        used once it has finished.  False (simulation, faster than real time): ``poll``
+        waits for a job at ``t_request + L`` so that its compute time is known and the run
+        reproducible.
+
+    While a job runs, the interpreter's thread switch interval is 0.5 ms instead of 5 ms, so
+    that the control thread gets the GIL back sooner when the job is in Python code (IPOPT
+    itself runs without the GIL).  A lower OS priority for the worker was tried and made it
+    worse on a loaded single core: a preempted low-priority thread holding the GIL blocks
+    the control thread (priority inversion).
+
+    Attributes
+    ----------
+    stats : ``jobs`` (list of dicts: ``t_request``, ``t_usable``, ``compute_time`` [s, the
+        worker thread's CPU time], ``wall_time`` [s], ``overrun`` (compute time > L),
+        ``error``), ``overruns``, ``sim_wait`` [s] (wall time the simulation waited for
+        jobs, see the module docstring).
+    """
+
+    def __init__(self, latency: float, realtime: bool = False):
+        self.realtime = bool(realtime)
+        latency = float(latency)
+        if not math.isfinite(latency) or latency < 0.0:
+            raise ValueError(f"latency must be >= 0 s, got {latency}")
+        self.latency = latency
+        self._pool: ThreadPoolExecutor | None = None
+        self._future = None
+        self._t_request = 0.0
+        self.last_wait = 0.0  # [s] the wait of the last poll
+        self.reset_stats()
+
+    def reset_stats(self) -> None:
+        self.stats = {"jobs": [], "overruns": 0, "sim_wait": 0.0}
+
+    @property
+    def busy(self) -> bool:
+        return self._future is not None
+
+    def submit(self, fn, t_request: float) -> None:
+        """Run ``fn()`` in the worker thread from simulated time ``t_request`` [s]."""
+        if self._future is not None:
+            raise RuntimeError("LatencyWorker.submit: a job is still running")
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deepleng-adapt")
+
+        def timed():
+            c0, w0 = time.thread_time(), time.perf_counter()
+            try:
+                return fn(), None, time.thread_time() - c0, time.perf_counter() - w0
+            except Exception as exc:  # reported in the job record, never swallowed silently
+                return None, f"{type(exc).__name__}: {exc}", time.thread_time() - c0, time.perf_counter() - w0
+            finally:
+                sys.setswitchinterval(_SWITCH_DEFAULT)
+
+        self._t_request = float(t_request)
+        sys.setswitchinterval(_SWITCH_BUSY)
+        self._future = self._pool.submit(timed)
+
+    def poll(self, t: float):
+        """The job's result if it is usable at simulated time ``t`` [s] (else None); a job
+        that raised is recorded (``error``) and yields None."""
+        fut = self._future
+        self.last_wait = 0.0
+        if fut is None or t < self._t_request + self.latency - 1e-9:
+            return None
+        if not fut.done():
+            if self.realtime:
+                return None  # never wait in real time: an overrun, used once it is done
+            w0 = time.perf_counter()
+            fut.result()  # the simulation waits (faster than real time); see the module docstring
+            self.last_wait = time.perf_counter() - w0
+            self.stats["sim_wait"] += self.last_wait
+        result, error, cpu, wall = fut.result()
+        spent = wall if self.realtime else cpu
+        if t < self._t_request + spent - 1e-9:
+            return None  # an overrun: usable only once its compute time has passed
+        self._future = None
+        overrun = spent > self.latency
+        self.stats["overruns"] += int(overrun)
+        self.stats["jobs"].append({"t_request": self._t_request, "t_usable": float(t), "compute_time": cpu,
+                                   "wall_time": wall, "overrun": overrun, "error": error})
+        return None if error else result
+
+    def drain(self) -> None:
+        """Wait for a running job and discard it (between runs)."""
+        if self._future is not None:
+            self._future.result()
+            self._future = None
+
+    def close(self) -> None:
+        self.drain()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+# ---------------------------------------------------------------------------- the trackers
+class AdaptiveTracker:
+    """The shared machinery of :class:`AdaptiveTVLQR` and :class:`AdaptiveQPTracker`
+    (module docstring); subclasses say how a tracker is synthesized (``_synthesize``).
+
+    Parameters
+    ----------
+    vehicle : Vehicle, the nominal model (with the plant's actuator limits).
+    traj : Trajectory, the reference (planned with ``vehicle`` and its metadata's current).
+    dt : control period [s].
+    tracker : the non-adaptive tracker of ``traj`` for the nominal model, to reuse (built
+        if None).
+    replan : re-plan the rest of the maneuver in the worker (item 3).
+    latency : charged latency budget ``L`` of a job [s].
+    replan_period : time between re-plan requests [s].
+    min_remaining : no re-plan when less than this is left of the maneuver [s].
+    knots : knots of a re-plan.
+    blend_time : bumpless-transfer time [s] (0 = switch at once).
+    current_tolerance : [m/s], param_tolerance : relative; an estimate that moved further
+        than this from the one the running tracker was built for triggers a job.
+    final_position_weight : soft final-position weight of a re-plan [1/m^2].
+    replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
+        may use (the rest is left to the feedback); at least the reference's own margins
+        (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
+        the re-plan knows the current, which can need more thrust than the reference's
+        margin allowed (a 0.1 m/s head current on the quarter helix: 59 N of 52.5).
+    realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
+    oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
+        hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
+
+    Attributes
+    ----------
+    stats : counters since ``reset()``: ``rejected_estimates``, ``held_steps``, ``adopted``
+        (trackers switched to), ``replans``, ``replan_failures`` (with ``failures``: their
+        statuses), plus the worker's ``jobs``, ``overruns``, ``sim_wait``.
+    info : the inner tracker's info of the last call plus ``plan`` (number of trackers
+        adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
+        simulation's wait for the worker in this step's ``adapt``, which the loop leaves
+        out of the control time).
+    """
+
+    needs_estimator = True
+    name = "adaptive"
+
+    def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
+                 latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
+                 blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
+                 final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
+                 realtime: bool = False):
+        for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
+                          ("blend_time", blend_time), ("current_tolerance", current_tolerance),
+                          ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight)):
+            if not math.isfinite(float(val)) or float(val) < 0.0:
+                raise ValueError(f"{what} must be a finite number >= 0, got {val}")
+        if isinstance(knots, bool) or int(knots) != knots or knots < 3:
+            raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
+        self.vehicle, self.reference, self.dt = vehicle, traj, float(dt)
+        self.replan, self.knots = bool(replan), int(knots)
+        self.replan_period, self.min_remaining = float(replan_period), float(min_remaining)
+        self.blend_time, self.final_position_weight = float(blend_time), float(final_position_weight)
+        self.current_tolerance, self.param_tolerance = float(current_tolerance), float(param_tolerance)
+        self.oracle = bool(oracle)
+        if not 0.0 < float(replan_margin) <= 1.0:
+            raise ValueError(f"replan_margin must be in (0, 1], got {replan_margin}")
+        self.replan_margin = float(replan_margin)
+        if oracle:
+            self.name = f"{self.name}_oracle"
+        self._ref_current = vehicle.check_current(traj.metadata.get("current"))
+        self._base = tracker if tracker is not None else self._synthesize(vehicle, traj, None)
+        self._worker = LatencyWorker(latency, realtime)
+        self._models: OrderedDict = OrderedDict()  # params key -> Vehicle
+        self._planners: list = []  # (params, Planner), most recent last
+        self._lock = threading.Lock()  # guards the two caches (main thread and worker)
+        goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
+        self._goal_orientation = goal_spec.get("quaternion") is not None
+        if self.replan:  # the nominal model's planner is built now, not charged to a run
+            self._planner(self._model({})[0], {})
+        self.reset()
+
+    # ------------------------------------------------------------------ subclass hooks
+    def _synthesize(self, model, traj: Trajectory, current):
+        """The non-adaptive tracker of ``traj`` on ``model`` with ``current``."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _tvlqr_of(tracker) -> TVLQR:
+        return getattr(tracker, "tvlqr", tracker)
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def latency(self) -> float:
+        return self._worker.latency
+
+    def reset(self) -> None:
+        """Back to the nominal tracker of the reference; forget the estimate and the counters."""
+        self._worker.drain()
+        self._worker.reset_stats()
+        self._inner, self._tracked = self._base, self.reference
+        self._inner.reset()
+        self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
+        self._estimate = None
+        self._last_request = -math.inf
+        self._u_prev = None
+        self._blend = None  # (t_switch, du) of the bumpless transfer
+        self._pending_blend = False
+        self.info: dict = {}
+        self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
+                      "failures": [], **self._worker.stats}
+
+    def adapt(self, estimate) -> bool:
+        """Take an estimate (see the module docstring); False if it was rejected."""
+        why = check_estimate(estimate, self.vehicle.nx)
+        if why:
+            self.stats["rejected_estimates"] += 1
+            self.stats.setdefault("last_rejection", why)
+            return False
+        self._estimate = estimate
+        t = float(estimate.t)
+        result = self._worker.poll(t)
+        if result is not None:
+            self._adopt(result)
+        self._sync_stats()
+        if not self._worker.busy and self._job_due(t, estimate):
+            self._request(t, estimate)
+        return True
+
+    def __call__(self, t: float, x) -> np.ndarray:
+        """``u (3,)`` for the estimated state ``x (17,)`` at time ``t`` [s]."""
+        x = np.asarray(x, dtype=float)
+        if not np.all(np.isfinite(x)):
+            self.stats["held_steps"] += 1
+            u = np.zeros(_NU) if self._u_prev is None else self._u_prev.copy()
+            self.info = {"held": True, "plan": self.stats["adopted"]}
+            return u
+        u = np.asarray(self._inner(t, x), dtype=float)
+        if self._pending_blend:
+            self._pending_blend = False
+            if self._u_prev is not None and self.blend_time > 0.0:
+                self._blend = (float(t), self._u_prev - u)
+        weight = 0.0
+        if self._blend is not None:
+            weight = 1.0 - (float(t) - self._blend[0]) / self.blend_time
+            if weight > 0.0:
+                u = u + weight * self._blend[1]
+            else:
+                self._blend, weight = None, 0.0
+        self._u_prev = u.copy()
+        self.info = {**dict(getattr(self._inner, "info", {}) or {}), "plan": self.stats["adopted"], "blend": weight,
+                     "sim_wait": self._worker.last_wait}
+        return u
+
+    # ------------------------------------------------------------------ internals
+    def _sync_stats(self) -> None:
+        self.stats.update(jobs=self._worker.stats["jobs"], overruns=self._worker.stats["overruns"],
+                          sim_wait=self._worker.stats["sim_wait"])
+
+    def _moved(self, estimate) -> bool:
+        params, current = self._built_for
+        if np.max(np.abs(np.asarray(estimate.current, dtype=float) - current)) > self.current_tolerance:
+            return True
+        keys = set(params) | set(estimate.params or {})
+        for key in keys:
+            a = np.asarray(params.get(key, 1.0 if key.endswith("_scale") else 0.0), dtype=float)
+            b = np.asarray((estimate.params or {}).get(key, 1.0 if key.endswith("_scale") else 0.0), dtype=float)
+            if np.max(np.abs(b - a) / np.maximum(np.abs(a), 1e-3)) > self.param_tolerance:
+                return True
+        return False
+
+    def _grid_time(self, t: float) -> float:
+        """The first control-grid time ``t0 + k dt`` at or after ``t``."""
+        t0 = self.reference.t0
+        return t0 + math.ceil((t - t0) / self.dt - 1e-9) * self.dt
+
+    def _job_due(self, t: float, estimate) -> bool:
+        t_a = self._grid_time(t + self.latency)
+        if t_a + self.dt >= self.reference.tf:
+            return False  # nothing left to re-synthesize
+        can_plan = self.replan and self.reference.tf - t_a >= self.min_remaining
+        periodic = can_plan and t - self._last_request >= self.replan_period - 1e-9
+        return periodic or self._moved(estimate)
+
+    def _request(self, t: float, estimate) -> None:
+        self._last_request = t
+        snapshot = {"t": t, "x": np.array(estimate.x, dtype=float), "current": np.array(estimate.current, dtype=float),
+                    "params": dict(estimate.params or {}), "inner": self._inner, "tracked": self._tracked,
+                    "t_a": self._grid_time(t + self.latency)}
+        self._worker.submit(lambda: self._job(snapshot), t)
+
+    def _adopt(self, result: dict) -> None:
+        self._inner, self._tracked = result["tracker"], result["reference"]
+        self._built_for = (result["params"], result["current"])
+        self._inner.reset()
+        self._pending_blend = True
+        self.stats["adopted"] += 1
+        if result.get("replanned"):
+            self.stats["replans"] += 1
+        if result.get("failure"):
+            self.stats["replan_failures"] += 1
+            self.stats["failures"].append(result["failure"])
+        if result.get("prepared"):
+            self._last_request = -math.inf  # the NLP is ready: re-plan at the next step
+
+    def _model(self, params: dict):
+        key = tuple(sorted((k, tuple(np.atleast_1d(np.asarray(v, dtype=float)).round(9))) for k, v in params.items()))
+        with self._lock:
+            model = self._models.get(key)
+            if model is None:
+                # always a private copy: Vehicle.dynamics works in the vehicle's pinocchio
+                # Data, and the simulator may step a plant that is ``self.vehicle`` itself
+                model = self.vehicle.modified(**params)
+                self._models[key] = model
+                while len(self._models) > 8:
+                    self._models.popitem(last=False)
+            return model, key
+
+    def _job(self, snap: dict) -> dict:
+        """The worker's job (module docstring); runs in the worker thread.  A job whose model
+        has no re-planning NLP yet builds it and only re-synthesizes (the re-plan follows at
+        once in the next job): each stays within the latency budget."""
+        params = quantize_params(snap["params"])
+        model, key = self._model(params)
+        current = snap["current"] if np.any(snap["current"]) else None
+        t_a, ref = snap["t_a"], self.reference
+        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None,
+               "prepared": False}
+        new_ref = None
+        if self.replan and ref.tf - t_a >= self.min_remaining and self._near_planner(params) is None:
+            self._planner(model, params)
+            out["prepared"] = True
+        elif self.replan and ref.tf - t_a >= self.min_remaining:
+            try:
+                new_ref = self._replan(model, params, current, snap)
+                out["replanned"] = True
+            except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
+                out["failure"] = {"t_request": snap["t"], "status": getattr(exc, "status", type(exc).__name__),
+                                  "message": str(exc)[:300]}
+        if new_ref is None:
+            seg = remaining(snap["tracked"], t_a)
+            if snap["tracked"] is ref:  # the original plan: planned with the nominal model
+                nominal = self._model({})[0]
+                seg = consistent_feedforward(model, seg, current, nominal, self._ref_current)
+            new_ref = seg
+        out["reference"] = new_ref
+        out["tracker"] = self._synthesize(model, new_ref, current)
+        return out
+
+    def _near_planner(self, params: dict):
+        """A cached re-planning NLP built for parameters within the planning tolerance of
+        ``params`` (10 % on the scales, 0.2 % of the volume on the buoyancy, 2 mm on the CG),
+        or None.  The tracker always gets the estimate's own (2 %-grid) model; the plan is
+        made with the nearest NLP's, so a filter's wandering estimate does not rebuild the
+        NLP (0.6-1 s) at every step."""
+        with self._lock:
+            for built, planner in reversed(self._planners):
+                if _params_close(built, params):
+                    return planner
+        return None
+
+    def _planner(self, model, params: dict):
+        """The re-planning NLP for ``params`` (the nearest cached one, else built for ``model``)."""
+        from ..planning.planner import Planner
+
+        planner = self._near_planner(params)
+        if planner is None:
+            planner = Planner(model, self.knots, "trapezoidal", goal_orientation=self._goal_orientation)
+            with self._lock:
+                self._planners.append((dict(params), planner))
+                del self._planners[:-4]
+        return planner
+
+    def _replan(self, model, params, current, snap) -> Trajectory:
+        """Plan from the predicted state at ``t_a`` to the reference's end (module docstring)."""
+
+        t_a, ref = snap["t_a"], self.reference
+        x_a, u_a = self._predict(model, current, snap)
+        man = self._replan_maneuver(x_a, t_a, current)
+        planner = self._planner(model, params)
+        tracked = snap["tracked"]
+        warm = remaining(tracked, t_a) if t_a < tracked.tf else None
+        if warm is not None:
+            warm = Trajectory(warm.t - t_a, warm.x, warm.u)
+        u0 = np.clip(u_a, man.limits.resolve(model.limits).u_lower, man.limits.resolve(model.limits).u_upper)
+        plan = planner.solve(man, warm_start=warm, validate_result=False, initial_input=u0)
+        meta = dict(plan.metadata, replanned_at=t_a, reference=ref.metadata.get("maneuver"))
+        return Trajectory(plan.t + t_a, plan.x, plan.u, metadata=meta, extra=dict(plan.extra))
+
+    def _predict(self, model, current, snap):
+        """The state at ``t_a`` and the command there: the running tracker's TVLQR law
+        rolled out on the estimated model from the estimate (RK4, 4 steps per period)."""
+        tv = self._tvlqr_of(snap["inner"])
+        t, x = snap["t"], snap["x"]
+        t_a = snap["t_a"]
+        while t < t_a - 1e-9:
+            step = min(self.dt, t_a - t)
+            u = np.clip(_law(tv, t, x), model.limits.u_lower, model.limits.u_upper)
+            for _ in range(4):
+                x = _rk4(model, x, u, step / 4.0, current)
+            t += step
+        return x, _law(tv, t_a, x)
+
+    def _replan_maneuver(self, x_a, t_a: float, current):
+        """The re-plan as a :class:`~deepleng_ctrl.planning.maneuvers.Maneuver`."""
+        from ..planning.maneuvers import Goal, Maneuver, ManeuverLimits, Weights
+
+        ref = self.reference
+        spec = ref.metadata.get("maneuver_spec") or {}
+        goal_spec = spec.get("goal") or {}
+        xf = ref.x[-1]
+        # only the final attitude stays a hard goal (if the maneuver fixes it): with the final
+        # velocities and thruster angles fixed too, a re-plan into a head current was
+        # infeasible even at the full thrust limit (quarter helix, 0.1 m/s), while with the
+        # attitude alone it converged in ~11 iterations
+        goal = Goal(trim=False, quaternion=xf[3:7] if goal_spec.get("quaternion") is not None else None)
+        w = spec.get("weights") or {}
+        defaults = Weights()
+        weights = Weights(position=0.0, duration=0.0, final_position=self.final_position_weight,
+                          input=w.get("input", defaults.input), input_rate=w.get("input_rate", defaults.input_rate),
+                          thruster_rate=w.get("thruster_rate", defaults.thruster_rate),
+                          thruster_angle=w.get("thruster_angle", defaults.thruster_angle))
+        # the plant's limits with a margin, but never less than the reference itself used (a
+        # reference planned to the full limits cannot be re-planned within 0.9 of them: pole
+        # balancing, combined, seed 1000: the plans ended 0.5 m short)
+        full, m = self.vehicle.limits, self.replan_margin
+        m_angle = max(m, float(ref.metadata.get("plan_margin") or 0.0))
+        m_thrust = max(m, float(ref.metadata.get("thrust_margin") or 0.0))
+        limits = ManeuverLimits(thrust=np.asarray(full.thrust) * m_thrust, angle_lower=full.angle_lower * m_angle,
+                                angle_upper=full.angle_upper * m_angle, rate=full.rate * m_angle)
+        x0 = np.array(x_a, dtype=float)
+        x0[3:7] /= np.linalg.norm(x0[3:7])
+        h = (ref.tf - t_a) / (self.knots - 1)
+        box = {}
+        if spec.get("box_lower") is not None:  # the maneuver's box, widened to hold the start
+            box = {"box_lower": np.minimum(np.asarray(spec["box_lower"], dtype=float), x0[:3] - 0.05),
+                   "box_upper": np.maximum(np.asarray(spec["box_upper"], dtype=float), x0[:3] + 0.05)}
+        return Maneuver(name=f"{ref.metadata.get('maneuver', 'reference')}_replan", x0=x0, goal=goal,
+                        target=xf[:3], limits=limits, knots=self.knots, h_min=h, h_max=h, weights=weights,
+                        scheme="trapezoidal", start_trim=False,
+                        current=np.zeros(3) if current is None else current, **box)
+
+
+class AdaptiveTVLQR(AdaptiveTracker):
+    """``tvlqr_adaptive``: :class:`~deepleng_ctrl.control.tvlqr.TVLQR` on the estimated plant
+    (see :class:`AdaptiveTracker` for the parameters)."""
+
+    name = "tvlqr_adaptive"
+
+    def _synthesize(self, model, traj, current):
+        return TVLQR(model, traj, self.dt, current=current)
+
+
+class AdaptiveQPTracker(AdaptiveTracker):
+    """``mpc_adaptive``: the proxsuite :class:`~deepleng_ctrl.control.qp_tracker.QPTracker` on
+    the estimated plant.  ``horizon`` [steps] as the QP tracker's; ``tracker`` may be a
+    QPTracker of the reference to reuse.  Other parameters: :class:`AdaptiveTracker`."""
+
+    name = "mpc_adaptive"
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
+        self.horizon = int(horizon)
+        super().__init__(vehicle, traj, dt, **kwargs)
+
+    def _synthesize(self, model, traj, current):
+        from .qp_tracker import QPTracker
+
+        lin = linearize_along(model, traj, self.dt, extra_steps=self.horizon, current=current)
+        tv = TVLQR(model, traj, self.dt, current=current, lin=lin)
+        return QPTracker(model, traj, dt=self.dt, horizon=self.horizon, tvlqr=tv, current=current, lin=lin)
