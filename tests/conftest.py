@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import numpy as np
 import pytest
 
@@ -11,6 +14,22 @@ from deepleng_ctrl import load_vehicle
 @pytest.fixture(scope="session")
 def vehicle():
     return load_vehicle()
+
+
+@pytest.fixture(scope="module")
+def smooth(vehicle):
+    """A smooth 12 s reference on the exact dynamics (:func:`deepleng_ctrl.sim.smooth_reference`)."""
+    from deepleng_ctrl.sim import smooth_reference
+
+    return smooth_reference(vehicle, 12.0)
+
+
+@pytest.fixture(scope="module")
+def tvlqr(vehicle, smooth):
+    """TVLQR on :func:`smooth` at 0.05 s."""
+    from deepleng_ctrl.control.tvlqr import TVLQR
+
+    return TVLQR(vehicle, smooth, 0.05)
 
 
 def random_state(vehicle, rng: np.random.Generator, *, speed: float = 1.0) -> np.ndarray:
@@ -63,3 +82,21 @@ def hold_thruster(f: float, kp: float = 2.0, kd: float = 0.3):
     With zero joint torques the gimbal is free and the thruster swivels (the thrust passes
     through the pivot, so nothing holds it): any test that flies needs the joints held."""
     return lambda x: np.array([f, -kp * x[7] - kd * x[15], -kp * x[8] - kd * x[16]])
+
+
+def find_chromium():
+    for name in (os.environ.get("DEEPLENG_CHROMIUM"), "chromium", "chromium-browser", "google-chrome"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+@pytest.fixture(scope="session")
+def chromium():
+    """Path of a headless chromium; skips without one (fails under CI=true, where .ci/run installs it)."""
+    exe = find_chromium()
+    if exe is None:
+        if os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no"):
+            pytest.fail("CI is set but chromium was not found (apt-get install -y chromium)")
+        pytest.skip("chromium not found (apt-get install -y chromium); set CI=true to make this a failure")
+    return exe

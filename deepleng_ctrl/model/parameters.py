@@ -54,7 +54,7 @@ import pinocchio as pin
 
 from .dynamics import se3_ad
 from .hydro import (buoyancy_derivative, buoyancy_terms, hydro_force_derivatives, hydro_force_terms,
-                    rotate_to_body, smooth_abs)
+                    rotate_to_body)
 
 __all__ = ["PARAMETER_NAMES", "ParametricDynamics", "modified_kwargs"]
 
@@ -102,8 +102,8 @@ class ParametricDynamics:
         if not np.array_equal(hydro.linear_damping, np.diag(np.diag(hydro.linear_damping))):
             raise ValueError("ParametricDynamics needs a diagonal linear damping matrix")
         self._hp_a = hydro.replace(linear_damping=np.zeros(6), quadratic_damping=np.zeros(6))
-        self._dlin = np.diag(hydro.linear_damping).copy()
-        self._dquad = hydro.quadratic_damping.copy()
+        self._dlin = tuple(np.diag(hydro.linear_damping).tolist())
+        self._dquad = tuple(hydro.quadratic_damping.tolist())
         self._eps = hydro.abs_eps
         self._hydro = hydro
         self._fext = pin.StdVec_Force()
@@ -123,25 +123,36 @@ class ParametricDynamics:
             self._model.armature = arm
             self._la = la
 
-    def _relative_velocity(self, quat, nu, current) -> np.ndarray:
-        nu_r = np.array(nu, dtype=float)
+    def _damping(self, quat, nu, current):
+        """``h_D = D_lin nu_r + D_quad |nu_r| nu_r`` (6,) and its diagonal Jacobian (6,) in
+        ``nu_r``, in float arithmetic (numpy costs ~1 us per operation on 6-vectors)."""
+        nr = list(nu)
         if current is not None:
-            nu_r[:3] -= rotate_to_body(quat, current)
-        return nu_r
-
-    def _damping(self, nu_r):
-        """``h_D = D_lin nu_r + D_quad |nu_r| nu_r`` (6,) and its diagonal Jacobian (6,) in ``nu_r``."""
+            c0, c1, c2 = rotate_to_body(quat, current)
+            nr[0] -= c0
+            nr[1] -= c1
+            nr[2] -= c2
         eps = self._eps
-        mag = smooth_abs(nu_r, eps)
-        slope = 2.0 * mag if eps == 0.0 else mag + nu_r * nu_r / mag
-        return self._dlin * nu_r + self._dquad * mag * nu_r, self._dlin + self._dquad * slope
+        h, jac = [], []
+        for n, dl, dq in zip(nr, self._dlin, self._dquad):
+            if eps == 0.0:
+                mag = abs(n)
+                slope = 2.0 * mag
+            else:
+                mag = math.sqrt(n * n + eps * eps)
+                slope = mag + n * n / mag
+            h.append(dl * n + dq * mag * n)
+            jac.append(dl + dq * slope)
+        return h, jac
 
     def hydro_parts(self, quat, nu, current):
         """``h_A, h_D, h_B`` (6,) each at the nominal parameters (module docstring)."""
+        quat = quat.tolist() if isinstance(quat, np.ndarray) else quat
+        nu = nu.tolist() if isinstance(nu, np.ndarray) else nu
         h_b = buoyancy_terms(self._hydro, quat)
-        h_a = np.array(hydro_force_terms(self._hp_a, quat, nu, current)) - h_b
-        h_d, _ = self._damping(self._relative_velocity(quat, nu, current))
-        return h_a, h_d, h_b
+        h_ab = hydro_force_terms(self._hp_a, quat, nu, current)
+        h_d, _ = self._damping(quat, nu, current)
+        return np.array(h_ab) - h_b, np.array(h_d), h_b
 
     def _tau(self, q, v, u, current, theta):
         """The scales, the hull parts ``h_A, h_D, h_B``, the generalized input (8,) and the thrust."""
@@ -169,7 +180,7 @@ class ParametricDynamics:
         out[8:] = self.acceleration(x[:9], x[9:], u, current, theta)
         return out
 
-    def linearize(self, x, u, current, theta, *, error: bool = False):
+    def linearize(self, x, u, current, theta, *, error: bool = False, inputs: bool = True):
         """Exact Jacobians of :meth:`dynamics`.
 
         Parameters
@@ -178,6 +189,7 @@ class ParametricDynamics:
         theta : (3,) parameters (:data:`PARAMETER_NAMES`).
         error : if True, ``A`` is that of the error dynamics along a solution (the block
             ``A[:6, :6] = -ad(nu)`` of :meth:`Vehicle.linearize_error`).
+        inputs : if False, ``B`` is left zero (not computed: the filter does not need it).
 
         Returns
         -------
@@ -193,42 +205,47 @@ class ParametricDynamics:
         model, data = self._model, self._data
         ddq_dq, ddq_dv, minv = pin.computeABADerivatives(model, data, q, v, tau, self._fext)
         acc = data.ddq.copy()
-        ddq_dq, ddq_dv, minv = ddq_dq.copy(), ddq_dv.copy(), minv.copy()
+        a_mat = np.zeros((16, 16))
+        a_mat[:8, 8:] = np.eye(8)
+        a_mat[8:, :8] = ddq_dq  # copies out of Pinocchio's data
+        a_mat[8:, 8:] = ddq_dv
+        minv = minv.copy()
         quat, nu = q[3:7], v[:6]
         dth_a, jac_a = hydro_force_derivatives(self._hp_a, quat, nu, current)
         dth_b = buoyancy_derivative(self._hydro, quat)
-        _, jd = self._damping(self._relative_velocity(quat, nu, current))
+        _, jd = self._damping(quat.tolist(), nu.tolist(), current)
+        jd = np.array(jd)
         cb = (0.0, 0.0, 0.0) if current is None else rotate_to_body(quat, current)
+        rot = pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
+        # every hull-force derivative side by side, mapped through M^-1 S' in one product:
+        # [dh/dtheta (3) | dh/dnu (6) | dh/dv_c (3) | dh/dl_a, dh/dl_d, dh/db (3)]
+        rhs = np.empty((6, 15))
         # damping: d h_D/d nu = diag(jd); nu_r[:3] = nu[:3] - R^T v_c, d(R^T v_c)/d theta = S(c_B)
-        dh_dtheta = s_a * (dth_a - dth_b) + beta * dth_b
-        dh_dtheta[:3] -= s_d * (jd[:3, None] * _skew(*cb))
-        dh_dnu = s_a * jac_a
-        dh_dnu[_DIAG6] += s_d * jd
-        m6 = minv[:, :6]
-        a_mat = np.zeros((16, 16))
-        a_mat[:8, 8:] = np.eye(8)
-        a_mat[8:, :8] = ddq_dq
-        a_mat[8:, 8:] = ddq_dv
-        a_mat[8:, 3:6] -= m6 @ dh_dtheta
-        a_mat[8:, 8:14] -= m6 @ dh_dnu
+        rhs[:, 0:3] = s_a * (dth_a - dth_b) + beta * dth_b
+        rhs[:3, 0:3] -= s_d * (jd[:3, None] * _skew(*cb))
+        rhs[:, 3:9] = s_a * jac_a
+        rhs[:, 3:9][_DIAG6] += s_d * jd
+        # current: d(c_B)/d(v_c) = R^T; jac_a[:, :3] is d h_A / d nu_r[:3]
+        dh_dcb = s_a * (self._ma3 @ _skew(*nu[3:6].tolist()) - jac_a[:, :3])
+        dh_dcb[_DIAG3] -= s_d * jd[:3]
+        rhs[:, 9:12] = dh_dcb @ rot.T
+        rhs[:, 12] = s_a * (self._ma * acc[:6] + h_a)
+        rhs[:, 13] = s_d * h_d
+        rhs[:, 14] = h_b
+        sol = minv[:, :6] @ rhs
+        a_mat[8:, 3:6] -= sol[:, 0:3]
+        a_mat[8:, 8:14] -= sol[:, 3:9]
         if error:
             a_mat[:6, :6] = -se3_ad(nu)
         b_mat = np.zeros((16, 3))
-        b_mat[8:, 1:] = minv[:, 6:]
-        jac = pin.computeFrameJacobian(model, data, q, self._frame, pin.LOCAL)
-        b_mat[8:, 0] = minv @ jac[0]
-        # current: d(c_B)/d(v_c) = R^T; jac_*[:, :3] are d h / d nu_r[:3]
-        rot = pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
-        w = nu[3:6].tolist()
-        dh_dcb = s_a * (self._ma3 @ _skew(*w) - jac_a[:, :3])
-        dh_dcb[_DIAG3] -= s_d * jd[:3]
+        if inputs:
+            b_mat[8:, 1:] = minv[:, 6:]
+            jac = pin.computeFrameJacobian(model, data, q, self._frame, pin.LOCAL)
+            b_mat[8:, 0] = minv @ jac[0]
         g_c = np.zeros((16, 3))
-        g_c[8:] = -m6 @ (dh_dcb @ rot.T)
+        g_c[8:] = -sol[:, 9:12]
         g_p = np.zeros((16, 3))
-        h_acc = self._ma * acc[:6] + h_a
-        g_p[8:, 0] = -s_a * (m6 @ h_acc)
-        g_p[8:, 1] = -s_d * (m6 @ h_d)
-        g_p[8:, 2] = -(m6 @ h_b)
+        g_p[8:] = -sol[:, 12:15]
         f = np.empty(16)
         f[:8] = v
         f[8:] = acc
