@@ -23,7 +23,7 @@ One control period, in order (each part is its own object, testable alone):
 
 The controller runs at its own period ``controller.dt``; the fine step is shrunk so that it
 divides the control period.  Divergence (a non-finite state, a failing dynamics evaluation,
-a non-finite command, a position error above the threshold) stops the run with ``status =
+a non-finite command, a failing estimator, a position error above the threshold) stops the run with ``status =
 "diverged"`` and the reason in ``SimResult.message``; nothing is raised.  Metrics:
 :mod:`~deepleng_ctrl.sim.metrics`; the design notes: ``docs/simulation.md``.
 """
@@ -158,7 +158,12 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
             break
         if scenario.thrust_limit_schedule is not None:
             plant.set_thrust_limit(scenario.thrust_limit(t - t0))
-        est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
+        try:
+            est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
+        except FloatingPointError as exc:  # the filter's covariance or state became non-finite
+            status, message = "diverged", f"estimator failed at t = {t:.3f} s: {exc}"
+            log.record_control(i, x, np.full(3, np.nan), u_app)
+            break
         x_est = est.x
         tic = time.perf_counter()
         if adapt is not None:
@@ -166,6 +171,9 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         u_cmd = np.asarray(controller(t, x_est), dtype=float)
         ctrl_time = time.perf_counter() - tic
         info = dict(getattr(controller, "info", {}) or {})
+        # the simulation's wait for a background job (it runs faster than real time; zero
+        # on the vehicle, see docs/control.md "Charged latency") is not control time
+        ctrl_time -= float(info.get("sim_wait", 0.0) or 0.0)
         if u_cmd.shape != (3,) or not np.all(np.isfinite(u_cmd)):
             status, message = "diverged", f"controller returned {u_cmd!r} at t = {t:.3f} s"
             log.record_control(i, x_est, np.full(3, np.nan), u_app, ctrl_time, info)

@@ -68,6 +68,22 @@ DEFAULT_NOISE_STD = np.array([0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.005, 0.005,
                               0.02, 0.02, 0.02, 0.01, 0.01, 0.01, 0.02, 0.02])
 
 
+# initial estimate error of the europa scenario (tangent chart): 0.3 m, 2 deg, thruster
+# angles 0.01 rad, 0.05 m/s, 0.01 rad/s, thruster rates 0.02 rad/s
+EUROPA_ESTIMATE_ERROR_STD = (0.3, 0.3, 0.3) + (math.radians(2.0),) * 3 + (0.01, 0.01, 0.05, 0.05, 0.05) + (
+    0.01,) * 3 + (0.02, 0.02)
+
+
+def _config(value, cls, name):
+    """A config dataclass from itself, a dict (as ``to_dict``/JSON give it back) or None."""
+    if value is None or isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+        except TypeError as exc:
+            raise ValueError(f"Scenario.{name} is malformed: {exc}") from exc
+    raise ValueError(f"Scenario.{name} must be a {cls.__name__}, a dict or None, got {type(value).__name__}")
 def _heading_frame(quat) -> np.ndarray:
     """(3, 3) world-from-heading rotation: z world up, x the horizontal projection of the
     body x axis of ``quat`` (x, y, z, w) (world x if the nose points straight up or down)."""
@@ -99,24 +115,6 @@ def _schedule(value):
     if any(not (math.isfinite(f) and f > 0.0) for _, f in pairs):
         raise ValueError(f"Scenario.thrust_limit_schedule thrust limits must be > 0 [N], got {value!r}")
     return pairs
-
-
-# initial estimate error of the europa scenario (tangent chart): 0.3 m, 2 deg, thruster
-# angles 0.01 rad, 0.05 m/s, 0.01 rad/s, thruster rates 0.02 rad/s
-EUROPA_ESTIMATE_ERROR_STD = (0.3, 0.3, 0.3) + (math.radians(2.0),) * 3 + (0.01, 0.01, 0.05, 0.05, 0.05) + (
-    0.01,) * 3 + (0.02, 0.02)
-
-
-def _config(value, cls, name):
-    """A config dataclass from itself, a dict (as ``to_dict``/JSON give it back) or None."""
-    if value is None or isinstance(value, cls):
-        return value
-    if isinstance(value, dict):
-        try:
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
-        except TypeError as exc:
-            raise ValueError(f"Scenario.{name} is malformed: {exc}") from exc
-    raise ValueError(f"Scenario.{name} must be a {cls.__name__}, a dict or None, got {type(value).__name__}")
 
 
 def _vec(value, n, name):

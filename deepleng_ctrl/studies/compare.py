@@ -6,6 +6,9 @@ them from ``--trajectories DIR/<maneuver>.npz``), builds each controller once pe
 integral action on the position), runs every scenario
 (:data:`deepleng_ctrl.sim.SCENARIOS`) with ``--seeds`` Monte-Carlo seeds (a scenario without
 random elements, e.g. ``nominal``, runs once), prints a table and writes an output folder.
+The runs are a campaign (:mod:`deepleng_ctrl.studies.campaign`): tasks on dask.distributed
+(every core by default, an existing cluster with ``--scheduler``, in process with
+``--serial``), each stored as it finishes, resumable with ``--resume``.
 
 Scheme.  Maneuvers are planned with trapezoidal collocation by default (``--scheme``), which
 matches the piecewise-linear reference input the controllers and the plant see; a plan
@@ -20,73 +23,29 @@ controllers get the full limits (the maneuver's own, e.g. a raised thrust limit)
 time-optimal plan rides its limits, and a reference at the plant's limits leaves the
 feedback nothing to correct with (the seed paper kept such a margin).  For loaded references the plant limits
 are ``metadata["plant_limits"]`` if present, else ``metadata["limits"]``.  The controllers
-keep the nominal model and know neither the current nor the mismatch.
+keep the nominal model and know neither the current nor the mismatch (the adaptive
+trackers estimate both).
 
-Output folder (refused if it exists and is not empty, unless ``--force``, which overwrites
-files of the same name and leaves other files alone)::
-
-    results.json                  the schema below
-    table.txt                     the printed table
-    trajectories/<maneuver>.npz   the references (Trajectory files)
-    runs/<maneuver>__<controller>__<scenario>__s<seed>.npz    simulation logs (Trajectory,
-                                  metadata kind "simulation"; see deepleng_ctrl.sim.SimResult)
-    figures/<same stem>.png       position, orientation, thruster angles and thrust against
-                                  the reference (paper Figures 6-8); by default for the first seed
-    figures/errors__<maneuver>__<scenario>.png   position error of every controller, first seed
-    playback/<same stem>.html     with --html: self-contained meshcat playback of the run
-                                  against its reference (deepleng_ctrl.viz.playback.Playback)
-
-``results.json`` schema (format "deepleng_ctrl.compare", version 1)
--------------------------------------------------------------------
-==================  ===============================================================
-key                 content
-==================  ===============================================================
-format, version     ``"deepleng_ctrl.compare"``, ``1``
-created             UTC time stamp; ``command``: the argument list
-settings            ``dt`` [s] control period, ``horizon`` (QP tracker steps), ``step``
-                    [s] fine integration step, ``seeds``, ``first_seed``, ``settle`` [s] simulated past
-                    the reference's end, ``goal_tolerance`` [m], ``maneuvers``,
-                    ``controllers``, ``scenarios`` (name -> Scenario fields)
-vehicle             ``source``, ``urdf_sha256``
-references          maneuver -> ``file``, ``source`` ("planned"/"loaded"), ``duration``
-                    [s], ``knots``, ``plan_time`` [s] or null, ``plan_margin``,
-                    ``thrust_margin``, ``margin_source`` ({angle, thrust} ->
-                    "given"/"maneuver"/"default"), ``continuation`` ([] or the
-                    [angle, thrust] margin pairs solved in turn), ``scheme``,
-                    ``goal_position`` (3,), ``plant_limits`` (the simulated actuator
-                    limits), ``planned_limits`` (those the planner used)
-controllers         maneuver -> controller -> ``class``, ``synthesis_time`` [s], and for
-                    TVLQR ``terminal`` (the final-trim DARE status, see
-                    deepleng_ctrl.control.tvlqr.dlqr)
-skipped             list of ``{maneuver, controller, reason}`` (e.g. mpc not available)
-runs                list of ``{maneuver, controller, scenario, seed, status, message,
-                    success, realization, metrics, log, figure, playback}`` (plus ``fallbacks``,
-                    the QP tracker's steps that fell back to TVLQR); ``metrics`` as in
-                    deepleng_ctrl.sim (SI units, angles in rad), ``success`` = status ok
-                    and final position error <= goal_tolerance, ``log``/``figure``/``playback``
-                    paths relative to the folder (figure, playback null if not written)
-summary             list of ``{maneuver, controller, scenario, runs, ok, diverged,
-                    success_rate, final_position_error {median, mean, p95, max},
-                    rms_position_error {median, max}, worst_attitude_error_deg {median,
-                    max}, thrust_energy_median [N^2 s], saturated_fraction_mean,
-                    angle_stop_fraction_mean, controller_time_median_ms (median over
-                    runs), controller_time_p99_ms (max over runs), real_time_factor_median,
-                    fallbacks (QP tracker steps that fell back to TVLQR)}``
-wall_time           [s] of the whole comparison (CLI only)
-==================  ===============================================================
+The output folder (refused if it exists and is not empty, unless ``--force``), the
+``results.json`` schema (format ``"deepleng_ctrl.compare"``, version 1) and each field's
+units: ``docs/file_formats.md``.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from ..sim import DEFAULT_STEP, Scenario, get_scenario, simulate
+from ..sim import DEFAULT_STEP, get_scenario
 from ..trajectory import Trajectory
+from .campaign import (Execution, RunSettings, content_hash, enumerate_runs, execute_runs, open_executor,
+                       prepare_folder, scenario_seeds, ship, synthesize)
 
 __all__ = [
     "DEFAULT_CONTROLLERS",
@@ -97,9 +56,14 @@ __all__ = [
     "DEFAULT_THRUST_MARGIN",
     "RESULTS_FORMAT",
     "build_controller",
+    "campaign_settings",
     "format_table",
+    "summary_table",
+    "text_table",
+    "group_runs",
     "plan_references",
     "reference_plant_limits",
+    "run_campaign",
     "run_comparison",
     "summarize",
     "vehicle_with_limits",
@@ -127,11 +91,6 @@ ADAPTIVE_NAMES = ("tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle", "mp
 
 
 # ---------------------------------------------------------------------------- helpers
-def _is_random(sc: Scenario) -> bool:
-    return bool(sc.mismatch > 0 or sc.current_speed > 0 or sc.current_ou_sigma > 0 or sc.noise_std is not None
-                or sc.initial_offset_std is not None)
-
-
 def reference_plant_limits(vehicle, ref: Trajectory):
     """The actuator limits of the plant that flies ``ref``, and where they came from:
     ``(limits, "plant_limits")`` from ``metadata["plant_limits"]`` (written when the plan kept
@@ -339,21 +298,29 @@ def _adaptation_record(stats: dict) -> dict:
     return rec
 
 
-def _stats(values) -> dict:
+def _stats(values, percentiles=(95,)) -> dict:
+    """``median``, ``mean``, ``max`` and ``p<q>`` for each of ``percentiles`` of the finite
+    values (all None if there are none)."""
     arr = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    keys = ["median", "mean", *(f"p{q:g}" for q in percentiles), "max"]
     if arr.size == 0:
-        return {"median": None, "mean": None, "p95": None, "max": None}
-    return {"median": float(np.median(arr)), "mean": float(arr.mean()), "p95": float(np.percentile(arr, 95)),
-            "max": float(arr.max())}
+        return dict.fromkeys(keys)
+    return {"median": float(np.median(arr)), "mean": float(arr.mean()),
+            **{f"p{q:g}": float(np.percentile(arr, q)) for q in percentiles}, "max": float(arr.max())}
+
+
+def group_runs(runs: list) -> dict:
+    """(maneuver, controller, scenario) -> its run records, in first-seen order."""
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((r["maneuver"], r["controller"], r["scenario"]), []).append(r)
+    return groups
 
 
 def summarize(runs: list, goal_tolerance: float = 0.5) -> list:
     """Aggregate run records (see the module docstring) per (maneuver, controller, scenario)."""
-    groups: dict = {}
-    for r in runs:
-        groups.setdefault((r["maneuver"], r["controller"], r["scenario"]), []).append(r)
     out = []
-    for (man, ctrl, sc), rs in groups.items():
+    for (man, ctrl, sc), rs in group_runs(runs).items():
         m = [r["metrics"] for r in rs]
         ok = sum(r["status"] == "ok" for r in rs)
         succ = sum(bool(r["success"]) for r in rs)
@@ -383,8 +350,8 @@ def _fmt(v, spec=".3f"):
     return "-" if v is None else format(v, spec)
 
 
-def format_table(summary: list) -> str:
-    """The summary as a plain-text table."""
+def summary_table(summary: list) -> tuple[list, list]:
+    """The summary as (column heads, rows of strings): the table of ``table.txt`` and the reports."""
     head = ["maneuver", "controller", "scenario", "runs", "ok", "success", "final med [m]", "final max [m]",
             "rms med [m]", "att max [deg]", "sat %", "stop %", "ctrl med/p99 [ms]", "RTF"]
     rows = []
@@ -396,39 +363,24 @@ def format_table(summary: list) -> str:
                      f"{100 * s['angle_stop_fraction_mean']:.0f}",
                      f"{_fmt(s['controller_time_median_ms'])}/{_fmt(s['controller_time_p99_ms'])}",
                      _fmt(s["real_time_factor_median"], ".0f")])
+    return head, rows
+
+
+def text_table(head: list, rows: list) -> str:
+    """Columns of strings as a plain-text table, ``|``-separated and padded."""
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(head)]
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
     return "\n".join(lines)
 
 
-class _Progress:
-    """Plain-text progress on stderr: one rewritten line on a terminal, else every ~5 %."""
-
-    def __init__(self, total: int, stream=None):
-        self.total, self.done, self.t0 = max(total, 1), 0, time.perf_counter()
-        self.stream = sys.stderr if stream is None else stream
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last_pct = -100.0
-
-    def step(self, text: str) -> None:
-        self.done += 1
-        el = time.perf_counter() - self.t0
-        eta = el / self.done * (self.total - self.done)
-        pct = 100.0 * self.done / self.total
-        bar = "#" * int(pct / 5) + "." * (20 - int(pct / 5))
-        line = f"[{bar}] {self.done}/{self.total} {text}  ({el:.0f} s, eta {eta:.0f} s)"
-        if self.tty:
-            self.stream.write("\r" + line[:150].ljust(150))
-            if self.done == self.total:
-                self.stream.write("\n")
-        elif pct - self._last_pct >= 5.0 or self.done == self.total:
-            self.stream.write(line + "\n")
-            self._last_pct = pct
-        self.stream.flush()
+def format_table(summary: list) -> str:
+    """The summary as a plain-text table."""
+    return text_table(*summary_table(summary))
 
 
 def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -> None:
+    """Position error against time of each controller (``controller -> {t, position_error}``)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -437,8 +389,8 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots()
-    for ctrl, log in runs_by_ctrl.items():
-        ax.semilogy(log.t, np.maximum(log.extra["position_error"], 1e-4), label=ctrl)
+    for ctrl, series in runs_by_ctrl.items():
+        ax.semilogy(series["t"], np.maximum(series["position_error"], 1e-4), label=ctrl)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("position error |p - p_ref| [m]")
     ax.grid(True, which="both", alpha=0.3)
@@ -447,69 +399,77 @@ def _error_figure(runs_by_ctrl: dict, path: Path, title: str, overwrite: bool) -
     save_figure(fig, path, overwrite=overwrite)
 
 
-# ---------------------------------------------------------------------------- the run
-def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
-                   horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
-                   out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
-                   progress: bool = True, reference_info: dict | None = None, first_seed: int = 0) -> dict:
-    """Run the comparison and return the ``results.json`` dictionary (module docstring).
+def _robustness_figures(summary: list, out: Path, overwrite: bool) -> None:
+    """``figures/robustness__<maneuver>.png``: success rate (bars) and median final position
+    error (dots, log scale) of each controller in each scenario."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    Parameters
-    ----------
-    vehicle : Vehicle (nominal model; the plant and the controllers take the reference's limits).
-    references : maneuver name -> Trajectory.
-    controllers : names from ``("open_loop", "tvlqr", "mpc")``.
-    scenarios : Scenario objects or names.
-    seeds : Monte-Carlo seeds per random scenario (``first_seed .. first_seed + seeds - 1``).
-    dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
-    settle : extra simulated time after the reference's end [s].
-    goal_tolerance : success radius on the final position error [m].
-    out : output folder (created; must be prepared by the caller) or None for no files.
-    overwrite : overwrite files in ``out``.
-    figures : "none", "first" (the first seed of each combination) or "all".
-    reference_info : maneuver -> dict merged into ``results["references"]``.
-    first_seed : the first Monte-Carlo seed (seeds >= 1000 are the project's held-out ones;
-        a scenario without random elements runs once, with seed ``first_seed``).
-    """
+    from ..viz.figures import save_figure
+
+    for man in dict.fromkeys(s["maneuver"] for s in summary):
+        rows = [s for s in summary if s["maneuver"] == man]
+        scen = list(dict.fromkeys(s["scenario"] for s in rows))
+        ctrls = list(dict.fromkeys(s["controller"] for s in rows))
+        fig = Figure(figsize=(max(6.0, 1.3 * len(scen) + 2.0), 5.5), layout="constrained")
+        FigureCanvasAgg(fig)
+        top, bottom = fig.subplots(2, 1, sharex=True)
+        width = 0.8 / max(len(ctrls), 1)
+        for j, c in enumerate(ctrls):
+            by = {s["scenario"]: s for s in rows if s["controller"] == c}
+            xs = [i - 0.4 + (j + 0.5) * width for i, sc in enumerate(scen) if sc in by]
+            top.bar(xs, [100 * by[sc]["success_rate"] for sc in scen if sc in by], width, label=c)
+            med = [by[sc]["final_position_error"]["median"] for sc in scen if sc in by]
+            bottom.semilogy(xs, [max(m, 1e-4) if m is not None else np.nan for m in med], "o", label=c)
+        top.set_ylabel(f"success [%] (<= {rows[0]['goal_tolerance']:g} m)")
+        top.set_ylim(0, 105)
+        top.legend(fontsize=8, ncols=min(len(ctrls), 4))
+        bottom.set_ylabel("median final error [m]")
+        bottom.set_xticks(range(len(scen)), scen)
+        for ax in (top, bottom):
+            ax.grid(True, axis="y", alpha=0.3)
+        top.set_title(f"{man}: robustness per scenario")
+        save_figure(fig, out / "figures" / f"robustness__{man}.png", overwrite=overwrite)
+
+
+# ---------------------------------------------------------------------------- the run
+def _check_comparison(controllers, scenarios, seeds, settle) -> tuple[list, list]:
+    """Validated controller names and Scenario objects (ValueError naming the problem)."""
     controllers = list(controllers)
     for c in controllers:
         if c not in CONTROLLER_NAMES:
             raise ValueError(f"unknown controller {c!r}; choose from {CONTROLLER_NAMES}")
     scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
+    if len({s.name for s in scenarios}) != len(scenarios):
+        raise ValueError(f"scenario names must be unique, got {[s.name for s in scenarios]}")
     if int(seeds) != seeds or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds}")
-    if isinstance(first_seed, bool) or int(first_seed) != first_seed or first_seed < 0:
-        raise ValueError(f"first_seed must be a non-negative integer, got {first_seed}")
-    first_seed = int(first_seed)
-    if html not in ("none", "first", "all"):
-        raise ValueError(f"html must be 'none', 'first' or 'all', got {html!r}")
-    if figures not in ("none", "first", "all"):
-        raise ValueError(f"figures must be 'none', 'first' or 'all', got {figures!r}")
     if not math.isfinite(settle) or settle < 0.0:
         raise ValueError(f"settle must be >= 0 s, got {settle}")
-    plot = None
-    if out is not None and figures != "none":
-        try:
-            from ..viz.figures import plot_trajectory as plot
-        except ImportError as exc:
-            print(f"deepleng compare: figures skipped: {exc}", file=sys.stderr)
-            plot = None
-    if out is not None:
-        for sub in ("trajectories", "runs", "figures"):
-            (out / sub).mkdir(parents=True, exist_ok=True)
+    return controllers, scenarios
 
-    results = {
+
+def _results_header(vehicle, references: dict, controllers: list, scenarios: list, seeds: int,
+                    settings: RunSettings) -> dict:
+    """The ``results.json`` dictionary before any run (module docstring)."""
+    return {
         "format": RESULTS_FORMAT, "version": 1,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "command": list(sys.argv),
-        "settings": {"dt": dt, "horizon": horizon, "step": step, "seeds": int(seeds), "first_seed": first_seed,
-                     "settle": settle,
-                     "goal_tolerance": goal_tolerance, "maneuvers": list(references), "controllers": controllers,
-                     "scenarios": {s.name: s.to_dict() for s in scenarios}},
+        "settings": {"dt": settings.dt, "horizon": settings.horizon, "step": settings.step, "seeds": int(seeds),
+                     "first_seed": settings.first_seed, "settle": settings.settle,
+                     "goal_tolerance": settings.goal_tolerance, "maneuvers": list(references),
+                     "controllers": controllers, "scenarios": {s.name: s.to_dict() for s in scenarios},
+                     "keep_logs": settings.keep_logs},
         "vehicle": {"source": vehicle.source, "urdf_sha256": vehicle.urdf_sha256},
         "references": {}, "controllers": {}, "skipped": [], "runs": [],
     }
-    built: dict = {}
+
+
+def _reference_entries(vehicle, references: dict, reference_info: dict | None, out: Path | None,
+                       overwrite: bool) -> dict:
+    """maneuver -> its ``results["references"]`` entry; the references saved to ``out/trajectories``."""
+    entries = {}
     for man, ref in references.items():
         veh = _vehicle_for(vehicle, ref)
         info = {"duration": ref.duration, "knots": ref.n, "goal_position": ref.x[-1, :3].tolist(),
@@ -517,84 +477,125 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                 "file": None}
         info.update((reference_info or {}).get(man, {}))
         if out is not None:
+            (out / "trajectories").mkdir(parents=True, exist_ok=True)
             ref.save(out / "trajectories" / f"{man}.npz", overwrite=overwrite)
             info["file"] = f"trajectories/{man}.npz"
-        results["references"][man] = info
-        results["controllers"][man] = {}
-        tv = None
-        if any(c in controllers for c in ("tvlqr", "mpc", "tvlqr_i") + ADAPTIVE_NAMES):
-            from ..control.tvlqr import TVLQR
+        entries[man] = info
+    return entries
 
-            t0 = time.perf_counter()
-            tv = TVLQR(veh, ref, dt)
-            tv_time = time.perf_counter() - t0
-        for c in controllers:
-            t0 = time.perf_counter()
-            try:
-                ctrl = build_controller(c, veh, ref, dt=dt, horizon=horizon, tvlqr=tv)
-            except ImportError as exc:
-                reason = f"deepleng_ctrl.control.qp_tracker is not available ({exc})"
-                results["skipped"].append({"maneuver": man, "controller": c, "reason": reason})
-                print(f"deepleng compare: skipping {c} on {man}: {reason}", file=sys.stderr)
-                continue
-            except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
-                reason = f"{type(exc).__name__}: {exc}"
-                results["skipped"].append({"maneuver": man, "controller": c, "reason": reason})
-                print(f"deepleng compare: skipping {c} on {man}: {reason}", file=sys.stderr)
-                continue
-            syn = time.perf_counter() - t0 + (tv_time if c == "tvlqr" else 0.0)
-            cinfo = {"class": type(ctrl).__name__, "synthesis_time": syn}
-            if c in ("tvlqr", "tvlqr_i"):
-                cinfo["terminal"] = ctrl.terminal
-            if c == "tvlqr_i":
-                cinfo["terminal_integral"] = ctrl.terminal_i
-            results["controllers"][man][c] = cinfo
-            built[(man, c)] = (veh, ctrl)
 
-    jobs = []
-    for man, ref in references.items():
-        for sc in scenarios:
-            for seed in (range(first_seed, first_seed + int(seeds)) if _is_random(sc) else (first_seed,)):
-                for c in controllers:
-                    if (man, c) in built:
-                        jobs.append((man, c, sc, seed))
-    bar = _Progress(len(jobs)) if progress else None
-    first_logs: dict = {}
-    for man, c, sc, seed in jobs:
-        ref = references[man]
-        veh, ctrl = built[(man, c)]
-        res = simulate(veh, ctrl, ref, sc, duration=ref.duration + settle, seed=seed, step=step)
-        stem = f"{man}__{c}__{sc.name}__s{seed}"
-        rec = {"maneuver": man, "controller": c, "scenario": sc.name, "seed": int(seed), "status": res.status,
-               "message": res.message, "realization": res.realization, "metrics": res.metrics,
-               "success": res.status == "ok" and res.metrics["final_position_error"] <= goal_tolerance,
-               "log": None, "figure": None, "playback": None}
-        if c == "mpc":
-            rec["fallbacks"] = int(sum(bool(d.get("fallback")) for d in res.info))
-        if c in ADAPTIVE_NAMES:
-            rec["adaptation"] = _adaptation_record(ctrl.stats)
-        if out is not None:
-            res.log.save(out / "runs" / f"{stem}.npz", overwrite=overwrite)
-            rec["log"] = f"runs/{stem}.npz"
-            if plot is not None and (figures == "all" or seed == first_seed):
-                title = (f"{man}: {c}, scenario {sc.name}, seed {seed} ({res.status}, final error "
-                         f"{res.metrics['final_position_error']:.3f} m)")
-                plot(res.log, out / "figures" / f"{stem}.png", reference=ref, title=title, overwrite=overwrite)
-                rec["figure"] = f"figures/{stem}.png"
-            if html == "all" or (html == "first" and seed == first_seed):
-                from ..viz.playback import Playback  # lazily: meshcat
+def _controller_entries(infos: dict, references: dict, stream=None) -> tuple[dict, list]:
+    """``results["controllers"]`` and the skip records from the synthesis infos."""
+    stream = sys.stderr if stream is None else stream
+    controllers, skipped = {man: {} for man in references}, []
+    for (man, c), info in infos.items():
+        if "skipped" in info:
+            skipped.append({"maneuver": man, "controller": c, "reason": info["skipped"]})
+            print(f"deepleng compare: skipping {c} on {man}: {info['skipped']}", file=stream)
+        else:
+            controllers[man][c] = info
+    return controllers, skipped
 
-                (out / "playback").mkdir(exist_ok=True)
-                Playback(veh, ref, res.log).save_html(out / "playback" / f"{stem}.html", overwrite=overwrite)
-                rec["playback"] = f"playback/{stem}.html"
-        if seed == first_seed:
-            first_logs.setdefault((man, sc.name), {})[c] = res.log
-        results["runs"].append(rec)
-        if bar is not None:
-            bar.step(f"{man} {c} {sc.name} s{seed}: {res.status}, final {res.metrics['final_position_error']:.3f} m")
-    if out is not None and plot is not None:
-        for (man, scn), logs in first_logs.items():
-            _error_figure(logs, out / "figures" / f"errors__{man}__{scn}.png",
-                          f"{man}, scenario {scn}, seed {first_seed}", overwrite)
+
+def campaign_settings(kind: str, vehicle, references: dict, controllers: list, scenarios: list, seeds: int,
+                      settings: RunSettings, extra: dict | None = None) -> dict:
+    """What a campaign's records depend on (its fingerprint, checked by ``--resume``)."""
+    from dataclasses import asdict
+
+    return {"kind": kind, "run_settings": asdict(settings), "seeds": int(seeds), "controllers": list(controllers),
+            "scenarios": {s.name: s.to_dict() for s in scenarios},
+            "references": {m: content_hash(r) for m, r in references.items()},
+            "vehicle": content_hash(vehicle), **(extra or {})}
+
+
+def run_campaign(kind: str, vehicle, references: dict, controllers: list, scenarios: list, seeds: int,
+                 settings: RunSettings, *, out: Path | None = None, execution: Execution | None = None,
+                 resume: bool = False, overwrite: bool = False, extra_settings: dict | None = None,
+                 stream=None) -> tuple[dict, list, list]:
+    """The runs of a comparison or a sweep, on ``execution`` (serial by default), stored in
+    ``out`` as they finish (:mod:`deepleng_ctrl.studies.campaign`).
+
+    Returns ``(synthesis infos, specs in canonical order, records by key)``.
+    """
+    execution = Execution(serial=True) if execution is None else execution
+    if execution.workers is None and execution.scheduler is None:  # no more workers than runs
+        most = len(references) * len(controllers) * sum(len(scenario_seeds(s, seeds, settings.first_seed))
+                                                        for s in scenarios)
+        execution = replace(execution, workers=max(1, min(os.cpu_count() or 1, most)))
+    fingerprint = None
+    if out is not None:
+        fingerprint = prepare_folder(out, campaign_settings(kind, vehicle, references, controllers, scenarios, seeds,
+                                                            settings, extra_settings),
+                                     resume=resume, overwrite=overwrite or resume)["fingerprint"]
+    with open_executor(execution, stream) as ex:
+        shipped = ship(ex, vehicle, references)
+        infos = synthesize(ex, shipped, controllers, settings)
+        built = {pair for pair, info in infos.items() if "skipped" not in info}
+        specs = enumerate_runs({m: controllers for m in references}, built, scenarios, seeds, settings.first_seed)
+        records = execute_runs(ex, specs, shipped, settings, out=out, resume=resume, overwrite=overwrite,
+                               progress=execution.progress, stream=stream, fingerprint=fingerprint)
+    return infos, specs, records
+
+
+def _error_figures(records: list, out: Path, overwrite: bool) -> None:
+    """``figures/errors__<maneuver>__<scenario>.png``: every controller's position error on
+    the first seed (from the series the runs carry when figures are made)."""
+    groups: dict = {}
+    for rec in records:
+        series = rec.get("_series")
+        if series is not None:
+            groups.setdefault((rec["maneuver"], rec["scenario"], rec["seed"]), {})[rec["controller"]] = series
+    for (man, scn, seed), by_ctrl in groups.items():
+        _error_figure(by_ctrl, out / "figures" / f"errors__{man}__{scn}.png", f"{man}, scenario {scn}, seed {seed}",
+                      overwrite)
+
+
+def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: int = 3, dt: float = 0.05,
+                   horizon: int = 20, step: float = DEFAULT_STEP, settle: float = 0.0, goal_tolerance: float = 0.5,
+                   out: Path | None = None, overwrite: bool = False, figures: str = "first", html: str = "none",
+                   progress: bool = True, reference_info: dict | None = None, first_seed: int = 0,
+                   keep_logs: str = "all", execution: Execution | None = None, resume: bool = False,
+                   html_only=()) -> dict:
+    """Run the comparison and return the ``results.json`` dictionary (module docstring).
+
+    Parameters
+    ----------
+    vehicle : Vehicle (nominal model; the plant and the controllers take the reference's limits).
+    references : maneuver name -> Trajectory.
+    controllers : names from :data:`CONTROLLER_NAMES`.
+    scenarios : Scenario objects or names (unique names).
+    seeds : Monte-Carlo seeds per random scenario (``first_seed .. first_seed + seeds - 1``).
+    dt, horizon, step : control period [s], QP tracker horizon, fine integration step [s].
+    settle : extra simulated time after the reference's end [s].
+    goal_tolerance : success radius on the final position error [m].
+    out : output folder (created; must be prepared by the caller) or None for no files.
+    overwrite : overwrite files in ``out``.
+    figures, html : "none", "first" (the first seed of each combination) or "all".
+    html_only : (controller, scenario) pairs whose runs get playback pages (empty: every pair).
+    keep_logs : which run logs are written to ``out/runs``: "none", "failed" or "all".
+    reference_info : maneuver -> dict merged into ``results["references"]``.
+    execution : where the runs execute (:class:`~deepleng_ctrl.studies.campaign.Execution`;
+        default serial, in this process); ``progress`` switches its progress bar.
+    resume : continue the campaign in ``out`` (finished runs kept, the settings must match).
+    """
+    controllers, scenarios = _check_comparison(controllers, scenarios, seeds, settle)
+    RunSettings(figures=figures, html=html, keep_logs=keep_logs)  # ValueError naming a bad option
+    files = out is not None
+    settings = RunSettings(dt=dt, horizon=horizon, step=step, settle=settle, goal_tolerance=goal_tolerance,
+                           first_seed=first_seed, figures=figures if files else "none",
+                           html=html if files else "none", keep_logs=keep_logs if files else "none",
+                           html_only=tuple(tuple(p) for p in html_only))
+    execution = Execution(serial=True, progress=progress) if execution is None else execution
+    results = _results_header(vehicle, references, controllers, scenarios, seeds, settings)
+    results["references"] = _reference_entries(vehicle, references, reference_info, out, overwrite or resume)
+    infos, specs, records = run_campaign("compare", vehicle, references, controllers, scenarios, seeds, settings,
+                                         out=out, execution=execution, resume=resume, overwrite=overwrite)
+    results["controllers"], results["skipped"] = _controller_entries(infos, references)
+    runs = [records[s.key] for s in specs]
+    if files and settings.figures != "none":
+        _error_figures(runs, out, overwrite or resume)
+    results["runs"] = [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs]
     results["summary"] = summarize(results["runs"], goal_tolerance)
+    if files and settings.figures != "none":
+        _robustness_figures(results["summary"], out, overwrite or resume)
     return results
