@@ -191,7 +191,8 @@ class Scenario:
             raise ValueError("Scenario.estimate_error_std must be >= 0")
         _vec(self.current, 3, "current")
         _vec(self.initial_world_offset, 4, "initial_world_offset")
-        _schedule(self.thrust_limit_schedule)
+        sched = _schedule(self.thrust_limit_schedule)  # normalized: a tuple of (t, f_max) tuples,
+        object.__setattr__(self, "thrust_limit_schedule", None if sched is None else tuple(sched))  # JSON round trip
         _vec(self.com_shift, 3, "com_shift")
         for name in ("noise_std", "initial_offset", "initial_offset_std"):
             _vec(getattr(self, name), 16, name)
