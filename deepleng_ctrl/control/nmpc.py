@@ -65,7 +65,7 @@ import scipy.sparse as sp
 from proxsuite import proxqp
 
 from .nmpc_model import NP, BufferedFunction, NMPCModel, params_vector
-from .qp_tracker import _STATUS_NAMES, _check_weight, condense, default_soft_steps
+from .qp_tracker import _STATUS_NAMES, _check_weight, condense, configure_warm_started, default_soft_steps
 from .tvlqr import _hold_mean_inputs, _states_at
 
 __all__ = ["NMPC"]
@@ -304,17 +304,7 @@ class NMPC:
 
     # ------------------------------------------------------------------ QP
     def _proxsuite_settings(self, qp) -> None:
-        s = qp.settings
-        s.max_iter = self._max_iter
-        s.max_iter_in = self._max_iter_in
-        s.eps_abs = self._eps_abs
-        s.eps_rel = 0.0
-        s.initial_guess = proxqp.WARM_START
-        s.check_duality_gap = True  # stale multipliers pass the residual test alone (qp_tracker)
-        s.eps_primal_inf = 1e-14    # the QP is feasible by construction (soft bounds)
-        s.eps_dual_inf = 1e-14
-        s.compute_timings = False
-        s.verbose = False
+        configure_warm_started(qp, max_iter=self._max_iter, max_iter_in=self._max_iter_in, eps_abs=self._eps_abs)
 
     def _build_qp(self) -> None:
         if self.backend == "sparse":

@@ -44,7 +44,7 @@ import numpy as np
 import scipy.sparse as _sparse
 from proxsuite import proxqp
 
-__all__ = ["QPTracker", "condense", "default_soft_steps"]
+__all__ = ["QPTracker", "condense", "configure_warm_started", "default_soft_steps"]
 
 # soft state components: thruster angles (psi, phi) and their rates
 _SOFT_TANGENT = np.array([6, 7, 14, 15])  # indices in the tangent error (16,)
@@ -135,6 +135,30 @@ def _fixed_pattern_csc(mat: np.ndarray, pattern: np.ndarray):
     """CSC matrix holding ``mat``'s entries at every True of ``pattern`` (zeros included)."""
     rows, cols = np.nonzero(pattern.T)[::-1]  # column-major order
     return _sparse.csc_matrix((mat[rows, cols], (rows, cols)), shape=mat.shape)
+
+
+def configure_warm_started(qp, *, max_iter: int, max_iter_in: int, eps_abs: float) -> None:
+    """Settings of a warm-started proxsuite QP that is feasible by construction (soft state
+    bounds, a non-empty input box): iteration caps, absolute tolerance only, and
+
+    * termination on the duality gap too: with a warm start from the previous solution the
+      primal and dual residuals alone can pass at iteration 0 with stale multipliers on
+      constraints that are no longer active (a non-optimal point; seen here, tested);
+    * proxsuite's infeasibility test effectively off: it is a heuristic on one inner step's
+      dual direction, and with its default threshold it flagged feasible QPs (3 of 260 steps
+      on the monotonic climb, a cold start under tight limits); the caps bound the work.
+    """
+    s = qp.settings
+    s.max_iter = int(max_iter)
+    s.max_iter_in = int(max_iter_in)
+    s.eps_abs = float(eps_abs)
+    s.eps_rel = 0.0
+    s.initial_guess = proxqp.WARM_START
+    s.check_duality_gap = True
+    s.eps_primal_inf = 1e-14
+    s.eps_dual_inf = 1e-14
+    s.compute_timings = False
+    s.verbose = False
 
 
 def _soft_steps(soft_steps, horizon: int) -> np.ndarray:
@@ -488,27 +512,9 @@ class QPTracker:
             qp = proxqp.dense.QP(n, 0, m, False, proxqp.dense.HessianType.Dense, _DENSE_BACKEND)
         else:
             qp = proxqp.sparse.QP(n, 0, m)
-        s = qp.settings
-        s.max_iter = self._max_iter
-        s.max_iter_in = self._max_iter_in
-        s.eps_abs = self._eps_abs
-        s.eps_rel = 0.0
-        s.initial_guess = proxqp.WARM_START
+        configure_warm_started(qp, max_iter=self._max_iter, max_iter_in=self._max_iter_in, eps_abs=self._eps_abs)
         # the warm start is close: start the inequality duals' proximal step small
-        s.default_mu_in = _MU_IN
-        # terminate on the duality gap too: with a warm start from the previous solution, the
-        # primal and dual residuals alone can pass at iteration 0 with stale multipliers on
-        # constraints that are no longer active (a non-optimal point; seen here)
-        s.check_duality_gap = True
-        # the QP is feasible by construction (soft state bounds, a non-empty input box), so
-        # proxsuite's infeasibility test, a heuristic on one inner step's dual direction, can
-        # only be wrong here; with its default threshold it flagged feasible QPs (3 of 260
-        # steps on the monotonic climb, a cold start under tight limits): effectively off,
-        # the iteration caps bound the work instead
-        s.eps_primal_inf = 1e-14
-        s.eps_dual_inf = 1e-14
-        s.compute_timings = False
-        s.verbose = False
+        qp.settings.default_mu_in = _MU_IN
         self.qp = qp
         self._H_qp = self._qp_hessian(0)
         # set the QP up now with the first knot's data (zero error), so that the first control
