@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 
-from bench.common import machine_info, print_table, write_results
+from bench.common import machine_info, print_load_range, print_table, write_results
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.qp_tracker import QPTracker
 from deepleng_ctrl.sim import get_scenario, simulate, smooth_reference
@@ -364,9 +364,7 @@ def main(argv=None) -> int:
                        "tvlqr med us", "input-vars med us", "input-vars p99 us", "input-vars iters", "input-vars x vs osqp",
                        "sparse med us", "fresh-init med us", "all-steps med us", "all-steps p99 us",
                        "certify med us", "certify p99 us", "certified %"])
-    loads = [v for r in results["references"].values() for v in r["load_average_1min"]]
-    if loads:
-        print(f"1-minute load average during the run: {min(loads):.2f} .. {max(loads):.2f} ({os.cpu_count()} cores)")
+    print_load_range(results)
     print(f"wrote {args.out}")
     return 0
 

@@ -44,7 +44,7 @@ import numpy as np
 from proxsuite import proxqp
 import scipy.sparse as sp
 
-from bench.common import machine_info, print_table, write_results
+from bench.common import machine_info, print_load_range, print_table, write_results
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.nmpc import NMPC
 from deepleng_ctrl.control.qp_tracker import QPTracker
@@ -223,9 +223,7 @@ def main(argv=None) -> int:
         ip = results["ipopt"]
         print(f"IPOPT ({ip['steps']} steps): step median {ip['ipopt']['step_ms']['median']:.0f} ms "
               f"(RTI {ip['rti']['step_ms']['median']:.2f} ms), max |u_rti - u_ipopt| = {ip['max_input_difference']}")
-    loads = [v for r in results["references"].values() for v in r["load_average_1min"]]
-    if loads:
-        print(f"1-minute load average during the run: {min(loads):.2f} .. {max(loads):.2f} ({os.cpu_count()} cores)")
+    print_load_range(results)
     print(f"wrote {args.out}")
     return 0
 

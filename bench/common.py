@@ -92,3 +92,13 @@ def print_table(rows, headers) -> None:
     print("-|-".join("-" * w for w in widths))
     for r in rows:
         print(" | ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+
+
+def print_load_range(results: dict) -> None:
+    """Print the range of the 1-minute load averages recorded per reference
+    (``results["references"][name]["load_average_1min"]``), so that a reader can judge the timings."""
+    import os
+
+    loads = [v for r in results["references"].values() for v in r["load_average_1min"]]
+    if loads:
+        print(f"1-minute load average during the run: {min(loads):.2f} .. {max(loads):.2f} ({os.cpu_count()} cores)")

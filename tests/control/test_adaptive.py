@@ -8,7 +8,6 @@ import time
 import numpy as np
 import pytest
 
-from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.adaptive import (AdaptiveQPTracker, AdaptiveTVLQR, LatencyWorker, check_estimate,
                                             consistent_feedforward, remaining)
 from deepleng_ctrl.control.qp_tracker import QPTracker
@@ -18,11 +17,6 @@ from deepleng_ctrl.sim import Scenario, simulate, smooth_reference, trim_referen
 
 CURRENT = Scenario("current_steady_test", current_speed=0.1)  # as current_steady: 0.1 m/s, random direction
 SEED = 3
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
 
 
 @pytest.fixture(scope="module")

@@ -9,15 +9,9 @@ from deepleng_ctrl.control.nmpc import NMPC
 from deepleng_ctrl.control.nmpc_model import params_vector
 from deepleng_ctrl.control.tvlqr import TVLQR
 from deepleng_ctrl.estimation.estimate import Estimate
-from deepleng_ctrl.model.vehicle import load_vehicle
 from deepleng_ctrl.sim.plant import rk4_step
 
 DT = 0.05
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,8 @@ import pytest
 from deepleng_ctrl import sim
 from deepleng_ctrl.control.qp_tracker import QPTracker, condense, default_soft_steps
 from deepleng_ctrl.control.tvlqr import TVLQR, linearize_along
-from deepleng_ctrl.model.vehicle import load_vehicle
 
 DT, N = 0.05, 20
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
 
 
 @pytest.fixture(scope="module")

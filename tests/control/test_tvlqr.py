@@ -5,14 +5,8 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.trajectory import Trajectory
 from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop, bryson, dlqr, linearize_along
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
 
 
 def _rk4(v, x, u, h):

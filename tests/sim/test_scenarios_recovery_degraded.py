@@ -8,15 +8,9 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl import sim
-from deepleng_ctrl.model.vehicle import load_vehicle
 from deepleng_ctrl.trajectory import Trajectory
 
 DT = 0.05
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
 
 
 def _yawed_reference(vehicle, yaw):

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.sim import (
     DEFAULT_STEP,
     SCENARIOS,
@@ -17,11 +16,6 @@ from deepleng_ctrl.sim import (
 )
 from deepleng_ctrl.trajectory import Trajectory
 from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop
-
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
 
 
 class _Const:
