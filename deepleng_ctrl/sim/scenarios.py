@@ -240,7 +240,7 @@ class Scenario:
         if self.thrust_limit_schedule is None:
             return None
         out = None
-        for t, f in _schedule(self.thrust_limit_schedule):
+        for t, f in self.thrust_limit_schedule:  # validated, float pairs (__post_init__)
             if t_rel >= t - 1e-9:
                 out = f
         return out
