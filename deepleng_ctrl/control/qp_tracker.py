@@ -44,7 +44,7 @@ import numpy as np
 import scipy.sparse as _sparse
 from proxsuite import proxqp
 
-__all__ = ["QPTracker", "condense", "configure_warm_started", "default_soft_steps"]
+__all__ = ["QPTracker", "check_input_box", "condense", "configure_warm_started", "default_soft_steps"]
 
 # soft state components: thruster angles (psi, phi) and their rates
 _SOFT_TANGENT = np.array([6, 7, 14, 15])  # indices in the tangent error (16,)
@@ -116,6 +116,18 @@ def _check_weight(mat, n: int, name: str, *, definite: bool) -> np.ndarray:
         kind = "positive definite" if definite else "positive semidefinite"
         raise ValueError(f"{name} must be {kind}; its smallest eigenvalue is {low:.3g}")
     return 0.5 * (mat + mat.T)
+
+
+def check_input_box(u_lower, u_upper, nu: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """``(u_lower, u_upper)`` as finite float arrays ``(nu,)`` with lower < upper, or ValueError."""
+    lo, hi = np.array(u_lower, dtype=float), np.array(u_upper, dtype=float)
+    if lo.shape != (nu,) or hi.shape != (nu,):
+        raise ValueError(f"input limits must be two ({nu},) arrays, got shapes {lo.shape} and {hi.shape}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError(f"input limits must be finite, got {lo} and {hi}")
+    if not np.all(lo < hi):
+        raise ValueError(f"input limits need lower < upper in every component, got {lo} and {hi}")
+    return lo, hi
 
 
 def _reverse_cholesky_inverse(h: np.ndarray) -> np.ndarray:
@@ -375,6 +387,7 @@ class QPTracker:
         self.G = d_all[None, :, None] * g_all
         C, W, l0, u0 = self._scaled_rows(gc_all, p_all)
         self._h_slack = w2
+        self._in_norm = np.ones((self.nk, self.n_u))  # the rows' scaling (innovation form: unit rows)
         if self._innovation:
             self._to_innovation(C, W, l0, u0)
         else:
@@ -412,7 +425,7 @@ class QPTracker:
         """Pass 2: the QP's rows in the scaled input deviations ``z = du / D`` and the slacks,
         ``l0 - W e <= C [z; s] <= u0 - W e``, per start knot: ``C (nk, m, n)``, ``W (nk, m, 16)``,
         ``l0, u0 (nk, m)``."""
-        lin, N, nk = self.lin, self.horizon, self.nk
+        lin, nk = self.lin, self.nk
         nx, n_u, ns, n, n_soft, m = self.vehicle.ndx, self.n_u, self.n_s, self.n, self.n_soft, self.m
         d_all = self._d_all
         sj = self.soft_steps - 1
@@ -423,11 +436,7 @@ class QPTracker:
         W = np.zeros((nk, m, nx))  # the error's effect on the rows' bounds
         l0 = np.full((nk, m), -np.inf)
         u0 = np.full((nk, m), np.inf)
-        u_ref = lin.u[:nk + N - 1]
-        for k in range(nk):
-            ur = u_ref[k:k + N].reshape(-1)
-            l0[k, :n_u] = (np.tile(self._u_lo, N) - ur) / d_all
-            u0[k, :n_u] = (np.tile(self._u_hi, N) - ur) / d_all
+        l0[:, :n_u], u0[:, :n_u] = self._input_rows()
         if ns:
             l0[:, n_u:n] = 0.0  # slacks >= 0
             up, lo = slice(n, n + n_soft), slice(n + n_soft, m)
@@ -443,6 +452,25 @@ class QPTracker:
             u0[:, up] = np.tile(hi_soft, sj.size)[None, :] - x_ref
             l0[:, lo] = np.tile(lo_soft, sj.size)[None, :] - x_ref
         return C, W, l0, u0
+
+    def _input_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``(nk, 3N)`` of the input rows in ``z = du / D`` (before the rows' scaling):
+        ``(u_lo - u_ref) / D`` and ``(u_hi - u_ref) / D`` over each start knot's horizon."""
+        N, nk = self.horizon, self.nk
+        u_ref = self.lin.u[np.arange(nk)[:, None] + np.arange(N)[None, :]].reshape(nk, -1)
+        return ((np.tile(self._u_lo, N)[None, :] - u_ref) / self._d_all,
+                (np.tile(self._u_hi, N)[None, :] - u_ref) / self._d_all)
+
+    def set_input_limits(self, u_lower, u_upper) -> None:
+        """Constrain the inputs to ``u_lower <= u <= u_upper`` ((3,) each: thrust [N], joint
+        torques [N m]) from the next call on, e.g. a derated thruster that reports its limit
+        (``Scenario.thrust_limit_reported``).  Only the bounds of the input rows change
+        (nothing is re-condensed); :meth:`reset` does not undo it."""
+        self._u_lo, self._u_hi = check_input_box(u_lower, u_upper, self.vehicle.nu)
+        lo, hi = self._input_rows()
+        n_u = self.n_u
+        self._l0[:, :n_u] = lo / self._in_norm
+        self._u0[:, :n_u] = hi / self._in_norm
 
     def _to_innovation(self, C: np.ndarray, W: np.ndarray, l0: np.ndarray, u0: np.ndarray) -> None:
         """Rewrite the rows (in place) for ``z = M e + T w``: ``M e`` is the unconstrained
@@ -461,6 +489,7 @@ class QPTracker:
         W /= norm[:, :, None]
         l0 /= norm
         u0 /= norm
+        self._in_norm = norm[:, :n_u].copy()
         self.T, self.M = T, M
         self._first = np.ascontiguousarray(self._d_all[None, :3, None] * T[:, :3, :3])  # du_0 from w_0
         self._first_e = np.ascontiguousarray(self._d_all[None, :3, None] * M[:, :3, :])  # du_0 from e

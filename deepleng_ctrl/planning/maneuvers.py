@@ -68,6 +68,8 @@ __all__ = [
     "steep_elevation",
     "steep_elevation_fast",
     "steep_elevation_rest",
+    "check_thrust_schedule",
+    "thrust_limit_at",
 ]
 
 SCHEMES = ("implicit_euler", "trapezoidal")
@@ -87,6 +89,37 @@ def _vec(value, n: int, name: str, *, allow_inf: bool = False) -> np.ndarray:
         raise ValueError(f"{name} must be finite numbers (no NaN{'' if allow_inf else '/inf'}), got {arr}")
     arr.setflags(write=False)
     return arr
+
+
+def check_thrust_schedule(value, what: str = "thrust_schedule"):
+    """A degraded thruster's limit schedule ``((t, f_max), ...)`` as a tuple of float pairs.
+
+    From ``t`` [s] after the start on (times >= 0, strictly increasing), the thrust is
+    limited to ``|f| <= f_max`` [N] (> 0), intersected with the other thrust limits.
+    None passes through.  Raises ValueError naming ``what`` for anything else.
+    """
+    if value is None:
+        return None
+    try:
+        pairs = tuple((float(t), float(f)) for t, f in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be (time [s], thrust [N]) pairs, got {value!r}") from None
+    times = [t for t, _ in pairs]
+    if not pairs or any(not (math.isfinite(t) and t >= 0.0) for t in times) or times != sorted(set(times)):
+        raise ValueError(f"{what} needs strictly increasing times >= 0 [s], got {value!r}")
+    if any(not (math.isfinite(f) and f > 0.0) for _, f in pairs):
+        raise ValueError(f"{what} thrust limits must be > 0 [N], got {value!r}")
+    return pairs
+
+
+def thrust_limit_at(schedule, t_rel: float) -> float | None:
+    """The limit [N] of a validated ``schedule`` in force at ``t_rel`` [s] after the start
+    (None before its first time, or for no schedule)."""
+    out = None
+    for t, f in schedule or ():
+        if t_rel >= t - 1e-9:
+            out = f
+    return out
 
 
 def _quat(value, name: str) -> np.ndarray:
@@ -227,6 +260,11 @@ class ManeuverLimits:
     ----------
     thrust : (min, max) [N].  angle_lower, angle_upper : (2,) [rad].  rate : (2,) [rad/s].
     torque : (2,) [N m].
+    thrust_schedule : ``((t, f_max), ...)`` or None: a degraded thruster, ``|f| <= f_max``
+        at the knots from ``t`` [s] after the start on (:func:`check_thrust_schedule`; the
+        planner applies it at each knot's time, so it needs a fixed time step,
+        ``h_min == h_max``).  The reachability oracle's model of
+        ``Scenario.thrust_limit_schedule``.
     """
 
     thrust: np.ndarray | None = None
@@ -234,8 +272,11 @@ class ManeuverLimits:
     angle_upper: np.ndarray | None = None
     rate: np.ndarray | None = None
     torque: np.ndarray | None = None
+    thrust_schedule: tuple | None = None
 
     def __post_init__(self):
+        object.__setattr__(self, "thrust_schedule", check_thrust_schedule(self.thrust_schedule,
+                                                                           "limits.thrust_schedule"))
         for name in ("thrust", "angle_lower", "angle_upper", "rate", "torque"):
             val = getattr(self, name)
             if val is not None:
@@ -336,6 +377,9 @@ class Maneuver:
         h_max = _scalar(self.h_max, "h_max", positive=True)
         if h_min > h_max:
             raise ValueError(f"h_min ({h_min}) must be <= h_max ({h_max})")
+        if self.limits.thrust_schedule is not None and h_min != h_max:
+            raise ValueError(f"limits.thrust_schedule needs a fixed time step (h_min == h_max), got h in "
+                             f"[{h_min}, {h_max}]")
         object.__setattr__(self, "h_min", h_min)
         object.__setattr__(self, "h_max", h_max)
         if (self.box_lower is None) != (self.box_upper is None):

@@ -60,7 +60,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .maneuvers import SCHEMES, Maneuver, load_maneuver
+from .maneuvers import SCHEMES, Maneuver, load_maneuver, thrust_limit_at
 from ..rotations import quat_multiply, quat_to_matrix, rpy_to_quat, slerp
 from ..trajectory import Trajectory
 from ..model.vehicle import VehicleLimits
@@ -264,6 +264,12 @@ class Planner:
         lo[:, 7:9], hi[:, 7:9] = limits.angle_lower, limits.angle_upper
         lo[:, 15:17], hi[:, 15:17] = -limits.rate, limits.rate
         lo[:, _NX:_NX + _NU], hi[:, _NX:_NX + _NU] = limits.u_lower, limits.u_upper
+        if man.limits.thrust_schedule is not None:  # a fixed step (Maneuver checks): knot k at k h
+            f_max = [thrust_limit_at(man.limits.thrust_schedule, k * man.h_min) for k in range(n)]
+            for k, f in enumerate(f_max):
+                if f is not None:
+                    lo[k, _NX] = max(lo[k, _NX], -f)
+                    hi[k, _NX] = min(hi[k, _NX], f)
         if man.box_lower is not None:
             lo[:, 0:3], hi[:, 0:3] = man.box_lower, man.box_upper
         # start state fixed

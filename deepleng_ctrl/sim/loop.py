@@ -14,7 +14,9 @@ One control period, in order (each part is its own object, testable alone):
    A controller with ``oracle = True`` (the ``*_oracle`` adaptive trackers, an upper-bound
    baseline) gets :class:`~deepleng_ctrl.estimation.oracle.OracleObserver`'s estimate instead:
    the sensed state with the TRUE current and plant parameters;
-4. **adapt and control**: ``controller.adapt(estimate)`` if the controller has ``adapt``,
+4. **adapt and control**: under ``Scenario.thrust_limit_reported``, the plant's input box
+   to ``controller.set_input_limits(u_lower, u_upper)`` when it changes (if the controller
+   has it); ``controller.adapt(estimate)`` if the controller has ``adapt``,
    then ``u_cmd = controller(t, estimate.x)``, timed, zero-order hold over the period;
 5. **actuate**: ``u_app`` = ``u_cmd`` saturated, the plant stepped with the joint stops and
    rate clamps (:class:`~.plant.Plant`), in chunks ending on the sensors' sample times
@@ -86,6 +88,24 @@ def _observer(vehicle_nominal, scenario: Scenario, controller, real: dict, rngs:
     return obs
 
 
+def _limit_teller(scenario: Scenario, controller):
+    """Step 4's prelude under ``Scenario.thrust_limit_reported``: a function ``(plant, told)
+    -> told`` that hands the plant's input box to ``controller.set_input_limits`` when it
+    differs from the last one told (None: nobody is told)."""
+    set_limits = getattr(controller, "set_input_limits", None)
+    if not scenario.thrust_limit_reported or set_limits is None:
+        return None
+
+    def tell(plant: Plant, told):
+        lo, hi = plant.input_limits()
+        if told is None or not (np.array_equal(lo, told[0]) and np.array_equal(hi, told[1])):
+            set_limits(lo, hi)
+            told = (lo, hi)
+        return told
+
+    return tell
+
+
 def _estimate(observer, log: RunLog, i: int, t: float, x, c, u_prev, theta_true):
     """Step 3: the estimate at ``t`` (logged with its error against the truth when filtered)."""
     tic = time.perf_counter()
@@ -139,6 +159,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
                          current)
     theta_true = scenario.truth_parameters(real)
     adapt = getattr(controller, "adapt", None)
+    tell_limits = _limit_teller(scenario, controller)
+    told = None
     controller.reset()
     log = RunLog(n_ctrl + 1)
     status, message = "ok", ""
@@ -158,6 +180,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
             break
         if scenario.thrust_limit_schedule is not None:
             plant.set_thrust_limit(scenario.thrust_limit(t - t0))
+            if tell_limits is not None:
+                told = tell_limits(plant, told)
         try:
             est = _estimate(observer, log, i, t, x, c, u_app, theta_true)
         except FloatingPointError as exc:  # the filter's covariance or state became non-finite

@@ -129,6 +129,10 @@ class Plant:
             lo[0], hi[0] = max(lo[0], -f_max), min(hi[0], f_max)
         self._u_lo, self._u_hi = lo, hi
 
+    def input_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(3,), (3,) copies of the input box in force (lower, upper)."""
+        return self._u_lo.copy(), self._u_hi.copy()
+
     def saturate(self, u_cmd: np.ndarray) -> np.ndarray:
         """(3,) the applied input: ``u_cmd`` clipped to the input box."""
         return np.minimum(np.maximum(u_cmd, self._u_lo), self._u_hi)

@@ -24,7 +24,10 @@ disturbance does not change the draws of the others.
   about the world vertical (:meth:`Scenario.initial_state`);
 * thruster degradation: ``thrust_limit_schedule = ((t, f_max), ...)``, from ``t`` [s] after
   the run's start on, the plant's thrust is limited to ``|f| <= f_max`` [N] (intersected
-  with the vehicle's limits; :meth:`Scenario.thrust_limit`).  The controllers are not told.
+  with the vehicle's limits; :meth:`Scenario.thrust_limit`).  The controllers are not told,
+  unless ``thrust_limit_reported``: then the loop hands the plant's input box to every
+  controller with ``set_input_limits(u_lower, u_upper)`` whenever it changes (a thruster
+  drive that reports its derating; :func:`deepleng_ctrl.sim.loop.simulate`).
 * buoyancy surplus: with ``buoyancy_surplus = s > 0`` the plant's buoyancy is multiplied by
   ``1 + U[-s, s]`` (a fraction of the weight for the neutral default), on top of
   ``buoyancy_scale``;
@@ -44,6 +47,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..estimation.ekf import FilterConfig
+from ..planning.maneuvers import check_thrust_schedule, thrust_limit_at
 from .sensors import SensorConfig
 
 __all__ = ["DEFAULT_NOISE_STD", "EUROPA_ESTIMATE_ERROR_STD", "SCENARIOS", "SENSOR_MODES", "Scenario", "CurrentProcess", "get_scenario", "run_streams"]
@@ -102,21 +106,6 @@ def _quat_yaw(quat, yaw: float) -> np.ndarray:
     return out / np.linalg.norm(out)
 
 
-def _schedule(value):
-    if value is None:
-        return None
-    try:
-        pairs = [(float(t), float(f)) for t, f in value]
-    except (TypeError, ValueError):
-        raise ValueError(f"Scenario.thrust_limit_schedule must be (time [s], thrust [N]) pairs, got {value!r}") from None
-    times = [t for t, _ in pairs]
-    if not pairs or any(not (math.isfinite(t) and t >= 0.0) for t in times) or times != sorted(set(times)):
-        raise ValueError(f"Scenario.thrust_limit_schedule needs strictly increasing times >= 0 [s], got {value!r}")
-    if any(not (math.isfinite(f) and f > 0.0) for _, f in pairs):
-        raise ValueError(f"Scenario.thrust_limit_schedule thrust limits must be > 0 [N], got {value!r}")
-    return pairs
-
-
 def _vec(value, n, name):
     if value is None:
         return None
@@ -148,6 +137,7 @@ class Scenario:
         heading frame of the reference's start (see the module docstring), or None.
     thrust_limit_schedule : ``((t, f_max), ...)`` times [s] after the start (increasing)
         and thrust limits ``|f| <= f_max`` [N] from then on, or None.
+    thrust_limit_reported : the controllers are told the limit in force (module docstring).
     divergence_threshold : position error [m] that ends a run as diverged.
     buoyancy_surplus : half-width of the uniform buoyancy surplus draw (fraction, 0 = none).
     com_shift_max : half-width [m] of the uniform CG shift draw along the hull x axis.
@@ -173,6 +163,7 @@ class Scenario:
     initial_offset_std: tuple | None = None
     initial_world_offset: tuple | None = None
     thrust_limit_schedule: tuple | None = None
+    thrust_limit_reported: bool = False
     divergence_threshold: float = 5.0
     buoyancy_surplus: float = 0.0
     com_shift_max: float = 0.0
@@ -191,9 +182,12 @@ class Scenario:
             raise ValueError("Scenario.estimate_error_std must be >= 0")
         _vec(self.current, 3, "current")
         _vec(self.initial_world_offset, 4, "initial_world_offset")
-        schedule = _schedule(self.thrust_limit_schedule)
         # one canonical form, ((t, f), ...), however it was given (a JSON list of lists included)
-        object.__setattr__(self, "thrust_limit_schedule", None if schedule is None else tuple(schedule))
+        object.__setattr__(self, "thrust_limit_schedule",
+                           check_thrust_schedule(self.thrust_limit_schedule, "Scenario.thrust_limit_schedule"))
+        if not isinstance(self.thrust_limit_reported, (bool, np.bool_)):
+            raise ValueError(f"Scenario.thrust_limit_reported must be true or false, got {self.thrust_limit_reported!r}")
+        object.__setattr__(self, "thrust_limit_reported", bool(self.thrust_limit_reported))
         _vec(self.com_shift, 3, "com_shift")
         for name in ("noise_std", "initial_offset", "initial_offset_std"):
             _vec(getattr(self, name), 16, name)
@@ -237,13 +231,7 @@ class Scenario:
 
     def thrust_limit(self, t_rel: float) -> float | None:
         """The scheduled thrust limit [N] at ``t_rel`` [s] after the start (None: the vehicle's)."""
-        if self.thrust_limit_schedule is None:
-            return None
-        out = None
-        for t, f in self.thrust_limit_schedule:  # validated, float pairs (__post_init__)
-            if t_rel >= t - 1e-9:
-                out = f
-        return out
+        return thrust_limit_at(self.thrust_limit_schedule, t_rel)
 
     def realize(self, seed: int = 0) -> dict:
         """The per-seed draws: ``added_mass_scale``, ``damping_scale``, ``current`` (3,),
@@ -324,6 +312,13 @@ SCENARIOS = {
                                   initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
     "thruster_degraded_combined": Scenario("thruster_degraded_combined", mismatch=0.3, current_speed=0.1,
                                            thrust_limit_schedule=((5.0, 45.0),)),
+    # the same degradation, reported by the thruster's drive: the trackers that can use an
+    # input box (the QP tracker, the NMPC) are told the limit in force
+    "thruster_degraded_reported": Scenario("thruster_degraded_reported", thrust_limit_schedule=((5.0, 45.0),),
+                                           thrust_limit_reported=True),
+    "thruster_degraded_reported_combined": Scenario("thruster_degraded_reported_combined", mismatch=0.3,
+                                                    current_speed=0.1, thrust_limit_schedule=((5.0, 45.0),),
+                                                    thrust_limit_reported=True),
 }
 
 

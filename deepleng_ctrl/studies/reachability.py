@@ -36,7 +36,11 @@ reference's state, which is not a trim of the mismatched plant in a current).  N
 no monotonic-climb constraint: the closed-loop success criterion does not impose them
 either, so the oracle asks only what the *physics* allows.  Solves use
 ``Planner.solve(..., raise_on_failure=False)``: an IPOPT failure returns its last iterate
-and status instead of raising.
+and status instead of raising.  A scenario's thrust-limit schedule (``thruster_degraded``) is
+a per-knot bound (``ManeuverLimits.thrust_schedule``): knot ``k`` at ``t_k = k h`` gets the
+limit in force then (with the trapezoid, the one interval that straddles a change averages
+the inputs of its two knots), and the closed-loop check flies the plan under the schedule
+in the simulator.
 
 The hard-goal check (:func:`best_achievable` with ``hard_goal=True``) is the same planner
 with the final position fixed to the goal, everything else free, the same plant, limits
@@ -142,13 +146,6 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
     else:
         raise ValueError(f"limits must be VehicleLimits or None, got {type(limits).__name__}")
     ignored = []
-    if scenario.thrust_limit_schedule is not None:
-        # a time-varying thrust limit is not in the planner: the lowest scheduled limit for the
-        # whole run (a sufficient test: reachable under it means reachable under the schedule)
-        f_min = min(f for _, f in scenario.thrust_limit_schedule)
-        lo, hi = limits.thrust
-        limits = limits.replace(thrust=(max(float(lo), -f_min), min(float(hi), f_min)))
-        ignored.append(f"thrust limit schedule: |f| <= {f_min:g} N over the whole run")
     base = vehicle_with_limits(vehicle, limits)
     real = scenario.realize(seed)
     plant = scenario.plant(base, real)
@@ -159,7 +156,7 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
         ignored.append("state-estimate noise")
     return {"plant": plant, "realization": real, "current": np.asarray(real["current"], dtype=float),
             "x0": x0, "limits": plant.limits, "limits_source": source, "ignored": ignored,
-            "scenario": scenario, "base": base}
+            "scenario": scenario, "base": base, "thrust_schedule": scenario.thrust_limit_schedule}
 
 
 # ---------------------------------------------------------------------------- the problem
@@ -186,9 +183,11 @@ class _Oracle:
     """The soft-goal problem on one plant, solved with :class:`deepleng_ctrl.planning.planner.Planner`
     (one planner per knot count, built on first use and reused within one oracle call)."""
 
-    def __init__(self, plant, x0, goal, duration, scheme, current, limits, regularization, max_iter):
+    def __init__(self, plant, x0, goal, duration, scheme, current, limits, regularization, max_iter,
+                 thrust_schedule=None):
         self.plant, self.x0, self.goal, self.duration, self.scheme = plant, x0, goal, duration, scheme
         self.current, self.limits, self.max_iter = current, limits, int(max_iter)
+        self.thrust_schedule = thrust_schedule
         self.weights = _oracle_weights(regularization)
         self.build_time = 0.0
         self._planners: dict = {}
@@ -205,20 +204,25 @@ class _Oracle:
             self._planners[n] = pl
         return pl
 
-    def maneuver(self, n: int, *, current=None, limits=None, hard: bool = False) -> Maneuver:
+    def maneuver(self, n: int, *, current=None, limits=None, hard: bool = False, schedule_scale: float = 1.0
+                 ) -> Maneuver:
         """Start x0 (no start trim), the goal position as the target (fixed at the last knot
-        if ``hard``, else everything free), fixed step ``duration / (n - 1)``, full limits."""
+        if ``hard``, else everything free), fixed step ``duration / (n - 1)``, full limits and
+        the run's thrust-limit schedule (its limits times ``schedule_scale``) at the knots."""
         lim = self.limits if limits is None else limits
+        schedule = None if self.thrust_schedule is None else tuple(
+            (t, f * schedule_scale) for t, f in self.thrust_schedule)
         h = self.duration / (n - 1)
         return Maneuver(name="reachability_hard_goal" if hard else "reachability", x0=self.x0,
                         goal=Goal(position=self.goal if hard else None, trim=False), target=self.goal,
                         limits=ManeuverLimits(thrust=lim.thrust, angle_lower=lim.angle_lower,
-                                              angle_upper=lim.angle_upper, rate=lim.rate, torque=lim.torque),
+                                              angle_upper=lim.angle_upper, rate=lim.rate, torque=lim.torque,
+                                              thrust_schedule=schedule),
                         knots=n, h_min=h, h_max=h, scheme=self.scheme, start_trim=False,
                         weights=Weights(position=0.0, duration=0.0) if hard else self.weights,
                         current=self.current if current is None else current)
 
-    def solve(self, guess: Trajectory, n: int, *, current=None, limits=None) -> dict:
+    def solve(self, guess: Trajectory, n: int, *, current=None, limits=None, schedule_scale: float = 1.0) -> dict:
         """One soft solve from ``guess``; IPOPT failures are returned, not raised.
 
         Returns
@@ -227,7 +231,7 @@ class _Oracle:
         [s], ``final_error`` [m] (|p_{N-1} - goal| of the returned point),
         ``constraint_violation`` (max, scaled units), ``trajectory``.
         """
-        man = self.maneuver(n, current=current, limits=limits)
+        man = self.maneuver(n, current=current, limits=limits, schedule_scale=schedule_scale)
         traj = self.planner(n).solve(man, warm_start=guess, validate_result=False, raise_on_failure=False)
         m = traj.metadata
         return {"status": m["solver_status"], "success": bool(m["success"]), "iterations": m["iterations"],
@@ -348,7 +352,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     duration = float(reference.duration)
     goal = np.asarray(reference.x[-1, :3], dtype=float)
 
-    oracle = _Oracle(plant, x0, goal, duration, scheme, current, limits, regularization, max_iter)
+    oracle = _Oracle(plant, x0, goal, duration, scheme, current, limits, regularization, max_iter,
+                     thrust_schedule=env["thrust_schedule"])
     oracle.planner(n)  # build first: build_time apart from the solve times
     h = duration / (n - 1)
     attempts, best = _soft_solves(oracle, reference, current, n, tolerance, refine)
@@ -490,7 +495,7 @@ def _thrust_needed(oracle: _Oracle, plan: Trajectory, tolerance, steps: int = 7)
     for _ in range(steps):
         mid = 0.5 * (lo_s + hi_s)
         lim = limits.replace(thrust=(limits.thrust[0] * mid, limits.thrust[1] * mid))
-        r = oracle.solve(_guess(best), plan.n, limits=lim)
+        r = oracle.solve(_guess(best), plan.n, limits=lim, schedule_scale=mid)
         ok = (r["success"] or r["constraint_violation"] <= 1e-6) and r["final_error"] <= tolerance
         solves.append({"scale": mid, "status": r["status"], "final_error": r["final_error"]})
         if ok:
@@ -513,7 +518,7 @@ def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float) -> dict
     sc = Scenario("reachability", current=tuple(float(c) for c in current),
                   added_mass_scale=float(real["added_mass_scale"]), damping_scale=float(real["damping_scale"]),
                   buoyancy_scale=env["scenario"].buoyancy_scale, fluid_density=env["scenario"].fluid_density,
-                  com_shift=env["scenario"].com_shift)
+                  com_shift=env["scenario"].com_shift, thrust_limit_schedule=env["thrust_schedule"])
     t0 = time.perf_counter()
     ctrl = TVLQR(plant, plan, dt, current=current)
     res = simulate(env["base"].modified(limits=plant.limits), ctrl, plan, sc, seed=0)

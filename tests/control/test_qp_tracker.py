@@ -408,3 +408,36 @@ def test_certified_unconstrained_steps_equal_the_solver(vehicle, reference, lin,
     assert n_cert >= 5 and n_solved >= 3, (n_cert, n_solved)
     with pytest.raises(ValueError, match="certify_unconstrained"):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, variables="input", certify_unconstrained=True)
+
+
+def test_told_input_limits_equal_a_tracker_built_with_them(vehicle, reference, lin, tvlqr):
+    """Two implementations that must agree: a tracker told |f| <= 45 N by set_input_limits
+    gives the same commands as one built on a vehicle whose limits are 45 N (the thrust
+    limit enters the QP through its input rows only), and telling it the full box again
+    gives the original tracker's commands."""
+    lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
+    lo[0], hi[0] = max(lo[0], -45.0), min(hi[0], 45.0)
+    weak = vehicle.modified(limits=vehicle.limits.replace(thrust=(lo[0], hi[0])))
+    told = QPTracker(vehicle, reference, DT, N, lin=lin, tvlqr=tvlqr)
+    built = QPTracker(weak, reference, DT, N, lin=lin, tvlqr=tvlqr)
+    plain = QPTracker(vehicle, reference, DT, N, lin=lin, tvlqr=tvlqr)
+    told.set_input_limits(lo, hi)
+    rng = np.random.default_rng(3)
+    hit = 0
+    for k in (0, 11, 37, 60):
+        t = reference.t0 + k * DT
+        x = vehicle.integrate(reference.state(t), rng.normal(0.0, 0.15, 16))
+        u_told, u_built = told(t, x), built(t, x)
+        np.testing.assert_allclose(u_told, u_built, rtol=1e-6, atol=1e-6)
+        assert told.info["status"] == "solved" and abs(u_told[0]) <= 45.0 + 1e-9
+        hit += abs(told.info["u_qp"][0]) > 45.0 - 1e-3
+    told.set_input_limits(vehicle.limits.u_lower, vehicle.limits.u_upper)
+    t = reference.t0 + 20 * DT
+    x = vehicle.integrate(reference.state(t), rng.normal(0.0, 0.15, 16))
+    np.testing.assert_allclose(told(t, x), plain(t, x), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="lower < upper"):
+        told.set_input_limits(hi, lo)
+    with pytest.raises(ValueError, match="finite"):
+        told.set_input_limits([np.nan, -1.0, -1.0], hi)
+    with pytest.raises(ValueError, match=r"\(3,\)"):
+        told.set_input_limits(lo[:2], hi)

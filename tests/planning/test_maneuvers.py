@@ -263,3 +263,20 @@ def test_final_position_weight():
         Weights(final_position=True)
     # a fixed time step (h_min == h_max) is a valid maneuver
     assert m.replace(h_min=0.1, h_max=0.1).h_min == 0.1
+
+
+def test_thrust_schedule_validation():
+    from deepleng_ctrl.planning.maneuvers import ManeuverLimits, check_thrust_schedule, pole_balancing, thrust_limit_at
+
+    sched = check_thrust_schedule([[5, 45], [8.0, 30.0]])
+    assert sched == ((5.0, 45.0), (8.0, 30.0))
+    assert thrust_limit_at(sched, 4.9) is None and thrust_limit_at(sched, 5.0) == 45.0
+    assert thrust_limit_at(sched, 9.0) == 30.0 and thrust_limit_at(None, 9.0) is None
+    for bad in ([(5.0, 45.0), (4.0, 30.0)], [(5.0, 0.0)], [(-1.0, 45.0)], [(5.0,)], "x", []):
+        with pytest.raises(ValueError, match="limits.thrust_schedule"):
+            ManeuverLimits(thrust_schedule=bad)
+    man = pole_balancing()
+    with pytest.raises(ValueError, match="fixed time step"):
+        man.replace(limits=ManeuverLimits(thrust_schedule=((1.0, 40.0),)))
+    fixed = man.replace(h_min=0.3, h_max=0.3, limits=ManeuverLimits(thrust_schedule=((1.0, 40.0),)))
+    assert fixed.limits.thrust_schedule == ((1.0, 40.0),)

@@ -3,6 +3,7 @@ initial offset) and thruster_degraded (a thrust limit that drops during the run)
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -67,3 +68,41 @@ def test_thrust_limit_drops_at_5_s(vehicle):
         sim.Scenario("bad", thrust_limit_schedule=((5.0, -1.0),))
     with pytest.raises(ValueError, match="initial_world_offset"):
         sim.Scenario("bad", initial_world_offset=(0.0, 1.0))
+
+
+class _Recorder:
+    """Full thrust, recording what the loop tells it about its input box."""
+
+    dt, name, info = DT, "recorder", {}
+
+    def __init__(self):
+        self.told = []
+
+    def reset(self):
+        self.told.clear()
+
+    def set_input_limits(self, lo, hi):
+        self.told.append((len(self.told), np.array(lo), np.array(hi)))
+
+    def __call__(self, t, x):
+        return np.array([70.0, 0.0, 0.0])
+
+
+def test_reported_degradation_is_told_once_per_change(vehicle):
+    ref = _yawed_reference(vehicle, 0.0)
+    rec = _Recorder()
+    far = {"divergence_threshold": 100.0}  # full thrust leaves the slow reference behind
+    res = sim.simulate(vehicle, rec, ref, replace(sim.SCENARIOS["thruster_degraded_reported"], **far), seed=0,
+                       duration=8.0)
+    assert res.status == "ok" and len(rec.told) == 2  # the full box at the start, 45 N at 5 s
+    (_, lo0, hi0), (_, lo1, hi1) = rec.told
+    np.testing.assert_array_equal(lo0, vehicle.limits.u_lower)
+    np.testing.assert_array_equal(hi0, vehicle.limits.u_upper)
+    assert hi1[0] == 45.0 and lo1[0] == max(vehicle.limits.u_lower[0], -45.0)
+    np.testing.assert_array_equal(hi1[1:], vehicle.limits.u_upper[1:])
+    # not reported: nobody is told, the plant clips all the same
+    rec2 = _Recorder()
+    res2 = sim.simulate(vehicle, rec2, ref, replace(sim.SCENARIOS["thruster_degraded"], **far), seed=0, duration=8.0)
+    assert rec2.told == [] and np.array_equal(res2.log.u, res.log.u)
+    with pytest.raises(ValueError, match="thrust_limit_reported"):
+        sim.Scenario("bad", thrust_limit_schedule=((5.0, 45.0),), thrust_limit_reported="yes")

@@ -236,3 +236,25 @@ def test_knowledge_levels_coincide_when_the_truth_is_nominal(vehicle, reference)
     assert all(ab[lv]["plan_error"] < 1e-3 for lv in ("full", "current", "mismatch", "none"))
     with pytest.raises(ValueError, match="unknown knowledge level 'psychic'"):
         knowledge_ablation(vehicle, reference, "nominal", 0, knowledge=("psychic",))
+
+
+def test_thrust_schedule_is_applied_at_the_knots(vehicle, reference):
+    """A degraded thruster in the oracle: the knots from the scheduled time on keep |f| <=
+    f_max, the ones before may use the full limit, and the closed-loop check flies the plan
+    with the schedule in the simulator."""
+    peak = float(np.max(np.abs(reference.u[:, 0])))
+    t_drop, f_max = 0.5 * reference.duration, 0.8 * peak
+    sc = Scenario("degraded", thrust_limit_schedule=((t_drop, f_max),))
+    env = plant_for(vehicle, reference, sc, 0)
+    assert env["thrust_schedule"] == ((t_drop, f_max),) and env["ignored"] == []
+    assert tuple(env["limits"].thrust) == tuple(vehicle.limits.thrust)  # full before the drop
+    r = best_achievable(vehicle, reference, sc, 0, hard_goal=False, refine=False, replay_dt=None)
+    plan = r["trajectory"]
+    after = plan.t - plan.t0 >= t_drop - 1e-9
+    assert after.any() and (~after).any()
+    assert np.all(np.abs(plan.u[after, 0]) <= f_max + 1e-6)
+    assert r["closed_loop"]["status"] in ("ok", "diverged")
+    # without the schedule the same oracle plan uses more than f_max after the drop
+    free = best_achievable(vehicle, reference, "nominal", 0, hard_goal=False, refine=False, replay_dt=None,
+                           closed_loop_dt=None)["trajectory"]
+    assert np.max(np.abs(free.u[after, 0])) > f_max + 1e-3
