@@ -279,7 +279,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     knots: int | None = None, scheme: str | None = None, hard_goal: bool = True,
                     refine: bool = True, max_iter: int = 500, regularization: float = REGULARIZATION,
                     replay_dt: float | None = 2e-3, closed_loop_dt: float | None = 0.05,
-                    thrust_search: bool = False, current_search: bool = False, plant_limits=None) -> dict:
+                    thrust_search: bool = False, current_search: bool = False, plant_limits=None,
+                    causal: bool = True) -> dict:
     """The smallest final position error any admissible input achieves on a run's true plant.
 
     Parameters
@@ -310,6 +311,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
         reachable at 5 m/s).
     plant_limits : VehicleLimits overriding the reference metadata's plant limits (e.g. a
         hypothetical weaker thruster).
+    causal : under a thrust-limit schedule, also solve the causal problem (``causal``).
 
     Returns
     -------
@@ -327,7 +329,9 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     loop ended within ``tolerance``; None if skipped), ``thrust_needed`` (see
     ``thrust_search``), ``current_tolerated`` (see ``current_search``; both None if skipped),
     ``realization``, ``current`` (3,), ``current_heading_deg``, ``goal`` (3,), ``duration``
-    [s], ``knots``, ``h`` [s], ``scheme``, ``limits``, ``ignored``, ``build_time`` [s], and
+    [s], ``knots``, ``h`` [s], ``scheme``, ``limits``, ``ignored``, ``build_time`` [s],
+    ``causal`` (under a thrust-limit schedule: the same question for a controller that
+    learns of the drop when it happens, :func:`_causal`; None otherwise), and
     ``trajectory`` (the best plan, a Trajectory).
 
     Raises
@@ -369,6 +373,8 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     }
     ref_usage = _limit_usage(reference, limits)
     open_loop = _open_loop_error(plant, reference, limits, scheme, current, replay_dt)
+    causal = _causal(env, reference, goal, scheme, regularization, max_iter, tolerance, refine,
+                     closed_loop_dt) if causal else None
     if best is None:
         out.update({"reachable": False, "min_error": None, "status": attempts[-1]["status"],
                     "iterations": attempts[-1]["iterations"], "solve_time": attempts[-1]["solve_time"],
@@ -376,7 +382,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                                     "open_loop_final_error": open_loop},
                     "validation": None, "hard_goal": None, "closed_loop": None, "verified": None,
                     "thrust_needed": None,
-                    "current_tolerated": None, "trajectory": None})
+                    "current_tolerated": None, "causal": causal, "trajectory": None})
         return out
     traj = best["trajectory"]
     diag = _limit_usage(traj, limits)
@@ -389,6 +395,52 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     out.update(_checks_of_best(oracle, env, plant, traj, goal, current, tolerance, replay_dt=replay_dt,
                                hard_goal=hard_goal, closed_loop_dt=closed_loop_dt, thrust_search=thrust_search,
                                current_search=current_search, reachable=out["reachable"]))
+    out["causal"] = causal
+    return out
+
+
+def _causal(env: dict, reference: Trajectory, goal, scheme: str, regularization: float, max_iter: int,
+            tolerance: float, refine: bool, closed_loop_dt) -> dict | None:
+    """Reachability for a controller that learns of a thrust degradation only when it happens.
+
+    The oracle above knows the schedule in advance and may bank on it (e.g. climb harder
+    before the drop).  Here the problem starts at the first scheduled time ``t_d`` from the
+    reference's state there (a tracker exactly on its reference until then) on the same true
+    plant and current, with the degraded limits from its start on and the rest of the
+    reference's horizon.  None when the scenario has no schedule.
+
+    Returns
+    -------
+    dict: ``start_time`` [s after the run's start], ``reachable``, ``min_error`` [m] (None
+    if no solve was feasible), ``status``, ``attempts``, ``hard_goal_status`` and
+    ``closed_loop_final_error`` [m] (TVLQR on the true model flying that plan from ``t_d``;
+    None if skipped).
+    """
+    schedule = env["thrust_schedule"]
+    if schedule is None:
+        return None
+    from ..control.adaptive import remaining
+
+    t_d = float(schedule[0][0])
+    if not 0.0 < t_d < reference.duration:
+        return None
+    rest = remaining(reference, reference.t0 + t_d)
+    shifted = tuple((max(0.0, t - t_d), f) for t, f in schedule)
+    n = max(3, int(np.count_nonzero(reference.t > reference.t0 + t_d + 1e-9)) + 1)
+    oracle = _Oracle(env["plant"], rest.x[0], goal, float(rest.duration), scheme, env["current"], env["limits"],
+                     regularization, max_iter, thrust_schedule=shifted)
+    attempts, best = _soft_solves(oracle, rest, env["current"], n, tolerance, refine)
+    out = {"start_time": t_d, "reachable": False, "min_error": None, "status": attempts[-1]["status"],
+           "attempts": attempts, "hard_goal_status": None, "closed_loop_final_error": None}
+    if best is None:
+        return out
+    plan = best["trajectory"]
+    out.update(reachable=bool(best["final_error"] <= tolerance), min_error=best["final_error"],
+               status=best["status"], hard_goal_status=_hard_goal(oracle, plan, None)["status"])
+    if closed_loop_dt is not None:
+        cl = _closed_loop(dict(env, thrust_schedule=shifted), env["plant"], plan, goal, env["current"],
+                          closed_loop_dt)
+        out["closed_loop_final_error"] = cl["final_error_to_goal"]
     return out
 
 
@@ -613,7 +665,7 @@ def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, k
                             initial_world_offset=sc.initial_world_offset,
                             thrust_limit_schedule=sc.thrust_limit_schedule)
         r = best_achievable(base, reference, model_sc, 0, tolerance=tolerance, hard_goal=False, max_iter=max_iter,
-                            replay_dt=None, closed_loop_dt=None, plant_limits=base.limits)
+                            replay_dt=None, closed_loop_dt=None, plant_limits=base.limits, causal=False)
         if r["trajectory"] is None:
             out[lv] = {"plan_error": None, "plan_status": r["status"], "status": None, "final_error_to_goal": None,
                        "within_tolerance": False}
@@ -636,7 +688,7 @@ def format_table(rows: list) -> str:
     ``thrust_needed``, ``closed_loop``."""
     head = ["maneuver", "ctrl", "seed", "am x", "damp x", "current dir [deg]", "tracker [m]", "oracle min [m]",
             "reachable", "IPOPT (soft)", "hard goal", "peak |f| / limit [N]", "f on limit %", "f needed [N]",
-            "current tolerated [m/s]", "open loop [m]", "true-model TVLQR on plan [m]"]
+            "current tolerated [m/s]", "open loop [m]", "true-model TVLQR on plan [m]", "causal min [m]"]
     out_rows = []
     for r in rows:
         real = r.get("realization") or {}
@@ -654,7 +706,8 @@ def format_table(rows: list) -> str:
             _f((r.get("thrust_needed") or {}).get("thrust_needed"), ".1f"),
             _current_cell(r.get("current_tolerated")),
             _f(d.get("open_loop_final_error"), ".2f"),
-            _f((r.get("closed_loop") or {}).get("final_error_to_goal"), ".3f")])
+            _f((r.get("closed_loop") or {}).get("final_error_to_goal"), ".3f"),
+            _f((r.get("causal") or {}).get("min_error"), ".3f")])
     widths = [max(len(h), *(len(x[i]) for x in out_rows)) if out_rows else len(h) for i, h in enumerate(head)]
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]

@@ -254,6 +254,13 @@ def test_thrust_schedule_is_applied_at_the_knots(vehicle, reference):
     assert after.any() and (~after).any()
     assert np.all(np.abs(plan.u[after, 0]) <= f_max + 1e-6)
     assert r["closed_loop"]["status"] in ("ok", "diverged")
+    # the causal problem: from the reference's state at the drop, f_max from its start on
+    c = r["causal"]
+    assert c["start_time"] == t_drop and c["min_error"] is not None and c["min_error"] >= 0.0
+    assert c["reachable"] == (c["min_error"] <= 0.5) and c["hard_goal_status"] is not None
+    assert c["closed_loop_final_error"] is not None
+    assert best_achievable(vehicle, reference, "nominal", 0, hard_goal=False, refine=False, replay_dt=None,
+                           closed_loop_dt=None)["causal"] is None
     # without the schedule the same oracle plan uses more than f_max after the drop
     free = best_achievable(vehicle, reference, "nominal", 0, hard_goal=False, refine=False, replay_dt=None,
                            closed_loop_dt=None)["trajectory"]
