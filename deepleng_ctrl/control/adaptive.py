@@ -40,6 +40,7 @@ __all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWork
            "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
+_PLAN_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale")
 _SWITCH_DEFAULT = sys.getswitchinterval()
 _SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
 
@@ -73,7 +74,7 @@ def check_estimate(estimate, nx: int = 17) -> str:
 
 
 # grids of the parameters the worker's models are built for: an estimate that wanders
-# within a cell reuses the cell's model and re-planning NLP (about 0.6-1 s to build)
+# within a cell reuses the cell's model (the re-planning NLP takes the factors as parameters)
 _LOG_GRID = math.log(1.02)  # added-mass and damping scales: 2 % steps
 _ABS_GRID = {"buoyancy_scale": 2e-4, "com_shift": 5e-4, "fluid_density": 0.5}
 
@@ -93,25 +94,6 @@ def quantize_params(params: dict) -> dict:
             q = arr
         out[key] = float(q) if q.ndim == 0 else tuple(float(v) for v in q)
     return out
-
-
-def _params_close(a: dict, b: dict) -> bool:
-    """Whether two parameter sets are within the planning tolerance (see ``_near_planner``)."""
-    for key in set(a) | set(b):
-        default = 1.0 if key.endswith("_scale") else 0.0
-        va = np.asarray(a.get(key, default), dtype=float)
-        vb = np.asarray(b.get(key, default), dtype=float)
-        if key == "buoyancy_scale":
-            tol = 2e-3
-        elif key == "com_shift":
-            tol = 2e-3
-        elif key.endswith("_scale"):
-            tol = 0.1 * float(np.max(np.abs(va)))
-        else:
-            tol = 1e-3 * max(1.0, float(np.max(np.abs(va))))
-        if np.max(np.abs(va - vb)) > tol:
-            return False
-    return True
 
 
 def remaining(traj: Trajectory, t: float) -> Trajectory:
@@ -352,12 +334,14 @@ class AdaptiveTracker:
         self._base = tracker if tracker is not None else self._synthesize(vehicle, traj, None)
         self._worker = LatencyWorker(latency, realtime)
         self._models: OrderedDict = OrderedDict()  # params key -> Vehicle
-        self._planners: list = []  # (params, Planner), most recent last
-        self._lock = threading.Lock()  # guards the two caches (main thread and worker)
+        self._lock = threading.Lock()  # guards the model cache (main thread and worker)
         goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
         self._goal_orientation = goal_spec.get("quaternion") is not None
-        if self.replan:  # the nominal model's planner is built now, not charged to a run
-            self._planner(self._model({})[0], {})
+        self._planner = None
+        if self.replan:  # built now, not charged to a run; the estimate's factors are its parameters
+            from ..planning.planner import Planner
+
+            self._planner = Planner(vehicle, self.knots, "trapezoidal", goal_orientation=self._goal_orientation)
         self.reset()
 
     # ------------------------------------------------------------------ subclass hooks
@@ -480,8 +464,6 @@ class AdaptiveTracker:
         if result.get("failure"):
             self.stats["replan_failures"] += 1
             self.stats["failures"].append(result["failure"])
-        if result.get("prepared"):
-            self._last_request = -math.inf  # the NLP is ready: re-plan at the next step
 
     def _model(self, params: dict):
         key = tuple(sorted((k, tuple(np.atleast_1d(np.asarray(v, dtype=float)).round(9))) for k, v in params.items()))
@@ -497,20 +479,14 @@ class AdaptiveTracker:
             return model, key
 
     def _job(self, snap: dict) -> dict:
-        """The worker's job (module docstring); runs in the worker thread.  A job whose model
-        has no re-planning NLP yet builds it and only re-synthesizes (the re-plan follows at
-        once in the next job): each stays within the latency budget."""
+        """The worker's job (module docstring); runs in the worker thread."""
         params = quantize_params(snap["params"])
         model, key = self._model(params)
         current = snap["current"] if np.any(snap["current"]) else None
         t_a, ref = snap["t_a"], self.reference
-        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None,
-               "prepared": False}
+        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None}
         new_ref = None
-        if self.replan and ref.tf - t_a >= self.min_remaining and self._near_planner(params) is None:
-            self._planner(model, params)
-            out["prepared"] = True
-        elif self.replan and ref.tf - t_a >= self.min_remaining:
+        if self.replan and ref.tf - t_a >= self.min_remaining:
             try:
                 new_ref = self._replan(model, params, current, snap)
                 out["replanned"] = True
@@ -527,45 +503,33 @@ class AdaptiveTracker:
         out["tracker"] = self._synthesize(model, new_ref, current)
         return out
 
-    def _near_planner(self, params: dict):
-        """A cached re-planning NLP built for parameters within the planning tolerance of
-        ``params`` (10 % on the scales, 0.2 % of the volume on the buoyancy, 2 mm on the CG),
-        or None.  The tracker always gets the estimate's own (2 %-grid) model; the plan is
-        made with the nearest NLP's, so a filter's wandering estimate does not rebuild the
-        NLP (0.6-1 s) at every step."""
-        with self._lock:
-            for built, planner in reversed(self._planners):
-                if _params_close(built, params):
-                    return planner
-        return None
-
-    def _planner(self, model, params: dict):
-        """The re-planning NLP for ``params`` (the nearest cached one, else built for ``model``)."""
-        from ..planning.planner import Planner
-
-        planner = self._near_planner(params)
-        if planner is None:
-            planner = Planner(model, self.knots, "trapezoidal", goal_orientation=self._goal_orientation)
-            with self._lock:
-                self._planners.append((dict(params), planner))
-                del self._planners[:-4]
-        return planner
-
     def _replan(self, model, params, current, snap) -> Trajectory:
         """Plan from the predicted state at ``t_a`` to the reference's end (module docstring)."""
 
         t_a, ref = snap["t_a"], self.reference
         x_a, u_a = self._predict(model, current, snap)
         man = self._replan_maneuver(x_a, t_a, current)
-        planner = self._planner(model, params)
+        planner = self._planner
         tracked = snap["tracked"]
         warm = remaining(tracked, t_a) if t_a < tracked.tf else None
         if warm is not None:
             warm = Trajectory(warm.t - t_a, warm.x, warm.u)
         u0 = np.clip(u_a, man.limits.resolve(model.limits).u_lower, man.limits.resolve(model.limits).u_upper)
-        plan = planner.solve(man, warm_start=warm, validate_result=False, initial_input=u0)
+        plan = planner.solve(man, warm_start=warm, validate_result=False, initial_input=u0,
+                             params=self._plan_params(params))
         meta = dict(plan.metadata, replanned_at=t_a, reference=ref.metadata.get("maneuver"))
         return Trajectory(plan.t + t_a, plan.x, plan.u, metadata=meta, extra=dict(plan.extra))
+
+    def _plan_params(self, params: dict) -> dict:
+        """The re-planning NLP's parameters from ``Vehicle.modified`` keywords: the added-mass,
+        damping and buoyancy factors (a fluid density folded into the buoyancy factor, which
+        is all it changes).  A CG shift is not an NLP parameter: the plan is made without it
+        (the tracker's model has it)."""
+        out = {k: float(params[k]) for k in _PLAN_PARAMS if k in params}
+        rho = params.get("fluid_density")
+        if rho is not None:
+            out["buoyancy_scale"] = out.get("buoyancy_scale", 1.0) * float(rho) / self.vehicle.hydro.fluid_density
+        return out
 
     def _predict(self, model, current, snap):
         """The state at ``t_a`` and the command there: the running tracker's TVLQR law

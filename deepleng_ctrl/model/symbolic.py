@@ -44,6 +44,7 @@ __all__ = [
     "integrate_expr",
     "difference_expr",
     "hydro_expr",
+    "hydro_scale_terms",
     "quat_matrix_expr",
 ]
 
@@ -607,6 +608,26 @@ def hydro_expr(params, quat, nu, current):
     return coriolis + damping - added - buoy
 
 
+def hydro_scale_terms(params, quat, nu, current):
+    """The hull term of :func:`hydro_expr` split by the factors of ``Vehicle.modified``:
+    ``(h_AM, h_D, h_B)``, each 6x1 SX, with ``h = h_AM + h_D + h_B``.
+
+    Every part is linear in its coefficients (Fossen 2021 eq. 6.43: ``C_A`` is linear in
+    ``M_A``; eqs. 6.59-6.62: damping in ``D``; eq. 4.5: buoyancy in the volume), so a plant
+    with ``added_mass_scale s_AM``, ``damping_scale s_D`` and ``buoyancy_scale s_B`` has the
+    hull term ``s_AM h_AM + s_D h_D + s_B h_B`` and the added mass ``s_AM M_A``:
+
+    * ``h_AM = C_A(nu_r) nu_r - M_A nu_c_dot`` (the terms with ``M_A``),
+    * ``h_D = D(nu_r) nu_r`` (linear and quadratic damping),
+    * ``h_B = -(f_B; r_B x f_B)`` (buoyancy).
+    """
+    zero6 = np.zeros((6, 6))
+    h_b = hydro_expr(params.replace(added_mass=zero6, linear_damping=zero6, quadratic_damping=np.zeros(6)),
+                     quat, nu, current)
+    h_no_am = hydro_expr(params.replace(added_mass=zero6), quat, nu, current)
+    return hydro_expr(params, quat, nu, current) - h_no_am, h_no_am - h_b, h_b
+
+
 # ---------------------------------------------------------------------------- the vehicle
 class SymbolicVehicle:
     """The vehicle's dynamics as ``casadi.Function`` objects (SX), built once here.
@@ -615,6 +636,10 @@ class SymbolicVehicle:
 
     ``inverse_dynamics(q(9), v(8), a(8), u(3), current(3)) -> r(8)``
         ``r = (M_RB + M_A) a + C_RB v + g_w + h - tau(q, u)``; zero at the true acceleration.
+    ``inverse_dynamics_scaled(q, v, a, u, current, s(3)) -> r(8)``
+        the same for the plant ``Vehicle.modified(added_mass_scale=s[0], damping_scale=s[1],
+        buoyancy_scale=s[2])``: ``r + (s_AM - 1) (M_A a + h_AM) + (s_D - 1) h_D + (s_B - 1) h_B``
+        on the hull rows (:func:`hydro_scale_terms`); equal to ``inverse_dynamics`` at ``s = 1``.
     ``mass_matrix(q) -> M(8x8)`` = ``M_RB(q) + M_A`` (CRBA).
     ``bias(q, v, u, current) -> b(8)`` = ``r`` at ``a = 0``.
     ``acceleration(q, v, u, current) -> a(8)`` = ``solve(M, -b)`` (symbolic solve).
@@ -665,6 +690,13 @@ class SymbolicVehicle:
         r_expr = residual(q, v, a, u, cur)
         self.inverse_dynamics = ca.Function("id", [q, v, a, u, cur], [r_expr], ["q", "v", "a", "u", "current"],
                                             ["r"])
+        scales = ca.SX.sym("s", 3)
+        h_am, h_d, h_b = hydro_scale_terms(vehicle.hydro, q[3:7], v[0:6], cur)
+        extra6 = ((scales[0] - 1.0) * (h_am + ca.mtimes(ca.DM(vehicle.hydro.added_mass), a[0:6]))
+                  + (scales[1] - 1.0) * h_d + (scales[2] - 1.0) * h_b)
+        self.inverse_dynamics_scaled = ca.Function(
+            "id_scaled", [q, v, a, u, cur, scales], [r_expr + ca.vertcat(extra6, ca.SX(nv - 6, 1))],
+            ["q", "v", "a", "u", "current", "scales"], ["r"])
         m_expr = crba_expr(tree, q)
         m_expr[0:6, 0:6] = m_expr[0:6, 0:6] + ca.DM(vehicle.hydro.added_mass)
         self.mass_matrix = ca.Function("M", [q], [m_expr], ["q"], ["M"])

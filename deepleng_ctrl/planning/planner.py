@@ -193,17 +193,18 @@ class Planner:
         self._gscale_int = xs
 
         w = ca.MX.sym("w", 1 + _NZ * n)
-        p = ca.MX.sym("p", 23)
+        p = ca.MX.sym("p", 26)
         h = w[0] * self._hscale
         zmat = ca.reshape(w[1:], _NZ, n) * ca.DM(self._zscale)  # column k = [x_k; u_k; a_k], SI units
         xk, uk, ak = zmat[:_NX, :], zmat[_NX:_NX + _NU, :], zmat[_NX + _NU:, :]
         target, q_goal, current = p[0:3], p[3:7], p[7:10]
         w_pos, w_u, w_rate, w_dur, w_thr, w_ang = p[10], p[11:14], p[14:17], p[17], p[18:20], p[20:22]
         w_fin = p[22]
+        scales = p[23:26]  # added-mass, damping, buoyancy factors (solve's ``params``)
 
         # dynamics at every knot (paper eq. maneqn), residuals scaled to accelerations
-        id_map = sv.inverse_dynamics.map(n)
-        res = id_map(xk[:_NQ, :], xk[_NQ:, :], ak, uk, ca.repmat(current, 1, n))
+        id_map = sv.inverse_dynamics_scaled.map(n)
+        res = id_map(xk[:_NQ, :], xk[_NQ:, :], ak, uk, ca.repmat(current, 1, n), ca.repmat(scales, 1, n))
         g_dyn = res / ca.DM(self._rscale)
         # integration on the manifold
         vel = ca.vertcat(xk[_NQ:, :], ak)  # (16, n) state derivatives in the chart
@@ -391,7 +392,8 @@ class Planner:
         a = np.array([self.vehicle.acceleration(xk[:_NQ], xk[_NQ:], uk, man.current) for xk, uk in zip(x, u)])
         return h, x, u, a
 
-    def _warm_guess(self, man: Maneuver, traj: Trajectory):
+    def _warm_guess(self, man: Maneuver, traj: Trajectory, vehicle=None):
+        vehicle = self.vehicle if vehicle is None else vehicle
         n = self.knots
         times = np.linspace(traj.t0, traj.tf, n)
         x, u = traj.sample(times)
@@ -400,12 +402,13 @@ class Planner:
         if acc is not None and np.shape(acc) == (n, _NV) and np.allclose(times, traj.t):
             a = np.asarray(acc, dtype=float)
         else:
-            a = np.array([self.vehicle.acceleration(xk[:_NQ], xk[_NQ:], uk, man.current) for xk, uk in zip(x, u)])
+            a = np.array([vehicle.acceleration(xk[:_NQ], xk[_NQ:], uk, man.current) for xk, uk in zip(x, u)])
         return h, x, u, a
 
     # ------------------------------------------------------------------ solve
     def solve(self, maneuver, *, warm_start: Trajectory | None = None, validate_result: bool = True,
-              replay_dt: float = 1e-3, raise_on_failure: bool = True, initial_input=None) -> Trajectory:
+              replay_dt: float = 1e-3, raise_on_failure: bool = True, initial_input=None,
+              params: dict | None = None) -> Trajectory:
         """Solve the NLP for ``maneuver`` and return the planned :class:`Trajectory`.
 
         Parameters
@@ -426,6 +429,11 @@ class Planner:
             a re-plan that starts where a controller is (its commanded input) hands over
             without a jump (:mod:`deepleng_ctrl.control.adaptive`).  None: free, or the start
             trim's input if the maneuver starts in a trim.
+        params : plan for ``vehicle.modified(**params)`` without building another NLP:
+            ``added_mass_scale``, ``damping_scale``, ``buoyancy_scale`` (positive factors, NLP
+            parameters; :meth:`~deepleng_ctrl.model.symbolic.SymbolicVehicle` ``inverse_dynamics_scaled``).
+            The trims, the warm start's accelerations and the validation use that vehicle too;
+            recorded in ``metadata["params"]``.  None: the planner's vehicle.
 
         Raises
         ------
@@ -436,7 +444,8 @@ class Planner:
         st = self.structure
         if (man.goal.quaternion is not None) != st.goal_orientation or man.monotonic_climb != st.monotonic_climb:
             raise ValueError(f"maneuver {man.name!r} does not have this planner's constraint structure {st}")
-        vehicle = self.vehicle
+        scales, params = _check_params(params)
+        vehicle = self.vehicle if not params else self.vehicle.modified(**params)
         limits = man.limits.resolve(vehicle.limits)
         u_start, u_end = _trim_inputs(vehicle, man, limits)
         if initial_input is not None:
@@ -449,14 +458,14 @@ class Planner:
         if warm_start is not None:
             if not isinstance(warm_start, Trajectory):
                 raise ValueError(f"warm_start must be a Trajectory, got {type(warm_start).__name__}")
-            guess = self._warm_guess(man, warm_start)
+            guess = self._warm_guess(man, warm_start, vehicle)
         else:
             guess = self._initial_guess(man, u_start, u_end, limits)
         w0 = np.clip(self._pack(*guess), lbx, ubx)
         q_goal = goal.quaternion if goal.quaternion is not None else np.array([0.0, 0.0, 0.0, 1.0])
         wt = man.weights
         p = np.concatenate([man.target, q_goal, man.current, [wt.position], wt.input, wt.input_rate, [wt.duration],
-                            wt.thruster_rate, wt.thruster_angle, [wt.final_position]])
+                            wt.thruster_rate, wt.thruster_angle, [wt.final_position], scales])
 
         t0 = time.perf_counter()
         sol = self._solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
@@ -500,6 +509,7 @@ class Planner:
             "duration": h * (self.knots - 1),
             "limits": limits.to_dict(),
             "current": man.current.tolist(),
+            "params": dict(params),
             "vehicle_sha256": vehicle.urdf_sha256,
             "vehicle_source": vehicle.source,
             "linear_solver": self.ipopt_options.get("linear_solver"),
@@ -515,6 +525,26 @@ class Planner:
             report["quat_norm_error_raw"] = quat_err
             traj.metadata["validation"] = report
         return traj
+
+
+_PARAM_NAMES = ("added_mass_scale", "damping_scale", "buoyancy_scale")
+
+
+def _check_params(params) -> tuple[np.ndarray, dict]:
+    """The NLP's scale parameters (3,) and the plain dict of ``Planner.solve``'s ``params``."""
+    params = dict(params or {})
+    unknown = sorted(set(params) - set(_PARAM_NAMES))
+    if unknown:
+        raise ValueError(f"params may set {_PARAM_NAMES}; {unknown} would need another NLP (build a Planner "
+                         f"for that vehicle)")
+    out = {}
+    for name in _PARAM_NAMES:
+        if name in params:
+            val = float(params[name])
+            if not (math.isfinite(val) and val > 0.0):
+                raise ValueError(f"params[{name!r}] must be a positive factor, got {params[name]!r}")
+            out[name] = val
+    return np.array([out.get(name, 1.0) for name in _PARAM_NAMES]), out
 
 
 def _trim_inputs(vehicle, man, limits) -> tuple:

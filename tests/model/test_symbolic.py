@@ -64,6 +64,27 @@ def test_inverse_dynamics_vanishes_at_true_acceleration(vehicle, sym, seed, with
 
 
 @pytest.mark.parametrize("seed", SEEDS)
+def test_scaled_inverse_dynamics_is_the_modified_vehicles(vehicle, sym, seed):
+    """Two implementations: the factor-parametric residual of the nominal vehicle equals the
+    residual of the vehicle rebuilt with those factors, and vanishes at its acceleration."""
+    x, u, current = _case(vehicle, seed, True)
+    q, v = x[:9], x[9:]
+    s = np.array([0.6, 1.4, 1.004]) if seed % 2 else np.array([1.3, 0.7, 0.997])
+    mod = vehicle.modified(added_mass_scale=s[0], damping_scale=s[1], buoyancy_scale=s[2])
+    a = mod.acceleration(q, v, u, current)
+    r = _np(sym.inverse_dynamics_scaled(q, v, a, u, current, s))
+    m_a = mod.mass_matrix(q) @ a
+    assert_close(r, np.zeros(8), rtol=0.0, atol=TOL * max(1.0, np.abs(m_a).max()), what="r_s(a_true)")
+    a_any = np.random.default_rng(seed).normal(size=8)
+    r_any = _np(sym.inverse_dynamics_scaled(q, v, a_any, u, current, s))
+    assert_close(r_any, _np(SymbolicVehicle(mod).inverse_dynamics(q, v, a_any, u, current)), rtol=1e-10,
+                 atol=1e-10, what="r_s vs the rebuilt vehicle")
+    # and the nominal factors give the nominal residual exactly
+    r_nom = _np(sym.inverse_dynamics_scaled(q, v, a_any, u, current, np.ones(3)))
+    np.testing.assert_array_equal(r_nom, _np(sym.inverse_dynamics(q, v, a_any, u, current)))
+
+
+@pytest.mark.parametrize("seed", SEEDS)
 def test_mass_matrix_and_bias(vehicle, sym, seed):
     x, u, current = _case(vehicle, seed)
     q, v = x[:9], x[9:]

@@ -205,6 +205,30 @@ def test_warm_start_and_reuse_without_rebuild(vehicle):
     assert resampled.n == 17 and resampled.metadata["validation"]["defect_max"] < TOL
 
 
+def test_params_plan_for_the_modified_vehicle_without_a_rebuild(vehicle):
+    """Two implementations: a plan with ``params`` on the nominal vehicle's NLP is a solution
+    of the NLP built for ``vehicle.modified(**params)`` (warm-started there, that NLP stays
+    put; cold, the two may find different local optima); unknown or bad params raise."""
+    man = load_maneuver("pole_balancing").replace(knots=KNOTS, start_trim=False)  # a trim of the nominal only
+    params = {"added_mass_scale": 0.8, "damping_scale": 1.3, "buoyancy_scale": 1.003}
+    mod = vehicle.modified(**params)
+    planner = Planner(vehicle, KNOTS, man.scheme, goal_orientation=True)
+    mine = planner.solve(man, params=params, replay_dt=1e-3)
+    ref = Planner(mod, KNOTS, man.scheme, goal_orientation=True).solve(man, warm_start=mine, replay_dt=None)
+    assert mine.metadata["success"] and ref.metadata["success"]
+    np.testing.assert_allclose(ref.x, mine.x, atol=1e-6)
+    np.testing.assert_allclose(ref.u, mine.u, atol=1e-5)
+    assert ref.metadata["cost"] == pytest.approx(mine.metadata["cost"], rel=1e-8)
+    assert mine.metadata["params"] == params
+    assert mine.metadata["validation"]["defect_max"] < TOL  # validated on the modified vehicle
+    nominal = planner.solve(man, replay_dt=None)
+    assert np.max(np.abs(nominal.u[:, 0] - mine.u[:, 0])) > 1.0  # the factors matter
+    with pytest.raises(ValueError, match="com_shift"):
+        planner.solve(man, params={"com_shift": (0.0, 0.0, 0.001)})
+    with pytest.raises(ValueError, match="positive factor"):
+        planner.solve(man, params={"damping_scale": -1.0})
+
+
 def test_planner_rejects_other_structure(vehicle):
     planner = Planner(vehicle, 10, "implicit_euler", goal_orientation=True)
     steep = load_maneuver("steep_elevation_rest").replace(knots=10, monotonic_climb=True)
