@@ -62,6 +62,17 @@ def rk4(vehicle, x, u, dt, steps, current=None):
     return x
 
 
+def central(fun, n, h):
+    """Fourth-order central differences of ``fun(s * e_j)`` at ``s = 0`` for ``j < n``
+    (truncation O(h^4), round-off O(eps / h): about 1e-11 relative at h = 1e-4)."""
+    cols = []
+    for j in range(n):
+        e = np.zeros(n)
+        e[j] = h
+        cols.append((-fun(2 * e) + 8 * fun(e) - 8 * fun(-e) + fun(-2 * e)) / (12 * h))
+    return np.stack(cols, axis=1)
+
+
 def assert_close(actual, expected, rtol, atol=0.0, what="value"):
     """Element-wise ``|a - e| <= atol + rtol * |e|``; the message names the worst entry."""
     actual = np.asarray(actual, dtype=float)

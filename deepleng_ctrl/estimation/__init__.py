@@ -3,6 +3,7 @@
 * :mod:`.estimate`        :class:`Estimate`, what an estimator hands the controllers
 * :mod:`.ekf`             :class:`NavigationFilter`, the error-state EKF of the state, the
   world current, the hydrodynamic parameters and the gyro bias (:class:`FilterConfig`)
+* :mod:`.compiled`        :class:`CompiledPrediction`, the filter's prediction step compiled to C
 * :mod:`.identifiability` what a run makes identifiable (the parameter covariance at its end)
 * :mod:`.oracle`          :class:`OracleObserver`, the truth as an Estimate (an upper-bound baseline)
 

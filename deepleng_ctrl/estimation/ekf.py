@@ -28,7 +28,11 @@ zeros for bias and clones),
 (trapezoidal discretization of white process noise of spectral density ``Q_c``).  The
 prediction runs at the control rate (0.05 s) by default; the measurement models below
 relate each reading to the state at its own time, and a reading between filter steps
-makes the filter predict to it first.
+makes the filter predict to it first.  The linearization, the Taylor step, ``Phi`` and the
+discrete noise of the first 22 components come from one compiled C call
+(:class:`~.compiled.CompiledPrediction`, ``FilterConfig.linearization``; the numeric path
+gives the same numbers to rounding); the covariance is propagated by blocks (the gyro bias
+and the clones have ``F = 0``).
 
 Measurement models (``r`` the residual, ``H`` its Jacobian in the error)
 -----------------------------------------------------------------------
@@ -62,6 +66,7 @@ accelerations), and MHE a nonlinear solve per step.  Notes and measurements:
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,13 +77,15 @@ from scipy.stats import chi2
 from ..model.dynamics import enforce_joint_limits
 
 from ..model.parameters import PARAMETER_NAMES, ParametricDynamics, modified_kwargs
+from .compiled import N_CORE, CompiledPrediction
 from .estimate import Estimate
 
-__all__ = ["FilterConfig", "NavigationFilter", "STATE_NAMES"]
+__all__ = ["FilterConfig", "LINEARIZATIONS", "NavigationFilter", "STATE_NAMES", "transition"]
 
 STATE_NAMES = ("px", "py", "pz", "rx", "ry", "rz", "psi", "phi",
                "vx", "vy", "vz", "wx", "wy", "wz", "psi_dot", "phi_dot")
 _X, _C, _P = slice(0, 16), slice(16, 19), slice(19, 22)
+LINEARIZATIONS = ("auto", "compiled", "numeric")
 
 
 def _vec(value, n: int, what: str, *, positive: bool = False) -> np.ndarray:
@@ -106,6 +113,11 @@ class FilterConfig:
     min_eigenvalue : floor of the eigenvalues when a covariance is repaired.
     integrator : mean propagation, ``"taylor2"`` (second-order Taylor from the step's
         linearization, no further dynamics calls) or ``"rk4"`` (three more calls).
+    linearization : how a prediction gets its Jacobians: ``"compiled"`` (the CasADi
+        prediction step compiled to C, :mod:`.compiled`: ~15x faster; RuntimeError if it
+        cannot be compiled), ``"numeric"`` (``ParametricDynamics.linearize`` and numpy), or
+        ``"auto"`` (compiled, else numeric with a RuntimeWarning that names the reason).
+        Both give the same numbers to rounding (tested).
     """
 
     accel_noise: tuple = (0.005, 0.005, 0.005, 0.01, 0.01, 0.01, 0.5, 0.5)
@@ -118,6 +130,7 @@ class FilterConfig:
     gate_probability: float = 0.9999
     min_eigenvalue: float = 1e-12
     integrator: str = "taylor2"
+    linearization: str = "auto"
 
     def __post_init__(self):
         _vec(self.accel_noise, 8, "accel_noise")
@@ -132,6 +145,41 @@ class FilterConfig:
         _vec(self.min_eigenvalue, 1, "min_eigenvalue", positive=True)
         if self.integrator not in ("taylor2", "rk4"):
             raise ValueError(f"FilterConfig.integrator must be 'taylor2' or 'rk4', got {self.integrator!r}")
+        if self.linearization not in LINEARIZATIONS:
+            raise ValueError(f"FilterConfig.linearization must be one of {LINEARIZATIONS}, got {self.linearization!r}")
+
+
+def transition(a_mat, g_c, g_p, dt: float, qc) -> tuple[np.ndarray, np.ndarray]:
+    """``Phi = I + F dt + (F dt)^2 / 2`` and ``Q_d = (Phi diag(qc) Phi' + diag(qc)) dt / 2``
+    (22, 22) each, of ``F = [[A, G_c, G_p]; 0]`` on the state, current and parameter errors
+    (numpy; :meth:`.compiled.CompiledPrediction.step` computes the same in C)."""
+    k = N_CORE
+    fdt = np.zeros((k, k))
+    fdt[:16, :16] = a_mat
+    fdt[:16, _C] = g_c
+    fdt[:16, _P] = g_p
+    fdt *= dt
+    phi = fdt + 0.5 * (fdt @ fdt)
+    phi.flat[::k + 1] += 1.0
+    q_d = (0.5 * dt) * ((phi * qc) @ phi.T)
+    q_d.flat[::k + 1] += (0.5 * dt) * qc
+    return phi, q_d
+
+
+def _compiled_prediction(vehicle, mode: str):
+    """The :class:`CompiledPrediction` of ``vehicle`` for ``FilterConfig.linearization``
+    ``mode``, or None for the numeric path (``"auto"`` warns when it has to fall back)."""
+    if mode == "numeric":
+        return None
+    try:
+        return CompiledPrediction(vehicle)
+    except RuntimeError as exc:  # no C compiler, or compilation failed
+        if mode == "compiled":
+            raise RuntimeError(f"NavigationFilter: the compiled prediction is unavailable ({exc}); "
+                               "use FilterConfig(linearization='numeric')") from exc
+        warnings.warn(f"NavigationFilter: compiled prediction unavailable, using the numeric one (~15x slower): "
+                      f"{exc}", RuntimeWarning, stacklevel=3)
+        return None
 
 
 def _rotation(quat) -> np.ndarray:
@@ -160,6 +208,7 @@ class NavigationFilter:
     Attributes
     ----------
     t, x, current, theta, gyro_bias : the mean.  P : the covariance (n, n).
+    linearization : ``"compiled"`` or ``"numeric"``, the prediction path in use.
     counters : dict ``updates``, ``rejected``, ``gated``, ``repaired``, ``clones_dropped``,
         ``predictions``.
     names : labels of the error components (without clones).
@@ -190,6 +239,9 @@ class NavigationFilter:
         if self.has_bias:
             qc[22:25] = float(cfg.gyro_bias_walk) ** 2
         self._qc = qc
+        self._qc_core = qc[:N_CORE].copy()
+        self._compiled = _compiled_prediction(vehicle, cfg.linearization)
+        self.linearization = "numeric" if self._compiled is None else "compiled"
         self.names = STATE_NAMES + ("current_x", "current_y", "current_z") + PARAMETER_NAMES + (
             ("gyro_bias_x", "gyro_bias_y", "gyro_bias_z") if self.has_bias else ())
         lim = vehicle.limits
@@ -228,25 +280,39 @@ class NavigationFilter:
         if dt <= 1e-12:
             return
         u = np.asarray(u, dtype=float)
-        dyn, cur, th = self.dyn, self.current, self.theta
-        f1, a_mat, _, g_c, g_p = dyn.linearize(self.x, u, cur, th, error=True, inputs=False)
-        self.x = self._rk4(f1, u, dt) if self.config.integrator == "rk4" else self._taylor2(f1, a_mat, dt)
-        enforce_joint_limits(self.x[:9], self.x[9:], *self._limits)  # the plant's stops and rate clamps
-        n_all = self.P.shape[0]
-        fm = np.zeros((n_all, n_all))
-        fm[:16, :16] = a_mat
-        fm[:16, _C] = g_c
-        fm[:16, _P] = g_p
-        fdt = fm * dt
-        phi = np.eye(n_all) + fdt + 0.5 * (fdt @ fdt)
-        qc = np.zeros(n_all)
-        qc[:self.n] = self._qc
-        pq = phi * qc  # Phi diag(qc)
-        self.P = phi @ self.P @ phi.T + (0.5 * dt) * (pq @ phi.T + np.diag(qc))
-        if not np.isfinite(self.P).all():
-            raise FloatingPointError(f"NavigationFilter: covariance became non-finite predicting to t = {t:.3f} s")
+        cur, th = self.current, self.theta
+        if self._compiled is not None:
+            f1, x_new, phi, q_d = self._compiled.step(self.x, u, cur, th, dt, self._qc_core)
+            x_new = self._rk4(f1, u, dt) if self.config.integrator == "rk4" else x_new.copy()
+        else:
+            f1, a_mat, _, g_c, g_p = self.dyn.linearize(self.x, u, cur, th, error=True, inputs=False)
+            x_new = self._rk4(f1, u, dt) if self.config.integrator == "rk4" else self._taylor2(f1, a_mat, dt)
+            phi, q_d = transition(a_mat, g_c, g_p, dt, self._qc_core)
+        enforce_joint_limits(x_new[:9], x_new[9:], *self._limits)  # the plant's stops and rate clamps
+        self.x = x_new
+        self._propagate_covariance(phi, q_d, dt, t)
         self.t = float(t)
         self.counters["predictions"] += 1
+
+    def _propagate_covariance(self, phi, q_d, dt: float, t: float) -> None:
+        """``P <- Phi P Phi' + Q_d`` by blocks: ``Phi`` (22, 22) and ``Q_d`` (22, 22) act on
+        the first :data:`N_CORE` components; the rest (gyro bias, clones) have ``F = 0``
+        (``Phi = I``, ``Q_d = dt diag(q_c)``, zero for the clones)."""
+        p_old, k = self.P, N_CORE
+        p_new = np.empty_like(p_old)
+        p_new[:k, :k] = phi @ p_old[:k, :k] @ phi.T
+        p_new[:k, :k] += q_d
+        if p_old.shape[0] > k:
+            cross = phi @ p_old[:k, k:]
+            p_new[:k, k:] = cross
+            p_new[k:, :k] = cross.T
+            rest = p_old[k:, k:].copy()
+            m = min(self.n, p_old.shape[0]) - k
+            rest.flat[:(rest.shape[0] + 1) * m:rest.shape[0] + 1] += dt * self._qc[k:self.n]
+            p_new[k:, k:] = rest
+        if not math.isfinite(p_new.sum()):
+            raise FloatingPointError(f"NavigationFilter: covariance became non-finite predicting to t = {t:.3f} s")
+        self.P = p_new
 
     def _taylor2(self, f1, a_mat, h) -> np.ndarray:
         """Second-order Taylor step on the chart from the linearization already computed:

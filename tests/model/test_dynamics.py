@@ -6,20 +6,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from conftest import assert_close, random_input, random_state
+from conftest import assert_close, central, random_input, random_state
 
 SEEDS = [0, 1, 2, 3, 4]
-
-
-def central(fun, n, h):
-    """Fourth-order central differences of ``fun(s * e_j)`` at ``s = 0`` for ``j < n``
-    (truncation O(h^4), round-off O(eps / h): about 1e-11 relative at h = 1e-4)."""
-    cols = []
-    for j in range(n):
-        e = np.zeros(n)
-        e[j] = h
-        cols.append((-fun(2 * e) + 8 * fun(e) - 8 * fun(-e) + fun(-2 * e)) / (12 * h))
-    return np.stack(cols, axis=1)
 
 
 def fd_jacobians(vehicle, x, u, current, h=1e-4):

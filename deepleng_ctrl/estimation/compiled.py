@@ -1,0 +1,171 @@
+"""The filter's prediction as compiled C: the parametric linearization, the second-order
+Taylor mean step and the state transition of the covariance in one call.
+
+What and why
+------------
+:meth:`NavigationFilter.predict <deepleng_ctrl.estimation.ekf.NavigationFilter.predict>` needs,
+per prediction, the error dynamics' Jacobians of
+:meth:`ParametricDynamics.linearize <deepleng_ctrl.model.parameters.ParametricDynamics.linearize>`
+(``error=True, inputs=False``).  Numerically (Pinocchio's ABA derivatives plus the hull-force
+derivatives assembled in Python) that is ~170 us; the same quantities from a CasADi SX
+expression compiled to C cost ~10 us (``docs/estimation.md``, section 9).
+
+Equations (the same as :mod:`deepleng_ctrl.model.parameters`, derived here by AD)
+--------------------------------------------------------------------------------
+With ``r(q, v, a, u, v_c, s)`` the residual of the equations of motion of the plant
+``Vehicle.modified(added_mass_scale=s_a, damping_scale=s_d, buoyancy_scale=s_b)``
+(:attr:`SymbolicVehicle.inverse_dynamics_scaled
+<deepleng_ctrl.model.symbolic.SymbolicVehicle>`, linear in ``a``) and the filter's parameters
+``theta = (l_a, l_d, b)`` mapped as ``s = (exp l_a, exp l_d, 1 + b)``
+(:func:`~deepleng_ctrl.model.parameters.modified_kwargs`)::
+
+    M = dr/da,   a = -M^-1 r(q, v, 0, u, v_c, s)
+    z = (dx (16), v_c (3), theta (3)),   x(dx) = integrate(x, dx)
+    da/dz = -M^-1 dr(x(dx), a, ...)/dz at dz = 0        (implicit-function theorem)
+    f = [v; a],   A = [[-ad(nu) (6x6 in the top-left) | I_8 block]; da/ddx],
+    G_c = [0; da/dv_c],   G_p = [0; da/dtheta]
+
+``A`` is that of the error dynamics along a solution (``A[:6, :6] = -ad(nu)``, as
+``Vehicle.linearize_error``).  Prediction over ``h`` (:meth:`CompiledPrediction.step`)::
+
+    x+ = integrate(x, h f + h^2/2 [a; A[8:] f]),  quaternion renormalized
+    F  = [A  G_c  G_p] (16 x 22) stacked over zeros (6 x 22)
+    Phi = I + F h + (F h)^2 / 2                                   (22 x 22)
+    Q_d = (Phi diag(q_c) Phi' + diag(q_c)) h / 2                  (22 x 22)
+
+the first 22 error components of the filter (state, current, parameters); the rest (gyro
+bias, USBL clones) have ``F = 0``, so their block of ``Phi`` is the identity.
+
+Both Functions are built once per vehicle and process (cached on the vehicle object) and
+compiled by :func:`deepleng_ctrl.model.compiled.compile_function` (a cached shared library;
+about 1.5 s the first time on this machine); they are evaluated through
+:class:`~deepleng_ctrl.model.compiled.BufferedFunction` (no DM conversions).
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import casadi as ca
+import numpy as np
+
+from ..model.compiled import BufferedFunction, compile_function
+from ..model.symbolic import SymbolicVehicle
+
+__all__ = ["CompiledPrediction", "N_CORE", "prediction_functions"]
+
+N_CORE = 22  # state error (16), current (3), parameters (3): the components with F != 0
+_FUNCTIONS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _skew(w):
+    return ca.vertcat(ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]), ca.horzcat(-w[1], w[0], 0))
+
+
+def _linearization_exprs(sym: SymbolicVehicle, x, u, cur, theta):
+    """``f (16), A (16x16, error form), G_c (16x3), G_p (16x3)`` as SX (module docstring)."""
+    nq, nv = sym.nq, sym.nv
+    dx, a = ca.SX.sym("dx", sym.ndx), ca.SX.sym("a", nv)
+    scales = ca.vertcat(ca.exp(theta[0]), ca.exp(theta[1]), 1.0 + theta[2])
+    xi = sym.integrate(x, dx)
+    r = sym.inverse_dynamics_scaled(xi[:nq], xi[nq:], a, u, cur, scales)
+    zero = ca.SX.zeros(sym.ndx + nv)
+    mass = ca.substitute(ca.jacobian(r, a), dx, ca.SX.zeros(sym.ndx))  # r is linear in a
+    minv = ca.solve(mass, ca.SX.eye(nv))
+    acc = -ca.mtimes(minv, ca.substitute(r, ca.vertcat(dx, a), zero))
+    jac = ca.jacobian(r, ca.vertcat(dx, cur, theta))
+    jac = ca.substitute(jac, ca.vertcat(dx, a), ca.vertcat(ca.SX.zeros(sym.ndx), acc))
+    sol = -ca.mtimes(minv, jac)  # da/dz
+    nu = x[nq:nq + 6]
+    w_hat, v_hat = _skew(nu[3:6]), _skew(nu[0:3])
+    top = ca.horzcat(ca.SX.zeros(nv, nv), ca.SX.eye(nv))
+    top[0:3, 0:3] = -w_hat
+    top[0:3, 3:6] = -v_hat
+    top[3:6, 3:6] = -w_hat
+    n = sym.ndx
+    f = ca.vertcat(x[nq:], acc)
+    a_mat = ca.vertcat(top, sol[:, :n])
+    g_c = ca.vertcat(ca.SX.zeros(nv, 3), sol[:, n:n + 3])
+    g_p = ca.vertcat(ca.SX.zeros(nv, 3), sol[:, n + 3:n + 6])
+    return f, a_mat, g_c, g_p
+
+
+def _build(vehicle) -> tuple[ca.Function, ca.Function]:
+    sym = SymbolicVehicle(vehicle)
+    x, u, cur, theta = ca.SX.sym("x", sym.nx), ca.SX.sym("u", 3), ca.SX.sym("current", 3), ca.SX.sym("theta", 3)
+    h, qc = ca.SX.sym("h"), ca.SX.sym("qc", N_CORE)
+    f, a_mat, g_c, g_p = _linearization_exprs(sym, x, u, cur, theta)
+    lin = ca.Function("ekf_linearize", [x, u, cur, theta], [ca.densify(e) for e in (f, a_mat, g_c, g_p)],
+                      ["x", "u", "current", "theta"], ["f", "A", "G_c", "G_p"])
+    fdot = ca.vertcat(f[sym.nv:], ca.mtimes(a_mat[sym.nv:, :], f))
+    x_new = sym.integrate(x, h * f + (0.5 * h * h) * fdot)
+    quat = x_new[3:7]
+    x_new = ca.vertcat(x_new[:3], quat / ca.norm_2(quat), x_new[7:])
+    fdt = ca.vertcat(ca.horzcat(a_mat, g_c, g_p), ca.SX.zeros(N_CORE - sym.ndx, N_CORE)) * h
+    phi = ca.SX.eye(N_CORE) + fdt + 0.5 * ca.mtimes(fdt, fdt)
+    qdiag = ca.diag(qc)
+    q_d = (0.5 * h) * (ca.mtimes(ca.mtimes(phi, qdiag), phi.T) + qdiag)
+    step = ca.Function("ekf_predict", [x, u, cur, theta, h, qc], [ca.densify(e) for e in (f, x_new, phi, q_d)],
+                       ["x", "u", "current", "theta", "h", "qc"], ["f", "x_next", "Phi", "Q_d"])
+    return compile_function(lin), compile_function(step)
+
+
+def prediction_functions(vehicle) -> tuple[ca.Function, ca.Function]:
+    """The compiled ``(linearize, step)`` Functions of ``vehicle`` (built and compiled once per
+    vehicle object and process; the shared library is cached on disk).
+
+    Raises
+    ------
+    RuntimeError if no C compiler is found or compilation fails (the compiler's output).
+    """
+    funs = _FUNCTIONS.get(vehicle)
+    if funs is None:
+        funs = _build(vehicle)
+        _FUNCTIONS[vehicle] = funs
+    return funs
+
+
+class CompiledPrediction:
+    """Compiled linearization and prediction step of the filter for one ``vehicle`` (diagonal
+    added mass, as :class:`~deepleng_ctrl.model.parameters.ParametricDynamics`).
+
+    Each instance owns its buffers: the arrays returned are views into them, overwritten by
+    the next call of the same method.  Inputs are not validated (hot path).
+
+    Raises
+    ------
+    RuntimeError (from :func:`prediction_functions`) if the code cannot be compiled.
+    """
+
+    def __init__(self, vehicle):
+        lin, step = prediction_functions(vehicle)
+        self._lin = BufferedFunction(lin)
+        self._step = BufferedFunction(step)
+        n = vehicle.ndx
+        res = self._lin.res
+        self._lin_out = (res[0], res[1].reshape(n, n, order="F"), res[2].reshape(n, 3, order="F"),
+                         res[3].reshape(n, 3, order="F"))
+        res = self._step.res
+        self._step_out = (res[0], res[1], res[2].reshape(N_CORE, N_CORE, order="F"),
+                          res[3].reshape(N_CORE, N_CORE, order="F"))
+        self._step_args = self._step.args
+
+    def linearize(self, x, u, current, theta):
+        """``f (16,), A (16, 16), G_c (16, 3), G_p (16, 3)``: those of
+        ``ParametricDynamics.linearize(x, u, current, theta, error=True, inputs=False)``."""
+        self._lin(x, u, current, theta)
+        return self._lin_out
+
+    def step(self, x, u, current, theta, h: float, qc):
+        """One prediction over ``h`` [s] (module docstring): ``f (16,)`` at the start,
+        ``x_next (17,)`` (Taylor step, before the joint limits), ``Phi (22, 22)``,
+        ``Q_d (22, 22)``, for the spectral densities ``qc (22,)`` of the first 22 components."""
+        args = self._step_args
+        args[0][:] = x
+        args[1][:] = u
+        args[2][:] = current
+        args[3][:] = theta
+        args[4][0] = h
+        args[5][:] = qc
+        self._step.evaluate()
+        return self._step_out

@@ -1,0 +1,154 @@
+"""The filter's compiled prediction: equal to the numeric path (two implementations), its
+Jacobians against central differences in the tangent chart, and the fallback when it
+cannot be compiled."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import assert_close, central, random_input, random_state
+from deepleng_ctrl.estimation import FilterConfig, NavigationFilter, ekf
+from deepleng_ctrl.estimation.compiled import N_CORE, CompiledPrediction
+from deepleng_ctrl.model.dynamics import se3_ad
+from deepleng_ctrl.model.parameters import ParametricDynamics
+from deepleng_ctrl.sim import FilterObserver, NavigationSensors, Plant, SensorConfig, run_streams
+from deepleng_ctrl.sim.scenarios import EUROPA_ESTIMATE_ERROR_STD
+
+SEEDS = range(5)
+
+
+@pytest.fixture(scope="module")
+def compiled(vehicle):
+    return CompiledPrediction(vehicle)
+
+
+@pytest.fixture(scope="module")
+def parametric(vehicle):
+    return ParametricDynamics(vehicle)
+
+
+def _point(vehicle, seed):
+    rng = np.random.default_rng(700 + seed)
+    x, u = random_state(vehicle, rng), random_input(vehicle, rng)
+    current = rng.normal(scale=0.2, size=3)
+    theta = np.array([rng.uniform(-0.5, 0.4), rng.uniform(-0.5, 0.4), rng.uniform(-0.005, 0.005)])
+    return x, u, current, theta
+
+
+def _tol(jac):
+    """1e-6 of each entry, floored at 1e-6 of its column's largest and 1e-9 of the largest."""
+    return np.maximum(1e-6 * np.maximum(np.abs(jac), np.abs(jac).max(axis=0, keepdims=True)),
+                      1e-9 * np.abs(jac).max())
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_compiled_linearization_is_the_numeric_one(vehicle, compiled, parametric, seed):
+    """CasADi AD of the scaled inverse dynamics vs. Pinocchio derivatives + hull terms."""
+    x, u, current, theta = _point(vehicle, seed)
+    f_n, a_n, _, gc_n, gp_n = parametric.linearize(x, u, current, theta, error=True, inputs=False)
+    f_c, a_c, gc_c, gp_c = (np.array(o) for o in compiled.linearize(x, u, current, theta))
+    for what, got, ref in (("f", f_c, f_n), ("A", a_c, a_n), ("G_c", gc_c, gc_n), ("G_p", gp_c, gp_n)):
+        assert_close(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max(), what=what)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_compiled_jacobians_match_central_differences(vehicle, compiled, seed):
+    """Rows 8: of ``A`` (accelerations) through ``integrate`` (tangent chart), ``G_c``, ``G_p``
+    against differences of the compiled ``f`` itself; the kinematic rows are ``[-ad(nu), 0; 0, I]``
+    (the error form)."""
+    x, u, current, theta = _point(vehicle, seed)
+    _, a_mat, g_c, g_p = (np.array(o) for o in compiled.linearize(x, u, current, theta))
+
+    def acc(x_, c_=current, th_=theta):
+        return np.array(compiled.linearize(x_, u, c_, th_)[0][8:])
+
+    checks = {"A (accelerations)": (a_mat[8:], central(lambda e: acc(vehicle.integrate(x, e)), 16, 1e-4)),
+              "G_c (current)": (g_c[8:], central(lambda e: acc(x, c_=current + e), 3, 1e-4)),
+              "G_p (parameters)": (g_p[8:], central(lambda e: acc(x, th_=theta + e), 3, 1e-4))}
+    for what, (exact, fd) in checks.items():
+        assert_close(exact, fd, rtol=0.0, atol=_tol(fd), what=what)
+    top = np.zeros((8, 16))
+    top[:, 8:] = np.eye(8)
+    top[:6, :6] = -se3_ad(x[9:15])
+    assert_close(a_mat[:8], top, rtol=0.0, atol=1e-14, what="A (kinematics)")
+    assert not g_c[:8].any() and not g_p[:8].any()
+
+
+@pytest.mark.parametrize("seed", SEEDS[:3])
+def test_compiled_step_is_the_numeric_step(vehicle, compiled, parametric, seed):
+    """Taylor mean step, ``Phi`` and ``Q_d``: compiled vs. the filter's numpy path."""
+    x, u, current, theta = _point(vehicle, seed)
+    dt = 0.05
+    qc = np.random.default_rng(seed).uniform(0.0, 1e-3, N_CORE)
+    f_c, x_c, phi_c, qd_c = (np.array(o) for o in compiled.step(x, u, current, theta, dt, qc))
+    f_n, a_n, _, gc_n, gp_n = parametric.linearize(x, u, current, theta, error=True, inputs=False)
+    filt = NavigationFilter(vehicle, x, np.full(16, 0.1), config=FilterConfig(linearization="numeric"))
+    x_n = filt._taylor2(f_n, a_n, dt)
+    phi_n, qd_n = ekf.transition(a_n, gc_n, gp_n, dt, qc)
+    assert_close(f_c, f_n, rtol=1e-9, atol=1e-12, what="f")
+    assert_close(x_c, x_n, rtol=1e-10, atol=1e-12, what="x_next")
+    assert_close(phi_c, phi_n, rtol=1e-9, atol=1e-12, what="Phi")
+    assert_close(qd_c, qd_n, rtol=1e-9, atol=1e-16, what="Q_d")
+    # the transition against its definition with the full F (22 x 22)
+    fm = np.zeros((N_CORE, N_CORE))
+    fm[:16, :16], fm[:16, 16:19], fm[:16, 19:22] = a_n, gc_n, gp_n
+    phi_def = np.eye(N_CORE) + fm * dt + 0.5 * (fm * dt) @ (fm * dt)
+    assert_close(phi_n, phi_def, rtol=1e-12, atol=1e-14, what="Phi (definition)")
+    assert_close(qd_n, 0.5 * dt * (phi_def @ np.diag(qc) @ phi_def.T + np.diag(qc)), rtol=1e-12, atol=1e-18,
+                 what="Q_d (definition)")
+
+
+def _navigation_run(vehicle, mode: str, seed: int = 3, duration: float = 3.0):
+    """A short run of the filter on the navigation sensors (constant input, a current): the
+    filter after it."""
+    rng = np.random.default_rng(seed)
+    std0 = np.array(EUROPA_ESTIMATE_ERROR_STD)
+    x0 = vehicle.make_state(position=(0.0, 0.0, -20.0), linear_velocity=(0.8, 0.0, 0.0))
+    filt = NavigationFilter(vehicle, vehicle.integrate(x0, std0 * rng.standard_normal(16)), std0, gyro_bias=True,
+                            config=FilterConfig(linearization=mode))
+    h, dt = 0.002, 0.05
+    obs = FilterObserver(filt, NavigationSensors(SensorConfig(), run_streams(seed), h))
+    obs.start(x0)
+    truth = vehicle.modified(added_mass_scale=1.2, damping_scale=0.8)
+    plant, current = Plant(truth, x0, h), np.array([0.05, -0.08, 0.0])
+    u = np.array([40.0, 0.2, -0.1])
+    for i in range(int(round(duration / dt)) + 1):
+        obs.estimate(i * dt, plant.state(), u)
+        obs.advance(plant, u, current, int(round(dt / h)))
+    return filt
+
+
+def test_filter_paths_agree_on_a_run(vehicle):
+    """The whole filter (predictions, updates, USBL clones) with either path: the same
+    estimate and covariance to rounding."""
+    a, b = _navigation_run(vehicle, "compiled"), _navigation_run(vehicle, "numeric")
+    assert a.linearization == "compiled" and b.linearization == "numeric"
+    assert a.counters == b.counters and a.counters["updates"] > 100
+    assert_close(a.x, b.x, rtol=1e-9, atol=1e-10, what="x")
+    assert_close(a.current, b.current, rtol=0.0, atol=1e-10, what="current")
+    assert_close(a.theta, b.theta, rtol=0.0, atol=1e-10, what="theta")
+    assert a.P.shape == b.P.shape
+    assert_close(a.P, b.P, rtol=1e-7, atol=1e-12 * np.abs(b.P).max(), what="P")
+
+
+def test_no_compiler_falls_back_or_raises(vehicle, monkeypatch):
+    def fail(_vehicle):
+        raise RuntimeError("compile_function: no C compiler (cc/gcc) found; set CC")
+
+    monkeypatch.setattr(ekf, "CompiledPrediction", fail)
+    x0 = vehicle.make_state()
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        filt = NavigationFilter(vehicle, x0, np.full(16, 0.1))
+    assert filt.linearization == "numeric"
+    filt.predict(0.05, np.zeros(3))
+    assert math.isfinite(filt.P.sum())
+    with pytest.raises(RuntimeError, match="linearization='numeric'"):
+        NavigationFilter(vehicle, x0, np.full(16, 0.1), config=FilterConfig(linearization="compiled"))
+
+
+def test_bad_linearization_option_is_a_value_error():
+    with pytest.raises(ValueError, match="linearization"):
+        FilterConfig(linearization="fast")
