@@ -85,6 +85,7 @@ __all__ = ["FilterConfig", "LINEARIZATIONS", "NavigationFilter", "STATE_NAMES", 
 STATE_NAMES = ("px", "py", "pz", "rx", "ry", "rz", "psi", "phi",
                "vx", "vy", "vz", "wx", "wy", "wz", "psi_dot", "phi_dot")
 _X, _C, _P = slice(0, 16), slice(16, 19), slice(19, 22)
+_ENC = np.array([7, 8, 15, 16])  # thruster angles and rates in x
 LINEARIZATIONS = ("auto", "compiled", "numeric")
 
 
@@ -182,6 +183,30 @@ def _compiled_prediction(vehicle, mode: str):
         return None
 
 
+def _attitude_residual(quat_hat, quat_z):
+    """``Log(R_hat' R_z)`` (3,) [rad] of two quaternions (x, y, z, w), either not normalized,
+    from the relative quaternion ``q_hat^-1 q_z`` in float arithmetic (as ``pin.log3`` of
+    the rotation matrices, tested); None for a zero quaternion."""
+    hx, hy, hz, hw = quat_hat.tolist()
+    zx, zy, zz, zw = quat_z.tolist()
+    # conj(q_hat) * q_z:  (w_h v_z - w_z v_h - v_h x v_z,  w_h w_z + v_h . v_z)
+    vx = hw * zx - zw * hx - (hy * zz - hz * zy)
+    vy = hw * zy - zw * hy - (hz * zx - hx * zz)
+    vz = hw * zz - zw * hz - (hx * zy - hy * zx)
+    w = hw * zw + hx * zx + hy * zy + hz * zz
+    if w < 0.0:
+        vx, vy, vz, w = -vx, -vy, -vz, -w
+    sin_half = math.sqrt(vx * vx + vy * vy + vz * vz)
+    norm = math.hypot(sin_half, w)
+    if not 1e-9 < norm < math.inf:
+        return None
+    if sin_half < 1e-8 * norm:  # 2 atan2(s, w) / s = (2 / w) (1 - s^2 / (3 w^2) + ...)
+        scale = 2.0 / w
+    else:
+        scale = 2.0 * math.atan2(sin_half, w) / sin_half
+    return np.array([scale * vx, scale * vy, scale * vz])
+
+
 def _rotation(quat) -> np.ndarray:
     return pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2])).toRotationMatrix()
 
@@ -250,6 +275,11 @@ class NavigationFilter:
         self.counters = {"predictions": 0, "updates": 0, "rejected": 0, "gated": 0, "repaired": 0,
                          "clones_dropped": 0}
         self._gate = {m: float(chi2.ppf(cfg.gate_probability, m)) for m in range(1, 17)}
+        self._h_base = self._base_jacobians()
+        self._h_cache: dict = {}
+        self._h_stacks: dict = {}
+        self._blocks: dict = {}
+        self._rhs: dict = {}
         self._models = {"ahrs": self._h_ahrs, "gyro": self._h_gyro, "dvl": self._h_dvl, "depth": self._h_depth,
                         "usbl": self._h_usbl, "encoders": self._h_encoders, "state": self._h_state}
 
@@ -381,17 +411,21 @@ class NavigationFilter:
             i = j
 
     def _residual(self, meas):
-        """``(r, H, std, clone index or None)`` of a reading, or None if it is unusable (counted)."""
+        """``(r, H, std, clone index or None)`` of a reading, or None if it is unusable
+        (counted).  ``H`` (m, n_all) may be a cached read-only array: never modify it."""
         model = self._models.get(meas.kind)
         if model is None:
             raise ValueError(f"NavigationFilter: unknown measurement kind {meas.kind!r}")
-        z = None if meas.z is None else np.asarray(meas.z, dtype=float)
-        std = None if meas.std is None else np.asarray(meas.std, dtype=float)
-        if z is None or std is None or not math.isfinite(z @ z + std @ std) or std.min() <= 0.0:
+        z, std = meas.z, meas.std
+        if z is None or std is None:
+            self.counters["rejected"] += 1
+            return None
+        z, std = np.asarray(z, dtype=float), np.asarray(std, dtype=float)
+        if not math.isfinite(z @ z + std @ std) or std.min() <= 0.0:
             self.counters["rejected"] += 1
             return None
         out = model(meas, z)
-        if out is None:  # e.g. a USBL fix without its clone
+        if out is None:  # e.g. a USBL fix without its clone, a zero quaternion
             self.counters["rejected"] += 1
             return None
         return out[0], out[1], std, out[2]
@@ -414,62 +448,117 @@ class NavigationFilter:
         parts = [res for res in map(self._residual, readings) if res is not None]
         if not parts:
             return 0
-        r = np.concatenate([p[0] for p in parts])
-        h_mat = np.vstack([p[1] for p in parts])
-        std = np.concatenate([p[2] for p in parts])
+        if len(parts) == 1:
+            r, h_mat, std = parts[0][:3]
+            sizes = (r.shape[0],)
+        else:
+            r = np.concatenate([p[0] for p in parts])
+            h_mat = self._stacked_h(parts)
+            std = np.concatenate([p[2] for p in parts])
+            sizes = tuple(p[0].shape[0] for p in parts)
         var = std * std
-        s_mat = h_mat @ self.P @ h_mat.T
+        ph = self.P @ h_mat.T
+        s_mat = h_mat @ ph
         s_mat.flat[::s_mat.shape[0] + 1] += var
-        keep, start, used = [], 0, 0
-        for p in parts:
-            m = p[0].shape[0]
-            blk = slice(start, start + m)
-            c_b, info = dpotrf(s_mat[blk, blk], lower=1, clean=1)
-            if info != 0:
-                self.counters["rejected"] += 1
-            else:
-                w, _ = dpotrs(c_b, r[blk], lower=1)
-                if r[blk] @ w > self._gate[min(m, 16)]:
-                    self.counters["gated"] += 1
-                else:
-                    keep.extend(range(start, start + m))
-                    used += 1
-            start += m
+        keep = self._marginal_gates(r, s_mat, sizes)
+        used = len(keep)
         if not used:
             return 0
-        if len(keep) < r.shape[0]:
-            r, h_mat, std = r[keep], h_mat[keep], std[keep]
-        return used if self._kalman(r, h_mat, std, gate=False, count=used) else 0
+        if used < len(sizes):
+            rows = np.concatenate(keep)
+            r, h_mat, var = r[rows], h_mat[rows], var[rows]
+            ph, s_mat = ph[:, rows], s_mat[np.ix_(rows, rows)]
+        return used if self._kalman(r, h_mat, std=None, var=var, gate=False, count=used, pre=(ph, s_mat)) else 0
+
+    def _marginal_gates(self, r, s_mat, sizes) -> list:
+        """Row indices (one array per kept reading) of the readings whose marginal statistic
+        ``r_i' S_ii^-1 r_i`` is inside the gate; gated readings and those whose block
+        ``S_ii`` is not positive definite are counted.  One factorization of the block
+        diagonal of ``S`` (its Cholesky factor is the blocks' factors)."""
+        info_key = self._blocks.get(sizes)
+        if info_key is None:
+            starts = np.cumsum((0,) + sizes[:-1])
+            mask = np.zeros((sum(sizes), sum(sizes)))
+            for a, m in zip(starts, sizes):
+                mask[a:a + m, a:a + m] = 1.0
+            gates = np.array([self._gate[min(m, 16)] for m in sizes])
+            rows = [np.arange(a, a + m) for a, m in zip(starts, sizes)]
+            info_key = self._blocks[sizes] = (starts, mask, gates, rows)
+        starts, mask, gates, rows = info_key
+        if len(sizes) > 1:
+            chol, info = dpotrf(s_mat * mask, lower=1, clean=1)
+        else:
+            chol, info = dpotrf(s_mat, lower=1, clean=1)
+        if info == 0:
+            w, _ = dpotrs(chol, r, lower=1)
+            stats = np.add.reduceat(r * w, starts)
+            ok = stats <= gates
+            n_ok = int(ok.sum())
+            self.counters["gated"] += len(sizes) - n_ok
+            return rows if n_ok == len(sizes) else [rows[i] for i in np.flatnonzero(ok)]
+        keep = []  # a block is not PD: one by one
+        for blk in rows:
+            c_b, info = dpotrf(s_mat[np.ix_(blk, blk)], lower=1, clean=1)
+            if info != 0:
+                self.counters["rejected"] += 1
+                continue
+            w, _ = dpotrs(c_b, r[blk], lower=1)
+            if r[blk] @ w > self._gate[min(blk.shape[0], 16)]:
+                self.counters["gated"] += 1
+            else:
+                keep.append(blk)
+        return keep
+
+    def _stacked_h(self, parts) -> np.ndarray:
+        """The rows of the readings' ``H`` stacked (cached when every part is a cached constant)."""
+        hs = [p[1] for p in parts]
+        const = all(not h.flags.writeable for h in hs)
+        key = tuple(id(h) for h in hs) if const else None
+        if key is not None:
+            h_mat = self._h_stacks.get(key)
+            if h_mat is not None:
+                return h_mat
+        h_mat = np.vstack(hs)
+        if key is not None:
+            h_mat.setflags(write=False)
+            self._h_stacks[key] = h_mat
+        return h_mat
 
     def _innovation(self, h_mat, var):
-        """``P H'`` and the Cholesky factor of ``S = H P H' + R`` (None if S is not PD)."""
+        """``P H'`` and ``S = H P H' + R``."""
         ph = self.P @ h_mat.T
         s = h_mat @ ph
         s.flat[::s.shape[0] + 1] += var
-        chol, info = dpotrf(s, lower=1, clean=1)
-        return ph, (chol if info == 0 else None)
+        return ph, s
 
-    def _kalman(self, r, h_mat, std, *, gate: bool = True, count: int = 1) -> bool:
+    def _kalman(self, r, h_mat, std, *, var=None, gate: bool = True, count: int = 1, pre=None) -> bool:
         """Gate (unless ``gate`` is False), then the Joseph-form update; LAPACK directly
-        (numpy.linalg costs ~8 us a call).  ``count`` readings are counted as used."""
-        var = std * std
-        ph, chol = self._innovation(h_mat, var)
-        if chol is None:
+        (numpy.linalg costs ~8 us a call).  ``count`` readings are counted as used; ``pre``
+        = ``(P H', S)`` if already computed."""
+        var = std * std if var is None else var
+        ph, s = self._innovation(h_mat, var) if pre is None else pre
+        chol, info = dpotrf(s, lower=1, clean=1)
+        if info != 0:
             self._repair()
-            ph, chol = self._innovation(h_mat, var)
-            if chol is None:
+            ph, s = self._innovation(h_mat, var)
+            chol, info = dpotrf(s, lower=1, clean=1)
+            if info != 0:
                 self.counters["rejected"] += count
                 return False
         # S^-1 [r, H P] in one solve: the gate statistic and the gain K' = S^-1 H P
-        rhs = np.empty((r.shape[0], ph.shape[0] + 1))
+        m = r.shape[0]
+        rhs = self._rhs.get((m, ph.shape[0]))
+        if rhs is None:
+            rhs = self._rhs[(m, ph.shape[0])] = np.empty((m, ph.shape[0] + 1), order="F")
         rhs[:, 0] = r
         rhs[:, 1:] = ph.T
         sol, _ = dpotrs(chol, rhs, lower=1)
-        if gate and r @ sol[:, 0] > self._gate[min(r.shape[0], 16)]:
+        if gate and r @ sol[:, 0] > self._gate[min(m, 16)]:
             self.counters["gated"] += count
             return False
         k = sol[:, 1:].T
-        a = -(k @ h_mat)
+        a = k @ h_mat
+        np.negative(a, out=a)
         a.flat[::a.shape[0] + 1] += 1.0
         self.P = a @ self.P @ a.T + (k * var) @ k.T
         self._inject(k @ r)
@@ -500,45 +589,59 @@ class NavigationFilter:
         for i, c in enumerate(self.clones):
             c.p = c.p + dx[base + 3 * i: base + 3 * i + 3]
 
-    def _h(self, m: int) -> np.ndarray:
-        return np.zeros((m, self.P.shape[0]))
+    def _h_fixed(self, kind: str) -> np.ndarray:
+        """The constant ``H`` (m, n_all) of ``kind`` at the present width (clones included),
+        read-only and cached."""
+        n_all = self.P.shape[0]
+        h = self._h_cache.get((kind, n_all))
+        if h is None:
+            base = self._h_base[kind]
+            h = np.zeros((base.shape[0], n_all))
+            h[:, :base.shape[1]] = base
+            h.setflags(write=False)
+            self._h_cache[(kind, n_all)] = h
+        return h
+
+    def _base_jacobians(self) -> dict:
+        """The constant measurement Jacobians over the first ``n`` error components."""
+        def rows(m, *blocks):
+            h = np.zeros((m, self.n))
+            for row, col, val in blocks:
+                h[row, col] = val
+            return h
+        eye3 = np.arange(3)
+        out = {"ahrs": rows(3, (eye3, 3 + eye3, 1.0)), "dvl": rows(3, (eye3, 8 + eye3, 1.0)),
+               "encoders": rows(4, (np.arange(4), [6, 7, 14, 15], 1.0)),
+               "state": rows(16, (np.arange(16), np.arange(16), 1.0))}
+        if self.has_bias:
+            out["gyro"] = rows(3, (eye3, 11 + eye3, 1.0), (eye3, 22 + eye3, 1.0))
+        return out
 
     def _h_ahrs(self, meas, z):
-        rz = _rotation(z / np.linalg.norm(z))
-        r = pin.log3(_rotation(self.x[3:7]).T @ rz)
-        h = self._h(3)
-        h[:, 3:6] = np.eye(3)
-        return r, h, None
+        r = _attitude_residual(self.x[3:7], z)
+        return None if r is None else (r, self._h_fixed("ahrs"), None)
 
     def _h_gyro(self, meas, z):
         if not self.has_bias:
             raise ValueError("NavigationFilter: a gyro reading needs gyro_bias=True")
-        r = z - self.x[12:15] - self.gyro_bias
-        h = self._h(3)
-        h[:, 11:14] = np.eye(3)
-        h[:, 22:25] = np.eye(3)
-        return r, h, None
+        return z - self.x[12:15] - self.gyro_bias, self._h_fixed("gyro"), None
 
     def _h_dvl(self, meas, z):
-        h = self._h(3)
-        h[:, 8:11] = np.eye(3)
-        return z - self.x[9:12], h, None
+        return z - self.x[9:12], self._h_fixed("dvl"), None
 
     def _h_depth(self, meas, z):
-        h = self._h(1)
-        h[0, 0:3] = -_rotation(self.x[3:7])[2]
+        h = np.zeros((1, self.P.shape[0]))
+        qx, qy, qz, qw = self.x[3:7].tolist()
+        # -e_z' R: the third row of R(q), negated
+        h[0, 0], h[0, 1], h[0, 2] = (-2.0 * (qx * qz - qw * qy), -2.0 * (qy * qz + qw * qx),
+                                     -(1.0 - 2.0 * (qx * qx + qy * qy)))
         return z + self.x[2:3], h, None
 
     def _h_encoders(self, meas, z):
-        h = self._h(4)
-        h[[0, 1, 2, 3], [6, 7, 14, 15]] = 1.0
-        return z - self.x[[7, 8, 15, 16]], h, None
+        return z - self.x[_ENC], self._h_fixed("encoders"), None
 
     def _h_state(self, meas, z):
-        r = self.vehicle.difference(self.x, z)
-        h = self._h(16)
-        h[:, :16] = np.eye(16)
-        return r, h, None
+        return self.vehicle.difference(self.x, z), self._h_fixed("state"), None
 
     # ------------------------------------------------------------------ USBL clones
     def _clone(self, t: float) -> None:
@@ -558,7 +661,7 @@ class NavigationFilter:
     def _h_usbl(self, meas, z):
         for i, c in enumerate(self.clones):
             if abs(c.t - meas.t) < 1e-9:
-                h = self._h(3)
+                h = np.zeros((3, self.P.shape[0]))
                 col = self.n + 3 * i
                 h[:, col:col + 3] = np.eye(3)
                 return z - c.p, h, i

@@ -152,3 +152,43 @@ def test_no_compiler_falls_back_or_raises(vehicle, monkeypatch):
 def test_bad_linearization_option_is_a_value_error():
     with pytest.raises(ValueError, match="linearization"):
         FilterConfig(linearization="fast")
+
+
+def test_attitude_residual_is_log3_of_the_rotations():
+    """The float-arithmetic quaternion log vs. ``pin.log3(R_hat' R_z)`` (two implementations),
+    including angles near 0 and near pi, non-unit quaternions and sign flips; a zero
+    quaternion is refused."""
+    import pinocchio as pin
+
+    rng = np.random.default_rng(11)
+
+    def rot(q):
+        q = q / np.linalg.norm(q)
+        return pin.Quaternion(q[3], q[0], q[1], q[2]).toRotationMatrix()
+
+    cases = []
+    for _ in range(200):
+        qh = rng.normal(size=4)
+        qh /= np.linalg.norm(qh)
+        axis = rng.normal(size=3)
+        angle = rng.choice([1e-12, 1e-7, 1e-3, 0.5, 3.0, math.pi - 1e-6]) * rng.uniform(0.5, 1.0)
+        dq = np.concatenate([math.sin(angle / 2) * axis / np.linalg.norm(axis), [math.cos(angle / 2)]])
+        qz = np.array([*(qh[3] * dq[:3] + dq[3] * qh[:3] + np.cross(qh[:3], dq[:3])), qh[3] * dq[3] - qh[:3] @ dq[:3]])
+        cases.append((qh, qz * rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 2.0)))
+    for qh, qz in cases:
+        got = ekf._attitude_residual(qh, qz)
+        ref = pin.log3(rot(qh).T @ rot(qz))
+        if np.linalg.norm(ref) < math.pi - 1e-3:  # at pi the axis' sign is arbitrary
+            assert_close(got, ref, rtol=1e-9, atol=1e-12, what="attitude residual")
+        assert abs(np.linalg.norm(got) - np.linalg.norm(ref)) < 1e-9
+    assert ekf._attitude_residual(np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(4)) is None
+
+
+def test_zero_quaternion_reading_is_rejected_and_counted(vehicle):
+    from deepleng_ctrl.sim import Measurement
+
+    filt = NavigationFilter(vehicle, vehicle.make_state(), np.full(16, 0.1))
+    p0 = filt.P.copy()
+    assert not filt.update(Measurement("ahrs", 0.0, np.zeros(4), np.full(3, 0.0035)))
+    assert filt.counters["rejected"] == 1 and filt.counters["updates"] == 0
+    assert np.array_equal(filt.P, p0)
