@@ -161,9 +161,9 @@ def transition(a_mat, g_c, g_p, dt: float, qc) -> tuple[np.ndarray, np.ndarray]:
     fdt[:16, _P] = g_p
     fdt *= dt
     phi = fdt + 0.5 * (fdt @ fdt)
-    phi.flat[::k + 1] += 1.0
+    _diag(phi)[:] += 1.0
     q_d = (0.5 * dt) * ((phi * qc) @ phi.T)
-    q_d.flat[::k + 1] += (0.5 * dt) * qc
+    _diag(q_d)[:] += (0.5 * dt) * qc
     return phi, q_d
 
 
@@ -181,6 +181,13 @@ def _compiled_prediction(vehicle, mode: str):
         warnings.warn(f"NavigationFilter: compiled prediction unavailable, using the numeric one (~15x slower): "
                       f"{exc}", RuntimeWarning, stacklevel=3)
         return None
+
+
+def _diag(mat: np.ndarray) -> np.ndarray:
+    """A view of the diagonal of a C-contiguous square array (``flat[::n + 1]`` costs ~4 us)."""
+    if not mat.flags.c_contiguous:  # reshape would copy: an update of the copy would be lost
+        raise ValueError("_diag needs a C-contiguous array")
+    return mat.reshape(-1)[::mat.shape[0] + 1]
 
 
 def _attitude_residual(quat_hat, quat_z):
@@ -338,7 +345,7 @@ class NavigationFilter:
             p_new[k:, :k] = cross.T
             rest = p_old[k:, k:].copy()
             m = min(self.n, p_old.shape[0]) - k
-            rest.flat[:(rest.shape[0] + 1) * m:rest.shape[0] + 1] += dt * self._qc[k:self.n]
+            _diag(rest)[:m] += dt * self._qc[k:self.n]
             p_new[k:, k:] = rest
         if not math.isfinite(p_new.sum()):
             raise FloatingPointError(f"NavigationFilter: covariance became non-finite predicting to t = {t:.3f} s")
@@ -430,6 +437,27 @@ class NavigationFilter:
             return None
         return out[0], out[1], std, out[2]
 
+    def _residuals_valid(self, readings):
+        """``(parts, stds)``: :meth:`_residual` of every reading (without its std) after one
+        validity check of all values and stds, and the stds stacked; None if any reading
+        is unusable or of an unknown kind (the caller checks them one by one and counts)."""
+        models = self._models
+        try:
+            fns = [models[m.kind] for m in readings]
+            z_all = np.concatenate([m.z for m in readings])
+            std_all = np.concatenate([m.std for m in readings])
+        except (KeyError, TypeError, ValueError):  # an unknown kind, a None value, a 0-d array
+            return None
+        if not (math.isfinite(z_all @ z_all + std_all @ std_all) and std_all.min() > 0.0):
+            return None
+        parts = []
+        for fn, m in zip(fns, readings):
+            out = fn(m, np.asarray(m.z, dtype=float))
+            if out is None:
+                return None
+            parts.append((out[0], out[1], None, out[2]))
+        return parts, std_all
+
     def update(self, meas) -> bool:
         """Use one reading (a :class:`~deepleng_ctrl.sim.sensors.Measurement`) at the filter's
         time; returns False if it was rejected or gated (and counts it)."""
@@ -445,21 +473,25 @@ class NavigationFilter:
     def update_batch(self, readings) -> int:
         """Use several readings of the filter's time (no USBL) in one Joseph update, each
         gated on its own marginal innovation ``r_i' S_ii^-1 r_i``; returns how many were used."""
-        parts = [res for res in map(self._residual, readings) if res is not None]
+        fast = self._residuals_valid(readings)
+        if fast is None:  # some reading is unusable: check them one by one (and count)
+            parts, std = [res for res in map(self._residual, readings) if res is not None], None
+        else:
+            parts, std = fast
         if not parts:
             return 0
         if len(parts) == 1:
-            r, h_mat, std = parts[0][:3]
-            sizes = (r.shape[0],)
+            r, h_mat = parts[0][:2]
         else:
             r = np.concatenate([p[0] for p in parts])
             h_mat = self._stacked_h(parts)
-            std = np.concatenate([p[2] for p in parts])
-            sizes = tuple(p[0].shape[0] for p in parts)
+        if std is None:
+            std = parts[0][2] if len(parts) == 1 else np.concatenate([p[2] for p in parts])
+        sizes = tuple(p[0].shape[0] for p in parts)
         var = std * std
         ph = self.P @ h_mat.T
         s_mat = h_mat @ ph
-        s_mat.flat[::s_mat.shape[0] + 1] += var
+        _diag(s_mat)[:] += var
         keep = self._marginal_gates(r, s_mat, sizes)
         used = len(keep)
         if not used:
@@ -528,7 +560,7 @@ class NavigationFilter:
         """``P H'`` and ``S = H P H' + R``."""
         ph = self.P @ h_mat.T
         s = h_mat @ ph
-        s.flat[::s.shape[0] + 1] += var
+        _diag(s)[:] += var
         return ph, s
 
     def _kalman(self, r, h_mat, std, *, var=None, gate: bool = True, count: int = 1, pre=None) -> bool:
@@ -559,7 +591,7 @@ class NavigationFilter:
         k = sol[:, 1:].T
         a = k @ h_mat
         np.negative(a, out=a)
-        a.flat[::a.shape[0] + 1] += 1.0
+        _diag(a)[:] += 1.0
         self.P = a @ self.P @ a.T + (k * var) @ k.T
         self._inject(k @ r)
         self.counters["updates"] += count
