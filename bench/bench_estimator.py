@@ -2,19 +2,23 @@
 
 Measures, in one run and beside the baseline ``Vehicle.linearize_error`` (the exact Jacobian
 every tracker already computes per step): the parametric linearization (state, current and
-parameter Jacobians), one prediction over a control period (0.05 s), single-sensor updates,
-the stacked update of the high-rate readings of one control step (AHRS + gyro + encoders,
-10 rows), a full-state update (16 rows), and the whole observer step of a closed-loop
-``europa`` run (readings of the period, prediction, updates: median and p99 over the run).
+parameter Jacobians) numeric and compiled, one prediction over a control period (0.05 s) on
+either path (``FilterConfig.linearization``), single-sensor updates, the stacked update of
+the high-rate readings of one control step (AHRS + gyro + encoders, 10 rows), a full-state
+update (16 rows), and the whole observer step of a closed-loop ``europa`` run (readings of
+the period, prediction, updates: median and p99 over the run of the thread CPU time and of
+the wall clock of each step), with the compiled and with the numeric prediction.
 
 Per-call figures are medians of repeats of the process CPU time (and of the wall clock,
-which on a shared machine includes the waits for a core); the targets are judged on CPU time.
+which on a shared machine includes the waits for a core); the targets are judged on CPU
+time.  The load average before and after is recorded.
 
 Usage (from the repository root): python -m bench.bench_estimator [--out bench/results/estimator.json]
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import sys
 import time
@@ -23,7 +27,8 @@ import numpy as np
 
 from bench.common import benchmark_point, machine_info, print_table, time_call, timing_parser, write_results
 from deepleng_ctrl import load_vehicle
-from deepleng_ctrl.estimation import NavigationFilter
+from deepleng_ctrl.estimation import FilterConfig, NavigationFilter
+from deepleng_ctrl.estimation.compiled import CompiledPrediction
 from deepleng_ctrl.sim import SCENARIOS, Measurement, simulate, smooth_reference
 from deepleng_ctrl.sim.scenarios import EUROPA_ESTIMATE_ERROR_STD
 
@@ -59,41 +64,77 @@ def _readings(f):
     }
 
 
-def _closed_loop(vehicle) -> dict:
+def _closed_loop(vehicle, linearization: str) -> dict:
+    """A europa run (TVLQR on the filter's estimate, seed 0) with the filter's prediction on
+    the given path; every observer step timed in thread CPU time and wall clock."""
+    import dataclasses
+
     from deepleng_ctrl.control.tvlqr import TVLQR
+    from deepleng_ctrl.estimation import FilterConfig
+    from deepleng_ctrl.sim.observers import FilterObserver
 
     ref = smooth_reference(vehicle, 12.0)
-    cpu0 = time.process_time()
-    res = simulate(vehicle, TVLQR(vehicle, ref, 0.05), ref, SCENARIOS["europa"], seed=0)
-    cpu = time.process_time() - cpu0
+    scenario = SCENARIOS["europa"]
+    cfg = scenario.estimator or FilterConfig()
+    scenario = dataclasses.replace(scenario, estimator=dataclasses.replace(cfg, linearization=linearization))
+    cpu_steps = []
+    estimate = FilterObserver.estimate
+
+    def timed(self, *args):
+        c0 = time.thread_time()
+        out = estimate(self, *args)
+        cpu_steps.append(time.thread_time() - c0)
+        return out
+
+    FilterObserver.estimate = timed
+    try:
+        cpu0 = time.process_time()
+        res = simulate(vehicle, TVLQR(vehicle, ref, 0.05), ref, scenario, seed=0)
+        cpu = time.process_time() - cpu0
+    finally:
+        FilterObserver.estimate = estimate
     et = res.log.extra["est_time"]
     et = et[np.isfinite(et)] * 1e6
     ct = res.log.extra["ctrl_time"]
     ct = ct[np.isfinite(ct)] * 1e6
-    return {"observer_step_median_us": float(np.median(et)), "observer_step_p99_us": float(np.percentile(et, 99)),
+    ec = np.array(cpu_steps) * 1e6
+    return {"linearization": linearization, "observer_step_cpu_median_us": float(np.median(ec)),
+            "observer_step_cpu_p99_us": float(np.percentile(ec, 99)),
+            "observer_step_median_us": float(np.median(et)), "observer_step_p99_us": float(np.percentile(et, 99)),
             "tvlqr_step_median_us": float(np.median(ct)), "steps": int(et.size), "status": res.status,
-            "wall_over_cpu": float(res.metrics["wall_time"] / cpu) if cpu > 0 else None}
+            "wall_over_cpu": float(res.metrics["wall_time"] / cpu) if cpu > 0 else None,
+            "final_current": res.log.extra["current_est"][-1].tolist(),
+            "final_params": res.log.extra["params_est"][-1].tolist()}
 
 
 def main(argv=None) -> int:
     args = timing_parser(__doc__, "estimator").parse_args(argv)
     n, r = max(args.number // 10, 50), args.repeats
+    load0 = os.getloadavg()
     vehicle = load_vehicle()
     x, u, current, _ = benchmark_point(vehicle)
     f = _filter(vehicle, x)
     theta = np.array([0.1, -0.2, 0.001])
-    clock = [0.0]
 
-    def predict():
-        clock[0] += 0.05
-        f.predict(clock[0], u)
+    def predictor(filt):
+        def predict():
+            filt.predict(filt.t + 0.05, u)
+        return predict
 
+    g_num = NavigationFilter(vehicle, x, np.array(EUROPA_ESTIMATE_ERROR_STD), gyro_bias=True,
+                             config=FilterConfig(linearization="numeric"))
+    comp = CompiledPrediction(vehicle)
     cases = {
         "baseline: Vehicle.linearize_error": time_cpu(lambda: vehicle.linearize_error(x, u, current), number=n,
                                                        repeats=r),
         "ParametricDynamics.linearize (A, B, G_current, G_params)":
             time_cpu(lambda: f.dyn.linearize(x, u, current, theta, error=True), number=n, repeats=r),
-        "predict (one 0.05 s control period)": time_cpu(predict, number=n, repeats=r),
+        "ParametricDynamics.linearize (filter's outputs: no B)":
+            time_cpu(lambda: f.dyn.linearize(x, u, current, theta, error=True, inputs=False), number=n, repeats=r),
+        "CompiledPrediction.linearize (the same, compiled)":
+            time_cpu(lambda: comp.linearize(x, u, current, theta), number=n, repeats=r),
+        "predict (one 0.05 s control period), numeric": time_cpu(predictor(g_num), number=n, repeats=r),
+        "predict (one 0.05 s control period)": time_cpu(predictor(f), number=n, repeats=r),
     }
     # readings built once (repeating a reading only pulls the estimate onto it: never gated)
     for kind in ("dvl", "depth", "ahrs", "encoders"):
@@ -109,23 +150,26 @@ def main(argv=None) -> int:
     cases["full-state update (16 rows, sensors='state')"] = time_cpu(lambda: h.update(full), number=n, repeats=r)
     med = {k: c["cpu_median_us"] for k, c in cases.items()}
     base = med["baseline: Vehicle.linearize_error"]
-    loop = _closed_loop(vehicle)
+    loops = {mode: _closed_loop(vehicle, mode) for mode in ("numeric", "compiled")}
+    loop = loops["compiled"]
     ratios = {k + " / baseline": v / base for k, v in med.items() if not k.startswith("baseline")}
     targets = {
         "single update median <= 200 us (worst single-sensor update)":
             max(med[f"update {k}"] for k in ("dvl", "depth", "ahrs", "encoders")) <= 200.0,
         "stacked high-rate update median <= 200 us": med["stacked update ahrs + gyro + encoders (10 rows)"] <= 200.0,
-        "whole observer step median <= 200 us (wall / (wall / CPU of the run))":
-            loop["observer_step_median_us"] / (loop["wall_over_cpu"] or 1.0) <= 200.0,
+        "whole observer step median <= 200 us (thread CPU time)": loop["observer_step_cpu_median_us"] <= 200.0,
     }
     results = {"benchmark": "estimator", "machine": machine_info(), "cases": cases, "ratios": ratios,
-               "closed_loop_europa": loop, "targets_met": targets}
+               "closed_loop_europa": loop, "closed_loop_europa_numeric": loops["numeric"], "targets_met": targets,
+               "load_average": {"before": load0, "after": os.getloadavg()}}
     write_results(args.out, results)
     print_table([(k, f"{c['cpu_median_us']:.1f}", f"{c['median_us']:.1f}", f"{c['min_us']:.1f}", f"{med[k] / base:.2f}")
                  for k, c in cases.items()], ["call", "CPU median us", "wall median us", "wall min us", "x baseline"])
-    print(f"\nclosed loop (europa, TVLQR, 12 s): observer step median {loop['observer_step_median_us']:.0f} us, "
-          f"p99 {loop['observer_step_p99_us']:.0f} us (wall clock; wall / CPU of the run "
-          f"{loop['wall_over_cpu']:.2f}); TVLQR step median {loop['tvlqr_step_median_us']:.0f} us")
+    for mode, lp in loops.items():
+        print(f"closed loop (europa, TVLQR, 12 s, {mode} prediction): observer step CPU median "
+              f"{lp['observer_step_cpu_median_us']:.0f} us, p99 {lp['observer_step_cpu_p99_us']:.0f} us; wall median "
+              f"{lp['observer_step_median_us']:.0f} us, p99 {lp['observer_step_p99_us']:.0f} us")
+    print(f"load average before / after: {load0} / {os.getloadavg()}")
     for k, ok in targets.items():
         print(f"target {k}: {'met' if ok else 'MISSED'}")
     print(f"\nwrote {args.out}")

@@ -31,10 +31,12 @@ With ``r(q, v, a, u, v_c, s)`` the residual of the equations of motion of the pl
     x+ = integrate(x, h f + h^2/2 [a; A[8:] f]),  quaternion renormalized
     F  = [A  G_c  G_p] (16 x 22) stacked over zeros (6 x 22)
     Phi = I + F h + (F h)^2 / 2                                   (22 x 22)
-    Q_d = (Phi diag(q_c) Phi' + diag(q_c)) h / 2                  (22 x 22)
+    Q_d = (Phi diag(q_c) Phi' + diag(q_c)) h / 2
+    P  <- Phi P Phi' + Q_d
 
-the first 22 error components of the filter (state, current, parameters); the rest (gyro
-bias, USBL clones) have ``F = 0``, so their block of ``Phi`` is the identity.
+over the first ``n`` error components of the filter (state, current, parameters, and the
+gyro bias for ``n = 25``); only the first 22 have ``F != 0``, the rest (gyro bias, USBL
+clones) have an identity block in ``Phi``.
 
 Both Functions are built once per vehicle and process (cached on the vehicle object) and
 compiled by :func:`deepleng_ctrl.model.compiled.compile_function` (a cached shared library;
@@ -55,7 +57,7 @@ from ..model.symbolic import SymbolicVehicle
 __all__ = ["CompiledPrediction", "N_CORE", "prediction_functions"]
 
 N_CORE = 22  # state error (16), current (3), parameters (3): the components with F != 0
-_FUNCTIONS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_FUNCTIONS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # vehicle -> {"sym", "lin", n}
 
 
 def _skew(w):
@@ -90,39 +92,51 @@ def _linearization_exprs(sym: SymbolicVehicle, x, u, cur, theta):
     return f, a_mat, g_c, g_p
 
 
-def _build(vehicle) -> tuple[ca.Function, ca.Function]:
-    sym = SymbolicVehicle(vehicle)
+def _linearization_function(sym: SymbolicVehicle) -> ca.Function:
     x, u, cur, theta = ca.SX.sym("x", sym.nx), ca.SX.sym("u", 3), ca.SX.sym("current", 3), ca.SX.sym("theta", 3)
-    h, qc = ca.SX.sym("h"), ca.SX.sym("qc", N_CORE)
+    outs = _linearization_exprs(sym, x, u, cur, theta)
+    return ca.Function("ekf_linearize", [x, u, cur, theta], [ca.densify(e) for e in outs],
+                       ["x", "u", "current", "theta"], ["f", "A", "G_c", "G_p"])
+
+
+def _step_function(sym: SymbolicVehicle, n: int) -> ca.Function:
+    """The prediction step over the first ``n >= 22`` error components (module docstring);
+    the input ``P_t`` is the covariance read transposed (a C-ordered array in CasADi's
+    column-major buffer)."""
+    x, u, cur, theta = ca.SX.sym("x", sym.nx), ca.SX.sym("u", 3), ca.SX.sym("current", 3), ca.SX.sym("theta", 3)
+    h, qc, p_t = ca.SX.sym("h"), ca.SX.sym("qc", n), ca.SX.sym("P_t", n, n)
     f, a_mat, g_c, g_p = _linearization_exprs(sym, x, u, cur, theta)
-    lin = ca.Function("ekf_linearize", [x, u, cur, theta], [ca.densify(e) for e in (f, a_mat, g_c, g_p)],
-                      ["x", "u", "current", "theta"], ["f", "A", "G_c", "G_p"])
     fdot = ca.vertcat(f[sym.nv:], ca.mtimes(a_mat[sym.nv:, :], f))
     x_new = sym.integrate(x, h * f + (0.5 * h * h) * fdot)
     quat = x_new[3:7]
     x_new = ca.vertcat(x_new[:3], quat / ca.norm_2(quat), x_new[7:])
-    fdt = ca.vertcat(ca.horzcat(a_mat, g_c, g_p), ca.SX.zeros(N_CORE - sym.ndx, N_CORE)) * h
-    phi = ca.SX.eye(N_CORE) + fdt + 0.5 * ca.mtimes(fdt, fdt)
+    fdt = ca.vertcat(ca.horzcat(a_mat, g_c, g_p, ca.SX(sym.ndx, n - N_CORE)), ca.SX(n - sym.ndx, n)) * h
+    phi = ca.SX.eye(n) + fdt + 0.5 * ca.mtimes(fdt, fdt)
     qdiag = ca.diag(qc)
     q_d = (0.5 * h) * (ca.mtimes(ca.mtimes(phi, qdiag), phi.T) + qdiag)
-    step = ca.Function("ekf_predict", [x, u, cur, theta, h, qc], [ca.densify(e) for e in (f, x_new, phi, q_d)],
-                       ["x", "u", "current", "theta", "h", "qc"], ["f", "x_next", "Phi", "Q_d"])
-    return compile_function(lin), compile_function(step)
+    p_next = ca.mtimes(ca.mtimes(phi, p_t.T), phi.T) + q_d
+    return ca.Function(f"ekf_predict_{n}", [x, u, cur, theta, h, qc, p_t],
+                       [ca.densify(e) for e in (f, x_new, phi, p_next)],
+                       ["x", "u", "current", "theta", "h", "qc", "P_t"], ["f", "x_next", "Phi", "P_next"])
 
 
-def prediction_functions(vehicle) -> tuple[ca.Function, ca.Function]:
-    """The compiled ``(linearize, step)`` Functions of ``vehicle`` (built and compiled once per
-    vehicle object and process; the shared library is cached on disk).
+def prediction_functions(vehicle, n: int = N_CORE) -> tuple[ca.Function, ca.Function]:
+    """The compiled ``(linearize, step over n components)`` Functions of ``vehicle`` (built
+    and compiled once per vehicle object, ``n`` and process; the shared library is cached on
+    disk: about 1.5 s the first time, 0.1 s to rebuild and load afterwards).
 
     Raises
     ------
     RuntimeError if no C compiler is found or compilation fails (the compiler's output).
     """
-    funs = _FUNCTIONS.get(vehicle)
-    if funs is None:
-        funs = _build(vehicle)
-        _FUNCTIONS[vehicle] = funs
-    return funs
+    funs = _FUNCTIONS.setdefault(vehicle, {})
+    if n not in funs:
+        sym = funs.get("sym") or SymbolicVehicle(vehicle)
+        funs["sym"] = sym
+        if "lin" not in funs:
+            funs["lin"] = compile_function(_linearization_function(sym))
+        funs[n] = compile_function(_step_function(sym, n))
+    return funs["lin"], funs[n]
 
 
 class CompiledPrediction:
@@ -137,18 +151,21 @@ class CompiledPrediction:
     RuntimeError (from :func:`prediction_functions`) if the code cannot be compiled.
     """
 
-    def __init__(self, vehicle):
-        lin, step = prediction_functions(vehicle)
+    def __init__(self, vehicle, n: int = N_CORE):
+        if n < N_CORE:
+            raise ValueError(f"CompiledPrediction: n must be >= {N_CORE}, got {n}")
+        lin, step = prediction_functions(vehicle, n)
+        self.n = n
         self._lin = BufferedFunction(lin)
         self._step = BufferedFunction(step)
-        n = vehicle.ndx
+        nd = vehicle.ndx
         res = self._lin.res
-        self._lin_out = (res[0], res[1].reshape(n, n, order="F"), res[2].reshape(n, 3, order="F"),
-                         res[3].reshape(n, 3, order="F"))
+        self._lin_out = (res[0], res[1].reshape(nd, nd, order="F"), res[2].reshape(nd, 3, order="F"),
+                         res[3].reshape(nd, 3, order="F"))
         res = self._step.res
-        self._step_out = (res[0], res[1], res[2].reshape(N_CORE, N_CORE, order="F"),
-                          res[3].reshape(N_CORE, N_CORE, order="F"))
-        self._step_args = self._step.args
+        self._step_out = (res[0], res[1], res[2].reshape(n, n, order="F"), res[3].reshape(n, n, order="F"))
+        args = self._step.args
+        self._step_args = args[:6] + [args[6].reshape(n, n)]  # P written row by row: CasADi reads P'
 
     def linearize(self, x, u, current, theta):
         """``f (16,), A (16, 16), G_c (16, 3), G_p (16, 3)``: those of
@@ -156,10 +173,11 @@ class CompiledPrediction:
         self._lin(x, u, current, theta)
         return self._lin_out
 
-    def step(self, x, u, current, theta, h: float, qc):
-        """One prediction over ``h`` [s] (module docstring): ``f (16,)`` at the start,
-        ``x_next (17,)`` (Taylor step, before the joint limits), ``Phi (22, 22)``,
-        ``Q_d (22, 22)``, for the spectral densities ``qc (22,)`` of the first 22 components."""
+    def step(self, x, u, current, theta, h: float, qc, p_mat):
+        """One prediction over ``h`` [s] (module docstring) for the spectral densities ``qc``
+        (n,) and the covariance ``p_mat`` (n, n) of the first ``n`` components: ``f (16,)``
+        at the start, ``x_next (17,)`` (Taylor step, before the joint limits), ``Phi (n, n)``
+        and ``Phi P Phi' + Q_d (n, n)``."""
         args = self._step_args
         args[0][:] = x
         args[1][:] = u
@@ -167,5 +185,6 @@ class CompiledPrediction:
         args[3][:] = theta
         args[4][0] = h
         args[5][:] = qc
+        args[6][:] = p_mat
         self._step.evaluate()
         return self._step_out

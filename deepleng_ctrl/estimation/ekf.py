@@ -29,10 +29,10 @@ zeros for bias and clones),
 prediction runs at the control rate (0.05 s) by default; the measurement models below
 relate each reading to the state at its own time, and a reading between filter steps
 makes the filter predict to it first.  The linearization, the Taylor step, ``Phi`` and the
-discrete noise of the first 22 components come from one compiled C call
-(:class:`~.compiled.CompiledPrediction`, ``FilterConfig.linearization``; the numeric path
-gives the same numbers to rounding); the covariance is propagated by blocks (the gyro bias
-and the clones have ``F = 0``).
+propagated covariance of the filter's own components (state, current, parameters, gyro
+bias) come from one compiled C call (:class:`~.compiled.CompiledPrediction`,
+``FilterConfig.linearization``; the numeric path gives the same numbers to rounding); the
+USBL clones (``F = 0``, no noise) are propagated by blocks.
 
 Measurement models (``r`` the residual, ``H`` its Jacobian in the error)
 -----------------------------------------------------------------------
@@ -77,7 +77,7 @@ from scipy.stats import chi2
 from ..model.dynamics import enforce_joint_limits
 
 from ..model.parameters import PARAMETER_NAMES, ParametricDynamics, modified_kwargs
-from .compiled import N_CORE, CompiledPrediction
+from .compiled import CompiledPrediction
 from .estimate import Estimate
 
 __all__ = ["FilterConfig", "LINEARIZATIONS", "NavigationFilter", "STATE_NAMES", "transition"]
@@ -152,9 +152,10 @@ class FilterConfig:
 
 def transition(a_mat, g_c, g_p, dt: float, qc) -> tuple[np.ndarray, np.ndarray]:
     """``Phi = I + F dt + (F dt)^2 / 2`` and ``Q_d = (Phi diag(qc) Phi' + diag(qc)) dt / 2``
-    (22, 22) each, of ``F = [[A, G_c, G_p]; 0]`` on the state, current and parameter errors
-    (numpy; :meth:`.compiled.CompiledPrediction.step` computes the same in C)."""
-    k = N_CORE
+    (n, n) each, ``n = len(qc) >= 22``, of ``F = [[A, G_c, G_p, 0]; 0]`` on the state, current
+    and parameter errors (and the gyro bias, ``F = 0``); numpy, the same as
+    :meth:`.compiled.CompiledPrediction.step` computes in C."""
+    k = len(qc)
     fdt = np.zeros((k, k))
     fdt[:16, :16] = a_mat
     fdt[:16, _C] = g_c
@@ -167,13 +168,13 @@ def transition(a_mat, g_c, g_p, dt: float, qc) -> tuple[np.ndarray, np.ndarray]:
     return phi, q_d
 
 
-def _compiled_prediction(vehicle, mode: str):
+def _compiled_prediction(vehicle, mode: str, n: int):
     """The :class:`CompiledPrediction` of ``vehicle`` for ``FilterConfig.linearization``
     ``mode``, or None for the numeric path (``"auto"`` warns when it has to fall back)."""
     if mode == "numeric":
         return None
     try:
-        return CompiledPrediction(vehicle)
+        return CompiledPrediction(vehicle, n)
     except RuntimeError as exc:  # no C compiler, or compilation failed
         if mode == "compiled":
             raise RuntimeError(f"NavigationFilter: the compiled prediction is unavailable ({exc}); "
@@ -271,8 +272,7 @@ class NavigationFilter:
         if self.has_bias:
             qc[22:25] = float(cfg.gyro_bias_walk) ** 2
         self._qc = qc
-        self._qc_core = qc[:N_CORE].copy()
-        self._compiled = _compiled_prediction(vehicle, cfg.linearization)
+        self._compiled = _compiled_prediction(vehicle, cfg.linearization, self.n)
         self.linearization = "numeric" if self._compiled is None else "compiled"
         self.names = STATE_NAMES + ("current_x", "current_y", "current_z") + PARAMETER_NAMES + (
             ("gyro_bias_x", "gyro_bias_y", "gyro_bias_z") if self.has_bias else ())
@@ -317,36 +317,36 @@ class NavigationFilter:
         if dt <= 1e-12:
             return
         u = np.asarray(u, dtype=float)
-        cur, th = self.current, self.theta
+        cur, th, n = self.current, self.theta, self.n
         if self._compiled is not None:
-            f1, x_new, phi, q_d = self._compiled.step(self.x, u, cur, th, dt, self._qc_core)
+            f1, x_new, phi, p_core = self._compiled.step(self.x, u, cur, th, dt, self._qc, self.P[:n, :n])
             x_new = self._rk4(f1, u, dt) if self.config.integrator == "rk4" else x_new.copy()
         else:
             f1, a_mat, _, g_c, g_p = self.dyn.linearize(self.x, u, cur, th, error=True, inputs=False)
             x_new = self._rk4(f1, u, dt) if self.config.integrator == "rk4" else self._taylor2(f1, a_mat, dt)
-            phi, q_d = transition(a_mat, g_c, g_p, dt, self._qc_core)
+            phi, q_d = transition(a_mat, g_c, g_p, dt, self._qc)
+            p_core = phi @ self.P[:n, :n] @ phi.T
+            p_core += q_d
         enforce_joint_limits(x_new[:9], x_new[9:], *self._limits)  # the plant's stops and rate clamps
         self.x = x_new
-        self._propagate_covariance(phi, q_d, dt, t)
+        self._propagate_covariance(phi, p_core, t)
         self.t = float(t)
         self.counters["predictions"] += 1
 
-    def _propagate_covariance(self, phi, q_d, dt: float, t: float) -> None:
-        """``P <- Phi P Phi' + Q_d`` by blocks: ``Phi`` (22, 22) and ``Q_d`` (22, 22) act on
-        the first :data:`N_CORE` components; the rest (gyro bias, clones) have ``F = 0``
-        (``Phi = I``, ``Q_d = dt diag(q_c)``, zero for the clones)."""
-        p_old, k = self.P, N_CORE
-        p_new = np.empty_like(p_old)
-        p_new[:k, :k] = phi @ p_old[:k, :k] @ phi.T
-        p_new[:k, :k] += q_d
-        if p_old.shape[0] > k:
-            cross = phi @ p_old[:k, k:]
-            p_new[:k, k:] = cross
-            p_new[k:, :k] = cross.T
-            rest = p_old[k:, k:].copy()
-            m = min(self.n, p_old.shape[0]) - k
-            _diag(rest)[:m] += dt * self._qc[k:self.n]
-            p_new[k:, k:] = rest
+    def _propagate_covariance(self, phi, p_core, t: float) -> None:
+        """``P <- Phi P Phi' + Q_d`` by blocks: ``p_core`` (n, n) is the block of the filter's
+        own components, already propagated; the USBL clones (``F = 0``, no noise) keep
+        their block and their correlations are ``Phi P[:n, n:]``."""
+        p_old, n = self.P, self.n
+        if p_old.shape[0] == n:
+            p_new = np.array(p_core)
+        else:
+            p_new = np.empty_like(p_old)
+            p_new[:n, :n] = p_core
+            cross = phi @ p_old[:n, n:]
+            p_new[:n, n:] = cross
+            p_new[n:, :n] = cross.T
+            p_new[n:, n:] = p_old[n:, n:]
         if not math.isfinite(p_new.sum()):
             raise FloatingPointError(f"NavigationFilter: covariance became non-finite predicting to t = {t:.3f} s")
         self.P = p_new

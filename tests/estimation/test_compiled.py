@@ -11,7 +11,7 @@ import pytest
 
 from conftest import assert_close, central, random_input, random_state
 from deepleng_ctrl.estimation import FilterConfig, NavigationFilter, ekf
-from deepleng_ctrl.estimation.compiled import N_CORE, CompiledPrediction
+from deepleng_ctrl.estimation.compiled import CompiledPrediction
 from deepleng_ctrl.model.dynamics import se3_ad
 from deepleng_ctrl.model.parameters import ParametricDynamics
 from deepleng_ctrl.sim import FilterObserver, NavigationSensors, Plant, SensorConfig, run_streams
@@ -77,13 +77,17 @@ def test_compiled_jacobians_match_central_differences(vehicle, compiled, seed):
     assert not g_c[:8].any() and not g_p[:8].any()
 
 
-@pytest.mark.parametrize("seed", SEEDS[:3])
-def test_compiled_step_is_the_numeric_step(vehicle, compiled, parametric, seed):
-    """Taylor mean step, ``Phi`` and ``Q_d``: compiled vs. the filter's numpy path."""
+@pytest.mark.parametrize("seed, n", [(0, 22), (1, 25), (2, 25)])
+def test_compiled_step_is_the_numeric_step(vehicle, parametric, seed, n):
+    """Taylor mean step, ``Phi`` and ``Phi P Phi' + Q_d``: compiled vs. the filter's numpy path
+    (a non-symmetric ``P``, so that a transposed read would show)."""
     x, u, current, theta = _point(vehicle, seed)
     dt = 0.05
-    qc = np.random.default_rng(seed).uniform(0.0, 1e-3, N_CORE)
-    f_c, x_c, phi_c, qd_c = (np.array(o) for o in compiled.step(x, u, current, theta, dt, qc))
+    rng = np.random.default_rng(seed)
+    qc = rng.uniform(0.0, 1e-3, n)
+    p_mat = rng.normal(size=(n, n))
+    f_c, x_c, phi_c, pn_c = (np.array(o) for o in CompiledPrediction(vehicle, n).step(x, u, current, theta, dt,
+                                                                                      qc, p_mat))
     f_n, a_n, _, gc_n, gp_n = parametric.linearize(x, u, current, theta, error=True, inputs=False)
     filt = NavigationFilter(vehicle, x, np.full(16, 0.1), config=FilterConfig(linearization="numeric"))
     x_n = filt._taylor2(f_n, a_n, dt)
@@ -91,11 +95,11 @@ def test_compiled_step_is_the_numeric_step(vehicle, compiled, parametric, seed):
     assert_close(f_c, f_n, rtol=1e-9, atol=1e-12, what="f")
     assert_close(x_c, x_n, rtol=1e-10, atol=1e-12, what="x_next")
     assert_close(phi_c, phi_n, rtol=1e-9, atol=1e-12, what="Phi")
-    assert_close(qd_c, qd_n, rtol=1e-9, atol=1e-16, what="Q_d")
-    # the transition against its definition with the full F (22 x 22)
-    fm = np.zeros((N_CORE, N_CORE))
+    assert_close(pn_c, phi_n @ p_mat @ phi_n.T + qd_n, rtol=1e-9, atol=1e-12, what="Phi P Phi' + Q_d")
+    # the transition against its definition with the full F (n x n)
+    fm = np.zeros((n, n))
     fm[:16, :16], fm[:16, 16:19], fm[:16, 19:22] = a_n, gc_n, gp_n
-    phi_def = np.eye(N_CORE) + fm * dt + 0.5 * (fm * dt) @ (fm * dt)
+    phi_def = np.eye(n) + fm * dt + 0.5 * (fm * dt) @ (fm * dt)
     assert_close(phi_n, phi_def, rtol=1e-12, atol=1e-14, what="Phi (definition)")
     assert_close(qd_n, 0.5 * dt * (phi_def @ np.diag(qc) @ phi_def.T + np.diag(qc)), rtol=1e-12, atol=1e-18,
                  what="Q_d (definition)")
@@ -135,7 +139,7 @@ def test_filter_paths_agree_on_a_run(vehicle):
 
 
 def test_no_compiler_falls_back_or_raises(vehicle, monkeypatch):
-    def fail(_vehicle):
+    def fail(_vehicle, _n):
         raise RuntimeError("compile_function: no C compiler (cc/gcc) found; set CC")
 
     monkeypatch.setattr(ekf, "CompiledPrediction", fail)
