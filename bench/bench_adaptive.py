@@ -14,7 +14,8 @@ of the scenario's seed (its constant current) and goes on.
 
 What it shows:
 
-* the step's median and p99 (target p99 <= 1 ms for estimator + tracker), overall and split
+* the step's median and p99 (target p99 <= 1 ms for estimator + tracker), in wall clock and
+  in thread CPU time (the estimator's part alone too), overall and split
   into steps during which a re-plan job was running in the worker thread and steps without;
 * that re-planning never delays a control step: in real time the worker is never waited
   for (``sim_wait`` stays 0; a job not done at ``t_request + L`` is an overrun), the jobs'
@@ -63,7 +64,7 @@ def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25)
                          current)
     controller.reset()
     adaptive = hasattr(controller, "adapt")
-    wall, cpu, est_wall = np.zeros(n), np.zeros(n), np.zeros(n)
+    wall, cpu, est_wall, est_cpu = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
     busy, late = np.zeros(n, dtype=bool), np.zeros(n)
     u_app = np.zeros(3)
     c = current.value()
@@ -77,7 +78,7 @@ def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25)
         x = plant.state()
         w0, c0 = time.perf_counter(), time.thread_time()
         est = observer.estimate(t, x, u_app)
-        est_wall[k] = time.perf_counter() - w0
+        est_wall[k], est_cpu[k] = time.perf_counter() - w0, time.thread_time() - c0
         if adaptive:
             busy[k] = controller._worker.busy
             controller.adapt(est)
@@ -88,7 +89,8 @@ def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25)
         u_app = plant.saturate(np.asarray(u, dtype=float))
         observer.advance(plant, u_app, c, n_sub)
     final = float(np.linalg.norm(plant.state()[:3] - ref.state(ref.t0 + n * dt)[:3]))
-    return {"wall": wall, "cpu": cpu, "est_wall": est_wall, "busy": busy, "late": late, "final_error": final,
+    return {"wall": wall, "cpu": cpu, "est_wall": est_wall, "est_cpu": est_cpu, "busy": busy, "late": late,
+            "final_error": final,
             "stats": dict(getattr(controller, "stats", {}))}
 
 
@@ -98,11 +100,12 @@ def _pct(a, q):
 
 def summarize(runs: list) -> dict:
     """Medians and p99 [ms] over every step of the runs, split by whether a job was running."""
-    cat = {k: np.concatenate([r[k] for r in runs]) for k in ("wall", "cpu", "est_wall", "busy", "late")}
+    cat = {k: np.concatenate([r[k] for r in runs]) for k in ("wall", "cpu", "est_wall", "est_cpu", "busy", "late")}
     wall, cpu, busy = cat["wall"], cat["cpu"], cat["busy"]
     out = {"steps": int(wall.size), "wall_median_ms": _pct(wall, 50), "wall_p99_ms": _pct(wall, 99),
            "wall_max_ms": float(wall.max()) * 1e3, "cpu_median_ms": _pct(cpu, 50), "cpu_p99_ms": _pct(cpu, 99),
            "estimator_wall_median_ms": _pct(cat["est_wall"], 50), "estimator_wall_p99_ms": _pct(cat["est_wall"], 99),
+           "estimator_cpu_median_ms": _pct(cat["est_cpu"], 50), "estimator_cpu_p99_ms": _pct(cat["est_cpu"], 99),
            "steps_started_late_by_a_period": int(np.sum(cat["late"] > 0.05)),
            "final_errors_m": [r["final_error"] for r in runs]}
     if busy.any():
@@ -126,6 +129,7 @@ def _row(name: str, r: dict) -> list:
     job = "jobs" in r
     return [name, r["steps"], f"{r['wall_median_ms']:.3f}/{r['wall_p99_ms']:.3f}",
             f"{r['estimator_wall_median_ms']:.3f}/{r['estimator_wall_p99_ms']:.3f}",
+            f"{r['estimator_cpu_median_ms']:.3f}/{r['estimator_cpu_p99_ms']:.3f}",
             f"{r['cpu_median_ms']:.3f}/{r['cpu_p99_ms']:.3f}",
             f"{_fmt(r['wall_p99_ms_job_running'])}/{_fmt(r['wall_p99_ms_no_job'])}" if job else "-",
             r["steps_started_late_by_a_period"], r.get("jobs", "-"), r.get("overruns", "-"),
@@ -167,7 +171,8 @@ def main(argv=None) -> int:
            "replan_period_s": adaptive.replan_period, "scenarios": args.scenarios, "seed": args.seed,
            "results": rows, "load_average": {"before": load0, "after": os.getloadavg()}, "machine": machine_info()}
     write_results(args.out, doc)
-    headers = ["controller", "steps", "step wall med/p99 [ms]", "estimator med/p99 [ms]", "cpu med/p99 [ms]",
+    headers = ["controller", "steps", "step wall med/p99 [ms]", "estimator wall med/p99 [ms]",
+               "estimator cpu med/p99 [ms]", "cpu med/p99 [ms]",
                "p99 job running/none [ms]", "late", "jobs", "overruns", "sim wait [s]"]
     print_table([_row(n, r) for n, r in rows.items()], headers)
     print(f"load average before/after: {load0} / {os.getloadavg()}")

@@ -7,7 +7,8 @@ either path (``FilterConfig.linearization``), single-sensor updates, the stacked
 the high-rate readings of one control step (AHRS + gyro + encoders, 10 rows), a full-state
 update (16 rows), and the whole observer step of a closed-loop ``europa`` run (readings of
 the period, prediction, updates: median and p99 over the run of the thread CPU time and of
-the wall clock of each step), with the compiled and with the numeric prediction.
+the wall clock of each step), with the compiled and with the numeric prediction (three runs
+each, alternating; the medians over the runs of the per-run figures).
 
 Per-call figures are medians of repeats of the process CPU time (and of the wall clock,
 which on a shared machine includes the waits for a core); the targets are judged on CPU
@@ -107,8 +108,21 @@ def _closed_loop(vehicle, linearization: str) -> dict:
             "final_params": res.log.extra["params_est"][-1].tolist()}
 
 
+def _summary(runs: list) -> dict:
+    """The first run's record, its step figures replaced by the median over the runs (and
+    each run's figures listed)."""
+    keys = [k for k in runs[0] if k.startswith("observer_step_") or k in ("tvlqr_step_median_us", "wall_over_cpu")]
+    out = dict(runs[0])
+    out.update({k: float(np.median([r[k] for r in runs])) for k in keys})
+    out["runs"] = [{k: r[k] for k in keys} for r in runs]
+    return out
+
+
 def main(argv=None) -> int:
-    args = timing_parser(__doc__, "estimator").parse_args(argv)
+    parser = timing_parser(__doc__, "estimator")
+    parser.add_argument("--loop-repeats", type=int, default=3,
+                        help="closed-loop runs per prediction path, alternating (median of their step medians)")
+    args = parser.parse_args(argv)
     n, r = max(args.number // 10, 50), args.repeats
     load0 = os.getloadavg()
     vehicle = load_vehicle()
@@ -150,7 +164,11 @@ def main(argv=None) -> int:
     cases["full-state update (16 rows, sensors='state')"] = time_cpu(lambda: h.update(full), number=n, repeats=r)
     med = {k: c["cpu_median_us"] for k, c in cases.items()}
     base = med["baseline: Vehicle.linearize_error"]
-    loops = {mode: _closed_loop(vehicle, mode) for mode in ("numeric", "compiled")}
+    runs = {"numeric": [], "compiled": []}
+    for _ in range(args.loop_repeats):  # alternating, so that both see the same load
+        for mode, out in runs.items():
+            out.append(_closed_loop(vehicle, mode))
+    loops = {mode: _summary(out) for mode, out in runs.items()}
     loop = loops["compiled"]
     ratios = {k + " / baseline": v / base for k, v in med.items() if not k.startswith("baseline")}
     targets = {

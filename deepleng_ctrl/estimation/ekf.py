@@ -286,7 +286,7 @@ class NavigationFilter:
         self._h_cache: dict = {}
         self._h_stacks: dict = {}
         self._blocks: dict = {}
-        self._rhs: dict = {}
+        self._eyes: dict = {}
         self._models = {"ahrs": self._h_ahrs, "gyro": self._h_gyro, "dvl": self._h_dvl, "depth": self._h_depth,
                         "usbl": self._h_usbl, "encoders": self._h_encoders, "state": self._h_state}
 
@@ -577,25 +577,27 @@ class NavigationFilter:
             if info != 0:
                 self.counters["rejected"] += count
                 return False
-        # S^-1 [r, H P] in one solve: the gate statistic and the gain K' = S^-1 H P
-        m = r.shape[0]
-        rhs = self._rhs.get((m, ph.shape[0]))
-        if rhs is None:
-            rhs = self._rhs[(m, ph.shape[0])] = np.empty((m, ph.shape[0] + 1), order="F")
-        rhs[:, 0] = r
-        rhs[:, 1:] = ph.T
-        sol, _ = dpotrs(chol, rhs, lower=1)
-        if gate and r @ sol[:, 0] > self._gate[min(m, 16)]:
-            self.counters["gated"] += count
-            return False
-        k = sol[:, 1:].T
-        a = k @ h_mat
-        np.negative(a, out=a)
-        _diag(a)[:] += 1.0
-        self.P = a @ self.P @ a.T + (k * var) @ k.T
+        if gate:
+            w, _ = dpotrs(chol, r, lower=1)
+            if r @ w > self._gate[min(r.shape[0], 16)]:
+                self.counters["gated"] += count
+                return False
+        sol, _ = dpotrs(chol, ph.T, lower=1)  # K' = S^-1 H P
+        k = sol.T
+        a = self._identity(ph.shape[0]) - k @ h_mat  # I - K H
+        p_new = a @ self.P @ a.T
+        p_new += (k * var) @ k.T
+        self.P = p_new
         self._inject(k @ r)
         self.counters["updates"] += count
         return True
+
+    def _identity(self, n: int) -> np.ndarray:
+        eye = self._eyes.get(n)
+        if eye is None:
+            eye = self._eyes[n] = np.eye(n)
+            eye.setflags(write=False)
+        return eye
 
     def _repair(self) -> None:
         p = 0.5 * (self.P + self.P.T)
@@ -608,7 +610,7 @@ class NavigationFilter:
     def _inject(self, dx) -> None:
         x = np.empty(17)
         x[:9] = pin.integrate(self.vehicle.model, self.x[:9], dx[:8])
-        x[9:] = self.x[9:] + dx[8:16]
+        np.add(self.x[9:], dx[8:16], out=x[9:])
         if not math.isfinite(x @ x):
             raise FloatingPointError("NavigationFilter: a correction made the state non-finite")
         self.x = x
