@@ -492,6 +492,15 @@ class NavigationFilter:
         ph = self.P @ h_mat.T
         s_mat = h_mat @ ph
         _diag(s_mat)[:] += var
+        if len(sizes) > 1:
+            # r' S^-1 r >= every marginal r_i' S_ii^-1 r_i (their difference is a Schur-complement
+            # quadratic form): inside the smallest gate, every reading is inside its own
+            chol, info = dpotrf(s_mat, lower=1, clean=1)
+            if info == 0:
+                w, _ = dpotrs(chol, r, lower=1)
+                if r @ w <= self._gate[min(min(sizes), 16)]:
+                    return len(sizes) if self._kalman(r, h_mat, std=None, var=var, gate=False, count=len(sizes),
+                                                      pre=(ph, s_mat, chol)) else 0
         keep = self._marginal_gates(r, s_mat, sizes)
         used = len(keep)
         if not used:
@@ -566,10 +575,14 @@ class NavigationFilter:
     def _kalman(self, r, h_mat, std, *, var=None, gate: bool = True, count: int = 1, pre=None) -> bool:
         """Gate (unless ``gate`` is False), then the Joseph-form update; LAPACK directly
         (numpy.linalg costs ~8 us a call).  ``count`` readings are counted as used; ``pre``
-        = ``(P H', S)`` if already computed."""
+        = ``(P H', S)`` or ``(P H', S, chol(S))`` if already computed."""
         var = std * std if var is None else var
-        ph, s = self._innovation(h_mat, var) if pre is None else pre
-        chol, info = dpotrf(s, lower=1, clean=1)
+        if pre is not None and len(pre) == 3:
+            ph, s, chol = pre
+            info = 0
+        else:
+            ph, s = self._innovation(h_mat, var) if pre is None else pre
+            chol, info = dpotrf(s, lower=1, clean=1)
         if info != 0:
             self._repair()
             ph, s = self._innovation(h_mat, var)

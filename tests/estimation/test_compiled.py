@@ -196,3 +196,40 @@ def test_zero_quaternion_reading_is_rejected_and_counted(vehicle):
     assert not filt.update(Measurement("ahrs", 0.0, np.zeros(4), np.full(3, 0.0035)))
     assert filt.counters["rejected"] == 1 and filt.counters["updates"] == 0
     assert np.array_equal(filt.P, p0)
+
+
+def test_full_statistic_bounds_every_marginal_one():
+    """The premise of the batch gate's shortcut: ``r' S^-1 r >= r_i' S_ii^-1 r_i`` for every
+    diagonal block of a positive-definite ``S``."""
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        sizes = (3, 3, 4)
+        m = sum(sizes)
+        a = rng.normal(size=(m, m))
+        s = a @ a.T + 1e-3 * np.eye(m)
+        r = rng.normal(size=m) * rng.uniform(0.1, 10.0)
+        full = r @ np.linalg.solve(s, r)
+        start = 0
+        for k in sizes:
+            blk = slice(start, start + k)
+            assert r[blk] @ np.linalg.solve(s[blk, blk], r[blk]) <= full * (1 + 1e-12)
+            start += k
+
+
+def test_batch_gates_each_reading_on_its_own(vehicle):
+    """An outlier among a batch's readings is gated alone (marginal gate); the others are used;
+    a batch of consistent readings is used whole (the shortcut)."""
+    from deepleng_ctrl.sim import Measurement
+
+    x0 = vehicle.make_state(linear_velocity=(0.8, 0.0, 0.0))
+    filt = NavigationFilter(vehicle, x0, np.full(16, 0.01), gyro_bias=True)
+
+    def batch(gyro_offset):
+        return [Measurement("ahrs", 0.0, x0[3:7].copy(), np.full(3, 0.0035)),
+                Measurement("gyro", 0.0, x0[12:15] + gyro_offset, np.full(3, 0.0012)),
+                Measurement("encoders", 0.0, x0[[7, 8, 15, 16]].copy(), np.array([5e-4, 5e-4, 5e-3, 5e-3]))]
+
+    assert filt.update_batch(batch(0.0)) == 3
+    assert filt.counters["updates"] == 3 and filt.counters["gated"] == 0
+    assert filt.update_batch(batch(np.array([0.5, 0.0, 0.0]))) == 2  # 0.5 rad/s: hundreds of sigma
+    assert filt.counters["gated"] == 1 and filt.counters["updates"] == 5
