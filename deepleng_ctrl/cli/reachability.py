@@ -12,7 +12,8 @@ from pathlib import Path
 
 from ..io import atomic_write_json
 from ..studies.reachability import (RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
-                                    recorded_scenario, select_runs, summarize_reachability, ablation_text)
+                                    reachable_from, recorded_scenario, select_runs, summarize_reachability,
+                                    ablation_text)
 from ..trajectory import Trajectory
 from .common import csv_list, run_command
 
@@ -65,6 +66,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ablation", action="store_true",
                    help="also re-plan and track knowing only the current / only the mismatch / neither "
                         "(knowledge_ablation)")
+    p.add_argument("--known-from", type=float, default=None, metavar="SECONDS",
+                   help="also ask, per failed controller, whether the goal was still reachable from the "
+                        "controller's own true state SECONDS after the start with the truth known from then on "
+                        "(needs the run logs: deepleng compare --keep-logs failed or all)")
     p.add_argument("--max-iter", type=int, default=500, help="IPOPT iteration cap per solve (default 500)")
     p.add_argument("--limit", type=int, default=None, help="at most this many runs (the first ones)")
     p.add_argument("--out", default=None, help="output JSON (default: RESULTS/reachability.json)")
@@ -102,6 +107,8 @@ def _load_results(args) -> tuple:
     tol = args.tolerance if args.tolerance is not None else results.get("settings", {}).get("goal_tolerance", 0.5)
     if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
         raise ValueError(f"--tolerance must be a positive number of metres, got {tol}")
+    if args.known_from is not None and not (math.isfinite(args.known_from) and args.known_from > 0.0):
+        raise ValueError(f"--known-from must be a positive number of seconds, got {args.known_from}")
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
     return folder, res_path, out, results, float(tol)
@@ -130,11 +137,31 @@ def _check_run(vehicle, ref: Trajectory, results: dict, key: tuple, ent: dict, t
     r.pop("trajectory", None)
     r["maneuver"] = man
     r["tracker_errors"], r["tracker_success"] = ent["errors"], ent["success"]
+    r["informed"] = None if args.known_from is None else _informed(vehicle, ref, scenario, seed, ent, tol, dt, args)
     r["ablation"] = None
     if args.ablation:
         r["ablation"] = knowledge_ablation(vehicle, ref, scenario, seed, knowledge=("current", "mismatch", "none"),
                                            tolerance=tol, dt=dt, max_iter=args.max_iter)
     return r
+
+
+def _informed(vehicle, ref: Trajectory, scenario, seed: int, ent: dict, tol: float, dt: float, args) -> dict:
+    """Per failed controller: :func:`reachable_from` its own logged true state at
+    ``--known-from`` seconds (``{"error": ...}`` where the run's log was not kept)."""
+    out = {}
+    for ctrl, ok in ent["success"].items():
+        if ok:
+            continue
+        log = ent["logs"].get(ctrl)
+        path = None if log is None else Path(args.results) / log
+        if path is None or not path.is_file():
+            out[ctrl] = {"error": "run log not kept (deepleng compare --keep-logs failed)"}
+            continue
+        x_start = Trajectory.load(path).state(ref.t0 + args.known_from)
+        out[ctrl] = reachable_from(vehicle, ref, scenario, seed, args.known_from, x_start, tolerance=tol,
+                                   max_iter=args.max_iter, refine=not args.no_refine,
+                                   closed_loop_dt=None if args.no_closed_loop else dt)
+    return out
 
 
 def _progress_line(i: int, n: int, key: tuple, ent: dict, r: dict, seconds: float) -> str:
@@ -190,6 +217,7 @@ def run(args) -> int:
                         "refine": not args.no_refine, "max_iter": args.max_iter,
                         "closed_loop": not args.no_closed_loop, "thrust_search": not args.no_thrust_search,
                         "current_search": bool(args.current_search), "ablation": bool(args.ablation),
+                        "known_from": args.known_from,
                         "all": bool(args.all),
                         "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
            "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}

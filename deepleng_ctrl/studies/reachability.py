@@ -81,6 +81,7 @@ __all__ = [
     "format_table",
     "knowledge_ablation",
     "plant_for",
+    "reachable_from",
     "recorded_scenario",
     "select_runs",
     "summarize_reachability",
@@ -407,30 +408,41 @@ def _causal(env: dict, reference: Trajectory, goal, scheme: str, regularization:
     before the drop).  Here the problem starts at the first scheduled time ``t_d`` from the
     reference's state there (a tracker exactly on its reference until then) on the same true
     plant and current, with the degraded limits from its start on and the rest of the
-    reference's horizon.  None when the scenario has no schedule.
-
-    Returns
-    -------
-    dict: ``start_time`` [s after the run's start], ``reachable``, ``min_error`` [m] (None
-    if no solve was feasible), ``status``, ``attempts``, ``hard_goal_status`` and
-    ``closed_loop_final_error`` [m] (TVLQR on the true model flying that plan from ``t_d``;
-    None if skipped).
+    reference's horizon (:func:`_rest_of_run`).  None when the scenario has no schedule.
     """
     schedule = env["thrust_schedule"]
     if schedule is None:
         return None
-    from ..control.adaptive import remaining
-
     t_d = float(schedule[0][0])
     if not 0.0 < t_d < reference.duration:
         return None
-    rest = remaining(reference, reference.t0 + t_d)
-    shifted = tuple((max(0.0, t - t_d), f) for t, f in schedule)
-    n = max(3, int(np.count_nonzero(reference.t > reference.t0 + t_d + 1e-9)) + 1)
-    oracle = _Oracle(env["plant"], rest.x[0], goal, float(rest.duration), scheme, env["current"], env["limits"],
-                     regularization, max_iter, thrust_schedule=shifted)
+    return _rest_of_run(env, reference, goal, t_d, reference.state(reference.t0 + t_d), scheme, regularization,
+                        max_iter, tolerance, refine, closed_loop_dt)
+
+
+def _rest_of_run(env: dict, reference: Trajectory, goal, t_start: float, x_start, scheme: str,
+                 regularization: float, max_iter: int, tolerance: float, refine: bool, closed_loop_dt) -> dict:
+    """The oracle's soft-goal problem for the rest of a run: from ``x_start`` (17,) at
+    ``t_start`` [s after the reference's start] to the goal at the reference's end, on the
+    run's true plant and current, the thrust schedule shifted to the new start.
+
+    Returns
+    -------
+    dict: ``start_time`` [s], ``reachable``, ``min_error`` [m] (None if no solve was
+    feasible), ``status``, ``attempts``, ``hard_goal_status`` (the planner with the goal
+    fixed, warm-started from the best plan) and ``closed_loop_final_error`` [m] (TVLQR on
+    the true model flying that plan from ``t_start``; None if skipped or nothing feasible).
+    """
+    from ..control.adaptive import remaining
+
+    rest = remaining(reference, reference.t0 + t_start)
+    schedule = env["thrust_schedule"]
+    shifted = None if schedule is None else tuple((max(0.0, t - t_start), f) for t, f in schedule)
+    n = max(3, int(np.count_nonzero(reference.t > reference.t0 + t_start + 1e-9)) + 1)
+    oracle = _Oracle(env["plant"], np.asarray(x_start, dtype=float), goal, float(rest.duration), scheme,
+                     env["current"], env["limits"], regularization, max_iter, thrust_schedule=shifted)
     attempts, best = _soft_solves(oracle, rest, env["current"], n, tolerance, refine)
-    out = {"start_time": t_d, "reachable": False, "min_error": None, "status": attempts[-1]["status"],
+    out = {"start_time": float(t_start), "reachable": False, "min_error": None, "status": attempts[-1]["status"],
            "attempts": attempts, "hard_goal_status": None, "closed_loop_final_error": None}
     if best is None:
         return out
@@ -442,6 +454,35 @@ def _causal(env: dict, reference: Trajectory, goal, scheme: str, regularization:
                           closed_loop_dt)
         out["closed_loop_final_error"] = cl["final_error_to_goal"]
     return out
+
+
+def reachable_from(vehicle, reference: Trajectory, scenario, seed: int, t_start: float, x_start, *,
+                   tolerance: float = DEFAULT_TOLERANCE, scheme: str | None = None, refine: bool = True,
+                   max_iter: int = 500, regularization: float = REGULARIZATION, closed_loop_dt: float | None = 0.05,
+                   plant_limits=None) -> dict:
+    """Could the rest of a run still reach the goal from where the vehicle was at ``t_start``?
+
+    The information-limited counterpart of :func:`best_achievable`, which knows the truth from
+    the run's start: an adaptive controller learns the plant during the run, so a run can be
+    reachable with knowledge from ``t = 0`` and out of reach for anyone who only knows it
+    from ``t_start`` on (e.g. the latency of the first plan made on a converged estimate).
+    Solved like the oracle (soft goal, true plant and current, full limits, the thrust
+    schedule in force), from ``x_start`` (17,) at ``t_start`` [s after the reference's start,
+    0 < t_start < duration] with the rest of the reference's horizon.  Returns the dict of
+    :func:`_rest_of_run`.
+    """
+    t_start = _num(t_start, "t_start")
+    if not 0.0 < t_start < reference.duration:
+        raise ValueError(f"t_start must lie inside the run (0, {reference.duration:.3f}) s, got {t_start}")
+    x_start = vehicle.check_x(x_start, "x_start")
+    regularization = _num(regularization, "regularization", positive=False)
+    env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
+    scheme = scheme or reference.metadata.get("scheme") or "trapezoidal"
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    goal = np.asarray(reference.x[-1, :3], dtype=float)
+    return _rest_of_run(env, reference, goal, t_start, x_start, scheme, regularization, int(max_iter),
+                        _num(tolerance, "tolerance"), refine, closed_loop_dt)
 
 
 def _soft_solves(oracle: _Oracle, reference: Trajectory, current: np.ndarray, n: int, tolerance: float,
@@ -688,7 +729,8 @@ def format_table(rows: list) -> str:
     ``thrust_needed``, ``closed_loop``."""
     head = ["maneuver", "ctrl", "seed", "am x", "damp x", "current dir [deg]", "tracker [m]", "oracle min [m]",
             "reachable", "IPOPT (soft)", "hard goal", "peak |f| / limit [N]", "f on limit %", "f needed [N]",
-            "current tolerated [m/s]", "open loop [m]", "true-model TVLQR on plan [m]", "causal min [m]"]
+            "current tolerated [m/s]", "open loop [m]", "true-model TVLQR on plan [m]", "causal min [m]",
+            "informed min [m]"]
     out_rows = []
     for r in rows:
         real = r.get("realization") or {}
@@ -707,7 +749,8 @@ def format_table(rows: list) -> str:
             _current_cell(r.get("current_tolerated")),
             _f(d.get("open_loop_final_error"), ".2f"),
             _f((r.get("closed_loop") or {}).get("final_error_to_goal"), ".3f"),
-            _f((r.get("causal") or {}).get("min_error"), ".3f")])
+            _f((r.get("causal") or {}).get("min_error"), ".3f"),
+            _f(((r.get("informed") or {}).get(r.get("controller")) or {}).get("min_error"), ".3f")])
     widths = [max(len(h), *(len(x[i]) for x in out_rows)) if out_rows else len(h) for i, h in enumerate(head)]
     lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
     lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]
@@ -749,7 +792,8 @@ def recorded_scenario(results: dict, name: str) -> Scenario:
 
 def select_runs(results: dict, *, all_runs: bool = False, controllers=None, maneuvers=None) -> list:
     """Distinct (maneuver, scenario, seed) of the failed (or all) runs, with every listed
-    controller's final error and success for that key."""
+    controller's final error, success and run log (its path in the results folder, or None
+    when the comparison did not keep it) for that key."""
     runs = results.get("runs")
     if not isinstance(runs, list):
         raise ValueError("results.json has no 'runs' list")
@@ -760,8 +804,9 @@ def select_runs(results: dict, *, all_runs: bool = False, controllers=None, mane
         if maneuvers is not None and r["maneuver"] not in maneuvers:
             continue
         key = (r["maneuver"], r["scenario"], int(r["seed"]))
-        ent = by_key.setdefault(key, {"selected": False, "errors": {}, "success": {}})
+        ent = by_key.setdefault(key, {"selected": False, "errors": {}, "success": {}, "logs": {}})
         ent["errors"][r["controller"]] = (r.get("metrics") or {}).get("final_position_error")
+        ent["logs"][r["controller"]] = r.get("log")
         ent["success"][r["controller"]] = bool(r["success"])
         if all_runs or not r["success"]:
             ent["selected"] = True

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from deepleng_ctrl.cli.reachability import main
-from deepleng_ctrl.studies.reachability import best_achievable, knowledge_ablation, plant_for, select_runs
+from deepleng_ctrl.studies.reachability import (best_achievable, knowledge_ablation, plant_for, reachable_from,
+                                                select_runs)
 from deepleng_ctrl.sim import SCENARIOS, Scenario
 from deepleng_ctrl.trajectory import Trajectory
 
@@ -164,7 +165,10 @@ def _fake_results(folder, reference):
         for ctrl in ("tvlqr", "mpc"):
             runs.append({"maneuver": "pole_balancing", "controller": ctrl, "scenario": "combined", "seed": seed,
                          "status": "ok", "success": ok if ctrl == "mpc" else True,
-                         "metrics": {"final_position_error": err}, "realization": {}})
+                         "metrics": {"final_position_error": err}, "realization": {},
+                         "log": f"runs/pole_balancing__{ctrl}__combined__s{seed}.npz" if not ok else None})
+    (folder / "runs").mkdir()
+    reference.save(folder / "runs" / "pole_balancing__mpc__combined__s1.npz")  # a run that flew the reference
     results = {"format": "deepleng_ctrl.compare", "version": 1,
                "settings": {"dt": 0.05, "goal_tolerance": 0.5,
                             "scenarios": {"combined": SCENARIOS["combined"].to_dict()}},
@@ -214,6 +218,28 @@ def test_app_writes_json_and_refuses_to_overwrite(reference, tmp_path, capsys):
     assert main([str(folder), "--controllers", "tvlqr", "--out", str(tmp_path / "none.json")]) == 0
     assert "no failed runs selected" in capsys.readouterr().err
     assert json.loads((tmp_path / "none.json").read_text())["runs"] == []
+    # from the failed controller's own state 2 s in, with the truth known from then on
+    assert main(args + ["--known-from", "2.0", "--out", str(tmp_path / "informed.json")]) == 0
+    inf = json.loads((tmp_path / "informed.json").read_text())["runs"][0]["informed"]
+    assert set(inf) == {"mpc"} and inf["mpc"]["start_time"] == 2.0 and inf["mpc"]["min_error"] is not None
+    assert "informed min [m]" in capsys.readouterr().out
+    assert main(args + ["--known-from", "-1", "--out", str(tmp_path / "bad.json")]) == 2
+    assert "--known-from" in capsys.readouterr().err
+
+
+def test_reachable_from_the_reference_itself(vehicle, reference):
+    """In still water with the nominal plant the rest of the reference is a plan: from its
+    own state half way the goal is reachable; from a state shoved far off it is not."""
+    t_mid = 0.5 * reference.duration
+    r = reachable_from(vehicle, reference, "nominal", 0, t_mid, reference.state(reference.t0 + t_mid),
+                       closed_loop_dt=None)
+    assert r["reachable"] and r["min_error"] < 1e-3 and r["start_time"] == t_mid
+    far = vehicle.integrate(reference.state(reference.t0 + t_mid), np.r_[30.0, 0.0, 0.0, np.zeros(13)])
+    r2 = reachable_from(vehicle, reference, "nominal", 0, t_mid, far, closed_loop_dt=None, refine=False)
+    assert not r2["reachable"] and r2["min_error"] > 0.5
+    for bad in (0.0, reference.duration, -1.0):
+        with pytest.raises(ValueError, match="t_start"):
+            reachable_from(vehicle, reference, "nominal", 0, bad, reference.x[0])
 
 
 def test_refinement_tries_the_documented_starts_and_keeps_the_best(vehicle, reference):
