@@ -40,7 +40,6 @@ __all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWork
            "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
-_PLAN_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale")
 _SWITCH_DEFAULT = sys.getswitchinterval()
 _SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
 
@@ -525,7 +524,9 @@ class AdaptiveTracker:
         damping and buoyancy factors (a fluid density folded into the buoyancy factor, which
         is all it changes).  A CG shift is not an NLP parameter: the plan is made without it
         (the tracker's model has it)."""
-        out = {k: float(params[k]) for k in _PLAN_PARAMS if k in params}
+        from ..planning.planner import HYDRO_FACTORS
+
+        out = {k: float(params[k]) for k in HYDRO_FACTORS if k in params}
         rho = params.get("fluid_density")
         if rho is not None:
             out["buoyancy_scale"] = out.get("buoyancy_scale", 1.0) * float(rho) / self.vehicle.hydro.fluid_density

@@ -67,6 +67,7 @@ from ..model.vehicle import VehicleLimits
 
 __all__ = [
     "DEFAULT_IPOPT_OPTIONS",
+    "HYDRO_FACTORS",
     "Planner",
     "PlanningError",
     "plan",
@@ -74,6 +75,9 @@ __all__ = [
     "validate",
     "validation_summary",
 ]
+
+# the Vehicle.modified factors that Planner.solve(params=...) takes as NLP parameters
+HYDRO_FACTORS = ("added_mass_scale", "damping_scale", "buoyancy_scale")
 
 DEFAULT_IPOPT_OPTIONS = {
     "linear_solver": "mumps",
@@ -527,24 +531,21 @@ class Planner:
         return traj
 
 
-_PARAM_NAMES = ("added_mass_scale", "damping_scale", "buoyancy_scale")
-
-
 def _check_params(params) -> tuple[np.ndarray, dict]:
     """The NLP's scale parameters (3,) and the plain dict of ``Planner.solve``'s ``params``."""
     params = dict(params or {})
-    unknown = sorted(set(params) - set(_PARAM_NAMES))
+    unknown = sorted(set(params) - set(HYDRO_FACTORS))
     if unknown:
-        raise ValueError(f"params may set {_PARAM_NAMES}; {unknown} would need another NLP (build a Planner "
+        raise ValueError(f"params may set {HYDRO_FACTORS}; {unknown} would need another NLP (build a Planner "
                          f"for that vehicle)")
     out = {}
-    for name in _PARAM_NAMES:
+    for name in HYDRO_FACTORS:
         if name in params:
             val = float(params[name])
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f"params[{name!r}] must be a positive factor, got {params[name]!r}")
             out[name] = val
-    return np.array([out.get(name, 1.0) for name in _PARAM_NAMES]), out
+    return np.array([out.get(name, 1.0) for name in HYDRO_FACTORS]), out
 
 
 def _trim_inputs(vehicle, man, limits) -> tuple:

@@ -190,3 +190,16 @@ def test_quantized_parameters_share_a_model():
     assert abs(a["damping_scale"] / 1.2034 - 1.0) <= 0.01 + 1e-12  # half a 2 % step at most
     assert abs(a["buoyancy_scale"] - 1.00305) <= 1e-4 + 1e-12
     assert quantize_params({"damping_scale": 1.0}) == {"damping_scale": 1.0}
+
+
+def test_replans_pass_the_estimated_factors_to_one_nlp(vehicle, cruise):
+    """The re-planning NLP takes the factors as parameters: a fluid density folds into the
+    buoyancy factor, a CG shift is left to the tracker's model; the NLP is built once."""
+    ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=True)
+    rho0 = vehicle.hydro.fluid_density
+    got = ctrl._plan_params({"added_mass_scale": 1.2, "damping_scale": 0.8, "buoyancy_scale": 1.001,
+                             "fluid_density": 1.01 * rho0, "com_shift": (0.002, 0.0, 0.0)})
+    assert got == pytest.approx({"added_mass_scale": 1.2, "damping_scale": 0.8, "buoyancy_scale": 1.001 * 1.01})
+    assert ctrl._plan_params({}) == {}
+    nlp = ctrl._planner
+    assert nlp is not None and nlp.vehicle is vehicle
