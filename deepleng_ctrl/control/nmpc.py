@@ -61,6 +61,7 @@ import time
 
 import casadi as ca
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 from proxsuite import proxqp
 
@@ -68,7 +69,7 @@ from .nmpc_model import NP, BufferedFunction, NMPCModel, params_vector
 from .qp_tracker import _STATUS_NAMES, _check_weight, condense, configure_warm_started, default_soft_steps
 from .tvlqr import _hold_mean_inputs, _states_at
 
-__all__ = ["NMPC"]
+__all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity"]
 
 _SOFT_TANGENT = np.array([6, 7, 14, 15])  # psi, phi, psi_dot, phi_dot in the tangent (16,)
 _SOFT_STATE = np.array([7, 8, 15, 16])    # the same in the state (17,)
@@ -86,6 +87,96 @@ def _model_for(vehicle, compiled: bool) -> NMPCModel:
         hit = (vehicle, NMPCModel(vehicle, compiled=compiled))
         _MODELS[key] = hit
     return hit[1]
+
+
+
+class ActiveSetSensitivity:
+    """The solution of the parametric QP (proxsuite's sign convention, ``z > 0`` on upper and
+    ``z < 0`` on lower bounds)::
+
+        min_y 1/2 y' H y + (g0 + G p)' y    s.t.   l0 - W p <= C y <= u0 - W p
+
+    as the affine function ``y(p) = y0 + Sy p``, ``z_A(p) = z_A0 + Sz p`` of the parameter
+    ``p`` on a fixed active set ``A`` (upper rows ``U``, lower rows ``L``): the equality-constrained
+    KKT system ``H y + g + C_A' z_A = 0``, ``C_A y = b_A`` solved with the Schur complement
+    ``M = C_A H^-1 C_A'`` (Cholesky).  The point is the QP's exact solution as long as it stays
+    primal feasible on the other rows and the multipliers keep their signs (the critical
+    region of the active set: Bemporad, Morari, Dua & Pistikopoulos 2002; the homotopy of the
+    online active-set strategy starts from it, Ferreau, Bock & Diehl 2008, "An online active
+    set strategy to overcome the limitations of explicit MPC").  Built by
+    :func:`active_set_sensitivity`; :meth:`evaluate` is a few matrix-vector products.
+
+    Attributes: ``rows`` (active row indices), ``upper`` (bool per active row), ``y0`` (n,),
+    ``z0`` (m,), ``Sy`` (n, p), ``Sz`` (|A|, p), ``tol`` (primal feasibility tolerance).
+    """
+
+    def __init__(self, rows, upper, y0, zA0, Sy, Sz, C, W, l0, u0, m: int, tol: float):
+        self.rows, self.upper = rows, upper
+        self.y0, self.Sy, self.zA0, self.Sz = y0, Sy, zA0, Sz
+        self._cy0 = C @ y0
+        self._P = C @ Sy + W  # C y(p) + W p = cy0 + P p must stay in [l0, u0]
+        self._l0, self._u0, self._m, self.tol = l0, u0, m, float(tol)
+        self.z0 = self._full(zA0)
+
+    def _full(self, zA) -> np.ndarray:
+        z = np.zeros(self._m)
+        z[self.rows] = zA
+        return z
+
+    def feasible(self, p) -> bool:
+        """Whether the active set is still optimal at ``p`` (primal feasible, multiplier signs)."""
+        r = self._cy0 + self._P @ p
+        if not (np.all(r <= self._u0 + self.tol) and np.all(r >= self._l0 - self.tol)):
+            return False
+        zA = self.zA0 + self.Sz @ p
+        return bool(np.all(zA[self.upper] >= 0.0) and np.all(zA[~self.upper] <= 0.0))
+
+    def evaluate(self, p):
+        """``(y, z)`` at ``p`` if the active set is still optimal there, else ``(None, None)``."""
+        if not self.feasible(p):
+            return None, None
+        return self.y0 + self.Sy @ p, self._full(self.zA0 + self.Sz @ p)
+
+    def extrapolate(self, p):
+        """``(y, z)`` of the active set's affine law at ``p`` (a warm start when not optimal)."""
+        zA = self.zA0 + self.Sz @ p
+        zA = np.where(self.upper, np.maximum(zA, 0.0), np.minimum(zA, 0.0))
+        return self.y0 + self.Sy @ p, self._full(zA)
+
+
+def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float):
+    """:class:`ActiveSetSensitivity` of the QP at ``p = 0`` on the active set of the
+    multipliers ``z`` (m,) of a solution (rows with ``|z| > 1e-8 max(1, |z|_max)``), or None
+    when that set does not give the QP's solution at ``p = 0`` (``C_A`` rank deficient, a
+    multiplier of the wrong sign, or another row violated by more than ``tol``).
+
+    The solution on the set is recomputed exactly (polished), so the returned ``y0`` satisfies
+    the KKT conditions to rounding, not just to the solver's tolerance."""
+    m = C.shape[0]
+    zmax = max(1.0, float(np.abs(z).max()))
+    rows = np.flatnonzero(np.abs(z) > 1e-8 * zmax)
+    upper = z[rows] > 0.0
+    try:
+        Lh = np.linalg.cholesky(H)
+        hinv = lambda b: sla.cho_solve((Lh, True), b, check_finite=False)
+        CA = C[rows]
+        rhs = np.column_stack([g0, G])
+        hr = hinv(rhs)  # H^-1 [g0 G]
+        if rows.size:
+            hca = hinv(CA.T)
+            Lm = np.linalg.cholesky(CA @ hca)
+            bA = np.where(upper, u0[rows], l0[rows])
+            zs = -sla.cho_solve((Lm, True), np.column_stack([bA, -W[rows]]) + CA @ hr, check_finite=False)
+            ys = -(hr + hca @ zs)
+        else:
+            zs = np.zeros((0, 1 + G.shape[1]))
+            ys = -hr
+    except np.linalg.LinAlgError:
+        return None
+    sens = ActiveSetSensitivity(rows, upper, ys[:, 0].copy(), zs[:, 0].copy(), ys[:, 1:].copy(), zs[:, 1:].copy(),
+                                C, W, l0, u0, m, tol)
+    return sens if np.all(np.isfinite(ys)) and np.all(np.isfinite(zs)) and sens.feasible(np.zeros(G.shape[1])) \
+        else None
 
 
 class NMPC:
@@ -117,6 +208,10 @@ class NMPC:
     backend : ``"dense"`` (condensed QP, proxsuite dense; the default) or ``"sparse"`` (the
         banded QP with the nodes and the dynamics as equalities, proxsuite sparse).
     ipopt_options : IPOPT options for ``solver="ipopt"``.
+    feedback : ``"sensitivity"`` (default: the preparation solves the QP for the predicted
+        initial state and the feedback moves that solution to the measured one on its active
+        set, :class:`ActiveSetSensitivity`, solving the QP only when the active set changes) or
+        ``"solve"`` (the feedback solves the QP, warm-started).  The sparse backend always solves.
 
     Attributes
     ----------
@@ -126,7 +221,9 @@ class NMPC:
         (QP inner iterations), ``feedback_time``, ``preparation_time`` (of this call, for
         the next step), ``step_time`` [s] (wall clock), ``step_cpu_time``,
         ``feedback_cpu_time`` [s] (thread CPU time: without the time the OS gave to other
-        processes), ``cold`` (bool), ``late`` (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,)
+        processes), ``qp_path`` (``"sensitivity"``: the prepared solution moved to the measured
+        state; ``"solve"``: proxsuite in the feedback), ``preparation_iterations`` (QP iterations
+        of the solve in this call's preparation, for the next step), ``cold`` (bool), ``late`` (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,)
         or None, ``error`` (message of a caught failure or "").
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
     """
@@ -138,7 +235,8 @@ class NMPC:
                  qp_tracker=None, solver: str = "rti", max_iter: int = 100, max_iter_in: int = 50,
                  eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
                  soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
-                 whiten: bool = True, backend: str = "dense"):
+                 whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity",
+                 step_length: float = 1.0):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -151,6 +249,10 @@ class NMPC:
             raise ValueError(f"fallback must be 'qp_tracker' or 'tvlqr', got {fallback!r}")
         if backend not in ("dense", "sparse"):
             raise ValueError(f"backend must be 'dense' (condensed) or 'sparse' (banded), got {backend!r}")
+        if not (math.isfinite(float(step_length)) and 0.0 < float(step_length) <= 1.0):
+            raise ValueError(f"step_length must be in (0, 1], got {step_length!r}")
+        if feedback not in ("sensitivity", "solve"):
+            raise ValueError(f"feedback must be 'sensitivity' or 'solve', got {feedback!r}")
         if solver not in ("rti", "ipopt"):
             raise ValueError(f"solver must be 'rti' or 'ipopt', got {solver!r}")
         for nm, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
@@ -161,6 +263,9 @@ class NMPC:
         self.horizon, self.m = int(horizon), int(interval_steps)
         self.solver, self.fallback_kind, self.whiten = solver, fallback, bool(whiten)
         self.backend = backend
+        self.feedback = feedback if backend == "dense" else "solve"
+        self.step_length = float(step_length)
+        self._alpha = 1.0
         self.cold_iterations = int(cold_iterations)
         if tvlqr is None:
             from .tvlqr import TVLQR
@@ -260,6 +365,30 @@ class NMPC:
     def set_params(self, current=None, params=None) -> None:
         """Set the model's world current (3,) [m/s] and ``Vehicle.modified`` factors."""
         self.p = params_vector(self.vehicle, current, params)
+
+    def set_input_limits(self, u_lower, u_upper) -> None:
+        """Change the hard input bounds ``u_lower <= u <= u_upper`` (3,) [N, N m, N m] (e.g. a
+        thrust limit that dropped): the QP's bound rows and the clipping of the command use them
+        from the next call on (the step prepared for it is prepared again inside that call,
+        ``info["late"]``; nothing is rebuilt).  The bounds need not lie within the vehicle's own
+        limits.  A QP tracker fallback with the same method is told too.  ValueError for bounds
+        that are not (3,), not finite or not ``lower < upper``."""
+        lo = np.array(u_lower, dtype=float)
+        hi = np.array(u_upper, dtype=float)
+        if lo.shape != (3,) or hi.shape != (3,):
+            raise ValueError(f"u_lower and u_upper must have shape (3,), got {lo.shape} and {hi.shape}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"input limits must be finite, got {lo} and {hi}")
+        if not np.all(lo < hi):
+            raise ValueError(f"input limits need u_lower < u_upper in every component, got {lo} and {hi}")
+        if np.array_equal(lo, self._u_lo) and np.array_equal(hi, self._u_hi):
+            return
+        self._u_lo, self._u_hi = lo, hi
+        if self._prep is not None and self.solver == "rti":
+            self._prep = None  # prepared with the old bounds: prepare again in the next call
+        tracker_limits = getattr(self._qp_tracker, "set_input_limits", None)
+        if tracker_limits is not None:
+            tracker_limits(lo, hi)
 
     # ------------------------------------------------------------------ linearization
     def _linearize(self, xb, ub, h, xr) -> dict:
@@ -471,9 +600,13 @@ class NMPC:
         pos = np.searchsorted(old_nodes, nodes)
         found = (pos <= N) & (old_nodes[np.minimum(pos, N)] == nodes)
         for j in range(N + 1):
-            if found[j]:
+            if j == 0 and 0 < nodes[0] - old_nodes[0] <= old_nodes[1] - old_nodes[0]:
+                # inside the old first interval: the measured state predicted with the input sent
+                u_sent = U[0] if self._u_applied is None else self._u_applied
+                xb[0] = self._predict(X[0], u_sent, (nodes[0] - old_nodes[0]) * self.dt)
+            elif found[j]:
                 xb[j] = X[pos[j]]
-            elif j == 0:  # half way through the old first interval: predict
+            elif j == 0:  # later than the old first interval
                 xb[0] = self._predict(X[0], U[0], (nodes[0] - old_nodes[0]) * self.dt)
             else:  # past the old horizon: one step from the previous node with the last input
                 xb[j] = self._predict(xb[j - 1], U[-1], (nodes[j] - nodes[j - 1]) * self.dt)
@@ -514,6 +647,7 @@ class NMPC:
         self._X = self._U = self._sol_nodes = None
         self._z = np.zeros(self.m_rows)
         self._slack = np.zeros(_NS)
+        self._u_applied = None
         self._next_tick = None
         self._c_feedback_done = 0.0
         for c in (self.tvlqr, self._qp_tracker):
@@ -535,8 +669,28 @@ class NMPC:
     def _load_qp(self, prep) -> None:
         if self.backend == "sparse":
             self.qp.update(H=prep["H"], A=prep["A"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+        elif self.feedback == "sensitivity":
+            self.qp.update(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+            self._presolve(prep)
         else:
             self.qp.update(H=prep["H"], C=prep["C"])
+
+    def _presolve(self, prep) -> None:
+        """Preparation: solve the QP for the predicted initial state (``dx_0 = 0``) and take its
+        affine sensitivity in ``dx_0`` under the active set found (``prep["sens"]``, or None
+        when the solve failed: the feedback then solves the QP itself)."""
+        qp = self.qp
+        x_ws = np.zeros(self.n)
+        x_ws[self.n_u:] = self._slack
+        qp.solve(x_ws, None, self._z)
+        res = qp.results
+        prep["iterations"] = int(res.info.iter)
+        prep["sens"] = None
+        if res.info.status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
+            return
+        prep["y0"], prep["z0"] = res.x.copy(), res.z.copy()
+        prep["sens"] = active_set_sensitivity(prep["H"], prep["C"], prep["g0"], prep["l0"], prep["u0"],
+                                              prep["G"], prep["W"], res.z, tol=self._eps_abs)
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
@@ -553,7 +707,7 @@ class NMPC:
         cold = not (ready or late)
         info = {"status": "", "fallback": False, "fallback_to": "", "iterations": 0, "cold": cold, "late": late,
                 "error": "", "u_nmpc": None, "slack": np.full(_NS, np.nan), "feedback_time": 0.0,
-                "preparation_time": 0.0}
+                "preparation_time": 0.0, "qp_path": "", "preparation_iterations": 0}
         try:
             if self.solver == "ipopt":
                 u = self._ipopt_step(tick, x, info)
@@ -571,6 +725,7 @@ class NMPC:
                 t_prep = time.perf_counter()
                 if self.solver == "rti":
                     self._prepare_next(tick + 1)
+                    info["preparation_iterations"] = self._prep.get("iterations", 0)
                 info["preparation_time"] = time.perf_counter() - t_prep
             except _FAILURES as exc:  # the next call starts cold
                 self._prep = None
@@ -597,6 +752,7 @@ class NMPC:
                 self._prepare_next(tick)
             iters = 1
         u = None
+        self._alpha = 1.0 if cold else self.step_length
         for it in range(iters):
             if it > 0:  # another SQP iteration about the new solution, same nodes
                 self._prep = self._prepare(tick, self._X.copy(), self._U.copy())
@@ -611,36 +767,59 @@ class NMPC:
         prep = self._prep
         xb0 = prep["lin"]["xb"][0]
         dx0 = self.vehicle.difference(xb0, x)
+        sens = prep.get("sens")
+        info["iterations"] += prep.get("iterations", 0)
+        if sens is not None:  # the prepared solution moved to dx_0 under its active set
+            sol, z = sens.evaluate(dx0)
+            if sol is not None:
+                info["qp_path"] = "sensitivity"
+                info["status"] = "solved"
+                info["pri_res"], info["dua_res"] = 0.0, 0.0
+                self._last_qp = (prep, dx0, sol, z)
+                return self._feedback_input(prep, x, dx0, sol, z, info)
+        info["qp_path"] = "solve"
         qp = self.qp
         if self.backend == "sparse":  # only the first dynamics row block sees dx_0
-            g, lo, hi = prep["g0"], prep["l0"], prep["u0"]
-            qp.update(g=g, b=prep["b0"] + prep["E"] @ dx0)
-            x_ws = np.zeros(self.n + 16 * self.horizon)
+            qp.update(g=prep["g0"], b=prep["b0"] + prep["E"] @ dx0)
+            x_ws, z_ws = np.zeros(self.n + 16 * self.horizon), self._z
+            x_ws[self.n_u:self.n] = self._slack
         else:
-            g = prep["g0"] + prep["G"] @ dx0
             wx = prep["W"] @ dx0
-            lo, hi = prep["l0"] - wx, prep["u0"] - wx
-            qp.update(g=g, l=lo, u=hi)
-            x_ws = np.zeros(self.n)
-        x_ws[self.n_u:self.n] = self._slack
-        qp.solve(x_ws, None, self._z)
+            qp.update(g=prep["g0"] + prep["G"] @ dx0, l=prep["l0"] - wx, u=prep["u0"] - wx)
+            if sens is not None:  # start from the prepared solution moved to dx_0
+                x_ws, z_ws = sens.extrapolate(dx0)
+            elif "y0" in prep:  # the prepared solve, without a usable active set
+                x_ws, z_ws = prep["y0"], prep["z0"]
+            else:
+                x_ws, z_ws = np.zeros(self.n), self._z
+                x_ws[self.n_u:self.n] = self._slack
+        qp.solve(x_ws, None, z_ws)
         res = qp.results
-        self._last_qp = (prep, g, lo, hi, res.x.copy(), res.z.copy())
         status = res.info.status
         info["status"] = _STATUS_NAMES.get(status, str(status))
         info["iterations"] += int(res.info.iter)
         info["pri_res"], info["dua_res"] = float(res.info.pri_res), float(res.info.dua_res)
+        self._last_qp = (prep, dx0, res.x.copy(), res.z.copy())
         if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
             return None
-        sol = res.x.copy()
-        dU = self._d_all * sol[:self.n_u] if self.backend == "sparse" else prep["dT"] @ sol[:self.n_u]
-        u_nmpc = prep["lin"]["ub"][0] + dU[:3]
+        return self._feedback_input(prep, x, dx0, res.x.copy(), res.z.copy(), info)
+
+    def _feedback_input(self, prep, x, dx0, sol, z, info: dict) -> np.ndarray:
+        """The input of the QP solution ``sol`` (clipped to the box); the timers stop here and
+        the solution is stored as the next guess."""
+        if self.backend == "sparse":
+            du0 = self._scale * sol[:3]
+        else:
+            du0 = prep["dT"][:3] @ sol[:self.n_u]
+        u_nmpc = prep["lin"]["ub"][0] + du0
         u = np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
+        self._u_applied = u
         self._t_feedback_done = time.perf_counter()
         self._c_feedback_done = time.thread_time()
         info["u_nmpc"] = u_nmpc
         info["slack"] = sol[self.n_u:self.n].copy()
-        self._store_solution(prep, x, dx0, dU, sol, res.z.copy())
+        dU = self._d_all * sol[:self.n_u] if self.backend == "sparse" else prep["dT"] @ sol[:self.n_u]
+        self._store_solution(prep, x, dx0, dU, sol, z)
         return u
 
     def _store_solution(self, prep, x, dx0, dU, sol, z) -> None:
@@ -652,10 +831,11 @@ class NMPC:
         xb = prep["lin"]["xb"]
         X = np.empty_like(xb)
         X[0] = x
+        a = self._alpha
         for j in range(N):
-            X[j + 1] = self.vehicle.integrate(xb[j + 1], dX[j])
+            X[j + 1] = self.vehicle.integrate(xb[j + 1], a * dX[j])
         self._X = X
-        self._U = prep["lin"]["ub"] + dU.reshape(N, 3)
+        self._U = prep["lin"]["ub"] + a * dU.reshape(N, 3)
         self._sol_nodes = prep["nodes"]
         self._slack = sol[self.n_u:self.n].copy()
         self._z = z
@@ -701,9 +881,13 @@ class NMPC:
     def qp_data(self) -> dict:
         """The QP of the last feedback, ``min 1/2 y'Hy + g'y, l <= C y <= u`` (copies), its
         solution ``y`` and multipliers ``z`` (proxsuite's sign convention)."""
-        prep, g, lo, hi, y, z = self._last_qp
-        return {"H": prep["H"].copy(), "g": g.copy(), "C": prep["C"].copy(), "l": lo.copy(), "u": hi.copy(),
-                "y": y.copy(), "z": z.copy()}
+        prep, dx0, y, z = self._last_qp
+        if self.backend == "sparse":  # the banded QP (its equality right-hand side also moves with dx_0)
+            return {"H": prep["H"].copy(), "g": prep["g0"].copy(), "C": prep["C"].copy(), "l": prep["l0"].copy(),
+                    "u": prep["u0"].copy(), "y": y.copy(), "z": z.copy()}
+        wx = prep["W"] @ dx0
+        return {"H": prep["H"].copy(), "g": prep["g0"] + prep["G"] @ dx0, "C": prep["C"].copy(),
+                "l": prep["l0"] - wx, "u": prep["u0"] - wx, "y": y.copy(), "z": z.copy()}
 
     def plan(self) -> tuple[np.ndarray, np.ndarray]:
         """The last solution: node states (N+1, 17) and inputs (N, 3) (None before a solve)."""
@@ -795,4 +979,5 @@ class NMPC:
         info["u_nmpc"] = u_nmpc
         info["feedback_time"] = time.perf_counter() - t0
         self._c_feedback_done = time.thread_time()
-        return np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
+        self._u_applied = np.minimum(np.maximum(u_nmpc, self._u_lo), self._u_hi)
+        return self._u_applied

@@ -257,3 +257,136 @@ def test_rti_iterated_to_convergence_equals_ipopt(vehicle, reference, tvlqr):
     # Gauss-Newton converges to the KKT point of the same NLP only up to the residual-weighted
     # curvature it leaves out; measured difference ~1e-4 of the input range
     np.testing.assert_allclose(u_rti, u_ipopt, atol=1e-3 * np.abs(vehicle.limits.u_upper).max())
+
+
+def _random_parametric_qp(rng, n=8, m=14, npar=3):
+    """A strictly convex QP with two-sided, one-sided and infinite bounds, parametrized as the
+    NMPC's: ``g = g0 + G p``, bounds ``l0 - W p, u0 - W p``; ``W = C V`` keeps it feasible
+    (``y = -V p`` is) for every ``p``."""
+    L = rng.standard_normal((n, n))
+    H = L @ L.T + n * np.eye(n)
+    C = rng.standard_normal((m, n))
+    l0 = -np.abs(rng.standard_normal(m)) * 0.3
+    u0 = np.abs(rng.standard_normal(m)) * 0.3
+    l0[:3] = -np.inf
+    u0[3:5] = np.inf
+    return H, rng.standard_normal(n) * 3.0, C, l0, u0, rng.standard_normal((n, npar)), C @ rng.standard_normal((n, npar))
+
+
+def _proxsuite_solve(H, g, C, lo, hi):
+    qp = proxqp.dense.QP(H.shape[0], 0, C.shape[0])
+    qp.settings.eps_abs, qp.settings.eps_rel = 1e-11, 0.0
+    qp.settings.eps_primal_inf = qp.settings.eps_dual_inf = 1e-14  # feasible by construction
+    qp.settings.check_duality_gap = True
+    qp.init(H=H, g=g, C=C, l=lo, u=hi)
+    qp.solve()
+    assert qp.results.info.status == proxqp.PROXQP_SOLVED
+    return qp.results.x.copy(), qp.results.z.copy()
+
+
+def test_active_set_sensitivity_is_the_parametric_qp_solution_in_its_critical_region():
+    """Two solvers of the same parametric QP: the affine law on the active set at p = 0 equals
+    proxsuite's solution at small p (same active set) and refuses a p where the active set
+    changed (there proxsuite's solution differs from the extrapolated law)."""
+    from deepleng_ctrl.control.nmpc import active_set_sensitivity
+
+    rng = np.random.default_rng(3)
+    inside = refused = 0
+    for _ in range(20):
+        H, g0, C, l0, u0, G, W = _random_parametric_qp(rng)
+        y0, z0 = _proxsuite_solve(H, g0, C, l0, u0)
+        sens = active_set_sensitivity(H, C, g0, l0, u0, G, W, z0, tol=1e-9)
+        assert sens is not None
+        np.testing.assert_allclose(sens.y0, y0, atol=1e-8)
+        assert np.any(sens.rows.size)  # constraints are active: a real test of the law
+        for scale in (1e-3, 3.0):
+            p = scale * rng.standard_normal(G.shape[1])
+            y, z = _proxsuite_solve(H, g0 + G @ p, C, l0 - W @ p, u0 - W @ p)
+            ys, zs = sens.evaluate(p)
+            if ys is not None:
+                inside += 1
+                np.testing.assert_allclose(ys, y, atol=1e-7)
+                np.testing.assert_allclose(zs, z, atol=1e-6 * max(1.0, np.abs(z).max()))
+            else:
+                refused += 1
+                assert np.abs(sens.extrapolate(p)[0] - y).max() > 1e-7
+    assert inside >= 20 and refused >= 5
+
+
+def test_sensitivity_feedback_equals_a_full_solve(vehicle, reference):
+    """Closed loop under tight limits: the steps whose input came from the prepared solution
+    moved to the measured state (``qp_path == "sensitivity"``) solve their QP (a cold, tight
+    proxsuite solve of the same QP gives the same point), the others were solved in the
+    feedback; both paths occur, and the inputs equal those of ``feedback="solve"`` on the
+    same states."""
+    tight = _tight(vehicle)
+    ctrl = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr")
+    solve = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr", feedback="solve")
+    assert ctrl.feedback == "sensitivity" and solve.feedback == "solve"
+    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
+    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
+    plant = sim.Plant(tight, x, 0.005)
+    paths, worst, active = [], 0.0, 0
+    for i in range(16):
+        t = i * DT
+        u = ctrl(t, plant.state())
+        u_solve = solve(t, plant.state())
+        assert not ctrl.info["fallback"] and ctrl.info["status"] == "solved"
+        paths.append(ctrl.info["qp_path"])
+        np.testing.assert_allclose(u, u_solve, atol=1e-4 * 50.0)
+        if i >= 2:
+            q = ctrl.qp_data()
+            y = _cold_solve(q)
+            worst = max(worst, float(np.abs(y - q["y"]).max() / max(1.0, np.abs(y).max())))
+            stat = q["H"] @ q["y"] + q["g"] + q["C"].T @ q["z"]  # exact KKT on the sensitivity path
+            if paths[-1] == "sensitivity":
+                assert np.abs(stat).max() < 1e-8 * max(1.0, np.abs(q["g"]).max())
+                active += int(np.any(np.abs(q["z"]) > 1e-6))
+        plant.advance(plant.saturate(u), None, 10)
+    assert worst < 1e-4
+    assert "sensitivity" in paths[2:] and active > 0
+
+
+def test_sensitivity_feedback_solves_when_the_active_set_changes(vehicle, reference):
+    """A measured state far from the predicted one (a kick after the preparation) leaves the
+    prepared active set's region: the feedback solves the QP (warm-started) and gets the QP's
+    solution."""
+    tight = _tight(vehicle)
+    ctrl = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr")
+    x = reference.state(1.0)
+    ctrl(1.0, x)
+    kick = np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3, -0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0]
+    ctrl(1.0 + DT, tight.integrate(ctrl.plan()[0][0], kick))
+    assert ctrl.info["qp_path"] == "solve" and ctrl.info["status"] == "solved"
+    q = ctrl.qp_data()
+    np.testing.assert_allclose(q["y"], _cold_solve(q), atol=1e-4 * max(1.0, np.abs(q["y"]).max()))
+
+
+def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
+    """After ``set_input_limits`` with a 45 N thrust limit (both directions) the NMPC's own
+    commands (before any clipping) stay within it on a run that asks for more (1 m off, 25 deg
+    off in heading: the unrestricted NMPC commands -70 N), and every QP is solved."""
+    scen = sim.Scenario("off", initial_offset=(-1.0, 0.8, 0.0, 0.0, 0.0, 0.44) + (0.0,) * 10)
+    x0 = scen.initial_state(vehicle, reference.state(0.0), scen.realize(0))
+    free = NMPC(vehicle, reference, DT, fallback="tvlqr")
+    free(0.0, x0)
+    assert abs(free.info["u_nmpc"][0]) > 50.0  # the run asks for more than 45 N
+    ctrl = NMPC(vehicle, reference, DT, fallback="tvlqr")
+    lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
+    lo[0], hi[0] = -45.0, 45.0
+    ctrl.set_input_limits(lo, hi)
+    res = sim.simulate(vehicle, ctrl, reference, scen, seed=0, duration=2.0)
+    infos = [d for d in res.info if "u_nmpc" in d]
+    assert infos and not any(d["fallback"] for d in infos)
+    assert all(d["status"] == "solved" for d in infos)
+    f = np.abs([d["u_nmpc"][0] for d in infos])
+    assert f.max() <= 45.0 + 1e-6 and f.max() > 44.0  # on the new limit, not beyond
+    assert np.all(np.abs(res.log.u[:-1, 0]) <= 45.0 + 1e-9)
+    # changed limits between two calls: the next step is prepared again with them
+    ctrl.set_input_limits(vehicle.limits.u_lower, vehicle.limits.u_upper)
+    ctrl(2.0, res.log.x[-1])
+    assert ctrl.info["late"] and ctrl.info["status"] == "solved"
+    for bad_lo, bad_hi, what in ((lo[:2], hi, "shape"), (lo, np.r_[np.inf, hi[1:]], "finite"),
+                                 (hi, lo, "u_lower < u_upper")):
+        with pytest.raises(ValueError, match=what):
+            ctrl.set_input_limits(bad_lo, bad_hi)
