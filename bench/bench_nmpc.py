@@ -10,11 +10,16 @@ For each reference (the exact smooth open-loop reference, plus planned maneuvers
   on a machine compiles it, ~20-30 s; later builds load it);
 * a closed-loop simulation (``deepleng_ctrl.sim.simulate``, scenario ``--scenario``, default
   ``recovery``: 1.5 m to the side, 1 m deep, 25 deg off in heading, 0.3 m/s slow) with the
-  NMPC at N = ``--horizon`` intervals of 2 control periods.  Every step records its wall
+  NMPC at N = ``--horizon`` intervals.  Every step records its wall
   times (``perf_counter``): the whole step (feedback + the preparation of the next step),
   the feedback phase (state in -> input out: one ``difference``, two matrix-vector
   products, the proxsuite update and warm-started solve), the preparation phase (shift,
   the batched linearization, condensing, the QP matrices), QP iterations, fallbacks;
+* the variants of :data:`VARIANTS` on the same run: the default NMPC (the preparation solves
+  the QP for the predicted state, the feedback moves that solution to the measured state on
+  its active set), the same with the QP solved in the feedback (``feedback="solve"``), and the
+  previous default (``feedback="solve"``, shooting interval 0.1 s); per variant the number of
+  warm steps whose input came from the sensitivity (``sensitivity_steps`` of ``warm_steps``);
 * proxsuite's sparse backend on the same condensed QPs (re-solved from the recorded data
   with the same warm start), as the QP tracker's benchmark does;
 * baselines in the same run: TVLQR's and the QP tracker's closed loops on the same scenario
@@ -112,21 +117,23 @@ def _sparse_replay(qps, eps_abs: float) -> dict:
     return {"update_solve_ms": _stats_ms(times), "iterations_median": float(np.median(iters)) if iters else None}
 
 
-def bench_reference(name, vehicle, ref, args, scenario) -> dict:
-    t0 = time.perf_counter()
-    tvlqr = TVLQR(vehicle, ref, args.dt)
-    qp = QPTracker(vehicle, ref, dt=args.dt, horizon=20, tvlqr=tvlqr)
-    ctrl = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp)
-    t_build = time.perf_counter() - t0
-    rec = _Recorder(ctrl)
-    load0 = os.getloadavg()[0]
-    duration = ref.duration + args.tail
-    res = simulate(vehicle, rec, ref, scenario, seed=args.seed, duration=duration)
+# the NMPC as built by default, and in the same run the variants it is compared with
+VARIANTS = {
+    "default": {},
+    "feedback_solve": {"feedback": "solve"},  # proxsuite in the feedback phase
+    "previous_default": {"feedback": "solve", "interval_steps": 2},  # before the sensitivity feedback and h = 0.3 s
+}
+
+
+def _closed_loop(ctrl, vehicle, ref, args, scenario, record: bool):
+    rec = _Recorder(ctrl) if record else ctrl
+    res = simulate(vehicle, rec, ref, scenario, seed=args.seed, duration=ref.duration + args.tail)
     infos = [d for d in res.info if "step_time" in d]
     ok = [d for d in infos if not d.get("fallback")]
     warm = [d for d in ok if not d.get("cold") and not d.get("late")]
+    paths = [d.get("qp_path", "") for d in warm]
     out = {
-        "build_s": t_build, "horizon": ctrl.horizon, "interval_s": ctrl.m * ctrl.dt,
+        "horizon": ctrl.horizon, "interval_s": ctrl.m * ctrl.dt, "feedback": ctrl.feedback,
         "n_variables": ctrl.n, "n_constraints": ctrl.m_rows, "steps": len(infos),
         "step_ms": _stats_ms(d["step_time"] for d in infos),
         "feedback_ms": _stats_ms(d["feedback_time"] for d in infos),
@@ -136,12 +143,33 @@ def bench_reference(name, vehicle, ref, args, scenario) -> dict:
         "preparation_ms": _stats_ms(d["preparation_time"] for d in ok) if ok else None,
         "qp_iterations": {"median": float(np.median([d["iterations"] for d in infos])),
                           "max": int(max(d["iterations"] for d in infos))},
+        "sensitivity_steps": int(sum(p == "sensitivity" for p in paths)), "warm_steps": len(warm),
         "fallbacks": int(sum(bool(d.get("fallback")) for d in infos)),
         "cold_starts": int(sum(bool(d.get("cold")) for d in infos)),
         "late_preparations": int(sum(bool(d.get("late")) for d in infos)),
         "final_position_error": res.metrics["final_position_error"], "status": res.status,
-        "sparse_backend_same_qps": _sparse_replay(rec.qps, ctrl._eps_abs),
     }
+    return out, rec
+
+
+def bench_reference(name, vehicle, ref, args, scenario) -> dict:
+    load0 = os.getloadavg()[0]
+    tvlqr = TVLQR(vehicle, ref, args.dt)
+    qp = QPTracker(vehicle, ref, dt=args.dt, horizon=20, tvlqr=tvlqr)
+    variants = {}
+    out = None
+    for label, kw in VARIANTS.items():
+        t0 = time.perf_counter()
+        ctrl = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp, **kw)
+        t_build = time.perf_counter() - t0
+        stats, rec = _closed_loop(ctrl, vehicle, ref, args, scenario, record=label == "default")
+        stats["build_s"] = t_build
+        if label == "default":
+            out = dict(stats)
+            out["sparse_backend_same_qps"] = _sparse_replay(rec.qps, ctrl._eps_abs)
+        variants[label] = stats
+    out["variants"] = variants
+    duration = ref.duration + args.tail
     for label, base in (("tvlqr", tvlqr), ("qp_tracker", qp)):
         r = simulate(vehicle, base, ref, scenario, seed=args.seed, duration=duration)
         out[label] = {"final_position_error": r.metrics["final_position_error"],
@@ -201,24 +229,28 @@ def main(argv=None) -> int:
         vehicle = _vehicle_for(nominal, ref)
         r = bench_reference(name, vehicle, ref, args, scenario)
         results["references"][name] = r
-        fw = r["feedback_warm_ms"] or {"median": float("nan")}
-        rows.append([name, r["steps"], f"{r['step_ms']['median']:.2f}", f"{r['step_ms']['p99']:.2f}",
-                     f"{r['step_cpu_ms']['median']:.2f}", f"{r['step_cpu_ms']['p99']:.2f}",
-                     f"{r['feedback_ms']['median']:.2f}", f"{r['feedback_cpu_ms']['median']:.2f}", f"{fw['median']:.2f}",
-                     f"{r['preparation_ms']['median']:.2f}" if r["preparation_ms"] else "-",
-                     f"{r['qp_iterations']['median']:.0f}/{r['qp_iterations']['max']}", r["fallbacks"],
-                     f"{r['sparse_backend_same_qps']['update_solve_ms']['median']:.2f}" if r["sparse_backend_same_qps"][
-                         "update_solve_ms"]["n"] else "-",
-                     f"{r['final_position_error']:.3f}", f"{r['tvlqr']['final_position_error']:.3f}",
-                     f"{r['qp_tracker']['final_position_error']:.3f}"])
+        for label, v in r["variants"].items():
+            fw = v["feedback_warm_ms"] or {"median": float("nan")}
+            sparse = r["sparse_backend_same_qps"]["update_solve_ms"] if label == "default" else {"n": 0}
+            rows.append([name, label, v["steps"], f"{v['interval_s']:.2f}", v["feedback"],
+                         f"{v['step_ms']['median']:.2f}", f"{v['step_ms']['p99']:.2f}",
+                         f"{v['step_cpu_ms']['median']:.2f}", f"{v['step_cpu_ms']['p99']:.2f}",
+                         f"{v['feedback_ms']['median']:.2f}", f"{v['feedback_cpu_ms']['median']:.2f}",
+                         f"{fw['median']:.2f}",
+                         f"{v['preparation_ms']['median']:.2f}" if v["preparation_ms"] else "-",
+                         f"{v['qp_iterations']['median']:.0f}/{v['qp_iterations']['max']}",
+                         f"{v['sensitivity_steps']}/{v['warm_steps']}", v["fallbacks"],
+                         f"{sparse['median']:.2f}" if sparse["n"] else "-",
+                         f"{v['final_position_error']:.3f}", f"{r['tvlqr']['final_position_error']:.3f}",
+                         f"{r['qp_tracker']['final_position_error']:.3f}"])
     if args.ipopt_steps > 0:
         print("bench_nmpc: IPOPT baseline on the smooth reference ...", file=sys.stderr, flush=True)
         results["ipopt"] = bench_ipopt(nominal, refs["smooth_reference"], args, scenario)
     write_results(args.out, results)
-    print_table(rows, ["reference", "steps", "step med ms", "step p99 ms", "cpu med ms", "cpu p99 ms",
-                       "feedback med ms", "fb cpu med ms", "fb warm med ms",
-                       "prep med ms", "QP iters med/max", "fallbacks", "sparse med ms", "nmpc final m",
-                       "tvlqr final m", "qp final m"])
+    print_table(rows, ["reference", "variant", "steps", "h s", "feedback", "step med ms", "step p99 ms",
+                       "cpu med ms", "cpu p99 ms", "feedback med ms", "fb cpu med ms", "fb warm med ms",
+                       "prep med ms", "QP iters med/max", "sensitivity/warm", "fallbacks", "sparse med ms",
+                       "nmpc final m", "tvlqr final m", "qp final m"])
     if "ipopt" in results:
         ip = results["ipopt"]
         print(f"IPOPT ({ip['steps']} steps): step median {ip['ipopt']['step_ms']['median']:.0f} ms "

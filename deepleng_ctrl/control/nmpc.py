@@ -61,6 +61,7 @@ import time
 
 import casadi as ca
 import numpy as np
+import pinocchio as pin
 import scipy.linalg as sla
 import scipy.sparse as sp
 from proxsuite import proxqp
@@ -157,8 +158,12 @@ def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float):
     rows = np.flatnonzero(np.abs(z) > 1e-8 * zmax)
     upper = z[rows] > 0.0
     try:
-        Lh = np.linalg.cholesky(H)
-        hinv = lambda b: sla.cho_solve((Lh, True), b, check_finite=False)
+        hd = np.diag(H).copy()
+        if np.count_nonzero(H - np.diag(hd)) == 0 and np.all(hd > 0.0):  # the whitened QP: H diagonal
+            hinv = lambda b: b / (hd[:, None] if b.ndim == 2 else hd)
+        else:
+            Lh = np.linalg.cholesky(H)
+            hinv = lambda b: sla.cho_solve((Lh, True), b, check_finite=False)
         CA = C[rows]
         rhs = np.column_stack([g0, G])
         hr = hinv(rhs)  # H^-1 [g0 G]
@@ -628,14 +633,15 @@ class NMPC:
         z[:self.n_u] = z_old[:self.n_u].reshape(self.horizon, 3)[k_old].reshape(-1)
         z[self.n_u:self.n] = z_old[self.n_u:self.n]
         steps = self.soft_steps
+        # soft rows of new node steps[i] come from the old row of node pos[steps[i]], if that had rows
+        src = pos[steps]
+        r = np.minimum(np.searchsorted(steps, src), steps.size - 1)
+        keep = found[steps] & (steps[r] == src)
         for side in (0, 1):
             base = self.n + side * self.n_soft
             old = z_old[base:base + self.n_soft].reshape(-1, _NS)
-            for i, node in enumerate(steps):
-                if found[node]:
-                    r = np.searchsorted(steps, pos[node])
-                    if r < steps.size and steps[r] == pos[node]:
-                        z[base + _NS * i:base + _NS * (i + 1)] = old[r]
+            new = z[base:base + self.n_soft].reshape(-1, _NS)
+            new[keep] = old[r[keep]]
         return z
 
     # ------------------------------------------------------------------ protocol
@@ -832,8 +838,11 @@ class NMPC:
         X = np.empty_like(xb)
         X[0] = x
         a = self._alpha
-        for j in range(N):
-            X[j + 1] = self.vehicle.integrate(xb[j + 1], a * dX[j])
+        nq, nv, model = self.vehicle.nq, self.vehicle.nv, self.vehicle.model
+        step = a * dX
+        X[1:, nq:] = xb[1:, nq:] + step[:, nv:]
+        for j in range(N):  # the chart's integrate (Vehicle.integrate) without its input checks
+            X[j + 1, :nq] = pin.integrate(model, xb[j + 1, :nq], step[j, :nv])
         self._X = X
         self._U = prep["lin"]["ub"] + a * dU.reshape(N, 3)
         self._sol_nodes = prep["nodes"]
