@@ -17,10 +17,13 @@ reference's end) and ``ur_j`` the mean reference input over interval ``j``.  ``p
 and hydrodynamic factors (:mod:`.nmpc_model`), CasADi parameters set by :meth:`NMPC.adapt`.
 
 Grid.  The control period is ``dt`` (0.05 s); the shooting interval ``h = interval_steps dt``
-(default 2: 0.1 s, so ``N = 20`` spans 2 s).  The node times are anchored on the absolute
-grid ``t_0 + k h``: node 0 is the current time, node 1 the next grid time (``h_0 = h`` on the
-grid, ``dt`` half way), so that between two control periods the nodes 1..N either stay (half
-way) or move by one (on the grid), and the shift is exact.
+(default 5: 0.25 s, so ``N = 20`` spans 5 s; with 0.1 s and 2 s the NMPC diverged on the
+time-optimal climb, where the thruster sits on its limits and the TVLQR's terminal cost,
+which assumes unconstrained feedback, misjudges what lies beyond 2 s: docs/control.md).
+The node times are anchored on the absolute grid ``t_0 + k h``: node 0 is the current time,
+node 1 the next grid time (``h_0 = h`` on the grid, shorter in between), so that between two
+control periods the nodes 1..N either stay or move by one (on the grid), and the shift is
+exact.
 
 One SQP iteration per period, Gauss-Newton Hessian.  The guess ``(xb_j, ub_j)`` is the last
 solution shifted in time (the new last node: one RK4 step from the old one).  Linearizing
@@ -33,14 +36,22 @@ step ``z = dU / D`` and the slacks is::
     min 1/2 z' (D H D) z + (g0 + G dx_0)' z + slack terms,   l0 - W dx_0 <= C [z; s] <= u0 - W dx_0
     H = Gamma' Qt Gamma + Rbar,  Qt_j = J_j' W_j J_j  (Gauss-Newton),  G = Gamma' Qt Phi
 
-Preparation (after the previous input went out, before the state arrives): shift, linearize,
-condense, hand ``H`` and ``C`` to proxsuite.  Feedback (the state arrived): ``dx_0 =
-difference(xb_0, x)``, two matrix-vector products for ``g`` and the bounds, a proxsuite update
-and warm-started solve (previous multipliers shifted; the step itself starts at 0, the
-shifted solution), the input ``ub_0 + D_0 z_0``.  Only the initial-state value changes in the
-feedback; its time is ``info["feedback_time"]``.  The full step is taken (no globalization:
-the RTI contracts when the guess is shifted from a converged solution).  The first call (and
-the first after a fallback) does ``cold_iterations`` SQP iterations from the reference.
+Preparation (after the previous input went out, before the state arrives): shift the last
+solution (node 0: the measured state predicted with the input sent, one RK4 step), linearize,
+condense, hand the QP to proxsuite and solve it for ``dx_0 = 0`` (the predicted initial
+state; warm start: the shifted solution, i.e. step 0, and the shifted multipliers); on the
+active set of that solution the KKT system is solved exactly once more, giving the solution
+and its affine sensitivity in ``dx_0`` (:class:`ActiveSetSensitivity`; the parametric-QP view
+of the online active-set strategy, Ferreau, Bock & Diehl 2008).  Feedback (the state arrived):
+``dx_0 = difference(xb_0, x)``; if the active set stays optimal at ``dx_0`` (every other row
+feasible, every multiplier of the right sign: one (m, 16) and two small matrix-vector
+products) the solution is ``y_0 + S dx_0``, exactly the QP's (``info["qp_path"] =
+"sensitivity"``); otherwise proxsuite solves the QP warm-started from that point
+(``"solve"``).  The input is ``ub_0 + D_0 z_0``; the feedback's time is
+``info["feedback_time"]``.  ``feedback="solve"`` does no solve in the preparation and always
+solves in the feedback.  The full step is taken (a damped update of the guess was measured
+and did not pay: docs/control.md).  The first call (and the first after a fallback)
+does ``cold_iterations`` SQP iterations from the reference.
 
 Safeguards.  proxsuite's status is checked every step (``check_duality_gap`` on and the
 infeasibility heuristic off, as measured for the QP tracker: :mod:`.qp_tracker`); iteration
@@ -235,13 +246,12 @@ class NMPC:
 
     name = "nmpc"
 
-    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, interval_steps: int = 2,
+    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, interval_steps: int = 5,
                  Q=None, R=None, *, tvlqr=None, current=None, params=None, fallback: str = "qp_tracker",
                  qp_tracker=None, solver: str = "rti", max_iter: int = 100, max_iter_in: int = 50,
                  eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
                  soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
-                 whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity",
-                 step_length: float = 1.0):
+                 whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity"):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -254,8 +264,6 @@ class NMPC:
             raise ValueError(f"fallback must be 'qp_tracker' or 'tvlqr', got {fallback!r}")
         if backend not in ("dense", "sparse"):
             raise ValueError(f"backend must be 'dense' (condensed) or 'sparse' (banded), got {backend!r}")
-        if not (math.isfinite(float(step_length)) and 0.0 < float(step_length) <= 1.0):
-            raise ValueError(f"step_length must be in (0, 1], got {step_length!r}")
         if feedback not in ("sensitivity", "solve"):
             raise ValueError(f"feedback must be 'sensitivity' or 'solve', got {feedback!r}")
         if solver not in ("rti", "ipopt"):
@@ -269,8 +277,6 @@ class NMPC:
         self.solver, self.fallback_kind, self.whiten = solver, fallback, bool(whiten)
         self.backend = backend
         self.feedback = feedback if backend == "dense" else "solve"
-        self.step_length = float(step_length)
-        self._alpha = 1.0
         self.cold_iterations = int(cold_iterations)
         if tvlqr is None:
             from .tvlqr import TVLQR
@@ -302,6 +308,8 @@ class NMPC:
         if soft_steps.size == 0 or soft_steps[0] < 1 or soft_steps[-1] > N:
             raise ValueError(f"soft_steps must be nodes in 1..{N}, got {soft_steps.tolist()}")
         self.soft_steps = soft_steps
+        self._soft_tiles = (np.tile(self._soft_hi, soft_steps.size), np.tile(self._soft_lo, soft_steps.size),
+                            np.tile(np.eye(_NS), (soft_steps.size, 1)))
         self.n_u = 3 * N
         self.n = self.n_u + _NS
         self.n_soft = _NS * soft_steps.size
@@ -542,7 +550,10 @@ class NMPC:
         # 1e6-1e12 on the recovery runs and proxsuite then hit its iteration caps)
         hz = d[:, None] * Hm * d[None, :]
         if self.whiten:
-            T = np.linalg.inv(np.linalg.cholesky(hz)).T  # upper triangular
+            L_inv, info = sla.lapack.dtrtri(np.linalg.cholesky(hz), lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"the condensed Hessian's Cholesky factor is singular (dtrtri {info})")
+            T = L_inv.T  # upper triangular
             H[:n_u, :n_u] = np.eye(n_u)
         else:
             T = np.eye(n_u)
@@ -564,6 +575,7 @@ class NMPC:
         l0[:n_u] = (np.tile(self._u_lo, N) - ub) / d
         u0[:n_u] = (np.tile(self._u_hi, N) - ub) / d
         l0[n_u:n] = 0.0
+        soft_hi, soft_lo, smap = self._soft_tiles
         Wm = np.zeros((m, 16))
         sj = self.soft_steps - 1  # rows of the predictions dX_j, nodes 1..N
         ns = self.n_soft
@@ -571,12 +583,11 @@ class NMPC:
         gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) @ dT
         pc = phi[sj][:, _SOFT_TANGENT, :].reshape(ns, 16)
         base = (lin["xb"][1:][sj][:, _SOFT_STATE] + c[sj][:, _SOFT_TANGENT]).reshape(-1)
-        smap = np.tile(np.eye(_NS), (sj.size, 1))
         C[up, :n_u], C[up, n_u:] = gc, -smap
         C[lo, :n_u], C[lo, n_u:] = gc, smap
         Wm[up], Wm[lo] = pc, pc
-        u0[up] = np.tile(self._soft_hi, sj.size) - base
-        l0[lo] = np.tile(self._soft_lo, sj.size) - base
+        u0[up] = soft_hi - base
+        l0[lo] = soft_lo - base
         if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g)) and np.all(np.isfinite(Gz))
                 and np.all(np.isfinite(C)) and not np.any(np.isnan(l0)) and not np.any(np.isnan(u0))):
             raise FloatingPointError("the condensed QP is not finite (the guess diverged)")
@@ -758,7 +769,6 @@ class NMPC:
                 self._prepare_next(tick)
             iters = 1
         u = None
-        self._alpha = 1.0 if cold else self.step_length
         for it in range(iters):
             if it > 0:  # another SQP iteration about the new solution, same nodes
                 self._prep = self._prepare(tick, self._X.copy(), self._U.copy())
@@ -837,14 +847,12 @@ class NMPC:
         xb = prep["lin"]["xb"]
         X = np.empty_like(xb)
         X[0] = x
-        a = self._alpha
         nq, nv, model = self.vehicle.nq, self.vehicle.nv, self.vehicle.model
-        step = a * dX
-        X[1:, nq:] = xb[1:, nq:] + step[:, nv:]
+        X[1:, nq:] = xb[1:, nq:] + dX[:, nv:]
         for j in range(N):  # the chart's integrate (Vehicle.integrate) without its input checks
-            X[j + 1, :nq] = pin.integrate(model, xb[j + 1, :nq], step[j, :nv])
+            X[j + 1, :nq] = pin.integrate(model, xb[j + 1, :nq], dX[j, :nv])
         self._X = X
-        self._U = prep["lin"]["ub"] + a * dU.reshape(N, 3)
+        self._U = prep["lin"]["ub"] + dU.reshape(N, 3)
         self._sol_nodes = prep["nodes"]
         self._slack = sol[self.n_u:self.n].copy()
         self._z = z

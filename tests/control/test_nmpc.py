@@ -85,7 +85,7 @@ def test_unconstrained_long_horizon_agrees_with_tvlqr(vehicle, reference, tvlqr)
     the continuous Jacobian at the knot, O(dt^2) apart per step) and its horizon is 60
     periods instead of the whole remaining reference (its terminal S makes that exact up to
     the same discretization difference).  Measured: 2e-4 of |K d| (N = 20 or 60); with
-    two periods per interval (the default grid) 5 %.  Tolerance 1e-3."""
+    two periods per interval 5 %.  Tolerance 1e-3."""
     ctrl = NMPC(vehicle, reference, DT, horizon=60, interval_steps=1, tvlqr=tvlqr, fallback="tvlqr",
                 cold_iterations=6, eps_abs=1e-10)
     k = 20
@@ -241,6 +241,8 @@ def test_bad_arguments(vehicle, reference, tvlqr):
         NMPC(vehicle, reference, DT, tvlqr=tvlqr, fallback="pid")
     with pytest.raises(ValueError, match="dt"):
         NMPC(vehicle, reference, 0.1, tvlqr=tvlqr)
+    with pytest.raises(ValueError, match="feedback"):
+        NMPC(vehicle, reference, DT, tvlqr=tvlqr, feedback="explicit")
 
 
 @pytest.mark.slow
@@ -365,12 +367,12 @@ def test_sensitivity_feedback_solves_when_the_active_set_changes(vehicle, refere
 def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
     """After ``set_input_limits`` with a 45 N thrust limit (both directions) the NMPC's own
     commands (before any clipping) stay within it on a run that asks for more (1 m off, 25 deg
-    off in heading: the unrestricted NMPC commands -70 N), and every QP is solved."""
+    off in heading: the unrestricted NMPC commands more than 50 N), and every QP is solved."""
     scen = sim.Scenario("off", initial_offset=(-1.0, 0.8, 0.0, 0.0, 0.0, 0.44) + (0.0,) * 10)
     x0 = scen.initial_state(vehicle, reference.state(0.0), scen.realize(0))
     free = NMPC(vehicle, reference, DT, fallback="tvlqr")
-    free(0.0, x0)
-    assert abs(free.info["u_nmpc"][0]) > 50.0  # the run asks for more than 45 N
+    res = sim.simulate(vehicle, free, reference, scen, seed=0, duration=2.0)
+    assert max(abs(d["u_nmpc"][0]) for d in res.info if "u_nmpc" in d) > 50.0  # the run asks for more
     ctrl = NMPC(vehicle, reference, DT, fallback="tvlqr")
     lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
     lo[0], hi[0] = -45.0, 45.0
