@@ -78,7 +78,8 @@ import scipy.sparse as sp
 from proxsuite import proxqp
 
 from .nmpc_model import NP, BufferedFunction, NMPCModel, params_vector
-from .qp_tracker import _STATUS_NAMES, _check_weight, condense, configure_warm_started, default_soft_steps
+from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, condense, configure_warm_started,
+                         default_soft_steps)
 from .tvlqr import _hold_mean_inputs, _states_at
 
 __all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity"]
@@ -386,14 +387,7 @@ class NMPC:
         ``info["late"]``; nothing is rebuilt).  The bounds need not lie within the vehicle's own
         limits.  A QP tracker fallback with the same method is told too.  ValueError for bounds
         that are not (3,), not finite or not ``lower < upper``."""
-        lo = np.array(u_lower, dtype=float)
-        hi = np.array(u_upper, dtype=float)
-        if lo.shape != (3,) or hi.shape != (3,):
-            raise ValueError(f"u_lower and u_upper must have shape (3,), got {lo.shape} and {hi.shape}")
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise ValueError(f"input limits must be finite, got {lo} and {hi}")
-        if not np.all(lo < hi):
-            raise ValueError(f"input limits need u_lower < u_upper in every component, got {lo} and {hi}")
+        lo, hi = check_input_box(u_lower, u_upper, 3)
         if np.array_equal(lo, self._u_lo) and np.array_equal(hi, self._u_hi):
             return
         self._u_lo, self._u_hi = lo, hi

@@ -369,7 +369,6 @@ def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
     commands (before any clipping) stay within it on a run that asks for more (1 m off, 25 deg
     off in heading: the unrestricted NMPC commands more than 50 N), and every QP is solved."""
     scen = sim.Scenario("off", initial_offset=(-1.0, 0.8, 0.0, 0.0, 0.0, 0.44) + (0.0,) * 10)
-    x0 = scen.initial_state(vehicle, reference.state(0.0), scen.realize(0))
     free = NMPC(vehicle, reference, DT, fallback="tvlqr")
     res = sim.simulate(vehicle, free, reference, scen, seed=0, duration=2.0)
     assert max(abs(d["u_nmpc"][0]) for d in res.info if "u_nmpc" in d) > 50.0  # the run asks for more
@@ -389,6 +388,6 @@ def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
     ctrl(2.0, res.log.x[-1])
     assert ctrl.info["late"] and ctrl.info["status"] == "solved"
     for bad_lo, bad_hi, what in ((lo[:2], hi, "shape"), (lo, np.r_[np.inf, hi[1:]], "finite"),
-                                 (hi, lo, "u_lower < u_upper")):
+                                 (hi, lo, "lower < upper")):
         with pytest.raises(ValueError, match=what):
             ctrl.set_input_limits(bad_lo, bad_hi)
