@@ -49,7 +49,6 @@ from __future__ import annotations
 import weakref
 
 import casadi as ca
-import numpy as np
 
 from ..model.compiled import BufferedFunction, compile_function
 from ..model.symbolic import SymbolicVehicle
