@@ -687,7 +687,10 @@ class NMPC:
         if self.backend == "sparse":
             self.qp.update(H=prep["H"], A=prep["A"], C=prep["C"], l=prep["l0"], u=prep["u0"])
         elif self.feedback == "sensitivity":
-            self.qp.update(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+            if self.whiten:  # H is the same identity and slack block every step
+                self.qp.update(g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+            else:
+                self.qp.update(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
             self._presolve(prep)
         else:
             self.qp.update(H=prep["H"], C=prep["C"])
