@@ -266,7 +266,7 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
         from ..control.qp_tracker import QPTracker  # lazily: another module, optional
 
         return QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
-    if name == "nmpc":  # its own horizon (20 intervals of 2 periods); the QP tracker as its fallback
+    if name == "nmpc":  # its own horizon (20 intervals of 5 periods: 5 s); the QP tracker as its fallback
         from ..control.nmpc import NMPC
         from ..control.qp_tracker import QPTracker
 
