@@ -336,6 +336,8 @@ class AdaptiveTracker:
         self._lock = threading.Lock()  # guards the model cache (main thread and worker)
         goal_spec = (traj.metadata.get("maneuver_spec") or {}).get("goal") or {}
         self._goal_orientation = goal_spec.get("quaternion") is not None
+        self._u_box = None  # (u_lower, u_upper) told by set_input_limits, or None: the vehicle's
+        self._limits_changed = False
         self._planner = None
         if self.replan:  # built now, not charged to a run; the estimate's factors are its parameters
             from ..planning.planner import Planner
@@ -362,6 +364,7 @@ class AdaptiveTracker:
         self._worker.drain()
         self._worker.reset_stats()
         self._inner, self._tracked = self._base, self.reference
+        self._tell_limits(self._inner)
         self._inner.reset()
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
@@ -389,6 +392,29 @@ class AdaptiveTracker:
         if not self._worker.busy and self._job_due(t, estimate):
             self._request(t, estimate)
         return True
+
+    def set_input_limits(self, u_lower, u_upper) -> None:
+        """The inputs may only use ``u_lower <= u <= u_upper`` ((3,) each; e.g. a derated
+        thruster that reports its limit, ``Scenario.thrust_limit_reported``) from now on: the
+        running tracker is told at once if it can use it (the QP tracker), every tracker a job
+        synthesizes is told, re-plans use the box's thrust limit (times the re-plan margin),
+        and a job is requested at the next :meth:`adapt` (a re-plan of the rest of the
+        maneuver under the new limit).  Like the QP tracker's, :meth:`reset` keeps it."""
+        from .qp_tracker import check_input_box
+
+        lo, hi = check_input_box(u_lower, u_upper, _NU)
+        old_lo, old_hi = self._u_box or (self.vehicle.limits.u_lower, self.vehicle.limits.u_upper)
+        if np.array_equal(lo, old_lo) and np.array_equal(hi, old_hi):
+            return  # nothing changed (the loop tells the full box at a run's start)
+        self._u_box = (lo, hi)
+        self._limits_changed = True
+        self._tell_limits(self._inner)
+
+    def _tell_limits(self, tracker) -> None:
+        """Hand the told box (if any) to ``tracker`` if it can use one."""
+        tell = getattr(tracker, "set_input_limits", None)
+        if self._u_box is not None and tell is not None:
+            tell(*self._u_box)
 
     def __call__(self, t: float, x) -> np.ndarray:
         """``u (3,)`` for the estimated state ``x (17,)`` at time ``t`` [s]."""
@@ -443,17 +469,19 @@ class AdaptiveTracker:
             return False  # nothing left to re-synthesize
         can_plan = self.replan and self.reference.tf - t_a >= self.min_remaining
         periodic = can_plan and t - self._last_request >= self.replan_period - 1e-9
-        return periodic or self._moved(estimate)
+        return periodic or self._limits_changed or self._moved(estimate)
 
     def _request(self, t: float, estimate) -> None:
         self._last_request = t
         snapshot = {"t": t, "x": np.array(estimate.x, dtype=float), "current": np.array(estimate.current, dtype=float),
                     "params": dict(estimate.params or {}), "inner": self._inner, "tracked": self._tracked,
-                    "t_a": self._grid_time(t + self.latency)}
+                    "t_a": self._grid_time(t + self.latency), "u_box": self._u_box}
+        self._limits_changed = False
         self._worker.submit(lambda: self._job(snapshot), t)
 
     def _adopt(self, result: dict) -> None:
         self._inner, self._tracked = result["tracker"], result["reference"]
+        self._tell_limits(self._inner)
         self._built_for = (result["params"], result["current"])
         self._inner.reset()
         self._pending_blend = True
@@ -507,7 +535,7 @@ class AdaptiveTracker:
 
         t_a, ref = snap["t_a"], self.reference
         x_a, u_a = self._predict(model, current, snap)
-        man = self._replan_maneuver(x_a, t_a, current)
+        man = self._replan_maneuver(x_a, t_a, current, snap["u_box"])
         planner = self._planner
         tracked = snap["tracked"]
         warm = remaining(tracked, t_a) if t_a < tracked.tf else None
@@ -540,13 +568,13 @@ class AdaptiveTracker:
         t_a = snap["t_a"]
         while t < t_a - 1e-9:
             step = min(self.dt, t_a - t)
-            u = np.clip(_law(tv, t, x), model.limits.u_lower, model.limits.u_upper)
+            u = np.clip(_law(tv, t, x), *(snap["u_box"] or (model.limits.u_lower, model.limits.u_upper)))
             for _ in range(4):
                 x = _rk4(model, x, u, step / 4.0, current)
             t += step
         return x, _law(tv, t_a, x)
 
-    def _replan_maneuver(self, x_a, t_a: float, current):
+    def _replan_maneuver(self, x_a, t_a: float, current, u_box=None):
         """The re-plan as a :class:`~deepleng_ctrl.planning.maneuvers.Maneuver`."""
         from ..planning.maneuvers import Goal, Maneuver, ManeuverLimits, Weights
 
@@ -571,7 +599,10 @@ class AdaptiveTracker:
         full, m = self.vehicle.limits, self.replan_margin
         m_angle = max(m, float(ref.metadata.get("plan_margin") or 0.0))
         m_thrust = max(m, float(ref.metadata.get("thrust_margin") or 0.0))
-        limits = ManeuverLimits(thrust=np.asarray(full.thrust) * m_thrust, angle_lower=full.angle_lower * m_angle,
+        thrust = np.asarray(full.thrust, dtype=float)
+        if u_box is not None:  # a told (e.g. derated) thrust limit, within the vehicle's
+            thrust = np.array([max(thrust[0], u_box[0][0]), min(thrust[1], u_box[1][0])])
+        limits = ManeuverLimits(thrust=thrust * m_thrust, angle_lower=full.angle_lower * m_angle,
                                 angle_upper=full.angle_upper * m_angle, rate=full.rate * m_angle)
         x0 = np.array(x_a, dtype=float)
         x0[3:7] /= np.linalg.norm(x0[3:7])

@@ -203,3 +203,27 @@ def test_replans_pass_the_estimated_factors_to_one_nlp(vehicle, cruise):
     assert ctrl._plan_params({}) == {}
     nlp = ctrl._planner
     assert nlp is not None and nlp.vehicle is vehicle
+
+
+def test_a_reported_thrust_drop_is_used_by_the_tracker_and_the_next_replan(vehicle, cruise):
+    """Told a 25 N limit: the running QP tracker and every adopted one get the box, a job is
+    requested at once, and the re-plan's thrust limit is the told one times the margin.
+    Being told the vehicle's own box changes nothing."""
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
+    ctrl.set_input_limits(lo, hi)
+    assert ctrl._u_box is None and not ctrl._limits_changed
+    lo[0], hi[0] = max(lo[0], -25.0), 25.0
+    drop = Scenario("drop", thrust_limit_schedule=((1.0, 25.0),), thrust_limit_reported=True)
+    res = simulate(vehicle, ctrl, cruise, drop, seed=0, duration=4.0)
+    assert res.status == "ok"
+    np.testing.assert_array_equal(ctrl._u_box[1], hi)
+    assert ctrl._inner._u_hi[0] == 25.0  # the tracker in use at the end was told
+    requests = [j["t_request"] for j in ctrl.stats["jobs"]]
+    # asked as soon as the worker was free after the drop (the periodic request would be at 2.0 s)
+    assert any(1.0 - 1e-9 <= t < 2.0 - 1e-9 for t in requests), requests
+    man = ctrl._replan_maneuver(res.log.x[-1], 2.0, None, ctrl._u_box)
+    assert man.limits.thrust[1] == pytest.approx(25.0 * ctrl.replan_margin)
+    assert np.all(np.abs(res.log.u[res.log.t >= 1.0 - 1e-9, 0]) <= 25.0 + 1e-9)  # the plant's limit, applied
+    with pytest.raises(ValueError, match="lower < upper"):
+        ctrl.set_input_limits(hi, lo)
