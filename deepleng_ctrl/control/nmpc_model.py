@@ -33,7 +33,7 @@ import casadi as ca
 import numpy as np
 
 from ..model.compiled import BufferedFunction, compile_function
-from ..model.symbolic import SymbolicVehicle, hydro_expr
+from ..model.symbolic import SymbolicVehicle, hydro_scale_terms
 
 __all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "compile_function", "params_vector"]
 
@@ -137,14 +137,8 @@ class NMPCModel:
         veh, sym = self.vehicle, self.symbolic
         nv = veh.nv
         hp = veh.hydro
-        zero6 = np.zeros((6, 6))
-        h_b_only = hp.replace(added_mass=zero6, linear_damping=zero6, quadratic_damping=np.zeros(6))
-        h_no_am = hp.replace(added_mass=zero6)
         cur, s_am, s_d, s_b = p[0:3], p[3], p[4], p[5]
-        quat, nu = q[3:7], v[0:6]
-        hb = hydro_expr(h_b_only, quat, nu, cur)
-        hd = hydro_expr(h_no_am, quat, nu, cur) - hb
-        ham = hydro_expr(hp, quat, nu, cur) - hydro_expr(h_no_am, quat, nu, cur)
+        ham, hd, hb = hydro_scale_terms(hp, q[3:7], v[0:6], cur)
         ma = ca.DM(hp.added_mass)
         b_nom = sym.bias(q, v, u, cur)
         extra6 = (s_am - 1.0) * ham + (s_d - 1.0) * hd + (s_b - 1.0) * hb
