@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     vehicle = load_vehicle()
     x, u, current, _ = benchmark_point(vehicle)
     f = _filter(vehicle, x)
-    theta = np.array([0.1, -0.2, 0.001])
+    theta = np.array([0.1, -0.2, 0.001, 0.002])  # the last: the hull CG offset [m]
 
     def predictor(filt):
         def predict():

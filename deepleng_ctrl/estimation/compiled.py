@@ -16,11 +16,13 @@ With ``r(q, v, a, u, v_c, s)`` the residual of the equations of motion of the pl
 ``Vehicle.modified(added_mass_scale=s_a, damping_scale=s_d, buoyancy_scale=s_b)``
 (:attr:`SymbolicVehicle.inverse_dynamics_scaled
 <deepleng_ctrl.model.symbolic.SymbolicVehicle>`, linear in ``a``) and the filter's parameters
-``theta = (l_a, l_d, b)`` mapped as ``s = (exp l_a, exp l_d, 1 + b)``
-(:func:`~deepleng_ctrl.model.parameters.modified_kwargs`)::
+``theta = (l_a, l_d, b, d)`` mapped as ``s = (exp l_a, exp l_d, 1 + b)`` and a hull CG moved
+by ``d`` along the hull x axis (:func:`~deepleng_ctrl.model.parameters.modified_kwargs`;
+``r_d`` the change of the hull rows, :func:`~deepleng_ctrl.model.symbolic.hull_com_shift_expr`)::
 
-    M = dr/da,   a = -M^-1 r(q, v, 0, u, v_c, s)
-    z = (dx (16), v_c (3), theta (3)),   x(dx) = integrate(x, dx)
+    r = r_scaled(q, v, a, u, v_c, s) + [r_d(q, v, a, d); 0]
+    M = dr/da,   a = -M^-1 r(q, v, 0, u, v_c, s, d)
+    z = (dx (16), v_c (3), theta (4)),   x(dx) = integrate(x, dx)
     da/dz = -M^-1 dr(x(dx), a, ...)/dz at dz = 0        (implicit-function theorem)
     f = [v; a],   A = [[-ad(nu) (6x6 in the top-left) | I_8 block]; da/ddx],
     G_c = [0; da/dv_c],   G_p = [0; da/dtheta]
@@ -29,13 +31,13 @@ With ``r(q, v, a, u, v_c, s)`` the residual of the equations of motion of the pl
 ``Vehicle.linearize_error``).  Prediction over ``h`` (:meth:`CompiledPrediction.step`)::
 
     x+ = integrate(x, h f + h^2/2 [a; A[8:] f]),  quaternion renormalized
-    F  = [A  G_c  G_p] (16 x 22) stacked over zeros (6 x 22)
-    Phi = I + F h + (F h)^2 / 2                                   (22 x 22)
+    F  = [A  G_c  G_p] (16 x 23) stacked over zeros (7 x 23)
+    Phi = I + F h + (F h)^2 / 2                                   (23 x 23)
     Q_d = (Phi diag(q_c) Phi' + diag(q_c)) h / 2
     P  <- Phi P Phi' + Q_d
 
 over the first ``n`` error components of the filter (state, current, parameters, and the
-gyro bias for ``n = 25``); only the first 22 have ``F != 0``, the rest (gyro bias, USBL
+gyro bias for ``n = 26``); only the first 23 have ``F != 0``, the rest (gyro bias, USBL
 clones) have an identity block in ``Phi``.
 
 Both Functions are built once per vehicle and process (cached on the vehicle object) and
@@ -51,11 +53,12 @@ import weakref
 import casadi as ca
 
 from ..model.compiled import BufferedFunction, compile_function
-from ..model.symbolic import SymbolicVehicle
+from ..model.symbolic import SymbolicVehicle, hull_com_shift_expr
 
-__all__ = ["CompiledPrediction", "N_CORE", "prediction_functions"]
+__all__ = ["CompiledPrediction", "N_CORE", "N_THETA", "prediction_functions"]
 
-N_CORE = 22  # state error (16), current (3), parameters (3): the components with F != 0
+N_THETA = 4  # the filter's parameters: PARAMETER_NAMES and the CG shift (model.parameters)
+N_CORE = 16 + 3 + N_THETA  # state error, current, parameters: the components with F != 0
 _FUNCTIONS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # vehicle -> {"sym", "lin", n}
 
 
@@ -70,6 +73,8 @@ def _linearization_exprs(sym: SymbolicVehicle, x, u, cur, theta):
     scales = ca.vertcat(ca.exp(theta[0]), ca.exp(theta[1]), 1.0 + theta[2])
     xi = sym.integrate(x, dx)
     r = sym.inverse_dynamics_scaled(xi[:nq], xi[nq:], a, u, cur, scales)
+    shift = hull_com_shift_expr(sym.vehicle.model, xi[3:7], xi[nq:nq + 6], a[0:6], theta[3])
+    r = r + ca.vertcat(shift, ca.SX(nv - 6, 1))
     zero = ca.SX.zeros(sym.ndx + nv)
     mass = ca.substitute(ca.jacobian(r, a), dx, ca.SX.zeros(sym.ndx))  # r is linear in a
     minv = ca.solve(mass, ca.SX.eye(nv))
@@ -87,22 +92,22 @@ def _linearization_exprs(sym: SymbolicVehicle, x, u, cur, theta):
     f = ca.vertcat(x[nq:], acc)
     a_mat = ca.vertcat(top, sol[:, :n])
     g_c = ca.vertcat(ca.SX.zeros(nv, 3), sol[:, n:n + 3])
-    g_p = ca.vertcat(ca.SX.zeros(nv, 3), sol[:, n + 3:n + 6])
+    g_p = ca.vertcat(ca.SX.zeros(nv, N_THETA), sol[:, n + 3:n + 3 + N_THETA])
     return f, a_mat, g_c, g_p
 
 
 def _linearization_function(sym: SymbolicVehicle) -> ca.Function:
-    x, u, cur, theta = ca.SX.sym("x", sym.nx), ca.SX.sym("u", 3), ca.SX.sym("current", 3), ca.SX.sym("theta", 3)
+    x, u, cur, theta = ca.SX.sym("x", sym.nx), ca.SX.sym("u", 3), ca.SX.sym("current", 3), ca.SX.sym("theta", N_THETA)
     outs = _linearization_exprs(sym, x, u, cur, theta)
     return ca.Function("ekf_linearize", [x, u, cur, theta], [ca.densify(e) for e in outs],
                        ["x", "u", "current", "theta"], ["f", "A", "G_c", "G_p"])
 
 
 def _step_function(sym: SymbolicVehicle, n: int) -> ca.Function:
-    """The prediction step over the first ``n >= 22`` error components (module docstring);
+    """The prediction step over the first ``n >= N_CORE`` error components (module docstring);
     the input ``P_t`` is the covariance read transposed (a C-ordered array in CasADi's
     column-major buffer)."""
-    x, u, cur, theta = ca.SX.sym("x", sym.nx), ca.SX.sym("u", 3), ca.SX.sym("current", 3), ca.SX.sym("theta", 3)
+    x, u, cur, theta = ca.SX.sym("x", sym.nx), ca.SX.sym("u", 3), ca.SX.sym("current", 3), ca.SX.sym("theta", N_THETA)
     h, qc, p_t = ca.SX.sym("h"), ca.SX.sym("qc", n), ca.SX.sym("P_t", n, n)
     f, a_mat, g_c, g_p = _linearization_exprs(sym, x, u, cur, theta)
     fdot = ca.vertcat(f[sym.nv:], ca.mtimes(a_mat[sym.nv:, :], f))
@@ -160,14 +165,14 @@ class CompiledPrediction:
         nd = vehicle.ndx
         res = self._lin.res
         self._lin_out = (res[0], res[1].reshape(nd, nd, order="F"), res[2].reshape(nd, 3, order="F"),
-                         res[3].reshape(nd, 3, order="F"))
+                         res[3].reshape(nd, N_THETA, order="F"))
         res = self._step.res
         self._step_out = (res[0], res[1], res[2].reshape(n, n, order="F"), res[3].reshape(n, n, order="F"))
         args = self._step.args
         self._step_args = args[:6] + [args[6].reshape(n, n)]  # P written row by row: CasADi reads P'
 
     def linearize(self, x, u, current, theta):
-        """``f (16,), A (16, 16), G_c (16, 3), G_p (16, 3)``: those of
+        """``f (16,), A (16, 16), G_c (16, 3), G_p (16, 4)``: those of
         ``ParametricDynamics.linearize(x, u, current, theta, error=True, inputs=False)``."""
         self._lin(x, u, current, theta)
         return self._lin_out

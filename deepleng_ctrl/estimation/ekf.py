@@ -8,8 +8,10 @@ block            size    error
 ===============  ======  =============================================================
 state ``x``      16      ``e_x = difference(x_hat, x)`` (``x = integrate(x_hat, e_x)``)
 current ``v_c``  3       ``v_c - v_c_hat`` [m/s], world frame; random walk
-parameters       3       ``theta - theta_hat`` (:data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`:
-                         log added-mass scale, log damping scale, buoyancy surplus); random walk
+parameters       4       ``theta - theta_hat`` (:data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`:
+                         log added-mass scale, log damping scale, buoyancy surplus; and
+                         ``com_shift_x``, the hull CG offset along the hull x axis [m]);
+                         random walk
 gyro bias        0 or 3  ``b_g - b_g_hat`` [rad/s]; random walk (only with an IMU)
 USBL clones      3 each  world position at a pending ping (stochastic cloning)
 ===============  ======  =============================================================
@@ -76,21 +78,28 @@ from scipy.stats import chi2
 
 from ..model.dynamics import enforce_joint_limits
 
-from ..model.parameters import PARAMETER_NAMES, ParametricDynamics, modified_kwargs
-from .compiled import CompiledPrediction
+from ..model.parameters import COM_SHIFT_NAME, PARAMETER_NAMES, ParametricDynamics, modified_kwargs
+from .compiled import N_CORE, N_THETA, CompiledPrediction
 from .estimate import Estimate
 
 __all__ = ["FilterConfig", "LINEARIZATIONS", "NavigationFilter", "STATE_NAMES", "transition"]
 
 STATE_NAMES = ("px", "py", "pz", "rx", "ry", "rz", "psi", "phi",
                "vx", "vy", "vz", "wx", "wy", "wz", "psi_dot", "phi_dot")
-_X, _C, _P = slice(0, 16), slice(16, 19), slice(19, 22)
+_X, _C, _P = slice(0, 16), slice(16, 19), slice(19, 19 + N_THETA)
+_B = slice(N_CORE, N_CORE + 3)  # the gyro bias, when it is a state
+# the CG offset's prior and walk when a configuration gives only the three hydrodynamic ones:
+# 3 mm (the europa scenario draws U[-3, 3] mm, std 1.7 mm) and an (almost) constant offset
+COM_SHIFT_STD, COM_SHIFT_WALK = 0.003, 1e-6
 _ENC = np.array([7, 8, 15, 16])  # thruster angles and rates in x
 LINEARIZATIONS = ("auto", "compiled", "numeric")
 
 
 def _vec(value, n: int, what: str, *, positive: bool = False) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+    except (TypeError, ValueError):
+        raise ValueError(f"FilterConfig.{what} must be {n} finite numbers >= 0 (or one), got {value}") from None
     if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (positive and np.any(arr <= 0.0)):
         raise ValueError(f"FilterConfig.{what} must be {n} finite numbers >= 0{' (> 0)' if positive else ''}, "
                          f"got {value}")
@@ -107,9 +116,12 @@ class FilterConfig:
         [m/s^2/sqrt(Hz), rad/s^2/sqrt(Hz)]: model error the parameters do not explain
         (a CG offset, linearization, the slowly varying current).
     current_walk : (3,) random walk of the world current [m/s/sqrt(s)].
-    param_walk : (3,) random walk of the parameters [1/sqrt(s)].
+    param_walk : (4,) random walk of the parameters [1/sqrt(s); m/sqrt(s) for the CG offset]
+        (3 values: the CG offset gets ``COM_SHIFT_WALK``).
     gyro_bias_walk : random walk of the gyro bias [rad/s/sqrt(s)].
-    current_std, param_std, gyro_bias_std : prior std (3,) each.
+    current_std, param_std, gyro_bias_std : prior std, (3,), (4,) (3 values: the CG offset
+        gets ``COM_SHIFT_STD`` [m]) and a number [rad/s].  A CG prior of ~1e-9 m is the filter
+        without the CG parameter (``docs/estimation.md``, section 10).
     gate_probability : chi-square gate of every reading.
     min_eigenvalue : floor of the eigenvalues when a covariance is repaired.
     integrator : mean propagation, ``"taylor2"`` (second-order Taylor from the step's
@@ -123,10 +135,10 @@ class FilterConfig:
 
     accel_noise: tuple = (0.005, 0.005, 0.005, 0.01, 0.01, 0.01, 0.5, 0.5)
     current_walk: tuple = (0.005, 0.005, 0.001)
-    param_walk: tuple = (1e-3, 1e-3, 1e-5)
+    param_walk: tuple = (1e-3, 1e-3, 1e-5, COM_SHIFT_WALK)
     gyro_bias_walk: float = 1e-4
-    current_std: tuple = (0.1, 0.1, 0.02)
-    param_std: tuple = (0.3, 0.3, 0.003)
+    current_std: tuple = (0.1, 0.1, 0.005)
+    param_std: tuple = (0.3, 0.3, 0.003, COM_SHIFT_STD)
     gyro_bias_std: float = math.radians(0.05)
     gate_probability: float = 0.9999
     min_eigenvalue: float = 1e-12
@@ -136,10 +148,14 @@ class FilterConfig:
     def __post_init__(self):
         _vec(self.accel_noise, 8, "accel_noise")
         _vec(self.current_walk, 3, "current_walk")
-        _vec(self.param_walk, 3, "param_walk")
+        for name, extra in (("param_walk", COM_SHIFT_WALK), ("param_std", COM_SHIFT_STD)):
+            value = getattr(self, name)
+            if np.ndim(value) == 1 and len(value) == 3:  # the three hydrodynamic ones only
+                object.__setattr__(self, name, tuple(value) + (extra,))
+        _vec(self.param_walk, N_THETA, "param_walk")
         _vec(self.gyro_bias_walk, 1, "gyro_bias_walk")
         _vec(self.current_std, 3, "current_std", positive=True)
-        _vec(self.param_std, 3, "param_std", positive=True)
+        _vec(self.param_std, N_THETA, "param_std", positive=True)
         _vec(self.gyro_bias_std, 1, "gyro_bias_std", positive=True)
         if not 0.0 < float(self.gate_probability) < 1.0:
             raise ValueError(f"FilterConfig.gate_probability must be in (0, 1), got {self.gate_probability}")
@@ -152,7 +168,7 @@ class FilterConfig:
 
 def transition(a_mat, g_c, g_p, dt: float, qc) -> tuple[np.ndarray, np.ndarray]:
     """``Phi = I + F dt + (F dt)^2 / 2`` and ``Q_d = (Phi diag(qc) Phi' + diag(qc)) dt / 2``
-    (n, n) each, ``n = len(qc) >= 22``, of ``F = [[A, G_c, G_p, 0]; 0]`` on the state, current
+    (n, n) each, ``n = len(qc) >= 23``, of ``F = [[A, G_c, G_p, 0]; 0]`` on the state, current
     and parameter errors (and the gyro bias, ``F = 0``); numpy, the same as
     :meth:`.compiled.CompiledPrediction.step` computes in C."""
     k = len(qc)
@@ -236,7 +252,8 @@ class NavigationFilter:
     t0 : initial time [s].
     config : FilterConfig.
     gyro_bias : whether the gyro bias is a filter state (True with an IMU).
-    current0, theta0 : initial current (3,) and parameter (3,) estimates (default 0).
+    current0, theta0 : initial current (3,) and parameter (4,) estimates (default 0; 3
+        values: CG offset 0).
 
     Attributes
     ----------
@@ -256,25 +273,30 @@ class NavigationFilter:
         self.t = float(t0)
         self.x = vehicle.check_x(x0, "x0").copy()
         self.current = np.zeros(3) if current0 is None else vehicle.check_current(current0).copy()
-        self.theta = np.zeros(3) if theta0 is None else np.asarray(theta0, dtype=float).copy()
+        self.theta = np.zeros(N_THETA)
+        if theta0 is not None:
+            th0 = np.asarray(theta0, dtype=float)
+            if th0.shape not in ((3,), (N_THETA,)) or not np.all(np.isfinite(th0)):
+                raise ValueError(f"theta0 must be 3 or {N_THETA} finite numbers, got {theta0}")
+            self.theta[:th0.shape[0]] = th0
         self.has_bias = bool(gyro_bias)
         self.gyro_bias = np.zeros(3)
-        self.n = 22 + (3 if self.has_bias else 0)
+        self.n = N_CORE + (3 if self.has_bias else 0)
         std0 = np.concatenate([_vec(state_std, 16, "state_std", positive=True), _vec(cfg.current_std, 3, "c"),
-                               _vec(cfg.param_std, 3, "p")] + ([np.full(3, float(cfg.gyro_bias_std))]
+                               _vec(cfg.param_std, N_THETA, "p")] + ([np.full(3, float(cfg.gyro_bias_std))]
                                                                  if self.has_bias else []))
         self.P = np.diag(std0 ** 2)
         self.prior_std = std0
         qc = np.zeros(self.n)
         qc[8:16] = _vec(cfg.accel_noise, 8, "accel_noise") ** 2
         qc[_C] = _vec(cfg.current_walk, 3, "current_walk") ** 2
-        qc[_P] = _vec(cfg.param_walk, 3, "param_walk") ** 2
+        qc[_P] = _vec(cfg.param_walk, N_THETA, "param_walk") ** 2
         if self.has_bias:
-            qc[22:25] = float(cfg.gyro_bias_walk) ** 2
+            qc[_B] = float(cfg.gyro_bias_walk) ** 2
         self._qc = qc
         self._compiled = _compiled_prediction(vehicle, cfg.linearization, self.n)
         self.linearization = "numeric" if self._compiled is None else "compiled"
-        self.names = STATE_NAMES + ("current_x", "current_y", "current_z") + PARAMETER_NAMES + (
+        self.names = STATE_NAMES + ("current_x", "current_y", "current_z") + PARAMETER_NAMES + (COM_SHIFT_NAME,) + (
             ("gyro_bias_x", "gyro_bias_y", "gyro_bias_z") if self.has_bias else ())
         lim = vehicle.limits
         self._limits = (lim.angle_lower.tolist(), lim.angle_upper.tolist(), lim.rate.tolist())
@@ -292,15 +314,19 @@ class NavigationFilter:
 
     # ------------------------------------------------------------------ output
     def estimate(self) -> Estimate:
-        """The current :class:`Estimate` (copies; ``cov`` without the clones)."""
+        """The current :class:`Estimate` (copies; ``cov`` without the clones; ``params`` the
+        three hydrodynamic factors, the CG offset only in ``cov`` and :attr:`theta`)."""
         n = self.n
-        return Estimate(t=self.t, x=self.x.copy(), current=self.current.copy(), params=modified_kwargs(self.theta),
+        return Estimate(t=self.t, x=self.x.copy(), current=self.current.copy(), params=modified_kwargs(self.theta[:3]),
                         cov=self.P[:n, :n].copy(), names=self.names)
 
     def mean_vector_error(self, x_true, current_true, theta_true, bias_true=None) -> np.ndarray:
-        """(n,) the error ``truth - estimate`` in the filter's coordinates (for NEES)."""
+        """(n,) the error ``truth - estimate`` in the filter's coordinates (for NEES);
+        ``theta_true`` (4,), or (3,) for a plant whose CG is not shifted."""
+        th = np.zeros(N_THETA)
+        th[:len(theta_true)] = theta_true
         parts = [self.vehicle.difference(self.x, x_true), np.asarray(current_true, float) - self.current,
-                 np.asarray(theta_true, float) - self.theta]
+                 th - self.theta]
         if self.has_bias:
             parts.append(np.asarray(bias_true, float) - self.gyro_bias)
         return np.concatenate(parts)
@@ -629,10 +655,10 @@ class NavigationFilter:
         self.x = x
         self.current = self.current + dx[_C]
         self.theta = self.theta + dx[_P]
-        base = 22
+        base = N_CORE
         if self.has_bias:
-            self.gyro_bias = self.gyro_bias + dx[22:25]
-            base = 25
+            self.gyro_bias = self.gyro_bias + dx[_B]
+            base = N_CORE + 3
         for i, c in enumerate(self.clones):
             c.p = c.p + dx[base + 3 * i: base + 3 * i + 3]
 
@@ -661,7 +687,7 @@ class NavigationFilter:
                "encoders": rows(4, (np.arange(4), [6, 7, 14, 15], 1.0)),
                "state": rows(16, (np.arange(16), np.arange(16), 1.0))}
         if self.has_bias:
-            out["gyro"] = rows(3, (eye3, 11 + eye3, 1.0), (eye3, 22 + eye3, 1.0))
+            out["gyro"] = rows(3, (eye3, 11 + eye3, 1.0), (eye3, N_CORE + eye3, 1.0))
         return out
 
     def _h_ahrs(self, meas, z):

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..model.parameters import PARAMETER_NAMES
+from ..model.parameters import COM_SHIFT_NAME, PARAMETER_NAMES
 
 __all__ = ["IDENTIFIABLE_NAMES", "identifiability"]
 
-IDENTIFIABLE_NAMES = PARAMETER_NAMES + ("current_x", "current_y", "current_z")
+IDENTIFIABLE_NAMES = PARAMETER_NAMES + (COM_SHIFT_NAME, "current_x", "current_y", "current_z")
 
 
 def identifiability(result, threshold: float = 0.1) -> dict:
@@ -45,12 +45,13 @@ def identifiability(result, threshold: float = 0.1) -> dict:
     if not ok.size:
         raise ValueError("identifiability: the run's log has no finite estimate")
     first, last = ok[0], ok[-1]
-    # columns: state 16, current 3 (16:19), parameters 3 (19:22)
-    cols = {name: 19 + i for i, name in enumerate(PARAMETER_NAMES)}
+    # columns: state 16, current 3 (16:19), parameters 3 (19:22), the CG offset (22)
+    cols = {name: 19 + i for i, name in enumerate(PARAMETER_NAMES + (COM_SHIFT_NAME,))}
     cols.update({f"current_{a}": 16 + i for i, a in enumerate("xyz")})
     est_final = np.concatenate([extra["current_est"][last], extra["params_est"][last]])
     rows = {}
-    for name in IDENTIFIABLE_NAMES:
+    names = [n for n in IDENTIFIABLE_NAMES if n != COM_SHIFT_NAME or extra["params_est"].shape[1] > 3]
+    for name in names:
         c = cols[name]
         prior, final = float(std[first, c]), float(std[last, c])
         rows[name] = {"std_prior": prior, "std_final": final, "ratio": final / prior,

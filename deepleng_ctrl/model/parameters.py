@@ -9,7 +9,13 @@ Parameters (the vector ``theta``, order :data:`PARAMETER_NAMES`)
   them together, and the built-in maneuvers excite mostly surge, heave and pitch; see
   ``docs/estimation.md`` for the identifiability measured per maneuver);
 * ``buoyancy_surplus`` ``b``: ``B -> (1 + b) B``, i.e. a fraction of the nominal buoyancy
-  (of the weight for the neutrally buoyant default).
+  (of the weight for the neutrally buoyant default);
+* optionally a fourth entry, ``com_shift_x`` ``d`` [m] (:data:`COM_SHIFT_NAME`): the hull's
+  centre of gravity moved by ``d`` along the hull x axis (``Vehicle.modified(com_shift=(d, 0,
+  0))``, its rotational inertia about the CG kept).  The navigation filter estimates it: an
+  unmodelled CG offset of 3 mm puts a pitch moment of ``m g d = 3.4 N m`` on the hull, which
+  the filter otherwise explains by a vertical current through the Munk moment
+  (``docs/estimation.md``, section 10).
 
 ``theta = 0`` is the nominal vehicle; :func:`modified_kwargs` maps ``theta`` to the keywords
 of :meth:`~deepleng_ctrl.model.vehicle.Vehicle.modified` that build the same plant.
@@ -30,6 +36,18 @@ hull's six free-flyer coordinates.  Differentiating at fixed ``(q, v, u)``::
     da/dl_a = -s_a M^-1 S' (M_A a_hull + h_A)      (M_A sits inside the mass matrix)
     da/dl_d = -s_d M^-1 S' h_D
     da/db   = -M^-1 S' h_B
+    da/dd   = -M^-1 S' dF_hull/dd                     (the hull body's RNEA force, below)
+
+The hull body's spatial force in the recursive Newton-Euler algorithm is ``F = I a_h +
+v_h x* (I v_h)`` with ``a_h = (a_lin + R^T g_up, a_ang)`` (gravity as an acceleration of the
+base, Featherstone 2008 sec. 5.3), ``v_h = nu`` and Pinocchio's inertia product
+``I (l, w) = (f, I_c w + c x f)``, ``f = m (l - c x w)``, ``c`` the CG.  With ``c = c_0 + d e_x``::
+
+    d(I (l, w))/dd = (-m e_x x w,  e_x x f + c x (-m e_x x w))
+    dF/dd = d(I a_h)/dd + v_h x* d(I v_h)/dd
+
+(:func:`com_shift_force_derivative`).  ``F`` is quadratic in ``d`` (``I_c`` fixed), and the
+derivative is exact at every ``d`` (the private model's CG is moved to ``c_0 + d e_x``).
 
 The current enters only through ``nu_r = nu - (R^T v_c, 0)`` and ``nu_c_dot =
 (-w x R^T v_c, 0)``: with ``J_r = dh/dnu_r`` and ``c_B = R^T v_c``,
@@ -56,18 +74,54 @@ from .dynamics import se3_ad
 from .hydro import (buoyancy_derivative, buoyancy_terms, hydro_force_derivatives, hydro_force_terms,
                     rotate_to_body)
 
-__all__ = ["PARAMETER_NAMES", "ParametricDynamics", "modified_kwargs"]
+__all__ = ["COM_SHIFT_NAME", "PARAMETER_NAMES", "ParametricDynamics", "com_shift_force_derivative",
+           "modified_kwargs"]
 
 PARAMETER_NAMES = ("log_added_mass_scale", "log_damping_scale", "buoyancy_surplus")
+COM_SHIFT_NAME = "com_shift_x"  # the optional fourth entry of theta [m]
 _DIAG6 = np.diag_indices(6)
 _DIAG3 = np.diag_indices(3)
 
 
 def modified_kwargs(theta) -> dict:
-    """``Vehicle.modified`` keywords of the plant with parameters ``theta`` (3,):
-    ``added_mass_scale = exp(l_a)``, ``damping_scale = exp(l_d)``, ``buoyancy_scale = 1 + b``."""
-    la, ld, b = (float(t) for t in theta)
-    return {"added_mass_scale": math.exp(la), "damping_scale": math.exp(ld), "buoyancy_scale": 1.0 + b}
+    """``Vehicle.modified`` keywords of the plant with parameters ``theta`` (3,) or (4,):
+    ``added_mass_scale = exp(l_a)``, ``damping_scale = exp(l_d)``, ``buoyancy_scale = 1 + b``,
+    and with a fourth entry ``com_shift = (d, 0, 0)``."""
+    theta = [float(t) for t in theta]
+    if len(theta) not in (3, 4):
+        raise ValueError(f"theta must have 3 or 4 entries, got {len(theta)}")
+    out = {"added_mass_scale": math.exp(theta[0]), "damping_scale": math.exp(theta[1]),
+           "buoyancy_scale": 1.0 + theta[2]}
+    if len(theta) == 4:
+        out["com_shift"] = (theta[3], 0.0, 0.0)
+    return out
+
+
+def _cross3(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def com_shift_force_derivative(mass: float, lever, nu, a_hull) -> np.ndarray:
+    """``dF/dd`` (6,) (linear; angular) [N/m, N m/m]: the derivative of the hull body's RNEA
+    force ``F = I a_h + v_h x* (I v_h)`` with respect to a shift ``d`` of its CG along the
+    hull x axis (module docstring), at the CG ``lever`` (3,) [m] in hull axes.
+
+    ``nu`` (6,) the hull twist (linear; angular) in hull axes, ``a_hull`` (6,) its spatial
+    acceleration including gravity, ``(a_lin + R^T g_up, a_ang)``."""
+    def d_inertia(lin, ang):
+        f = [mass * (li - ci) for li, ci in zip(lin, _cross3(lever, ang))]
+        df = (0.0, mass * ang[2], -mass * ang[1])  # -m e_x x w
+        cdf = _cross3(lever, df)
+        dn = (cdf[0], -f[2] + cdf[1], f[1] + cdf[2])  # e_x x f = (0, -f_z, f_y)
+        return df, dn
+
+    da_f, da_n = d_inertia(a_hull[:3], a_hull[3:])
+    lin, ang = nu[:3], nu[3:]
+    dv_f, dv_n = d_inertia(lin, ang)
+    # v x* (f, n) = (w x f, w x n + v x f)
+    wf, wn, vf = _cross3(ang, dv_f), _cross3(ang, dv_n), _cross3(lin, dv_f)
+    return np.array([da_f[0] + wf[0], da_f[1] + wf[1], da_f[2] + wf[2],
+                     da_n[0] + wn[0] + vf[0], da_n[1] + wn[1] + vf[1], da_n[2] + wn[2] + vf[2]])
 
 
 def _skew(w0, w1, w2) -> np.ndarray:
@@ -114,6 +168,10 @@ class ParametricDynamics:
         self._frame = vehicle.thruster_frame_id
         self._la = None
         self._set_added_mass(0.0)
+        hull = vehicle.model.inertias[1]
+        self._hull = (float(hull.mass), np.array(hull.lever, dtype=float), np.array(hull.inertia, dtype=float))
+        self._g_up = -np.array(vehicle.model.gravity.linear, dtype=float)
+        self._d = 0.0
 
     # ------------------------------------------------------------------ internals
     def _set_added_mass(self, la: float) -> None:
@@ -122,6 +180,13 @@ class ParametricDynamics:
             arm[:6] += math.exp(la) * self._ma
             self._model.armature = arm
             self._la = la
+
+    def _set_com_shift(self, d: float) -> None:
+        """Move the private model's hull CG to ``c_0 + d e_x`` (only when ``d`` changes)."""
+        if d != self._d:
+            mass, lever, inertia = self._hull
+            self._model.inertias[1] = pin.Inertia(mass, lever + np.array([d, 0.0, 0.0]), inertia)
+            self._d = d
 
     def _damping(self, quat, nu, current):
         """``h_D = D_lin nu_r + D_quad |nu_r| nu_r`` (6,) and its diagonal Jacobian (6,) in
@@ -158,6 +223,7 @@ class ParametricDynamics:
         """The scales, the hull parts ``h_A, h_D, h_B``, the generalized input (8,) and the thrust."""
         la, ld, b = float(theta[0]), float(theta[1]), float(theta[2])
         self._set_added_mass(la)
+        self._set_com_shift(float(theta[3]) if len(theta) > 3 else 0.0)
         s_a, s_d = math.exp(la), math.exp(ld)
         h_a, h_d, h_b = self.hydro_parts(q[3:7], v[:6], current)
         tau = np.empty(8)
@@ -168,7 +234,7 @@ class ParametricDynamics:
 
     # ------------------------------------------------------------------ public
     def acceleration(self, q, v, u, current, theta) -> np.ndarray:
-        """Generalized acceleration (8,) of the plant with parameters ``theta`` (3,) in the
+        """Generalized acceleration (8,) of the plant with parameters ``theta`` (3,) or (4,) in the
         world-frame ``current`` (3,) [m/s]; inputs are not validated (hot path)."""
         _, _, tau = self._tau(q, v, u, current, theta)
         return pin.aba(self._model, self._data, q, v, tau, self._fext).copy()
@@ -186,7 +252,7 @@ class ParametricDynamics:
         Parameters
         ----------
         x : (17,) state.  u : (3,) input.  current : (3,) world current [m/s].
-        theta : (3,) parameters (:data:`PARAMETER_NAMES`).
+        theta : (3,) parameters (:data:`PARAMETER_NAMES`), or (4,) with the CG shift ``d``.
         error : if True, ``A`` is that of the error dynamics along a solution (the block
             ``A[:6, :6] = -ad(nu)`` of :meth:`Vehicle.linearize_error`).
         inputs : if False, ``B`` is left zero (not computed: the filter does not need it).
@@ -197,7 +263,7 @@ class ParametricDynamics:
         A : (16, 16) w.r.t. the tangent of ``x`` (perturbed with ``Vehicle.integrate``).
         B : (16, 3) w.r.t. ``u``.
         G_c : (16, 3) w.r.t. the world-frame current.
-        G_p : (16, 3) w.r.t. ``theta``.
+        G_p : (16, len(theta)) w.r.t. ``theta``.
         """
         q, v = x[:9], x[9:]
         (s_a, s_d, _b), (h_a, h_d, h_b), tau = self._tau(q, v, u, current, theta)
@@ -244,8 +310,14 @@ class ParametricDynamics:
             b_mat[8:, 0] = minv @ jac[0]
         g_c = np.zeros((16, 3))
         g_c[8:] = -sol[:, 9:12]
-        g_p = np.zeros((16, 3))
-        g_p[8:] = -sol[:, 12:15]
+        g_p = np.zeros((16, len(theta)))
+        g_p[8:, :3] = -sol[:, 12:15]
+        if len(theta) > 3:
+            mass, lever, _ = self._hull
+            a_hull = acc[:6].copy()
+            a_hull[:3] += rot.T @ self._g_up
+            lever = (lever[0] + self._d, lever[1], lever[2])
+            g_p[8:, 3] = -minv[:, :6] @ com_shift_force_derivative(mass, lever, nu.tolist(), a_hull.tolist())
         f = np.empty(16)
         f[:8] = v
         f[8:] = acc

@@ -45,6 +45,7 @@ __all__ = [
     "difference_expr",
     "hydro_expr",
     "hydro_scale_terms",
+    "hull_com_shift_expr",
     "quat_matrix_expr",
 ]
 
@@ -626,6 +627,32 @@ def hydro_scale_terms(params, quat, nu, current):
                      quat, nu, current)
     h_no_am = hydro_expr(params.replace(added_mass=zero6), quat, nu, current)
     return hydro_expr(params, quat, nu, current) - h_no_am, h_no_am - h_b, h_b
+
+
+def hull_com_shift_expr(model: pin.Model, quat, nu, a_hull, d):
+    """The change (6x1 SX, linear; angular, hull axes) of the hull body's RNEA force
+    ``F = I a_h + v_h x* (I v_h)`` when its CG moves by ``d`` [m] along the hull x axis
+    (``Vehicle.modified(com_shift=(d, 0, 0))``, rotational inertia about the CG kept):
+    ``F(c_0 + d e_x) - F(c_0)``, exact (quadratic in ``d``).  The hull is the free-flyer root,
+    so this is the change of the residual's first six rows; ``a_h = (a_hull[:3] + R^T g_up,
+    a_hull[3:])`` with gravity as an acceleration of the base (as in :func:`rnea_expr`)."""
+    hull = model.inertias[1]
+    mass, c0, inertia_c = float(hull.mass), ca.DM(hull.lever), ca.DM(hull.inertia)
+    rot = quat_matrix_expr(quat)
+    g_up = ca.DM(-np.asarray(model.gravity.linear, dtype=float))
+    acc_lin, acc_ang = a_hull[0:3] + ca.mtimes(rot.T, g_up), a_hull[3:6]
+    v_lin, v_ang = nu[0:3], nu[3:6]
+
+    def body_force(lever):
+        def mul(lin, ang):
+            f = mass * (lin - _cross(lever, ang))
+            return f, ca.mtimes(inertia_c, ang) + _cross(lever, f)
+        ia_f, ia_n = mul(acc_lin, acc_ang)
+        iv_f, iv_n = mul(v_lin, v_ang)
+        vx_f, vx_n = _force_cross(v_lin, v_ang, iv_f, iv_n)
+        return ca.vertcat(ia_f + vx_f, ia_n + vx_n)
+
+    return body_force(c0 + ca.vertcat(d, 0, 0)) - body_force(c0)
 
 
 # ---------------------------------------------------------------------------- the vehicle

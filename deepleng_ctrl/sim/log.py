@@ -52,14 +52,14 @@ class RunLog:
 
     def record_estimate(self, i: int, est_time: float, estimate, theta, error=None, nees=None) -> None:
         """The estimator part of row ``i``: its time [s], ``current_est`` (3,), ``params_est``
-        (the filter's ``theta`` (3,), :data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`), ``est_std`` (n,) the square roots of ``diag(cov)``, and with
+        (the filter's ``theta`` (4,), :data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES` and the CG offset), ``est_std`` (n,) the square roots of ``diag(cov)``, and with
         the truth known, ``est_error`` (n,) = truth - estimate in the filter's coordinates and
         ``nees`` = ``est_error' cov^-1 est_error``.  Arrays are allocated at the first call."""
         if not hasattr(self, "est_time"):
             n_rows, n = self.t.shape[0], estimate.cov.shape[0]
             self.est_time = np.full(n_rows, np.nan)
             self.current_est = np.full((n_rows, 3), np.nan)
-            self.params_est = np.full((n_rows, 3), np.nan)
+            self.params_est = np.full((n_rows, len(theta)), np.nan)
             self.est_std = np.full((n_rows, n), np.nan)
             self.est_error = np.full((n_rows, n), np.nan)
             self.nees = np.full(n_rows, np.nan)

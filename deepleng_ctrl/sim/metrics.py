@@ -20,7 +20,8 @@ counters as ``estimator_<name>`` (``updates``, ``rejected``, ``gated``, ``repair
 ``|v_c - v_c_hat|`` over ``t >= t0 + 5 s``), ``current_error_final`` [m/s],
 ``damping_scale_error_final`` and ``added_mass_scale_error_final`` (relative: estimated
 scale / true scale - 1), ``damping_scale_std_final`` (the filter's std of the log damping
-scale, i.e. relative), ``buoyancy_surplus_error_final``, ``nees_mean`` (mean NEES over the run).
+scale, i.e. relative), ``buoyancy_surplus_error_final``, ``com_shift_error_final`` [m] (the CG offset along the
+hull x axis), ``nees_mean`` (mean NEES over the run).
 """
 
 from __future__ import annotations
@@ -133,6 +134,8 @@ def estimator_metrics(est: dict, t_log, current_true, theta_true, counters: dict
         out["damping_scale_error_final"] = float(np.exp(th[1] - theta_true[1]) - 1.0)
         out["damping_scale_std_final"] = float(est["est_std"][j, 20])
         out["buoyancy_surplus_error_final"] = float(th[2] - theta_true[2])
+        if th.shape[0] > 3 and len(theta_true) > 3:
+            out["com_shift_error_final"] = float(th[3] - theta_true[3])
     nees = est["nees"][np.isfinite(est["nees"])]
     out["nees_mean"] = float(np.mean(nees)) if nees.size else None
     return out

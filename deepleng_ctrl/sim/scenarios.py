@@ -265,10 +265,13 @@ class Scenario:
         return out
 
     def truth_parameters(self, realization: dict) -> np.ndarray:
-        """(3,) the plant's ``theta`` (:data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`):
-        log added-mass scale, log damping scale, buoyancy surplus (relative to the nominal)."""
+        """(4,) the plant's ``theta`` (:data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`
+        and the CG offset): log added-mass scale, log damping scale, buoyancy surplus (relative
+        to the nominal) and the hull CG shift along the hull x axis [m]."""
+        shift = realization.get("com_shift", self.com_shift)
         return np.array([math.log(realization["added_mass_scale"]), math.log(realization["damping_scale"]),
-                         realization.get("buoyancy_scale", self.buoyancy_scale) - 1.0])
+                         realization.get("buoyancy_scale", self.buoyancy_scale) - 1.0,
+                         0.0 if shift is None else float(shift[0])])
 
     def plant(self, vehicle, realization: dict):
         """The truth vehicle for a realization (the nominal one if nothing is changed)."""

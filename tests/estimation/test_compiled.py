@@ -34,7 +34,8 @@ def _point(vehicle, seed):
     rng = np.random.default_rng(700 + seed)
     x, u = random_state(vehicle, rng), random_input(vehicle, rng)
     current = rng.normal(scale=0.2, size=3)
-    theta = np.array([rng.uniform(-0.5, 0.4), rng.uniform(-0.5, 0.4), rng.uniform(-0.005, 0.005)])
+    theta = np.array([rng.uniform(-0.5, 0.4), rng.uniform(-0.5, 0.4), rng.uniform(-0.005, 0.005),
+                      rng.uniform(-0.01, 0.01)])  # the last: the hull CG shift along x [m]
     return x, u, current, theta
 
 
@@ -67,7 +68,7 @@ def test_compiled_jacobians_match_central_differences(vehicle, compiled, seed):
 
     checks = {"A (accelerations)": (a_mat[8:], central(lambda e: acc(vehicle.integrate(x, e)), 16, 1e-4)),
               "G_c (current)": (g_c[8:], central(lambda e: acc(x, c_=current + e), 3, 1e-4)),
-              "G_p (parameters)": (g_p[8:], central(lambda e: acc(x, th_=theta + e), 3, 1e-4))}
+              "G_p (parameters)": (g_p[8:], central(lambda e: acc(x, th_=theta + e), 4, 1e-4))}
     for what, (exact, fd) in checks.items():
         assert_close(exact, fd, rtol=0.0, atol=_tol(fd), what=what)
     top = np.zeros((8, 16))
@@ -77,7 +78,7 @@ def test_compiled_jacobians_match_central_differences(vehicle, compiled, seed):
     assert not g_c[:8].any() and not g_p[:8].any()
 
 
-@pytest.mark.parametrize("seed, n", [(0, 22), (1, 25), (2, 25)])
+@pytest.mark.parametrize("seed, n", [(0, 23), (1, 26), (2, 26)])
 def test_compiled_step_is_the_numeric_step(vehicle, parametric, seed, n):
     """Taylor mean step, ``Phi`` and ``Phi P Phi' + Q_d``: compiled vs. the filter's numpy path
     (a non-symmetric ``P``, so that a transposed read would show)."""
@@ -98,7 +99,7 @@ def test_compiled_step_is_the_numeric_step(vehicle, parametric, seed, n):
     assert_close(pn_c, phi_n @ p_mat @ phi_n.T + qd_n, rtol=1e-9, atol=1e-12, what="Phi P Phi' + Q_d")
     # the transition against its definition with the full F (n x n)
     fm = np.zeros((n, n))
-    fm[:16, :16], fm[:16, 16:19], fm[:16, 19:22] = a_n, gc_n, gp_n
+    fm[:16, :16], fm[:16, 16:19], fm[:16, 19:23] = a_n, gc_n, gp_n
     phi_def = np.eye(n) + fm * dt + 0.5 * (fm * dt) @ (fm * dt)
     assert_close(phi_n, phi_def, rtol=1e-12, atol=1e-14, what="Phi (definition)")
     assert_close(qd_n, 0.5 * dt * (phi_def @ np.diag(qc) @ phi_def.T + np.diag(qc)), rtol=1e-12, atol=1e-18,

@@ -4,12 +4,14 @@ the loop protocol, USBL cloning, and every bad input rejected with a clear error
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
 from deepleng_ctrl.estimation import Estimate, FilterConfig, NavigationFilter
+from deepleng_ctrl.estimation.ekf import COM_SHIFT_STD
 from deepleng_ctrl.estimation.identifiability import identifiability
 from deepleng_ctrl.model.parameters import modified_kwargs
 from deepleng_ctrl.sim import (SCENARIOS, FilterObserver, Measurement, NavigationSensors, Plant, Scenario,
@@ -20,7 +22,7 @@ H, DT = 0.002, 0.05
 STD0 = np.array(EUROPA_ESTIMATE_ERROR_STD)
 # the consistency runs: the truth gets the white-noise accelerations the filter assumes
 MATCHED = FilterConfig(accel_noise=(0.01, 0.01, 0.01, 0.005, 0.005, 0.005, 0.05, 0.05), current_walk=(1e-6,) * 3,
-                       param_walk=(1e-7,) * 3)
+                       param_walk=(1e-7,) * 4)
 
 
 def _policy(t, x):
@@ -57,7 +59,7 @@ def _mc_run(vehicle, seed: int, duration: float, cfg: FilterConfig):
 
 
 def test_nees_is_inside_its_chi_square_band(vehicle):
-    """20 Monte-Carlo runs of 10 s: the NEES averaged over the runs (n = 25) is inside the
+    """20 Monte-Carlo runs of 10 s: the NEES averaged over the runs (n = 26) is inside the
     two-sided 95 % band of chi2(N n) / N at t0, on average, and at >= 90 % of the control
     instants (measured: 98 %, docs/estimation.md); no reading rejected or repaired."""
     n_runs = 20
@@ -86,12 +88,40 @@ def test_current_converges_on_a_europa_run(vehicle, smooth, tvlqr):
     assert m["current_error_rms_after_5s"] <= 0.02, m["current_error_rms_after_5s"]
     extra = res.log.extra
     n_rows = res.log.t.shape[0]
-    for key, width in (("current_est", 3), ("params_est", 3), ("est_std", 25), ("est_error", 25)):
+    for key, width in (("current_est", 3), ("params_est", 4), ("est_std", 26), ("est_error", 26)):
         assert extra[key].shape == (n_rows, width), key
     assert np.all(np.isfinite(extra["nees"])) and m["estimator_rejected"] == 0
     # the controller was given the filter's state, not the truth
     assert not np.allclose(extra["x_est"][:, :3], res.log.x[:, :3])
     assert np.abs(extra["x_est"][-1, :3] - res.log.x[-1, :3]).max() < 0.3
+
+
+def _cg_run(vehicle, smooth, tvlqr, cg_std: float):
+    """europa with the hull CG moved 3 mm forward (a 3.4 N m pitch moment), the filter's CG
+    prior ``cg_std`` [m] (1e-9: the filter without the CG parameter)."""
+    sc = replace(SCENARIOS["europa"], com_shift=(0.003, 0.0, 0.0), com_shift_max=0.0,
+                 estimator=FilterConfig(param_std=(0.3, 0.3, 0.003, cg_std)))
+    res = simulate(vehicle, tvlqr, smooth, sc, seed=3)
+    assert res.status == "ok"
+    t, extra = res.log.t, res.log.extra
+    late = t >= t[0] + 5.0 - 1e-9
+    vertical = float(np.sqrt(np.mean((extra["current_est"][late, 2] - extra["current"][late, 2]) ** 2)))
+    return res.metrics, vertical, float(extra["est_std"][-1, 22])
+
+
+def test_cg_offset_is_estimated_instead_of_a_vertical_current(vehicle, smooth, tvlqr):
+    """The miss of issue 10's current target (docs/estimation.md, section 10): an unmodelled
+    CG offset's pitch moment was explained by a vertical current (through the Munk moment).
+    With the CG offset in the filter, the current is within 0.02 m/s RMS after 5 s, its
+    vertical part within 5 mm/s, and the CG offset is learned (measured: 0.64 mm error, std
+    0.59 mm; without it: 0.038 m/s, vertical 0.014 m/s)."""
+    m, vertical, cg_std = _cg_run(vehicle, smooth, tvlqr, COM_SHIFT_STD)
+    assert m["current_error_rms_after_5s"] <= 0.02, m["current_error_rms_after_5s"]
+    assert vertical <= 0.005, vertical
+    assert abs(m["com_shift_error_final"]) <= min(3.0 * cg_std, 1.5e-3), (m["com_shift_error_final"], cg_std)
+    assert abs(m["damping_scale_error_final"]) <= 0.025, m["damping_scale_error_final"]
+    m0, vertical0, _ = _cg_run(vehicle, smooth, tvlqr, 1e-9)
+    assert m0["current_error_rms_after_5s"] > 0.02 and vertical0 > 2.0 * vertical, (m0, vertical0)
 
 
 class _Adaptive:
@@ -121,7 +151,7 @@ def test_adaptive_protocol_under_exact_state(vehicle, smooth, tvlqr):
     res = simulate(vehicle, ctrl, smooth, SCENARIOS["current_steady"], seed=5)
     assert len(ctrl.seen) == res.log.t.shape[0] - 1
     est = ctrl.seen[-1]
-    assert isinstance(est, Estimate) and est.cov.shape == (22, 22) and len(est.names) == 22
+    assert isinstance(est, Estimate) and est.cov.shape == (23, 23) and len(est.names) == 23
     assert set(est.params) == {"added_mass_scale", "damping_scale", "buoyancy_scale"}
     truth = np.array(res.realization["current"])
     assert np.linalg.norm(est.current - truth) < 0.01
@@ -181,6 +211,12 @@ def test_bad_configuration_is_rejected(vehicle):
         FilterConfig(gate_probability=1.0)
     with pytest.raises(ValueError, match="integrator"):
         FilterConfig(integrator="euler")
+    with pytest.raises(ValueError, match="param_std"):
+        FilterConfig(param_std=(0.3,) * 5)
+    # the three hydrodynamic values only: the CG offset gets its default
+    assert FilterConfig(param_std=(0.3, 0.3, 0.003)).param_std == (0.3, 0.3, 0.003, COM_SHIFT_STD)
+    with pytest.raises(ValueError, match="theta0"):
+        NavigationFilter(vehicle, x0, STD0, theta0=np.zeros(2))
     f = NavigationFilter(vehicle, x0, STD0, gyro_bias=False)
     with pytest.raises(ValueError, match="gyro_bias=True"):
         f.update(Measurement("gyro", 0.0, np.zeros(3), np.full(3, 1e-3)))
@@ -191,26 +227,31 @@ def test_usbl_fix_uses_its_clone_after_the_latency(filt):
     clone is then dropped; a ping whose fix never comes is dropped by age."""
     u = np.array([30.0, 0.0, 0.0])
     filt.process(Measurement("usbl_ping", 0.0, None, None), u)
-    assert filt.P.shape == (28, 28) and len(filt.clones) == 1
+    assert filt.P.shape == (29, 29) and len(filt.clones) == 1
     for k in range(1, 11):
         filt.predict(0.05 * k, u)
     var_before = np.diag(filt.P)[:3].sum()
     p_ping = filt.clones[0].p.copy()
     assert filt.process(Measurement("usbl", 0.0, p_ping + np.array([0.2, -0.1, 0.05]), np.full(3, 0.3)), u)
-    assert filt.P.shape == (25, 25) and not filt.clones
+    assert filt.P.shape == (26, 26) and not filt.clones
     assert np.diag(filt.P)[:3].sum() < var_before
     filt.process(Measurement("usbl_ping", 1.0, None, None), u)
     filt.drop_clones_before(2.5)
-    assert not filt.clones and filt.counters["clones_dropped"] == 1 and filt.P.shape == (25, 25)
+    assert not filt.clones and filt.counters["clones_dropped"] == 1 and filt.P.shape == (26, 26)
 
 
 def test_identifiability_report(vehicle, smooth, tvlqr):
     res = simulate(vehicle, tvlqr, smooth, SCENARIOS["europa"], seed=2, duration=6.0)
     rep = identifiability(res)
     assert set(rep["parameters"]) == {"log_added_mass_scale", "log_damping_scale", "buoyancy_surplus",
-                                      "current_x", "current_y", "current_z"}
+                                      "com_shift_x", "current_x", "current_y", "current_z"}
+    cfg = FilterConfig()
+    walks = dict(zip(("log_added_mass_scale", "log_damping_scale", "buoyancy_surplus", "com_shift_x"), cfg.param_walk))
+    walks.update(zip(("current_x", "current_y", "current_z"), cfg.current_walk))
     for name, row in rep["parameters"].items():
-        assert row["std_final"] <= row["std_prior"] * (1 + 1e-9), name
+        # learning only shrinks the std; the random walk grows it by at most walk^2 t
+        bound = math.sqrt(row["std_prior"] ** 2 + walks[name] ** 2 * rep["t_final"])
+        assert row["std_final"] <= bound * (1 + 1e-9), (name, row["std_final"], bound)
         assert row["identifiable"] == (row["std_final"] <= 0.1 * row["std_prior"])
     with pytest.raises(ValueError, match="no estimator"):
         identifiability(simulate(vehicle, tvlqr, smooth, SCENARIOS["nominal"], seed=0, duration=1.0))

@@ -195,7 +195,9 @@ def parametric(vehicle):
 
 
 def _random_theta(rng):
-    return np.array([rng.uniform(-0.5, 0.4), rng.uniform(-0.5, 0.4), rng.uniform(-0.005, 0.005)])
+    """log added-mass and damping scales, buoyancy surplus, CG shift along the hull x [m]."""
+    return np.array([rng.uniform(-0.5, 0.4), rng.uniform(-0.5, 0.4), rng.uniform(-0.005, 0.005),
+                     rng.uniform(-0.01, 0.01)])
 
 
 @pytest.mark.parametrize("seed", SEEDS[:3])
@@ -223,10 +225,16 @@ def test_parametric_derivatives_match_central_differences(vehicle, parametric, s
         "A": (a_mat, central(lambda e: dyn(vehicle.integrate(x, e), u, current, theta), 16, 1e-4)),
         "B": (b_mat, central(lambda e: dyn(x, u + e, current, theta), 3, 1e-4)),
         "G_c (current)": (g_c, central(lambda e: dyn(x, u, current + e, theta), 3, 1e-4)),
-        "G_p (parameters)": (g_p, central(lambda e: dyn(x, u, current, theta + e), 3, 1e-4)),
+        "G_p (parameters)": (g_p, central(lambda e: dyn(x, u, current, theta + e), 4, 1e-4)),
     }
     for what, (exact, fd) in checks.items():
         assert_close(exact, fd, rtol=0.0, atol=_scale_tol(fd), what=what)
+    # three parameters: the CG where the vehicle has it, the same first three columns
+    _, a3, _, _, g_p3 = parametric.linearize(x, u, current, theta[:3])
+    _, a4, _, _, g_p4 = parametric.linearize(x, u, current, np.append(theta[:3], 0.0))
+    assert g_p3.shape == (16, 3)
+    assert_close(g_p3, g_p4[:, :3], rtol=1e-12, atol=1e-12, what="G_p (3 vs 4 parameters)")
+    assert_close(a3, a4, rtol=1e-12, atol=1e-12, what="A (3 vs 4 parameters)")
     # at theta = 0 the state Jacobians are the Vehicle's
     _, a0, b0, _, _ = parametric.linearize(x, u, current, np.zeros(3), error=True)
     a_ref, b_ref = vehicle.linearize_error(x, u, current)
