@@ -114,7 +114,8 @@ class FilterConfig:
     ----------
     accel_noise : (8,) spectral density std of white noise on the generalized accelerations
         [m/s^2/sqrt(Hz), rad/s^2/sqrt(Hz)]: model error the parameters do not explain
-        (a CG offset, linearization, the slowly varying current).
+        (linearization, the slowly varying current, the joint stops between steps; a CG
+        offset along the hull is a parameter, ``com_shift_x``).
     current_walk : (3,) random walk of the world current [m/s/sqrt(s)].
     param_walk : (4,) random walk of the parameters [1/sqrt(s); m/sqrt(s) for the CG offset]
         (3 values: the CG offset gets ``COM_SHIFT_WALK``).
