@@ -8,8 +8,11 @@ names) and the estimator (:mod:`deepleng_ctrl.estimation.compiled`), which must 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -18,9 +21,13 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["BufferedFunction", "compile_function"]
+__all__ = ["BufferedFunction", "compile_function", "host_fingerprint"]
 
 _CC_FLAGS = ("-O1", "-shared", "-fPIC")
+#: Tuned for the host CPU first (FMA/AVX: the NMPC's 20 intervals 1.0-1.1 ms instead of
+#: 2.7-2.8 ms at -O1 on this machine's AMD EPYC, bench/bench_nmpc.py; -O2/-O3 add little and
+#: -O3 triples the compile time); the portable flags if the compiler refuses it.
+_NATIVE_FLAGS = ("-march=native",)
 
 
 def _cache_dir() -> Path:
@@ -29,39 +36,86 @@ def _cache_dir() -> Path:
     return Path(base) / "casadi"
 
 
+@functools.lru_cache(maxsize=1)
+def host_fingerprint() -> str:
+    """The CPU this process runs on (architecture, model name and feature flags on Linux):
+    part of a native build's cache key, so that a cache directory shared between machines
+    (a cluster's common home) never hands one CPU a library built for another's instructions."""
+    parts = [platform.machine(), platform.processor()]
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                key = line.split(":", 1)[0].strip()
+                if key in ("model name", "flags", "Features", "CPU part") and line not in parts:
+                    parts.append(line.strip())
+                if line.strip() == "":  # the first processor's block is enough
+                    break
+    except OSError:
+        pass
+    return "\n".join(parts)
+
+
+def _flag_sets() -> list[tuple[tuple[str, ...], str]]:
+    """``(flags, cache-key text)`` in the order to try: ``$DEEPLENG_CFLAGS`` alone if set (split
+    like a shell; e.g. ``"-O1"`` for a build that runs on any CPU of the architecture), else
+    the native build (keyed by :func:`host_fingerprint`), then the portable one."""
+    custom = os.environ.get("DEEPLENG_CFLAGS")
+    if custom is not None:
+        flags = (*shlex.split(custom), "-shared", "-fPIC")
+        key = " ".join(flags) + ("\n" + host_fingerprint() if "native" in custom else "")
+        return [(flags, key)]
+    native = (_CC_FLAGS[0], *_NATIVE_FLAGS, *_CC_FLAGS[1:])
+    return [(native, " ".join(native) + "\n" + host_fingerprint()), (_CC_FLAGS, " ".join(_CC_FLAGS))]
+
+
 def compile_function(fun: ca.Function, cache_dir=None) -> ca.Function:
-    """``fun`` compiled to C (CasADi code generation, ``cc -O1``) and loaded as an external.
+    """``fun`` compiled to C (CasADi code generation, ``cc -O1 -march=native``) and loaded as
+    an external.
 
     The shared library is cached under ``cache_dir`` (default ``$DEEPLENG_CACHE/casadi`` or
-    ``~/.cache/deepleng_ctrl/casadi``) by the SHA-256 of the generated source and the flags,
-    written atomically (compile to a temporary name, then rename), so a vehicle with other
-    numbers gets another file and concurrent processes never load a half-written one.
-    Measured (bench/bench_nmpc.py): the interval Function of the default vehicle has ~167k SX
-    instructions; CasADi's SX virtual machine evaluates 20 of them in ~22 ms, the compiled
-    code in ~1.3 ms; compiling takes ~20 s once.  Raises RuntimeError with the compiler's
-    output if no C compiler is found or compilation fails.
+    ``~/.cache/deepleng_ctrl/casadi``) by the SHA-256 of the generated source, the flags and,
+    for a native build, the host CPU (:func:`host_fingerprint`), written atomically (compile
+    to a temporary name, then rename), so a vehicle with other numbers gets another file and
+    concurrent processes never load a half-written one.  ``$DEEPLENG_CFLAGS`` replaces the
+    optimization flags (``-shared -fPIC`` are always added); without it a compiler that
+    rejects ``-march=native`` gets the portable ``-O1``.  Measured (bench/bench_nmpc.py): the
+    interval Function of the default vehicle has ~167k SX instructions; CasADi's SX virtual
+    machine evaluates 20 of them in ~22 ms, the ``-O1`` code in ~2.8 ms, ``-O1
+    -march=native`` in ~1.1 ms; compiling takes ~20 s once.  Raises RuntimeError with the
+    compiler's output if no C compiler is found or every flag set fails.
     """
     name = fun.name()
     cg = ca.CodeGenerator(name, {"with_header": False})
     cg.add(fun)
     src = cg.dump()
-    digest = hashlib.sha256((src + " ".join(_CC_FLAGS)).encode()).hexdigest()[:20]
     root = Path(cache_dir) if cache_dir is not None else _cache_dir()
-    lib = root / f"{name}_{digest}.so"
-    if not lib.exists():
-        cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-        if cc is None:
-            raise RuntimeError("compile_function: no C compiler (cc/gcc) found; set CC")
-        root.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=root) as tmp:
-            c_file = Path(tmp) / f"{name}.c"
-            c_file.write_text(src)
-            out = Path(tmp) / lib.name
-            proc = subprocess.run([cc, *_CC_FLAGS, "-o", str(out), str(c_file), "-lm"], capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise RuntimeError(f"compile_function: {cc} failed ({proc.returncode}): {proc.stderr[-2000:]}")
-            os.replace(out, lib)
-    return ca.external(name, str(lib))
+    errors = []
+    for flags, key in _flag_sets():
+        lib = root / f"{name}_{hashlib.sha256((src + key).encode()).hexdigest()[:20]}.so"
+        if lib.exists():
+            return ca.external(name, str(lib))
+        err = _build_library(src, name, flags, lib)
+        if err is None:
+            return ca.external(name, str(lib))
+        errors.append(err)
+    raise RuntimeError("compile_function: " + "; ".join(errors))
+
+
+def _build_library(src: str, name: str, flags, lib: Path) -> str | None:
+    """Compile ``src`` into ``lib`` (atomically); None on success, else the compiler's error."""
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise RuntimeError("compile_function: no C compiler (cc/gcc) found; set CC")
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+        c_file = Path(tmp) / f"{name}.c"
+        c_file.write_text(src)
+        out = Path(tmp) / lib.name
+        proc = subprocess.run([cc, *flags, "-o", str(out), str(c_file), "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            return f"{cc} {' '.join(flags)} failed ({proc.returncode}): {proc.stderr[-2000:]}"
+        os.replace(out, lib)
+    return None
 
 
 class BufferedFunction:
