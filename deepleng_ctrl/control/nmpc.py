@@ -309,6 +309,7 @@ class NMPC:
         if soft_steps.size == 0 or soft_steps[0] < 1 or soft_steps[-1] > N:
             raise ValueError(f"soft_steps must be nodes in 1..{N}, got {soft_steps.tolist()}")
         self.soft_steps = soft_steps
+        self._node_index = np.arange(N)
         self._soft_tiles = (np.tile(self._soft_hi, soft_steps.size), np.tile(self._soft_lo, soft_steps.size),
                             np.tile(np.eye(_NS), (soft_steps.size, 1)))
         self.n_u = 3 * N
@@ -431,7 +432,9 @@ class NMPC:
         QG = Qt @ gamma
         g2 = gamma.reshape(N * 16, self.n_u)
         Hm = g2.T @ QG.reshape(N * 16, self.n_u)
-        Rbar = np.kron(np.diag(w), self.R)
+        Rbar = np.zeros((N, 3, N, 3))  # kron(diag(w), R), without kron's ~80 us
+        Rbar[self._node_index, :, self._node_index, :] = w[:, None, None] * self.R
+        Rbar = Rbar.reshape(N * 3, N * 3)
         Hm = 0.5 * (Hm + Hm.T) + Rbar
         qc = np.einsum("jab,jb->ja", Qt, c) + qt
         g0 = g2.T @ qc.reshape(-1) + Rbar @ (ub - ur).reshape(-1)
