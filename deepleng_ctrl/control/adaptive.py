@@ -1,6 +1,7 @@
-"""Adaptive trackers ``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive``
-(:class:`AdaptiveQPTracker`): TVLQR and the QP tracker on the *estimated* plant, with
-receding-horizon re-planning in a worker thread beside the control loop.
+"""Adaptive trackers ``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`), ``mpc_adaptive``
+(:class:`AdaptiveQPTracker`) and ``nmpc_adaptive`` (:class:`AdaptiveNMPC`): TVLQR, the QP
+tracker and the NMPC on the *estimated* plant, with receding-horizon re-planning in a worker
+thread beside the control loop.
 
 Each control period the caller hands ``adapt(estimate)`` an
 :class:`~deepleng_ctrl.estimation.Estimate` (state, world current ``c``, ``Vehicle.modified``
@@ -36,7 +37,7 @@ import numpy as np
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
-__all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
+__all__ = ["AdaptiveNMPC", "AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
            "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
@@ -346,8 +347,9 @@ class AdaptiveTracker:
         self.reset()
 
     # ------------------------------------------------------------------ subclass hooks
-    def _synthesize(self, model, traj: Trajectory, current):
-        """The non-adaptive tracker of ``traj`` on ``model`` with ``current``."""
+    def _synthesize(self, model, traj: Trajectory, current, params=None):
+        """The non-adaptive tracker of ``traj`` on ``model`` with ``current`` (``model`` is
+        ``vehicle.modified(**params)``; ``params`` None for the nominal model)."""
         raise NotImplementedError
 
     @staticmethod
@@ -527,7 +529,7 @@ class AdaptiveTracker:
                 seg = consistent_feedforward(model, seg, current, nominal, self._ref_current)
             new_ref = seg
         out["reference"] = new_ref
-        out["tracker"] = self._synthesize(model, new_ref, current)
+        out["tracker"] = self._synthesize(model, new_ref, current, params)
         return out
 
     def _replan(self, model, params, current, snap) -> Trajectory:
@@ -623,7 +625,7 @@ class AdaptiveTVLQR(AdaptiveTracker):
 
     name = "tvlqr_adaptive"
 
-    def _synthesize(self, model, traj, current):
+    def _synthesize(self, model, traj, current, params=None):
         return TVLQR(model, traj, self.dt, current=current)
 
 
@@ -638,9 +640,64 @@ class AdaptiveQPTracker(AdaptiveTracker):
         self.horizon = int(horizon)
         super().__init__(vehicle, traj, dt, **kwargs)
 
-    def _synthesize(self, model, traj, current):
-        from .qp_tracker import QPTracker
+    def _synthesize(self, model, traj, current, params=None):
+        return _qp_tracker_on(model, traj, self.dt, self.horizon, current)
 
-        lin = linearize_along(model, traj, self.dt, extra_steps=self.horizon, current=current)
-        tv = TVLQR(model, traj, self.dt, current=current, lin=lin)
-        return QPTracker(model, traj, dt=self.dt, horizon=self.horizon, tvlqr=tv, current=current, lin=lin)
+
+def _qp_tracker_on(model, traj, dt: float, horizon: int, current):
+    """The QP tracker of ``traj`` on ``model`` with ``current`` (and its TVLQR: ``.tvlqr``),
+    one linearization along the reference shared by both."""
+    from .qp_tracker import QPTracker
+
+    lin = linearize_along(model, traj, dt, extra_steps=horizon, current=current)
+    tv = TVLQR(model, traj, dt, current=current, lin=lin)
+    return QPTracker(model, traj, dt=dt, horizon=horizon, tvlqr=tv, current=current, lin=lin)
+
+
+class AdaptiveNMPC(AdaptiveTracker):
+    """``nmpc_adaptive``: the real-time-iteration :class:`~deepleng_ctrl.control.nmpc.NMPC` on
+    the estimated plant, with the receding-horizon re-planning of :class:`AdaptiveTracker`.
+
+    * Every step the estimate's world current and hydrodynamic factors become the running
+      NMPC's parameters (:meth:`NMPC.adapt`, as for the plain ``nmpc`` under an estimator):
+      its predictions are those of the estimated plant at once, not only from the next job.
+    * A job's tracker is a new NMPC of the job's reference (the re-plan, or the rest of the
+      tracked plan) built on the nominal vehicle's compiled model with the estimate's
+      parameters (nothing is compiled in the worker), the TVLQR of the estimated model as its
+      terminal cost and the QP tracker of the estimated model as its fallback.
+    * A CG shift is not an NMPC parameter (it changes the rigid body): the NMPC predicts
+      without it; the TVLQR terminal cost and the QP-tracker fallback have it.
+
+    ``horizon`` [steps] is the fallback QP tracker's; the NMPC uses its defaults (20
+    intervals of 0.25 s).  Other parameters: :class:`AdaptiveTracker`.
+    """
+
+    name = "nmpc_adaptive"
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
+        self.horizon = int(horizon)
+        super().__init__(vehicle, traj, dt, **kwargs)
+
+    def _synthesize(self, model, traj, current, params=None):
+        from .nmpc import NMPC
+
+        qp = _qp_tracker_on(model, traj, self.dt, self.horizon, current)
+        return NMPC(self.vehicle, traj, dt=self.dt, tvlqr=qp.tvlqr, qp_tracker=qp, current=current,
+                    params=_nmpc_params(params))
+
+    def adapt(self, estimate) -> bool:
+        """:meth:`AdaptiveTracker.adapt`, then the estimate's current and factors to the NMPC
+        in use."""
+        if not super().adapt(estimate):
+            return False
+        self._inner.set_params(current=estimate.current, params=_nmpc_params(estimate.params))
+        return True
+
+
+def _nmpc_params(params) -> dict:
+    """The NMPC's parameters of ``Vehicle.modified`` keywords (see
+    :func:`~deepleng_ctrl.control.nmpc_model.params_vector`): the scale factors and the fluid
+    density; a CG shift dropped."""
+    from .nmpc_model import SUPPORTED_PARAMS
+
+    return {k: v for k, v in (params or {}).items() if k in SUPPORTED_PARAMS}

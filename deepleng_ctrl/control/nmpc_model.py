@@ -35,11 +35,12 @@ import numpy as np
 from ..model.compiled import BufferedFunction, compile_function
 from ..model.symbolic import SymbolicVehicle, hydro_scale_terms
 
-__all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "compile_function", "params_vector"]
+__all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "SUPPORTED_PARAMS", "compile_function", "params_vector"]
 
 PARAM_NAMES = ("current_x", "current_y", "current_z", "added_mass_scale", "damping_scale", "buoyancy_scale")
 NP = len(PARAM_NAMES)
-_SUPPORTED_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density")
+#: the ``Vehicle.modified`` keywords that are NMPC parameters (anything else needs a rebuild)
+SUPPORTED_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density")
 
 
 def params_vector(vehicle, current=None, params: dict | None = None) -> np.ndarray:
@@ -51,11 +52,11 @@ def params_vector(vehicle, current=None, params: dict | None = None) -> np.ndarr
     if cur.shape != (3,) or not np.all(np.isfinite(cur)):
         raise ValueError(f"current must be 3 finite numbers [m/s], got {current!r}")
     params = dict(params or {})
-    unknown = sorted(set(params) - set(_SUPPORTED_PARAMS))
+    unknown = sorted(set(params) - set(SUPPORTED_PARAMS))
     if unknown:
-        raise ValueError(f"NMPC parameters are {_SUPPORTED_PARAMS}; {unknown} would need a model rebuild")
+        raise ValueError(f"NMPC parameters are {SUPPORTED_PARAMS}; {unknown} would need a model rebuild")
     scales = []
-    for name in _SUPPORTED_PARAMS[:3]:
+    for name in SUPPORTED_PARAMS[:3]:
         val = float(params.get(name, 1.0))
         if not (np.isfinite(val) and val > 0.0):
             raise ValueError(f"{name} must be a positive number, got {val!r}")

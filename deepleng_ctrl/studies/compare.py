@@ -85,9 +85,9 @@ DEFAULT_THRUST_MARGIN = 0.75
 # pole balancing; see the README)
 DEFAULT_SCHEME = "trapezoidal"
 CONTROLLER_NAMES = ("open_loop", "tvlqr", "mpc", "tvlqr_i", "tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle",
-                    "mpc_adaptive_oracle", "nmpc")
+                    "mpc_adaptive_oracle", "nmpc", "nmpc_adaptive")
 # the adaptive trackers (deepleng_ctrl.control.adaptive); "_oracle": fed the true current and parameters
-ADAPTIVE_NAMES = ("tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle", "mpc_adaptive_oracle")
+ADAPTIVE_NAMES = ("tvlqr_adaptive", "mpc_adaptive", "tvlqr_adaptive_oracle", "mpc_adaptive_oracle", "nmpc_adaptive")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -249,8 +249,9 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
     """A controller by name: ``open_loop``, ``tvlqr``, ``mpc`` (the QP tracker, imported lazily),
     ``tvlqr_i`` (TVLQR with integral action on the position, :class:`~deepleng_ctrl.control.tvlqr.IntegralTVLQR`),
     ``nmpc`` (:class:`~deepleng_ctrl.control.nmpc.NMPC`, falling back to the QP tracker),
-    or the adaptive trackers ``tvlqr_adaptive``, ``mpc_adaptive`` and their ``*_oracle``
-    variants (:mod:`deepleng_ctrl.control.adaptive`; built on ``tvlqr`` when given).
+    or the adaptive trackers ``tvlqr_adaptive``, ``mpc_adaptive``, their ``*_oracle``
+    variants and ``nmpc_adaptive`` (:mod:`deepleng_ctrl.control.adaptive`; built on ``tvlqr``
+    when given).
 
     Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.control.qp_tracker` is not there.
     """
@@ -273,6 +274,11 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
         tvlqr = tvlqr if tvlqr is not None else TVLQR(vehicle, ref, dt)
         return NMPC(vehicle, ref, dt=dt, tvlqr=tvlqr,
                     qp_tracker=QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr))
+    if name == "nmpc_adaptive":  # the nmpc on the estimated plant, re-planning; built on the nominal nmpc
+        from ..control.adaptive import AdaptiveNMPC
+
+        base = build_controller("nmpc", vehicle, ref, dt=dt, horizon=horizon, tvlqr=tvlqr)
+        return AdaptiveNMPC(vehicle, ref, dt, horizon, tracker=base)
     if name in ADAPTIVE_NAMES:
         from ..control.adaptive import AdaptiveQPTracker, AdaptiveTVLQR
 

@@ -227,3 +227,56 @@ def test_a_reported_thrust_drop_is_used_by_the_tracker_and_the_next_replan(vehic
     assert np.all(np.abs(res.log.u[res.log.t >= 1.0 - 1e-9, 0]) <= 25.0 + 1e-9)  # the plant's limit, applied
     with pytest.raises(ValueError, match="lower < upper"):
         ctrl.set_input_limits(hi, lo)
+
+
+def test_nmpc_adaptive_with_the_nominal_model_is_the_nmpc(vehicle):
+    """nmpc_adaptive on the nominal model, zero current, no re-planning: the plain NMPC's
+    commands; an estimate's factors become the running NMPC's parameters at once (a CG shift,
+    not an NMPC parameter, is left out)."""
+    from deepleng_ctrl.control.adaptive import AdaptiveNMPC
+    from deepleng_ctrl.control.nmpc import NMPC
+    from deepleng_ctrl.control.nmpc_model import params_vector
+
+    ref = smooth_reference(vehicle, 3.0)
+    tv = TVLQR(vehicle, ref, 0.05)
+    plain = NMPC(vehicle, ref, 0.05, tvlqr=tv, fallback="tvlqr")
+    adaptive = AdaptiveNMPC(vehicle, ref, 0.05, replan=False)  # its own, independent build
+    rng = np.random.default_rng(11)
+    plain.reset()
+    adaptive.reset()
+    for k in range(20):
+        t = 0.05 * k
+        x = vehicle.integrate(ref.state(t), rng.normal(0.0, 0.02, 16))
+        assert adaptive.adapt(_estimate(t, x))
+        np.testing.assert_allclose(adaptive(t, x), plain(t, x), rtol=0, atol=1e-8)
+    assert adaptive.stats["adopted"] == 0 and adaptive.info["fallback"] is False
+    x = ref.state(1.0)
+    assert adaptive.adapt(_estimate(1.0, x, current=(0.05, -0.02, 0.0), damping_scale=1.3, added_mass_scale=0.8,
+                                    com_shift=(0.001, 0.0, 0.0)))
+    np.testing.assert_array_equal(adaptive._inner.p, params_vector(vehicle, (0.05, -0.02, 0.0),
+                                                                   {"damping_scale": 1.3, "added_mass_scale": 0.8}))
+
+
+def test_nmpc_adaptive_jobs_build_nmpcs_on_the_compiled_nominal_model(vehicle, cruise):
+    """A job's tracker is an NMPC of the job's reference on the nominal vehicle's compiled
+    model (nothing compiled in the worker) with the estimate's factors as parameters, the
+    estimated model's TVLQR as terminal cost and QP tracker as fallback."""
+    from deepleng_ctrl.control.adaptive import AdaptiveNMPC
+    from deepleng_ctrl.control.nmpc import NMPC
+    from deepleng_ctrl.control.qp_tracker import QPTracker
+
+    ctrl = AdaptiveNMPC(vehicle, cruise, 0.05, replan=False)
+    base = ctrl._inner
+    snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.array([0.05, 0.0, 0.0]),
+            "params": {"damping_scale": 1.3}, "inner": base, "tracked": cruise, "t_a": 2.5, "u_box": None}
+    out = ctrl._job(snap)
+    new = out["tracker"]
+    assert isinstance(new, NMPC) and new.model is base.model and new.vehicle is vehicle
+    assert isinstance(new._qp_tracker, QPTracker) and new._qp_tracker.vehicle is not vehicle
+    assert new.p[4] == pytest.approx(1.3, rel=0.02) and new.p[0] == pytest.approx(0.05)
+    assert out["reference"].t0 == pytest.approx(2.5)
+    ctrl._adopt(out)
+    x = cruise.state(2.5)
+    assert ctrl.adapt(_estimate(2.5, x, current=(0.05, 0.0, 0.0), damping_scale=1.3))
+    u = ctrl(2.5, x)
+    assert np.all(np.isfinite(u)) and not ctrl.info["fallback"]
