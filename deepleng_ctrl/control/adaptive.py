@@ -284,6 +284,13 @@ class AdaptiveTracker:
     current_tolerance : [m/s], param_tolerance : relative; an estimate that moved further
         than this from the one the running tracker was built for triggers a job.
     final_position_weight : soft final-position weight of a re-plan [1/m^2].
+    max_plan_miss : [m] a re-plan whose own end misses the reference's final position by
+        more than this is not adopted (counted in ``stats["rejected_plans"]``): the job
+        re-synthesizes the tracker of the rest of the tracked plan on the estimated model
+        instead.  Such a plan fails the maneuver by construction when followed, while the
+        feedback on the old plan keeps the limits' full authority and can still catch up
+        (europa pole balancing, tuning seed 15: every re-plan from 3 s on ended 2.3-2.8 m
+        short at 63 N, the NMPC on the original reference ended within 0.5 m at 70 N).
     replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
         may use (the rest is left to the feedback); at least the reference's own margins
         (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
@@ -296,8 +303,10 @@ class AdaptiveTracker:
     Attributes
     ----------
     stats : counters since ``reset()``: ``rejected_estimates``, ``held_steps``, ``adopted``
-        (trackers switched to), ``replans``, ``replan_failures`` (with ``failures``: their
-        statuses), plus the worker's ``jobs``, ``overruns``, ``sim_wait``.
+        (trackers switched to), ``replans`` (adopted re-plans), ``replan_failures`` (with
+        ``failures``: their statuses), ``rejected_plans`` (request time, ``t_a`` and end miss
+        [m] of each re-plan not adopted, see ``max_plan_miss``), plus the worker's ``jobs``,
+        ``overruns``, ``sim_wait``.
     info : the inner tracker's info of the last call plus ``plan`` (number of trackers
         adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
         simulation's wait for the worker in this step's ``adapt``, which the loop leaves
@@ -306,15 +315,19 @@ class AdaptiveTracker:
 
     needs_estimator = True
     name = "adaptive"
+    #: the tracker takes the estimate's current and factors every step itself (the NMPC's
+    #: parameters): a job without a new plan changes nothing and adopts no tracker
+    live_params = False
 
     def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
                  latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
-                 realtime: bool = False):
+                 realtime: bool = False, max_plan_miss: float = 0.25):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
-                          ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight)):
+                          ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
+                          ("max_plan_miss", max_plan_miss)):
             if not math.isfinite(float(val)) or float(val) < 0.0:
                 raise ValueError(f"{what} must be a finite number >= 0, got {val}")
         if isinstance(knots, bool) or int(knots) != knots or knots < 3:
@@ -325,6 +338,7 @@ class AdaptiveTracker:
         self.blend_time, self.final_position_weight = float(blend_time), float(final_position_weight)
         self.current_tolerance, self.param_tolerance = float(current_tolerance), float(param_tolerance)
         self.oracle = bool(oracle)
+        self.max_plan_miss = float(max_plan_miss)
         if not 0.0 < float(replan_margin) <= 1.0:
             raise ValueError(f"replan_margin must be in (0, 1], got {replan_margin}")
         self.replan_margin = float(replan_margin)
@@ -376,6 +390,7 @@ class AdaptiveTracker:
         self._pending_blend = False
         self.info: dict = {}
         self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
+                      "rejected_plans": [],
                       "failures": [], **self._worker.stats}
 
     def adapt(self, estimate) -> bool:
@@ -482,17 +497,21 @@ class AdaptiveTracker:
         self._worker.submit(lambda: self._job(snapshot), t)
 
     def _adopt(self, result: dict) -> None:
+        self._built_for = (result["params"], result["current"])
+        if result.get("failure"):
+            self.stats["replan_failures"] += 1
+            self.stats["failures"].append(result["failure"])
+        if result.get("rejected_plan"):
+            self.stats["rejected_plans"].append(result["rejected_plan"])
+        if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
+            return
         self._inner, self._tracked = result["tracker"], result["reference"]
         self._tell_limits(self._inner)
-        self._built_for = (result["params"], result["current"])
         self._inner.reset()
         self._pending_blend = True
         self.stats["adopted"] += 1
         if result.get("replanned"):
             self.stats["replans"] += 1
-        if result.get("failure"):
-            self.stats["replan_failures"] += 1
-            self.stats["failures"].append(result["failure"])
 
     def _model(self, params: dict):
         key = tuple(sorted((k, tuple(np.atleast_1d(np.asarray(v, dtype=float)).round(9))) for k, v in params.items()))
@@ -522,6 +541,14 @@ class AdaptiveTracker:
             except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
                 out["failure"] = {"t_request": snap["t"], "status": getattr(exc, "status", type(exc).__name__),
                                   "message": str(exc)[:300]}
+            if new_ref is not None:
+                miss = float(np.linalg.norm(new_ref.x[-1, :3] - ref.x[-1, :3]))
+                if miss > self.max_plan_miss:  # a plan that itself ends off the goal: keep the tracked one
+                    out["rejected_plan"] = {"t_request": snap["t"], "t_a": t_a, "miss": miss}
+                    new_ref, out["replanned"] = None, False
+        if new_ref is None and self.live_params:  # nothing to re-synthesize: keep the running tracker
+            out["tracker"], out["reference"] = None, snap["tracked"]
+            return out
         if new_ref is None:
             seg = remaining(snap["tracked"], t_a)
             if snap["tracked"] is ref:  # the original plan: planned with the nominal model
@@ -673,6 +700,7 @@ class AdaptiveNMPC(AdaptiveTracker):
     """
 
     name = "nmpc_adaptive"
+    live_params = True
 
     def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
         self.horizon = int(horizon)

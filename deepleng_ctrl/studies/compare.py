@@ -301,6 +301,7 @@ def _adaptation_record(stats: dict) -> dict:
     rec["jobs"] = [{k: j[k] for k in ("t_request", "t_usable", "compute_time", "overrun", "error")}
                    for j in stats.get("jobs", [])]
     rec["failures"] = list(stats.get("failures", []))
+    rec["rejected_plans"] = list(stats.get("rejected_plans", []))
     return rec
 
 

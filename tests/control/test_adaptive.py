@@ -260,8 +260,9 @@ def test_nmpc_adaptive_with_the_nominal_model_is_the_nmpc(vehicle):
 def test_nmpc_adaptive_jobs_build_nmpcs_on_the_compiled_nominal_model(vehicle, cruise):
     """A job's tracker is an NMPC of the job's reference on the nominal vehicle's compiled
     model (nothing compiled in the worker) with the estimate's factors as parameters, the
-    estimated model's TVLQR as terminal cost and QP tracker as fallback."""
-    from deepleng_ctrl.control.adaptive import AdaptiveNMPC
+    estimated model's TVLQR as terminal cost and QP tracker as fallback; a job without a new
+    plan adopts nothing (the running NMPC follows the estimate itself)."""
+    from deepleng_ctrl.control.adaptive import AdaptiveNMPC, remaining
     from deepleng_ctrl.control.nmpc import NMPC
     from deepleng_ctrl.control.qp_tracker import QPTracker
 
@@ -270,13 +271,44 @@ def test_nmpc_adaptive_jobs_build_nmpcs_on_the_compiled_nominal_model(vehicle, c
     snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.array([0.05, 0.0, 0.0]),
             "params": {"damping_scale": 1.3}, "inner": base, "tracked": cruise, "t_a": 2.5, "u_box": None}
     out = ctrl._job(snap)
-    new = out["tracker"]
-    assert isinstance(new, NMPC) and new.model is base.model and new.vehicle is vehicle
-    assert isinstance(new._qp_tracker, QPTracker) and new._qp_tracker.vehicle is not vehicle
-    assert new.p[4] == pytest.approx(1.3, rel=0.02) and new.p[0] == pytest.approx(0.05)
-    assert out["reference"].t0 == pytest.approx(2.5)
+    assert out["tracker"] is None and out["reference"] is cruise
     ctrl._adopt(out)
+    assert ctrl._inner is base and ctrl.stats["adopted"] == 0 and not ctrl._moved(
+        _estimate(1.0, snap["x"], current=(0.05, 0.0, 0.0), damping_scale=1.3))
+    model, _ = ctrl._model({"damping_scale": 1.3})
+    seg = remaining(cruise, 2.5)
+    new = ctrl._synthesize(model, seg, snap["current"], {"damping_scale": 1.3, "com_shift": (0.001, 0.0, 0.0)})
+    assert isinstance(new, NMPC) and new.model is base.model and new.vehicle is vehicle
+    assert isinstance(new._qp_tracker, QPTracker) and new._qp_tracker.vehicle is model
+    assert new.p[4] == pytest.approx(1.3) and new.p[0] == pytest.approx(0.05)
     x = cruise.state(2.5)
-    assert ctrl.adapt(_estimate(2.5, x, current=(0.05, 0.0, 0.0), damping_scale=1.3))
-    u = ctrl(2.5, x)
-    assert np.all(np.isfinite(u)) and not ctrl.info["fallback"]
+    new.reset()
+    u = new(2.5, x)
+    assert np.all(np.isfinite(u)) and not new.info["fallback"]
+
+
+def test_a_replan_that_ends_off_the_goal_is_not_adopted(vehicle, cruise, monkeypatch):
+    """A re-plan whose own end misses the reference's final position by more than
+    max_plan_miss is recorded and not adopted: the QP tracker of the rest of the tracked
+    reference is re-synthesized on the estimated model instead; one within it is adopted."""
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, max_plan_miss=0.25)
+    snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.zeros(3), "params": {"damping_scale": 1.2},
+            "inner": ctrl._inner, "tracked": cruise, "t_a": 2.5, "u_box": None}
+
+    def plan_ending(offset):
+        seg = remaining(cruise, 2.5)
+        x = seg.x.copy()
+        x[:, 0] += np.linspace(0.0, offset, len(seg.t))
+        return lambda *a, **k: type(seg)(seg.t, x, seg.u, metadata=dict(seg.metadata))
+
+    monkeypatch.setattr(ctrl, "_replan", plan_ending(1.0))
+    out = ctrl._job(snap)
+    assert not out["replanned"] and out["rejected_plan"]["miss"] == pytest.approx(1.0)
+    np.testing.assert_allclose(out["reference"].x[-1, :3], cruise.x[-1, :3])
+    ctrl._adopt(out)
+    assert ctrl.stats["replans"] == 0 and ctrl.stats["adopted"] == 1 and len(ctrl.stats["rejected_plans"]) == 1
+    monkeypatch.setattr(ctrl, "_replan", plan_ending(0.1))
+    out = ctrl._job(snap)
+    assert out["replanned"] and "rejected_plan" not in out
+    with pytest.raises(ValueError, match="max_plan_miss"):
+        AdaptiveQPTracker(vehicle, cruise, 0.05, 20, max_plan_miss=-1.0)
