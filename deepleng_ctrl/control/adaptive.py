@@ -376,11 +376,12 @@ class AdaptiveTracker:
         return self._worker.latency
 
     def reset(self) -> None:
-        """Back to the nominal tracker of the reference; forget the estimate and the counters."""
+        """Back to the nominal tracker of the reference; forget the estimate, the counters and
+        a box told by :meth:`set_input_limits` (a new run starts with the vehicle's limits)."""
         self._worker.drain()
         self._worker.reset_stats()
+        self._u_box, self._limits_changed = None, False
         self._inner, self._tracked = self._base, self.reference
-        self._tell_limits(self._inner)
         self._inner.reset()
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
@@ -416,7 +417,8 @@ class AdaptiveTracker:
         running tracker is told at once if it can use it (the QP tracker), every tracker a job
         synthesizes is told, re-plans use the box's thrust limit (times the re-plan margin),
         and a job is requested at the next :meth:`adapt` (a re-plan of the rest of the
-        maneuver under the new limit).  Like the QP tracker's, :meth:`reset` keeps it."""
+        maneuver under the new limit).  :meth:`reset` (a new run) forgets it, as the QP
+        tracker's and the NMPC's do; an adopted tracker is reset first, then told."""
         from .qp_tracker import check_input_box
 
         lo, hi = check_input_box(u_lower, u_upper, _NU)
@@ -506,8 +508,8 @@ class AdaptiveTracker:
         if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
             return
         self._inner, self._tracked = result["tracker"], result["reference"]
-        self._tell_limits(self._inner)
         self._inner.reset()
+        self._tell_limits(self._inner)
         self._pending_blend = True
         self.stats["adopted"] += 1
         if result.get("replanned"):

@@ -654,7 +654,10 @@ class NMPC:
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
-        """Forget the guess, the warm start and the counters (before a new run)."""
+        """Forget the guess, the warm start, the counters and a box told by
+        :meth:`set_input_limits` (before a new run: it starts with the vehicle's limits)."""
+        lim = self.vehicle.limits
+        self._u_lo, self._u_hi = lim.u_lower.astype(float), lim.u_upper.astype(float)
         self.info: dict = {}
         self.stats = {"calls": 0, "fallbacks": 0, "cold_starts": 0}
         self._prep = None

@@ -465,7 +465,7 @@ class QPTracker:
         """Constrain the inputs to ``u_lower <= u <= u_upper`` ((3,) each: thrust [N], joint
         torques [N m]) from the next call on, e.g. a derated thruster that reports its limit
         (``Scenario.thrust_limit_reported``).  Only the bounds of the input rows change
-        (nothing is re-condensed); :meth:`reset` does not undo it."""
+        (nothing is re-condensed); :meth:`reset` (a new run) goes back to the vehicle's limits."""
         self._u_lo, self._u_hi = check_input_box(u_lower, u_upper, self.vehicle.nu)
         lo, hi = self._input_rows()
         n_u = self.n_u
@@ -560,7 +560,11 @@ class QPTracker:
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
-        """Forget the warm start and the counters (call before a new run)."""
+        """Forget the warm start, the counters and a box told by :meth:`set_input_limits`
+        (call before a new run: a run starts with the vehicle's own limits)."""
+        lim = self.vehicle.limits
+        if not (np.array_equal(self._u_lo, lim.u_lower) and np.array_equal(self._u_hi, lim.u_upper)):
+            self.set_input_limits(lim.u_lower, lim.u_upper)
         self._x_prev = np.zeros(self.n)
         self._z_prev = np.zeros(self.m)
         self._have_prev = False

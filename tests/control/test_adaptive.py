@@ -312,3 +312,22 @@ def test_a_replan_that_ends_off_the_goal_is_not_adopted(vehicle, cruise, monkeyp
     assert out["replanned"] and "rejected_plan" not in out
     with pytest.raises(ValueError, match="max_plan_miss"):
         AdaptiveQPTracker(vehicle, cruise, 0.05, 20, max_plan_miss=-1.0)
+
+
+def test_a_told_box_does_not_outlive_its_run(vehicle, cruise):
+    """A controller reused for another run (as a campaign does) starts it with the vehicle's
+    own limits: reset() forgets a box told in the last run, for the QP tracker and for an
+    adaptive tracker and the tracker it runs."""
+    lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
+    lo[0], hi[0] = -25.0, 25.0
+    qp = QPTracker(vehicle, cruise, dt=0.05, horizon=20)
+    adaptive = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, replan=False)
+    for ctrl in (qp, adaptive):
+        ctrl.set_input_limits(lo, hi)
+        ctrl.reset()
+    np.testing.assert_array_equal(qp._u_hi, vehicle.limits.u_upper)
+    assert adaptive._u_box is None and not adaptive._limits_changed
+    np.testing.assert_array_equal(adaptive._inner._u_hi, vehicle.limits.u_upper)
+    x = cruise.state(0.0)
+    fresh = QPTracker(vehicle, cruise, dt=0.05, horizon=20)
+    np.testing.assert_allclose(qp(0.0, x), fresh(0.0, x), rtol=0, atol=1e-9)

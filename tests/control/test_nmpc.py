@@ -376,7 +376,11 @@ def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
     lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
     lo[0], hi[0] = -45.0, 45.0
     ctrl.set_input_limits(lo, hi)
-    res = sim.simulate(vehicle, ctrl, reference, scen, seed=0, duration=2.0)
+    ctrl.reset()  # a new run starts with the vehicle's box: a told one is forgotten
+    np.testing.assert_array_equal(ctrl._u_hi, vehicle.limits.u_upper)
+    told = sim.Scenario("off_told", initial_offset=scen.initial_offset, thrust_limit_schedule=((0.0, 45.0),),
+                        thrust_limit_reported=True)  # the loop tells the NMPC 45 N at t = 0
+    res = sim.simulate(vehicle, ctrl, reference, told, seed=0, duration=2.0)
     infos = [d for d in res.info if "u_nmpc" in d]
     assert infos and not any(d["fallback"] for d in infos)
     assert all(d["status"] == "solved" for d in infos)
