@@ -710,24 +710,17 @@ class AdaptiveNMPC(AdaptiveTracker):
 
     def _synthesize(self, model, traj, current, params=None):
         from .nmpc import NMPC
+        from .nmpc_model import nmpc_params
 
         qp = _qp_tracker_on(model, traj, self.dt, self.horizon, current)
         return NMPC(self.vehicle, traj, dt=self.dt, tvlqr=qp.tvlqr, qp_tracker=qp, current=current,
-                    params=_nmpc_params(params))
+                    params=nmpc_params(params))
 
     def adapt(self, estimate) -> bool:
         """:meth:`AdaptiveTracker.adapt`, then the estimate's current and factors to the NMPC
         in use."""
         if not super().adapt(estimate):
             return False
-        self._inner.set_params(current=estimate.current, params=_nmpc_params(estimate.params))
+        self._inner.adapt(estimate)
         return True
 
-
-def _nmpc_params(params) -> dict:
-    """The NMPC's parameters of ``Vehicle.modified`` keywords (see
-    :func:`~deepleng_ctrl.control.nmpc_model.params_vector`): the scale factors and the fluid
-    density; a CG shift dropped."""
-    from .nmpc_model import SUPPORTED_PARAMS
-
-    return {k: v for k, v in (params or {}).items() if k in SUPPORTED_PARAMS}

@@ -77,7 +77,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from proxsuite import proxqp
 
-from .nmpc_model import NP, BufferedFunction, NMPCModel, params_vector
+from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector
 from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, condense, configure_warm_started,
                          default_soft_steps)
 from .tvlqr import _hold_mean_inputs, _states_at
@@ -374,8 +374,10 @@ class NMPC:
     # ------------------------------------------------------------------ model parameters
     def adapt(self, estimate) -> None:
         """Use an :class:`~deepleng_ctrl.estimation.estimate.Estimate`'s current and
-        parameters from the next preparation on (CasADi parameters: nothing is rebuilt)."""
-        self.set_params(current=estimate.current, params=estimate.params)
+        parameters from the next preparation on (CasADi parameters: nothing is rebuilt); a
+        parameter that is not an NMPC parameter (a CG shift) is left out
+        (:func:`~.nmpc_model.nmpc_params`)."""
+        self.set_params(current=estimate.current, params=nmpc_params(estimate.params))
 
     def set_params(self, current=None, params=None) -> None:
         """Set the model's world current (3,) [m/s] and ``Vehicle.modified`` factors."""

@@ -35,12 +35,20 @@ import numpy as np
 from ..model.compiled import BufferedFunction, compile_function
 from ..model.symbolic import SymbolicVehicle, hydro_scale_terms
 
-__all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "SUPPORTED_PARAMS", "compile_function", "params_vector"]
+__all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "SUPPORTED_PARAMS", "compile_function", "nmpc_params",
+           "params_vector"]
 
 PARAM_NAMES = ("current_x", "current_y", "current_z", "added_mass_scale", "damping_scale", "buoyancy_scale")
 NP = len(PARAM_NAMES)
 #: the ``Vehicle.modified`` keywords that are NMPC parameters (anything else needs a rebuild)
 SUPPORTED_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density")
+
+
+def nmpc_params(params) -> dict:
+    """The NMPC's parameters among ``Vehicle.modified`` keywords (:data:`SUPPORTED_PARAMS`:
+    the scale factors and the fluid density); anything else, such as a CG shift (which
+    changes the rigid body), is dropped: the NMPC predicts without it."""
+    return {k: v for k, v in (params or {}).items() if k in SUPPORTED_PARAMS}
 
 
 def params_vector(vehicle, current=None, params: dict | None = None) -> np.ndarray:

@@ -395,3 +395,18 @@ def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
                                  (hi, lo, "lower < upper")):
         with pytest.raises(ValueError, match=what):
             ctrl.set_input_limits(bad_lo, bad_hi)
+
+
+def test_adapt_leaves_out_what_is_not_an_nmpc_parameter(vehicle, reference):
+    """An estimate with a CG shift (the filter estimates one): the NMPC takes the current and
+    the factors and leaves the shift out, instead of raising."""
+    from deepleng_ctrl.control.nmpc_model import params_vector
+    from deepleng_ctrl.estimation import Estimate
+
+    ctrl = NMPC(vehicle, reference, DT, fallback="tvlqr")
+    est = Estimate(t=0.0, x=reference.state(0.0), current=np.array([0.03, 0.0, 0.0]),
+                   params={"damping_scale": 1.2, "com_shift": (0.002, 0.0, 0.0)})
+    ctrl.adapt(est)
+    np.testing.assert_array_equal(ctrl.p, params_vector(vehicle, (0.03, 0.0, 0.0), {"damping_scale": 1.2}))
+    with pytest.raises(ValueError, match="model rebuild"):
+        ctrl.set_params(params={"com_shift": (0.002, 0.0, 0.0)})
