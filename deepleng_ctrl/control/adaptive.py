@@ -1,6 +1,7 @@
-"""Adaptive trackers ``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`) and ``mpc_adaptive``
-(:class:`AdaptiveQPTracker`): TVLQR and the QP tracker on the *estimated* plant, with
-receding-horizon re-planning in a worker thread beside the control loop.
+"""Adaptive trackers ``tvlqr_adaptive`` (:class:`AdaptiveTVLQR`), ``mpc_adaptive``
+(:class:`AdaptiveQPTracker`) and ``nmpc_adaptive`` (:class:`AdaptiveNMPC`): TVLQR, the QP
+tracker and the NMPC on the *estimated* plant, with receding-horizon re-planning in a worker
+thread beside the control loop.
 
 Each control period the caller hands ``adapt(estimate)`` an
 :class:`~deepleng_ctrl.estimation.Estimate` (state, world current ``c``, ``Vehicle.modified``
@@ -36,7 +37,7 @@ import numpy as np
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
-__all__ = ["AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
+__all__ = ["AdaptiveNMPC", "AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
            "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
@@ -283,6 +284,13 @@ class AdaptiveTracker:
     current_tolerance : [m/s], param_tolerance : relative; an estimate that moved further
         than this from the one the running tracker was built for triggers a job.
     final_position_weight : soft final-position weight of a re-plan [1/m^2].
+    max_plan_miss : [m] a re-plan whose own end misses the reference's final position by
+        more than this is not adopted (counted in ``stats["rejected_plans"]``): the job
+        re-synthesizes the tracker of the rest of the tracked plan on the estimated model
+        instead.  Such a plan fails the maneuver by construction when followed, while the
+        feedback on the old plan keeps the limits' full authority and can still catch up
+        (europa pole balancing, tuning seed 15: every re-plan from 3 s on ended 2.3-2.8 m
+        short at 63 N, the NMPC on the original reference ended within 0.5 m at 70 N).
     replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
         may use (the rest is left to the feedback); at least the reference's own margins
         (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
@@ -295,8 +303,10 @@ class AdaptiveTracker:
     Attributes
     ----------
     stats : counters since ``reset()``: ``rejected_estimates``, ``held_steps``, ``adopted``
-        (trackers switched to), ``replans``, ``replan_failures`` (with ``failures``: their
-        statuses), plus the worker's ``jobs``, ``overruns``, ``sim_wait``.
+        (trackers switched to), ``replans`` (adopted re-plans), ``replan_failures`` (with
+        ``failures``: their statuses), ``rejected_plans`` (request time, ``t_a`` and end miss
+        [m] of each re-plan not adopted, see ``max_plan_miss``), plus the worker's ``jobs``,
+        ``overruns``, ``sim_wait``.
     info : the inner tracker's info of the last call plus ``plan`` (number of trackers
         adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
         simulation's wait for the worker in this step's ``adapt``, which the loop leaves
@@ -305,15 +315,19 @@ class AdaptiveTracker:
 
     needs_estimator = True
     name = "adaptive"
+    #: the tracker takes the estimate's current and factors every step itself (the NMPC's
+    #: parameters): a job without a new plan changes nothing and adopts no tracker
+    live_params = False
 
     def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
                  latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
-                 realtime: bool = False):
+                 realtime: bool = False, max_plan_miss: float = 0.25):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
-                          ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight)):
+                          ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
+                          ("max_plan_miss", max_plan_miss)):
             if not math.isfinite(float(val)) or float(val) < 0.0:
                 raise ValueError(f"{what} must be a finite number >= 0, got {val}")
         if isinstance(knots, bool) or int(knots) != knots or knots < 3:
@@ -324,6 +338,7 @@ class AdaptiveTracker:
         self.blend_time, self.final_position_weight = float(blend_time), float(final_position_weight)
         self.current_tolerance, self.param_tolerance = float(current_tolerance), float(param_tolerance)
         self.oracle = bool(oracle)
+        self.max_plan_miss = float(max_plan_miss)
         if not 0.0 < float(replan_margin) <= 1.0:
             raise ValueError(f"replan_margin must be in (0, 1], got {replan_margin}")
         self.replan_margin = float(replan_margin)
@@ -346,8 +361,9 @@ class AdaptiveTracker:
         self.reset()
 
     # ------------------------------------------------------------------ subclass hooks
-    def _synthesize(self, model, traj: Trajectory, current):
-        """The non-adaptive tracker of ``traj`` on ``model`` with ``current``."""
+    def _synthesize(self, model, traj: Trajectory, current, params=None):
+        """The non-adaptive tracker of ``traj`` on ``model`` with ``current`` (``model`` is
+        ``vehicle.modified(**params)``; ``params`` None for the nominal model)."""
         raise NotImplementedError
 
     @staticmethod
@@ -360,11 +376,12 @@ class AdaptiveTracker:
         return self._worker.latency
 
     def reset(self) -> None:
-        """Back to the nominal tracker of the reference; forget the estimate and the counters."""
+        """Back to the nominal tracker of the reference; forget the estimate, the counters and
+        a box told by :meth:`set_input_limits` (a new run starts with the vehicle's limits)."""
         self._worker.drain()
         self._worker.reset_stats()
+        self._u_box, self._limits_changed = None, False
         self._inner, self._tracked = self._base, self.reference
-        self._tell_limits(self._inner)
         self._inner.reset()
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
@@ -374,6 +391,7 @@ class AdaptiveTracker:
         self._pending_blend = False
         self.info: dict = {}
         self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
+                      "rejected_plans": [],
                       "failures": [], **self._worker.stats}
 
     def adapt(self, estimate) -> bool:
@@ -399,7 +417,8 @@ class AdaptiveTracker:
         running tracker is told at once if it can use it (the QP tracker), every tracker a job
         synthesizes is told, re-plans use the box's thrust limit (times the re-plan margin),
         and a job is requested at the next :meth:`adapt` (a re-plan of the rest of the
-        maneuver under the new limit).  Like the QP tracker's, :meth:`reset` keeps it."""
+        maneuver under the new limit).  :meth:`reset` (a new run) forgets it, as the QP
+        tracker's and the NMPC's do; an adopted tracker is reset first, then told."""
         from .qp_tracker import check_input_box
 
         lo, hi = check_input_box(u_lower, u_upper, _NU)
@@ -480,17 +499,21 @@ class AdaptiveTracker:
         self._worker.submit(lambda: self._job(snapshot), t)
 
     def _adopt(self, result: dict) -> None:
-        self._inner, self._tracked = result["tracker"], result["reference"]
-        self._tell_limits(self._inner)
         self._built_for = (result["params"], result["current"])
+        if result.get("failure"):
+            self.stats["replan_failures"] += 1
+            self.stats["failures"].append(result["failure"])
+        if result.get("rejected_plan"):
+            self.stats["rejected_plans"].append(result["rejected_plan"])
+        if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
+            return
+        self._inner, self._tracked = result["tracker"], result["reference"]
         self._inner.reset()
+        self._tell_limits(self._inner)
         self._pending_blend = True
         self.stats["adopted"] += 1
         if result.get("replanned"):
             self.stats["replans"] += 1
-        if result.get("failure"):
-            self.stats["replan_failures"] += 1
-            self.stats["failures"].append(result["failure"])
 
     def _model(self, params: dict):
         key = tuple(sorted((k, tuple(np.atleast_1d(np.asarray(v, dtype=float)).round(9))) for k, v in params.items()))
@@ -520,6 +543,14 @@ class AdaptiveTracker:
             except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
                 out["failure"] = {"t_request": snap["t"], "status": getattr(exc, "status", type(exc).__name__),
                                   "message": str(exc)[:300]}
+            if new_ref is not None:
+                miss = float(np.linalg.norm(new_ref.x[-1, :3] - ref.x[-1, :3]))
+                if miss > self.max_plan_miss:  # a plan that itself ends off the goal: keep the tracked one
+                    out["rejected_plan"] = {"t_request": snap["t"], "t_a": t_a, "miss": miss}
+                    new_ref, out["replanned"] = None, False
+        if new_ref is None and self.live_params:  # nothing to re-synthesize: keep the running tracker
+            out["tracker"], out["reference"] = None, snap["tracked"]
+            return out
         if new_ref is None:
             seg = remaining(snap["tracked"], t_a)
             if snap["tracked"] is ref:  # the original plan: planned with the nominal model
@@ -527,7 +558,7 @@ class AdaptiveTracker:
                 seg = consistent_feedforward(model, seg, current, nominal, self._ref_current)
             new_ref = seg
         out["reference"] = new_ref
-        out["tracker"] = self._synthesize(model, new_ref, current)
+        out["tracker"] = self._synthesize(model, new_ref, current, params)
         return out
 
     def _replan(self, model, params, current, snap) -> Trajectory:
@@ -623,7 +654,7 @@ class AdaptiveTVLQR(AdaptiveTracker):
 
     name = "tvlqr_adaptive"
 
-    def _synthesize(self, model, traj, current):
+    def _synthesize(self, model, traj, current, params=None):
         return TVLQR(model, traj, self.dt, current=current)
 
 
@@ -638,9 +669,58 @@ class AdaptiveQPTracker(AdaptiveTracker):
         self.horizon = int(horizon)
         super().__init__(vehicle, traj, dt, **kwargs)
 
-    def _synthesize(self, model, traj, current):
-        from .qp_tracker import QPTracker
+    def _synthesize(self, model, traj, current, params=None):
+        return _qp_tracker_on(model, traj, self.dt, self.horizon, current)
 
-        lin = linearize_along(model, traj, self.dt, extra_steps=self.horizon, current=current)
-        tv = TVLQR(model, traj, self.dt, current=current, lin=lin)
-        return QPTracker(model, traj, dt=self.dt, horizon=self.horizon, tvlqr=tv, current=current, lin=lin)
+
+def _qp_tracker_on(model, traj, dt: float, horizon: int, current):
+    """The QP tracker of ``traj`` on ``model`` with ``current`` (and its TVLQR: ``.tvlqr``),
+    one linearization along the reference shared by both."""
+    from .qp_tracker import QPTracker
+
+    lin = linearize_along(model, traj, dt, extra_steps=horizon, current=current)
+    tv = TVLQR(model, traj, dt, current=current, lin=lin)
+    return QPTracker(model, traj, dt=dt, horizon=horizon, tvlqr=tv, current=current, lin=lin)
+
+
+class AdaptiveNMPC(AdaptiveTracker):
+    """``nmpc_adaptive``: the real-time-iteration :class:`~deepleng_ctrl.control.nmpc.NMPC` on
+    the estimated plant, with the receding-horizon re-planning of :class:`AdaptiveTracker`.
+
+    * Every step the estimate's world current and hydrodynamic factors become the running
+      NMPC's parameters (:meth:`NMPC.adapt`, as for the plain ``nmpc`` under an estimator):
+      its predictions are those of the estimated plant at once, not only from the next job.
+    * A job's tracker is a new NMPC of the job's reference (the re-plan, or the rest of the
+      tracked plan) built on the nominal vehicle's compiled model with the estimate's
+      parameters (nothing is compiled in the worker), the TVLQR of the estimated model as its
+      terminal cost and the QP tracker of the estimated model as its fallback.
+    * A CG shift is not an NMPC parameter (it changes the rigid body): the NMPC predicts
+      without it; the TVLQR terminal cost and the QP-tracker fallback have it.
+
+    ``horizon`` [steps] is the fallback QP tracker's; the NMPC uses its defaults (20
+    intervals of 0.25 s).  Other parameters: :class:`AdaptiveTracker`.
+    """
+
+    name = "nmpc_adaptive"
+    live_params = True
+
+    def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
+        self.horizon = int(horizon)
+        super().__init__(vehicle, traj, dt, **kwargs)
+
+    def _synthesize(self, model, traj, current, params=None):
+        from .nmpc import NMPC
+        from .nmpc_model import nmpc_params
+
+        qp = _qp_tracker_on(model, traj, self.dt, self.horizon, current)
+        return NMPC(self.vehicle, traj, dt=self.dt, tvlqr=qp.tvlqr, qp_tracker=qp, current=current,
+                    params=nmpc_params(params))
+
+    def adapt(self, estimate) -> bool:
+        """:meth:`AdaptiveTracker.adapt`, then the estimate's current and factors to the NMPC
+        in use."""
+        if not super().adapt(estimate):
+            return False
+        self._inner.adapt(estimate)
+        return True
+

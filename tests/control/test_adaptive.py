@@ -227,3 +227,107 @@ def test_a_reported_thrust_drop_is_used_by_the_tracker_and_the_next_replan(vehic
     assert np.all(np.abs(res.log.u[res.log.t >= 1.0 - 1e-9, 0]) <= 25.0 + 1e-9)  # the plant's limit, applied
     with pytest.raises(ValueError, match="lower < upper"):
         ctrl.set_input_limits(hi, lo)
+
+
+def test_nmpc_adaptive_with_the_nominal_model_is_the_nmpc(vehicle):
+    """nmpc_adaptive on the nominal model, zero current, no re-planning: the plain NMPC's
+    commands; an estimate's factors become the running NMPC's parameters at once (a CG shift,
+    not an NMPC parameter, is left out)."""
+    from deepleng_ctrl.control.adaptive import AdaptiveNMPC
+    from deepleng_ctrl.control.nmpc import NMPC
+    from deepleng_ctrl.control.nmpc_model import params_vector
+
+    ref = smooth_reference(vehicle, 3.0)
+    tv = TVLQR(vehicle, ref, 0.05)
+    plain = NMPC(vehicle, ref, 0.05, tvlqr=tv, fallback="tvlqr")
+    adaptive = AdaptiveNMPC(vehicle, ref, 0.05, replan=False)  # its own, independent build
+    rng = np.random.default_rng(11)
+    plain.reset()
+    adaptive.reset()
+    for k in range(20):
+        t = 0.05 * k
+        x = vehicle.integrate(ref.state(t), rng.normal(0.0, 0.02, 16))
+        assert adaptive.adapt(_estimate(t, x))
+        np.testing.assert_allclose(adaptive(t, x), plain(t, x), rtol=0, atol=1e-8)
+    assert adaptive.stats["adopted"] == 0 and adaptive.info["fallback"] is False
+    x = ref.state(1.0)
+    assert adaptive.adapt(_estimate(1.0, x, current=(0.05, -0.02, 0.0), damping_scale=1.3, added_mass_scale=0.8,
+                                    com_shift=(0.001, 0.0, 0.0)))
+    np.testing.assert_array_equal(adaptive._inner.p, params_vector(vehicle, (0.05, -0.02, 0.0),
+                                                                   {"damping_scale": 1.3, "added_mass_scale": 0.8}))
+
+
+def test_nmpc_adaptive_jobs_build_nmpcs_on_the_compiled_nominal_model(vehicle, cruise):
+    """A job's tracker is an NMPC of the job's reference on the nominal vehicle's compiled
+    model (nothing compiled in the worker) with the estimate's factors as parameters, the
+    estimated model's TVLQR as terminal cost and QP tracker as fallback; a job without a new
+    plan adopts nothing (the running NMPC follows the estimate itself)."""
+    from deepleng_ctrl.control.adaptive import AdaptiveNMPC, remaining
+    from deepleng_ctrl.control.nmpc import NMPC
+    from deepleng_ctrl.control.qp_tracker import QPTracker
+
+    ctrl = AdaptiveNMPC(vehicle, cruise, 0.05, replan=False)
+    base = ctrl._inner
+    snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.array([0.05, 0.0, 0.0]),
+            "params": {"damping_scale": 1.3}, "inner": base, "tracked": cruise, "t_a": 2.5, "u_box": None}
+    out = ctrl._job(snap)
+    assert out["tracker"] is None and out["reference"] is cruise
+    ctrl._adopt(out)
+    assert ctrl._inner is base and ctrl.stats["adopted"] == 0 and not ctrl._moved(
+        _estimate(1.0, snap["x"], current=(0.05, 0.0, 0.0), damping_scale=1.3))
+    model, _ = ctrl._model({"damping_scale": 1.3})
+    seg = remaining(cruise, 2.5)
+    new = ctrl._synthesize(model, seg, snap["current"], {"damping_scale": 1.3, "com_shift": (0.001, 0.0, 0.0)})
+    assert isinstance(new, NMPC) and new.model is base.model and new.vehicle is vehicle
+    assert isinstance(new._qp_tracker, QPTracker) and new._qp_tracker.vehicle is model
+    assert new.p[4] == pytest.approx(1.3) and new.p[0] == pytest.approx(0.05)
+    x = cruise.state(2.5)
+    new.reset()
+    u = new(2.5, x)
+    assert np.all(np.isfinite(u)) and not new.info["fallback"]
+
+
+def test_a_replan_that_ends_off_the_goal_is_not_adopted(vehicle, cruise, monkeypatch):
+    """A re-plan whose own end misses the reference's final position by more than
+    max_plan_miss is recorded and not adopted: the QP tracker of the rest of the tracked
+    reference is re-synthesized on the estimated model instead; one within it is adopted."""
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, max_plan_miss=0.25)
+    snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.zeros(3), "params": {"damping_scale": 1.2},
+            "inner": ctrl._inner, "tracked": cruise, "t_a": 2.5, "u_box": None}
+
+    def plan_ending(offset):
+        seg = remaining(cruise, 2.5)
+        x = seg.x.copy()
+        x[:, 0] += np.linspace(0.0, offset, len(seg.t))
+        return lambda *a, **k: type(seg)(seg.t, x, seg.u, metadata=dict(seg.metadata))
+
+    monkeypatch.setattr(ctrl, "_replan", plan_ending(1.0))
+    out = ctrl._job(snap)
+    assert not out["replanned"] and out["rejected_plan"]["miss"] == pytest.approx(1.0)
+    np.testing.assert_allclose(out["reference"].x[-1, :3], cruise.x[-1, :3])
+    ctrl._adopt(out)
+    assert ctrl.stats["replans"] == 0 and ctrl.stats["adopted"] == 1 and len(ctrl.stats["rejected_plans"]) == 1
+    monkeypatch.setattr(ctrl, "_replan", plan_ending(0.1))
+    out = ctrl._job(snap)
+    assert out["replanned"] and "rejected_plan" not in out
+    with pytest.raises(ValueError, match="max_plan_miss"):
+        AdaptiveQPTracker(vehicle, cruise, 0.05, 20, max_plan_miss=-1.0)
+
+
+def test_a_told_box_does_not_outlive_its_run(vehicle, cruise):
+    """A controller reused for another run (as a campaign does) starts it with the vehicle's
+    own limits: reset() forgets a box told in the last run, for the QP tracker and for an
+    adaptive tracker and the tracker it runs."""
+    lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
+    lo[0], hi[0] = -25.0, 25.0
+    qp = QPTracker(vehicle, cruise, dt=0.05, horizon=20)
+    adaptive = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, replan=False)
+    for ctrl in (qp, adaptive):
+        ctrl.set_input_limits(lo, hi)
+        ctrl.reset()
+    np.testing.assert_array_equal(qp._u_hi, vehicle.limits.u_upper)
+    assert adaptive._u_box is None and not adaptive._limits_changed
+    np.testing.assert_array_equal(adaptive._inner._u_hi, vehicle.limits.u_upper)
+    x = cruise.state(0.0)
+    fresh = QPTracker(vehicle, cruise, dt=0.05, horizon=20)
+    np.testing.assert_allclose(qp(0.0, x), fresh(0.0, x), rtol=0, atol=1e-9)

@@ -376,7 +376,11 @@ def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
     lo, hi = vehicle.limits.u_lower.copy(), vehicle.limits.u_upper.copy()
     lo[0], hi[0] = -45.0, 45.0
     ctrl.set_input_limits(lo, hi)
-    res = sim.simulate(vehicle, ctrl, reference, scen, seed=0, duration=2.0)
+    ctrl.reset()  # a new run starts with the vehicle's box: a told one is forgotten
+    np.testing.assert_array_equal(ctrl._u_hi, vehicle.limits.u_upper)
+    told = sim.Scenario("off_told", initial_offset=scen.initial_offset, thrust_limit_schedule=((0.0, 45.0),),
+                        thrust_limit_reported=True)  # the loop tells the NMPC 45 N at t = 0
+    res = sim.simulate(vehicle, ctrl, reference, told, seed=0, duration=2.0)
     infos = [d for d in res.info if "u_nmpc" in d]
     assert infos and not any(d["fallback"] for d in infos)
     assert all(d["status"] == "solved" for d in infos)
@@ -391,3 +395,18 @@ def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):
                                  (hi, lo, "lower < upper")):
         with pytest.raises(ValueError, match=what):
             ctrl.set_input_limits(bad_lo, bad_hi)
+
+
+def test_adapt_leaves_out_what_is_not_an_nmpc_parameter(vehicle, reference):
+    """An estimate with a CG shift (the filter estimates one): the NMPC takes the current and
+    the factors and leaves the shift out, instead of raising."""
+    from deepleng_ctrl.control.nmpc_model import params_vector
+    from deepleng_ctrl.estimation import Estimate
+
+    ctrl = NMPC(vehicle, reference, DT, fallback="tvlqr")
+    est = Estimate(t=0.0, x=reference.state(0.0), current=np.array([0.03, 0.0, 0.0]),
+                   params={"damping_scale": 1.2, "com_shift": (0.002, 0.0, 0.0)})
+    ctrl.adapt(est)
+    np.testing.assert_array_equal(ctrl.p, params_vector(vehicle, (0.03, 0.0, 0.0), {"damping_scale": 1.2}))
+    with pytest.raises(ValueError, match="model rebuild"):
+        ctrl.set_params(params={"com_shift": (0.002, 0.0, 0.0)})
