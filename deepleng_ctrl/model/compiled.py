@@ -24,9 +24,10 @@ import numpy as np
 __all__ = ["BufferedFunction", "compile_function", "host_fingerprint"]
 
 _CC_FLAGS = ("-O1", "-shared", "-fPIC")
-#: Tuned for the host CPU first (FMA/AVX: the NMPC's 20 intervals 1.0-1.1 ms instead of
-#: 2.7-2.8 ms at -O1 on this machine's AMD EPYC, bench/bench_nmpc.py; -O2/-O3 add little and
-#: -O3 triples the compile time); the portable flags if the compiler refuses it.
+#: Tuned for the host CPU first: the NMPC's 20 intervals in 1.05 ms of thread time instead of
+#: 1.18 ms at plain -O1 on this machine's AMD EPYC (after warm-up; -O3 -march=native 0.83 ms
+#: at 3.5x the compile time, not taken; docs/control.md); the portable flags if the
+#: compiler refuses it.
 _NATIVE_FLAGS = ("-march=native",)
 
 
@@ -80,8 +81,9 @@ def compile_function(fun: ca.Function, cache_dir=None) -> ca.Function:
     optimization flags (``-shared -fPIC`` are always added); without it a compiler that
     rejects ``-march=native`` gets the portable ``-O1``.  Measured (bench/bench_nmpc.py): the
     interval Function of the default vehicle has ~167k SX instructions; CasADi's SX virtual
-    machine evaluates 20 of them in ~22 ms, the ``-O1`` code in ~2.8 ms, ``-O1
-    -march=native`` in ~1.1 ms; compiling takes ~20 s once.  Raises RuntimeError with the
+    machine evaluates 20 of them in ~22 ms, the ``-O1`` code in ~1.2 ms, ``-O1
+    -march=native`` in ~1.05 ms (thread time, after the first few hundred calls of a
+    process, which are 2-3x slower); compiling takes ~20 s once.  Raises RuntimeError with the
     compiler's output if no C compiler is found or every flag set fails.
     """
     name = fun.name()
