@@ -47,7 +47,7 @@ def host_fingerprint() -> str:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
             for line in f:
                 key = line.split(":", 1)[0].strip()
-                if key in ("model name", "flags", "Features", "CPU part") and line not in parts:
+                if key in ("model name", "flags", "Features", "CPU part"):
                     parts.append(line.strip())
                 if line.strip() == "":  # the first processor's block is enough
                     break

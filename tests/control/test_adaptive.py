@@ -113,6 +113,19 @@ def test_a_nan_estimate_is_rejected_and_counted(vehicle, cruise):
     assert "state" in check_estimate(_estimate(0.0, bad_x)) and check_estimate(_estimate(0.0, x)) == ""
 
 
+def _assert_same_commands(vehicle, ref, adaptive, plain, *, steps, sigma, seed, atol):
+    """Both controllers, reset, on the same seeded states near ``ref`` (tangent noise ``sigma``);
+    the adaptive one fed the true nominal estimate (zero current): equal commands."""
+    rng = np.random.default_rng(seed)
+    plain.reset()
+    adaptive.reset()
+    for k in range(steps):
+        t = 0.05 * k
+        x = vehicle.integrate(ref.state(t), rng.normal(0.0, sigma, 16))
+        assert adaptive.adapt(_estimate(t, x))
+        np.testing.assert_allclose(adaptive(t, x), plain(t, x), rtol=0, atol=atol)
+
+
 @pytest.mark.parametrize("kind", ["tvlqr", "mpc"])
 def test_with_the_nominal_model_the_adaptive_tracker_is_its_counterpart(vehicle, kind):
     ref = smooth_reference(vehicle, 3.0)
@@ -122,14 +135,7 @@ def test_with_the_nominal_model_the_adaptive_tracker_is_its_counterpart(vehicle,
     else:
         plain = QPTracker(vehicle, ref, dt=0.05, horizon=20, tvlqr=tv)
         adaptive = AdaptiveQPTracker(vehicle, ref, 0.05, 20, replan=False)  # its own, independent build
-    rng = np.random.default_rng(7)
-    plain.reset()
-    adaptive.reset()
-    for k in range(40):
-        t = 0.05 * k
-        x = vehicle.integrate(ref.state(t), rng.normal(0.0, 0.05, 16))
-        assert adaptive.adapt(_estimate(t, x))  # the true (nominal) model, zero current
-        np.testing.assert_allclose(adaptive(t, x), plain(t, x), rtol=0, atol=1e-9)
+    _assert_same_commands(vehicle, ref, adaptive, plain, steps=40, sigma=0.05, seed=7, atol=1e-9)
     assert adaptive.stats["adopted"] == 0  # nothing moved: no re-synthesis
 
 
@@ -241,14 +247,7 @@ def test_nmpc_adaptive_with_the_nominal_model_is_the_nmpc(vehicle):
     tv = TVLQR(vehicle, ref, 0.05)
     plain = NMPC(vehicle, ref, 0.05, tvlqr=tv, fallback="tvlqr")
     adaptive = AdaptiveNMPC(vehicle, ref, 0.05, replan=False)  # its own, independent build
-    rng = np.random.default_rng(11)
-    plain.reset()
-    adaptive.reset()
-    for k in range(20):
-        t = 0.05 * k
-        x = vehicle.integrate(ref.state(t), rng.normal(0.0, 0.02, 16))
-        assert adaptive.adapt(_estimate(t, x))
-        np.testing.assert_allclose(adaptive(t, x), plain(t, x), rtol=0, atol=1e-8)
+    _assert_same_commands(vehicle, ref, adaptive, plain, steps=20, sigma=0.02, seed=11, atol=1e-8)
     assert adaptive.stats["adopted"] == 0 and adaptive.info["fallback"] is False
     x = ref.state(1.0)
     assert adaptive.adapt(_estimate(1.0, x, current=(0.05, -0.02, 0.0), damping_scale=1.3, added_mass_scale=0.8,
