@@ -11,7 +11,10 @@ is left, a job goes to the worker (:class:`LatencyWorker`): predict the state at
 latency``, re-plan the rest of the maneuver from there to the reference's final position at
 its end time with the estimated model and current (warm-started from the reference being
 tracked, first input = the predicted command), and synthesize the non-adaptive tracker of the
-new plan on the estimated model (linearized at the estimated current).  Without a re-plan the
+new plan on the estimated model (linearized at the estimated current).  The re-plan keeps
+``1 - replan_margin`` of the limits for the feedback; one whose end misses the goal by more
+than ``max_plan_miss`` is solved again on ``retry_margin`` of them (the full limits by
+default) and not adopted if that one misses too.  Without a re-plan the
 tracker of the rest of the reference is re-synthesized with a feedforward made consistent with
 the estimated plant (:func:`consistent_feedforward`, per-knot least squares in generalized
 forces).  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
@@ -263,6 +266,11 @@ class LatencyWorker:
             self._pool = None
 
 
+def _failure(t_request: float, exc: Exception) -> dict:
+    """The record of a re-plan that failed (a PlanningError carries IPOPT's status)."""
+    return {"t_request": t_request, "status": getattr(exc, "status", type(exc).__name__), "message": str(exc)[:300]}
+
+
 # ---------------------------------------------------------------------------- the trackers
 class AdaptiveTracker:
     """The shared machinery of :class:`AdaptiveTVLQR` and :class:`AdaptiveQPTracker`
@@ -291,6 +299,12 @@ class AdaptiveTracker:
         feedback on the old plan keeps the limits' full authority and can still catch up
         (europa pole balancing, tuning seed 15: every re-plan from 3 s on ended 2.3-2.8 m
         short at 63 N, the NMPC on the original reference ended within 0.5 m at 70 N).
+    retry_margin : a re-plan that misses by more than ``max_plan_miss`` is solved once more
+        with this fraction of the limits (warm-started from the first; both solves are
+        charged to the job) and adopted if that one ends within ``max_plan_miss``
+        (``stats["retried_plans"]``); None: no retry.  Default 1.0: a goal that only the
+        full authority reaches is flown on the limits rather than missed by construction
+        (``docs/control.md``, "Re-plans on the full limits").
     replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
         may use (the rest is left to the feedback); at least the reference's own margins
         (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
@@ -305,7 +319,9 @@ class AdaptiveTracker:
     stats : counters since ``reset()``: ``rejected_estimates``, ``held_steps``, ``adopted``
         (trackers switched to), ``replans`` (adopted re-plans), ``replan_failures`` (with
         ``failures``: their statuses), ``rejected_plans`` (request time, ``t_a`` and end miss
-        [m] of each re-plan not adopted, see ``max_plan_miss``), plus the worker's ``jobs``,
+        [m] of each re-plan not adopted, see ``max_plan_miss``; ``retry_miss`` or
+        ``retry_status`` of its retry), ``retried_plans`` (the same of each retry adopted, with
+        the first plan's ``first_miss``), plus the worker's ``jobs``,
         ``overruns``, ``sim_wait``.
     info : the inner tracker's info of the last call plus ``plan`` (number of trackers
         adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
@@ -323,7 +339,7 @@ class AdaptiveTracker:
                  latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
-                 realtime: bool = False, max_plan_miss: float = 0.25):
+                 realtime: bool = False, max_plan_miss: float = 0.25, retry_margin: float | None = 1.0):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
@@ -342,6 +358,9 @@ class AdaptiveTracker:
         if not 0.0 < float(replan_margin) <= 1.0:
             raise ValueError(f"replan_margin must be in (0, 1], got {replan_margin}")
         self.replan_margin = float(replan_margin)
+        if retry_margin is not None and not 0.0 < float(retry_margin) <= 1.0:
+            raise ValueError(f"retry_margin must be None or in (0, 1], got {retry_margin}")
+        self.retry_margin = None if retry_margin is None else float(retry_margin)
         if oracle:
             self.name = f"{self.name}_oracle"
         self._ref_current = vehicle.check_current(traj.metadata.get("current"))
@@ -391,7 +410,7 @@ class AdaptiveTracker:
         self._pending_blend = False
         self.info: dict = {}
         self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
-                      "rejected_plans": [],
+                      "rejected_plans": [], "retried_plans": [],
                       "failures": [], **self._worker.stats}
 
     def adapt(self, estimate) -> bool:
@@ -505,6 +524,8 @@ class AdaptiveTracker:
             self.stats["failures"].append(result["failure"])
         if result.get("rejected_plan"):
             self.stats["rejected_plans"].append(result["rejected_plan"])
+        if result.get("retried_plan"):
+            self.stats["retried_plans"].append(result["retried_plan"])
         if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
             return
         self._inner, self._tracked = result["tracker"], result["reference"]
@@ -538,16 +559,14 @@ class AdaptiveTracker:
         new_ref = None
         if self.replan and ref.tf - t_a >= self.min_remaining:
             try:
-                new_ref = self._replan(model, params, current, snap)
+                start = self._predict(model, current, snap)
+                new_ref = self._replan(model, params, current, snap, start)
                 out["replanned"] = True
             except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
-                out["failure"] = {"t_request": snap["t"], "status": getattr(exc, "status", type(exc).__name__),
-                                  "message": str(exc)[:300]}
-            if new_ref is not None:
-                miss = float(np.linalg.norm(new_ref.x[-1, :3] - ref.x[-1, :3]))
-                if miss > self.max_plan_miss:  # a plan that itself ends off the goal: keep the tracked one
-                    out["rejected_plan"] = {"t_request": snap["t"], "t_a": t_a, "miss": miss}
-                    new_ref, out["replanned"] = None, False
+                out["failure"] = _failure(snap["t"], exc)
+            if new_ref is not None and self._plan_miss(new_ref) > self.max_plan_miss:
+                new_ref = self._retry_or_reject(model, params, current, snap, start, new_ref, out)
+                out["replanned"] = new_ref is not None
         if new_ref is None and self.live_params:  # nothing to re-synthesize: keep the running tracker
             out["tracker"], out["reference"] = None, snap["tracked"]
             return out
@@ -561,16 +580,45 @@ class AdaptiveTracker:
         out["tracker"] = self._synthesize(model, new_ref, current, params)
         return out
 
-    def _replan(self, model, params, current, snap) -> Trajectory:
-        """Plan from the predicted state at ``t_a`` to the reference's end (module docstring)."""
+    def _plan_miss(self, plan: Trajectory) -> float:
+        """[m] distance of a plan's end from the reference's final position."""
+        return float(np.linalg.norm(plan.x[-1, :3] - self.reference.x[-1, :3]))
+
+    def _retry_or_reject(self, model, params, current, snap, start, plan, out):
+        """A re-plan ``plan`` that ends off the goal: solved again with ``retry_margin`` of the
+        limits (when that allows more than the first solve did) and that one returned if it
+        ends within ``max_plan_miss``; else None, the rejection recorded in ``out``."""
+        t_a, miss = snap["t_a"], self._plan_miss(plan)
+        rejected = {"t_request": snap["t"], "t_a": t_a, "miss": miss}
+        if self.retry_margin is not None and self._margins(self.retry_margin) != self._margins(self.replan_margin):
+            try:
+                retry = self._replan(model, params, current, snap, start, margin=self.retry_margin,
+                                     warm=Trajectory(plan.t - t_a, plan.x, plan.u))
+            except (RuntimeError, ValueError) as exc:
+                rejected["retry_status"] = _failure(snap["t"], exc)["status"]
+            else:
+                retry_miss = self._plan_miss(retry)
+                if retry_miss <= self.max_plan_miss:
+                    out["retried_plan"] = {"t_request": snap["t"], "t_a": t_a, "miss": retry_miss,
+                                           "first_miss": miss}
+                    return retry
+                rejected["retry_miss"] = retry_miss
+        out["rejected_plan"] = rejected  # followed, it would miss by construction: keep the tracked plan
+        return None
+
+    def _replan(self, model, params, current, snap, start, *, margin=None, warm=None) -> Trajectory:
+        """Plan from the predicted state at ``t_a`` (``start`` = ``(x_a, u_a)`` of
+        :meth:`_predict`) to the reference's end (module docstring), within ``margin``
+        (default ``replan_margin``) of the limits, warm-started from ``warm`` (times from
+        ``t_a``; default the rest of the tracked plan)."""
 
         t_a, ref = snap["t_a"], self.reference
-        x_a, u_a = self._predict(model, current, snap)
-        man = self._replan_maneuver(x_a, t_a, current, snap["u_box"])
+        x_a, u_a = start
+        man = self._replan_maneuver(x_a, t_a, current, snap["u_box"], margin=margin)
         planner = self._planner
         tracked = snap["tracked"]
-        warm = remaining(tracked, t_a) if t_a < tracked.tf else None
-        if warm is not None:
+        if warm is None and t_a < tracked.tf:
+            warm = remaining(tracked, t_a)
             warm = Trajectory(warm.t - t_a, warm.x, warm.u)
         u0 = np.clip(u_a, man.limits.resolve(model.limits).u_lower, man.limits.resolve(model.limits).u_upper)
         plan = planner.solve(man, warm_start=warm, validate_result=False, initial_input=u0,
@@ -605,8 +653,18 @@ class AdaptiveTracker:
             t += step
         return x, _law(tv, t_a, x)
 
-    def _replan_maneuver(self, x_a, t_a: float, current, u_box=None):
-        """The re-plan as a :class:`~deepleng_ctrl.planning.maneuvers.Maneuver`."""
+    def _margins(self, margin: float) -> tuple[float, float]:
+        """``(angle and rate, thrust)`` fractions of the limits a re-plan within ``margin``
+        uses: never less than the reference itself used (a reference planned to the full
+        limits cannot be re-planned within 0.9 of them: pole balancing, combined, seed 1000:
+        the plans ended 0.5 m short)."""
+        meta = self.reference.metadata
+        return (max(margin, float(meta.get("plan_margin") or 0.0)),
+                max(margin, float(meta.get("thrust_margin") or 0.0)))
+
+    def _replan_maneuver(self, x_a, t_a: float, current, u_box=None, *, margin=None):
+        """The re-plan as a :class:`~deepleng_ctrl.planning.maneuvers.Maneuver` within
+        ``margin`` (default ``replan_margin``) of the limits (:meth:`_margins`)."""
         from ..planning.maneuvers import Goal, Maneuver, ManeuverLimits, Weights
 
         ref = self.reference
@@ -624,12 +682,8 @@ class AdaptiveTracker:
                           input=w.get("input", defaults.input), input_rate=w.get("input_rate", defaults.input_rate),
                           thruster_rate=w.get("thruster_rate", defaults.thruster_rate),
                           thruster_angle=w.get("thruster_angle", defaults.thruster_angle))
-        # the plant's limits with a margin, but never less than the reference itself used (a
-        # reference planned to the full limits cannot be re-planned within 0.9 of them: pole
-        # balancing, combined, seed 1000: the plans ended 0.5 m short)
-        full, m = self.vehicle.limits, self.replan_margin
-        m_angle = max(m, float(ref.metadata.get("plan_margin") or 0.0))
-        m_thrust = max(m, float(ref.metadata.get("thrust_margin") or 0.0))
+        full = self.vehicle.limits
+        m_angle, m_thrust = self._margins(self.replan_margin if margin is None else margin)
         thrust = np.asarray(full.thrust, dtype=float)
         if u_box is not None:  # a told (e.g. derated) thrust limit, within the vehicle's
             thrust = np.array([max(thrust[0], u_box[0][0]), min(thrust[1], u_box[1][0])])

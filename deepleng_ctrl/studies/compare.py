@@ -302,6 +302,7 @@ def _adaptation_record(stats: dict) -> dict:
                    for j in stats.get("jobs", [])]
     rec["failures"] = list(stats.get("failures", []))
     rec["rejected_plans"] = list(stats.get("rejected_plans", []))
+    rec["retried_plans"] = list(stats.get("retried_plans", []))
     return rec
 
 

@@ -295,14 +295,12 @@ def test_a_replan_that_ends_off_the_goal_is_not_adopted(vehicle, cruise, monkeyp
             "inner": ctrl._inner, "tracked": cruise, "t_a": 2.5, "u_box": None}
 
     def plan_ending(offset):
-        seg = remaining(cruise, 2.5)
-        x = seg.x.copy()
-        x[:, 0] += np.linspace(0.0, offset, len(seg.t))
-        return lambda *a, **k: type(seg)(seg.t, x, seg.u, metadata=dict(seg.metadata))
+        return lambda *a, **k: _plan_ending(cruise, 2.5, offset)
 
     monkeypatch.setattr(ctrl, "_replan", plan_ending(1.0))
     out = ctrl._job(snap)
     assert not out["replanned"] and out["rejected_plan"]["miss"] == pytest.approx(1.0)
+    assert out["rejected_plan"]["retry_miss"] == pytest.approx(1.0)  # retried on the full limits: no better
     np.testing.assert_allclose(out["reference"].x[-1, :3], cruise.x[-1, :3])
     ctrl._adopt(out)
     assert ctrl.stats["replans"] == 0 and ctrl.stats["adopted"] == 1 and len(ctrl.stats["rejected_plans"]) == 1
@@ -311,6 +309,58 @@ def test_a_replan_that_ends_off_the_goal_is_not_adopted(vehicle, cruise, monkeyp
     assert out["replanned"] and "rejected_plan" not in out
     with pytest.raises(ValueError, match="max_plan_miss"):
         AdaptiveQPTracker(vehicle, cruise, 0.05, 20, max_plan_miss=-1.0)
+
+
+def _plan_ending(traj, t_a: float, offset: float):
+    """The rest of ``traj`` from ``t_a``, its end moved ``offset`` [m] along world x."""
+    seg = remaining(traj, t_a)
+    x = seg.x.copy()
+    x[:, 0] += np.linspace(0.0, offset, len(seg.t))
+    return type(seg)(seg.t, x, seg.u, metadata=dict(seg.metadata))
+
+
+def test_a_replan_off_the_goal_is_retried_on_the_full_limits(vehicle, cruise, monkeypatch):
+    """A re-plan that ends off the goal is solved again within retry_margin of the limits,
+    warm-started from the first plan, and that one is adopted when it ends on the goal;
+    without a retry margin it is rejected after the first solve."""
+    snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.zeros(3), "params": {"damping_scale": 1.2},
+            "t_a": 2.5, "u_box": None, "tracked": cruise}
+    calls = []
+
+    def replan(model, params, current, snap_, start, *, margin=None, warm=None):
+        calls.append((margin, warm, start))
+        return _plan_ending(cruise, 2.5, 0.1 if margin == 1.0 else 1.0)
+
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    monkeypatch.setattr(ctrl, "_replan", replan)
+    out = ctrl._job({**snap, "inner": ctrl._inner})
+    assert out["replanned"] and "rejected_plan" not in out
+    assert out["retried_plan"]["first_miss"] == pytest.approx(1.0) and out["retried_plan"]["miss"] == pytest.approx(0.1)
+    (m1, w1, s1), (m2, w2, s2) = calls
+    assert m1 is None and w1 is None and m2 == 1.0 and s2 is s1  # one predicted start for both solves
+    first = _plan_ending(cruise, 2.5, 1.0)
+    assert w2.t[0] == pytest.approx(0.0)  # the warm start's times count from t_a, as the planner's
+    np.testing.assert_allclose(w2.x, first.x)
+    np.testing.assert_allclose(out["reference"].x[-1, 0], cruise.x[-1, 0] + 0.1)
+    ctrl._adopt(out)
+    assert ctrl.stats["replans"] == 1 and len(ctrl.stats["retried_plans"]) == 1 and not ctrl.stats["rejected_plans"]
+
+    calls.clear()
+    off = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, retry_margin=None)
+    monkeypatch.setattr(off, "_replan", replan)
+    out = off._job({**snap, "inner": off._inner})
+    assert not out["replanned"] and "retry_miss" not in out["rejected_plan"] and len(calls) == 1
+
+    # the re-plan's limits: replan_margin (0.9) of the plant's, the retry's the full ones
+    x_a = cruise.state(2.5)
+    thrust = np.asarray(vehicle.limits.thrust, dtype=float)
+    np.testing.assert_allclose(ctrl._replan_maneuver(x_a, 2.5, None).limits.thrust, 0.9 * thrust)
+    full = ctrl._replan_maneuver(x_a, 2.5, None, margin=1.0).limits
+    np.testing.assert_allclose(full.thrust, thrust)
+    np.testing.assert_allclose(full.angle_upper, vehicle.limits.angle_upper)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="retry_margin"):
+            AdaptiveQPTracker(vehicle, cruise, 0.05, 20, retry_margin=bad)
 
 
 def test_a_told_box_does_not_outlive_its_run(vehicle, cruise):
