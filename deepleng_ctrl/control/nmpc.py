@@ -82,7 +82,7 @@ from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, condense
                          default_soft_steps)
 from .tvlqr import _hold_mean_inputs, _states_at
 
-__all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity"]
+__all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity", "condense_affine"]
 
 _SOFT_TANGENT = np.array([6, 7, 14, 15])  # psi, phi, psi_dot, phi_dot in the tangent (16,)
 _SOFT_STATE = np.array([7, 8, 15, 16])    # the same in the state (17,)
@@ -101,6 +101,43 @@ def _model_for(vehicle, compiled: bool) -> NMPCModel:
         _MODELS[key] = hit
     return hit[1]
 
+
+
+def condense_affine(A, B, gap) -> np.ndarray:
+    """Stacked predictions of the affine recursion ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j``,
+    ``j = 0..N-1``, in one array::
+
+        dx_{j+1} = c_j + Phi_j dx_0 + Gamma_j dU = M_j [1; dx_0; dU],   M_j = [c_j | Phi_j | Gamma_j]
+
+    (``Phi, Gamma`` of :func:`~.qp_tracker.condense`; ``c_j = gap_j + A_j c_{j-1}``, ``c_0 =
+    gap_0``; ``dU = [du_0; ...; du_{N-1}]``).  One matrix product per stage: the affine map
+    ``[dx; 1] -> [gap + A dx; 1]`` carries all three, ``Mt_j = At_j [Mt_{j-1}; e_0']`` with
+    ``At_j = [[A_j, gap_j], [0, 1]]``.
+
+    Parameters: ``A (N, nx, nx)``, ``B (N, nx, nu)``, ``gap (N, nx)``.  Returns ``M (N, nx, 1 +
+    nx + N nu)`` (columns of inputs at or after the node's interval are zero).
+    """
+    A, B, gap = (np.asarray(a, dtype=float) for a in (A, B, gap))
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or B.ndim != 3 or B.shape[:2] != A.shape[:2] \
+            or gap.shape != A.shape[:2]:
+        raise ValueError(f"condense_affine needs A (N, nx, nx), B (N, nx, nu), gap (N, nx); got {A.shape}, "
+                         f"{B.shape}, {gap.shape}")
+    n, nx, nu = B.shape
+    k = 1 + nx + n * nu
+    At = np.zeros((n, nx + 1, nx + 1))  # the affine maps, constant in the last row/column
+    At[:, :nx, :nx] = A
+    At[:, :nx, nx] = gap
+    At[:, nx, nx] = 1.0
+    Mt = np.zeros((n, nx + 1, k))  # rows [M_j; e_0'] ([dx_{j+1}; 1] = Mt_j [1; dx_0; dU])
+    Mt[:, nx, 0] = 1.0
+    Mt[0, :nx, 0] = gap[0]
+    Mt[0, :nx, 1:1 + nx] = A[0]
+    Mt[0, :nx, 1 + nx:1 + nx + nu] = B[0]
+    for j in range(1, n):
+        c = 1 + nx + j * nu
+        np.matmul(At[j], Mt[j - 1, :, :c], out=Mt[j, :, :c])
+        Mt[j, :nx, c:c + nu] = B[j]
+    return Mt[:, :nx]
 
 
 class ActiveSetSensitivity:
@@ -317,9 +354,15 @@ class NMPC:
         self.n_soft = _NS * soft_steps.size
         self.m_rows = self.n + 2 * self.n_soft  # [inputs | slacks >= 0 | soft upper | soft lower]
         self._w1, self._w2 = float(slack_linear_weight), float(slack_weight)
+        # the whitened QP's Hessian: the same every step (identity on the inputs, w2 on the slacks)
+        self._H_diag = np.r_[np.ones(self.n_u), np.full(_NS, self._w2)]
+        self._H_white = np.diag(self._H_diag)
+        self._H_white.flags.writeable = False
+        self._box_key = None
         self._t0 = float(traj.t0)
         self._ticks_x = np.empty((0, vehicle.nx))
         self._ticks_u = np.empty((0, 3))
+        self._ticks_csum = np.zeros((1, 3))  # [0; cumsum(_ticks_u)]: the grid's interval means
         self._extend_reference(max(int(tvlqr.lin.n_knots), 1) + self.m * (N + 2))
         self._max_iter, self._max_iter_in, self._eps_abs = int(max_iter), int(max_iter_in), float(eps_abs)
         self._scale = self._input_scale()
@@ -340,6 +383,9 @@ class NMPC:
         times = self._t0 + self.dt * np.arange(have, n_ticks)
         self._ticks_x = np.vstack([self._ticks_x, _states_at(self.traj, times)])
         self._ticks_u = np.vstack([self._ticks_u, _hold_mean_inputs(self.traj, times, self.dt)])
+        # the running sum over every tick, once (cumsum adds in order: any prefix is the
+        # prefix's own cumsum, bit for bit)
+        self._ticks_csum = np.vstack([np.zeros(3), np.cumsum(self._ticks_u, axis=0)])
 
     def node_ticks(self, tick: int) -> np.ndarray:
         """Control ticks (N+1,) of the nodes for a call at tick ``tick`` (node 0 = ``tick``)."""
@@ -351,9 +397,10 @@ class NMPC:
         """(node ticks, h (N,), reference at nodes 1..N (N, 17), mean reference input per interval (N, 3))."""
         nodes = self.node_ticks(tick)
         self._extend_reference(int(nodes[-1]) + self.m + 1)
-        h = np.diff(nodes) * self.dt
-        csum = np.vstack([np.zeros(3), np.cumsum(self._ticks_u[:nodes[-1]], axis=0)])
-        ur = (csum[nodes[1:]] - csum[nodes[:-1]]) / np.diff(nodes)[:, None]
+        steps = np.diff(nodes)
+        h = steps * self.dt
+        csum = self._ticks_csum  # cached by _extend_reference
+        ur = (csum[nodes[1:]] - csum[nodes[:-1]]) / steps[:, None]
         return nodes, h, self._ticks_x[nodes[1:]], ur
 
     def _terminal_weight(self, tick: int) -> np.ndarray:
@@ -415,33 +462,31 @@ class NMPC:
         return lin
 
     def _condensed(self, lin, nodes, h, ur, ub):
-        """Condensed Gauss-Newton QP data in the unscaled input step dU (see module docstring)."""
-        N = self.horizon
-        A, B = lin["A"], lin["B"]
-        phi, gamma = condense(A, B)
-        c = np.empty((N, 16))
-        c[0] = lin["gap"][0]
-        for j in range(1, N):
-            c[j] = A[j] @ c[j - 1] + lin["gap"][j]
+        """Condensed Gauss-Newton QP data in the unscaled input step dU (see module docstring):
+        ``Hm (3N, 3N), g0 (3N,), G (3N, 16)`` and the predictions ``M (N, 16, 17 + 3N)`` of
+        :func:`condense_affine` (``dX_j = M_j [1; dx_0; dU]``).
+
+        With ``M`` the three products ``Gamma' Qt [c | Phi | Gamma]`` and ``Gamma' qt`` are one
+        matrix product: ``P = Gamma' [Qt M | qt]`` (the stage blocks stacked)."""
+        N, n_u = self.horizon, self.n_u
+        M = condense_affine(lin["A"], lin["B"], lin["gap"])
         w = h / self.dt
         W = np.empty((N, 16, 16))
         W[:-1] = w[1:, None, None] * self.Q  # node j (1..N-1) weighs interval j
         W[-1] = self._terminal_weight(int(nodes[-1]))
         J, e = lin["J"], lin["e"]
-        WJ = W @ J
-        Qt = np.swapaxes(J, 1, 2) @ WJ
-        qt = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
-        QG = Qt @ gamma
-        g2 = gamma.reshape(N * 16, self.n_u)
-        Hm = g2.T @ QG.reshape(N * 16, self.n_u)
-        Rbar = np.zeros((N, 3, N, 3))  # kron(diag(w), R), without kron's ~80 us
-        Rbar[self._node_index, :, self._node_index, :] = w[:, None, None] * self.R
-        Rbar = Rbar.reshape(N * 3, N * 3)
-        Hm = 0.5 * (Hm + Hm.T) + Rbar
-        qc = np.einsum("jab,jb->ja", Qt, c) + qt
-        g0 = g2.T @ qc.reshape(-1) + Rbar @ (ub - ur).reshape(-1)
-        G = g2.T @ (Qt @ phi).reshape(N * 16, 16)
-        return Hm, g0, G, phi, gamma, c
+        Qt = np.swapaxes(J, 1, 2) @ (W @ J)
+        k = M.shape[2]
+        QM = np.empty((N, 16, k + 1))  # [Qt_j M_j | qt_j]
+        np.matmul(Qt, M, out=QM[:, :, :k])
+        QM[:, :, k] = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
+        gamma = M.reshape(N * 16, k)[:, 17:]
+        P = gamma.T @ QM.reshape(N * 16, k + 1)
+        Hm = P[:, 17:k]
+        Hm = 0.5 * (Hm + Hm.T)
+        Hm.reshape(N, 3, N, 3)[self._node_index, :, self._node_index, :] += w[:, None, None] * self.R  # + Rbar
+        g0 = P[:, 0] + P[:, k] + (w[:, None] * ((ub - ur) @ self.R)).reshape(-1)  # R symmetric
+        return Hm, g0, P[:, 1:17], M
 
     # ------------------------------------------------------------------ QP
     def _proxsuite_settings(self, qp) -> None:
@@ -541,62 +586,76 @@ class NMPC:
     def _qp_data(self, lin, nodes, h, ur) -> dict:
         """The QP of one preparation (scaled variables ``[z; s]``)."""
         N, n_u, n = self.horizon, self.n_u, self.n
-        Hm, g0, G, phi, gamma, c = self._condensed(lin, nodes, h, ur, lin["ub"])
+        Hm, g0, G, M = self._condensed(lin, nodes, h, ur, lin["ub"])
         d = self._d_all
-        H = np.zeros((n, n))
         # whitened input step: D Hm D = L L' (Cholesky), z = T w with T = L'^-1, so the input
         # block of the Hessian is the identity (the condensed Hessian's condition number was
         # 1e6-1e12 on the recovery runs and proxsuite then hit its iteration caps)
         hz = d[:, None] * Hm * d[None, :]
+        if not (np.all(np.isfinite(hz)) and np.all(np.isfinite(g0)) and np.all(np.isfinite(G))
+                and np.all(np.isfinite(M))):
+            raise FloatingPointError("the condensed QP is not finite (the guess diverged)")
         if self.whiten:
-            L_inv, info = sla.lapack.dtrtri(np.linalg.cholesky(hz), lower=1)
+            L, info = sla.lapack.dpotrf(hz, lower=1, clean=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"the condensed Hessian is not positive definite (dpotrf {info})")
+            L_inv, info = sla.lapack.dtrtri(L, lower=1)
             if info != 0:
                 raise np.linalg.LinAlgError(f"the condensed Hessian's Cholesky factor is singular (dtrtri {info})")
             T = L_inv.T  # upper triangular
-            H[:n_u, :n_u] = np.eye(n_u)
+            H = self._H_white  # the same every step (never written to)
         else:
             T = np.eye(n_u)
+            H = np.zeros((n, n))
             H[:n_u, :n_u] = hz
+            H[n_u:, n_u:] = self._w2 * np.eye(_NS)
         dT = d[:, None] * T  # dU = D T w
-        H[n_u:, n_u:] = self._w2 * np.eye(_NS)
         g = np.empty(n)
-        g[:n_u] = dT.T @ g0
+        g[:n_u] = g0 @ dT
         g[n_u:] = self._w1
         Gz = np.zeros((n, 16))
         Gz[:n_u] = dT.T @ G
-        m = self.m_rows
+        m, ns = self.m_rows, self.n_soft
+        up, lo = slice(n, n + ns), slice(n + ns, m)
         C = np.zeros((m, n))
         C[:n_u, :n_u] = T  # rows of z = dU / D = T w (the input bounds are in z)
         C[n_u:n, n_u:] = np.eye(_NS)
-        l0 = np.full(m, -np.inf)
-        u0 = np.full(m, np.inf)
-        ub = lin["ub"].reshape(-1)
-        l0[:n_u] = (np.tile(self._u_lo, N) - ub) / d
-        u0[:n_u] = (np.tile(self._u_hi, N) - ub) / d
-        l0[n_u:n] = 0.0
         soft_hi, soft_lo, smap = self._soft_tiles
-        Wm = np.zeros((m, 16))
         sj = self.soft_steps - 1  # rows of the predictions dX_j, nodes 1..N
-        ns = self.n_soft
-        up, lo = slice(n, n + ns), slice(n + ns, m)
-        gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) @ dT
-        pc = phi[sj][:, _SOFT_TANGENT, :].reshape(ns, 16)
-        base = (lin["xb"][1:][sj][:, _SOFT_STATE] + c[sj][:, _SOFT_TANGENT]).reshape(-1)
+        Ms = M[sj[:, None], _SOFT_TANGENT[None, :]].reshape(ns, M.shape[2])  # [c | Phi | Gamma] rows
+        gc = Ms[:, 17:] @ dT
         C[up, :n_u], C[up, n_u:] = gc, -smap
         C[lo, :n_u], C[lo, n_u:] = gc, smap
-        Wm[up], Wm[lo] = pc, pc
+        Wm = np.zeros((m, 16))
+        Wm[up], Wm[lo] = Ms[:, 1:17], Ms[:, 1:17]
+        lo_box, hi_box = self._box_tiles()
+        ub = lin["ub"].reshape(-1)
+        l0 = np.full(m, -np.inf)
+        u0 = np.full(m, np.inf)
+        l0[:n_u] = (lo_box - ub) / d
+        u0[:n_u] = (hi_box - ub) / d
+        l0[n_u:n] = 0.0
+        base = lin["xb"][1:][sj][:, _SOFT_STATE].reshape(-1) + Ms[:, 0]
         u0[up] = soft_hi - base
         l0[lo] = soft_lo - base
-        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g)) and np.all(np.isfinite(Gz))
-                and np.all(np.isfinite(C)) and not np.any(np.isnan(l0)) and not np.any(np.isnan(u0))):
+        if not (np.all(np.isfinite(C[:n_u])) and np.all(np.isfinite(gc)) and np.all(np.isfinite(base))
+                and np.all(np.isfinite(ub))):
             raise FloatingPointError("the condensed QP is not finite (the guess diverged)")
-        norm = np.linalg.norm(C, axis=1)
+        norm = np.sqrt(np.einsum("ij,ij->i", C, C))  # unit rows
         C /= norm[:, None]
         Wm /= norm[:, None]
         l0 /= norm
         u0 /= norm
-        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "phi": phi, "gamma": gamma, "dT": dT,
-                "c": c, "lin": lin, "nodes": nodes, "h": h}
+        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "M": M, "dT": dT, "lin": lin,
+                "nodes": nodes, "h": h}
+
+    def _box_tiles(self):
+        """The input box tiled over the horizon ``(lo (3N,), hi (3N,))`` (cached per box)."""
+        key = (self._u_lo.tobytes(), self._u_hi.tobytes())
+        if self._box_key != key:
+            self._box_key = key
+            self._box = (np.tile(self._u_lo, self.horizon), np.tile(self._u_hi, self.horizon))
+        return self._box
 
     # ------------------------------------------------------------------ guesses
     def _cold_guess(self, tick: int, x):
@@ -848,7 +907,10 @@ class NMPC:
         if self.backend == "sparse":
             dX = sol[self.n:].reshape(N, 16)
         else:
-            dX = (prep["phi"] @ dx0) + (prep["gamma"] @ dU) + prep["c"]
+            M = prep["M"]  # dX_j = c_j + Phi_j dx_0 + Gamma_j dU
+            v = np.empty(M.shape[2])
+            v[0], v[1:17], v[17:] = 1.0, dx0, dU
+            dX = M @ v
         xb = prep["lin"]["xb"]
         X = np.empty_like(xb)
         X[0] = x

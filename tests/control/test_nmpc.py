@@ -410,3 +410,102 @@ def test_adapt_leaves_out_what_is_not_an_nmpc_parameter(vehicle, reference):
     np.testing.assert_array_equal(ctrl.p, params_vector(vehicle, (0.03, 0.0, 0.0), {"damping_scale": 1.2}))
     with pytest.raises(ValueError, match="model rebuild"):
         ctrl.set_params(params={"com_shift": (0.002, 0.0, 0.0)})
+
+
+def test_condense_affine_is_the_recursions_prediction():
+    """``M_j [1; dx_0; dU]`` of :func:`condense_affine` equals rolling the affine recursion
+    ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j`` forward, and its blocks are
+    ``qp_tracker.condense``'s ``Phi, Gamma`` (two implementations)."""
+    from deepleng_ctrl.control.nmpc import condense_affine
+    from deepleng_ctrl.control.qp_tracker import condense
+
+    rng = np.random.default_rng(11)
+    n, nx, nu = 7, 5, 2
+    A = rng.standard_normal((n, nx, nx)) * 0.6
+    B, gap = rng.standard_normal((n, nx, nu)), rng.standard_normal((n, nx))
+    M = condense_affine(A, B, gap)
+    assert M.shape == (n, nx, 1 + nx + n * nu)
+    phi, gamma = condense(A, B)
+    np.testing.assert_allclose(M[:, :, 1:1 + nx], phi, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(M[:, :, 1 + nx:], gamma, rtol=1e-13, atol=1e-13)
+    dx0, dU = rng.standard_normal(nx), rng.standard_normal(n * nu)
+    dx = dx0
+    for j in range(n):
+        dx = gap[j] + A[j] @ dx + B[j] @ dU[nu * j:nu * (j + 1)]
+        np.testing.assert_allclose(M[j] @ np.r_[1.0, dx0, dU], dx, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="gap"):
+        condense_affine(A, B, gap[:-1])
+
+
+def _random_linearization(vehicle, ctrl, reference, rng):
+    """The NMPC's linearization about the reference perturbed at every node (tick 7)."""
+    nodes, h, xr, ur = ctrl._grid(7)
+    N = ctrl.horizon
+    xb = np.vstack([reference.state(7 * DT), xr])
+    for j in range(N + 1):
+        xb[j] = vehicle.integrate(xb[j], _perturbation(0.3) * rng.uniform(-1.0, 1.0, 16))
+    ub = ur + rng.normal(0.0, [3.0, 0.05, 0.05], (N, 3))
+    return ctrl._linearize(xb, ub, h, xr), nodes, h, ur
+
+
+def test_condensed_qp_is_the_stage_wise_cost_and_the_rolled_out_constraints(vehicle, reference, nmpc):
+    """The condensed QP built in one stacked product equals the stage-wise sums it stands for:
+    ``H = sum_j Gamma_j' Qt_j Gamma_j + kron(diag w, R)``, ``G = sum Gamma_j' Qt_j Phi_j``,
+    ``g0 = sum Gamma_j' (Qt_j c_j + qt_j) + Rbar (ub - ur)``; and the QP's rows, multiplied back
+    by their norms, are the input steps and the soft limits on the nodes rolled out through
+    the linearized dynamics (random guess off the reference, random ``dx_0``, ``dU``, slacks)."""
+    from deepleng_ctrl.control.qp_tracker import condense
+
+    rng = np.random.default_rng(5)
+    ctrl = nmpc
+    lin, nodes, h, ur = _random_linearization(vehicle, ctrl, reference, rng)
+    N, n_u, n = ctrl.horizon, ctrl.n_u, ctrl.n
+    Hm, g0, G, M = ctrl._condensed(lin, nodes, h, ur, lin["ub"])
+    phi, gamma = condense(lin["A"], lin["B"])
+    w = h / DT
+    H_ref, G_ref, g_ref = np.kron(np.diag(w), ctrl.R), np.zeros((n_u, 16)), np.zeros(n_u)
+    c = np.zeros(16)
+    for j in range(N):
+        c = lin["gap"][j] + lin["A"][j] @ c
+        Wj = w[j + 1] * ctrl.Q if j < N - 1 else ctrl._terminal_weight(int(nodes[-1]))
+        Jj, ej = lin["J"][j], lin["e"][j]
+        Qt = Jj.T @ Wj @ Jj
+        H_ref += gamma[j].T @ Qt @ gamma[j]
+        G_ref += gamma[j].T @ Qt @ phi[j]
+        g_ref += gamma[j].T @ (Qt @ c + Jj.T @ Wj @ ej)
+    g_ref += np.kron(np.diag(w), ctrl.R) @ (lin["ub"] - ur).reshape(-1)
+    for got, want in ((Hm, H_ref), (G, G_ref), (g0, g_ref)):
+        assert np.abs(got - want).max() <= 1e-10 * np.abs(want).max()
+    np.testing.assert_array_equal(Hm, Hm.T)
+
+    q = ctrl._qp_data(lin, nodes, h, ur)
+    C, W, l0, u0 = q["C"], q["W"], q["l0"], q["u0"]
+    np.testing.assert_allclose(np.linalg.norm(C, axis=1), 1.0, rtol=1e-12)
+    y = np.r_[rng.standard_normal(n_u), np.abs(rng.standard_normal(4))]
+    dx0 = 0.01 * rng.standard_normal(16)
+    dU = q["dT"] @ y[:n_u]
+    np.testing.assert_allclose(q["H"], np.diag(np.r_[np.ones(n_u), np.full(4, ctrl._w2)]))
+    # inputs: row i is z_i = dU_i / D_i scaled; its bounds the box about the guess
+    d = ctrl._d_all
+    s_in = np.linalg.norm(q["dT"] / d[:, None], axis=1)  # the norms of the rows of T (z = T y)
+    np.testing.assert_allclose((C[:n_u] @ y) * s_in, dU / d, rtol=1e-9, atol=1e-9 * np.abs(dU / d).max())
+    box_lo = (np.tile(vehicle.limits.u_lower, N) - lin["ub"].reshape(-1)) / d
+    np.testing.assert_allclose(l0[:n_u] * s_in, box_lo, rtol=1e-12, atol=1e-12)
+    # soft rows: node x_j = xb_j (+) dX_j, dX rolled out through the linearized dynamics
+    dx, dX = dx0, []
+    for j in range(N):
+        dx = lin["gap"][j] + lin["A"][j] @ dx + lin["B"][j] @ dU[3 * j:3 * j + 3]
+        dX.append(dx)
+    soft = np.array([lin["xb"][j][[7, 8, 15, 16]] + dX[j - 1][[6, 7, 14, 15]] for j in ctrl.soft_steps])
+    ns = ctrl.n_soft
+    up, lo = slice(n, n + ns), slice(n + ns, C.shape[0])
+    r_up = -1.0 / C[up, n_u:].sum(axis=1)  # the slack's coefficient is -1 / norm (upper), +1 / norm (lower)
+    r_lo = 1.0 / C[lo, n_u:].sum(axis=1)
+    s_rep = np.tile(y[n_u:], ctrl.soft_steps.size)
+    hi_lim = np.tile(np.r_[vehicle.limits.angle_upper, vehicle.limits.rate], ctrl.soft_steps.size)
+    lo_lim = np.tile(np.r_[vehicle.limits.angle_lower, -vehicle.limits.rate], ctrl.soft_steps.size)
+    # upper: x - s <= hi  <=>  (C y + W dx0) r <= u0 r with u0 r = hi - (xb + c)
+    np.testing.assert_allclose(r_up * (C[up] @ y + W[up] @ dx0 - u0[up]), soft.reshape(-1) - s_rep - hi_lim,
+                               atol=1e-9)
+    np.testing.assert_allclose(r_lo * (C[lo] @ y + W[lo] @ dx0 - l0[lo]), soft.reshape(-1) + s_rep - lo_lim,
+                               atol=1e-9)
