@@ -132,11 +132,11 @@ def condense_affine(A, B, gap) -> np.ndarray:
     Mt[:, nx, 0] = 1.0
     Mt[0, :nx, 0] = gap[0]
     Mt[0, :nx, 1:1 + nx] = A[0]
-    Mt[0, :nx, 1 + nx:1 + nx + nu] = B[0]
-    for j in range(1, n):
+    stage = np.arange(n)
+    Mt[:, :nx, 1 + nx:].reshape(n, nx, n, nu)[stage, :, stage, :] = B  # du_j's block of node j + 1
+    for j in range(1, n):  # the columns before node j's own input block
         c = 1 + nx + j * nu
         np.matmul(At[j], Mt[j - 1, :, :c], out=Mt[j, :, :c])
-        Mt[j, :nx, c:c + nu] = B[j]
     return Mt[:, :nx]
 
 
@@ -194,43 +194,55 @@ class ActiveSetSensitivity:
         return self.y0 + self.Sy @ p, self._full(zA)
 
 
-def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float):
+def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float, *, hessian_diagonal=None):
     """:class:`ActiveSetSensitivity` of the QP at ``p = 0`` on the active set of the
     multipliers ``z`` (m,) of a solution (rows with ``|z| > 1e-8 max(1, |z|_max)``), or None
     when that set does not give the QP's solution at ``p = 0`` (``C_A`` rank deficient, a
     multiplier of the wrong sign, or another row violated by more than ``tol``).
+    ``hessian_diagonal`` (n,): the caller's statement that ``H = diag(hessian_diagonal)``
+    (positive; the whitened QP), which saves checking it.
 
     The solution on the set is recomputed exactly (polished), so the returned ``y0`` satisfies
     the KKT conditions to rounding, not just to the solver's tolerance."""
     m = C.shape[0]
-    zmax = max(1.0, float(np.abs(z).max()))
-    rows = np.flatnonzero(np.abs(z) > 1e-8 * zmax)
+    az = np.abs(z)
+    rows = np.flatnonzero(az > 1e-8 * max(1.0, float(az.max())))
     upper = z[rows] > 0.0
-    try:
+    hd = hessian_diagonal
+    if hd is None:
         hd = np.diag(H).copy()
-        if np.count_nonzero(H - np.diag(hd)) == 0 and np.all(hd > 0.0):  # the whitened QP: H diagonal
-            hinv = lambda b: b / (hd[:, None] if b.ndim == 2 else hd)
-        else:
-            Lh = np.linalg.cholesky(H)
-            hinv = lambda b: sla.cho_solve((Lh, True), b, check_finite=False)
+        if not (np.count_nonzero(H - np.diag(hd)) == 0 and np.all(hd > 0.0)):
+            hd = None
+    rhs = np.empty((C.shape[1], 1 + G.shape[1]))
+    rhs[:, 0], rhs[:, 1:] = g0, G
+    if hd is not None:  # the whitened QP: H diagonal
+        hinv = lambda b: b / hd[:, None]
+    else:
+        Lh, info = sla.lapack.dpotrf(H, lower=1)
+        if info != 0:
+            return None
+        hinv = lambda b: sla.lapack.dpotrs(Lh, b, lower=1)[0]
+    hr = hinv(rhs)  # H^-1 [g0 G]
+    if rows.size:
         CA = C[rows]
-        rhs = np.column_stack([g0, G])
-        hr = hinv(rhs)  # H^-1 [g0 G]
-        if rows.size:
-            hca = hinv(CA.T)
-            Lm = np.linalg.cholesky(CA @ hca)
-            bA = np.where(upper, u0[rows], l0[rows])
-            zs = -sla.cho_solve((Lm, True), np.column_stack([bA, -W[rows]]) + CA @ hr, check_finite=False)
-            ys = -(hr + hca @ zs)
-        else:
-            zs = np.zeros((0, 1 + G.shape[1]))
-            ys = -hr
-    except np.linalg.LinAlgError:
+        hca = hinv(CA.T)
+        Lm, info = sla.lapack.dpotrf(CA @ hca, lower=1)
+        if info != 0:  # C_A rank deficient
+            return None
+        b = CA @ hr
+        b[:, 0] += np.where(upper, u0[rows], l0[rows])
+        b[:, 1:] -= W[rows]
+        zs, info = sla.lapack.dpotrs(Lm, b, lower=1)
+        zs = -zs
+        ys = -(hr + hca @ zs)
+    else:
+        zs = np.zeros((0, 1 + G.shape[1]))
+        ys = -hr
+    if not (np.all(np.isfinite(ys)) and np.all(np.isfinite(zs))):
         return None
     sens = ActiveSetSensitivity(rows, upper, ys[:, 0].copy(), zs[:, 0].copy(), ys[:, 1:].copy(), zs[:, 1:].copy(),
                                 C, W, l0, u0, m, tol)
-    return sens if np.all(np.isfinite(ys)) and np.all(np.isfinite(zs)) and sens.feasible(np.zeros(G.shape[1])) \
-        else None
+    return sens if sens.feasible(np.zeros(G.shape[1])) else None
 
 
 class NMPC:
@@ -673,17 +685,18 @@ class NMPC:
         ub = np.empty((N, 3))
         pos = np.searchsorted(old_nodes, nodes)
         found = (pos <= N) & (old_nodes[np.minimum(pos, N)] == nodes)
-        for j in range(N + 1):
-            if j == 0 and 0 < nodes[0] - old_nodes[0] <= old_nodes[1] - old_nodes[0]:
-                # inside the old first interval: the measured state predicted with the input sent
-                u_sent = U[0] if self._u_applied is None else self._u_applied
-                xb[0] = self._predict(X[0], u_sent, (nodes[0] - old_nodes[0]) * self.dt)
-            elif found[j]:
-                xb[j] = X[pos[j]]
-            elif j == 0:  # later than the old first interval
-                xb[0] = self._predict(X[0], U[0], (nodes[0] - old_nodes[0]) * self.dt)
-            else:  # past the old horizon: one step from the previous node with the last input
-                xb[j] = self._predict(xb[j - 1], U[-1], (nodes[j] - nodes[j - 1]) * self.dt)
+        if 0 < nodes[0] - old_nodes[0] <= old_nodes[1] - old_nodes[0]:
+            # inside the old first interval: the measured state predicted with the input sent
+            u_sent = U[0] if self._u_applied is None else self._u_applied
+            xb[0] = self._predict(X[0], u_sent, (nodes[0] - old_nodes[0]) * self.dt)
+        elif found[0]:
+            xb[0] = X[pos[0]]
+        else:  # later than the old first interval
+            xb[0] = self._predict(X[0], U[0], (nodes[0] - old_nodes[0]) * self.dt)
+        kept = np.flatnonzero(found[1:]) + 1  # nodes that stay: the old solution's
+        xb[kept] = X[pos[kept]]
+        for j in np.flatnonzero(~found[1:]) + 1:  # past the old horizon, in order: one step from
+            xb[j] = self._predict(xb[j - 1], U[-1], (nodes[j] - nodes[j - 1]) * self.dt)  # the previous node
         k_old = np.clip(np.searchsorted(old_nodes, nodes[:-1], side="right") - 1, 0, N - 1)
         ub[:] = U[k_old]
         self._shift_map = (k_old, pos, found)
@@ -771,7 +784,8 @@ class NMPC:
             return
         prep["y0"], prep["z0"] = res.x.copy(), res.z.copy()
         prep["sens"] = active_set_sensitivity(prep["H"], prep["C"], prep["g0"], prep["l0"], prep["u0"],
-                                              prep["G"], prep["W"], res.z, tol=self._eps_abs)
+                                              prep["G"], prep["W"], res.z, tol=self._eps_abs,
+                                              hessian_diagonal=self._H_diag if self.whiten else None)
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
