@@ -503,14 +503,19 @@ class NMPC:
     # ------------------------------------------------------------------ QP
     def _proxsuite_settings(self, qp) -> None:
         configure_warm_started(qp, max_iter=self._max_iter, max_iter_in=self._max_iter_in, eps_abs=self._eps_abs)
+        # the infeasibility test is off (thresholds 1e-14: the QP is feasible by construction);
+        # not evaluating it at all saves its products every iteration (same iterates to 1e-13)
+        qp.settings.frequence_infeasibility_check = 2 ** 31 - 1
 
     def _build_qp(self) -> None:
         if self.backend == "sparse":
             self._sparse_pattern()
             qp = proxqp.sparse.QP(self.n + 16 * self.horizon, 16 * self.horizon, self.m_rows)
         else:
-            qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, proxqp.dense.HessianType.Dense,
-                                 proxqp.dense.DenseBackend.PrimalDualLDLT)
+            # whitened: the Hessian is diagonal (proxsuite's Diagonal type: the same iterates, fewer
+            # products; docs/control.md)
+            htype = proxqp.dense.HessianType.Diagonal if self.whiten else proxqp.dense.HessianType.Dense
+            qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, htype, proxqp.dense.DenseBackend.PrimalDualLDLT)
         self._proxsuite_settings(qp)
         self.qp = qp
         # set up once with a cold start's data at t_0, so that every step is an update
