@@ -14,7 +14,9 @@ For each reference (the exact smooth open-loop reference, plus planned maneuvers
   times (``perf_counter``): the whole step (feedback + the preparation of the next step),
   the feedback phase (state in -> input out: one ``difference``, two matrix-vector
   products, the proxsuite update and warm-started solve), the preparation phase (shift,
-  the batched linearization, condensing, the QP matrices), QP iterations, fallbacks;
+  the batched linearization, condensing, the QP matrices), QP iterations, fallbacks, and the
+  thread CPU time per phase of the default variant's warm steps (``NMPC.info["phase_cpu_time"]``:
+  feedback, store, shift, linearize, condense, qp_update, qp_solve, sensitivity);
 * the variants of :data:`VARIANTS` on the same run: the default NMPC (the preparation solves
   the QP for the predicted state, the feedback moves that solution to the measured state on
   its active set), the same with the QP solved in the feedback (``feedback="solve"``), and the
@@ -63,6 +65,15 @@ def _stats_ms(values) -> dict:
     arr = np.asarray(list(values), dtype=float) * 1e3
     return {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)), "max": float(arr.max()),
             "n": int(arr.size)}
+
+
+def _phase_stats(infos) -> dict:
+    """Median thread CPU time [ms] per phase over ``infos`` and each phase's share of the total."""
+    phases = [d.get("phase_cpu_time") or {} for d in infos]
+    names = sorted({k for p in phases for k in p})
+    total = sum(sum(p.values()) for p in phases) or 1.0
+    return {k: {"median": float(np.median([p.get(k, 0.0) for p in phases]) * 1e3),
+                "share": float(sum(p.get(k, 0.0) for p in phases) / total)} for k in names}
 
 
 class _Recorder:
@@ -144,6 +155,9 @@ def _closed_loop(ctrl, vehicle, ref, args, scenario, record: bool):
         "qp_iterations": {"median": float(np.median([d["iterations"] for d in infos])),
                           "max": int(max(d["iterations"] for d in infos))},
         "sensitivity_steps": int(sum(p == "sensitivity" for p in paths)), "warm_steps": len(warm),
+        # per phase (NMPC.info["phase_cpu_time"]): medians over the warm steps, and the share
+        # of the summed step CPU time
+        "phase_cpu_ms": _phase_stats(warm),
         "fallbacks": int(sum(bool(d.get("fallback")) for d in infos)),
         "cold_starts": int(sum(bool(d.get("cold")) for d in infos)),
         "late_preparations": int(sum(bool(d.get("late")) for d in infos)),
@@ -251,6 +265,11 @@ def main(argv=None) -> int:
                        "cpu med ms", "cpu p99 ms", "feedback med ms", "fb cpu med ms", "fb warm med ms",
                        "prep med ms", "QP iters med/max", "sensitivity/warm", "fallbacks", "sparse med ms",
                        "nmpc final m", "tvlqr final m", "qp final m"])
+    for name, r in results["references"].items():  # where the default's step goes
+        ph = r["variants"]["default"]["phase_cpu_ms"]
+        print(f"{name}, default, CPU per phase (warm-step medians, ms; share of the total): "
+              + ", ".join(f"{k} {v['median']:.2f} ({100 * v['share']:.0f} %)"
+                          for k, v in sorted(ph.items(), key=lambda kv: -kv[1]["share"])))
     if "ipopt" in results:
         ip = results["ipopt"]
         print(f"IPOPT ({ip['steps']} steps): step median {ip['ipopt']['step_ms']['median']:.0f} ms "

@@ -290,7 +290,12 @@ class NMPC:
         processes), ``qp_path`` (``"sensitivity"``: the prepared solution moved to the measured
         state; ``"solve"``: proxsuite in the feedback), ``preparation_iterations`` (QP iterations
         of the solve in this call's preparation, for the next step), ``cold`` (bool), ``late`` (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,)
-        or None, ``error`` (message of a caught failure or "").
+        or None, ``error`` (message of a caught failure or ""), ``phase_cpu_time`` (dict: the
+        call's thread CPU time [s] per phase, summing to ``step_cpu_time`` (to the last mark): ``feedback`` (state
+        in, input out), ``store`` (the solution kept as the next guess), ``shift``, ``linearize``,
+        ``condense`` (condensing and the QP's matrices), ``qp_update``, ``qp_solve``,
+        ``sensitivity`` (the preparation's phases) and ``other``; a cold or late call has its
+        preparation's phases twice or more).
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
     """
 
@@ -371,6 +376,7 @@ class NMPC:
         self._H_white = np.diag(self._H_diag)
         self._H_white.flags.writeable = False
         self._box_key = None
+        self._phases, self._clock_last = {}, 0.0  # CPU time per phase of the current call
         self._t0 = float(traj.t0)
         self._ticks_x = np.empty((0, vehicle.nx))
         self._ticks_u = np.empty((0, 3))
@@ -758,9 +764,17 @@ class NMPC:
         nodes, h, xr, ur = self._grid(tick)
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite data raise below
             lin = self._linearize(xb, ub, h, xr)
+            self._clock("linearize")
             prep = (self._qp_data_sparse if self.backend == "sparse" else self._qp_data)(lin, nodes, h, ur)
+            self._clock("condense")
         prep["tick"] = tick
         return prep
+
+    def _clock(self, phase: str) -> None:
+        """Charge the thread CPU time since the last mark to ``phase`` (``info["phase_cpu_time"]``)."""
+        now = time.thread_time()
+        self._phases[phase] = self._phases.get(phase, 0.0) + now - self._clock_last
+        self._clock_last = now
 
     def _load_qp(self, prep) -> None:
         if self.backend == "sparse":
@@ -770,9 +784,11 @@ class NMPC:
                 self.qp.update(g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
             else:
                 self.qp.update(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+            self._clock("qp_update")
             self._presolve(prep)
         else:
             self.qp.update(H=prep["H"], C=prep["C"])
+            self._clock("qp_update")
 
     def _presolve(self, prep) -> None:
         """Preparation: solve the QP for the predicted initial state (``dx_0 = 0``) and take its
@@ -782,6 +798,7 @@ class NMPC:
         x_ws = np.zeros(self.n)
         x_ws[self.n_u:] = self._slack
         qp.solve(x_ws, None, self._z)
+        self._clock("qp_solve")
         res = qp.results
         prep["iterations"] = int(res.info.iter)
         prep["sens"] = None
@@ -791,11 +808,13 @@ class NMPC:
         prep["sens"] = active_set_sensitivity(prep["H"], prep["C"], prep["g0"], prep["l0"], prep["u0"],
                                               prep["G"], prep["W"], res.z, tol=self._eps_abs,
                                               hessian_diagonal=self._H_diag if self.whiten else None)
+        self._clock("sensitivity")
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
         t_start = time.perf_counter()
         c_start = time.thread_time()
+        self._phases, self._clock_last = {}, c_start
         self.stats["calls"] += 1
         tick = self.tick(t)
         x = np.asarray(x, dtype=float)
@@ -832,6 +851,8 @@ class NMPC:
                 info["error"] = f"preparation for the next step: {type(exc).__name__}: {exc}"
         info["step_time"] = time.perf_counter() - t_start
         info["step_cpu_time"] = time.thread_time() - c_start
+        self._clock("other")
+        info["phase_cpu_time"] = self._phases
         info["feedback_cpu_time"] = self._c_feedback_done - c_start if info["feedback_time"] and not info["fallback"] \
             else info["step_cpu_time"]
         self.info = info
@@ -915,10 +936,12 @@ class NMPC:
         self._u_applied = u
         self._t_feedback_done = time.perf_counter()
         self._c_feedback_done = time.thread_time()
+        self._clock("feedback")
         info["u_nmpc"] = u_nmpc
         info["slack"] = sol[self.n_u:self.n].copy()
         dU = self._d_all * sol[:self.n_u] if self.backend == "sparse" else prep["dT"] @ sol[:self.n_u]
         self._store_solution(prep, x, dx0, dU, sol, z)
+        self._clock("store")
         return u
 
     def _store_solution(self, prep, x, dx0, dU, sol, z) -> None:
@@ -946,6 +969,7 @@ class NMPC:
     def _prepare_next(self, tick: int) -> None:
         xb, ub = self._shifted_guess(tick)
         z = self._shifted_multipliers()
+        self._clock("shift")
         self._prep = self._prepare(tick, xb, ub)
         self._z = z
         self._load_qp(self._prep)

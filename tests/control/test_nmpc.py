@@ -509,3 +509,44 @@ def test_condensed_qp_is_the_stage_wise_cost_and_the_rolled_out_constraints(vehi
                                atol=1e-9)
     np.testing.assert_allclose(r_lo * (C[lo] @ y + W[lo] @ dx0 - l0[lo]), soft.reshape(-1) + s_rep - lo_lim,
                                atol=1e-9)
+
+
+def test_active_set_sensitivity_with_a_stated_diagonal_hessian_is_the_checked_one():
+    """Stating ``H = diag(h)`` (what the NMPC does for its whitened QP) gives the law of the
+    general path (checked diagonal) and of the Cholesky path (the same H handed as dense
+    with a rounding-level off-diagonal entry), on random parametric QPs."""
+    from deepleng_ctrl.control.nmpc import active_set_sensitivity
+
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        _, g0, C, l0, u0, G, W = _random_parametric_qp(rng)
+        hd = rng.uniform(0.5, 3.0, C.shape[1])
+        H = np.diag(hd)
+        _, z0 = _proxsuite_solve(H, g0, C, l0, u0)
+        stated = active_set_sensitivity(H, C, g0, l0, u0, G, W, z0, tol=1e-9, hessian_diagonal=hd)
+        checked = active_set_sensitivity(H, C, g0, l0, u0, G, W, z0, tol=1e-9)
+        Hd = H.copy()
+        Hd[0, 1] = Hd[1, 0] = 1e-300  # not diagonal: the Cholesky path
+        dense = active_set_sensitivity(Hd, C, g0, l0, u0, G, W, z0, tol=1e-9)
+        assert stated is not None and checked is not None and dense is not None and stated.rows.size
+        for other, tol in ((checked, 0.0), (dense, 1e-10)):
+            np.testing.assert_allclose(stated.y0, other.y0, rtol=0, atol=tol)
+            np.testing.assert_allclose(stated.Sy, other.Sy, rtol=0, atol=tol)
+            np.testing.assert_allclose(stated.Sz, other.Sz, rtol=0, atol=tol * max(1.0, np.abs(other.Sz).max()))
+
+
+def test_phase_times_account_for_the_step(vehicle, reference, nmpc):
+    """``info["phase_cpu_time"]``: every phase of a warm step is there and they add up to the
+    step's CPU time (what bench/bench_nmpc.py reports per phase)."""
+    ctrl = nmpc
+    ctrl.reset()
+    x = reference.state(1.0)
+    for i in range(3):
+        ctrl(1.0 + i * DT, x)
+    info = ctrl.info
+    assert not info["cold"] and not info["late"] and info["status"] == "solved"
+    ph = info["phase_cpu_time"]
+    assert {"feedback", "store", "shift", "linearize", "condense", "qp_update", "qp_solve", "sensitivity"} <= set(ph)
+    assert all(v >= 0.0 for v in ph.values())
+    assert abs(sum(ph.values()) - info["step_cpu_time"]) <= 1e-3 + 0.05 * info["step_cpu_time"]
+    ctrl.reset()
