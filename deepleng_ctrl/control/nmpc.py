@@ -166,6 +166,8 @@ class ActiveSetSensitivity:
         self._cy0 = C @ y0
         self._P = C @ Sy + W  # C y(p) + W p = cy0 + P p must stay in [l0, u0]
         self._l0, self._u0, self._m, self.tol = l0, u0, m, float(tol)
+        self._lo_tol, self._hi_tol = l0 - self.tol, u0 + self.tol
+        self._sign = np.where(upper, 1.0, -1.0)  # sign * z_A >= 0 on the active set
         self.z0 = self._full(zA0)
 
     def _full(self, zA) -> np.ndarray:
@@ -176,10 +178,9 @@ class ActiveSetSensitivity:
     def feasible(self, p) -> bool:
         """Whether the active set is still optimal at ``p`` (primal feasible, multiplier signs)."""
         r = self._cy0 + self._P @ p
-        if not (np.all(r <= self._u0 + self.tol) and np.all(r >= self._l0 - self.tol)):
+        if not (np.all(r <= self._hi_tol) and np.all(r >= self._lo_tol)):
             return False
-        zA = self.zA0 + self.Sz @ p
-        return bool(np.all(zA[self.upper] >= 0.0) and np.all(zA[~self.upper] <= 0.0))
+        return bool(np.all(self._sign * (self.zA0 + self.Sz @ p) >= 0.0))
 
     def evaluate(self, p):
         """``(y, z)`` at ``p`` if the active set is still optimal there, else ``(None, None)``."""
@@ -708,14 +709,15 @@ class NMPC:
         xb[kept] = X[pos[kept]]
         for j in np.flatnonzero(~found[1:]) + 1:  # past the old horizon, in order: one step from
             xb[j] = self._predict(xb[j - 1], U[-1], (nodes[j] - nodes[j - 1]) * self.dt)  # the previous node
-        k_old = np.clip(np.searchsorted(old_nodes, nodes[:-1], side="right") - 1, 0, N - 1)
+        k_old = np.minimum(np.maximum(np.searchsorted(old_nodes, nodes[:-1], side="right") - 1, 0), N - 1)
         ub[:] = U[k_old]
         self._shift_map = (k_old, pos, found)
         return xb, ub
 
     def _predict(self, x, u, h: float) -> np.ndarray:
         out = self._step(x, u, h, self.p)[0].copy()
-        out[3:7] /= np.linalg.norm(out[3:7])
+        quat = out[3:7]
+        quat /= math.sqrt(quat @ quat)  # what np.linalg.norm computes, without its overhead
         return out
 
     def _shifted_multipliers(self) -> np.ndarray:
