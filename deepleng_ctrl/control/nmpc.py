@@ -29,7 +29,7 @@ One SQP iteration per period, Gauss-Newton Hessian.  The guess ``(xb_j, ub_j)`` 
 solution shifted in time (the new last node: one RK4 step from the old one).  Linearizing
 (:meth:`~.nmpc_model.NMPCModel.intervals`: all ``N`` intervals in one call of compiled C)
 gives ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j`` exactly to first order, and
-``e_j ~ e_j(xb) + J_j dx_j``.  Condensing (:func:`deepleng_ctrl.control.qp_tracker.condense`)
+``e_j ~ e_j(xb) + J_j dx_j``.  Condensing (:func:`condense_affine`: ``[c | Phi | Gamma]`` in one recursion)
 with ``dX = Phi dx_0 + Gamma dU + c`` eliminates the nodes; the QP in the Jacobi-scaled input
 step ``z = dU / D`` and the slacks is::
 
@@ -78,7 +78,7 @@ import scipy.sparse as sp
 from proxsuite import proxqp
 
 from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector
-from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, condense, configure_warm_started,
+from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, configure_warm_started,
                          default_soft_steps)
 from .tvlqr import _hold_mean_inputs, _states_at
 

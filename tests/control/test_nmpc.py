@@ -448,32 +448,43 @@ def _random_linearization(vehicle, ctrl, reference, rng):
     return ctrl._linearize(xb, ub, h, xr), nodes, h, ur
 
 
-def test_condensed_qp_is_the_stage_wise_cost_and_the_rolled_out_constraints(vehicle, reference, nmpc):
-    """The condensed QP built in one stacked product equals the stage-wise sums it stands for:
-    ``H = sum_j Gamma_j' Qt_j Gamma_j + kron(diag w, R)``, ``G = sum Gamma_j' Qt_j Phi_j``,
-    ``g0 = sum Gamma_j' (Qt_j c_j + qt_j) + Rbar (ub - ur)``; and the QP's rows, multiplied back
-    by their norms, are the input steps and the soft limits on the nodes rolled out through
-    the linearized dynamics (random guess off the reference, random ``dx_0``, ``dU``, slacks)."""
+def _stagewise_condensed(ctrl, lin, nodes, h, ur, ub):
+    """The condensed QP of ``NMPC._condensed`` written as the stage-wise sums it stands for
+    (``qp_tracker.condense`` for Phi, Gamma; ``c`` rolled out): ``(Hm, g0, G, M)``."""
     from deepleng_ctrl.control.qp_tracker import condense
 
-    rng = np.random.default_rng(5)
-    ctrl = nmpc
-    lin, nodes, h, ur = _random_linearization(vehicle, ctrl, reference, rng)
-    N, n_u, n = ctrl.horizon, ctrl.n_u, ctrl.n
-    Hm, g0, G, M = ctrl._condensed(lin, nodes, h, ur, lin["ub"])
+    N, n_u = ctrl.horizon, ctrl.n_u
     phi, gamma = condense(lin["A"], lin["B"])
     w = h / DT
-    H_ref, G_ref, g_ref = np.kron(np.diag(w), ctrl.R), np.zeros((n_u, 16)), np.zeros(n_u)
+    Rbar = np.kron(np.diag(w), ctrl.R)
+    H_ref, G_ref, g_ref = Rbar.copy(), np.zeros((n_u, 16)), Rbar @ (ub - ur).reshape(-1)
+    M = np.zeros((N, 16, 17 + n_u))
     c = np.zeros(16)
     for j in range(N):
         c = lin["gap"][j] + lin["A"][j] @ c
+        M[j, :, 0], M[j, :, 1:17], M[j, :, 17:] = c, phi[j], gamma[j]
         Wj = w[j + 1] * ctrl.Q if j < N - 1 else ctrl._terminal_weight(int(nodes[-1]))
         Jj, ej = lin["J"][j], lin["e"][j]
         Qt = Jj.T @ Wj @ Jj
         H_ref += gamma[j].T @ Qt @ gamma[j]
         G_ref += gamma[j].T @ Qt @ phi[j]
         g_ref += gamma[j].T @ (Qt @ c + Jj.T @ Wj @ ej)
-    g_ref += np.kron(np.diag(w), ctrl.R) @ (lin["ub"] - ur).reshape(-1)
+    return 0.5 * (H_ref + H_ref.T), g_ref, G_ref, M
+
+
+def test_condensed_qp_is_the_stage_wise_cost_and_the_rolled_out_constraints(vehicle, reference, nmpc):
+    """The condensed QP built in one stacked product equals the stage-wise sums it stands for:
+    ``H = sum_j Gamma_j' Qt_j Gamma_j + kron(diag w, R)``, ``G = sum Gamma_j' Qt_j Phi_j``,
+    ``g0 = sum Gamma_j' (Qt_j c_j + qt_j) + Rbar (ub - ur)``; and the QP's rows, multiplied back
+    by their norms, are the input steps and the soft limits on the nodes rolled out through
+    the linearized dynamics (random guess off the reference, random ``dx_0``, ``dU``, slacks)."""
+    rng = np.random.default_rng(5)
+    ctrl = nmpc
+    lin, nodes, h, ur = _random_linearization(vehicle, ctrl, reference, rng)
+    N, n_u, n = ctrl.horizon, ctrl.n_u, ctrl.n
+    Hm, g0, G, M = ctrl._condensed(lin, nodes, h, ur, lin["ub"])
+    H_ref, g_ref, G_ref, M_ref = _stagewise_condensed(ctrl, lin, nodes, h, ur, lin["ub"])
+    assert np.abs(M - M_ref).max() <= 1e-12 * np.abs(M_ref).max()
     for got, want in ((Hm, H_ref), (G, G_ref), (g0, g_ref)):
         assert np.abs(got - want).max() <= 1e-10 * np.abs(want).max()
     np.testing.assert_array_equal(Hm, Hm.T)
@@ -550,3 +561,27 @@ def test_phase_times_account_for_the_step(vehicle, reference, nmpc):
     assert all(v >= 0.0 for v in ph.values())
     assert abs(sum(ph.values()) - info["step_cpu_time"]) <= 1e-3 + 0.05 * info["step_cpu_time"]
     ctrl.reset()
+
+
+def test_closed_loop_commands_equal_those_of_the_stagewise_condensing(vehicle, reference):
+    """Two implementations of the condensing in closed loop: the NMPC as built and the same
+    NMPC condensing with the stage-wise sums (:func:`_stagewise_condensed`) give the same
+    commands to 1e-8 on every step of a short run under tight limits (active constraints)."""
+    import types
+
+    tight = _tight(vehicle)
+    fast = NMPC(tight, reference, DT, fallback="tvlqr")
+    slow = NMPC(tight, reference, DT, fallback="tvlqr")
+    slow._condensed = types.MethodType(_stagewise_condensed, slow)
+    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
+    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
+    plant = sim.Plant(tight, x, 0.005)
+    active = 0
+    for i in range(12):
+        t = i * DT
+        u, u_ref = fast(t, plant.state()), slow(t, plant.state())
+        assert fast.info["status"] == slow.info["status"] == "solved"
+        np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-8)
+        active += int(np.any(np.abs(fast.qp_data()["z"]) > 1e-6))
+        plant.advance(plant.saturate(u), None, 10)
+    assert active > 0
