@@ -132,6 +132,13 @@ def test_kkt_residuals_small_with_active_limits(vehicle, reference):
     assert np.any(np.abs(z) > 1e-6)  # some constraint is active: a real KKT check
 
 
+def _offset_plant(vehicle, reference):
+    """A truth plant (5 ms steps) started 0.5 m / 0.3 m / 0.2 m and a few degrees off the
+    reference's start: the closed-loop tests' run under tight limits."""
+    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
+    return sim.Plant(vehicle, scen.initial_state(vehicle, reference.state(0.0), scen.realize(0)), 0.005)
+
+
 def _cold_solve(q):
     n, m = q["H"].shape[0], q["C"].shape[0]
     qp = proxqp.dense.QP(n, 0, m)
@@ -150,9 +157,7 @@ def test_shifted_warm_start_reproduces_a_cold_solve(vehicle, reference):
     between the shooting grid, have the solution of a cold, tight solve of the same QP."""
     tight = _tight(vehicle)
     ctrl = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr")
-    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
-    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
-    plant = sim.Plant(tight, x, 0.005)
+    plant = _offset_plant(tight, reference)
     worst = 0.0
     for i in range(12):
         t = i * DT
@@ -325,9 +330,7 @@ def test_sensitivity_feedback_equals_a_full_solve(vehicle, reference):
     ctrl = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr")
     solve = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr", feedback="solve")
     assert ctrl.feedback == "sensitivity" and solve.feedback == "solve"
-    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
-    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
-    plant = sim.Plant(tight, x, 0.005)
+    plant = _offset_plant(tight, reference)
     paths, worst, active = [], 0.0, 0
     for i in range(16):
         t = i * DT
@@ -573,9 +576,7 @@ def test_closed_loop_commands_equal_those_of_the_stagewise_condensing(vehicle, r
     fast = NMPC(tight, reference, DT, fallback="tvlqr")
     slow = NMPC(tight, reference, DT, fallback="tvlqr")
     slow._condensed = types.MethodType(_stagewise_condensed, slow)
-    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
-    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
-    plant = sim.Plant(tight, x, 0.005)
+    plant = _offset_plant(tight, reference)
     active = 0
     for i in range(12):
         t = i * DT
