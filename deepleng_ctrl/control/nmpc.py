@@ -290,13 +290,14 @@ class NMPC:
         ``feedback_cpu_time`` [s] (thread CPU time: without the time the OS gave to other
         processes), ``qp_path`` (``"sensitivity"``: the prepared solution moved to the measured
         state; ``"solve"``: proxsuite in the feedback), ``preparation_iterations`` (QP iterations
-        of the solve in this call's preparation, for the next step), ``cold`` (bool), ``late`` (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,)
-        or None, ``error`` (message of a caught failure or ""), ``phase_cpu_time`` (dict: the
-        call's thread CPU time [s] per phase, summing to ``step_cpu_time`` (to the last mark): ``feedback`` (state
-        in, input out), ``store`` (the solution kept as the next guess), ``shift``, ``linearize``,
-        ``condense`` (condensing and the QP's matrices), ``qp_update``, ``qp_solve``,
-        ``sensitivity`` (the preparation's phases) and ``other``; a cold or late call has its
-        preparation's phases twice or more).
+        of the solve in this call's preparation, for the next step), ``cold`` (bool), ``late``
+        (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,) or None, ``error``
+        (message of a caught failure or ""), ``phase_cpu_time`` (dict: the call's thread CPU
+        time [s] per phase, summing to ``step_cpu_time`` up to the last mark: ``feedback``
+        (state in, input out), ``store`` (the solution kept as the next guess), ``shift``,
+        ``linearize``, ``condense`` (condensing and the QP's matrices), ``qp_update``,
+        ``qp_solve``, ``sensitivity`` (the preparation's phases) and ``other``; a cold or late
+        call has its preparation's phases twice or more).
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
     """
 
