@@ -29,7 +29,7 @@ One SQP iteration per period, Gauss-Newton Hessian.  The guess ``(xb_j, ub_j)`` 
 solution shifted in time (the new last node: one RK4 step from the old one).  Linearizing
 (:meth:`~.nmpc_model.NMPCModel.intervals`: all ``N`` intervals in one call of compiled C)
 gives ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j`` exactly to first order, and
-``e_j ~ e_j(xb) + J_j dx_j``.  Condensing (:func:`deepleng_ctrl.control.qp_tracker.condense`)
+``e_j ~ e_j(xb) + J_j dx_j``.  Condensing (:func:`condense_affine`: ``[c | Phi | Gamma]`` in one recursion)
 with ``dX = Phi dx_0 + Gamma dU + c`` eliminates the nodes; the QP in the Jacobi-scaled input
 step ``z = dU / D`` and the slacks is::
 
@@ -78,11 +78,11 @@ import scipy.sparse as sp
 from proxsuite import proxqp
 
 from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector
-from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, condense, configure_warm_started,
+from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, configure_warm_started,
                          default_soft_steps)
 from .tvlqr import _hold_mean_inputs, _states_at
 
-__all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity"]
+__all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity", "condense_affine"]
 
 _SOFT_TANGENT = np.array([6, 7, 14, 15])  # psi, phi, psi_dot, phi_dot in the tangent (16,)
 _SOFT_STATE = np.array([7, 8, 15, 16])    # the same in the state (17,)
@@ -101,6 +101,43 @@ def _model_for(vehicle, compiled: bool) -> NMPCModel:
         _MODELS[key] = hit
     return hit[1]
 
+
+
+def condense_affine(A, B, gap) -> np.ndarray:
+    """Stacked predictions of the affine recursion ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j``,
+    ``j = 0..N-1``, in one array::
+
+        dx_{j+1} = c_j + Phi_j dx_0 + Gamma_j dU = M_j [1; dx_0; dU],   M_j = [c_j | Phi_j | Gamma_j]
+
+    (``Phi, Gamma`` of :func:`~.qp_tracker.condense`; ``c_j = gap_j + A_j c_{j-1}``, ``c_0 =
+    gap_0``; ``dU = [du_0; ...; du_{N-1}]``).  One matrix product per stage: the affine map
+    ``[dx; 1] -> [gap + A dx; 1]`` carries all three, ``Mt_j = At_j [Mt_{j-1}; e_0']`` with
+    ``At_j = [[A_j, gap_j], [0, 1]]``.
+
+    Parameters: ``A (N, nx, nx)``, ``B (N, nx, nu)``, ``gap (N, nx)``.  Returns ``M (N, nx, 1 +
+    nx + N nu)`` (columns of inputs at or after the node's interval are zero).
+    """
+    A, B, gap = (np.asarray(a, dtype=float) for a in (A, B, gap))
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or B.ndim != 3 or B.shape[:2] != A.shape[:2] \
+            or gap.shape != A.shape[:2]:
+        raise ValueError(f"condense_affine needs A (N, nx, nx), B (N, nx, nu), gap (N, nx); got {A.shape}, "
+                         f"{B.shape}, {gap.shape}")
+    n, nx, nu = B.shape
+    k = 1 + nx + n * nu
+    At = np.zeros((n, nx + 1, nx + 1))  # the affine maps, constant in the last row/column
+    At[:, :nx, :nx] = A
+    At[:, :nx, nx] = gap
+    At[:, nx, nx] = 1.0
+    Mt = np.zeros((n, nx + 1, k))  # rows [M_j; e_0'] ([dx_{j+1}; 1] = Mt_j [1; dx_0; dU])
+    Mt[:, nx, 0] = 1.0
+    Mt[0, :nx, 0] = gap[0]
+    Mt[0, :nx, 1:1 + nx] = A[0]
+    stage = np.arange(n)
+    Mt[:, :nx, 1 + nx:].reshape(n, nx, n, nu)[stage, :, stage, :] = B  # du_j's block of node j + 1
+    for j in range(1, n):  # the columns before node j's own input block
+        c = 1 + nx + j * nu
+        np.matmul(At[j], Mt[j - 1, :, :c], out=Mt[j, :, :c])
+    return Mt[:, :nx]
 
 
 class ActiveSetSensitivity:
@@ -129,6 +166,8 @@ class ActiveSetSensitivity:
         self._cy0 = C @ y0
         self._P = C @ Sy + W  # C y(p) + W p = cy0 + P p must stay in [l0, u0]
         self._l0, self._u0, self._m, self.tol = l0, u0, m, float(tol)
+        self._lo_tol, self._hi_tol = l0 - self.tol, u0 + self.tol
+        self._sign = np.where(upper, 1.0, -1.0)  # sign * z_A >= 0 on the active set
         self.z0 = self._full(zA0)
 
     def _full(self, zA) -> np.ndarray:
@@ -139,10 +178,9 @@ class ActiveSetSensitivity:
     def feasible(self, p) -> bool:
         """Whether the active set is still optimal at ``p`` (primal feasible, multiplier signs)."""
         r = self._cy0 + self._P @ p
-        if not (np.all(r <= self._u0 + self.tol) and np.all(r >= self._l0 - self.tol)):
+        if not (np.all(r <= self._hi_tol) and np.all(r >= self._lo_tol)):
             return False
-        zA = self.zA0 + self.Sz @ p
-        return bool(np.all(zA[self.upper] >= 0.0) and np.all(zA[~self.upper] <= 0.0))
+        return bool(np.all(self._sign * (self.zA0 + self.Sz @ p) >= 0.0))
 
     def evaluate(self, p):
         """``(y, z)`` at ``p`` if the active set is still optimal there, else ``(None, None)``."""
@@ -157,43 +195,55 @@ class ActiveSetSensitivity:
         return self.y0 + self.Sy @ p, self._full(zA)
 
 
-def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float):
+def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float, *, hessian_diagonal=None):
     """:class:`ActiveSetSensitivity` of the QP at ``p = 0`` on the active set of the
     multipliers ``z`` (m,) of a solution (rows with ``|z| > 1e-8 max(1, |z|_max)``), or None
     when that set does not give the QP's solution at ``p = 0`` (``C_A`` rank deficient, a
     multiplier of the wrong sign, or another row violated by more than ``tol``).
+    ``hessian_diagonal`` (n,): the caller's statement that ``H = diag(hessian_diagonal)``
+    (positive; the whitened QP), which saves checking it.
 
     The solution on the set is recomputed exactly (polished), so the returned ``y0`` satisfies
     the KKT conditions to rounding, not just to the solver's tolerance."""
     m = C.shape[0]
-    zmax = max(1.0, float(np.abs(z).max()))
-    rows = np.flatnonzero(np.abs(z) > 1e-8 * zmax)
+    az = np.abs(z)
+    rows = np.flatnonzero(az > 1e-8 * max(1.0, float(az.max())))
     upper = z[rows] > 0.0
-    try:
+    hd = hessian_diagonal
+    if hd is None:
         hd = np.diag(H).copy()
-        if np.count_nonzero(H - np.diag(hd)) == 0 and np.all(hd > 0.0):  # the whitened QP: H diagonal
-            hinv = lambda b: b / (hd[:, None] if b.ndim == 2 else hd)
-        else:
-            Lh = np.linalg.cholesky(H)
-            hinv = lambda b: sla.cho_solve((Lh, True), b, check_finite=False)
+        if not (np.count_nonzero(H - np.diag(hd)) == 0 and np.all(hd > 0.0)):
+            hd = None
+    rhs = np.empty((C.shape[1], 1 + G.shape[1]))
+    rhs[:, 0], rhs[:, 1:] = g0, G
+    if hd is not None:  # the whitened QP: H diagonal
+        hinv = lambda b: b / hd[:, None]
+    else:
+        Lh, info = sla.lapack.dpotrf(H, lower=1)
+        if info != 0:
+            return None
+        hinv = lambda b: sla.lapack.dpotrs(Lh, b, lower=1)[0]
+    hr = hinv(rhs)  # H^-1 [g0 G]
+    if rows.size:
         CA = C[rows]
-        rhs = np.column_stack([g0, G])
-        hr = hinv(rhs)  # H^-1 [g0 G]
-        if rows.size:
-            hca = hinv(CA.T)
-            Lm = np.linalg.cholesky(CA @ hca)
-            bA = np.where(upper, u0[rows], l0[rows])
-            zs = -sla.cho_solve((Lm, True), np.column_stack([bA, -W[rows]]) + CA @ hr, check_finite=False)
-            ys = -(hr + hca @ zs)
-        else:
-            zs = np.zeros((0, 1 + G.shape[1]))
-            ys = -hr
-    except np.linalg.LinAlgError:
+        hca = hinv(CA.T)
+        Lm, info = sla.lapack.dpotrf(CA @ hca, lower=1)
+        if info != 0:  # C_A rank deficient
+            return None
+        b = CA @ hr
+        b[:, 0] += np.where(upper, u0[rows], l0[rows])
+        b[:, 1:] -= W[rows]
+        zs, info = sla.lapack.dpotrs(Lm, b, lower=1)
+        zs = -zs
+        ys = -(hr + hca @ zs)
+    else:
+        zs = np.zeros((0, 1 + G.shape[1]))
+        ys = -hr
+    if not (np.all(np.isfinite(ys)) and np.all(np.isfinite(zs))):
         return None
     sens = ActiveSetSensitivity(rows, upper, ys[:, 0].copy(), zs[:, 0].copy(), ys[:, 1:].copy(), zs[:, 1:].copy(),
                                 C, W, l0, u0, m, tol)
-    return sens if np.all(np.isfinite(ys)) and np.all(np.isfinite(zs)) and sens.feasible(np.zeros(G.shape[1])) \
-        else None
+    return sens if sens.feasible(np.zeros(G.shape[1])) else None
 
 
 class NMPC:
@@ -240,8 +290,14 @@ class NMPC:
         ``feedback_cpu_time`` [s] (thread CPU time: without the time the OS gave to other
         processes), ``qp_path`` (``"sensitivity"``: the prepared solution moved to the measured
         state; ``"solve"``: proxsuite in the feedback), ``preparation_iterations`` (QP iterations
-        of the solve in this call's preparation, for the next step), ``cold`` (bool), ``late`` (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,)
-        or None, ``error`` (message of a caught failure or "").
+        of the solve in this call's preparation, for the next step), ``cold`` (bool), ``late``
+        (bool: prepared inside this call), ``slack`` (4,), ``u_nmpc`` (3,) or None, ``error``
+        (message of a caught failure or ""), ``phase_cpu_time`` (dict: the call's thread CPU
+        time [s] per phase, summing to ``step_cpu_time`` up to the last mark: ``feedback``
+        (state in, input out), ``store`` (the solution kept as the next guess), ``shift``,
+        ``linearize``, ``condense`` (condensing and the QP's matrices), ``qp_update``,
+        ``qp_solve``, ``sensitivity`` (the preparation's phases) and ``other``; a cold or late
+        call has its preparation's phases twice or more).
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
     """
 
@@ -317,9 +373,16 @@ class NMPC:
         self.n_soft = _NS * soft_steps.size
         self.m_rows = self.n + 2 * self.n_soft  # [inputs | slacks >= 0 | soft upper | soft lower]
         self._w1, self._w2 = float(slack_linear_weight), float(slack_weight)
+        # the whitened QP's Hessian: the same every step (identity on the inputs, w2 on the slacks)
+        self._H_diag = np.r_[np.ones(self.n_u), np.full(_NS, self._w2)]
+        self._H_white = np.diag(self._H_diag)
+        self._H_white.flags.writeable = False
+        self._box_key = None
+        self._phases, self._clock_last = {}, 0.0  # CPU time per phase of the current call
         self._t0 = float(traj.t0)
         self._ticks_x = np.empty((0, vehicle.nx))
         self._ticks_u = np.empty((0, 3))
+        self._ticks_csum = np.zeros((1, 3))  # [0; cumsum(_ticks_u)]: the grid's interval means
         self._extend_reference(max(int(tvlqr.lin.n_knots), 1) + self.m * (N + 2))
         self._max_iter, self._max_iter_in, self._eps_abs = int(max_iter), int(max_iter_in), float(eps_abs)
         self._scale = self._input_scale()
@@ -340,6 +403,9 @@ class NMPC:
         times = self._t0 + self.dt * np.arange(have, n_ticks)
         self._ticks_x = np.vstack([self._ticks_x, _states_at(self.traj, times)])
         self._ticks_u = np.vstack([self._ticks_u, _hold_mean_inputs(self.traj, times, self.dt)])
+        # the running sum over every tick, once (cumsum adds in order: any prefix is the
+        # prefix's own cumsum, bit for bit)
+        self._ticks_csum = np.vstack([np.zeros(3), np.cumsum(self._ticks_u, axis=0)])
 
     def node_ticks(self, tick: int) -> np.ndarray:
         """Control ticks (N+1,) of the nodes for a call at tick ``tick`` (node 0 = ``tick``)."""
@@ -351,9 +417,10 @@ class NMPC:
         """(node ticks, h (N,), reference at nodes 1..N (N, 17), mean reference input per interval (N, 3))."""
         nodes = self.node_ticks(tick)
         self._extend_reference(int(nodes[-1]) + self.m + 1)
-        h = np.diff(nodes) * self.dt
-        csum = np.vstack([np.zeros(3), np.cumsum(self._ticks_u[:nodes[-1]], axis=0)])
-        ur = (csum[nodes[1:]] - csum[nodes[:-1]]) / np.diff(nodes)[:, None]
+        steps = np.diff(nodes)
+        h = steps * self.dt
+        csum = self._ticks_csum  # cached by _extend_reference
+        ur = (csum[nodes[1:]] - csum[nodes[:-1]]) / steps[:, None]
         return nodes, h, self._ticks_x[nodes[1:]], ur
 
     def _terminal_weight(self, tick: int) -> np.ndarray:
@@ -415,45 +482,48 @@ class NMPC:
         return lin
 
     def _condensed(self, lin, nodes, h, ur, ub):
-        """Condensed Gauss-Newton QP data in the unscaled input step dU (see module docstring)."""
-        N = self.horizon
-        A, B = lin["A"], lin["B"]
-        phi, gamma = condense(A, B)
-        c = np.empty((N, 16))
-        c[0] = lin["gap"][0]
-        for j in range(1, N):
-            c[j] = A[j] @ c[j - 1] + lin["gap"][j]
+        """Condensed Gauss-Newton QP data in the unscaled input step dU (see module docstring):
+        ``Hm (3N, 3N), g0 (3N,), G (3N, 16)`` and the predictions ``M (N, 16, 17 + 3N)`` of
+        :func:`condense_affine` (``dX_j = M_j [1; dx_0; dU]``).
+
+        With ``M`` the three products ``Gamma' Qt [c | Phi | Gamma]`` and ``Gamma' qt`` are one
+        matrix product: ``P = Gamma' [Qt M | qt]`` (the stage blocks stacked)."""
+        N, n_u = self.horizon, self.n_u
+        M = condense_affine(lin["A"], lin["B"], lin["gap"])
         w = h / self.dt
         W = np.empty((N, 16, 16))
         W[:-1] = w[1:, None, None] * self.Q  # node j (1..N-1) weighs interval j
         W[-1] = self._terminal_weight(int(nodes[-1]))
         J, e = lin["J"], lin["e"]
-        WJ = W @ J
-        Qt = np.swapaxes(J, 1, 2) @ WJ
-        qt = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
-        QG = Qt @ gamma
-        g2 = gamma.reshape(N * 16, self.n_u)
-        Hm = g2.T @ QG.reshape(N * 16, self.n_u)
-        Rbar = np.zeros((N, 3, N, 3))  # kron(diag(w), R), without kron's ~80 us
-        Rbar[self._node_index, :, self._node_index, :] = w[:, None, None] * self.R
-        Rbar = Rbar.reshape(N * 3, N * 3)
-        Hm = 0.5 * (Hm + Hm.T) + Rbar
-        qc = np.einsum("jab,jb->ja", Qt, c) + qt
-        g0 = g2.T @ qc.reshape(-1) + Rbar @ (ub - ur).reshape(-1)
-        G = g2.T @ (Qt @ phi).reshape(N * 16, 16)
-        return Hm, g0, G, phi, gamma, c
+        Qt = np.swapaxes(J, 1, 2) @ (W @ J)
+        k = M.shape[2]
+        QM = np.empty((N, 16, k + 1))  # [Qt_j M_j | qt_j]
+        np.matmul(Qt, M, out=QM[:, :, :k])
+        QM[:, :, k] = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
+        gamma = M.reshape(N * 16, k)[:, 17:]
+        P = gamma.T @ QM.reshape(N * 16, k + 1)
+        Hm = P[:, 17:k]
+        Hm = 0.5 * (Hm + Hm.T)
+        Hm.reshape(N, 3, N, 3)[self._node_index, :, self._node_index, :] += w[:, None, None] * self.R  # + Rbar
+        g0 = P[:, 0] + P[:, k] + (w[:, None] * ((ub - ur) @ self.R)).reshape(-1)  # R symmetric
+        return Hm, g0, P[:, 1:17], M
 
     # ------------------------------------------------------------------ QP
     def _proxsuite_settings(self, qp) -> None:
         configure_warm_started(qp, max_iter=self._max_iter, max_iter_in=self._max_iter_in, eps_abs=self._eps_abs)
+        # the infeasibility test is off (thresholds 1e-14: the QP is feasible by construction);
+        # not evaluating it at all saves its products every iteration (same iterates to 1e-13)
+        qp.settings.frequence_infeasibility_check = 2 ** 31 - 1
 
     def _build_qp(self) -> None:
         if self.backend == "sparse":
             self._sparse_pattern()
             qp = proxqp.sparse.QP(self.n + 16 * self.horizon, 16 * self.horizon, self.m_rows)
         else:
-            qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, proxqp.dense.HessianType.Dense,
-                                 proxqp.dense.DenseBackend.PrimalDualLDLT)
+            # whitened: the Hessian is diagonal (proxsuite's Diagonal type: the same iterates, fewer
+            # products; docs/control.md)
+            htype = proxqp.dense.HessianType.Diagonal if self.whiten else proxqp.dense.HessianType.Dense
+            qp = proxqp.dense.QP(self.n, 0, self.m_rows, False, htype, proxqp.dense.DenseBackend.PrimalDualLDLT)
         self._proxsuite_settings(qp)
         self.qp = qp
         # set up once with a cold start's data at t_0, so that every step is an update
@@ -541,62 +611,76 @@ class NMPC:
     def _qp_data(self, lin, nodes, h, ur) -> dict:
         """The QP of one preparation (scaled variables ``[z; s]``)."""
         N, n_u, n = self.horizon, self.n_u, self.n
-        Hm, g0, G, phi, gamma, c = self._condensed(lin, nodes, h, ur, lin["ub"])
+        Hm, g0, G, M = self._condensed(lin, nodes, h, ur, lin["ub"])
         d = self._d_all
-        H = np.zeros((n, n))
         # whitened input step: D Hm D = L L' (Cholesky), z = T w with T = L'^-1, so the input
         # block of the Hessian is the identity (the condensed Hessian's condition number was
         # 1e6-1e12 on the recovery runs and proxsuite then hit its iteration caps)
         hz = d[:, None] * Hm * d[None, :]
+        if not (np.all(np.isfinite(hz)) and np.all(np.isfinite(g0)) and np.all(np.isfinite(G))
+                and np.all(np.isfinite(M))):
+            raise FloatingPointError("the condensed QP is not finite (the guess diverged)")
         if self.whiten:
-            L_inv, info = sla.lapack.dtrtri(np.linalg.cholesky(hz), lower=1)
+            L, info = sla.lapack.dpotrf(hz, lower=1, clean=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"the condensed Hessian is not positive definite (dpotrf {info})")
+            L_inv, info = sla.lapack.dtrtri(L, lower=1)
             if info != 0:
                 raise np.linalg.LinAlgError(f"the condensed Hessian's Cholesky factor is singular (dtrtri {info})")
             T = L_inv.T  # upper triangular
-            H[:n_u, :n_u] = np.eye(n_u)
+            H = self._H_white  # the same every step (never written to)
         else:
             T = np.eye(n_u)
+            H = np.zeros((n, n))
             H[:n_u, :n_u] = hz
+            H[n_u:, n_u:] = self._w2 * np.eye(_NS)
         dT = d[:, None] * T  # dU = D T w
-        H[n_u:, n_u:] = self._w2 * np.eye(_NS)
         g = np.empty(n)
-        g[:n_u] = dT.T @ g0
+        g[:n_u] = g0 @ dT
         g[n_u:] = self._w1
         Gz = np.zeros((n, 16))
         Gz[:n_u] = dT.T @ G
-        m = self.m_rows
+        m, ns = self.m_rows, self.n_soft
+        up, lo = slice(n, n + ns), slice(n + ns, m)
         C = np.zeros((m, n))
         C[:n_u, :n_u] = T  # rows of z = dU / D = T w (the input bounds are in z)
         C[n_u:n, n_u:] = np.eye(_NS)
-        l0 = np.full(m, -np.inf)
-        u0 = np.full(m, np.inf)
-        ub = lin["ub"].reshape(-1)
-        l0[:n_u] = (np.tile(self._u_lo, N) - ub) / d
-        u0[:n_u] = (np.tile(self._u_hi, N) - ub) / d
-        l0[n_u:n] = 0.0
         soft_hi, soft_lo, smap = self._soft_tiles
-        Wm = np.zeros((m, 16))
         sj = self.soft_steps - 1  # rows of the predictions dX_j, nodes 1..N
-        ns = self.n_soft
-        up, lo = slice(n, n + ns), slice(n + ns, m)
-        gc = gamma[sj][:, _SOFT_TANGENT, :].reshape(ns, n_u) @ dT
-        pc = phi[sj][:, _SOFT_TANGENT, :].reshape(ns, 16)
-        base = (lin["xb"][1:][sj][:, _SOFT_STATE] + c[sj][:, _SOFT_TANGENT]).reshape(-1)
+        Ms = M[sj[:, None], _SOFT_TANGENT[None, :]].reshape(ns, M.shape[2])  # [c | Phi | Gamma] rows
+        gc = Ms[:, 17:] @ dT
         C[up, :n_u], C[up, n_u:] = gc, -smap
         C[lo, :n_u], C[lo, n_u:] = gc, smap
-        Wm[up], Wm[lo] = pc, pc
+        Wm = np.zeros((m, 16))
+        Wm[up], Wm[lo] = Ms[:, 1:17], Ms[:, 1:17]
+        lo_box, hi_box = self._box_tiles()
+        ub = lin["ub"].reshape(-1)
+        l0 = np.full(m, -np.inf)
+        u0 = np.full(m, np.inf)
+        l0[:n_u] = (lo_box - ub) / d
+        u0[:n_u] = (hi_box - ub) / d
+        l0[n_u:n] = 0.0
+        base = lin["xb"][1:][sj][:, _SOFT_STATE].reshape(-1) + Ms[:, 0]
         u0[up] = soft_hi - base
         l0[lo] = soft_lo - base
-        if not (np.all(np.isfinite(H)) and np.all(np.isfinite(g)) and np.all(np.isfinite(Gz))
-                and np.all(np.isfinite(C)) and not np.any(np.isnan(l0)) and not np.any(np.isnan(u0))):
+        if not (np.all(np.isfinite(C[:n_u])) and np.all(np.isfinite(gc)) and np.all(np.isfinite(base))
+                and np.all(np.isfinite(ub))):
             raise FloatingPointError("the condensed QP is not finite (the guess diverged)")
-        norm = np.linalg.norm(C, axis=1)
+        norm = np.sqrt(np.einsum("ij,ij->i", C, C))  # unit rows
         C /= norm[:, None]
         Wm /= norm[:, None]
         l0 /= norm
         u0 /= norm
-        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "phi": phi, "gamma": gamma, "dT": dT,
-                "c": c, "lin": lin, "nodes": nodes, "h": h}
+        return {"H": H, "g0": g, "G": Gz, "C": C, "l0": l0, "u0": u0, "W": Wm, "M": M, "dT": dT, "lin": lin,
+                "nodes": nodes, "h": h}
+
+    def _box_tiles(self):
+        """The input box tiled over the horizon ``(lo (3N,), hi (3N,))`` (cached per box)."""
+        key = (self._u_lo.tobytes(), self._u_hi.tobytes())
+        if self._box_key != key:
+            self._box_key = key
+            self._box = (np.tile(self._u_lo, self.horizon), np.tile(self._u_hi, self.horizon))
+        return self._box
 
     # ------------------------------------------------------------------ guesses
     def _cold_guess(self, tick: int, x):
@@ -614,25 +698,27 @@ class NMPC:
         ub = np.empty((N, 3))
         pos = np.searchsorted(old_nodes, nodes)
         found = (pos <= N) & (old_nodes[np.minimum(pos, N)] == nodes)
-        for j in range(N + 1):
-            if j == 0 and 0 < nodes[0] - old_nodes[0] <= old_nodes[1] - old_nodes[0]:
-                # inside the old first interval: the measured state predicted with the input sent
-                u_sent = U[0] if self._u_applied is None else self._u_applied
-                xb[0] = self._predict(X[0], u_sent, (nodes[0] - old_nodes[0]) * self.dt)
-            elif found[j]:
-                xb[j] = X[pos[j]]
-            elif j == 0:  # later than the old first interval
-                xb[0] = self._predict(X[0], U[0], (nodes[0] - old_nodes[0]) * self.dt)
-            else:  # past the old horizon: one step from the previous node with the last input
-                xb[j] = self._predict(xb[j - 1], U[-1], (nodes[j] - nodes[j - 1]) * self.dt)
-        k_old = np.clip(np.searchsorted(old_nodes, nodes[:-1], side="right") - 1, 0, N - 1)
+        if 0 < nodes[0] - old_nodes[0] <= old_nodes[1] - old_nodes[0]:
+            # inside the old first interval: the measured state predicted with the input sent
+            u_sent = U[0] if self._u_applied is None else self._u_applied
+            xb[0] = self._predict(X[0], u_sent, (nodes[0] - old_nodes[0]) * self.dt)
+        elif found[0]:
+            xb[0] = X[pos[0]]
+        else:  # later than the old first interval
+            xb[0] = self._predict(X[0], U[0], (nodes[0] - old_nodes[0]) * self.dt)
+        kept = np.flatnonzero(found[1:]) + 1  # nodes that stay: the old solution's
+        xb[kept] = X[pos[kept]]
+        for j in np.flatnonzero(~found[1:]) + 1:  # past the old horizon, in order: one step from
+            xb[j] = self._predict(xb[j - 1], U[-1], (nodes[j] - nodes[j - 1]) * self.dt)  # the previous node
+        k_old = np.minimum(np.maximum(np.searchsorted(old_nodes, nodes[:-1], side="right") - 1, 0), N - 1)
         ub[:] = U[k_old]
         self._shift_map = (k_old, pos, found)
         return xb, ub
 
     def _predict(self, x, u, h: float) -> np.ndarray:
         out = self._step(x, u, h, self.p)[0].copy()
-        out[3:7] /= np.linalg.norm(out[3:7])
+        quat = out[3:7]
+        quat /= math.sqrt(quat @ quat)  # what np.linalg.norm computes, without its overhead
         return out
 
     def _shifted_multipliers(self) -> np.ndarray:
@@ -681,9 +767,17 @@ class NMPC:
         nodes, h, xr, ur = self._grid(tick)
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite data raise below
             lin = self._linearize(xb, ub, h, xr)
+            self._clock("linearize")
             prep = (self._qp_data_sparse if self.backend == "sparse" else self._qp_data)(lin, nodes, h, ur)
+            self._clock("condense")
         prep["tick"] = tick
         return prep
+
+    def _clock(self, phase: str) -> None:
+        """Charge the thread CPU time since the last mark to ``phase`` (``info["phase_cpu_time"]``)."""
+        now = time.thread_time()
+        self._phases[phase] = self._phases.get(phase, 0.0) + now - self._clock_last
+        self._clock_last = now
 
     def _load_qp(self, prep) -> None:
         if self.backend == "sparse":
@@ -693,9 +787,11 @@ class NMPC:
                 self.qp.update(g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
             else:
                 self.qp.update(H=prep["H"], g=prep["g0"], C=prep["C"], l=prep["l0"], u=prep["u0"])
+            self._clock("qp_update")
             self._presolve(prep)
         else:
             self.qp.update(H=prep["H"], C=prep["C"])
+            self._clock("qp_update")
 
     def _presolve(self, prep) -> None:
         """Preparation: solve the QP for the predicted initial state (``dx_0 = 0``) and take its
@@ -705,6 +801,7 @@ class NMPC:
         x_ws = np.zeros(self.n)
         x_ws[self.n_u:] = self._slack
         qp.solve(x_ws, None, self._z)
+        self._clock("qp_solve")
         res = qp.results
         prep["iterations"] = int(res.info.iter)
         prep["sens"] = None
@@ -712,12 +809,15 @@ class NMPC:
             return
         prep["y0"], prep["z0"] = res.x.copy(), res.z.copy()
         prep["sens"] = active_set_sensitivity(prep["H"], prep["C"], prep["g0"], prep["l0"], prep["u0"],
-                                              prep["G"], prep["W"], res.z, tol=self._eps_abs)
+                                              prep["G"], prep["W"], res.z, tol=self._eps_abs,
+                                              hessian_diagonal=self._H_diag if self.whiten else None)
+        self._clock("sensitivity")
 
     def __call__(self, t: float, x) -> np.ndarray:
         """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
         t_start = time.perf_counter()
         c_start = time.thread_time()
+        self._phases, self._clock_last = {}, c_start
         self.stats["calls"] += 1
         tick = self.tick(t)
         x = np.asarray(x, dtype=float)
@@ -754,6 +854,8 @@ class NMPC:
                 info["error"] = f"preparation for the next step: {type(exc).__name__}: {exc}"
         info["step_time"] = time.perf_counter() - t_start
         info["step_cpu_time"] = time.thread_time() - c_start
+        self._clock("other")
+        info["phase_cpu_time"] = self._phases
         info["feedback_cpu_time"] = self._c_feedback_done - c_start if info["feedback_time"] and not info["fallback"] \
             else info["step_cpu_time"]
         self.info = info
@@ -837,10 +939,12 @@ class NMPC:
         self._u_applied = u
         self._t_feedback_done = time.perf_counter()
         self._c_feedback_done = time.thread_time()
+        self._clock("feedback")
         info["u_nmpc"] = u_nmpc
         info["slack"] = sol[self.n_u:self.n].copy()
         dU = self._d_all * sol[:self.n_u] if self.backend == "sparse" else prep["dT"] @ sol[:self.n_u]
         self._store_solution(prep, x, dx0, dU, sol, z)
+        self._clock("store")
         return u
 
     def _store_solution(self, prep, x, dx0, dU, sol, z) -> None:
@@ -848,7 +952,10 @@ class NMPC:
         if self.backend == "sparse":
             dX = sol[self.n:].reshape(N, 16)
         else:
-            dX = (prep["phi"] @ dx0) + (prep["gamma"] @ dU) + prep["c"]
+            M = prep["M"]  # dX_j = c_j + Phi_j dx_0 + Gamma_j dU
+            v = np.empty(M.shape[2])
+            v[0], v[1:17], v[17:] = 1.0, dx0, dU
+            dX = M @ v
         xb = prep["lin"]["xb"]
         X = np.empty_like(xb)
         X[0] = x
@@ -865,6 +972,7 @@ class NMPC:
     def _prepare_next(self, tick: int) -> None:
         xb, ub = self._shifted_guess(tick)
         z = self._shifted_multipliers()
+        self._clock("shift")
         self._prep = self._prepare(tick, xb, ub)
         self._z = z
         self._load_qp(self._prep)

@@ -132,6 +132,13 @@ def test_kkt_residuals_small_with_active_limits(vehicle, reference):
     assert np.any(np.abs(z) > 1e-6)  # some constraint is active: a real KKT check
 
 
+def _offset_plant(vehicle, reference):
+    """A truth plant (5 ms steps) started 0.5 m / 0.3 m / 0.2 m and a few degrees off the
+    reference's start: the closed-loop tests' run under tight limits."""
+    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
+    return sim.Plant(vehicle, scen.initial_state(vehicle, reference.state(0.0), scen.realize(0)), 0.005)
+
+
 def _cold_solve(q):
     n, m = q["H"].shape[0], q["C"].shape[0]
     qp = proxqp.dense.QP(n, 0, m)
@@ -150,9 +157,7 @@ def test_shifted_warm_start_reproduces_a_cold_solve(vehicle, reference):
     between the shooting grid, have the solution of a cold, tight solve of the same QP."""
     tight = _tight(vehicle)
     ctrl = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr")
-    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
-    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
-    plant = sim.Plant(tight, x, 0.005)
+    plant = _offset_plant(tight, reference)
     worst = 0.0
     for i in range(12):
         t = i * DT
@@ -325,9 +330,7 @@ def test_sensitivity_feedback_equals_a_full_solve(vehicle, reference):
     ctrl = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr")
     solve = NMPC(tight, reference, DT, eps_abs=1e-8, fallback="tvlqr", feedback="solve")
     assert ctrl.feedback == "sensitivity" and solve.feedback == "solve"
-    scen = sim.Scenario("off", initial_offset=(-0.5, 0.3, -0.2, 0.0, 0.0, 0.1, 0.15, -0.15) + (0.0,) * 8)
-    x = scen.initial_state(tight, reference.state(0.0), scen.realize(0))
-    plant = sim.Plant(tight, x, 0.005)
+    plant = _offset_plant(tight, reference)
     paths, worst, active = [], 0.0, 0
     for i in range(16):
         t = i * DT
@@ -410,3 +413,176 @@ def test_adapt_leaves_out_what_is_not_an_nmpc_parameter(vehicle, reference):
     np.testing.assert_array_equal(ctrl.p, params_vector(vehicle, (0.03, 0.0, 0.0), {"damping_scale": 1.2}))
     with pytest.raises(ValueError, match="model rebuild"):
         ctrl.set_params(params={"com_shift": (0.002, 0.0, 0.0)})
+
+
+def test_condense_affine_is_the_recursions_prediction():
+    """``M_j [1; dx_0; dU]`` of :func:`condense_affine` equals rolling the affine recursion
+    ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j`` forward, and its blocks are
+    ``qp_tracker.condense``'s ``Phi, Gamma`` (two implementations)."""
+    from deepleng_ctrl.control.nmpc import condense_affine
+    from deepleng_ctrl.control.qp_tracker import condense
+
+    rng = np.random.default_rng(11)
+    n, nx, nu = 7, 5, 2
+    A = rng.standard_normal((n, nx, nx)) * 0.6
+    B, gap = rng.standard_normal((n, nx, nu)), rng.standard_normal((n, nx))
+    M = condense_affine(A, B, gap)
+    assert M.shape == (n, nx, 1 + nx + n * nu)
+    phi, gamma = condense(A, B)
+    np.testing.assert_allclose(M[:, :, 1:1 + nx], phi, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(M[:, :, 1 + nx:], gamma, rtol=1e-13, atol=1e-13)
+    dx0, dU = rng.standard_normal(nx), rng.standard_normal(n * nu)
+    dx = dx0
+    for j in range(n):
+        dx = gap[j] + A[j] @ dx + B[j] @ dU[nu * j:nu * (j + 1)]
+        np.testing.assert_allclose(M[j] @ np.r_[1.0, dx0, dU], dx, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="gap"):
+        condense_affine(A, B, gap[:-1])
+
+
+def _random_linearization(vehicle, ctrl, reference, rng):
+    """The NMPC's linearization about the reference perturbed at every node (tick 7)."""
+    nodes, h, xr, ur = ctrl._grid(7)
+    N = ctrl.horizon
+    xb = np.vstack([reference.state(7 * DT), xr])
+    for j in range(N + 1):
+        xb[j] = vehicle.integrate(xb[j], _perturbation(0.3) * rng.uniform(-1.0, 1.0, 16))
+    ub = ur + rng.normal(0.0, [3.0, 0.05, 0.05], (N, 3))
+    return ctrl._linearize(xb, ub, h, xr), nodes, h, ur
+
+
+def _stagewise_condensed(ctrl, lin, nodes, h, ur, ub):
+    """The condensed QP of ``NMPC._condensed`` written as the stage-wise sums it stands for
+    (``qp_tracker.condense`` for Phi, Gamma; ``c`` rolled out): ``(Hm, g0, G, M)``."""
+    from deepleng_ctrl.control.qp_tracker import condense
+
+    N, n_u = ctrl.horizon, ctrl.n_u
+    phi, gamma = condense(lin["A"], lin["B"])
+    w = h / DT
+    Rbar = np.kron(np.diag(w), ctrl.R)
+    H_ref, G_ref, g_ref = Rbar.copy(), np.zeros((n_u, 16)), Rbar @ (ub - ur).reshape(-1)
+    M = np.zeros((N, 16, 17 + n_u))
+    c = np.zeros(16)
+    for j in range(N):
+        c = lin["gap"][j] + lin["A"][j] @ c
+        M[j, :, 0], M[j, :, 1:17], M[j, :, 17:] = c, phi[j], gamma[j]
+        Wj = w[j + 1] * ctrl.Q if j < N - 1 else ctrl._terminal_weight(int(nodes[-1]))
+        Jj, ej = lin["J"][j], lin["e"][j]
+        Qt = Jj.T @ Wj @ Jj
+        H_ref += gamma[j].T @ Qt @ gamma[j]
+        G_ref += gamma[j].T @ Qt @ phi[j]
+        g_ref += gamma[j].T @ (Qt @ c + Jj.T @ Wj @ ej)
+    return 0.5 * (H_ref + H_ref.T), g_ref, G_ref, M
+
+
+def test_condensed_qp_is_the_stage_wise_cost_and_the_rolled_out_constraints(vehicle, reference, nmpc):
+    """The condensed QP built in one stacked product equals the stage-wise sums it stands for:
+    ``H = sum_j Gamma_j' Qt_j Gamma_j + kron(diag w, R)``, ``G = sum Gamma_j' Qt_j Phi_j``,
+    ``g0 = sum Gamma_j' (Qt_j c_j + qt_j) + Rbar (ub - ur)``; and the QP's rows, multiplied back
+    by their norms, are the input steps and the soft limits on the nodes rolled out through
+    the linearized dynamics (random guess off the reference, random ``dx_0``, ``dU``, slacks)."""
+    rng = np.random.default_rng(5)
+    ctrl = nmpc
+    lin, nodes, h, ur = _random_linearization(vehicle, ctrl, reference, rng)
+    N, n_u, n = ctrl.horizon, ctrl.n_u, ctrl.n
+    Hm, g0, G, M = ctrl._condensed(lin, nodes, h, ur, lin["ub"])
+    H_ref, g_ref, G_ref, M_ref = _stagewise_condensed(ctrl, lin, nodes, h, ur, lin["ub"])
+    assert np.abs(M - M_ref).max() <= 1e-12 * np.abs(M_ref).max()
+    for got, want in ((Hm, H_ref), (G, G_ref), (g0, g_ref)):
+        assert np.abs(got - want).max() <= 1e-10 * np.abs(want).max()
+    np.testing.assert_array_equal(Hm, Hm.T)
+
+    q = ctrl._qp_data(lin, nodes, h, ur)
+    C, W, l0, u0 = q["C"], q["W"], q["l0"], q["u0"]
+    np.testing.assert_allclose(np.linalg.norm(C, axis=1), 1.0, rtol=1e-12)
+    y = np.r_[rng.standard_normal(n_u), np.abs(rng.standard_normal(4))]
+    dx0 = 0.01 * rng.standard_normal(16)
+    dU = q["dT"] @ y[:n_u]
+    np.testing.assert_allclose(q["H"], np.diag(np.r_[np.ones(n_u), np.full(4, ctrl._w2)]))
+    # inputs: row i is z_i = dU_i / D_i scaled; its bounds the box about the guess
+    d = ctrl._d_all
+    s_in = np.linalg.norm(q["dT"] / d[:, None], axis=1)  # the norms of the rows of T (z = T y)
+    np.testing.assert_allclose((C[:n_u] @ y) * s_in, dU / d, rtol=1e-9, atol=1e-9 * np.abs(dU / d).max())
+    box_lo = (np.tile(vehicle.limits.u_lower, N) - lin["ub"].reshape(-1)) / d
+    np.testing.assert_allclose(l0[:n_u] * s_in, box_lo, rtol=1e-12, atol=1e-12)
+    # soft rows: node x_j = xb_j (+) dX_j, dX rolled out through the linearized dynamics
+    dx, dX = dx0, []
+    for j in range(N):
+        dx = lin["gap"][j] + lin["A"][j] @ dx + lin["B"][j] @ dU[3 * j:3 * j + 3]
+        dX.append(dx)
+    soft = np.array([lin["xb"][j][[7, 8, 15, 16]] + dX[j - 1][[6, 7, 14, 15]] for j in ctrl.soft_steps])
+    ns = ctrl.n_soft
+    up, lo = slice(n, n + ns), slice(n + ns, C.shape[0])
+    r_up = -1.0 / C[up, n_u:].sum(axis=1)  # the slack's coefficient is -1 / norm (upper), +1 / norm (lower)
+    r_lo = 1.0 / C[lo, n_u:].sum(axis=1)
+    s_rep = np.tile(y[n_u:], ctrl.soft_steps.size)
+    hi_lim = np.tile(np.r_[vehicle.limits.angle_upper, vehicle.limits.rate], ctrl.soft_steps.size)
+    lo_lim = np.tile(np.r_[vehicle.limits.angle_lower, -vehicle.limits.rate], ctrl.soft_steps.size)
+    # upper: x - s <= hi  <=>  (C y + W dx0) r <= u0 r with u0 r = hi - (xb + c)
+    np.testing.assert_allclose(r_up * (C[up] @ y + W[up] @ dx0 - u0[up]), soft.reshape(-1) - s_rep - hi_lim,
+                               atol=1e-9)
+    np.testing.assert_allclose(r_lo * (C[lo] @ y + W[lo] @ dx0 - l0[lo]), soft.reshape(-1) + s_rep - lo_lim,
+                               atol=1e-9)
+
+
+def test_active_set_sensitivity_with_a_stated_diagonal_hessian_is_the_checked_one():
+    """Stating ``H = diag(h)`` (what the NMPC does for its whitened QP) gives the law of the
+    general path (checked diagonal) and of the Cholesky path (the same H handed as dense
+    with a rounding-level off-diagonal entry), on random parametric QPs."""
+    from deepleng_ctrl.control.nmpc import active_set_sensitivity
+
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        _, g0, C, l0, u0, G, W = _random_parametric_qp(rng)
+        hd = rng.uniform(0.5, 3.0, C.shape[1])
+        H = np.diag(hd)
+        _, z0 = _proxsuite_solve(H, g0, C, l0, u0)
+        stated = active_set_sensitivity(H, C, g0, l0, u0, G, W, z0, tol=1e-9, hessian_diagonal=hd)
+        checked = active_set_sensitivity(H, C, g0, l0, u0, G, W, z0, tol=1e-9)
+        Hd = H.copy()
+        Hd[0, 1] = Hd[1, 0] = 1e-300  # not diagonal: the Cholesky path
+        dense = active_set_sensitivity(Hd, C, g0, l0, u0, G, W, z0, tol=1e-9)
+        assert stated is not None and checked is not None and dense is not None and stated.rows.size
+        for other, tol in ((checked, 0.0), (dense, 1e-10)):
+            np.testing.assert_allclose(stated.y0, other.y0, rtol=0, atol=tol)
+            np.testing.assert_allclose(stated.Sy, other.Sy, rtol=0, atol=tol)
+            np.testing.assert_allclose(stated.Sz, other.Sz, rtol=0, atol=tol * max(1.0, np.abs(other.Sz).max()))
+
+
+def test_phase_times_account_for_the_step(vehicle, reference, nmpc):
+    """``info["phase_cpu_time"]``: every phase of a warm step is there and they add up to the
+    step's CPU time (what bench/bench_nmpc.py reports per phase)."""
+    ctrl = nmpc
+    ctrl.reset()
+    x = reference.state(1.0)
+    for i in range(3):
+        ctrl(1.0 + i * DT, x)
+    info = ctrl.info
+    assert not info["cold"] and not info["late"] and info["status"] == "solved"
+    ph = info["phase_cpu_time"]
+    assert {"feedback", "store", "shift", "linearize", "condense", "qp_update", "qp_solve", "sensitivity"} <= set(ph)
+    assert all(v >= 0.0 for v in ph.values())
+    assert abs(sum(ph.values()) - info["step_cpu_time"]) <= 1e-3 + 0.05 * info["step_cpu_time"]
+    ctrl.reset()
+
+
+def test_closed_loop_commands_equal_those_of_the_stagewise_condensing(vehicle, reference):
+    """Two implementations of the condensing in closed loop: the NMPC as built and the same
+    NMPC condensing with the stage-wise sums (:func:`_stagewise_condensed`) give the same
+    commands to 1e-8 on every step of a short run under tight limits (active constraints)."""
+    import types
+
+    tight = _tight(vehicle)
+    fast = NMPC(tight, reference, DT, fallback="tvlqr")
+    slow = NMPC(tight, reference, DT, fallback="tvlqr")
+    slow._condensed = types.MethodType(_stagewise_condensed, slow)
+    plant = _offset_plant(tight, reference)
+    active = 0
+    for i in range(12):
+        t = i * DT
+        u, u_ref = fast(t, plant.state()), slow(t, plant.state())
+        assert fast.info["status"] == slow.info["status"] == "solved"
+        np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-8)
+        active += int(np.any(np.abs(fast.qp_data()["z"]) > 1e-6))
+        plant.advance(plant.saturate(u), None, 10)
+    assert active > 0
