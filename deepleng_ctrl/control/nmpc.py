@@ -488,7 +488,7 @@ class NMPC:
 
         With ``M`` the three products ``Gamma' Qt [c | Phi | Gamma]`` and ``Gamma' qt`` are one
         matrix product: ``P = Gamma' [Qt M | qt]`` (the stage blocks stacked)."""
-        N, n_u = self.horizon, self.n_u
+        N = self.horizon
         M = condense_affine(lin["A"], lin["B"], lin["gap"])
         w = h / self.dt
         W = np.empty((N, 16, 16))
@@ -610,7 +610,7 @@ class NMPC:
 
     def _qp_data(self, lin, nodes, h, ur) -> dict:
         """The QP of one preparation (scaled variables ``[z; s]``)."""
-        N, n_u, n = self.horizon, self.n_u, self.n
+        n_u, n = self.n_u, self.n
         Hm, g0, G, M = self._condensed(lin, nodes, h, ur, lin["ub"])
         d = self._d_all
         # whitened input step: D Hm D = L L' (Cholesky), z = T w with T = L'^-1, so the input
