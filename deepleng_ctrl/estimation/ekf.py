@@ -656,10 +656,9 @@ class NavigationFilter:
         self.x = x
         self.current = self.current + dx[_C]
         self.theta = self.theta + dx[_P]
-        base = N_CORE
         if self.has_bias:
             self.gyro_bias = self.gyro_bias + dx[_B]
-            base = N_CORE + 3
+        base = self.n  # the clones follow the filter's own components (as in _h_usbl, _drop_clone)
         for i, c in enumerate(self.clones):
             c.p = c.p + dx[base + 3 * i: base + 3 * i + 3]
 
