@@ -620,7 +620,8 @@ class AdaptiveTracker:
         if warm is None and t_a < tracked.tf:
             warm = remaining(tracked, t_a)
             warm = Trajectory(warm.t - t_a, warm.x, warm.u)
-        u0 = np.clip(u_a, man.limits.resolve(model.limits).u_lower, man.limits.resolve(model.limits).u_upper)
+        box = man.limits.resolve(model.limits)
+        u0 = np.clip(u_a, box.u_lower, box.u_upper)
         plan = planner.solve(man, warm_start=warm, validate_result=False, initial_input=u0,
                              params=self._plan_params(params))
         meta = dict(plan.metadata, replanned_at=t_a, reference=ref.metadata.get("maneuver"))
