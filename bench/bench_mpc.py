@@ -25,7 +25,8 @@ For each reference (an exact smooth open-loop reference, plus planned maneuvers 
   a fresh ``init`` per step instead of ``update``, the tracker with the soft angle/rate
   bounds on all N steps (``soft_steps="all"``) instead of the default thinned set, and the
   ``certify_unconstrained`` option (steps whose TVLQR plan meets every row skip the solver;
-  not a solver comparison, so OSQP is not run against it).
+  not a solver comparison, so OSQP is not run against it), and the tracker without the
+  active-set polish (``polish=False``: proxsuite's solution as it is; the polish's cost).
 
 Medians and 99th percentiles are taken over all steps of ``--repeats`` closed-loop runs.
 
@@ -221,7 +222,8 @@ def bench_reference(name, vehicle, ref, args, scenario):
     base = {}
     for label, kw in (("sparse_backend", {"backend": "sparse"}), ("all_soft_steps", {"soft_steps": "all"}),
                       ("input_variables", {"variables": "input", "warm_start": "shifted"}),
-                      ("certify_unconstrained", {"certify_unconstrained": True})):
+                      ("certify_unconstrained", {"certify_unconstrained": True}),
+                      ("no_polish", {"polish": False})):
         other = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, **kw)
         # OSQP on the former formulation's QPs too (they are harder for it)
         otwin = (_OsqpTwin(other, args.eps, args.osqp_max_iter, args.osqp_check_termination)

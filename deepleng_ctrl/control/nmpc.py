@@ -78,6 +78,7 @@ import scipy.sparse as sp
 from proxsuite import proxqp
 
 from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector
+from .active_set import ActiveSetSensitivity, active_set_sensitivity, polish_qp
 from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, configure_warm_started,
                          default_soft_steps)
 from .tvlqr import _hold_mean_inputs, _states_at
@@ -140,112 +141,6 @@ def condense_affine(A, B, gap) -> np.ndarray:
     return Mt[:, :nx]
 
 
-class ActiveSetSensitivity:
-    """The solution of the parametric QP (proxsuite's sign convention, ``z > 0`` on upper and
-    ``z < 0`` on lower bounds)::
-
-        min_y 1/2 y' H y + (g0 + G p)' y    s.t.   l0 - W p <= C y <= u0 - W p
-
-    as the affine function ``y(p) = y0 + Sy p``, ``z_A(p) = z_A0 + Sz p`` of the parameter
-    ``p`` on a fixed active set ``A`` (upper rows ``U``, lower rows ``L``): the equality-constrained
-    KKT system ``H y + g + C_A' z_A = 0``, ``C_A y = b_A`` solved with the Schur complement
-    ``M = C_A H^-1 C_A'`` (Cholesky).  The point is the QP's exact solution as long as it stays
-    primal feasible on the other rows and the multipliers keep their signs (the critical
-    region of the active set: Bemporad, Morari, Dua & Pistikopoulos 2002; the homotopy of the
-    online active-set strategy starts from it, Ferreau, Bock & Diehl 2008, "An online active
-    set strategy to overcome the limitations of explicit MPC").  Built by
-    :func:`active_set_sensitivity`; :meth:`evaluate` is a few matrix-vector products.
-
-    Attributes: ``rows`` (active row indices), ``upper`` (bool per active row), ``y0`` (n,),
-    ``z0`` (m,), ``Sy`` (n, p), ``Sz`` (|A|, p), ``tol`` (primal feasibility tolerance).
-    """
-
-    def __init__(self, rows, upper, y0, zA0, Sy, Sz, C, W, l0, u0, m: int, tol: float):
-        self.rows, self.upper = rows, upper
-        self.y0, self.Sy, self.zA0, self.Sz = y0, Sy, zA0, Sz
-        self._cy0 = C @ y0
-        self._P = C @ Sy + W  # C y(p) + W p = cy0 + P p must stay in [l0, u0]
-        self._l0, self._u0, self._m, self.tol = l0, u0, m, float(tol)
-        self._lo_tol, self._hi_tol = l0 - self.tol, u0 + self.tol
-        self._sign = np.where(upper, 1.0, -1.0)  # sign * z_A >= 0 on the active set
-        self.z0 = self._full(zA0)
-
-    def _full(self, zA) -> np.ndarray:
-        z = np.zeros(self._m)
-        z[self.rows] = zA
-        return z
-
-    def feasible(self, p) -> bool:
-        """Whether the active set is still optimal at ``p`` (primal feasible, multiplier signs)."""
-        r = self._cy0 + self._P @ p
-        if not (np.all(r <= self._hi_tol) and np.all(r >= self._lo_tol)):
-            return False
-        return bool(np.all(self._sign * (self.zA0 + self.Sz @ p) >= 0.0))
-
-    def evaluate(self, p):
-        """``(y, z)`` at ``p`` if the active set is still optimal there, else ``(None, None)``."""
-        if not self.feasible(p):
-            return None, None
-        return self.y0 + self.Sy @ p, self._full(self.zA0 + self.Sz @ p)
-
-    def extrapolate(self, p):
-        """``(y, z)`` of the active set's affine law at ``p`` (a warm start when not optimal)."""
-        zA = self.zA0 + self.Sz @ p
-        zA = np.where(self.upper, np.maximum(zA, 0.0), np.minimum(zA, 0.0))
-        return self.y0 + self.Sy @ p, self._full(zA)
-
-
-def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float, *, hessian_diagonal=None):
-    """:class:`ActiveSetSensitivity` of the QP at ``p = 0`` on the active set of the
-    multipliers ``z`` (m,) of a solution (rows with ``|z| > 1e-8 max(1, |z|_max)``), or None
-    when that set does not give the QP's solution at ``p = 0`` (``C_A`` rank deficient, a
-    multiplier of the wrong sign, or another row violated by more than ``tol``).
-    ``hessian_diagonal`` (n,): the caller's statement that ``H = diag(hessian_diagonal)``
-    (positive; the whitened QP), which saves checking it.
-
-    The solution on the set is recomputed exactly (polished), so the returned ``y0`` satisfies
-    the KKT conditions to rounding, not just to the solver's tolerance."""
-    m = C.shape[0]
-    az = np.abs(z)
-    rows = np.flatnonzero(az > 1e-8 * max(1.0, float(az.max())))
-    upper = z[rows] > 0.0
-    hd = hessian_diagonal
-    if hd is None:
-        hd = np.diag(H).copy()
-        if not (np.count_nonzero(H - np.diag(hd)) == 0 and np.all(hd > 0.0)):
-            hd = None
-    rhs = np.empty((C.shape[1], 1 + G.shape[1]))
-    rhs[:, 0], rhs[:, 1:] = g0, G
-    if hd is not None:  # the whitened QP: H diagonal
-        hinv = lambda b: b / hd[:, None]
-    else:
-        Lh, info = sla.lapack.dpotrf(H, lower=1)
-        if info != 0:
-            return None
-        hinv = lambda b: sla.lapack.dpotrs(Lh, b, lower=1)[0]
-    hr = hinv(rhs)  # H^-1 [g0 G]
-    if rows.size:
-        CA = C[rows]
-        hca = hinv(CA.T)
-        Lm, info = sla.lapack.dpotrf(CA @ hca, lower=1)
-        if info != 0:  # C_A rank deficient
-            return None
-        b = CA @ hr
-        b[:, 0] += np.where(upper, u0[rows], l0[rows])
-        b[:, 1:] -= W[rows]
-        zs, info = sla.lapack.dpotrs(Lm, b, lower=1)
-        zs = -zs
-        ys = -(hr + hca @ zs)
-    else:
-        zs = np.zeros((0, 1 + G.shape[1]))
-        ys = -hr
-    if not (np.all(np.isfinite(ys)) and np.all(np.isfinite(zs))):
-        return None
-    sens = ActiveSetSensitivity(rows, upper, ys[:, 0].copy(), zs[:, 0].copy(), ys[:, 1:].copy(), zs[:, 1:].copy(),
-                                C, W, l0, u0, m, tol)
-    return sens if sens.feasible(np.zeros(G.shape[1])) else None
-
-
 class NMPC:
     """Real-time-iteration nonlinear MPC tracking ``traj`` (see the module docstring).
 
@@ -297,8 +192,13 @@ class NMPC:
         (state in, input out), ``store`` (the solution kept as the next guess), ``shift``,
         ``linearize``, ``condense`` (condensing and the QP's matrices), ``qp_update``,
         ``qp_solve``, ``sensitivity`` (the preparation's phases) and ``other``; a cold or late
-        call has its preparation's phases twice or more).
-    stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``.
+        call has its preparation's phases twice or more), ``polished`` (bool: the QP solution
+        used is the exact one of its active set, :func:`~.active_set.polish_qp`; the
+        ``"sensitivity"`` path always, the ``"solve"`` path of the dense backend unless the
+        active set does not give the solution).
+    stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``cold_starts``,
+        ``unpolished`` (feedback solves whose solution could not be polished: proxsuite's
+        own was used).
     """
 
     name = "nmpc"
@@ -747,7 +647,7 @@ class NMPC:
         lim = self.vehicle.limits
         self._u_lo, self._u_hi = lim.u_lower.astype(float), lim.u_upper.astype(float)
         self.info: dict = {}
-        self.stats = {"calls": 0, "fallbacks": 0, "cold_starts": 0}
+        self.stats = {"calls": 0, "fallbacks": 0, "cold_starts": 0, "unpolished": 0}
         self._prep = None
         self._X = self._U = self._sol_nodes = None
         self._z = np.zeros(self.m_rows)
@@ -829,7 +729,7 @@ class NMPC:
         cold = not (ready or late)
         info = {"status": "", "fallback": False, "fallback_to": "", "iterations": 0, "cold": cold, "late": late,
                 "error": "", "u_nmpc": None, "slack": np.full(_NS, np.nan), "feedback_time": 0.0,
-                "preparation_time": 0.0, "qp_path": "", "preparation_iterations": 0}
+                "preparation_time": 0.0, "qp_path": "", "preparation_iterations": 0, "polished": False}
         try:
             if self.solver == "ipopt":
                 u = self._ipopt_step(tick, x, info)
@@ -896,6 +796,7 @@ class NMPC:
             sol, z = sens.evaluate(dx0)
             if sol is not None:
                 info["qp_path"] = "sensitivity"
+                info["polished"] = True  # the active set's exact solution
                 info["status"] = "solved"
                 info["pri_res"], info["dua_res"] = 0.0, 0.0
                 self._last_qp = (prep, dx0, sol, z)
@@ -908,7 +809,8 @@ class NMPC:
             x_ws[self.n_u:self.n] = self._slack
         else:
             wx = prep["W"] @ dx0
-            qp.update(g=prep["g0"] + prep["G"] @ dx0, l=prep["l0"] - wx, u=prep["u0"] - wx)
+            g, lo, hi = prep["g0"] + prep["G"] @ dx0, prep["l0"] - wx, prep["u0"] - wx
+            qp.update(g=g, l=lo, u=hi)
             if sens is not None:  # start from the prepared solution moved to dx_0
                 x_ws, z_ws = sens.extrapolate(dx0)
             elif "y0" in prep:  # the prepared solve, without a usable active set
@@ -922,10 +824,20 @@ class NMPC:
         info["status"] = _STATUS_NAMES.get(status, str(status))
         info["iterations"] += int(res.info.iter)
         info["pri_res"], info["dua_res"] = float(res.info.pri_res), float(res.info.dua_res)
-        self._last_qp = (prep, dx0, res.x.copy(), res.z.copy())
-        if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(res.x)):
+        sol, z = res.x.copy(), res.z.copy()
+        self._last_qp = (prep, dx0, sol, z)
+        if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(sol)):
             return None
-        return self._feedback_input(prep, x, dx0, res.x.copy(), res.z.copy(), info)
+        if self.backend == "dense":  # on its active set, exactly (the output is proxsuite's digits' no more)
+            exact = polish_qp(prep["H"], g, prep["C"], lo, hi, z, self._eps_abs,
+                              hessian_diagonal=self._H_diag if self.whiten else None)
+            info["polished"] = exact is not None
+            if exact is None:
+                self.stats["unpolished"] += 1
+            else:
+                sol, z = exact
+                self._last_qp = (prep, dx0, sol, z)
+        return self._feedback_input(prep, x, dx0, sol, z, info)
 
     def _feedback_input(self, prep, x, dx0, sol, z, info: dict) -> np.ndarray:
         """The input of the QP solution ``sol`` (clipped to the box); the timers stop here and

@@ -44,6 +44,8 @@ import numpy as np
 import scipy.sparse as _sparse
 from proxsuite import proxqp
 
+from .active_set import polish_qp
+
 __all__ = ["QPTracker", "check_input_box", "condense", "configure_warm_started", "default_soft_steps"]
 
 # soft state components: thruster angles (psi, phi) and their rates
@@ -263,6 +265,13 @@ class QPTracker:
         conditions hold exactly with the slack rows' multipliers at ``-w1``), reported with
         status ``"solved"``, 0 iterations and ``info["certified"] = True``.  Off by default,
         so that every step is a proxsuite solve (the benchmark's solver comparison).
+    polish : if True (default), proxsuite's solution is recomputed on its active set with
+        LAPACK (:func:`~.active_set.polish_qp`): the KKT conditions then hold to rounding, and
+        the output depends on the QP's data and the active set only, so that runs repeat bit
+        for bit in any process (proxsuite's last digit depends on where the QP object's
+        workspace lies in memory).  When the active set does not give the solution (rank
+        deficient, a wrong-signed multiplier, a row violated by more than ``eps_abs``)
+        proxsuite's solution is used and counted in ``stats["unpolished"]``.
 
     Attributes
     ----------
@@ -284,9 +293,9 @@ class QPTracker:
         ``dua_res`` (proxsuite's residuals), ``slack`` (4,) window widening for psi, phi [rad],
         psi_dot, phi_dot [rad/s] (NaN on fallback), ``u_qp`` (3,) the QP's input before the
         final clip to the limits (None on fallback), ``certified`` (bool: solved in closed
-        form, see ``certify_unconstrained``).
+        form, see ``certify_unconstrained``), ``polished`` (bool: see ``polish``).
     stats : counters since ``reset()``: ``calls``, ``fallbacks``, ``iterations`` (total),
-        ``max_iterations``.
+        ``max_iterations``, ``unpolished`` (solved QPs whose solution could not be polished).
 
     Notes
     -----
@@ -303,7 +312,8 @@ class QPTracker:
                  tvlqr=None, current=None, backend: str = "dense", max_iter: int = 100,
                  max_iter_in: int = 50, eps_abs: float = 1e-5, slack_weight: float = 1e6,
                  slack_linear_weight: float = 1e4, state_bounds: bool = True, soft_steps="thinned", lin=None,
-                 variables: str = "innovation", warm_start: str = "previous", certify_unconstrained: bool = False):
+                 variables: str = "innovation", warm_start: str = "previous", certify_unconstrained: bool = False,
+                 polish: bool = True):
         dt, horizon = _check_options(dt=dt, horizon=horizon, backend=backend, variables=variables,
                                      warm_start=warm_start, certify_unconstrained=certify_unconstrained,
                                      max_iter=max_iter, max_iter_in=max_iter_in, eps_abs=eps_abs,
@@ -340,6 +350,7 @@ class QPTracker:
         self.tvlqr, self.lin, self.current, self.backend = tvlqr, lin, current, backend
         self.variables, self.warm_start = variables, warm_start
         self.certify_unconstrained = bool(certify_unconstrained)
+        self.polish = bool(polish)
         self._innovation = variables == "innovation"
         self.state_bounds = bool(state_bounds)
         self.nk = nk
@@ -546,6 +557,7 @@ class QPTracker:
         qp.settings.default_mu_in = _MU_IN
         self.qp = qp
         self._H_qp = self._qp_hessian(0)
+        self._H_diag = np.diag(self._H_qp).copy()  # the innovation form's Hessian is diagonal
         # set the QP up now with the first knot's data (zero error), so that the first control
         # step is an update like every other one instead of a fresh init (0.6-0.9 ms here)
         h, c = self._H_qp, self.C[0]
@@ -569,7 +581,7 @@ class QPTracker:
         self._z_prev = np.zeros(self.m)
         self._have_prev = False
         self.info: dict = {}
-        self.stats = {"calls": 0, "fallbacks": 0, "iterations": 0, "max_iterations": 0}
+        self.stats = {"calls": 0, "fallbacks": 0, "iterations": 0, "max_iterations": 0, "unpolished": 0}
         if hasattr(self.tvlqr, "reset"):
             self.tvlqr.reset()
 
@@ -638,8 +650,16 @@ class QPTracker:
         st["calls"] += 1
         st["iterations"] += iters
         st["max_iterations"] = max(st["max_iterations"], iters)
+        polished = False
         if ok:
-            u, u_qp, slack = self._accept(k, e, res)
+            sol, z = res.x, res.z
+            if self.polish:
+                exact = self._polished(k, z)
+                if exact is None:
+                    st["unpolished"] += 1
+                else:
+                    (sol, z), polished = exact, True
+            u, u_qp, slack = self._accept(k, e, sol, z)
         else:
             st["fallbacks"] += 1
             u_qp = None
@@ -650,7 +670,7 @@ class QPTracker:
             "k": k, "status": _STATUS_NAMES.get(status, str(status)), "iterations": iters,
             "solve_time": solve_time, "fallback": not ok, "pri_res": float(info.pri_res),
             "dua_res": float(info.dua_res), "slack": slack, "u_qp": u_qp,
-            "certified": False,
+            "certified": False, "polished": polished,
             "step_time": time.perf_counter() - t_start, "step_cpu_time": time.thread_time() - c_start,
         }
         return u
@@ -692,17 +712,24 @@ class QPTracker:
         else:
             self.qp.solve(None, None, None)
 
-    def _accept(self, k: int, e: np.ndarray, res) -> tuple:
-        """The applied input of a solved QP (clipped), the QP's input and the slacks; keeps
-        the solution and its multipliers as the next warm start."""
-        sol = res.x
+    def _polished(self, k: int, z: np.ndarray):
+        """``(x, z)`` of the step's QP recomputed on the active set of proxsuite's multipliers
+        ``z`` (:func:`~.active_set.polish_qp`), or None."""
+        h = self._H_qp if self._innovation else self._qp_hessian(k)
+        return polish_qp(h, self._g, self.C[k], self._l, self._u, z, self._eps_abs,
+                         hessian_diagonal=self._H_diag if self._innovation else None)
+
+    def _accept(self, k: int, e: np.ndarray, sol: np.ndarray, z: np.ndarray) -> tuple:
+        """The applied input of a solved QP's solution ``sol`` and multipliers ``z`` (clipped),
+        the QP's input and the slacks; keeps the solution and its multipliers as the next
+        warm start."""
         if self._innovation:
             u_qp = self.lin.u[k] + self._first_e[k] @ e + self._first[k] @ sol[:3]
         else:
             u_qp = self.lin.u[k] + self._d_all[:3] * sol[:3]
         u = np.minimum(np.maximum(u_qp, self._u_lo), self._u_hi)  # removes tolerance-size excursions
         self._x_prev = sol.copy()
-        self._z_prev = res.z.copy()
+        self._z_prev = z.copy()
         self._have_prev = True
         slack = sol[self.n_u:].copy() if self.n_s else np.zeros(_NS)
         return u, u_qp, slack

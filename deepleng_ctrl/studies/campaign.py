@@ -86,7 +86,8 @@ __all__ = [
 CAMPAIGN_FORMAT = "deepleng_ctrl.campaign"
 KEEP_LOGS = ("none", "failed", "all")
 # metrics that measure the machine, not the run: excluded when runs are compared
-TIMING_FIELDS = ("wall_time", "controller_time_median_ms", "controller_time_p99_ms", "real_time_factor")
+TIMING_FIELDS = ("wall_time", "controller_time_median_ms", "controller_time_p99_ms", "estimator_time_median_ms",
+                 "estimator_time_p99_ms", "real_time_factor")
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 

@@ -339,7 +339,11 @@ def test_sensitivity_feedback_equals_a_full_solve(vehicle, reference):
         assert not ctrl.info["fallback"] and ctrl.info["status"] == "solved"
         paths.append(ctrl.info["qp_path"])
         np.testing.assert_allclose(u, u_solve, atol=1e-4 * 50.0)
+        assert solve.info["qp_path"] == "solve" and solve.info["polished"]
         if i >= 2:
+            qs = solve.qp_data()  # the feedback's solve, polished on its active set: exact KKT too
+            stat = qs["H"] @ qs["y"] + qs["g"] + qs["C"].T @ qs["z"]
+            assert np.abs(stat).max() < 1e-8 * max(1.0, np.abs(qs["g"]).max())
             q = ctrl.qp_data()
             y = _cold_solve(q)
             worst = max(worst, float(np.abs(y - q["y"]).max() / max(1.0, np.abs(y).max())))
@@ -362,9 +366,11 @@ def test_sensitivity_feedback_solves_when_the_active_set_changes(vehicle, refere
     ctrl(1.0, x)
     kick = np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.3, -0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0]
     ctrl(1.0 + DT, tight.integrate(ctrl.plan()[0][0], kick))
-    assert ctrl.info["qp_path"] == "solve" and ctrl.info["status"] == "solved"
+    assert ctrl.info["qp_path"] == "solve" and ctrl.info["status"] == "solved" and ctrl.info["polished"]
     q = ctrl.qp_data()
     np.testing.assert_allclose(q["y"], _cold_solve(q), atol=1e-4 * max(1.0, np.abs(q["y"]).max()))
+    stat = q["H"] @ q["y"] + q["g"] + q["C"].T @ q["z"]
+    assert np.abs(stat).max() < 1e-8 * max(1.0, np.abs(q["g"]).max()) and np.any(np.abs(q["z"]) > 1e-6)
 
 
 def test_set_input_limits_bounds_the_plan_and_keeps_solving(vehicle, reference):

@@ -27,7 +27,7 @@ from deepleng_ctrl.studies.campaign import (TIMING_FIELDS, WORKER_ENV, Execution
                                             strip_timing, synthesize)
 from deepleng_ctrl.studies.compare import run_comparison
 
-CONTROLLERS = ["open_loop", "tvlqr"]
+CONTROLLERS = ["open_loop", "tvlqr", "mpc"]  # mpc: bit for bit since the active-set polish
 NOISY = Scenario("noisy", initial_offset_std=(0.1, 0.1, 0.1) + (0.0,) * 13, mismatch=0.2)
 SCENARIOS = [NOISY, "combined"]
 SEEDS = 3
@@ -146,7 +146,7 @@ def _compare_argv(traj_dir, out, *extra):
 def test_driver_killed_then_resumed_runs_each_run_once(cluster, traj_dir, tmp_path, capsys):
     out = tmp_path / "killed"
     argv = _compare_argv(traj_dir, out)
-    total = 2 * 2 * 6
+    total = len(CONTROLLERS) * 2 * 6  # controllers x maneuvers x seeds
     proc = subprocess.Popen([sys.executable, "-c", _CLI, "compare", *argv, "--workers", "2"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     try:
