@@ -85,12 +85,17 @@ class ActiveSetSensitivity:
         return self.y0 + self.Sy @ p, self._full(zA)
 
 
-def _active_rows(z):
+def _active_rows(z, lo, hi):
     """Active rows of the multipliers ``z`` (``|z| > 1e-8 max(1, |z|_max)``) and whether each
-    is an upper bound (``z > 0``)."""
+    is an upper bound (``z > 0``); a row whose bound on that side is infinite cannot be
+    active (its multiplier is a solver's rounding) and is left out."""
     az = np.abs(z)
     rows = np.flatnonzero(az > 1e-8 * max(1.0, float(az.max()) if az.size else 0.0))
-    return rows, z[rows] > 0.0
+    upper = z[rows] > 0.0
+    finite = np.isfinite(np.where(upper, hi[rows], lo[rows]))
+    if not finite.all():
+        rows, upper = rows[finite], upper[finite]
+    return rows, upper
 
 
 def _hessian_solve(H, hessian_diagonal):
@@ -114,6 +119,11 @@ def _kkt_on_active_set(hinv, C, rhs, rows, upper, l0, u0, W=None):
     ``C_A y = b_A - W_A p`` for the columns of ``rhs = [g0 | G]`` (the bound's column first,
     ``W`` (m, k - 1) the parameter's columns of the bounds), by the Schur complement; None
     if ``C_A`` is rank deficient or the result is not finite."""
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # non-finite: None below
+        return _schur_solve(hinv, C, rhs, rows, upper, l0, u0, W)
+
+
+def _schur_solve(hinv, C, rhs, rows, upper, l0, u0, W):
     hr = hinv(rhs)  # H^-1 [g0 G]
     if rows.size:
         CA = C[rows]
@@ -146,7 +156,7 @@ def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float, *, hessian_dia
 
     The solution on the set is recomputed exactly (polished), so the returned ``y0`` satisfies
     the KKT conditions to rounding, not just to the solver's tolerance."""
-    rows, upper = _active_rows(z)
+    rows, upper = _active_rows(z, l0, u0)
     hinv = _hessian_solve(H, hessian_diagonal)
     if hinv is None:
         return None
@@ -168,7 +178,7 @@ def polish_qp(H, g, C, l, u, z, tol: float, *, hessian_diagonal=None):
     None when that set does not give the solution (``C_A`` rank deficient, a multiplier of
     the wrong sign, another row violated by more than ``tol``): the caller keeps its own.
     ``hessian_diagonal`` as in :func:`active_set_sensitivity`.  Module docstring: why."""
-    rows, upper = _active_rows(z)
+    rows, upper = _active_rows(z, l, u)
     hinv = _hessian_solve(H, hessian_diagonal)
     if hinv is None:
         return None
