@@ -117,3 +117,17 @@ def test_unpolished_tracker_keeps_proxsuites_solution(tight, reference):
     assert mpc.info["status"] == "solved" and not mpc.info["polished"]
     d = mpc.qp_data()
     assert np.array_equal(mpc.plan().ravel(), d["plan_offset"] + d["plan_map"] @ mpc.qp.results.x)
+
+
+def test_a_multiplier_on_an_infinite_bound_is_not_an_active_row(solved):
+    """proxsuite can return a small multiplier of the wrong side on a row whose bound there
+    is infinite (a slack's ``s >= 0`` row, ``u = inf``): that row cannot be active, and the
+    polish is the same as without it."""
+    _, d, _, z_raw = solved
+    ref = polish_qp(d["H"], d["g"], d["C"], d["l"], d["u"], z_raw, 1e-5)
+    rows = np.flatnonzero(~np.isfinite(d["u"]) & (np.abs(z_raw) < 1e-12))
+    assert rows.size
+    z = z_raw.copy()
+    z[rows[0]] = 1e-3 * np.abs(z_raw).max()  # "upper side" of a row without an upper bound
+    y2, z2 = polish_qp(d["H"], d["g"], d["C"], d["l"], d["u"], z, 1e-5)
+    assert np.array_equal(y2, ref[0]) and np.array_equal(z2, ref[1])
