@@ -271,7 +271,9 @@ class QPTracker:
         for bit in any process (proxsuite's last digit depends on where the QP object's
         workspace lies in memory).  When the active set does not give the solution (rank
         deficient, a wrong-signed multiplier, a row violated by more than ``eps_abs``)
-        proxsuite's solution is used and counted in ``stats["unpolished"]``.
+        proxsuite's solution is used and counted in ``stats["unpolished"]``.  A step whose
+        unconstrained minimizer meets every row (the innovation form's ``l <= 0 <= u``) gets
+        its closed-form solution instead (as ``certify_unconstrained``, after the solve).
 
     Attributes
     ----------
@@ -569,6 +571,7 @@ class QPTracker:
             h, c = self._sparse_hessian(0), self._sparse_c(0)
         qp.init(H=h, g=self._g0, C=c, l=self._l0[0], u=self._u0[0])
         self._qp_k = 0  # start knot whose matrices the QP holds
+        self._free = False  # whether this step's unconstrained minimizer meets every row
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
@@ -634,7 +637,9 @@ class QPTracker:
         w = self._W[k] @ e
         self._l = self._l0[k] - w
         self._u = self._u0[k] - w
-        if self.certify_unconstrained and np.all(self._l <= 0.0) and np.all(self._u >= 0.0):
+        # the unconstrained minimizer (w = 0, s = 0: the TVLQR's plan) meets every row
+        self._free = self._innovation and bool(np.all(self._l <= 0.0) and np.all(self._u >= 0.0))
+        if self.certify_unconstrained and self._free:
             return self._certified(t_start, c_start, k, e)
         t_qp = time.perf_counter()
         shifted = self._update_qp(k, e)
@@ -714,7 +719,11 @@ class QPTracker:
 
     def _polished(self, k: int, z: np.ndarray):
         """``(x, z)`` of the step's QP recomputed on the active set of proxsuite's multipliers
-        ``z`` (:func:`~.active_set.polish_qp`), or None."""
+        ``z`` (:func:`~.active_set.polish_qp`), or None.  When the unconstrained minimizer
+        meets every row it is the exact solution (``x = 0`` with the certificate's multipliers,
+        see ``certify_unconstrained``) and nothing is solved."""
+        if self._free:
+            return np.zeros(self.n), self._z_cert.copy()
         h = self._H_qp if self._innovation else self._qp_hessian(k)
         return polish_qp(h, self._g, self.C[k], self._l, self._u, z, self._eps_abs,
                          hessian_diagonal=self._H_diag if self._innovation else None)
