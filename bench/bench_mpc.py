@@ -26,7 +26,9 @@ For each reference (an exact smooth open-loop reference, plus planned maneuvers 
   bounds on all N steps (``soft_steps="all"``) instead of the default thinned set, and the
   ``certify_unconstrained`` option (steps whose TVLQR plan meets every row skip the solver;
   not a solver comparison, so OSQP is not run against it), and the tracker without the
-  active-set polish (``polish=False``: proxsuite's solution as it is; the polish's cost).
+  active-set polish (``polish=False``: proxsuite's solution as it is) beside the default
+  tracker run the same way (``without_osqp_twin``: no OSQP solve between its steps, which
+  cools the caches of the main run): their difference is the polish's cost.
 
 Medians and 99th percentiles are taken over all steps of ``--repeats`` closed-loop runs.
 
@@ -223,7 +225,7 @@ def bench_reference(name, vehicle, ref, args, scenario):
     for label, kw in (("sparse_backend", {"backend": "sparse"}), ("all_soft_steps", {"soft_steps": "all"}),
                       ("input_variables", {"variables": "input", "warm_start": "shifted"}),
                       ("certify_unconstrained", {"certify_unconstrained": True}),
-                      ("no_polish", {"polish": False})):
+                      ("without_osqp_twin", {}), ("no_polish", {"polish": False})):
         other = QPTracker(vehicle, ref, dt, N, tvlqr=lqr, lin=lin, eps_abs=args.eps, **kw)
         # OSQP on the former formulation's QPs too (they are harder for it)
         otwin = (_OsqpTwin(other, args.eps, args.osqp_max_iter, args.osqp_check_termination)

@@ -86,44 +86,44 @@ class ActiveSetSensitivity:
 
 
 def _active_rows(z, lo, hi):
-    """Active rows of the multipliers ``z`` (``|z| > 1e-8 max(1, |z|_max)``) and whether each
-    is an upper bound (``z > 0``); a row whose bound on that side is infinite cannot be
-    active (its multiplier is a solver's rounding) and is left out."""
+    """``(rows, upper, bound)``: the active rows of the multipliers ``z`` (``|z| > 1e-8
+    max(1, |z|_max)``), whether each is an upper bound (``z > 0``), and that bound's value.
+    A row whose bound on that side is infinite cannot be active (its multiplier is a
+    solver's rounding) and is left out."""
     az = np.abs(z)
     rows = np.flatnonzero(az > 1e-8 * max(1.0, float(az.max()) if az.size else 0.0))
-    upper = z[rows] > 0.0
-    finite = np.isfinite(np.where(upper, hi[rows], lo[rows]))
-    if not finite.all():
-        rows, upper = rows[finite], upper[finite]
-    return rows, upper
+    zr = z[rows]
+    upper = zr > 0.0
+    bound = np.where(upper, hi[rows], lo[rows])
+    if not math.isfinite(float(bound.sum())):
+        keep = np.isfinite(bound)
+        rows, upper, bound = rows[keep], upper[keep], bound[keep]
+    return rows, upper, bound
 
 
 def _hessian_solve(H, hessian_diagonal):
-    """``b -> H^-1 b`` (b: (n, k)), diagonal when ``H`` is (stated or checked), else by
-    Cholesky; None if ``H`` is not positive definite."""
+    """``b -> H^-1 b`` (b: (n,) or (n, k)), diagonal when ``H`` is (stated or checked), else
+    by Cholesky; None if ``H`` is not positive definite."""
     hd = hessian_diagonal
     if hd is None:
         hd = np.diag(H).copy()
         if not (np.count_nonzero(H - np.diag(hd)) == 0 and np.all(hd > 0.0)):
             hd = None
     if hd is not None:  # the whitened QP: H diagonal
-        return lambda b: b / hd[:, None]
+        hd2 = hd[:, None]
+        return lambda b: b / (hd if b.ndim == 1 else hd2)
     Lh, info = sla.lapack.dpotrf(H, lower=1)
     if info != 0:
         return None
     return lambda b: sla.lapack.dpotrs(Lh, b, lower=1)[0]
 
 
-def _kkt_on_active_set(hinv, C, rhs, rows, upper, l0, u0, W=None):
-    """``(Y (n, k), Z_A (|A|, k))`` of the KKT system ``H y + r + C_A' z_A = 0``,
-    ``C_A y = b_A - W_A p`` for the columns of ``rhs = [g0 | G]`` (the bound's column first,
-    ``W`` (m, k - 1) the parameter's columns of the bounds), by the Schur complement; None
+def _kkt_on_active_set(hinv, C, rhs, rows, bound, W=None):
+    """``(Y, Z_A)`` of the KKT system ``H y + r + C_A' z_A = 0``, ``C_A y = b_A - W_A p`` for
+    ``rhs = r`` (n,) (then ``Y`` (n,), ``Z_A`` (|A|,)) or the columns of ``rhs = [g0 | G]``
+    (n, k) with ``W`` (m, k - 1) the parameter's columns of the bounds; ``bound`` (|A|,) the
+    active rows' bounds ``b_A``.  By the Schur complement ``C_A H^-1 C_A'`` (Cholesky); None
     if ``C_A`` is rank deficient or the result is not finite."""
-    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # non-finite: None below
-        return _schur_solve(hinv, C, rhs, rows, upper, l0, u0, W)
-
-
-def _schur_solve(hinv, C, rhs, rows, upper, l0, u0, W):
     hr = hinv(rhs)  # H^-1 [g0 G]
     if rows.size:
         CA = C[rows]
@@ -132,14 +132,19 @@ def _schur_solve(hinv, C, rhs, rows, upper, l0, u0, W):
         if info != 0:  # C_A rank deficient
             return None
         b = CA @ hr
-        b[:, 0] += np.where(upper, u0[rows], l0[rows])
-        if W is not None:
-            b[:, 1:] -= W[rows]
-        zs, info = sla.lapack.dpotrs(Lm, b, lower=1)
+        if b.ndim == 1:
+            b += bound
+        else:
+            b[:, 0] += bound
+            if W is not None:
+                b[:, 1:] -= W[rows]
+        zs, info = sla.lapack.dpotrs(Lm, b, lower=1, overwrite_b=1)
         zs = -zs
-        ys = -(hr + hca @ zs)
+        ys = hca @ zs
+        ys += hr
+        ys = -ys
     else:
-        zs = np.zeros((0, rhs.shape[1]))
+        zs = np.zeros((0,) + rhs.shape[1:])
         ys = -hr
     if not math.isfinite(float(ys.sum()) + float(zs.sum())):  # a NaN or inf anywhere
         return None
@@ -156,13 +161,13 @@ def active_set_sensitivity(H, C, g0, l0, u0, G, W, z, tol: float, *, hessian_dia
 
     The solution on the set is recomputed exactly (polished), so the returned ``y0`` satisfies
     the KKT conditions to rounding, not just to the solver's tolerance."""
-    rows, upper = _active_rows(z, l0, u0)
+    rows, upper, bound = _active_rows(z, l0, u0)
     hinv = _hessian_solve(H, hessian_diagonal)
     if hinv is None:
         return None
     rhs = np.empty((C.shape[1], 1 + G.shape[1]))
     rhs[:, 0], rhs[:, 1:] = g0, G
-    out = _kkt_on_active_set(hinv, C, rhs, rows, upper, l0, u0, W)
+    out = _kkt_on_active_set(hinv, C, rhs, rows, bound, W)
     if out is None:
         return None
     ys, zs = out
@@ -178,14 +183,14 @@ def polish_qp(H, g, C, l, u, z, tol: float, *, hessian_diagonal=None):
     None when that set does not give the solution (``C_A`` rank deficient, a multiplier of
     the wrong sign, another row violated by more than ``tol``): the caller keeps its own.
     ``hessian_diagonal`` as in :func:`active_set_sensitivity`.  Module docstring: why."""
-    rows, upper = _active_rows(z, l, u)
+    rows, upper, bound = _active_rows(z, l, u)
     hinv = _hessian_solve(H, hessian_diagonal)
     if hinv is None:
         return None
-    out = _kkt_on_active_set(hinv, C, g[:, None], rows, upper, l, u)
+    out = _kkt_on_active_set(hinv, C, g, rows, bound)
     if out is None:
         return None
-    y, z_a = out[0][:, 0], out[1][:, 0]
+    y, z_a = out
     cy = C @ y
     if (cy - u).max() > tol or (l - cy).max() > tol:  # another row violated
         return None
