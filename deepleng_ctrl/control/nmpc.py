@@ -828,7 +828,7 @@ class NMPC:
         self._last_qp = (prep, dx0, sol, z)
         if status != proxqp.PROXQP_SOLVED or not np.all(np.isfinite(sol)):
             return None
-        if self.backend == "dense":  # on its active set, exactly (the output is proxsuite's digits' no more)
+        if self.backend == "dense":  # recomputed on its active set: no longer proxsuite's last digits
             exact = polish_qp(prep["H"], g, prep["C"], lo, hi, z, self._eps_abs,
                               hessian_diagonal=self._H_diag if self.whiten else None)
             info["polished"] = exact is not None

@@ -754,7 +754,7 @@ class QPTracker:
         self._have_prev = True
         self.info = {
             "k": k, "status": "solved", "iterations": 0, "solve_time": 0.0, "fallback": False,
-            "pri_res": 0.0, "dua_res": 0.0, "slack": np.zeros(_NS), "u_qp": u_qp, "certified": True,
+            "pri_res": 0.0, "dua_res": 0.0, "slack": np.zeros(_NS), "u_qp": u_qp, "certified": True, "polished": True,
             "step_time": time.perf_counter() - t_start, "step_cpu_time": time.thread_time() - c_start,
         }
         return u
