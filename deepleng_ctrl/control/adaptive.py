@@ -14,7 +14,8 @@ tracked, first input = the predicted command), and synthesize the non-adaptive t
 new plan on the estimated model (linearized at the estimated current).  The re-plan keeps
 ``1 - replan_margin`` of the limits for the feedback; one whose end misses the goal by more
 than ``max_plan_miss`` is solved again on ``retry_margin`` of them (the full limits by
-default) and not adopted if that one misses too.  Without a re-plan the
+default) and not adopted if that one misses too, unless it ends clearly closer to the goal
+than the running tracker is predicted to (``best_effort``).  Without a re-plan the
 tracker of the rest of the reference is re-synthesized with a feedforward made consistent with
 the estimated plant (:func:`consistent_feedforward`, per-knot least squares in generalized
 forces).  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
@@ -305,6 +306,13 @@ class AdaptiveTracker:
         (``stats["retried_plans"]``); None: no retry.  Default 1.0: a goal that only the
         full authority reaches is flown on the limits rather than missed by construction
         (``docs/control.md``, "Re-plans on the full limits").
+    best_effort : when the re-plan and its retry both miss by more than ``max_plan_miss``,
+        adopt the closer of the two anyway if it ends at least ``max_plan_miss`` nearer the
+        goal than the running tracker is predicted to (its TVLQR law, inputs clipped, rolled
+        out on the estimated model from the predicted state to the reference's end;
+        ``stats["best_effort_plans"]``, with ``keep_miss`` that prediction).  The rule above
+        assumed that the running tracker, with the limits' full authority, can still catch
+        up; this checks it (``docs/control.md``, "Best-effort re-plans").
     replan_margin : fraction of the plant's thrust, thruster-angle and rate limits a re-plan
         may use (the rest is left to the feedback); at least the reference's own margins
         (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
@@ -320,8 +328,9 @@ class AdaptiveTracker:
         (trackers switched to), ``replans`` (adopted re-plans), ``replan_failures`` (with
         ``failures``: their statuses), ``rejected_plans`` (request time, ``t_a`` and end miss
         [m] of each re-plan not adopted, see ``max_plan_miss``; ``retry_miss`` or
-        ``retry_status`` of its retry), ``retried_plans`` (the same of each retry adopted, with
-        the first plan's ``first_miss``), plus the worker's ``jobs``,
+        ``retry_status`` of its retry and ``keep_miss``), ``retried_plans`` (the same of each retry
+        adopted, with the first plan's ``first_miss``), ``best_effort_plans`` (each plan adopted
+        by ``best_effort``: its ``miss``, ``first_miss``, ``keep_miss``), plus the worker's ``jobs``,
         ``overruns``, ``sim_wait``.
     info : the inner tracker's info of the last call plus ``plan`` (number of trackers
         adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
@@ -339,7 +348,8 @@ class AdaptiveTracker:
                  latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
-                 realtime: bool = False, max_plan_miss: float = 0.25, retry_margin: float | None = 1.0):
+                 realtime: bool = False, max_plan_miss: float = 0.25, retry_margin: float | None = 1.0,
+                 best_effort: bool = True):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
@@ -361,6 +371,7 @@ class AdaptiveTracker:
         if retry_margin is not None and not 0.0 < float(retry_margin) <= 1.0:
             raise ValueError(f"retry_margin must be None or in (0, 1], got {retry_margin}")
         self.retry_margin = None if retry_margin is None else float(retry_margin)
+        self.best_effort = bool(best_effort)
         if oracle:
             self.name = f"{self.name}_oracle"
         self._ref_current = vehicle.check_current(traj.metadata.get("current"))
@@ -410,7 +421,7 @@ class AdaptiveTracker:
         self._pending_blend = False
         self.info: dict = {}
         self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
-                      "rejected_plans": [], "retried_plans": [],
+                      "rejected_plans": [], "retried_plans": [], "best_effort_plans": [],
                       "failures": [], **self._worker.stats}
 
     def adapt(self, estimate) -> bool:
@@ -526,6 +537,8 @@ class AdaptiveTracker:
             self.stats["rejected_plans"].append(result["rejected_plan"])
         if result.get("retried_plan"):
             self.stats["retried_plans"].append(result["retried_plan"])
+        if result.get("best_effort_plan"):
+            self.stats["best_effort_plans"].append(result["best_effort_plan"])
         if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
             return
         self._inner, self._tracked = result["tracker"], result["reference"]
@@ -587,7 +600,9 @@ class AdaptiveTracker:
     def _retry_or_reject(self, model, params, current, snap, start, plan, out):
         """A re-plan ``plan`` that ends off the goal: solved again with ``retry_margin`` of the
         limits (when that allows more than the first solve did) and that one returned if it
-        ends within ``max_plan_miss``; else None, the rejection recorded in ``out``."""
+        ends within ``max_plan_miss``; else the closer of the two if ``best_effort`` finds it
+        clearly closer than the running tracker's predicted end (:meth:`_keep_miss`); else
+        None, the rejection recorded in ``out``."""
         t_a, miss = snap["t_a"], self._plan_miss(plan)
         rejected = {"t_request": snap["t"], "t_a": t_a, "miss": miss}
         if self.retry_margin is not None and self._margins(self.retry_margin) != self._margins(self.replan_margin):
@@ -603,8 +618,25 @@ class AdaptiveTracker:
                                            "first_miss": miss}
                     return retry
                 rejected["retry_miss"] = retry_miss
+                if retry_miss < miss:
+                    plan, miss = retry, retry_miss
+        if self.best_effort:
+            keep = self._keep_miss(model, current, snap, start)
+            rejected["keep_miss"] = keep
+            if miss + self.max_plan_miss <= keep:  # clearly closer than the running tracker gets
+                out["best_effort_plan"] = {"t_request": snap["t"], "t_a": t_a, "miss": miss, "keep_miss": keep,
+                                           "first_miss": rejected["miss"]}
+                return plan
         out["rejected_plan"] = rejected  # followed, it would miss by construction: keep the tracked plan
         return None
+
+    def _keep_miss(self, model, current, snap, start) -> float:
+        """[m] where the running tracker is predicted to end: its TVLQR law (inputs clipped to
+        the box) rolled out on the estimated model from the predicted state at ``t_a`` to the
+        reference's end (one RK4 step per control period), the end's distance from the goal."""
+        tv = self._tvlqr_of(snap["inner"])
+        x, _ = self._rollout(model, current, tv, snap["t_a"], start[0], self.reference.tf, snap["u_box"], 1)
+        return float(np.linalg.norm(x[:3] - self.reference.x[-1, :3]))
 
     def _replan(self, model, params, current, snap, start, *, margin=None, warm=None) -> Trajectory:
         """Plan from the predicted state at ``t_a`` (``start`` = ``(x_a, u_a)`` of
@@ -644,15 +676,20 @@ class AdaptiveTracker:
         """The state at ``t_a`` and the command there: the running tracker's TVLQR law
         rolled out on the estimated model from the estimate (RK4, 4 steps per period)."""
         tv = self._tvlqr_of(snap["inner"])
-        t, x = snap["t"], snap["x"]
-        t_a = snap["t_a"]
-        while t < t_a - 1e-9:
-            step = min(self.dt, t_a - t)
-            u = np.clip(_law(tv, t, x), *(snap["u_box"] or (model.limits.u_lower, model.limits.u_upper)))
-            for _ in range(4):
-                x = _rk4(model, x, u, step / 4.0, current)
+        x, _ = self._rollout(model, current, tv, snap["t"], snap["x"], snap["t_a"], snap["u_box"], 4)
+        return x, _law(tv, snap["t_a"], x)
+
+    def _rollout(self, model, current, tv, t: float, x, t_end: float, u_box, substeps: int):
+        """``(x, t)`` at ``t_end``: ``tv``'s law, clipped to ``u_box`` (or the model's limits),
+        held over each control period and integrated with ``substeps`` RK4 steps."""
+        lo, hi = u_box or (model.limits.u_lower, model.limits.u_upper)
+        while t < t_end - 1e-9:
+            step = min(self.dt, t_end - t)
+            u = np.clip(_law(tv, t, x), lo, hi)
+            for _ in range(substeps):
+                x = _rk4(model, x, u, step / substeps, current)
             t += step
-        return x, _law(tv, t_a, x)
+        return x, t
 
     def _margins(self, margin: float) -> tuple[float, float]:
         """``(angle and rate, thrust)`` fractions of the limits a re-plan within ``margin``
@@ -752,6 +789,12 @@ class AdaptiveNMPC(AdaptiveTracker):
     * A CG shift is not an NMPC parameter (it changes the rigid body): the NMPC predicts
       without it; the TVLQR terminal cost and the QP-tracker fallback have it.
 
+    * ``best_effort`` is off by default: its prediction of the running tracker's end uses
+      the TVLQR law, which underrates how far the NMPC (with the estimate's parameters every
+      step) still catches up.  Measured on the tuning seeds (europa 10-19): seed 14's fast
+      climb, predicted 1.0 m off, ended 0.29 m off on the old plan and 0.69 m off on the
+      best-effort plan (docs/control.md, "Best-effort re-plans").
+
     ``horizon`` [steps] is the fallback QP tracker's; the NMPC uses its defaults (20
     intervals of 0.25 s).  Other parameters: :class:`AdaptiveTracker`.
     """
@@ -761,6 +804,7 @@ class AdaptiveNMPC(AdaptiveTracker):
 
     def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
         self.horizon = int(horizon)
+        kwargs.setdefault("best_effort", False)
         super().__init__(vehicle, traj, dt, **kwargs)
 
     def _synthesize(self, model, traj, current, params=None):

@@ -303,6 +303,7 @@ def _adaptation_record(stats: dict) -> dict:
     rec["failures"] = list(stats.get("failures", []))
     rec["rejected_plans"] = list(stats.get("rejected_plans", []))
     rec["retried_plans"] = list(stats.get("retried_plans", []))
+    rec["best_effort_plans"] = list(stats.get("best_effort_plans", []))
     return rec
 
 

@@ -380,3 +380,55 @@ def test_a_told_box_does_not_outlive_its_run(vehicle, cruise):
     x = cruise.state(0.0)
     fresh = QPTracker(vehicle, cruise, dt=0.05, horizon=20)
     np.testing.assert_allclose(qp(0.0, x), fresh(0.0, x), rtol=0, atol=1e-9)
+
+
+def test_a_replan_off_the_goal_is_adopted_when_clearly_closer_than_the_running_tracker(vehicle, cruise,
+                                                                                         monkeypatch):
+    """When the re-plan and its retry both miss, the closer of the two is adopted if it ends at
+    least max_plan_miss nearer the goal than the running tracker is predicted to (its TVLQR law
+    rolled out on the estimated model); else it is rejected, the prediction recorded."""
+    snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.zeros(3), "params": {"damping_scale": 1.2},
+            "t_a": 2.5, "u_box": None, "tracked": cruise}
+
+    def replan(model, params, current, snap_, start, *, margin=None, warm=None):
+        return _plan_ending(cruise, 2.5, 0.6 if margin == 1.0 else 1.0)  # the retry is the closer one
+
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    monkeypatch.setattr(ctrl, "_replan", replan)
+    monkeypatch.setattr(ctrl, "_keep_miss", lambda *a: 0.9)
+    out = ctrl._job({**snap, "inner": ctrl._inner})
+    assert out["replanned"] and "rejected_plan" not in out
+    best = out["best_effort_plan"]
+    assert best["miss"] == pytest.approx(0.6) and best["first_miss"] == pytest.approx(1.0) and best["keep_miss"] == 0.9
+    np.testing.assert_allclose(out["reference"].x[-1, 0], cruise.x[-1, 0] + 0.6)
+    ctrl._adopt(out)
+    assert ctrl.stats["replans"] == 1 and len(ctrl.stats["best_effort_plans"]) == 1
+
+    monkeypatch.setattr(ctrl, "_keep_miss", lambda *a: 0.8)  # 0.6 + 0.25 > 0.8: not clearly closer
+    out = ctrl._job({**snap, "inner": ctrl._inner})
+    assert not out["replanned"] and out["rejected_plan"]["keep_miss"] == 0.8
+    assert out["rejected_plan"]["retry_miss"] == pytest.approx(0.6)
+
+    off = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, best_effort=False)
+    monkeypatch.setattr(off, "_replan", replan)
+    monkeypatch.setattr(off, "_keep_miss", lambda *a: 5.0)
+    out = off._job({**snap, "inner": off._inner})
+    assert not out["replanned"] and "keep_miss" not in out["rejected_plan"]
+
+
+def test_the_running_trackers_predicted_end(vehicle, cruise):
+    """The prediction of where the running tracker ends: from the reference's own state on the
+    model it was built for, its end is the goal; with 40 % more drag the feedback nearly
+    catches up on the full thrust, not on a thrust told down to 40 N and then 32 N (the
+    cruise needs 30 N nominally)."""
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    snap = {"t": 2.0, "x": cruise.state(2.0), "current": np.zeros(3), "params": {}, "inner": ctrl._inner,
+            "tracked": cruise, "t_a": 2.0, "u_box": None}
+    start = (cruise.state(2.0), cruise.input(2.0))
+    nominal = ctrl._keep_miss(vehicle, None, snap, start)
+    assert nominal < 1e-6
+    drag = vehicle.modified(damping_scale=1.4)
+    lim = vehicle.limits
+    ends = [ctrl._keep_miss(drag, None, {**snap, "u_box": (lim.u_lower, np.r_[cap, lim.u_upper[1:]])}, start)
+            for cap in (70.0, 40.0, 32.0)]
+    assert 0.0 < ends[0] < 0.1 < ends[1] < ends[2] and ends[2] > 0.5
