@@ -620,8 +620,8 @@ class AdaptiveTracker:
                 rejected["retry_miss"] = retry_miss
                 if retry_miss < miss:
                     plan, miss = retry, retry_miss
-        if self.best_effort:
-            keep = self._keep_miss(model, current, snap, start)
+        keep = self._keep_miss(model, current, snap, start) if self.best_effort else None
+        if keep is not None:
             rejected["keep_miss"] = keep
             if miss + self.max_plan_miss <= keep:  # clearly closer than the running tracker gets
                 out["best_effort_plan"] = {"t_request": snap["t"], "t_a": t_a, "miss": miss, "keep_miss": keep,
@@ -630,13 +630,19 @@ class AdaptiveTracker:
         out["rejected_plan"] = rejected  # followed, it would miss by construction: keep the tracked plan
         return None
 
-    def _keep_miss(self, model, current, snap, start) -> float:
+    def _keep_miss(self, model, current, snap, start) -> float | None:
         """[m] where the running tracker is predicted to end: its TVLQR law (inputs clipped to
         the box) rolled out on the estimated model from the predicted state at ``t_a`` to the
-        reference's end (one RK4 step per control period), the end's distance from the goal."""
+        reference's end (4 RK4 steps per control period, as :meth:`_predict`: one step was
+        unstable on the thruster joints), the end's distance from the goal; None if the
+        roll-out fails (then nothing is adopted on its account)."""
         tv = self._tvlqr_of(snap["inner"])
-        x, _ = self._rollout(model, current, tv, snap["t_a"], start[0], self.reference.tf, snap["u_box"], 1)
-        return float(np.linalg.norm(x[:3] - self.reference.x[-1, :3]))
+        try:
+            x, _ = self._rollout(model, current, tv, snap["t_a"], start[0], self.reference.tf, snap["u_box"], 4)
+        except (ValueError, FloatingPointError):  # a diverging roll-out (non-finite state)
+            return None
+        miss = float(np.linalg.norm(x[:3] - self.reference.x[-1, :3]))
+        return miss if math.isfinite(miss) else None
 
     def _replan(self, model, params, current, snap, start, *, margin=None, warm=None) -> Trajectory:
         """Plan from the predicted state at ``t_a`` (``start`` = ``(x_a, u_a)`` of

@@ -409,6 +409,18 @@ def test_a_replan_off_the_goal_is_adopted_when_clearly_closer_than_the_running_t
     assert not out["replanned"] and out["rejected_plan"]["keep_miss"] == 0.8
     assert out["rejected_plan"]["retry_miss"] == pytest.approx(0.6)
 
+    rollout = ctrl._rollout
+
+    def diverging(model, current, tv, t, x, t_end, u_box, substeps):
+        if t_end >= cruise.tf - 1e-9:  # the roll-out to the end (not the prediction to t_a)
+            raise ValueError("x has non-finite entries")
+        return rollout(model, current, tv, t, x, t_end, u_box, substeps)
+
+    monkeypatch.setattr(ctrl, "_keep_miss", AdaptiveQPTracker._keep_miss.__get__(ctrl))
+    monkeypatch.setattr(ctrl, "_rollout", diverging)  # no prediction: nothing adopted on its account
+    out = ctrl._job({**snap, "inner": ctrl._inner})
+    assert not out["replanned"] and "keep_miss" not in out["rejected_plan"]
+
     off = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, best_effort=False)
     monkeypatch.setattr(off, "_replan", replan)
     monkeypatch.setattr(off, "_keep_miss", lambda *a: 5.0)
