@@ -46,8 +46,9 @@ of the online active-set strategy, Ferreau, Bock & Diehl 2008).  Feedback (the s
 ``dx_0 = difference(xb_0, x)``; if the active set stays optimal at ``dx_0`` (every other row
 feasible, every multiplier of the right sign: one (m, 16) and two small matrix-vector
 products) the solution is ``y_0 + S dx_0``, exactly the QP's (``info["qp_path"] =
-"sensitivity"``); otherwise proxsuite solves the QP warm-started from that point
-(``"solve"``).  The input is ``ub_0 + D_0 z_0``; the feedback's time is
+"sensitivity"``); otherwise proxsuite solves the QP warm-started from that point and its
+solution is recomputed on its active set (``"solve"``; :func:`~.active_set.polish_qp`, so that
+the input does not carry proxsuite's last digit).  The input is ``ub_0 + D_0 z_0``; the feedback's time is
 ``info["feedback_time"]``.  ``feedback="solve"`` does no solve in the preparation and always
 solves in the feedback.  The full step is taken (a damped update of the guess was measured
 and did not pay: docs/control.md).  The first call (and the first after a fallback)

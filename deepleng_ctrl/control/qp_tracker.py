@@ -23,8 +23,9 @@ reverse Cholesky factor ``H_k = L' L``, ``T_k = L^-1``, the inputs are ``z = M_k
 the Hessian is the identity, the linear term constant, the measured error moves only the
 bounds, and ``w = 0`` is the TVLQR's plan.  Everything independent of the measured state is
 precomputed per start knot; a control step is one ``difference``, one matrix-vector product
-and a warm-started proxsuite ``update`` + ``solve``.  ``variables="input"`` keeps the plain
-condensed form.
+and a warm-started proxsuite ``update`` + ``solve``, whose solution is then recomputed on its
+active set (``polish``, :func:`~.active_set.polish_qp`: runs repeat bit for bit in any
+process).  ``variables="input"`` keeps the plain condensed form.
 
 Two solver settings are needed for correctness: ``check_duality_gap`` (warm-started stale
 multipliers otherwise pass the residual tests at iteration 0) and a vanishing
