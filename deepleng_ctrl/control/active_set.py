@@ -55,7 +55,7 @@ class ActiveSetSensitivity:
         self.y0, self.Sy, self.zA0, self.Sz = y0, Sy, zA0, Sz
         self._cy0 = C @ y0
         self._P = C @ Sy + W  # C y(p) + W p = cy0 + P p must stay in [l0, u0]
-        self._l0, self._u0, self._m, self.tol = l0, u0, m, float(tol)
+        self._m, self.tol = m, float(tol)
         self._lo_tol, self._hi_tol = l0 - self.tol, u0 + self.tol
         self._sign = np.where(upper, 1.0, -1.0)  # sign * z_A >= 0 on the active set
         self.z0 = self._full(zA0)

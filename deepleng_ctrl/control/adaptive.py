@@ -267,6 +267,10 @@ class LatencyWorker:
             self._pool = None
 
 
+#: what a job can report about its re-plan, each kept in ``stats`` as a list under the plural
+PLAN_RECORDS = ("rejected_plan", "retried_plan", "best_effort_plan")
+
+
 def _failure(t_request: float, exc: Exception) -> dict:
     """The record of a re-plan that failed (a PlanningError carries IPOPT's status)."""
     return {"t_request": t_request, "status": getattr(exc, "status", type(exc).__name__), "message": str(exc)[:300]}
@@ -421,8 +425,7 @@ class AdaptiveTracker:
         self._pending_blend = False
         self.info: dict = {}
         self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
-                      "rejected_plans": [], "retried_plans": [], "best_effort_plans": [],
-                      "failures": [], **self._worker.stats}
+                      **{f"{key}s": [] for key in PLAN_RECORDS}, "failures": [], **self._worker.stats}
 
     def adapt(self, estimate) -> bool:
         """Take an estimate (see the module docstring); False if it was rejected."""
@@ -533,12 +536,9 @@ class AdaptiveTracker:
         if result.get("failure"):
             self.stats["replan_failures"] += 1
             self.stats["failures"].append(result["failure"])
-        if result.get("rejected_plan"):
-            self.stats["rejected_plans"].append(result["rejected_plan"])
-        if result.get("retried_plan"):
-            self.stats["retried_plans"].append(result["retried_plan"])
-        if result.get("best_effort_plan"):
-            self.stats["best_effort_plans"].append(result["best_effort_plan"])
+        for key in PLAN_RECORDS:
+            if result.get(key):
+                self.stats[f"{key}s"].append(result[key])
         if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
             return
         self._inner, self._tracked = result["tracker"], result["reference"]
@@ -593,9 +593,13 @@ class AdaptiveTracker:
         out["tracker"] = self._synthesize(model, new_ref, current, params)
         return out
 
+    def _goal_miss(self, x) -> float:
+        """[m] distance of the state ``x``'s position from the reference's final position."""
+        return float(np.linalg.norm(x[:3] - self.reference.x[-1, :3]))
+
     def _plan_miss(self, plan: Trajectory) -> float:
         """[m] distance of a plan's end from the reference's final position."""
-        return float(np.linalg.norm(plan.x[-1, :3] - self.reference.x[-1, :3]))
+        return self._goal_miss(plan.x[-1])
 
     def _retry_or_reject(self, model, params, current, snap, start, plan, out):
         """A re-plan ``plan`` that ends off the goal: solved again with ``retry_margin`` of the
@@ -638,10 +642,10 @@ class AdaptiveTracker:
         roll-out fails (then nothing is adopted on its account)."""
         tv = self._tvlqr_of(snap["inner"])
         try:
-            x, _ = self._rollout(model, current, tv, snap["t_a"], start[0], self.reference.tf, snap["u_box"], 4)
+            x = self._rollout(model, current, tv, snap["t_a"], start[0], self.reference.tf, snap["u_box"], 4)
         except (ValueError, FloatingPointError):  # a diverging roll-out (non-finite state)
             return None
-        miss = float(np.linalg.norm(x[:3] - self.reference.x[-1, :3]))
+        miss = self._goal_miss(x)
         return miss if math.isfinite(miss) else None
 
     def _replan(self, model, params, current, snap, start, *, margin=None, warm=None) -> Trajectory:
@@ -682,11 +686,11 @@ class AdaptiveTracker:
         """The state at ``t_a`` and the command there: the running tracker's TVLQR law
         rolled out on the estimated model from the estimate (RK4, 4 steps per period)."""
         tv = self._tvlqr_of(snap["inner"])
-        x, _ = self._rollout(model, current, tv, snap["t"], snap["x"], snap["t_a"], snap["u_box"], 4)
+        x = self._rollout(model, current, tv, snap["t"], snap["x"], snap["t_a"], snap["u_box"], 4)
         return x, _law(tv, snap["t_a"], x)
 
     def _rollout(self, model, current, tv, t: float, x, t_end: float, u_box, substeps: int):
-        """``(x, t)`` at ``t_end``: ``tv``'s law, clipped to ``u_box`` (or the model's limits),
+        """The state at ``t_end``: ``tv``'s law, clipped to ``u_box`` (or the model's limits),
         held over each control period and integrated with ``substeps`` RK4 steps."""
         lo, hi = u_box or (model.limits.u_lower, model.limits.u_upper)
         while t < t_end - 1e-9:
@@ -695,7 +699,7 @@ class AdaptiveTracker:
             for _ in range(substeps):
                 x = _rk4(model, x, u, step / substeps, current)
             t += step
-        return x, t
+        return x
 
     def _margins(self, margin: float) -> tuple[float, float]:
         """``(angle and rate, thrust)`` fractions of the limits a re-plan within ``margin``

@@ -301,9 +301,9 @@ def _adaptation_record(stats: dict) -> dict:
     rec["jobs"] = [{k: j[k] for k in ("t_request", "t_usable", "compute_time", "overrun", "error")}
                    for j in stats.get("jobs", [])]
     rec["failures"] = list(stats.get("failures", []))
-    rec["rejected_plans"] = list(stats.get("rejected_plans", []))
-    rec["retried_plans"] = list(stats.get("retried_plans", []))
-    rec["best_effort_plans"] = list(stats.get("best_effort_plans", []))
+    from ..control.adaptive import PLAN_RECORDS
+
+    rec.update({f"{key}s": list(stats.get(f"{key}s", [])) for key in PLAN_RECORDS})
     return rec
 
 
