@@ -153,6 +153,17 @@ def _rk4(model, x, u, dt: float, current):
     return model.integrate(x, dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
 
 
+def _compiled_step_or_none(vehicle):
+    """:func:`~.nmpc_model.compiled_step` of ``vehicle`` behind a buffer, or None when it cannot
+    be compiled (no C compiler: the roll-outs then use :func:`_rk4`)."""
+    from .nmpc_model import BufferedFunction, compiled_step
+
+    try:
+        return BufferedFunction(compiled_step(vehicle))
+    except RuntimeError:
+        return None
+
+
 def _law(tv: TVLQR, t: float, x) -> np.ndarray:
     """TVLQR's input ``u_ff - K e`` without touching its ``info`` (safe from another thread)."""
     k, _, u_ff, e = tv._reference_and_error(t, x)
@@ -322,6 +333,11 @@ class AdaptiveTracker:
         (``metadata["plan_margin"]``, ``["thrust_margin"]``).  Not the reference's planning margins:
         the re-plan knows the current, which can need more thrust than the reference's
         margin allowed (a 0.1 m/s head current on the quarter helix: 59 N of 52.5).
+    replan_max_iter : IPOPT's iteration cap of a re-plan.  The re-plans that converged took 8-51
+        iterations (0.07-0.32 s; europa, tuning seeds), the infeasible ones were detected after
+        26-260 (up to 1.9 s, a job then overran its budget): the cap bounds a job's compute
+        time, and a plan that needs more is treated as failed (``docs/control.md``, "Bounded
+        re-plans").
     realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
         hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
@@ -353,7 +369,7 @@ class AdaptiveTracker:
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
                  realtime: bool = False, max_plan_miss: float = 0.25, retry_margin: float | None = 1.0,
-                 best_effort: bool = True):
+                 best_effort: bool = True, replan_max_iter: int = 100):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
@@ -362,6 +378,8 @@ class AdaptiveTracker:
                 raise ValueError(f"{what} must be a finite number >= 0, got {val}")
         if isinstance(knots, bool) or int(knots) != knots or knots < 3:
             raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
+        if isinstance(replan_max_iter, bool) or int(replan_max_iter) != replan_max_iter or replan_max_iter < 1:
+            raise ValueError(f"replan_max_iter must be an integer >= 1, got {replan_max_iter!r}")
         self.vehicle, self.reference, self.dt = vehicle, traj, float(dt)
         self.replan, self.knots = bool(replan), int(knots)
         self.replan_period, self.min_remaining = float(replan_period), float(min_remaining)
@@ -388,10 +406,13 @@ class AdaptiveTracker:
         self._u_box = None  # (u_lower, u_upper) told by set_input_limits, or None: the vehicle's
         self._limits_changed = False
         self._planner = None
+        self._step_fun = None
         if self.replan:  # built now, not charged to a run; the estimate's factors are its parameters
             from ..planning.planner import Planner
 
-            self._planner = Planner(vehicle, self.knots, "trapezoidal", goal_orientation=self._goal_orientation)
+            self._planner = Planner(vehicle, self.knots, "trapezoidal", goal_orientation=self._goal_orientation,
+                                    ipopt_options={"max_iter": int(replan_max_iter)})
+            self._step_fun = _compiled_step_or_none(vehicle)
         self.reset()
 
     # ------------------------------------------------------------------ subclass hooks
@@ -572,7 +593,7 @@ class AdaptiveTracker:
         new_ref = None
         if self.replan and ref.tf - t_a >= self.min_remaining:
             try:
-                start = self._predict(model, current, snap)
+                start = self._predict(model, current, snap, params)
                 new_ref = self._replan(model, params, current, snap, start)
                 out["replanned"] = True
             except (RuntimeError, ValueError) as exc:  # PlanningError carries IPOPT's status
@@ -624,7 +645,7 @@ class AdaptiveTracker:
                 rejected["retry_miss"] = retry_miss
                 if retry_miss < miss:
                     plan, miss = retry, retry_miss
-        keep = self._keep_miss(model, current, snap, start) if self.best_effort else None
+        keep = self._keep_miss(model, current, snap, start, params) if self.best_effort else None
         if keep is not None:
             rejected["keep_miss"] = keep
             if miss + self.max_plan_miss <= keep:  # clearly closer than the running tracker gets
@@ -634,7 +655,7 @@ class AdaptiveTracker:
         out["rejected_plan"] = rejected  # followed, it would miss by construction: keep the tracked plan
         return None
 
-    def _keep_miss(self, model, current, snap, start) -> float | None:
+    def _keep_miss(self, model, current, snap, start, params=None) -> float | None:
         """[m] where the running tracker is predicted to end: its TVLQR law (inputs clipped to
         the box) rolled out on the estimated model from the predicted state at ``t_a`` to the
         reference's end (4 RK4 steps per control period, as :meth:`_predict`: one step was
@@ -642,7 +663,8 @@ class AdaptiveTracker:
         roll-out fails (then nothing is adopted on its account)."""
         tv = self._tvlqr_of(snap["inner"])
         try:
-            x = self._rollout(model, current, tv, snap["t_a"], start[0], self.reference.tf, snap["u_box"], 4)
+            x = self._rollout(model, current, tv, snap["t_a"], start[0], self.reference.tf, snap["u_box"], 4,
+                              params=params)
         except (ValueError, FloatingPointError):  # a diverging roll-out (non-finite state)
             return None
         miss = self._goal_miss(x)
@@ -682,24 +704,60 @@ class AdaptiveTracker:
             out["buoyancy_scale"] = out.get("buoyancy_scale", 1.0) * float(rho) / self.vehicle.hydro.fluid_density
         return out
 
-    def _predict(self, model, current, snap):
+    def _predict(self, model, current, snap, params=None):
         """The state at ``t_a`` and the command there: the running tracker's TVLQR law
         rolled out on the estimated model from the estimate (RK4, 4 steps per period)."""
         tv = self._tvlqr_of(snap["inner"])
-        x = self._rollout(model, current, tv, snap["t"], snap["x"], snap["t_a"], snap["u_box"], 4)
+        x = self._rollout(model, current, tv, snap["t"], snap["x"], snap["t_a"], snap["u_box"], 4, params=params)
         return x, _law(tv, snap["t_a"], x)
 
-    def _rollout(self, model, current, tv, t: float, x, t_end: float, u_box, substeps: int):
+    def _rollout(self, model, current, tv, t: float, x, t_end: float, u_box, substeps: int, *, params=None):
         """The state at ``t_end``: ``tv``'s law, clipped to ``u_box`` (or the model's limits),
-        held over each control period and integrated with ``substeps`` RK4 steps."""
+        held over each control period and integrated with ``substeps`` RK4 steps of
+        :meth:`_stepper` (``params``: the ``Vehicle.modified`` keywords of ``model``, None if
+        unknown)."""
         lo, hi = u_box or (model.limits.u_lower, model.limits.u_upper)
+        rk4 = self._stepper(model, params, current)
         while t < t_end - 1e-9:
             step = min(self.dt, t_end - t)
             u = np.clip(_law(tv, t, x), lo, hi)
             for _ in range(substeps):
-                x = _rk4(model, x, u, step / substeps, current)
+                x = rk4(x, u, step / substeps)
             t += step
         return x
+
+    def _stepper(self, model, params, current):
+        """One RK4 step ``(x, u, h) -> x_next`` of ``model = vehicle.modified(**params)`` in
+        ``current``: the compiled shooting map of the NMPC
+        (:func:`~.nmpc_model.compiled_step`, the same RK4, tested equal to 1e-12; ~25x faster
+        than four ``Vehicle.dynamics`` calls) with the parameter vector of ``params`` when
+        those are its parameters, else :func:`_rk4` (a CG shift, no compiled map, ``params``
+        None).  Raises ValueError on a non-finite state, as ``Vehicle.dynamics`` does.  Not
+        thread safe: only the worker's job calls it."""
+        fun = self._step_fun
+        p = None
+        if fun is not None and params is not None:
+            from .nmpc_model import params_vector
+
+            try:
+                p = params_vector(self.vehicle, current, params)
+            except ValueError:  # not a parameter of the compiled map (a CG shift)
+                p = None
+        if p is None:
+            return lambda x, u, h: _rk4(model, x, u, h, current)
+        args = fun.args
+        args[3][:] = p
+
+        def step(x, u, h):
+            args[0][:] = x
+            args[1][:] = u
+            args[2][0] = h
+            out = fun.evaluate()[0].copy()
+            if not math.isfinite(float(out.sum())):
+                raise ValueError(f"the roll-out's state has non-finite entries: {out}")
+            return out
+
+        return step
 
     def _margins(self, margin: float) -> tuple[float, float]:
         """``(angle and rate, thrust)`` fractions of the limits a re-plan within ``margin``

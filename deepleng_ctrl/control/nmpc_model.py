@@ -35,8 +35,8 @@ import numpy as np
 from ..model.compiled import BufferedFunction, compile_function
 from ..model.symbolic import SymbolicVehicle, hydro_scale_terms
 
-__all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "SUPPORTED_PARAMS", "compile_function", "nmpc_params",
-           "params_vector"]
+__all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "SUPPORTED_PARAMS", "compile_function", "compiled_step",
+           "nmpc_params", "params_vector"]
 
 PARAM_NAMES = ("current_x", "current_y", "current_z", "added_mass_scale", "damping_scale", "buoyancy_scale")
 NP = len(PARAM_NAMES)
@@ -97,14 +97,9 @@ class NMPCModel:
         self.compiled = bool(compiled)
         sym = SymbolicVehicle(vehicle) if symbolic is None else symbolic
         self.symbolic = sym
-        nq, nv, nx, ndx = vehicle.nq, vehicle.nv, vehicle.nx, vehicle.ndx
-        q, v, u = ca.SX.sym("q", nq), ca.SX.sym("v", nv), ca.SX.sym("u", 3)
-        p = ca.SX.sym("p", NP)
-        self.acceleration = ca.Function("acc_p", [q, v, u, p], [self._acceleration_expr(q, v, u, p)],
-                                        ["q", "v", "u", "p"], ["a"])
-        x, h = ca.SX.sym("x", nx), ca.SX.sym("h")
-        self.step = ca.Function("rk4", [x, u, h, p], [self._rk4_expr(x, u, h, p)], ["x", "u", "h", "p"], ["x_next"])
-
+        nx, ndx = vehicle.nx, vehicle.ndx
+        self.acceleration, self.step = _shooting_functions(vehicle, sym)
+        p, h = ca.SX.sym("p", NP), ca.SX.sym("h")
         xb, xbn, xrn = ca.SX.sym("xb", nx), ca.SX.sym("xbn", nx), ca.SX.sym("xrn", nx)
         ub = ca.SX.sym("ub", 3)
         dx, du, dxn = ca.SX.sym("dx", ndx), ca.SX.sym("du", 3), ca.SX.sym("dxn", ndx)
@@ -123,8 +118,7 @@ class NMPCModel:
                                     ["xb", "ub", "xbn", "h", "xrn", "p"], ["gap", "A", "B", "e", "J"])
         if self.compiled:
             self.interval = compile_function(self.interval, cache_dir)
-            self.step = compile_function(ca.Function("nmpc_rk4", [x, u, h, p], [self.step(x, u, h, p)],
-                                                     ["x", "u", "h", "p"], ["x_next"]), cache_dir)
+            self.step = _compile_step(vehicle, self.step, cache_dir)
         self._mapped: dict = {}
 
     def intervals_buffered(self, n: int) -> BufferedFunction:
@@ -141,39 +135,75 @@ class NMPCModel:
             self._mapped[n] = self.interval.map(n, [False] * 5 + [True], [False] * 5, {})
         return self._mapped[n]
 
-    # ------------------------------------------------------------------ expressions
-    def _acceleration_expr(self, q, v, u, p):
-        veh, sym = self.vehicle, self.symbolic
-        nv = veh.nv
-        hp = veh.hydro
-        cur, s_am, s_d, s_b = p[0:3], p[3], p[4], p[5]
-        ham, hd, hb = hydro_scale_terms(hp, q[3:7], v[0:6], cur)
-        ma = ca.DM(hp.added_mass)
-        b_nom = sym.bias(q, v, u, cur)
-        extra6 = (s_am - 1.0) * ham + (s_d - 1.0) * hd + (s_b - 1.0) * hb
-        b = b_nom + ca.vertcat(extra6, ca.SX(nv - 6, 1))
-        m = sym.mass_matrix(q)
-        m[0:6, 0:6] = m[0:6, 0:6] + (s_am - 1.0) * ma
-        return ca.solve(m, -b)
 
-    def _rk4_expr(self, x, u, h, p):
-        """Classical RK4 on the chart, the stages of :func:`deepleng_ctrl.sim.plant.rk4_step`."""
-        veh = self.vehicle
-        nq, nv = veh.nq, veh.nv
-        q, v = x[:nq], x[nq:]
-        zv = ca.SX.zeros(nv)
 
-        def move(dq):  # pin.integrate on the configuration only
-            return self.symbolic.integrate(ca.vertcat(q, zv), ca.vertcat(dq, zv))[:nq]
+def _acceleration_expr(vehicle, sym: SymbolicVehicle, q, v, u, p):
+    """``a = -M(q; p)^-1 r(q, v, 0, u; p)`` (module docstring), SX."""
+    nv = vehicle.nv
+    hp = vehicle.hydro
+    cur, s_am, s_d, s_b = p[0:3], p[3], p[4], p[5]
+    ham, hd, hb = hydro_scale_terms(hp, q[3:7], v[0:6], cur)
+    ma = ca.DM(hp.added_mass)
+    b_nom = sym.bias(q, v, u, cur)
+    extra6 = (s_am - 1.0) * ham + (s_d - 1.0) * hd + (s_b - 1.0) * hb
+    b = b_nom + ca.vertcat(extra6, ca.SX(nv - 6, 1))
+    m = sym.mass_matrix(q)
+    m[0:6, 0:6] = m[0:6, 0:6] + (s_am - 1.0) * ma
+    return ca.solve(m, -b)
 
-        acc = self.acceleration
-        a1 = acc(q, v, u, p)
-        v2 = v + 0.5 * h * a1
-        a2 = acc(move(0.5 * h * v), v2, u, p)
-        v3 = v + 0.5 * h * a2
-        a3 = acc(move(0.5 * h * v2), v3, u, p)
-        v4 = v + h * a3
-        a4 = acc(move(h * v3), v4, u, p)
-        q_new = move(h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4))
-        v_new = v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        return ca.vertcat(q_new, v_new)
+
+def _rk4_expr(vehicle, sym: SymbolicVehicle, acc: ca.Function, x, u, h, p):
+    """Classical RK4 on the chart, the stages of :func:`deepleng_ctrl.sim.plant.rk4_step`."""
+    nq, nv = vehicle.nq, vehicle.nv
+    q, v = x[:nq], x[nq:]
+    zv = ca.SX.zeros(nv)
+
+    def move(dq):  # pin.integrate on the configuration only
+        return sym.integrate(ca.vertcat(q, zv), ca.vertcat(dq, zv))[:nq]
+
+    a1 = acc(q, v, u, p)
+    v2 = v + 0.5 * h * a1
+    a2 = acc(move(0.5 * h * v), v2, u, p)
+    v3 = v + 0.5 * h * a2
+    a3 = acc(move(0.5 * h * v2), v3, u, p)
+    v4 = v + h * a3
+    a4 = acc(move(h * v3), v4, u, p)
+    q_new = move(h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4))
+    v_new = v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    return ca.vertcat(q_new, v_new)
+
+
+def _shooting_functions(vehicle, sym: SymbolicVehicle) -> tuple[ca.Function, ca.Function]:
+    """``(acceleration (q, v, u, p) -> a, step (x, u, h, p) -> x_next)`` as SX Functions."""
+    q, v, u = ca.SX.sym("q", vehicle.nq), ca.SX.sym("v", vehicle.nv), ca.SX.sym("u", 3)
+    p = ca.SX.sym("p", NP)
+    acc = ca.Function("acc_p", [q, v, u, p], [_acceleration_expr(vehicle, sym, q, v, u, p)],
+                      ["q", "v", "u", "p"], ["a"])
+    x, h = ca.SX.sym("x", vehicle.nx), ca.SX.sym("h")
+    step = ca.Function("rk4", [x, u, h, p], [_rk4_expr(vehicle, sym, acc, x, u, h, p)], ["x", "u", "h", "p"],
+                       ["x_next"])
+    return acc, step
+
+
+def _compile_step(vehicle, step: ca.Function, cache_dir=None) -> ca.Function:
+    """``step`` (SX) as compiled C, named ``nmpc_rk4``."""
+    x, u, h, p = ca.SX.sym("x", vehicle.nx), ca.SX.sym("u", 3), ca.SX.sym("h"), ca.SX.sym("p", NP)
+    return compile_function(ca.Function("nmpc_rk4", [x, u, h, p], [step(x, u, h, p)], ["x", "u", "h", "p"],
+                                        ["x_next"]), cache_dir)
+
+
+_STEPS: dict = {}  # compiled shooting map per vehicle (id, with the vehicle kept alive beside it)
+
+
+def compiled_step(vehicle) -> ca.Function:
+    """The compiled shooting map ``(x (17), u (3), h, p (6)) -> x_next (17)`` of ``vehicle``
+    alone (what :attr:`NMPCModel.step` is, without building the interval Jacobians): one RK4
+    step of the plant on the chart with the parameters ``p`` of :func:`params_vector`.  Built
+    and compiled once per vehicle object and process (the library is cached on disk)."""
+    hit = _STEPS.get(id(vehicle))
+    if hit is None or hit[0] is not vehicle:
+        if len(_STEPS) > 16:
+            _STEPS.clear()
+        hit = (vehicle, _compile_step(vehicle, _shooting_functions(vehicle, SymbolicVehicle(vehicle))[1]))
+        _STEPS[id(vehicle)] = hit
+    return hit[1]

@@ -411,10 +411,10 @@ def test_a_replan_off_the_goal_is_adopted_when_clearly_closer_than_the_running_t
 
     rollout = ctrl._rollout
 
-    def diverging(model, current, tv, t, x, t_end, u_box, substeps):
+    def diverging(model, current, tv, t, x, t_end, u_box, substeps, **kw):
         if t_end >= cruise.tf - 1e-9:  # the roll-out to the end (not the prediction to t_a)
             raise ValueError("x has non-finite entries")
-        return rollout(model, current, tv, t, x, t_end, u_box, substeps)
+        return rollout(model, current, tv, t, x, t_end, u_box, substeps, **kw)
 
     monkeypatch.setattr(ctrl, "_keep_miss", AdaptiveQPTracker._keep_miss.__get__(ctrl))
     monkeypatch.setattr(ctrl, "_rollout", diverging)  # no prediction: nothing adopted on its account
@@ -444,3 +444,30 @@ def test_the_running_trackers_predicted_end(vehicle, cruise):
     ends = [ctrl._keep_miss(drag, None, {**snap, "u_box": (lim.u_lower, np.r_[cap, lim.u_upper[1:]])}, start)
             for cap in (70.0, 40.0, 32.0)]
     assert 0.0 < ends[0] < 0.1 < ends[1] < ends[2] and ends[2] > 0.5
+
+
+def test_the_compiled_rollout_is_the_python_one(vehicle, cruise):
+    """The roll-outs' compiled RK4 (the NMPC's shooting map with the parameter vector) and the
+    Python RK4 on ``Vehicle.modified`` end in the same state (two implementations); a CG shift,
+    not a parameter of the compiled map, takes the Python RK4; a non-finite state raises."""
+    from deepleng_ctrl.control.adaptive import _rk4
+
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    assert ctrl._step_fun is not None
+    kw = {"damping_scale": 1.3, "added_mass_scale": 0.8, "buoyancy_scale": 1.002}
+    model = vehicle.modified(**kw)
+    cur = np.array([0.05, -0.03, 0.0])
+    tv = ctrl._tvlqr_of(ctrl._inner)
+    x0 = vehicle.integrate(cruise.state(1.0), 0.02 * np.ones(vehicle.ndx))
+    fast = ctrl._rollout(model, cur, tv, 1.0, x0, 3.0, None, 4, params=kw)
+    slow = ctrl._rollout(model, cur, tv, 1.0, x0, 3.0, None, 4)
+    assert np.linalg.norm(fast[:3] - x0[:3]) > 0.5  # it went somewhere
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
+    shifted = {"com_shift": (0.0, 0.0, 0.002)}
+    m_shift = vehicle.modified(**shifted)
+    u = cruise.input(1.0)
+    np.testing.assert_array_equal(ctrl._stepper(m_shift, shifted, cur)(x0, u, 0.01), _rk4(m_shift, x0, u, 0.01, cur))
+    bad = x0.copy()
+    bad[10] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        ctrl._stepper(model, kw, cur)(bad, u, 0.01)
