@@ -337,7 +337,7 @@ class AdaptiveTracker:
         iterations (0.07-0.32 s; europa, tuning seeds), the infeasible ones were detected after
         26-260 (up to 1.9 s, a job then overran its budget): the cap bounds a job's compute
         time, and a plan that needs more is treated as failed (``docs/control.md``, "Bounded
-        re-plans").
+        jobs").
     realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
         hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
