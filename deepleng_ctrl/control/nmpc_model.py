@@ -136,7 +136,6 @@ class NMPCModel:
         return self._mapped[n]
 
 
-
 def _acceleration_expr(vehicle, sym: SymbolicVehicle, q, v, u, p):
     """``a = -M(q; p)^-1 r(q, v, 0, u; p)`` (module docstring), SX."""
     nv = vehicle.nv
