@@ -741,8 +741,8 @@ class AdaptiveTracker:
 
             try:
                 p = params_vector(self.vehicle, current, params)
-            except ValueError:  # not a parameter of the compiled map (a CG shift)
-                p = None
+            except ValueError:  # not a parameter of the compiled map (a CG shift): p stays None
+                pass
         if p is None:
             return lambda x, u, h: _rk4(model, x, u, h, current)
         args = fun.args

@@ -78,7 +78,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from proxsuite import proxqp
 
-from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector
+from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector, per_vehicle
 from .active_set import ActiveSetSensitivity, active_set_sensitivity, polish_qp
 from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, configure_warm_started,
                          default_soft_steps)
@@ -90,18 +90,11 @@ _SOFT_TANGENT = np.array([6, 7, 14, 15])  # psi, phi, psi_dot, phi_dot in the ta
 _SOFT_STATE = np.array([7, 8, 15, 16])    # the same in the state (17,)
 _NS = 4
 _FAILURES = (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError)
-_MODELS: dict = {}  # NMPCModel per (vehicle id, compiled): the compiled library is loaded once
+_MODELS: dict = {}  # NMPCModel per (vehicle, compiled), per_vehicle: the compiled library is loaded once
 
 
 def _model_for(vehicle, compiled: bool) -> NMPCModel:
-    key = (id(vehicle), bool(compiled))
-    hit = _MODELS.get(key)
-    if hit is None or hit[0] is not vehicle:
-        if len(_MODELS) > 16:
-            _MODELS.clear()
-        hit = (vehicle, NMPCModel(vehicle, compiled=compiled))
-        _MODELS[key] = hit
-    return hit[1]
+    return per_vehicle(_MODELS, bool(compiled), vehicle, lambda: NMPCModel(vehicle, compiled=compiled))
 
 
 

@@ -36,7 +36,7 @@ from ..model.compiled import BufferedFunction, compile_function
 from ..model.symbolic import SymbolicVehicle, hydro_scale_terms
 
 __all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "SUPPORTED_PARAMS", "compile_function", "compiled_step",
-           "nmpc_params", "params_vector"]
+           "nmpc_params", "params_vector", "per_vehicle"]
 
 PARAM_NAMES = ("current_x", "current_y", "current_z", "added_mass_scale", "damping_scale", "buoyancy_scale")
 NP = len(PARAM_NAMES)
@@ -191,7 +191,20 @@ def _compile_step(vehicle, step: ca.Function, cache_dir=None) -> ca.Function:
                                         ["x_next"]), cache_dir)
 
 
-_STEPS: dict = {}  # compiled shooting map per vehicle (id, with the vehicle kept alive beside it)
+def per_vehicle(cache: dict, key, vehicle, build):
+    """``build()`` once per vehicle object and ``key`` in ``cache`` (keyed by ``id(vehicle)``
+    and ``key``, the vehicle kept beside the value so that a recycled id is not mistaken for
+    it; cleared past 16 entries): what the compiled Functions' owners share per process."""
+    hit = cache.get((id(vehicle), key))
+    if hit is None or hit[0] is not vehicle:
+        if len(cache) > 16:
+            cache.clear()
+        hit = (vehicle, build())
+        cache[(id(vehicle), key)] = hit
+    return hit[1]
+
+
+_STEPS: dict = {}  # compiled shooting map per vehicle (per_vehicle)
 
 
 def compiled_step(vehicle) -> ca.Function:
@@ -199,10 +212,5 @@ def compiled_step(vehicle) -> ca.Function:
     alone (what :attr:`NMPCModel.step` is, without building the interval Jacobians): one RK4
     step of the plant on the chart with the parameters ``p`` of :func:`params_vector`.  Built
     and compiled once per vehicle object and process (the library is cached on disk)."""
-    hit = _STEPS.get(id(vehicle))
-    if hit is None or hit[0] is not vehicle:
-        if len(_STEPS) > 16:
-            _STEPS.clear()
-        hit = (vehicle, _compile_step(vehicle, _shooting_functions(vehicle, SymbolicVehicle(vehicle))[1]))
-        _STEPS[id(vehicle)] = hit
-    return hit[1]
+    return per_vehicle(_STEPS, None, vehicle,
+                       lambda: _compile_step(vehicle, _shooting_functions(vehicle, SymbolicVehicle(vehicle))[1]))
