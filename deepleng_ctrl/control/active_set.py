@@ -95,8 +95,8 @@ def _active_rows(z, lo, hi):
     zr = z[rows]
     upper = zr > 0.0
     bound = np.where(upper, hi[rows], lo[rows])
-    if not math.isfinite(float(bound.sum())):
-        keep = np.isfinite(bound)
+    keep = np.isfinite(bound)  # (a sum as the test warned when both infinities were there)
+    if not keep.all():
         rows, upper, bound = rows[keep], upper[keep], bound[keep]
     return rows, upper, bound
 

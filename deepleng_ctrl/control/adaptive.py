@@ -38,6 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from ..model.dynamics import enforce_joint_limits
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
@@ -300,7 +301,8 @@ class AdaptiveTracker:
     tracker : the non-adaptive tracker of ``traj`` for the nominal model, to reuse (built
         if None).
     replan : re-plan the rest of the maneuver in the worker (item 3).
-    latency : charged latency budget ``L`` of a job [s].
+    latency : charged latency budget ``L`` of a job [s]; 1.0 s (1.5 s for :class:`AdaptiveNMPC`,
+        whose jobs build an NMPC; docs/control.md, "Physical starts").
     replan_period : time between re-plan requests [s].
     min_remaining : no re-plan when less than this is left of the maneuver [s].
     knots : knots of a re-plan.
@@ -365,7 +367,7 @@ class AdaptiveTracker:
     live_params = False
 
     def __init__(self, vehicle, traj: Trajectory, dt: float = 0.05, *, tracker=None, replan: bool = True,
-                 latency: float = 1.5, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
+                 latency: float = 1.0, replan_period: float = 2.0, min_remaining: float = 2.0, knots: int = 20,
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
                  realtime: bool = False, max_plan_miss: float = 0.25, retry_margin: float | None = 1.0,
@@ -407,6 +409,8 @@ class AdaptiveTracker:
         self._limits_changed = False
         self._planner = None
         self._step_fun = None
+        lim = vehicle.limits  # the plant's thruster stops and rate clamps, for the roll-outs
+        self._joint_stops = (lim.angle_lower.copy(), lim.angle_upper.copy(), lim.rate.copy())
         if self.replan:  # built now, not charged to a run; the estimate's factors are its parameters
             from ..planning.planner import Planner
 
@@ -715,14 +719,20 @@ class AdaptiveTracker:
         """The state at ``t_end``: ``tv``'s law, clipped to ``u_box`` (or the model's limits),
         held over each control period and integrated with ``substeps`` RK4 steps of
         :meth:`_stepper` (``params``: the ``Vehicle.modified`` keywords of ``model``, None if
-        unknown)."""
+        unknown), with the plant's thruster-angle stops and rate clamps after each step
+        (:func:`~deepleng_ctrl.model.dynamics.enforce_joint_limits`, as the simulator's plant):
+        the clipped TVLQR law alone drove the joints to 0.8-1.7 rad against 0.52 rad stops and
+        rates of 2.2 rad/s against 1.43, and every re-plan from such a start was infeasible
+        (europa, the fast climb, tuning seed 14; docs/control.md "Physical starts")."""
         lo, hi = u_box or (model.limits.u_lower, model.limits.u_upper)
+        stops = self._joint_stops
         rk4 = self._stepper(model, params, current)
         while t < t_end - 1e-9:
             step = min(self.dt, t_end - t)
             u = np.clip(_law(tv, t, x), lo, hi)
             for _ in range(substeps):
-                x = rk4(x, u, step / substeps)
+                x = rk4(x, u, step / substeps)  # a new array: the caller's state is never touched
+                enforce_joint_limits(x[:9], x[9:], *stops)
             t += step
         return x
 
@@ -797,6 +807,12 @@ class AdaptiveTracker:
                                 angle_upper=full.angle_upper * m_angle, rate=full.rate * m_angle)
         x0 = np.array(x_a, dtype=float)
         x0[3:7] /= np.linalg.norm(x0[3:7])
+        # the start's thruster angles and rates into the re-plan's own limits: a tracker flying
+        # on the plant's stops (0.524 rad) starts outside 0.9 of them (0.471 rad), and the NLP
+        # with a fixed start outside its bounds is infeasible; the difference (at most the
+        # margin, 0.05 rad) is the tracker's to take up
+        x0[7:9] = np.clip(x0[7:9], limits.angle_lower, limits.angle_upper)
+        x0[15:17] = np.clip(x0[15:17], -limits.rate, limits.rate)
         h = (ref.tf - t_a) / (self.knots - 1)
         box = {}
         if spec.get("box_lower") is not None:  # the maneuver's box, widened to hold the start
@@ -863,6 +879,9 @@ class AdaptiveNMPC(AdaptiveTracker):
       climb, predicted 1.0 m off, ended 0.29 m off on the old plan and 0.69 m off on the
       best-effort plan (docs/control.md, "Best-effort re-plans").
 
+    * ``latency`` is 1.5 s by default, not 1.0 s: a job builds a new NMPC (compute time p99
+      0.9-1.6 s, at most 6 s in the studies), which a 1 s budget would overrun.
+
     ``horizon`` [steps] is the fallback QP tracker's; the NMPC uses its defaults (20
     intervals of 0.25 s).  Other parameters: :class:`AdaptiveTracker`.
     """
@@ -873,6 +892,7 @@ class AdaptiveNMPC(AdaptiveTracker):
     def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
         self.horizon = int(horizon)
         kwargs.setdefault("best_effort", False)
+        kwargs.setdefault("latency", 1.5)
         super().__init__(vehicle, traj, dt, **kwargs)
 
     def _synthesize(self, model, traj, current, params=None):

@@ -471,3 +471,59 @@ def test_the_compiled_rollout_is_the_python_one(vehicle, cruise):
     bad[10] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         ctrl._stepper(model, kw, cur)(bad, u, 0.01)
+
+
+def test_rollouts_keep_the_plants_joint_stops_and_rate_clamps(vehicle, cruise, monkeypatch):
+    """A roll-out (the prediction to ``t_a`` and of the running tracker's end) stops the
+    thruster joints where the plant does: from a start 0.01 rad inside one stop at +5 rad/s
+    and -3 rad/s on the other joint, every control period of 1 s ends inside the stops and
+    the rate clamps and the first millisecond's rates are clamped, while without them the
+    angle passes its stop and the rates stay out; the caller's state is untouched."""
+    from deepleng_ctrl.control import adaptive
+
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    tv, lim = ctrl._tvlqr_of(ctrl._inner), vehicle.limits
+    x0 = cruise.state(1.0).copy()
+    x0[7], x0[8] = lim.angle_upper[0] - 0.01, 0.0
+    x0[15], x0[16] = 5.0, -3.0
+    before = x0.copy()
+
+    def periods():
+        x, out = x0, []
+        for k in range(20):
+            x = ctrl._rollout(vehicle, None, tv, 1.0 + 0.05 * k, x, 1.05 + 0.05 * k, None, 4, params={})
+            out.append(x)
+        return np.array(out)
+
+    def one_ms():
+        return ctrl._rollout(vehicle, None, tv, 1.0, x0, 1.001, None, 1, params={})
+
+    inside, first = periods(), one_ms()
+    np.testing.assert_array_equal(x0, before)
+    assert np.all(inside[:, 7:9] <= lim.angle_upper + 1e-12) and np.all(inside[:, 7:9] >= lim.angle_lower - 1e-12)
+    assert np.all(np.abs(inside[:, 15:17]) <= lim.rate + 1e-12)
+    assert first[15] == lim.rate[0] and first[16] == -lim.rate[1]
+    monkeypatch.setattr(adaptive, "enforce_joint_limits", lambda q, v, lo, hi, rate: (False, False))
+    free, first = periods(), one_ms()
+    assert free[:, 7].max() > lim.angle_upper[0] + 0.02 and first[15] > 4.0 and first[16] < -2.5
+
+
+def test_a_replan_starts_inside_its_own_limits(vehicle, cruise):
+    """A tracker flying on the plant's thruster stops starts a re-plan outside 0.9 of them:
+    the start's joint angles and rates are projected into the re-plan's limits (nothing else
+    moves), and the plan from a start on the stops converges (it was infeasible)."""
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    lim = vehicle.limits
+    x_a = cruise.state(4.0).copy()
+    x_a[7], x_a[8] = lim.angle_upper[0], lim.angle_lower[1]
+    x_a[15], x_a[16] = lim.rate[0], -lim.rate[1]
+    man = ctrl._replan_maneuver(x_a, 4.0, None)
+    m = ctrl.replan_margin
+    np.testing.assert_allclose(man.x0[7:9], [m * lim.angle_upper[0], m * lim.angle_lower[1]], rtol=1e-12)
+    np.testing.assert_allclose(man.x0[15:17], [m * lim.rate[0], -m * lim.rate[1]], rtol=1e-12)
+    keep = np.r_[0:7, 9:15]
+    np.testing.assert_allclose(man.x0[keep], x_a[keep], rtol=0, atol=1e-12)
+    snap = {"t": 3.0, "x": x_a, "current": np.zeros(3), "params": {}, "inner": ctrl._inner, "tracked": cruise,
+            "t_a": 4.0, "u_box": None}
+    plan = ctrl._replan(vehicle, {}, None, snap, (x_a, cruise.input(4.0)))
+    assert plan.t[0] == pytest.approx(4.0) and ctrl._plan_miss(plan) < 0.05
