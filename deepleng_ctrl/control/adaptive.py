@@ -301,8 +301,8 @@ class AdaptiveTracker:
     tracker : the non-adaptive tracker of ``traj`` for the nominal model, to reuse (built
         if None).
     replan : re-plan the rest of the maneuver in the worker (item 3).
-    latency : charged latency budget ``L`` of a job [s]; 1.0 s (1.5 s for :class:`AdaptiveNMPC`,
-        whose jobs build an NMPC; docs/control.md, "Physical starts").
+    latency : charged latency budget ``L`` of a job [s] (docs/control.md, "Physical starts":
+        1.0 s, which with the roll-outs' joint stops made the fast climb better; 1.5 s before).
     replan_period : time between re-plan requests [s].
     min_remaining : no re-plan when less than this is left of the maneuver [s].
     knots : knots of a re-plan.
@@ -879,9 +879,6 @@ class AdaptiveNMPC(AdaptiveTracker):
       climb, predicted 1.0 m off, ended 0.29 m off on the old plan and 0.69 m off on the
       best-effort plan (docs/control.md, "Best-effort re-plans").
 
-    * ``latency`` is 1.5 s by default, not 1.0 s: a job builds a new NMPC (compute time p99
-      0.9-1.6 s, at most 6 s in the studies), which a 1 s budget would overrun.
-
     ``horizon`` [steps] is the fallback QP tracker's; the NMPC uses its defaults (20
     intervals of 0.25 s).  Other parameters: :class:`AdaptiveTracker`.
     """
@@ -892,7 +889,6 @@ class AdaptiveNMPC(AdaptiveTracker):
     def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
         self.horizon = int(horizon)
         kwargs.setdefault("best_effort", False)
-        kwargs.setdefault("latency", 1.5)
         super().__init__(vehicle, traj, dt, **kwargs)
 
     def _synthesize(self, model, traj, current, params=None):
