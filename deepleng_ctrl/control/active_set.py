@@ -95,7 +95,7 @@ def _active_rows(z, lo, hi):
     zr = z[rows]
     upper = zr > 0.0
     bound = np.where(upper, hi[rows], lo[rows])
-    keep = np.isfinite(bound)  # (a sum as the test warned when both infinities were there)
+    keep = np.isfinite(bound)  # not a sum of the bounds: inf + -inf warns
     if not keep.all():
         rows, upper, bound = rows[keep], upper[keep], bound[keep]
     return rows, upper, bound

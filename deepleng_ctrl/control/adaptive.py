@@ -301,8 +301,8 @@ class AdaptiveTracker:
     tracker : the non-adaptive tracker of ``traj`` for the nominal model, to reuse (built
         if None).
     replan : re-plan the rest of the maneuver in the worker (item 3).
-    latency : charged latency budget ``L`` of a job [s] (docs/control.md, "Physical starts":
-        1.0 s, which with the roll-outs' joint stops made the fast climb better; 1.5 s before).
+    latency : charged latency budget ``L`` of a job [s]; default 1.0 (1.5 until the roll-outs
+        kept the joint stops: docs/control.md, "Physical starts").
     replan_period : time between re-plan requests [s].
     min_remaining : no re-plan when less than this is left of the maneuver [s].
     knots : knots of a re-plan.

@@ -131,3 +131,24 @@ def test_a_multiplier_on_an_infinite_bound_is_not_an_active_row(solved):
     z[rows[0]] = 1e-3 * np.abs(z_raw).max()  # "upper side" of a row without an upper bound
     y2, z2 = polish_qp(d["H"], d["g"], d["C"], d["l"], d["u"], z, 1e-5)
     assert np.array_equal(y2, ref[0]) and np.array_equal(z2, ref[1])
+
+
+def test_wrong_side_multipliers_on_both_infinite_sides_are_dropped_without_a_warning(solved):
+    """Two such multipliers at once, one on a row without an upper bound and one on a row
+    without a lower bound: both are left out (the polish is the one without them), and no
+    ``inf + -inf`` reaches numpy (it warned in a study's log)."""
+    import warnings
+
+    _, d, _, z_raw = solved
+    ref = polish_qp(d["H"], d["g"], d["C"], d["l"], d["u"], z_raw, 1e-5)
+    small = np.abs(z_raw) < 1e-12
+    no_upper = np.flatnonzero(~np.isfinite(d["u"]) & small)
+    no_lower = np.flatnonzero(~np.isfinite(d["l"]) & small)
+    assert no_upper.size and no_lower.size
+    z = z_raw.copy()
+    z[no_upper[0]] = 1e-3 * np.abs(z_raw).max()
+    z[no_lower[0]] = -1e-3 * np.abs(z_raw).max()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        y2, z2 = polish_qp(d["H"], d["g"], d["C"], d["l"], d["u"], z, 1e-5)
+    assert np.array_equal(y2, ref[0]) and np.array_equal(z2, ref[1])
