@@ -809,8 +809,8 @@ class AdaptiveTracker:
         x0[3:7] /= np.linalg.norm(x0[3:7])
         # the start's thruster angles and rates into the re-plan's own limits: a tracker flying
         # on the plant's stops (0.524 rad) starts outside 0.9 of them (0.471 rad), and the NLP
-        # with a fixed start outside its bounds is infeasible; the difference (at most the
-        # margin, 0.05 rad) is the tracker's to take up
+        # with a fixed start outside its bounds is infeasible; the difference (at most 0.05 rad
+        # and 0.14 rad/s at the 0.9 margin) is the tracker's to take up
         x0[7:9] = np.clip(x0[7:9], limits.angle_lower, limits.angle_upper)
         x0[15:17] = np.clip(x0[15:17], -limits.rate, limits.rate)
         h = (ref.tf - t_a) / (self.knots - 1)
