@@ -38,7 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from ..model.dynamics import enforce_joint_limits
+from ..model.dynamics import enforce_joint_limits, joint_stops
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
@@ -409,8 +409,7 @@ class AdaptiveTracker:
         self._limits_changed = False
         self._planner = None
         self._step_fun = None
-        lim = vehicle.limits  # the plant's thruster stops and rate clamps, for the roll-outs
-        self._joint_stops = (lim.angle_lower.copy(), lim.angle_upper.copy(), lim.rate.copy())
+        self._joint_stops = joint_stops(vehicle.limits)  # the plant's, for the roll-outs
         if self.replan:  # built now, not charged to a run; the estimate's factors are its parameters
             from ..planning.planner import Planner
 

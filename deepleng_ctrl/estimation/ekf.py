@@ -76,7 +76,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.stats import chi2
 
-from ..model.dynamics import enforce_joint_limits
+from ..model.dynamics import enforce_joint_limits, joint_stops
 
 from ..model.parameters import COM_SHIFT_NAME, PARAMETER_NAMES, ParametricDynamics, modified_kwargs
 from .compiled import N_CORE, N_THETA, CompiledPrediction
@@ -299,8 +299,7 @@ class NavigationFilter:
         self.linearization = "numeric" if self._compiled is None else "compiled"
         self.names = STATE_NAMES + ("current_x", "current_y", "current_z") + PARAMETER_NAMES + (COM_SHIFT_NAME,) + (
             ("gyro_bias_x", "gyro_bias_y", "gyro_bias_z") if self.has_bias else ())
-        lim = vehicle.limits
-        self._limits = (lim.angle_lower.tolist(), lim.angle_upper.tolist(), lim.rate.tolist())
+        self._limits = joint_stops(vehicle.limits)
         self.clones: list[_Clone] = []
         self.counters = {"predictions": 0, "updates": 0, "rejected": 0, "gated": 0, "repaired": 0,
                          "clones_dropped": 0}

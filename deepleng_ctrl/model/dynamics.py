@@ -38,7 +38,7 @@ from .hydro import hydro_force_derivatives, hydro_force_terms
 from ..rotations import skew
 
 __all__ = ["prepare", "mass_matrix", "acceleration", "linearize", "acceleration_general",
-           "linearize_general", "se3_ad", "enforce_joint_limits"]
+           "linearize_general", "se3_ad", "enforce_joint_limits", "joint_stops"]
 
 
 def prepare(vehicle) -> None:
@@ -183,6 +183,13 @@ def enforce_joint_limits(q: np.ndarray, v: np.ndarray, a_lo, a_hi, rate) -> tupl
         elif w < -rate[j]:
             v[6 + j], clamped = -rate[j], True
     return hit, clamped
+
+
+def joint_stops(limits) -> tuple[list, list, list]:
+    """``(angle_lower, angle_upper, rate)`` of ``limits`` (a ``Limits``) as float lists, the
+    last three arguments of :func:`enforce_joint_limits` (lists: it reads them element by
+    element, which is cheaper than indexing numpy arrays)."""
+    return limits.angle_lower.tolist(), limits.angle_upper.tolist(), limits.rate.tolist()
 
 
 def se3_ad(nu: np.ndarray) -> np.ndarray:

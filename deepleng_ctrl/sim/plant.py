@@ -30,7 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..model import dynamics as _dyn
-from ..model.dynamics import enforce_joint_limits
+from ..model.dynamics import enforce_joint_limits, joint_stops
 
 __all__ = ["DEFAULT_STEP", "Plant", "PlantFailure", "rk4_step"]
 
@@ -106,9 +106,7 @@ class Plant:
         lim = vehicle.limits
         self.limits = lim
         self._u_lo, self._u_hi = lim.u_lower, lim.u_upper
-        self._a_lo = [float(a) for a in lim.angle_lower]
-        self._a_hi = [float(a) for a in lim.angle_upper]
-        self._rate = [float(r) for r in lim.rate]
+        self._stops = joint_stops(lim)
         self.h = float(fine_step)
         x0 = np.asarray(x0, dtype=float)
         self.q, self.v = x0[:vehicle.nq].copy(), x0[vehicle.nq:].copy()
@@ -138,7 +136,7 @@ class Plant:
         return np.minimum(np.maximum(u_cmd, self._u_lo), self._u_hi)
 
     def _enforce_joint_limits(self) -> None:
-        hit, clamped = enforce_joint_limits(self.q, self.v, self._a_lo, self._a_hi, self._rate)
+        hit, clamped = enforce_joint_limits(self.q, self.v, *self._stops)
         self.stop_steps += hit
         self.clamp_steps += clamped
 
