@@ -38,7 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from ..model.dynamics import enforce_joint_limits, joint_stops
+from ..model.dynamics import integrate_joint_limits, joint_stops
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
@@ -718,8 +718,8 @@ class AdaptiveTracker:
         """The state at ``t_end``: ``tv``'s law, clipped to ``u_box`` (or the model's limits),
         held over each control period and integrated with ``substeps`` RK4 steps of
         :meth:`_stepper` (``params``: the ``Vehicle.modified`` keywords of ``model``, None if
-        unknown), with the plant's thruster-angle stops and rate clamps after each step
-        (:func:`~deepleng_ctrl.model.dynamics.enforce_joint_limits`, as the simulator's plant):
+        unknown), with the plant's thruster-angle stops and rate clamps within each step
+        (:func:`~deepleng_ctrl.model.dynamics.integrate_joint_limits`, as the simulator's plant):
         the clipped TVLQR law alone drove the joints to 0.8-1.7 rad against 0.52 rad stops and
         rates of 2.2 rad/s against 1.43, and every re-plan from such a start was infeasible
         (europa, the fast climb, tuning seed 14; docs/control.md "Physical starts")."""
@@ -729,9 +729,10 @@ class AdaptiveTracker:
         while t < t_end - 1e-9:
             step = min(self.dt, t_end - t)
             u = np.clip(_law(tv, t, x), lo, hi)
+            h = step / substeps
             for _ in range(substeps):
-                x = rk4(x, u, step / substeps)  # a new array: the caller's state is never touched
-                enforce_joint_limits(x[:9], x[9:], *stops)
+                x_old, x = x, rk4(x, u, h)  # a new array: the caller's state is never touched
+                integrate_joint_limits(x_old[:9], x_old[9:], x[:9], x[9:], h, *stops)
             t += step
         return x
 

@@ -76,7 +76,7 @@ import pinocchio as pin
 from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.stats import chi2
 
-from ..model.dynamics import enforce_joint_limits, joint_stops
+from ..model.dynamics import integrate_joint_limits, joint_stops
 
 from ..model.parameters import COM_SHIFT_NAME, PARAMETER_NAMES, ParametricDynamics, modified_kwargs
 from .compiled import N_CORE, N_THETA, CompiledPrediction
@@ -353,7 +353,9 @@ class NavigationFilter:
             phi, q_d = transition(a_mat, g_c, g_p, dt, self._qc)
             p_core = phi @ self.P[:n, :n] @ phi.T
             p_core += q_d
-        enforce_joint_limits(x_new[:9], x_new[9:], *self._limits)  # the plant's stops and rate clamps
+        # the plant's stops and rate clamps, exact within the step (a clamp at its end let the
+        # joint angles run ahead by accel dt^2 / 2: docs/estimation.md section 12)
+        integrate_joint_limits(self.x[:9], self.x[9:], x_new[:9], x_new[9:], dt, *self._limits)
         self.x = x_new
         self._propagate_covariance(phi, p_core, t)
         self.t = float(t)

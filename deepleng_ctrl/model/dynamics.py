@@ -31,6 +31,8 @@ no finite differences.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
@@ -38,7 +40,8 @@ from .hydro import hydro_force_derivatives, hydro_force_terms
 from ..rotations import skew
 
 __all__ = ["prepare", "mass_matrix", "acceleration", "linearize", "acceleration_general",
-           "linearize_general", "se3_ad", "enforce_joint_limits", "joint_stops"]
+           "linearize_general", "se3_ad", "enforce_joint_limits", "joint_stops", "clamped_joint_motion",
+           "integrate_joint_limits"]
 
 
 def prepare(vehicle) -> None:
@@ -182,6 +185,100 @@ def enforce_joint_limits(q: np.ndarray, v: np.ndarray, a_lo, a_hi, rate) -> tupl
             v[6 + j], clamped = rate[j], True
         elif w < -rate[j]:
             v[6 + j], clamped = -rate[j], True
+    return hit, clamped
+
+
+def _first_stop_hit(angle: float, rate: float, accel: float, stop: float, horizon: float) -> float:
+    """Earliest ``s`` in ``(0, horizon]`` with ``angle + rate s + accel s^2 / 2 = stop``, or inf."""
+    c = angle - stop
+    if accel == 0.0:
+        if rate == 0.0:
+            return math.inf
+        s = -c / rate
+        return s if 0.0 < s <= horizon else math.inf
+    disc = rate * rate - 2.0 * accel * c
+    if disc < 0.0:
+        return math.inf
+    root = math.sqrt(disc)
+    # the two roots without cancellation: q = -(rate + sign(rate) root), s = q / accel, 2 c / q
+    qv = -(rate + math.copysign(root, rate))
+    cands = [qv / accel] + ([2.0 * c / qv] if qv != 0.0 else [])
+    hits = [s for s in cands if 0.0 < s <= horizon]
+    return min(hits) if hits else math.inf
+
+
+def clamped_joint_motion(angle: float, rate: float, accel: float, h: float, lo: float, hi: float,
+                         rate_max: float) -> tuple[float, float, bool, bool]:
+    """Exact motion over ``h`` [s] of one thruster joint with a constant acceleration
+    ``accel`` [rad/s^2] under the rate clamp ``|rate| <= rate_max`` and the inelastic stops
+    ``lo <= angle <= hi`` [rad], from ``(angle, rate)``.
+
+    Continuous-time version of :func:`enforce_joint_limits`: the rate follows ``rate + accel t``
+    until it reaches ``+-rate_max`` and is held there while ``accel`` pushes on; an angle that
+    reaches a stop stays on it with zero rate while ``accel`` pushes outwards, and leaves it
+    when ``accel`` turns.  A start outside the limits is first put inside them (as
+    :func:`enforce_joint_limits` would).  Piecewise exact: free phases are parabolas, held
+    phases lines, so the result does not depend on how a step is cut up (a clamp applied only
+    after a step of length ``h`` lets the angle run ``accel h^2 / 2`` further than the held rate
+    allows: 0.23 rad in a 0.05 s step at the 2.4 N m the NMPC commands, against a joint
+    inertia of 0.013 kg m^2).
+
+    Returns ``(angle, rate, on_stop, rate_clamped)`` at ``t + h``: the flags say the end state
+    is on a stop or at the rate clamp.
+    """
+    a = accel
+    if angle >= hi:
+        angle, rate = hi, min(rate, 0.0)
+    elif angle <= lo:
+        angle, rate = lo, max(rate, 0.0)
+    rate = min(max(rate, -rate_max), rate_max)
+    t = float(h)
+    for _ in range(8):  # phases: free, held rate, on a stop, free again, ...; never more than 5
+        if t <= 0.0:
+            break
+        if (angle >= hi and a >= 0.0 and rate >= 0.0) or (angle <= lo and a <= 0.0 and rate <= 0.0):
+            return (hi if angle >= hi else lo), 0.0, True, False  # pushed onto its stop: stays
+        if (rate >= rate_max and a >= 0.0) or (rate <= -rate_max and a <= 0.0):
+            stop = hi if rate > 0.0 else lo  # held at the clamp until the stop
+            t_hit = (stop - angle) / rate
+            if t_hit >= t:
+                return angle + rate * t, rate, False, True
+            angle, rate, t = stop, 0.0, t - t_hit
+            continue
+        s_end = t  # free: until the clamp, a stop or the end of the step
+        if a > 0.0:
+            s_end = min(s_end, (rate_max - rate) / a)
+        elif a < 0.0:
+            s_end = min(s_end, (-rate_max - rate) / a)
+        s_hi = _first_stop_hit(angle, rate, a, hi, s_end)
+        s_lo = _first_stop_hit(angle, rate, a, lo, s_end)
+        s = min(s_end, s_hi, s_lo)
+        rate_s = rate + a * s
+        if s == s_hi or s == s_lo:
+            angle = hi if s == s_hi else lo
+            rate = 0.0 if (rate_s > 0.0) == (s == s_hi) else rate_s  # inelastic: an outward rate is lost
+        else:
+            angle += rate * s + 0.5 * a * s * s
+            rate = rate_s if s == t else math.copysign(rate_max, a)
+        t -= s
+    rate = min(max(rate, -rate_max), rate_max)
+    angle = min(max(angle, lo), hi)
+    return angle, rate, angle in (lo, hi), abs(rate) >= rate_max
+
+
+def integrate_joint_limits(q0, v0, q1: np.ndarray, v1: np.ndarray, h: float, a_lo, a_hi, rate) -> tuple[bool, bool]:
+    """Replace the two thruster joints of a step ``(q0 (9,), v0 (8,)) -> (q1, v1)`` over ``h``
+    [s], in place on ``q1``, ``v1``, by :func:`clamped_joint_motion` with the step's mean joint
+    acceleration ``(v1 - v0) / h``: the stops and rate clamps of :func:`enforce_joint_limits`,
+    applied exactly within the step instead of once at its end.  ``a_lo, a_hi, rate`` as
+    :func:`joint_stops` gives them.  Returns (a joint ends on a stop, a rate ends clamped)."""
+    hit = clamped = False
+    for j in (0, 1):
+        accel = (v1[6 + j] - v0[6 + j]) / h
+        ang, w, on_stop, on_clamp = clamped_joint_motion(q0[7 + j], v0[6 + j], accel, h, a_lo[j], a_hi[j], rate[j])
+        q1[7 + j], v1[6 + j] = ang, w
+        hit |= on_stop
+        clamped |= on_clamp
     return hit, clamped
 
 

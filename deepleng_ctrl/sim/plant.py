@@ -15,11 +15,17 @@ Actuator limits
 ---------------
 * thrust ``f`` and joint torques ``tau_psi, tau_phi`` saturate at ``Vehicle.limits``
   (:meth:`Plant.saturate`);
-* thruster angles have hard stops at ``limits.angle_lower/upper``: after every fine step an
-  angle beyond a stop is set onto it and a joint rate pushing further out is zeroed (an
-  inelastic stop);
-* angle rates are clamped to ``|rate| <= limits.rate`` after every fine step (the
-  actuators' top speed).
+* thruster angles have hard stops at ``limits.angle_lower/upper``: an angle that reaches a
+  stop stays on it with zero rate while it is pushed outwards (an inelastic stop);
+* angle rates are clamped to ``|rate| <= limits.rate`` (the actuators' top speed): held at the
+  clamp while the joint acceleration pushes on.
+
+Both are applied within every fine step, exactly for the step's mean joint acceleration
+(:func:`~deepleng_ctrl.model.dynamics.integrate_joint_limits`).  Clamping only at the end of
+a step let an angle run ``accel h^2 / 2`` past the held rate each step: 13 % faster than the
+clamp at the 2.4 N m joint torques the NMPC commands, even at the 2 ms fine step (the joint
+inertia is 0.013 kg m^2); the filter and the re-plans' roll-outs use the same function, so
+their joints move as the plant's do whatever their step.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..model import dynamics as _dyn
-from ..model.dynamics import enforce_joint_limits, joint_stops
+from ..model.dynamics import integrate_joint_limits, joint_stops
 
 __all__ = ["DEFAULT_STEP", "Plant", "PlantFailure", "rk4_step"]
 
@@ -135,14 +141,11 @@ class Plant:
         """(3,) the applied input: ``u_cmd`` clipped to the input box."""
         return np.minimum(np.maximum(u_cmd, self._u_lo), self._u_hi)
 
-    def _enforce_joint_limits(self) -> None:
-        hit, clamped = enforce_joint_limits(self.q, self.v, *self._stops)
-        self.stop_steps += hit
-        self.clamp_steps += clamped
-
     def advance(self, u_app: np.ndarray, current: np.ndarray | None, n_steps: int) -> None:
         """``n_steps`` fine RK4 steps with ``u_app`` (3,) held and the world-frame ``current``
-        (3,) [m/s] or None; the joint stops and rate clamps after each.
+        (3,) [m/s] or None; the joint stops and rate clamps within each
+        (:func:`~deepleng_ctrl.model.dynamics.integrate_joint_limits`: exact for the step's mean
+        joint acceleration, so the joints' motion does not depend on the fine step).
 
         Raises PlantFailure (the state is then NaN) if the dynamics fail or the state is no
         longer finite; the quaternion is renormalized after the last step.
@@ -150,9 +153,12 @@ class Plant:
         vehicle, model = self.vehicle, self.vehicle.model
         try:
             for _ in range(n_steps):
-                self.q, self.v = _rk4(vehicle, model, self.q, self.v, u_app, self.h, current)
+                q0, v0 = self.q, self.v
+                self.q, self.v = _rk4(vehicle, model, q0, v0, u_app, self.h, current)  # new arrays
                 self.fine_steps += 1
-                self._enforce_joint_limits()
+                hit, clamped = integrate_joint_limits(q0, v0, self.q, self.v, self.h, *self._stops)
+                self.stop_steps += hit
+                self.clamp_steps += clamped
         except (RuntimeError, ValueError, FloatingPointError) as exc:
             self.q = np.full(vehicle.nq, np.nan)
             raise PlantFailure("dynamics", str(exc)) from exc

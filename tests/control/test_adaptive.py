@@ -477,8 +477,9 @@ def test_rollouts_keep_the_plants_joint_stops_and_rate_clamps(vehicle, cruise, m
     """A roll-out (the prediction to ``t_a`` and of the running tracker's end) stops the
     thruster joints where the plant does: from a start 0.01 rad inside one stop at +5 rad/s
     and -3 rad/s on the other joint, every control period of 1 s ends inside the stops and
-    the rate clamps and the first millisecond's rates are clamped, while without them the
-    angle passes its stop and the rates stay out; the caller's state is untouched."""
+    the rate clamps and the first millisecond moves no joint faster than its clamp, while
+    without them the angle passes its stop and the rates stay out; the caller's state is
+    untouched."""
     from deepleng_ctrl.control import adaptive
 
     ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
@@ -502,8 +503,10 @@ def test_rollouts_keep_the_plants_joint_stops_and_rate_clamps(vehicle, cruise, m
     np.testing.assert_array_equal(x0, before)
     assert np.all(inside[:, 7:9] <= lim.angle_upper + 1e-12) and np.all(inside[:, 7:9] >= lim.angle_lower - 1e-12)
     assert np.all(np.abs(inside[:, 15:17]) <= lim.rate + 1e-12)
-    assert first[15] == lim.rate[0] and first[16] == -lim.rate[1]
-    monkeypatch.setattr(adaptive, "enforce_joint_limits", lambda q, v, lo, hi, rate: (False, False))
+    # the first millisecond starts from the clamped rates: no joint moves faster than its clamp
+    assert np.all(np.abs(first[15:17]) <= lim.rate) and first[15] > 1.0 and first[16] < -1.0
+    assert np.all(np.abs(first[7:9] - x0[7:9]) <= 1e-3 * lim.rate + 1e-15)
+    monkeypatch.setattr(adaptive, "integrate_joint_limits", lambda q0, v0, q, v, h, lo, hi, rate: (False, False))
     free, first = periods(), one_ms()
     assert free[:, 7].max() > lim.angle_upper[0] + 0.02 and first[15] > 4.0 and first[16] < -2.5
 
