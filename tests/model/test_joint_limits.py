@@ -120,3 +120,11 @@ def test_the_filters_prediction_moves_the_joints_as_the_plant(vehicle):
     np.testing.assert_allclose(filt.x[15:17], plant.v[6:8], atol=1e-9)
     assert abs(filt.x[7] - 0.05 * vehicle.limits.rate[0]) < 1e-6
     assert joint_stops(vehicle.limits)[2] == vehicle.limits.rate.tolist()
+
+
+def test_a_non_finite_joint_state_stays_non_finite():
+    """NaN in, NaN out (the plant's finiteness check then ends the run): never a silent
+    number from a clamp."""
+    for args in ((np.nan, 0.0, 1.0), (0.0, np.nan, 1.0), (0.0, 0.0, np.nan)):
+        ang, w, _, _ = clamped_joint_motion(*args, 0.05, LO, HI, RATE)
+        assert not (np.isfinite(ang) and np.isfinite(w))
