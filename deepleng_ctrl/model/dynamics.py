@@ -270,12 +270,19 @@ def integrate_joint_limits(q0, v0, q1: np.ndarray, v1: np.ndarray, h: float, a_l
     """Replace the two thruster joints of a step ``(q0 (9,), v0 (8,)) -> (q1, v1)`` over ``h``
     [s], in place on ``q1``, ``v1``, by :func:`clamped_joint_motion` with the step's mean joint
     acceleration ``(v1 - v0) / h``: the stops and rate clamps of :func:`enforce_joint_limits`,
-    applied exactly within the step instead of once at its end.  ``a_lo, a_hi, rate`` as
+    applied exactly within the step instead of once at its end.  A joint that touches no
+    limit within the step (its rate inside the clamp at both ends, so throughout, and its
+    angle's parabola inside the stops) keeps the step's own values: the integrator's
+    higher-order result, and the common case at a tenth of the cost.  ``a_lo, a_hi, rate`` as
     :func:`joint_stops` gives them.  Returns (a joint ends on a stop, a rate ends clamped)."""
     hit = clamped = False
     for j in (0, 1):
-        accel = (v1[6 + j] - v0[6 + j]) / h
-        ang, w, on_stop, on_clamp = clamped_joint_motion(q0[7 + j], v0[6 + j], accel, h, a_lo[j], a_hi[j], rate[j])
+        lo, hi, r = a_lo[j], a_hi[j], rate[j]
+        ang0, w0, ang1, w1 = float(q0[7 + j]), float(v0[6 + j]), float(q1[7 + j]), float(v1[6 + j])
+        if -r < w0 < r and -r < w1 < r and lo < ang0 < hi and lo < ang1 < hi:
+            if w0 * w1 >= 0.0 or lo < ang0 - w0 * w0 * h / (2.0 * (w1 - w0)) < hi:  # the turning point inside
+                continue
+        ang, w, on_stop, on_clamp = clamped_joint_motion(ang0, w0, (w1 - w0) / h, h, lo, hi, r)
         q1[7 + j], v1[6 + j] = ang, w
         hit |= on_stop
         clamped |= on_clamp

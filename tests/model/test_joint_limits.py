@@ -128,3 +128,31 @@ def test_a_non_finite_joint_state_stays_non_finite():
     for args in ((np.nan, 0.0, 1.0), (0.0, np.nan, 1.0), (0.0, 0.0, np.nan)):
         ang, w, _, _ = clamped_joint_motion(*args, 0.05, LO, HI, RATE)
         assert not (np.isfinite(ang) and np.isfinite(w))
+
+
+def test_a_step_inside_the_limits_keeps_the_integrators_values():
+    """No limit touched: the step's own (higher-order) values stay, bit for bit; a step whose
+    ends are inside but whose parabola turns beyond a stop is caught by its turning point."""
+    from deepleng_ctrl.model.dynamics import integrate_joint_limits
+
+    stops = ([LO, LO], [HI, HI], [RATE, RATE])
+    q0, v0 = np.zeros(9), np.zeros(8)
+    q0[7], v0[6], q0[8], v0[7] = 0.1, 0.5, -0.2, -0.3
+    q1, v1 = q0.copy(), v0.copy()
+    q1[7], v1[6], q1[8], v1[7] = 0.1012345, 0.7, -0.2006789, -0.31
+    before = (q1.copy(), v1.copy())
+    assert integrate_joint_limits(q0, v0, q1, v1, 0.002, *stops) == (False, False)
+    assert np.array_equal(q1, before[0]) and np.array_equal(v1, before[1])
+    # towards the upper stop at +1 rad/s, turned round by -100 rad/s^2 over 20 ms: both ends
+    # at the start angle, the apex 5 mm beyond it; from 10 mm below the stop it stays inside
+    # (untouched), from 3 mm below it hits the stop, loses its rate and ends 13 mm below
+    for gap, touches in ((0.01, False), (0.003, True)):
+        q0[7], v0[6] = HI - gap, 1.0
+        q1[7], v1[6] = HI - gap, -1.0
+        integrate_joint_limits(q0, v0, q1, v1, 0.02, *stops)
+        if touches:
+            exact = clamped_joint_motion(HI - gap, 1.0, -100.0, 0.02, LO, HI, RATE)
+            assert (q1[7], v1[6]) == pytest.approx(exact[:2], abs=1e-12)
+            assert q1[7] < HI - gap - 0.005
+        else:
+            assert (q1[7], v1[6]) == (HI - gap, -1.0)
