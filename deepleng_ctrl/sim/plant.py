@@ -21,7 +21,8 @@ Actuator limits
   clamp while the joint acceleration pushes on.
 
 Both are applied within every fine step, exactly for the step's mean joint acceleration
-(:func:`~deepleng_ctrl.model.dynamics.integrate_joint_limits`).  Clamping only at the end of
+(:func:`~deepleng_ctrl.model.dynamics.integrate_joint_limits`; a step that touches no limit
+keeps RK4's values).  Clamping only at the end of
 a step let an angle run ``accel h^2 / 2`` past the held rate each step: 13 % faster than the
 clamp at the 2.4 N m joint torques the NMPC commands, even at the 2 ms fine step (the joint
 inertia is 0.013 kg m^2); the filter and the re-plans' roll-outs use the same function, so
