@@ -10,8 +10,9 @@ When the estimate has moved, or every ``replan_period`` while ``min_remaining`` 
 is left, a job goes to the worker (:class:`LatencyWorker`): predict the state at ``t_request +
 latency``, re-plan the rest of the maneuver from there to the reference's final position at
 its end time with the estimated model and current (warm-started from the reference being
-tracked, first input = the predicted command), and synthesize the non-adaptive tracker of the
-new plan on the estimated model (linearized at the estimated current).  The re-plan keeps
+tracked; first input = the predicted thrust and the tracked plan's joint torques), and
+synthesize the non-adaptive tracker of the new plan on the estimated model (linearized at
+the estimated current).  The re-plan keeps
 ``1 - replan_margin`` of the limits for the feedback; one whose end misses the goal by more
 than ``max_plan_miss`` is solved again on ``retry_margin`` of them (the full limits by
 default) and not adopted if that one misses too, unless it ends clearly closer to the goal
@@ -689,6 +690,13 @@ class AdaptiveTracker:
             warm = Trajectory(warm.t - t_a, warm.x, warm.u)
         box = man.limits.resolve(model.limits)
         u0 = np.clip(u_a, box.u_lower, box.u_upper)
+        # the first knot's joint torques from the tracked plan's feedforward, not the law's: a
+        # thruster joint weighs 0.013 kg m^2, so a feedback torque of a few N m fixed at the
+        # first knot is ~480 rad/s^2 there, and the trapezoidal rule can only keep the rates
+        # inside their bounds by alternating the torque's sign at every later knot (+-6 N m
+        # on all 19 intervals of a 1.1 s knot spacing, the NMPC of that plan ill-conditioned:
+        # docs/control.md, "Ringing re-plans"); the command's jump is the blend's to spread
+        u0[1:] = np.clip(tracked.input(t_a)[1:], box.u_lower[1:], box.u_upper[1:])
         plan = planner.solve(man, warm_start=warm, validate_result=False, initial_input=u0,
                              params=self._plan_params(params))
         meta = dict(plan.metadata, replanned_at=t_a, reference=ref.metadata.get("maneuver"))

@@ -530,3 +530,22 @@ def test_a_replan_starts_inside_its_own_limits(vehicle, cruise):
             "t_a": 4.0, "u_box": None}
     plan = ctrl._replan(vehicle, {}, None, snap, (x_a, cruise.input(4.0)))
     assert plan.t[0] == pytest.approx(4.0) and ctrl._plan_miss(plan) < 0.05
+
+
+def test_a_replan_keeps_the_tracked_joint_torques_and_does_not_ring(vehicle, cruise):
+    """The law at a start whose joints are off commands joint torques of several N m; fixed
+    at a re-plan's first knot they forced the trapezoidal plan to alternate the torque's sign
+    at every knot (the 0.013 kg m^2 joints).  The first knot takes the tracked plan's joint
+    torques, the predicted thrust, and the plan's torques stay at the reference's scale."""
+    ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
+    x_a = cruise.state(3.0).copy()
+    x_a[7], x_a[8] = 0.2, -0.2
+    u_a = np.array([35.0, -5.0, 5.0])  # a feedback command pulling the joints back
+    snap = {"t": 2.0, "x": x_a, "current": np.zeros(3), "params": {}, "inner": ctrl._inner, "tracked": cruise,
+            "t_a": 3.0, "u_box": None}
+    plan = ctrl._replan(vehicle, {}, None, snap, (x_a, u_a))
+    torque = plan.u[1:, 1:]  # after the first knot
+    flips = np.abs(np.diff(np.sign(torque), axis=0)).sum(axis=0) / 2
+    assert np.abs(torque).max() < 0.2 and flips.max() < 0.75 * (len(torque) - 1), (np.abs(torque).max(axis=0), flips)
+    np.testing.assert_allclose(plan.u[0, 1:], cruise.input(3.0)[1:], atol=1e-6)
+    assert plan.u[0, 0] == pytest.approx(35.0, abs=1e-6)
