@@ -169,7 +169,11 @@ def linearize_general(vehicle, x, u, current=None):
 def enforce_joint_limits(q: np.ndarray, v: np.ndarray, a_lo, a_hi, rate) -> tuple[bool, bool]:
     """The thruster's inelastic angle stops and rate clamps, in place on ``q`` (9,) and ``v``
     (8,): an angle beyond a stop is set onto it and a rate pushing further out is zeroed;
-    rates are clamped to ``|rate|``.  Returns (an angle was on a stop, a rate was clamped)."""
+    rates are clamped to ``|rate|``.  Returns (an angle was on a stop, a rate was clamped).
+
+    The clamp of a state, applied once: no simulator step uses it since the ninth session (the
+    plant, the filter and the roll-outs call :func:`integrate_joint_limits`); it stays as the
+    discrete model that :func:`clamped_joint_motion` is the limit of (the tests' reference)."""
     hit = clamped = False
     for j in (0, 1):
         ang, w = q[7 + j], v[6 + j]
@@ -291,8 +295,8 @@ def integrate_joint_limits(q0, v0, q1: np.ndarray, v1: np.ndarray, h: float, a_l
 
 def joint_stops(limits) -> tuple[list, list, list]:
     """``(angle_lower, angle_upper, rate)`` of ``limits`` (a ``Limits``) as float lists, the
-    last three arguments of :func:`enforce_joint_limits` (lists: it reads them element by
-    element, which is cheaper than indexing numpy arrays)."""
+    last three arguments of :func:`integrate_joint_limits` and :func:`enforce_joint_limits`
+    (lists: they read them element by element, which is cheaper than indexing numpy arrays)."""
     return limits.angle_lower.tolist(), limits.angle_upper.tolist(), limits.rate.tolist()
 
 
