@@ -31,7 +31,9 @@ the runs: at most ``max_in_flight`` tasks are submitted at a
 time and results are consumed with ``distributed.as_completed``, so neither the scheduler
 nor the driver holds the whole campaign.  A worker that dies mid-run loses its task to the
 scheduler, which reschedules it on another worker (``distributed.scheduler.allowed-failures``);
-a task that raises is retried ``retries`` times before the campaign stops with the error.
+a task that raises is retried ``retries`` times before the campaign stops with the error;
+a task the scheduler cancels ("already forgotten", seen when a worker is killed on a loaded
+machine) is submitted again, up to three times.
 
 Files (``out`` given).  The worker returns the run's record and the bytes of the files it
 made (its log per ``keep_logs``, its figure, its playback page); the driver writes those
@@ -371,6 +373,7 @@ class _Dask:
 
     def __init__(self, client, retries: int, max_in_flight: int | None, wait: float = 60.0):
         self.client, self.retries = client, int(retries)
+        self.resubmits = 3  # a run the scheduler cancels (not one that raised) is submitted again
         try:
             client.wait_for_workers(1, timeout=wait)
         except TimeoutError:
@@ -400,29 +403,48 @@ class _Dask:
         return results[workers[0]]
 
     def stream(self, fn, calls):
-        """Yield ``(key, result)`` as tasks finish, keeping at most ``max_in_flight`` submitted."""
+        """Yield ``(key, result)`` as tasks finish, keeping at most ``max_in_flight`` submitted.
+
+        A future that comes back *cancelled* was not cancelled here (this method cancels
+        only on exit): the scheduler dropped it, e.g. "already forgotten" after its worker was
+        killed on a loaded machine.  The run has not failed, so it is submitted again, at most
+        :attr:`resubmits` times per run before the campaign stops with an error naming it.
+        """
+        from concurrent.futures import CancelledError
+
         from distributed import as_completed
 
         pending = iter(calls)
-        keys, ac = {}, as_completed()
+        items, resubmitted, ac = {}, {}, as_completed()
+
+        def submit(item) -> None:
+            fut = self._submit(fn, *item)
+            items[fut.key] = item
+            ac.add(fut)
 
         def submit_next() -> bool:
             item = next(pending, None)
-            if item is None:
-                return False
-            fut = self._submit(fn, *item)
-            keys[fut.key] = item[0]
-            ac.add(fut)
-            return True
+            if item is not None:
+                submit(item)
+            return item is not None
 
         for _ in range(self.max_in_flight):
             if not submit_next():
                 break
         try:
             for fut in ac:
-                key = keys.pop(fut.key)
+                item = items.pop(fut.key)
+                key = item[0]
                 try:
                     result = fut.result()
+                except CancelledError as exc:
+                    n = resubmitted[key] = resubmitted.get(key, 0) + 1
+                    if n > self.resubmits:
+                        raise RuntimeError(f"run {key} was cancelled by the scheduler {n} times "
+                                           f"(last: {exc}); the cluster is losing its tasks") from exc
+                    fut.release()
+                    submit(item)
+                    continue
                 except Exception as exc:
                     raise RuntimeError(f"run {key} failed after {self.retries} retries: "
                                        f"{type(exc).__name__}: {exc}") from exc

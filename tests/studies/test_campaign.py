@@ -250,3 +250,40 @@ def test_resume_ignores_records_of_an_earlier_campaign_in_the_folder(vehicle, re
     assert all(len(json.loads((out / "records" / f"{_key(r)}.json").read_text())["_campaign"]) == 64
                for r in res["runs"])
     assert all(r["metrics"]["simulated_time"] == pytest.approx(1.5) for r in res["runs"])
+
+
+def _slow_square(x):
+    time.sleep(0.2)
+    return x * x
+
+
+def test_a_run_the_scheduler_cancels_is_submitted_again(cluster):
+    """A future cancelled behind the campaign's back (the scheduler's "already forgotten" after
+    a worker is killed) is resubmitted, not reported as a failed run; one that is cancelled
+    every time stops the campaign with an error naming the run."""
+    from distributed import Client
+
+    from deepleng_ctrl.studies.campaign import _Dask
+
+    class CancelsFirst(_Dask):
+        def __init__(self, client, victims, times):
+            super().__init__(client, retries=0, max_in_flight=3)
+            self.victims, self.times, self.cancelled = victims, times, []
+
+        def _submit(self, fn, key, args):
+            fut = super()._submit(fn, key, args)
+            if key in self.victims and self.cancelled.count(key) < self.times:
+                self.cancelled.append(key)
+                fut.cancel(reason="already forgotten")
+            return fut
+
+    calls = [(f"r{i}", (i,)) for i in range(6)]
+    with Client(cluster.scheduler_address) as client:
+        ex = CancelsFirst(client, {"r1", "r4"}, times=1)
+        got = dict(ex.stream(_slow_square, calls))
+        assert got == {f"r{i}": i * i for i in range(6)}
+        assert sorted(ex.cancelled) == ["r1", "r4"]
+        ex = CancelsFirst(client, {"r2"}, times=99)
+        with pytest.raises(RuntimeError, match=r"run r2 was cancelled by the scheduler 4 times"):
+            dict(ex.stream(_slow_square, calls))
+        assert ex.cancelled.count("r2") == 4
