@@ -391,13 +391,18 @@ class _Dask:
 
     def map(self, fn, calls, everywhere: bool = False):
         """``fn(*args)`` of each call; with ``everywhere`` on every worker (the results of the
-        first worker returned), e.g. to fill every worker's cache before the runs."""
+        first worker returned), e.g. to fill every worker's cache before the runs.
+
+        ``everywhere`` pins each copy to its worker *loosely* (``allow_other_workers``): a
+        copy whose worker dies runs on another one.  Strictly pinned, it waited for a worker
+        of the dead one's address, which never comes back (the nanny restarts it on another
+        port), and the campaign hung in this phase (tested)."""
         calls = list(calls)
         if not everywhere:
             return self.client.gather([self._submit(fn, key, args) for key, args in calls])
         workers = sorted(self.client.scheduler_info(n_workers=-1)["workers"])
         futures = {w: [self.client.submit(fn, *args, key=f"{key}-{uuid.uuid4().hex[:8]}", pure=False,
-                                          workers=[w], allow_other_workers=False) for key, args in calls]
+                                          workers=[w], allow_other_workers=True) for key, args in calls]
                    for w in workers}
         results = {w: self.client.gather(fs) for w, fs in futures.items()}
         return results[workers[0]]

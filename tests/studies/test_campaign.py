@@ -287,3 +287,32 @@ def test_a_run_the_scheduler_cancels_is_submitted_again(cluster):
         with pytest.raises(RuntimeError, match=r"run r2 was cancelled by the scheduler 4 times"):
             dict(ex.stream(_slow_square, calls))
         assert ex.cancelled.count("r2") == 4
+
+
+def _slow_pid(_):
+    time.sleep(2.0)
+    return os.getpid()
+
+
+def test_a_worker_killed_while_every_worker_builds_its_controllers_does_not_hang(cluster):
+    """``map(everywhere=True)`` (the synthesis phase) finishes when a worker dies in it: the
+    dead worker's copies run elsewhere (strictly pinned they waited for ever)."""
+    from distributed import Client
+
+    from deepleng_ctrl.studies.campaign import _Dask
+
+    with Client(cluster.scheduler_address) as client:
+        client.wait_for_workers(2, timeout=60)
+        ex = _Dask(client, retries=0, max_in_flight=None)
+        victim = sorted(client.run(os.getpid).values())[0]
+        killer = threading.Timer(0.7, os.kill, (victim, signal.SIGKILL))
+        killer.start()
+        done = {}
+        runner = threading.Thread(target=lambda: done.update(r=ex.map(_slow_pid, [("a", (1,)), ("b", (2,))],
+                                                                           everywhere=True)), daemon=True)
+        runner.start()
+        runner.join(90)
+        killer.join()
+        assert "r" in done, "map(everywhere=True) hung after a worker was killed"
+        assert len(done["r"]) == 2 and victim not in done["r"]  # killed before any copy there ended
+        client.wait_for_workers(2, timeout=60)  # the nanny's new worker, for the next tests
