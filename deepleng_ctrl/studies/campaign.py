@@ -386,8 +386,31 @@ class _Dask:
     def scatter(self, obj):
         return self.client.scatter(obj, broadcast=True, hash=False)
 
-    def _submit(self, fn, key, args):
-        return self.client.submit(fn, *args, key=f"{key}-{uuid.uuid4().hex[:8]}", pure=False, retries=self.retries)
+    def _submit(self, fn, key, args, worker=None):
+        """``fn(*args)`` as a task named after ``key``; with ``worker`` pinned to it loosely
+        (it runs elsewhere if that worker dies: :meth:`map`)."""
+        where = {} if worker is None else {"workers": [worker], "allow_other_workers": True}
+        return self.client.submit(fn, *args, key=f"{key}-{uuid.uuid4().hex[:8]}", pure=False, retries=self.retries,
+                                  **where)
+
+    def _count_cancel(self, counts: dict, key, exc) -> None:
+        """Count a future of ``key`` that the scheduler cancelled; raise once there were more
+        than :attr:`resubmits` (the caller submits it again otherwise)."""
+        n = counts[key] = counts.get(key, 0) + 1
+        if n > self.resubmits:
+            raise RuntimeError(f"{key} was cancelled by the scheduler {n} times (last: {exc}); "
+                               "the cluster is losing its tasks") from exc
+
+    def _result(self, fut, submit_again, key, counts: dict):
+        """``fut``'s result; a cancelled future is submitted again (:meth:`_count_cancel`)."""
+        from concurrent.futures import CancelledError
+
+        while True:
+            try:
+                return fut.result()
+            except CancelledError as exc:
+                self._count_cancel(counts, key, exc)
+                fut = submit_again()
 
     def map(self, fn, calls, everywhere: bool = False):
         """``fn(*args)`` of each call; with ``everywhere`` on every worker (the results of the
@@ -396,16 +419,24 @@ class _Dask:
         ``everywhere`` pins each copy to its worker *loosely* (``allow_other_workers``): a
         copy whose worker dies runs on another one.  Strictly pinned, it waited for a worker
         of the dead one's address, which never comes back (the nanny restarts it on another
-        port), and the campaign hung in this phase (tested)."""
+        port), and the campaign hung in this phase (tested).  A copy the scheduler cancels is
+        submitted again (the first worker's) or left (the others': they only fill caches, and
+        a worker without them builds the controllers on its first runs)."""
+        from concurrent.futures import CancelledError
+
+        from distributed import wait
+
         calls = list(calls)
-        if not everywhere:
-            return self.client.gather([self._submit(fn, key, args) for key, args in calls])
-        workers = sorted(self.client.scheduler_info(n_workers=-1)["workers"])
-        futures = {w: [self.client.submit(fn, *args, key=f"{key}-{uuid.uuid4().hex[:8]}", pure=False,
-                                          workers=[w], allow_other_workers=True) for key, args in calls]
-                   for w in workers}
-        results = {w: self.client.gather(fs) for w, fs in futures.items()}
-        return results[workers[0]]
+        workers = sorted(self.client.scheduler_info(n_workers=-1)["workers"]) if everywhere else [None]
+        futures = {w: [self._submit(fn, key, args, w) for key, args in calls] for w in workers}
+        first, counts = workers[0], {}
+        results = [self._result(fut, lambda key=key, args=args: self._submit(fn, key, args, first), key, counts)
+                   for fut, (key, args) in zip(futures[first], calls)]
+        try:  # the other workers' caches filled; their errors are the first worker's
+            wait([fut for w in workers[1:] for fut in futures[w]])
+        except CancelledError:  # a copy the scheduler dropped: that worker builds on its first runs
+            pass
+        return results
 
     def stream(self, fn, calls):
         """Yield ``(key, result)`` as tasks finish, keeping at most ``max_in_flight`` submitted.
@@ -443,10 +474,7 @@ class _Dask:
                 try:
                     result = fut.result()
                 except CancelledError as exc:
-                    n = resubmitted[key] = resubmitted.get(key, 0) + 1
-                    if n > self.resubmits:
-                        raise RuntimeError(f"run {key} was cancelled by the scheduler {n} times "
-                                           f"(last: {exc}); the cluster is losing its tasks") from exc
+                    self._count_cancel(resubmitted, f"run {key}", exc)
                     fut.release()
                     submit(item)
                     continue

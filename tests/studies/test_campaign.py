@@ -259,8 +259,9 @@ def _slow_square(x):
 
 def test_a_run_the_scheduler_cancels_is_submitted_again(cluster):
     """A future cancelled behind the campaign's back (the scheduler's "already forgotten" after
-    a worker is killed) is resubmitted, not reported as a failed run; one that is cancelled
-    every time stops the campaign with an error naming the run."""
+    a worker is killed) is resubmitted, not reported as a failed run, in the runs' stream and
+    in the synthesis phase; one that is cancelled every time stops the campaign with an error
+    naming it."""
     from distributed import Client
 
     from deepleng_ctrl.studies.campaign import _Dask
@@ -270,8 +271,8 @@ def test_a_run_the_scheduler_cancels_is_submitted_again(cluster):
             super().__init__(client, retries=0, max_in_flight=3)
             self.victims, self.times, self.cancelled = victims, times, []
 
-        def _submit(self, fn, key, args):
-            fut = super()._submit(fn, key, args)
+        def _submit(self, fn, key, args, worker=None):
+            fut = super()._submit(fn, key, args, worker)
             if key in self.victims and self.cancelled.count(key) < self.times:
                 self.cancelled.append(key)
                 fut.cancel(reason="already forgotten")
@@ -287,6 +288,14 @@ def test_a_run_the_scheduler_cancels_is_submitted_again(cluster):
         with pytest.raises(RuntimeError, match=r"run r2 was cancelled by the scheduler 4 times"):
             dict(ex.stream(_slow_square, calls))
         assert ex.cancelled.count("r2") == 4
+        # the synthesis phase's map, on every worker and not: the same
+        for everywhere in (True, False):
+            ex = CancelsFirst(client, {"r0", "r5"}, times=2)
+            assert ex.map(_slow_square, calls, everywhere=everywhere) == [i * i for i in range(6)]
+            assert ex.cancelled.count("r0") == 2
+        ex = CancelsFirst(client, {"r3"}, times=99)
+        with pytest.raises(RuntimeError, match=r"r3 was cancelled by the scheduler 4 times"):
+            ex.map(_slow_square, calls)
 
 
 def _slow_pid(_):
