@@ -21,8 +21,9 @@ Execution (:class:`Execution`)
   ``dask scheduler`` and ``dask worker tcp://host:8786 --nthreads 1 --nworkers N`` (the
   workers need this package installed).
 
-Shipping.  The nominal vehicle and the references are sent to the workers once
-(``client.scatter(..., broadcast=True)``); each worker builds a controller once per
+Shipping.  The nominal vehicle and the references are sent to the cluster once, each as the
+result of a task that returns it (so that the scheduler computes it again if the workers that
+held it die; scattered data would be lost for good); each worker builds a controller once per
 (vehicle, reference, controller, dt, horizon) and keeps it in a process-level cache keyed by
 content hashes (:func:`content_hash`), resetting it before every run.  The driver first
 has every worker run one *synthesis* task per (maneuver, controller) (filling its cache;
@@ -32,8 +33,9 @@ time and results are consumed with ``distributed.as_completed``, so neither the 
 nor the driver holds the whole campaign.  A worker that dies mid-run loses its task to the
 scheduler, which reschedules it on another worker (``distributed.scheduler.allowed-failures``);
 a task that raises is retried ``retries`` times before the campaign stops with the error;
-a task the scheduler cancels ("already forgotten", seen when a worker is killed on a loaded
-machine) is submitted again, up to three times.
+a task the scheduler cancels (not this driver) is submitted again, up to three times.  The
+shipped vehicle and references are tasks' results, which the scheduler computes again when
+their holders die (:meth:`_Dask.scatter`).
 
 Files (``out`` given).  The worker returns the run's record and the bytes of the files it
 made (its log per ``keep_logs``, its figure, its playback page); the driver writes those
@@ -240,7 +242,7 @@ def _cached(key, build):
 @dataclass(frozen=True)
 class Shipment:
     """The data of one maneuver as the workers get it: the nominal vehicle and the reference
-    (values in process, futures of scattered data on a cluster) and their content hashes."""
+    (values in process, futures of the shipping tasks on a cluster) and their content hashes."""
 
     vehicle: object
     reference: object
@@ -368,6 +370,11 @@ class _InProcess:
             yield key, fn(*args)
 
 
+def _shipped(obj):
+    """The identity: the task whose result is an object shipped to the workers (:meth:`_Dask.scatter`)."""
+    return obj
+
+
 class _Dask:
     """Tasks on a ``distributed.Client``, streamed with ``as_completed``."""
 
@@ -384,7 +391,12 @@ class _Dask:
         self.dashboard = getattr(client, "dashboard_link", None)
 
     def scatter(self, obj):
-        return self.client.scatter(obj, broadcast=True, hash=False)
+        """``obj`` on the cluster, as the result of a task that returns it, not with
+        ``client.scatter``: the scheduler's active memory manager drops the replicas of
+        broadcast data down to one, and scattered data whose last holder dies is lost for good
+        (every run that needs it is cancelled, "lost dependencies": seen when the test's
+        worker was killed on a loaded machine), while a task's result is computed again."""
+        return self.client.submit(_shipped, obj, key=f"shipped-{uuid.uuid4().hex[:8]}", pure=False)
 
     def _submit(self, fn, key, args, worker=None):
         """``fn(*args)`` as a task named after ``key``; with ``worker`` pinned to it loosely
@@ -442,8 +454,9 @@ class _Dask:
         """Yield ``(key, result)`` as tasks finish, keeping at most ``max_in_flight`` submitted.
 
         A future that comes back *cancelled* was not cancelled here (this method cancels
-        only on exit): the scheduler dropped it, e.g. "already forgotten" after its worker was
-        killed on a loaded machine.  The run has not failed, so it is submitted again, at most
+        only on exit): the scheduler dropped it (e.g. "already forgotten", which a run whose
+        scattered inputs were lost got before the inputs became tasks' results).  The run has
+        not failed, so it is submitted again, at most
         :attr:`resubmits` times per run before the campaign stops with an error naming it.
         """
         from concurrent.futures import CancelledError

@@ -325,3 +325,29 @@ def test_a_worker_killed_while_every_worker_builds_its_controllers_does_not_hang
         assert "r" in done, "map(everywhere=True) hung after a worker was killed"
         assert len(done["r"]) == 2 and victim not in done["r"]  # killed before any copy there ended
         client.wait_for_workers(2, timeout=60)  # the nanny's new worker, for the next tests
+
+
+def _nbytes(obj):
+    return len(obj)
+
+
+def test_a_shipped_object_survives_the_death_of_every_worker_that_held_it(cluster):
+    """What the driver ships (the vehicle, the references) is a task's result, so the
+    scheduler computes it again when every worker holding it dies; scattered data was lost
+    for good then, and every run that needed it was cancelled ("lost dependencies")."""
+    from distributed import Client, wait
+
+    from deepleng_ctrl.studies.campaign import _Dask
+
+    with Client(cluster.scheduler_address) as client:
+        client.wait_for_workers(2, timeout=60)
+        ex = _Dask(client, retries=0, max_in_flight=None)
+        shipped = ex.scatter(b"x" * 1000)
+        wait([shipped])
+        pids = client.run(os.getpid)
+        holders = client.who_has([shipped])[shipped.key]
+        assert holders
+        for address in holders:
+            os.kill(pids[address], signal.SIGKILL)
+        assert client.submit(_nbytes, shipped, pure=False).result(timeout=120) == 1000
+        client.wait_for_workers(2, timeout=60)  # the nannies' new workers, for the next tests
