@@ -113,6 +113,15 @@ class Trajectory:
         s = (t - self.t[k]) / (self.t[k + 1] - self.t[k])
         return k, s
 
+    def position(self, t: float) -> np.ndarray:
+        """``state(t)[:3]``, the interpolated world position (3,) [m] at ``t`` [s], without the
+        attitude's slerp (a control step's cost: about a tenth of :meth:`state`)."""
+        t = float(t)
+        if not (self.t[0] < t < self.t[-1]):
+            return self.state(t)[:3]
+        k, s = self._locate(t)
+        return (1.0 - s) * self.x[k, :3] + s * self.x[k + 1, :3]
+
     def state(self, t: float) -> np.ndarray:
         """Interpolated state (17,) at time ``t`` [s] (see the module docstring)."""
         t = float(t)

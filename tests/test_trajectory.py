@@ -38,6 +38,14 @@ def test_interpolation(vehicle):
     assert states.shape == (3, 17) and inputs.shape == (3, 3)
 
 
+def test_position_is_the_states_position_everywhere(vehicle):
+    """``position(t)`` (the control step's cheap path) equals ``state(t)[:3]`` before, on, between
+    and after the knots (after the end: the constant-twist continuation)."""
+    traj = straight_line(vehicle, yaw_rate=0.4)
+    for t in (-1.0, 0.0, 0.1, 0.5, 0.77, traj.tf - 1e-9, traj.tf, traj.tf + 1.5):
+        np.testing.assert_array_equal(traj.position(t), traj.state(t)[:3])
+
+
 def test_continuation_after_the_end_is_the_constant_twist_motion(vehicle):
     """A straight cruise continues straight; a turning trim continues on its circle."""
     traj = straight_line(vehicle)

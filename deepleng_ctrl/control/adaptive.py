@@ -30,6 +30,7 @@ Derivations, the latency rule and measurements: ``docs/control.md`` ("Adaptive t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import threading
@@ -47,6 +48,8 @@ __all__ = ["AdaptiveNMPC", "AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracke
            "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
+_DIAG3 = (np.arange(3), np.arange(3))
+_PRIOR_NEGLIGIBLE = 0.01  # position_shrink: trace(P_pp) below this times prior_std^2 -> no prior
 _SWITCH_DEFAULT = sys.getswitchinterval()
 _SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
 
@@ -144,6 +147,45 @@ def consistent_feedforward(model, traj: Trajectory, current, ref_model, ref_curr
         worst = max(worst, float(np.abs(left).max()))
     meta = dict(traj.metadata, feedforward_residual=worst)
     return Trajectory(traj.t.copy(), traj.x.copy(), u_new, metadata=meta, extra=dict(traj.extra))
+
+
+def position_shrink(estimate, prior_std: float | None):
+    """The (3, 3) gain ``G = S0 (S0 + P_w)^-1`` of the plan prior, or None.
+
+    The tracker is fed ``p_plan + G (p_hat - p_plan)`` instead of the estimated position
+    ``p_hat``: the mean of the filter's ``N(p_hat, P_w)`` combined with the prior
+    ``N(p_plan, S0)``, ``S0 = prior_std^2 I``, that the vehicle is where its tracked plan is
+    (the tracker keeps it there).  The adaptive trackers use the fused state for the command
+    and for their jobs' snapshots, so a re-plan starts from it too.  ``P_w = R P_pp R'`` is the filter's position covariance in the world frame (``P_pp``: the
+    body-frame block of ``estimate.cov``, the chart's position error; ``R`` the estimated
+    attitude).  While the navigation is far less sure of the position than ``prior_std``
+    (an unconverged start: 0.3 m from 1 Hz acoustic fixes of 0.3 m), the tracker does not
+    spend thrust on errors that are mostly the estimate's; once the filter has converged
+    (``P_w << S0``) ``G -> I``.  Measured in docs/control.md ("The plan prior").
+
+    None (the estimate as it is) when ``prior_std`` is None, the estimate has no covariance,
+    its first three error components are not the position (``estimate.names``), or the
+    position is known to within a tenth of ``prior_std`` (``trace P_pp <= 0.01 prior_std^2``,
+    every axis' gain above 0.99: exact-state and full-state scenarios are left as they were).
+    """
+    cov = getattr(estimate, "cov", None)
+    if prior_std is None or cov is None or tuple(estimate.names[:3]) != ("px", "py", "pz"):
+        return None
+    s0 = prior_std * prior_std
+    if float(cov[0, 0] + cov[1, 1] + cov[2, 2]) <= _PRIOR_NEGLIGIBLE * s0:
+        return None  # every axis' gain >= 1 / (1 + 0.01): the estimate as is (exact-state scenarios bit for bit)
+    qx, qy, qz, qw = (float(v) for v in estimate.x[3:7])  # unit (x, y, z, w), as rotations.quat_to_matrix
+    rot = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                    [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                    [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+    p_w = rot @ cov[:3, :3] @ rot.T
+    a = 0.5 * (p_w + p_w.T)
+    a[_DIAG3] += s0
+    try:
+        gain = s0 * np.linalg.inv(a)
+    except np.linalg.LinAlgError:  # a covariance that is not one: the estimate as is
+        return None
+    return gain if np.isfinite(gain.sum()) else None
 
 
 def _rk4(model, x, u, dt: float, current):
@@ -341,6 +383,11 @@ class AdaptiveTracker:
         26-260 (up to 1.9 s, a job then overran its budget): the cap bounds a job's compute
         time, and a plan that needs more is treated as failed (``docs/control.md``, "Bounded
         jobs").
+    plan_prior_std : [m] the plan prior's standard deviation (:func:`position_shrink`): the
+        estimated position is fused with the tracked plan's before the command and the jobs
+        use it, so that the tracker does not brake or steer on position errors the filter is
+        still unsure of (europa's unconverged start); None: the estimate as it is.  Default
+        0.2 m (tuning seeds, docs/control.md "The plan prior").
     realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
         hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
@@ -372,13 +419,15 @@ class AdaptiveTracker:
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
                  realtime: bool = False, max_plan_miss: float = 0.25, retry_margin: float | None = 1.0,
-                 best_effort: bool = True, replan_max_iter: int = 100):
+                 best_effort: bool = True, replan_max_iter: int = 100, plan_prior_std: float | None = 0.2):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
                           ("max_plan_miss", max_plan_miss)):
             if not math.isfinite(float(val)) or float(val) < 0.0:
                 raise ValueError(f"{what} must be a finite number >= 0, got {val}")
+        if plan_prior_std is not None and (not math.isfinite(float(plan_prior_std)) or float(plan_prior_std) <= 0.0):
+            raise ValueError(f"plan_prior_std must be None or a finite number > 0 [m], got {plan_prior_std}")
         if isinstance(knots, bool) or int(knots) != knots or knots < 3:
             raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
         if isinstance(replan_max_iter, bool) or int(replan_max_iter) != replan_max_iter or replan_max_iter < 1:
@@ -397,6 +446,7 @@ class AdaptiveTracker:
             raise ValueError(f"retry_margin must be None or in (0, 1], got {retry_margin}")
         self.retry_margin = None if retry_margin is None else float(retry_margin)
         self.best_effort = bool(best_effort)
+        self.plan_prior_std = None if plan_prior_std is None else float(plan_prior_std)
         if oracle:
             self.name = f"{self.name}_oracle"
         self._ref_current = vehicle.check_current(traj.metadata.get("current"))
@@ -444,6 +494,8 @@ class AdaptiveTracker:
         self._inner.reset()
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
+        self._shrink = None  # (3, 3) world gain of the plan prior (position_shrink), None: the estimate as is
+        self._fused = None  # (t, raw x, fused x) of the last adapt, for the command of the same step
         self._last_request = -math.inf
         self._u_prev = None
         self._blend = None  # (t_switch, du) of the bumpless transfer
@@ -459,6 +511,12 @@ class AdaptiveTracker:
             self.stats["rejected_estimates"] += 1
             self.stats.setdefault("last_rejection", why)
             return False
+        self._shrink = position_shrink(estimate, self.plan_prior_std)
+        self._fused = None
+        if self._shrink is not None:  # the jobs' snapshots too: a re-plan starts from the fused position
+            raw = np.array(estimate.x, dtype=float)
+            estimate = dataclasses.replace(estimate, x=self._with_plan_prior(float(estimate.t), raw))
+            self._fused = (float(estimate.t), raw, estimate.x)
         self._estimate = estimate
         t = float(estimate.t)
         result = self._worker.poll(t)
@@ -501,6 +559,9 @@ class AdaptiveTracker:
             u = np.zeros(_NU) if self._u_prev is None else self._u_prev.copy()
             self.info = {"held": True, "plan": self.stats["adopted"]}
             return u
+        if self._shrink is not None:
+            fused = self._fused
+            x = fused[2] if fused[0] == float(t) and np.array_equal(fused[1], x) else self._with_plan_prior(t, x)
         u = np.asarray(self._inner(t, x), dtype=float)
         if self._pending_blend:
             self._pending_blend = False
@@ -519,6 +580,13 @@ class AdaptiveTracker:
         return u
 
     # ------------------------------------------------------------------ internals
+    def _with_plan_prior(self, t: float, x) -> np.ndarray:
+        """``x`` with its position fused with the tracked plan's (:func:`position_shrink`)."""
+        x = np.array(x, dtype=float)
+        p_plan = self._tracked.position(t)
+        x[:3] = p_plan + self._shrink @ (x[:3] - p_plan)
+        return x
+
     def _sync_stats(self) -> None:
         self.stats.update(jobs=self._worker.stats["jobs"], overruns=self._worker.stats["overruns"],
                           sim_wait=self._worker.stats["sim_wait"])

@@ -549,3 +549,71 @@ def test_a_replan_keeps_the_tracked_joint_torques_and_does_not_ring(vehicle, cru
     assert np.abs(torque).max() < 0.2 and flips.max() < 0.75 * (len(torque) - 1), (np.abs(torque).max(axis=0), flips)
     np.testing.assert_allclose(plan.u[0, 1:], cruise.input(3.0)[1:], atol=1e-6)
     assert plan.u[0, 0] == pytest.approx(35.0, abs=1e-6)
+
+
+def _posed_estimate(vehicle, ref, t, p_body_std, yaw):
+    """An estimate at ``ref``'s state at ``t``, 0.3 m off in world x and y, yawed by ``yaw``,
+    with a diagonal body-frame position covariance ``p_body_std**2`` (the filter's names)."""
+    from deepleng_ctrl.estimation.ekf import STATE_NAMES
+    from deepleng_ctrl.rotations import rpy_to_quat
+
+    x = ref.state(t)
+    x[3:7] = rpy_to_quat(0.0, 0.0, yaw)
+    x[:2] += 0.3
+    cov = np.eye(16) * 1e-6
+    cov[:3, :3] = np.diag(np.asarray(p_body_std, dtype=float) ** 2)
+    return Estimate(t=t, x=x, cov=cov, names=STATE_NAMES)
+
+
+def test_the_plan_prior_is_the_product_of_two_gaussians_in_the_world_frame(vehicle, cruise):
+    """position_shrink's ``p_plan + G (p_hat - p_plan)`` against the information-form fusion of
+    ``N(p_hat, R P R')`` and ``N(p_plan, s0^2 I)``; an anisotropic body covariance under a
+    45 deg yaw catches a body/world frame mix-up."""
+    from deepleng_ctrl.control.adaptive import position_shrink
+    from deepleng_ctrl.rotations import quat_to_matrix
+
+    est = _posed_estimate(vehicle, cruise, 1.0, (0.3, 0.02, 0.05), math.radians(45.0))
+    s0 = 0.1
+    gain = position_shrink(est, s0)
+    rot = quat_to_matrix(est.x[3:7])
+    p_w = rot @ est.cov[:3, :3] @ rot.T
+    p_plan = cruise.state(1.0)[:3]
+    info = np.linalg.inv(p_w) + np.eye(3) / s0**2
+    fused = np.linalg.solve(info, np.linalg.solve(p_w, est.x[:3]) + p_plan / s0**2)
+    np.testing.assert_allclose(p_plan + gain @ (est.x[:3] - p_plan), fused, rtol=0, atol=1e-12)
+    # along the body x axis (uncertain) the error is mostly dropped, across it (sure) kept
+    body_x = rot[:, 0]
+    assert body_x @ gain @ body_x < 0.15 and rot[:, 1] @ gain @ rot[:, 1] > 0.95
+    wrong = s0**2 * np.linalg.inv(s0**2 * np.eye(3) + est.cov[:3, :3])  # the body block as if world
+    assert np.max(np.abs(wrong - gain)) > 0.3
+
+
+def test_the_plan_prior_is_off_without_a_covariance_or_a_prior(vehicle, cruise):
+    from deepleng_ctrl.control.adaptive import position_shrink
+
+    est = _posed_estimate(vehicle, cruise, 1.0, (0.3, 0.3, 0.3), 0.0)
+    assert position_shrink(_estimate(1.0, est.x), 0.1) is None  # no covariance (the oracle's)
+    assert position_shrink(est, None) is None
+    assert position_shrink(Estimate(t=1.0, x=est.x, cov=est.cov, names=("a",) * 16), 0.1) is None
+    for bad in (0.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="plan_prior_std"):
+            AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, plan_prior_std=bad)
+
+
+def test_the_tracker_does_not_fight_a_position_error_the_filter_is_unsure_of(vehicle, cruise):
+    """An estimate 0.3 m off with a 30 m position std: the command is the one for the plan's
+    position; with a 1 mm std it is the one for the estimate (the prior then changes nothing)."""
+    ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False)
+    plain = TVLQR(vehicle, cruise, 0.05)
+    t = 1.0
+    on_plan = cruise.state(t)
+    for std, x_expected in ((30.0, None), (1e-3, "estimate")):
+        est = _posed_estimate(vehicle, cruise, t, (std, std, std), 0.0)
+        est.x[3:7] = on_plan[3:7]
+        ctrl.reset()
+        assert ctrl.adapt(est)
+        x_fed = est.x.copy() if x_expected else np.concatenate([on_plan[:3], est.x[3:]])
+        np.testing.assert_allclose(ctrl(t, est.x), plain(t, x_fed), rtol=0, atol=0.05)
+        # the jobs' snapshots take the same fused state (a re-plan starts from it)
+        np.testing.assert_allclose(ctrl._estimate.x[:3], x_fed[:3], rtol=0, atol=1e-3)
+    assert np.linalg.norm(plain(t, est.x) - plain(t, np.concatenate([on_plan[:3], est.x[3:]]))) > 5.0
