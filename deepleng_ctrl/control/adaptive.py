@@ -22,7 +22,9 @@ the estimated plant (:func:`consistent_feedforward`, per-knot least squares in g
 forces).  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
 compute time; ``R > L`` is counted as an overrun), so a run is reproducible for a given
 maneuver, controller, scenario and seed whatever the load.  The switch is bumpless (the
-command's jump is spread over ``blend_time``).  With the nominal model, zero current and no
+command's jump is spread over ``blend_time``).  While the filter is unsure of the position,
+the estimated position is fused with the tracked plan's (:func:`position_shrink`, the plan
+prior) for the command and the jobs.  With the nominal model, zero current and no
 re-planning an adaptive tracker's commands are its non-adaptive counterpart's (tested).
 
 Derivations, the latency rule and measurements: ``docs/control.md`` ("Adaptive trackers").
@@ -156,9 +158,9 @@ def position_shrink(estimate, prior_std: float | None):
     ``p_hat``: the mean of the filter's ``N(p_hat, P_w)`` combined with the prior
     ``N(p_plan, S0)``, ``S0 = prior_std^2 I``, that the vehicle is where its tracked plan is
     (the tracker keeps it there).  The adaptive trackers use the fused state for the command
-    and for their jobs' snapshots, so a re-plan starts from it too.  ``P_w = R P_pp R'`` is the filter's position covariance in the world frame (``P_pp``: the
-    body-frame block of ``estimate.cov``, the chart's position error; ``R`` the estimated
-    attitude).  While the navigation is far less sure of the position than ``prior_std``
+    and for their jobs' snapshots, so a re-plan starts from it too.  ``P_w = R P_pp R'`` is
+    the filter's position covariance in the world frame (``P_pp``: the body-frame block of
+    ``estimate.cov``, the chart's position error; ``R`` the estimated attitude).  While the navigation is far less sure of the position than ``prior_std``
     (an unconverged start: 0.3 m from 1 Hz acoustic fixes of 0.3 m), the tracker does not
     spend thrust on errors that are mostly the estimate's; once the filter has converged
     (``P_w << S0``) ``G -> I``.  Measured in docs/control.md ("The plan prior").
@@ -495,7 +497,6 @@ class AdaptiveTracker:
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
         self._shrink = None  # (3, 3) world gain of the plan prior (position_shrink), None: the estimate as is
-        self._fused = None  # (t, raw x, fused x) of the last adapt, for the command of the same step
         self._last_request = -math.inf
         self._u_prev = None
         self._blend = None  # (t_switch, du) of the bumpless transfer
@@ -512,11 +513,9 @@ class AdaptiveTracker:
             self.stats.setdefault("last_rejection", why)
             return False
         self._shrink = position_shrink(estimate, self.plan_prior_std)
-        self._fused = None
         if self._shrink is not None:  # the jobs' snapshots too: a re-plan starts from the fused position
-            raw = np.array(estimate.x, dtype=float)
-            estimate = dataclasses.replace(estimate, x=self._with_plan_prior(float(estimate.t), raw))
-            self._fused = (float(estimate.t), raw, estimate.x)
+            # (fused with the plan tracked so far; the command, after an adoption below, with the new one)
+            estimate = dataclasses.replace(estimate, x=self._with_plan_prior(float(estimate.t), estimate.x))
         self._estimate = estimate
         t = float(estimate.t)
         result = self._worker.poll(t)
@@ -559,9 +558,8 @@ class AdaptiveTracker:
             u = np.zeros(_NU) if self._u_prev is None else self._u_prev.copy()
             self.info = {"held": True, "plan": self.stats["adopted"]}
             return u
-        if self._shrink is not None:
-            fused = self._fused
-            x = fused[2] if fused[0] == float(t) and np.array_equal(fused[1], x) else self._with_plan_prior(t, x)
+        if self._shrink is not None:  # fused with the plan the inner tracker follows now
+            x = self._with_plan_prior(t, x)
         u = np.asarray(self._inner(t, x), dtype=float)
         if self._pending_blend:
             self._pending_blend = False
