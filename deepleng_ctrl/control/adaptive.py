@@ -43,6 +43,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from ..model.dynamics import integrate_joint_limits, joint_stops
+from ..rotations import quat_to_matrix
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
@@ -50,7 +51,6 @@ __all__ = ["AdaptiveNMPC", "AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracke
            "consistent_feedforward", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
-_DIAG3 = (np.arange(3), np.arange(3))
 _PRIOR_NEGLIGIBLE = 0.01  # position_shrink: trace(P_pp) below this times prior_std^2 -> no prior
 _SWITCH_DEFAULT = sys.getswitchinterval()
 _SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
@@ -160,10 +160,10 @@ def position_shrink(estimate, prior_std: float | None):
     (the tracker keeps it there).  The adaptive trackers use the fused state for the command
     and for their jobs' snapshots, so a re-plan starts from it too.  ``P_w = R P_pp R'`` is
     the filter's position covariance in the world frame (``P_pp``: the body-frame block of
-    ``estimate.cov``, the chart's position error; ``R`` the estimated attitude).  While the navigation is far less sure of the position than ``prior_std``
-    (an unconverged start: 0.3 m from 1 Hz acoustic fixes of 0.3 m), the tracker does not
-    spend thrust on errors that are mostly the estimate's; once the filter has converged
-    (``P_w << S0``) ``G -> I``.  Measured in docs/control.md ("The plan prior").
+    ``estimate.cov``, the chart's position error; ``R`` the estimated attitude).  While the
+    navigation is far less sure of the position than ``prior_std`` (an unconverged start:
+    0.3 m from 1 Hz acoustic fixes of 0.3 m), the tracker does not spend thrust on errors that
+    are mostly the estimate's; once the filter has converged (``P_w << S0``) ``G -> I``.  Measured in docs/control.md ("The plan prior").
 
     None (the estimate as it is) when ``prior_std`` is None, the estimate has no covariance,
     its first three error components are not the position (``estimate.names``), or the
@@ -176,15 +176,10 @@ def position_shrink(estimate, prior_std: float | None):
     s0 = prior_std * prior_std
     if float(cov[0, 0] + cov[1, 1] + cov[2, 2]) <= _PRIOR_NEGLIGIBLE * s0:
         return None  # every axis' gain >= 1 / (1 + 0.01): the estimate as is (exact-state scenarios bit for bit)
-    qx, qy, qz, qw = (float(v) for v in estimate.x[3:7])  # unit (x, y, z, w), as rotations.quat_to_matrix
-    rot = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-                    [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-                    [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+    rot = quat_to_matrix(estimate.x[3:7])
     p_w = rot @ cov[:3, :3] @ rot.T
-    a = 0.5 * (p_w + p_w.T)
-    a[_DIAG3] += s0
     try:
-        gain = s0 * np.linalg.inv(a)
+        gain = s0 * np.linalg.inv(s0 * np.eye(3) + 0.5 * (p_w + p_w.T))
     except np.linalg.LinAlgError:  # a covariance that is not one: the estimate as is
         return None
     return gain if np.isfinite(gain.sum()) else None
