@@ -42,13 +42,15 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from scipy.stats import chi2
+
 from ..model.dynamics import integrate_joint_limits, joint_stops
 from ..rotations import quat_to_matrix
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
 
 __all__ = ["AdaptiveNMPC", "AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracker", "LatencyWorker", "check_estimate",
-           "consistent_feedforward", "quantize_params", "remaining"]
+           "consistent_feedforward", "position_shrink", "prior_conflict", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
 _PRIOR_NEGLIGIBLE = 0.01  # position_shrink: trace(P_pp) below this times prior_std^2 -> no prior
@@ -183,6 +185,20 @@ def position_shrink(estimate, prior_std: float | None):
     except np.linalg.LinAlgError:  # a covariance that is not one: the estimate as is
         return None
     return gain if np.isfinite(gain.sum()) else None
+
+
+def prior_conflict(gain, prior_std: float, offset) -> float:
+    """The plan prior's conflict statistic ``d^2 = e' (S0 + P_w)^-1 e`` of the offset
+    ``e = p_hat - p_plan`` (3,) [m, world], from the gain ``G = S0 (S0 + P_w)^-1`` of
+    :func:`position_shrink` (so ``(S0 + P_w)^-1 = G / prior_std^2``).
+
+    If the vehicle is on its plan to within the prior (true offset ~ ``N(0, S0)``) and the
+    filter is consistent (its error ~ ``N(0, P_w)``), ``e ~ N(0, S0 + P_w)`` and ``d^2`` is
+    chi-square with 3 degrees of freedom: a value beyond its upper quantile says the vehicle
+    is off its plan, not that the estimate is unsure (the prior-data conflict test of
+    Bayesian model checking, e.g. Evans & Moshonov 2006)."""
+    e = np.asarray(offset, dtype=float)
+    return float(e @ gain @ e) / (prior_std * prior_std)
 
 
 def _rk4(model, x, u, dt: float, current):
@@ -385,6 +401,12 @@ class AdaptiveTracker:
         use it, so that the tracker does not brake or steer on position errors the filter is
         still unsure of (europa's unconverged start); None: the estimate as it is.  Default
         0.2 m (tuning seeds, docs/control.md "The plan prior").
+    plan_prior_gate : probability of the conflict test (:func:`prior_conflict`): when the
+        estimated offset from the tracked plan is beyond this chi-square quantile (3 degrees
+        of freedom), the vehicle really is off its plan and the prior is dropped until the
+        next tracker is adopted (``stats["prior_conflicts"]``: the times [s]); a plan made
+        from the estimate is consistent with it again.  Default 0.99 (``recovery_europa``,
+        tuning seeds: docs/control.md "The plan prior").  None: never dropped.
     realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
         hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
@@ -416,7 +438,8 @@ class AdaptiveTracker:
                  blend_time: float = 0.5, current_tolerance: float = 0.01, param_tolerance: float = 0.03,
                  final_position_weight: float = 1e4, replan_margin: float = 0.9, oracle: bool = False,
                  realtime: bool = False, max_plan_miss: float = 0.25, retry_margin: float | None = 1.0,
-                 best_effort: bool = True, replan_max_iter: int = 100, plan_prior_std: float | None = 0.2):
+                 best_effort: bool = True, replan_max_iter: int = 100, plan_prior_std: float | None = 0.2,
+                 plan_prior_gate: float | None = 0.99):
         for what, val in (("replan_period", replan_period), ("min_remaining", min_remaining),
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
@@ -444,6 +467,10 @@ class AdaptiveTracker:
         self.retry_margin = None if retry_margin is None else float(retry_margin)
         self.best_effort = bool(best_effort)
         self.plan_prior_std = None if plan_prior_std is None else float(plan_prior_std)
+        if plan_prior_gate is not None and not 0.0 < float(plan_prior_gate) < 1.0:
+            raise ValueError(f"plan_prior_gate must be None or a probability in (0, 1), got {plan_prior_gate}")
+        self.plan_prior_gate = None if plan_prior_gate is None else float(plan_prior_gate)
+        self._conflict_bound = None if plan_prior_gate is None else float(chi2.ppf(self.plan_prior_gate, 3))
         if oracle:
             self.name = f"{self.name}_oracle"
         self._ref_current = vehicle.check_current(traj.metadata.get("current"))
@@ -492,13 +519,15 @@ class AdaptiveTracker:
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
         self._shrink = None  # (3, 3) world gain of the plan prior (position_shrink), None: the estimate as is
+        self._prior_dropped = False  # the prior contradicted the estimate (prior_conflict) since the last adoption
         self._last_request = -math.inf
         self._u_prev = None
         self._blend = None  # (t_switch, du) of the bumpless transfer
         self._pending_blend = False
         self.info: dict = {}
         self.stats = {"rejected_estimates": 0, "held_steps": 0, "adopted": 0, "replans": 0, "replan_failures": 0,
-                      **{f"{key}s": [] for key in PLAN_RECORDS}, "failures": [], **self._worker.stats}
+                      **{f"{key}s": [] for key in PLAN_RECORDS}, "failures": [], "prior_conflicts": [],
+                      **self._worker.stats}
 
     def adapt(self, estimate) -> bool:
         """Take an estimate (see the module docstring); False if it was rejected."""
@@ -507,7 +536,13 @@ class AdaptiveTracker:
             self.stats["rejected_estimates"] += 1
             self.stats.setdefault("last_rejection", why)
             return False
-        self._shrink = position_shrink(estimate, self.plan_prior_std)
+        self._shrink = None if self._prior_dropped else position_shrink(estimate, self.plan_prior_std)
+        if self._shrink is not None and self._conflict_bound is not None:
+            t_e = float(estimate.t)
+            offset = np.asarray(estimate.x[:3], dtype=float) - self._tracked.position(t_e)
+            if prior_conflict(self._shrink, self.plan_prior_std, offset) > self._conflict_bound:
+                self._shrink, self._prior_dropped = None, True  # off its plan: the estimate as it is
+                self.stats["prior_conflicts"].append(t_e)
         if self._shrink is not None:  # the jobs' snapshots too: a re-plan starts from the fused position
             # (fused with the plan tracked so far; the command, after an adoption below, with the new one)
             estimate = dataclasses.replace(estimate, x=self._with_plan_prior(float(estimate.t), estimate.x))
@@ -628,6 +663,7 @@ class AdaptiveTracker:
         if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
             return
         self._inner, self._tracked = result["tracker"], result["reference"]
+        self._prior_dropped = False  # a new plan, made from the estimate: the prior is tested again
         self._inner.reset()
         self._tell_limits(self._inner)
         self._pending_blend = True

@@ -313,6 +313,14 @@ SCENARIOS = {
     "recovery_combined": Scenario("recovery_combined", mismatch=0.3, current_speed=0.1,
                                   initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
                                   initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
+    # recovery under the ice: the recovery start with everything of europa (the filter starts at
+    # the true, off-plan state plus europa's estimate error): a vehicle really off its plan while
+    # its navigation is still unsure of where it is
+    "recovery_europa": Scenario("recovery_europa", mismatch=0.5, buoyancy_surplus=0.005, com_shift_max=0.003,
+                                current_speed=0.1, current_ou_sigma=0.02, current_ou_tau=30.0, sensors="navigation",
+                                estimate_error_std=EUROPA_ESTIMATE_ERROR_STD,
+                                initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
+                                initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
     "thruster_degraded_combined": Scenario("thruster_degraded_combined", mismatch=0.3, current_speed=0.1,
                                            thrust_limit_schedule=((5.0, 45.0),)),
     # the same degradation, reported by the thruster's drive: the trackers that can use an

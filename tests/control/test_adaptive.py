@@ -617,3 +617,49 @@ def test_the_tracker_does_not_fight_a_position_error_the_filter_is_unsure_of(veh
         # the jobs' snapshots take the same fused state (a re-plan starts from it)
         np.testing.assert_allclose(ctrl._estimate.x[:3], x_fed[:3], rtol=0, atol=1e-3)
     assert np.linalg.norm(plain(t, est.x) - plain(t, np.concatenate([on_plan[:3], est.x[3:]]))) > 5.0
+
+
+def test_prior_conflict_is_the_offsets_mahalanobis_distance(vehicle, cruise):
+    """``d^2 = e' (s0^2 I + R P R')^-1 e`` from the shrink gain, under a yawed anisotropic
+    covariance (a frame mix-up changes it)."""
+    from deepleng_ctrl.control.adaptive import position_shrink, prior_conflict
+    from deepleng_ctrl.rotations import quat_to_matrix
+
+    est = _posed_estimate(vehicle, cruise, 1.0, (0.3, 0.02, 0.05), math.radians(45.0))
+    s0 = 0.2
+    rot = quat_to_matrix(est.x[3:7])
+    e = est.x[:3] - cruise.state(1.0)[:3]
+    direct = e @ np.linalg.solve(s0**2 * np.eye(3) + rot @ est.cov[:3, :3] @ rot.T, e)
+    assert prior_conflict(position_shrink(est, s0), s0, e) == pytest.approx(direct, rel=1e-12)
+    wrong = e @ np.linalg.solve(s0**2 * np.eye(3) + est.cov[:3, :3], e)  # the body block as if world
+    assert direct == pytest.approx(0.18 / 0.13) and abs(wrong - direct) > 1.0  # the offset lies along body x
+
+
+def test_an_estimate_far_off_its_plan_drops_the_prior_until_a_new_plan(vehicle, cruise):
+    """The vehicle 1.8 m off its plan with a 0.3 m position std (a recovery under the ice):
+    d^2 = 25 > 11.3, so the tracker acts on the estimate (the prior would have hidden 70 % of
+    the offset), and keeps doing so until a tracker is adopted; reset forgets it."""
+    ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, blend_time=0.0)  # (no bumpless term to undo)
+    plain = TVLQR(vehicle, cruise, 0.05)
+    t = 1.0
+    far = _posed_estimate(vehicle, cruise, t, (0.3, 0.3, 0.3), 0.0)
+    far.x[3:7] = cruise.state(t)[3:7]
+    far.x[:2] += 1.0  # 1.3 m in x and y, 1.8 m in all
+    assert ctrl.adapt(far)
+    np.testing.assert_allclose(ctrl(t, far.x), plain(t, far.x), rtol=0, atol=1e-9)
+    assert ctrl.stats["prior_conflicts"] == [t]
+    near = _posed_estimate(vehicle, cruise, t, (30.0, 30.0, 30.0), 0.0)  # no conflict by itself
+    near.x[3:7] = cruise.state(t)[3:7]
+    assert ctrl.adapt(near)
+    np.testing.assert_allclose(ctrl(t, near.x), plain(t, near.x), rtol=0, atol=1e-9)  # still dropped
+    ctrl._adopt({"params": {}, "current": np.zeros(3), "tracker": TVLQR(vehicle, cruise, 0.05), "reference": cruise})
+    assert ctrl.adapt(near)  # a new plan: tested again, and this estimate is consistent with it
+    assert np.linalg.norm(ctrl(t, near.x) - plain(t, near.x)) > 1.0
+    ctrl.reset()
+    assert ctrl.stats["prior_conflicts"] == [] and not ctrl._prior_dropped
+    gateless = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, plan_prior_gate=None)
+    assert gateless.adapt(far) and gateless.stats["prior_conflicts"] == []
+    assert np.linalg.norm(gateless(t, far.x) - plain(t, far.x)) > 1.0
+    for bad in (0.0, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="plan_prior_gate"):
+            AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, plan_prior_gate=bad)

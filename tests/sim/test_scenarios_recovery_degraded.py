@@ -106,3 +106,14 @@ def test_reported_degradation_is_told_once_per_change(vehicle):
     assert rec2.told == [] and np.array_equal(res2.log.u, res.log.u)
     with pytest.raises(ValueError, match="thrust_limit_reported"):
         sim.Scenario("bad", thrust_limit_schedule=((5.0, 45.0),), thrust_limit_reported="yes")
+
+
+def test_recovery_europa_is_recovery_under_europa(vehicle):
+    """The recovery start with every disturbance, sensor and estimate error of europa; the
+    filter starts near the true (off-plan) start, not near the plan."""
+    eu, rec, sc = sim.SCENARIOS["europa"], sim.SCENARIOS["recovery"], sim.SCENARIOS["recovery_europa"]
+    assert sc == replace(eu, name="recovery_europa", initial_offset=rec.initial_offset,
+                         initial_world_offset=rec.initial_world_offset)
+    ref = _yawed_reference(vehicle, 0.0)
+    x0 = sc.initial_state(vehicle, ref.state(0.0), sc.realize(3))
+    np.testing.assert_allclose(x0[:3] - ref.state(0.0)[:3], [0.0, 1.5, -1.0], atol=1e-12)
