@@ -294,13 +294,15 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
 
 
 def _adaptation_record(stats: dict) -> dict:
-    """What an adaptive tracker's run record keeps of its ``stats``: the counters, and per
-    background job its request/usable times, compute time [s] and whether it overran."""
+    """What an adaptive tracker's run record keeps of its ``stats``: the counters, per
+    background job its request/usable times, compute time [s] and whether it overran, the
+    re-plan records and the times [s] the plan prior was dropped (``prior_conflicts``)."""
     keep = ("rejected_estimates", "held_steps", "adopted", "replans", "replan_failures", "overruns", "sim_wait")
     rec = {k: stats.get(k) for k in keep}
     rec["jobs"] = [{k: j[k] for k in ("t_request", "t_usable", "compute_time", "overrun", "error")}
                    for j in stats.get("jobs", [])]
     rec["failures"] = list(stats.get("failures", []))
+    rec["prior_conflicts"] = list(stats.get("prior_conflicts", []))  # [s] when the plan prior was dropped
     from ..control.adaptive import PLAN_RECORDS
 
     rec.update({f"{key}s": list(stats.get(f"{key}s", [])) for key in PLAN_RECORDS})
