@@ -24,7 +24,8 @@ compute time; ``R > L`` is counted as an overrun), so a run is reproducible for 
 maneuver, controller, scenario and seed whatever the load.  The switch is bumpless (the
 command's jump is spread over ``blend_time``).  While the filter is unsure of the position,
 the estimated position is fused with the tracked plan's (:func:`position_shrink`, the plan
-prior) for the command and the jobs.  With the nominal model, zero current and no
+prior) for the command and the jobs, unless the estimate contradicts the plan (a chi-square
+conflict test, :func:`prior_conflict`: the vehicle really is off it).  With the nominal model, zero current and no
 re-planning an adaptive tracker's commands are its non-adaptive counterpart's (tested).
 
 Derivations, the latency rule and measurements: ``docs/control.md`` ("Adaptive trackers").
@@ -403,9 +404,9 @@ class AdaptiveTracker:
         0.2 m (tuning seeds, docs/control.md "The plan prior").
     plan_prior_gate : probability of the conflict test (:func:`prior_conflict`): when the
         estimated offset from the tracked plan is beyond this chi-square quantile (3 degrees
-        of freedom), the vehicle really is off its plan and the prior is dropped until the
-        next tracker is adopted (``stats["prior_conflicts"]``: the times [s]); a plan made
-        from the estimate is consistent with it again.  Default 0.99 (``recovery_europa``,
+        of freedom), the vehicle really is off its plan and the prior is dropped until a
+        re-plan requested since then is adopted (``stats["prior_conflicts"]``: the times
+        [s]); a plan made from the estimate is consistent with it again.  Default 0.99 (``recovery_europa``,
         tuning seeds: docs/control.md "The plan prior").  None: never dropped.
     realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
@@ -419,7 +420,8 @@ class AdaptiveTracker:
         [m] of each re-plan not adopted, see ``max_plan_miss``; ``retry_miss`` or
         ``retry_status`` of its retry and ``keep_miss``), ``retried_plans`` (the same of each retry
         adopted, with the first plan's ``first_miss``), ``best_effort_plans`` (each plan adopted
-        by ``best_effort``: its ``miss``, ``first_miss``, ``keep_miss``), plus the worker's ``jobs``,
+        by ``best_effort``: its ``miss``, ``first_miss``, ``keep_miss``), ``prior_conflicts`` (the
+        times [s] the plan prior was dropped, see ``plan_prior_gate``), plus the worker's ``jobs``,
         ``overruns``, ``sim_wait``.
     info : the inner tracker's info of the last call plus ``plan`` (number of trackers
         adopted so far), ``blend`` (weight of the bumpless term) and ``sim_wait`` [s] (the
@@ -519,7 +521,8 @@ class AdaptiveTracker:
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
         self._shrink = None  # (3, 3) world gain of the plan prior (position_shrink), None: the estimate as is
-        self._prior_dropped = False  # the prior contradicted the estimate (prior_conflict) since the last adoption
+        self._prior_dropped = False  # the prior contradicted the estimate (prior_conflict), no new plan since
+        self._conflict_t = -math.inf  # [s] the last conflict
         self._last_request = -math.inf
         self._u_prev = None
         self._blend = None  # (t_switch, du) of the bumpless transfer
@@ -541,7 +544,7 @@ class AdaptiveTracker:
             t_e = float(estimate.t)
             offset = np.asarray(estimate.x[:3], dtype=float) - self._tracked.position(t_e)
             if prior_conflict(self._shrink, self.plan_prior_std, offset) > self._conflict_bound:
-                self._shrink, self._prior_dropped = None, True  # off its plan: the estimate as it is
+                self._shrink, self._prior_dropped, self._conflict_t = None, True, t_e  # off its plan: as it is
                 self.stats["prior_conflicts"].append(t_e)
         if self._shrink is not None:  # the jobs' snapshots too: a re-plan starts from the fused position
             # (fused with the plan tracked so far; the command, after an adoption below, with the new one)
@@ -663,7 +666,11 @@ class AdaptiveTracker:
         if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
             return
         self._inner, self._tracked = result["tracker"], result["reference"]
-        self._prior_dropped = False  # a new plan, made from the estimate: the prior is tested again
+        if self._prior_dropped and result.get("replanned") and result.get("t_request", -math.inf) >= self._conflict_t:
+            # a plan made from the (unfused) estimate after the conflict: the prior is tested again.
+            # Not a tracker re-synthesized on the old path (a re-plan rejected or not asked for),
+            # nor a plan from a snapshot fused before the conflict (it starts partway off)
+            self._prior_dropped = False
         self._inner.reset()
         self._tell_limits(self._inner)
         self._pending_blend = True
@@ -690,7 +697,8 @@ class AdaptiveTracker:
         model, key = self._model(params)
         current = snap["current"] if np.any(snap["current"]) else None
         t_a, ref = snap["t_a"], self.reference
-        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None}
+        out = {"params": snap["params"], "current": snap["current"].copy(), "replanned": False, "failure": None,
+               "t_request": snap["t"]}
         new_ref = None
         if self.replan and ref.tf - t_a >= self.min_remaining:
             try:

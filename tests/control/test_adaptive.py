@@ -637,8 +637,9 @@ def test_prior_conflict_is_the_offsets_mahalanobis_distance(vehicle, cruise):
 
 def test_an_estimate_far_off_its_plan_drops_the_prior_until_a_new_plan(vehicle, cruise):
     """The vehicle 1.8 m off its plan with a 0.3 m position std (a recovery under the ice):
-    d^2 = 25 > 11.3, so the tracker acts on the estimate (the prior would have hidden 70 % of
-    the offset), and keeps doing so until a tracker is adopted; reset forgets it."""
+    d^2 = 26 > 11.3, so the tracker acts on the estimate (the prior would have hidden 70 % of
+    the offset) for the command and the jobs' snapshots, and keeps doing so until a re-plan
+    requested since the conflict is adopted; reset forgets it."""
     ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, blend_time=0.0)  # (no bumpless term to undo)
     plain = TVLQR(vehicle, cruise, 0.05)
     t = 1.0
@@ -648,12 +649,22 @@ def test_an_estimate_far_off_its_plan_drops_the_prior_until_a_new_plan(vehicle, 
     assert ctrl.adapt(far)
     np.testing.assert_allclose(ctrl(t, far.x), plain(t, far.x), rtol=0, atol=1e-9)
     assert ctrl.stats["prior_conflicts"] == [t]
+    assert ctrl._estimate.x[:3] == pytest.approx(far.x[:3])  # the jobs' snapshot: unfused
     near = _posed_estimate(vehicle, cruise, t, (30.0, 30.0, 30.0), 0.0)  # no conflict by itself
     near.x[3:7] = cruise.state(t)[3:7]
     assert ctrl.adapt(near)
     np.testing.assert_allclose(ctrl(t, near.x), plain(t, near.x), rtol=0, atol=1e-9)  # still dropped
-    ctrl._adopt({"params": {}, "current": np.zeros(3), "tracker": TVLQR(vehicle, cruise, 0.05), "reference": cruise})
-    assert ctrl.adapt(near)  # a new plan: tested again, and this estimate is consistent with it
+
+    def adopt(replanned, t_request):
+        ctrl._adopt({"params": {}, "current": np.zeros(3), "tracker": TVLQR(vehicle, cruise, 0.05),
+                     "reference": cruise, "replanned": replanned, "t_request": t_request})
+
+    adopt(False, t)  # a tracker re-synthesized on the old path
+    adopt(True, t - 0.5)  # a re-plan from a snapshot taken (fused) before the conflict
+    assert ctrl.adapt(near) and ctrl._estimate.x[:3] == pytest.approx(near.x[:3])  # still dropped, snapshot too
+    np.testing.assert_allclose(ctrl(t, near.x), plain(t, near.x), rtol=0, atol=1e-9)
+    adopt(True, t)  # a plan made from the estimate since the conflict
+    assert ctrl.adapt(near)  # tested again, and this estimate is consistent with it
     assert np.linalg.norm(ctrl(t, near.x) - plain(t, near.x)) > 1.0
     ctrl.reset()
     assert ctrl.stats["prior_conflicts"] == [] and not ctrl._prior_dropped
