@@ -25,8 +25,9 @@ maneuver, controller, scenario and seed whatever the load.  The switch is bumple
 command's jump is spread over ``blend_time``).  While the filter is unsure of the position,
 the estimated position is fused with the tracked plan's (:func:`position_shrink`, the plan
 prior) for the command and the jobs, unless the estimate contradicts the plan (a chi-square
-conflict test, :func:`prior_conflict`: the vehicle really is off it).  With the nominal model, zero current and no
-re-planning an adaptive tracker's commands are its non-adaptive counterpart's (tested).
+conflict test, :func:`prior_conflict`: the vehicle really is off it).  With the nominal
+model, zero current and no re-planning an adaptive tracker's commands are its non-adaptive
+counterpart's (tested).
 
 Derivations, the latency rule and measurements: ``docs/control.md`` ("Adaptive trackers").
 """
@@ -42,7 +43,6 @@ from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-
 from scipy.stats import chi2
 
 from ..model.dynamics import integrate_joint_limits, joint_stops
@@ -166,7 +166,9 @@ def position_shrink(estimate, prior_std: float | None):
     ``estimate.cov``, the chart's position error; ``R`` the estimated attitude).  While the
     navigation is far less sure of the position than ``prior_std`` (an unconverged start:
     0.3 m from 1 Hz acoustic fixes of 0.3 m), the tracker does not spend thrust on errors that
-    are mostly the estimate's; once the filter has converged (``P_w << S0``) ``G -> I``.  Measured in docs/control.md ("The plan prior").
+    are mostly the estimate's; once the filter has converged (``P_w << S0``) ``G -> I``.
+    Measured in docs/control.md ("The plan prior"); :func:`prior_conflict` says when the
+    prior contradicts the estimate.
 
     None (the estimate as it is) when ``prior_std`` is None, the estimate has no covariance,
     its first three error components are not the position (``estimate.names``), or the
@@ -406,8 +408,9 @@ class AdaptiveTracker:
         estimated offset from the tracked plan is beyond this chi-square quantile (3 degrees
         of freedom), the vehicle really is off its plan and the prior is dropped until a
         re-plan requested since then is adopted (``stats["prior_conflicts"]``: the times
-        [s]); a plan made from the estimate is consistent with it again.  Default 0.99 (``recovery_europa``,
-        tuning seeds: docs/control.md "The plan prior").  None: never dropped.
+        [s]); a plan made from the estimate is consistent with it again.  Default 0.99
+        (``recovery_europa``, tuning seeds: docs/control.md "The plan prior").  None: never
+        dropped.
     realtime : see :class:`LatencyWorker` (True when simulated time is wall-clock time).
     oracle : this instance is meant to be fed the truth (named ``*_oracle``; the simulator
         hands it the :class:`~deepleng_ctrl.estimation.OracleObserver`'s estimate).
