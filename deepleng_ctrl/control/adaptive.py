@@ -524,8 +524,8 @@ class AdaptiveTracker:
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
         self._shrink = None  # (3, 3) world gain of the plan prior (position_shrink), None: the estimate as is
-        self._prior_dropped = False  # the prior contradicted the estimate (prior_conflict), no new plan since
-        self._conflict_t = -math.inf  # [s] the last conflict
+        self._conflict_t = None  # [s] when the prior contradicted the estimate (prior_conflict); None: no
+        # conflict since the last plan made after one
         self._last_request = -math.inf
         self._u_prev = None
         self._blend = None  # (t_switch, du) of the bumpless transfer
@@ -543,15 +543,17 @@ class AdaptiveTracker:
             self.stats.setdefault("last_rejection", why)
             return False
         self._shrink = None if self._prior_dropped else position_shrink(estimate, self.plan_prior_std)
-        if self._shrink is not None and self._conflict_bound is not None:
+        if self._shrink is not None:
             t_e = float(estimate.t)
-            offset = np.asarray(estimate.x[:3], dtype=float) - self._tracked.position(t_e)
-            if prior_conflict(self._shrink, self.plan_prior_std, offset) > self._conflict_bound:
-                self._shrink, self._prior_dropped, self._conflict_t = None, True, t_e  # off its plan: as it is
+            p_plan = self._tracked.position(t_e)
+            if (self._conflict_bound is not None and prior_conflict(
+                    self._shrink, self.plan_prior_std, np.asarray(estimate.x[:3], dtype=float) - p_plan)
+                    > self._conflict_bound):
+                self._shrink, self._conflict_t = None, t_e  # off its plan: the estimate as it is
                 self.stats["prior_conflicts"].append(t_e)
-        if self._shrink is not None:  # the jobs' snapshots too: a re-plan starts from the fused position
-            # (fused with the plan tracked so far; the command, after an adoption below, with the new one)
-            estimate = dataclasses.replace(estimate, x=self._with_plan_prior(float(estimate.t), estimate.x))
+            else:  # the jobs' snapshots too: a re-plan starts from the fused position
+                # (fused with the plan tracked so far; the command, after an adoption below, with the new one)
+                estimate = dataclasses.replace(estimate, x=self._with_plan_prior(t_e, estimate.x, p_plan))
         self._estimate = estimate
         t = float(estimate.t)
         result = self._worker.poll(t)
@@ -614,10 +616,17 @@ class AdaptiveTracker:
         return u
 
     # ------------------------------------------------------------------ internals
-    def _with_plan_prior(self, t: float, x) -> np.ndarray:
-        """``x`` with its position fused with the tracked plan's (:func:`position_shrink`)."""
+    @property
+    def _prior_dropped(self) -> bool:
+        """The plan prior contradicted the estimate and no plan made since has been adopted."""
+        return self._conflict_t is not None
+
+    def _with_plan_prior(self, t: float, x, p_plan=None) -> np.ndarray:
+        """``x`` with its position fused with the tracked plan's (:func:`position_shrink`);
+        ``p_plan`` the plan's position at ``t`` if already interpolated."""
         x = np.array(x, dtype=float)
-        p_plan = self._tracked.position(t)
+        if p_plan is None:
+            p_plan = self._tracked.position(t)
         x[:3] = p_plan + self._shrink @ (x[:3] - p_plan)
         return x
 
@@ -673,7 +682,7 @@ class AdaptiveTracker:
             # a plan made from the (unfused) estimate after the conflict: the prior is tested again.
             # Not a tracker re-synthesized on the old path (a re-plan rejected or not asked for),
             # nor a plan from a snapshot fused before the conflict (it starts partway off)
-            self._prior_dropped = False
+            self._conflict_t = None
         self._inner.reset()
         self._tell_limits(self._inner)
         self._pending_blend = True

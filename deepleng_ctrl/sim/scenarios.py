@@ -284,6 +284,13 @@ class Scenario:
                                 fluid_density=self.fluid_density, com_shift=shift)
 
 
+# europa's disturbances, sensors and estimate error, and the recovery start (below), each
+# written once: the scenarios that combine them share these
+_EUROPA = dict(mismatch=0.5, buoyancy_surplus=0.005, com_shift_max=0.003, current_speed=0.1, current_ou_sigma=0.02,
+               current_ou_tau=30.0, sensors="navigation", estimate_error_std=EUROPA_ESTIMATE_ERROR_STD)
+_RECOVERY_START = dict(initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
+                       initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0)))
+
 SCENARIOS = {
     "nominal": Scenario("nominal"),
     "mismatch": Scenario("mismatch", mismatch=0.3),
@@ -297,30 +304,21 @@ SCENARIOS = {
     # issue 10: the ocean under the ice. Added mass and damping each x U[0.5, 1.5], buoyancy
     # surplus U[-0.5 %, 0.5 %] of the weight, CG up to 3 mm along the hull, 0.1 m/s current in a
     # random horizontal direction plus the slowly varying part, navigation sensors and filter
-    "europa": Scenario("europa", mismatch=0.5, buoyancy_surplus=0.005, com_shift_max=0.003, current_speed=0.1,
-                       current_ou_sigma=0.02, current_ou_tau=30.0, sensors="navigation",
-                       estimate_error_std=EUROPA_ESTIMATE_ERROR_STD),
+    "europa": Scenario("europa", **_EUROPA),
     # a constant 0.1 m/s current in a random horizontal direction, exact state
     "current_steady": Scenario("current_steady", current_speed=0.1),
     # recovery: 1.5 m to the left of the start's heading, 1 m deeper, the nose turned 25 deg
     # further left (away from the path), 0.3 m/s slower along the body x axis
-    "recovery": Scenario("recovery", initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
-                         initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
+    "recovery": Scenario("recovery", **_RECOVERY_START),
     # the thruster loses authority: |f| <= 45 N from 5 s after the start (the plan and the
     # trackers are not told)
     "thruster_degraded": Scenario("thruster_degraded", thrust_limit_schedule=((5.0, 45.0),)),
     # the same two with the combined scenario's random mismatch and current (seeds matter)
-    "recovery_combined": Scenario("recovery_combined", mismatch=0.3, current_speed=0.1,
-                                  initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
-                                  initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
+    "recovery_combined": Scenario("recovery_combined", mismatch=0.3, current_speed=0.1, **_RECOVERY_START),
     # recovery under the ice: the recovery start with everything of europa (the filter starts at
     # the true, off-plan state plus europa's estimate error): a vehicle really off its plan while
     # its navigation is still unsure of where it is
-    "recovery_europa": Scenario("recovery_europa", mismatch=0.5, buoyancy_surplus=0.005, com_shift_max=0.003,
-                                current_speed=0.1, current_ou_sigma=0.02, current_ou_tau=30.0, sensors="navigation",
-                                estimate_error_std=EUROPA_ESTIMATE_ERROR_STD,
-                                initial_offset=(0.0,) * 8 + (-0.3,) + (0.0,) * 7,
-                                initial_world_offset=(0.0, 1.5, -1.0, math.radians(25.0))),
+    "recovery_europa": Scenario("recovery_europa", **_EUROPA, **_RECOVERY_START),
     "thruster_degraded_combined": Scenario("thruster_degraded_combined", mismatch=0.3, current_speed=0.1,
                                            thrust_limit_schedule=((5.0, 45.0),)),
     # the same degradation, reported by the thruster's drive: the trackers that can use an
