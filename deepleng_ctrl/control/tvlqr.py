@@ -44,6 +44,21 @@ A trim at rest is not stabilizable (no thrust, no lateral authority): where the 
 has no stabilizing solution this is detected and a discounted DARE is used, recorded in
 ``TVLQR.terminal`` (``docs/control.md``).
 
+Ill-conditioned final trims
+---------------------------
+A trim can also be stabilizable only just: a mode that is slowly unstable (the hull coasting
+backwards, where its fins are ahead and destabilize yaw) and almost without authority (the
+thrust near zero, so the vectored thruster hardly pushes sideways).  Then the plain DARE has
+a finite, stabilizing solution, but an enormous one (``max|S| / max|Q|`` 1e7-2e8 against at
+most 4e4 for the well-posed trims of the tuning runs), and its gains (``~ 1 / authority``)
+travel back through the recursion into the maneuver: the fast climb's TVLQR had gains of
+1.8e4 on its last knots, and a re-plan ending at zero thrust while still moving (europa,
+monotonic climb) got thrust gains of 2600 N/m on a lateral error, so a 1 cm error drove the
+thruster onto its stops.  Such a solution (``max|S| > MAX_COST_RATIO max|Q|``) is treated like
+a non-stabilizing one: the discounted DARE is used, ``reason="ill-conditioned"`` in
+``TVLQR.terminal``.  The mode left alone grows e-fold in about 100 s (the fast climb's final trim:
+eigenvalue 1.0005 per 0.05 s step), far beyond the maneuver (``docs/control.md``).
+
 Controller protocol (shared by every controller the simulator runs): ``u = ctrl(t, x)``,
 ``ctrl.reset()``, ``ctrl.dt`` (control period [s]), ``ctrl.info`` (dict of the last call),
 ``ctrl.name``.
@@ -63,6 +78,7 @@ from ..rotations import quat_to_matrix, slerp
 __all__ = [
     "DEFAULT_MAX_ERROR",
     "DEFAULT_MAX_INPUT",
+    "MAX_COST_RATIO",
     "TVLQR",
     "IntegralTVLQR",
     "OpenLoop",
@@ -87,6 +103,12 @@ DEFAULT_MAX_INPUT = np.array([20.0, 1.0, 1.0])
 
 _NX, _NDX, _NU = 17, 16, 3
 _DISCOUNTS = (0.999, 0.99, 0.95, 0.9)
+#: :func:`dlqr` uses a final-trim DARE solution only if ``max|S| <= MAX_COST_RATIO * max|Q|``
+#: (module docstring, "Ill-conditioned final trims"): with Bryson's weights ``S_ii / Q_ii`` is
+#: the cost-to-go of a tolerable error in control periods, and 1e6 periods (14 h at 20 Hz)
+#: is beyond any maneuver; 25x above the largest ratio of a well-posed trim on the tuning
+#: runs (4e4), 10-200x below the ill-posed ones (1e7-2e8).
+MAX_COST_RATIO = 1e6
 
 
 @dataclass(frozen=True, eq=False)
@@ -294,26 +316,38 @@ def _gain(a, b, s, r):
     return sla.cho_solve(sla.cho_factor(0.5 * (h + h.T)), sb.T @ a)
 
 
-def dlqr(A, B, Q, R):
+def dlqr(A, B, Q, R, max_cost_ratio: float | None = None):
     """Infinite-horizon discrete LQR with a checked, possibly discounted, solution.
 
     Parameters
     ----------
     A (16, 16), B (16, 3) : discrete system.  Q (16, 16), R (3, 3) : weights.
+    max_cost_ratio : a solution is used only if ``max|S| <= max_cost_ratio * max|Q|``
+        (default :data:`MAX_COST_RATIO`; None: the default).  A trim that is stabilizable
+        only through a mode with almost no authority has a finite but enormous ``S`` whose
+        gains (``~ 1 / authority``) the backward recursion carries into the maneuver (module
+        docstring, "Ill-conditioned final trims"); the next discount is tried instead.
 
     Returns
     -------
     S (16, 16), K (3, 16), info dict: ``status`` ("stabilizing", or "discounted" when the
-    plain DARE has no stabilizing solution, see the module docstring), ``gamma`` (1 or the
-    discount used), ``spectral_radius`` of ``A - B K``, ``max_abs_S``, ``residual`` (relative
-    DARE residual), and for a fallback ``undiscounted`` (what the plain DARE gave).
+    plain DARE has no stabilizing solution or an ill-conditioned one, see the module
+    docstring), ``gamma`` (1 or the discount used), ``spectral_radius`` of ``A - B K``,
+    ``max_abs_S``, ``cost_ratio`` (``max|S| / max|Q|``), ``residual`` (relative DARE
+    residual), and for a fallback ``undiscounted`` (what the plain DARE gave) and
+    ``reason`` ("not stabilizing" or "ill-conditioned").  If every solution found is over
+    the cost bound, the first of them is returned with ``ill_conditioned=True``.
 
     Raises
     ------
     ValueError if no discount in (0.999, 0.99, 0.95, 0.9) gives a finite solution either.
     """
     Q, R = _check_weights(Q, R, np.shape(A)[0])
-    attempts = []
+    ratio_max = MAX_COST_RATIO if max_cost_ratio is None else float(max_cost_ratio)
+    if not ratio_max > 0.0:
+        raise ValueError(f"max_cost_ratio must be positive, got {max_cost_ratio}")
+    q_scale = max(float(np.abs(Q).max()), 1e-300)
+    attempts, over_bound = [], None
     for gamma in (1.0,) + _DISCOUNTS:
         g = math.sqrt(gamma)
         try:
@@ -328,16 +362,29 @@ def dlqr(A, B, Q, R):
         ga, gb = g * A, g * B
         res = ga.T @ s @ ga - s - ga.T @ s @ gb @ k + Q
         rel = float(np.abs(res).max() / max(1.0, np.abs(s).max()))
-        rec = {"gamma": gamma, "spectral_radius": rho, "max_abs_S": float(np.abs(s).max()), "residual": rel,
+        rec = {"gamma": gamma, "spectral_radius": rho, "max_abs_S": float(np.abs(s).max()),
+               "cost_ratio": float(np.abs(s).max()) / q_scale, "residual": rel,
                "spectral_radius_undiscounted": float(np.max(np.abs(np.linalg.eigvals(A - B @ k))))}
         if np.all(np.isfinite(s)) and rho < 1.0 - 1e-9 and rel < 1e-6:
-            info = dict(rec, status="stabilizing" if gamma == 1.0 else "discounted")
-            if gamma != 1.0:
-                info["undiscounted"] = attempts[0]
-                info["attempts"] = attempts
-            return s, k, info
+            if rec["cost_ratio"] <= ratio_max:
+                return s, k, _dlqr_info(rec, attempts)
+            if over_bound is None:
+                over_bound = (s, k, rec, list(attempts))
         attempts.append(rec)
+    if over_bound is not None:  # nothing within the bound: the first usable solution, flagged
+        s, k, rec, before = over_bound
+        return s, k, dict(_dlqr_info(rec, before), ill_conditioned=True)
     raise ValueError(f"the final-trim DARE has no usable solution, even discounted: {attempts}")
+
+
+def _dlqr_info(rec: dict, attempts: list) -> dict:
+    """:func:`dlqr`'s ``info`` for the solution ``rec`` after the rejected ``attempts``."""
+    if rec["gamma"] == 1.0:
+        return dict(rec, status="stabilizing")
+    first = attempts[0]
+    stabilizing = "error" not in first and first["spectral_radius"] < 1.0 - 1e-9 and first["residual"] < 1e-6
+    return dict(rec, status="discounted", undiscounted=first, attempts=attempts,
+                reason="ill-conditioned" if stabilizing else "not stabilizing")
 
 
 def riccati_recursion(A, B, Q, R, S_N, times=None):

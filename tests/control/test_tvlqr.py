@@ -6,7 +6,7 @@ import pytest
 import scipy.linalg as sla
 
 from deepleng_ctrl.trajectory import Trajectory
-from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop, bryson, dlqr, linearize_along
+from deepleng_ctrl.control.tvlqr import MAX_COST_RATIO, TVLQR, OpenLoop, bryson, dlqr, linearize_along
 
 
 def _rk4(v, x, u, h):
@@ -169,6 +169,62 @@ def test_rest_trim_dare_is_reported_and_discounted(vehicle):
     ctrl = TVLQR(v, traj, dt, q, r, lin=lin)
     assert ctrl.terminal["status"] == "discounted"
     assert np.all(np.isfinite(ctrl.K))
+
+
+def _reverse_trim(v, thrust=-40.0):
+    """A straight level trim going astern on ``thrust`` [N] (< 0): drag balances the thrust."""
+    from scipy.optimize import brentq
+
+    surge = brentq(lambda s: v.dynamics(v.make_state(linear_velocity=(s, 0, 0)), np.array([thrust, 0, 0]))[8],
+                   -5.0, 0.0, xtol=1e-14)
+    x0 = v.make_state(linear_velocity=(surge, 0, 0))
+    assert np.abs(v.dynamics(x0, np.array([thrust, 0, 0]))[8:]).max() < 1e-9
+    return Trajectory([0.0, 2.0], [x0, x0], np.tile([thrust, 0.0, 0.0], (2, 1)))
+
+
+def test_ill_conditioned_trim_is_discounted(vehicle):
+    """Going astern at 0.94 m/s (40 N) the hull is slowly unstable (the fins lead) with
+    almost no authority on that mode: the plain DARE is stabilizing but its S is ~1e8 x Q,
+    gains that would swamp the recursion.  dlqr treats it like a non-stabilizing trim and
+    discounts, and the discounted S is scipy's DARE of the scaled system."""
+    v, dt = vehicle, 0.05
+    traj = _reverse_trim(v)
+    lin = linearize_along(v, traj, dt)
+    a, b = lin.A[-1], lin.B[-1]
+    q, r = bryson()
+    plain = sla.solve_discrete_are(a, b, q, r)
+    k_plain = np.linalg.solve(r + b.T @ plain @ b, b.T @ plain @ a)
+    assert np.max(np.abs(np.linalg.eigvals(a - b @ k_plain))) < 1.0  # stabilizing ...
+    assert np.abs(plain).max() > MAX_COST_RATIO * np.abs(q).max()  # ... but ill-conditioned
+    s, k, info = dlqr(a, b, q, r)
+    assert info["status"] == "discounted" and info["reason"] == "ill-conditioned" and info["gamma"] < 1.0
+    assert info["undiscounted"]["cost_ratio"] > MAX_COST_RATIO and info["undiscounted"]["spectral_radius"] < 1.0
+    assert info["cost_ratio"] <= MAX_COST_RATIO and "ill_conditioned" not in info
+    g = np.sqrt(info["gamma"])
+    s_ref = sla.solve_discrete_are(g * a, g * b, q, r)
+    assert np.allclose(s, s_ref, rtol=1e-8, atol=1e-8 * np.abs(s_ref).max())
+    assert np.abs(k).max() < 0.5 * np.abs(k_plain).max()
+    # without the bound: the plain solution, as before
+    s_inf, _, info_inf = dlqr(a, b, q, r, max_cost_ratio=np.inf)
+    assert info_inf["status"] == "stabilizing"
+    assert np.allclose(s_inf, plain, rtol=1e-6, atol=1e-6 * np.abs(plain).max())
+    # nothing within a bound that small: the first usable solution, flagged
+    _, _, info_tiny = dlqr(a, b, q, r, max_cost_ratio=1e-3)
+    assert info_tiny["ill_conditioned"] and info_tiny["gamma"] == 1.0
+    ctrl = TVLQR(v, traj, dt, q, r, lin=lin)
+    assert ctrl.terminal["reason"] == "ill-conditioned" and np.all(np.isfinite(ctrl.K))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="max_cost_ratio"):
+            dlqr(a, b, q, r, max_cost_ratio=bad)
+
+
+def test_well_posed_trim_is_not_discounted(vehicle):
+    """Going astern slower (20 N, 0.54 m/s) the same hull is well controlled: the plain DARE."""
+    lin = linearize_along(vehicle, _reverse_trim(vehicle, -20.0), 0.05)
+    q, r = bryson()
+    s, _, info = dlqr(lin.A[-1], lin.B[-1], q, r)
+    assert info["status"] == "stabilizing" and info["cost_ratio"] < 1e-2 * MAX_COST_RATIO
+    assert np.allclose(s, sla.solve_discrete_are(lin.A[-1], lin.B[-1], q, r), rtol=1e-8, atol=1e-6)
 
 
 def test_controller_law_and_protocol(vehicle):
