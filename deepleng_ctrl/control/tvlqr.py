@@ -367,24 +367,25 @@ def dlqr(A, B, Q, R, max_cost_ratio: float | None = None):
                "spectral_radius_undiscounted": float(np.max(np.abs(np.linalg.eigvals(A - B @ k))))}
         if np.all(np.isfinite(s)) and rho < 1.0 - 1e-9 and rel < 1e-6:
             if rec["cost_ratio"] <= ratio_max:
-                return s, k, _dlqr_info(rec, attempts)
+                return s, k, _dlqr_info(rec, attempts, over_bound)
             if over_bound is None:
                 over_bound = (s, k, rec, list(attempts))
         attempts.append(rec)
     if over_bound is not None:  # nothing within the bound: the first usable solution, flagged
         s, k, rec, before = over_bound
-        return s, k, dict(_dlqr_info(rec, before), ill_conditioned=True)
+        return s, k, dict(_dlqr_info(rec, before, None), ill_conditioned=True)
     raise ValueError(f"the final-trim DARE has no usable solution, even discounted: {attempts}")
 
 
-def _dlqr_info(rec: dict, attempts: list) -> dict:
-    """:func:`dlqr`'s ``info`` for the solution ``rec`` after the rejected ``attempts``."""
+def _dlqr_info(rec: dict, attempts: list, over_bound) -> dict:
+    """:func:`dlqr`'s ``info`` for the solution ``rec`` after the rejected ``attempts``;
+    ``over_bound`` the first usable solution rejected by the cost bound (None if none was):
+    the plain DARE's was ill-conditioned if it is that one."""
     if rec["gamma"] == 1.0:
         return dict(rec, status="stabilizing")
-    first = attempts[0]
-    stabilizing = "error" not in first and first["spectral_radius"] < 1.0 - 1e-9 and first["residual"] < 1e-6
-    return dict(rec, status="discounted", undiscounted=first, attempts=attempts,
-                reason="ill-conditioned" if stabilizing else "not stabilizing")
+    ill = over_bound is not None and over_bound[2]["gamma"] == 1.0
+    return dict(rec, status="discounted", undiscounted=attempts[0], attempts=attempts,
+                reason="ill-conditioned" if ill else "not stabilizing")
 
 
 def riccati_recursion(A, B, Q, R, S_N, times=None):

@@ -18,11 +18,12 @@ def _rk4(v, x, u, h):
 
 
 def _cruise(v, thrust=30.0, duration=10.0, yaw=0.3):
-    """A straight level cruise trim: thrust = drag, thruster centred, constant body velocity."""
+    """A straight level cruise trim: thrust = drag, thruster centred, constant body velocity
+    (astern for ``thrust < 0``)."""
     from scipy.optimize import brentq
 
     surge = brentq(lambda s: v.dynamics(v.make_state(linear_velocity=(s, 0, 0)), np.array([thrust, 0, 0]))[8],
-                   0.0, 5.0, xtol=1e-14)
+                   *((0.0, 5.0) if thrust > 0 else (-5.0, 0.0)), xtol=1e-14)
     quat = np.array([0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
     x0 = v.make_state(position=(1.0, -2.0, -3.0), quaternion=quat, linear_velocity=(surge, 0, 0))
     acc = v.dynamics(x0, np.array([thrust, 0, 0]))[8:]
@@ -171,24 +172,13 @@ def test_rest_trim_dare_is_reported_and_discounted(vehicle):
     assert np.all(np.isfinite(ctrl.K))
 
 
-def _reverse_trim(v, thrust=-40.0):
-    """A straight level trim going astern on ``thrust`` [N] (< 0): drag balances the thrust."""
-    from scipy.optimize import brentq
-
-    surge = brentq(lambda s: v.dynamics(v.make_state(linear_velocity=(s, 0, 0)), np.array([thrust, 0, 0]))[8],
-                   -5.0, 0.0, xtol=1e-14)
-    x0 = v.make_state(linear_velocity=(surge, 0, 0))
-    assert np.abs(v.dynamics(x0, np.array([thrust, 0, 0]))[8:]).max() < 1e-9
-    return Trajectory([0.0, 2.0], [x0, x0], np.tile([thrust, 0.0, 0.0], (2, 1)))
-
-
 def test_ill_conditioned_trim_is_discounted(vehicle):
     """Going astern at 0.94 m/s (40 N) the hull is slowly unstable (the fins lead) with
     almost no authority on that mode: the plain DARE is stabilizing but its S is ~1e8 x Q,
     gains that would swamp the recursion.  dlqr treats it like a non-stabilizing trim and
     discounts, and the discounted S is scipy's DARE of the scaled system."""
     v, dt = vehicle, 0.05
-    traj = _reverse_trim(v)
+    traj = _cruise(v, thrust=-40.0)
     lin = linearize_along(v, traj, dt)
     a, b = lin.A[-1], lin.B[-1]
     q, r = bryson()
@@ -220,7 +210,7 @@ def test_ill_conditioned_trim_is_discounted(vehicle):
 
 def test_well_posed_trim_is_not_discounted(vehicle):
     """Going astern slower (20 N, 0.54 m/s) the same hull is well controlled: the plain DARE."""
-    lin = linearize_along(vehicle, _reverse_trim(vehicle, -20.0), 0.05)
+    lin = linearize_along(vehicle, _cruise(vehicle, thrust=-20.0), 0.05)
     q, r = bryson()
     s, _, info = dlqr(lin.A[-1], lin.B[-1], q, r)
     assert info["status"] == "stabilizing" and info["cost_ratio"] < 1e-2 * MAX_COST_RATIO
