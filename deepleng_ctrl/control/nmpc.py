@@ -4,7 +4,7 @@ Problem (multiple shooting on the chart; Diehl, Bock & Schloeder 2005, "A real-t
 iteration scheme for nonlinear optimization in optimal feedback control"; Gros et al. 2020,
 "From linear to nonlinear MPC: bridging the gap via the real-time iteration")::
 
-    min  1/2 sum_{j=1}^{N-1} w_j |e_j|^2_Q + 1/2 |e_N|^2_{S(tau_N)} + 1/2 sum_{j=0}^{N-1} w_j |u_j - ur_j|^2_R
+    min  sum_{j=1}^{N-1} w_j l(e_j) + 1/2 |e_N|^2_{S(tau_N)} + 1/2 sum_{j=0}^{N-1} w_j |u_j - ur_j|^2_R
          + w1 sum(s) + 1/2 w2 |s|^2
     s.t. x_0 = x (measured),  x_{j+1} = F(x_j, u_j, h_j; p)               (RK4 on the chart)
          u_lo <= u_j <= u_hi                                            (hard)
@@ -15,6 +15,25 @@ per-period weights Q, R of :func:`deepleng_ctrl.control.tvlqr.bryson`, summed ov
 interval), ``S`` the TVLQR's cost-to-go at the terminal node's time (``S_inf`` past the
 reference's end) and ``ur_j`` the mean reference input over interval ``j``.  ``p`` = current
 and hydrodynamic factors (:mod:`.nmpc_model`), CasADi parameters set by :meth:`NMPC.adapt`.
+
+Stage cost: the TVLQR's quadratic with a pseudo-Huber position term (``huber_position`` =
+``kappa``, default 2; None: the plain ``1/2 |e|^2_Q``).  With ``e = (p, r)`` (position, the rest) and
+``s^2 = p' Q_pp p`` (the position error in tolerances: ``|p| / 0.05 m`` with Bryson's Q)::
+
+    l(e) = kappa^2 (sqrt(1 + s^2 / kappa^2) - 1) + 1/2 r' Q_rr r
+
+quadratic (``1/2 s^2``) within ``kappa`` tolerances and linear beyond (Charbonnier 1994;
+Hartley & Zisserman 2004, A6.8).  Why: with the 0.05 m tolerance a 1.8 m start error costs
+``1300 x`` a tolerated one, so the quadratic NMPC bought position with attitude (the
+``recovery`` fast climb let the 25 deg heading error grow to 64 deg while closing the 1.5 m,
+then drifted off again; docs/control.md, "A robust position cost"); the pseudo-Huber's pull on a
+large position error is bounded, so the attitude and velocity terms keep their say.  Near
+the reference ``l = 1/2 |e|^2_Q + O(s^4)``: the local feedback is the TVLQR's.  The Gauss-Newton
+step reweighs (IRLS): node ``j``'s position block of ``Q`` is scaled by
+``rho_j = (1 + s_j^2 / kappa^2)^(-1/2)`` at the guess, which gives the cost's gradient exactly
+and a curvature ``rho Q_pp`` above the true one (a majorizer), so the fixed point of the
+iterations is the NLP's KKT point (IPOPT solves the same ``l``).  The terminal cost stays the
+TVLQR's ``S``.
 
 Grid.  The control period is ``dt`` (0.05 s); the shooting interval ``h = interval_steps dt``
 (default 5: 0.25 s, so ``N = 20`` spans 5 s; with 0.1 s and 2 s the NMPC diverged on the
@@ -98,6 +117,19 @@ def _model_for(vehicle, compiled: bool) -> NMPCModel:
 
 
 
+def _check_huber(kappa, Q):
+    """``huber_position`` checked: None or a positive number, with no position cross terms in Q."""
+    if kappa is None:
+        return None
+    if isinstance(kappa, bool) or not isinstance(kappa, (int, float, np.floating, np.integer)) \
+            or not (math.isfinite(float(kappa)) and float(kappa) > 0.0):
+        raise ValueError(f"huber_position must be None or a positive number of tolerances, got {kappa!r}")
+    if np.any(Q[:3, 3:] != 0.0):
+        raise ValueError("huber_position needs a Q without position-to-other cross terms (Q[:3, 3:] = 0); "
+                         "pass huber_position=None for this Q")
+    return float(kappa)
+
+
 def condense_affine(A, B, gap) -> np.ndarray:
     """Stacked predictions of the affine recursion ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j``,
     ``j = 0..N-1``, in one array::
@@ -164,6 +196,10 @@ class NMPC:
     backend : ``"dense"`` (condensed QP, proxsuite dense; the default) or ``"sparse"`` (the
         banded QP with the nodes and the dynamics as equalities, proxsuite sparse).
     ipopt_options : IPOPT options for ``solver="ipopt"``.
+    huber_position : ``kappa``, the pseudo-Huber threshold of the stage cost's position term
+        in tolerances of ``Q`` (module docstring; default 2: quadratic up to 0.1 m with
+        Bryson's 0.05 m, linear beyond; chosen on tuning seeds, docs/control.md); None: the
+        plain quadratic.  Needs a ``Q`` without position-to-other cross terms.
     feedback : ``"sensitivity"`` (default: the preparation solves the QP for the predicted
         initial state and the feedback moves that solution to the measured one on its active
         set, :class:`ActiveSetSensitivity`, solving the QP only when the active set changes) or
@@ -202,7 +238,8 @@ class NMPC:
                  qp_tracker=None, solver: str = "rti", max_iter: int = 100, max_iter_in: int = 50,
                  eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
                  soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
-                 whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity"):
+                 whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity",
+                 huber_position: float | None = 2.0):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")
@@ -238,6 +275,7 @@ class NMPC:
         self.Q = _check_weight(tvlqr.Q if Q is None else Q, vehicle.ndx, "Q", definite=False)
         self.R = _check_weight(tvlqr.R if R is None else R, vehicle.nu, "R", definite=True)
         self._S, self._S_inf = np.asarray(tvlqr.S), np.asarray(tvlqr.S_inf)
+        self.huber_position = _check_huber(huber_position, self.Q)
         self._qp_tracker = qp_tracker
         if fallback == "qp_tracker" and qp_tracker is None:
             from .qp_tracker import QPTracker
@@ -375,6 +413,29 @@ class NMPC:
             raise FloatingPointError("the linearization about the guess is not finite")
         return lin
 
+    def position_weights(self, e) -> np.ndarray:
+        """IRLS factors ``rho (n,)`` of the stage cost's position block for node errors
+        ``e (n, 16)``: ``(1 + p' Q_pp p / kappa^2)^(-1/2)`` (module docstring); ones without
+        ``huber_position``."""
+        e = np.asarray(e, dtype=float)
+        if self.huber_position is None:
+            return np.ones(e.shape[0])
+        p = e[:, :3]
+        s2 = np.einsum("ja,ab,jb->j", p, self.Q[:3, :3], p)
+        return 1.0 / np.sqrt(1.0 + s2 / self.huber_position ** 2)
+
+    def _node_weights(self, lin, nodes, h) -> np.ndarray:
+        """Gauss-Newton weights ``W (N, 16, 16)`` of the errors at nodes 1..N: ``w_j Q`` with
+        the position block reweighted (:meth:`position_weights`) on the stages, ``S`` at the
+        terminal node."""
+        w = h / self.dt
+        W = np.empty((self.horizon, 16, 16))
+        W[:-1] = w[1:, None, None] * self.Q  # node j (1..N-1) weighs interval j
+        if self.huber_position is not None:
+            W[:-1, :3, :3] *= self.position_weights(lin["e"][:-1])[:, None, None]
+        W[-1] = self._terminal_weight(int(nodes[-1]))
+        return W
+
     def _condensed(self, lin, nodes, h, ur, ub):
         """Condensed Gauss-Newton QP data in the unscaled input step dU (see module docstring):
         ``Hm (3N, 3N), g0 (3N,), G (3N, 16)`` and the predictions ``M (N, 16, 17 + 3N)`` of
@@ -385,9 +446,7 @@ class NMPC:
         N = self.horizon
         M = condense_affine(lin["A"], lin["B"], lin["gap"])
         w = h / self.dt
-        W = np.empty((N, 16, 16))
-        W[:-1] = w[1:, None, None] * self.Q  # node j (1..N-1) weighs interval j
-        W[-1] = self._terminal_weight(int(nodes[-1]))
+        W = self._node_weights(lin, nodes, h)
         J, e = lin["J"], lin["e"]
         Qt = np.swapaxes(J, 1, 2) @ (W @ J)
         k = M.shape[2]
@@ -454,9 +513,7 @@ class NMPC:
         nv = n + 16 * N
         d = self._scale
         w = h / self.dt
-        W = np.empty((N, 16, 16))
-        W[:-1] = w[1:, None, None] * self.Q
-        W[-1] = self._terminal_weight(int(nodes[-1]))
+        W = self._node_weights(lin, nodes, h)
         J, e = lin["J"], lin["e"]
         Qt = np.swapaxes(J, 1, 2) @ (W @ J)
         qt = np.einsum("jba,jb->ja", J, np.einsum("jab,jb->ja", W, e))
@@ -949,9 +1006,14 @@ class NMPC:
         gap, e = core(XB[:, :-1], UB, XB[:, 1:], Hh, XR, P, dxs[:, :-1], dU, dX)
         w = Hh / self.dt
         Qd = ca.DM(self.Q)
+        kappa = self.huber_position
         cost = 0
         for j in range(N - 1):
-            cost += 0.5 * w[j + 1] * ca.bilin(Qd, e[:, j], e[:, j])
+            quad = 0.5 * ca.bilin(Qd, e[:, j], e[:, j])
+            if kappa is not None:  # the position term's pseudo-Huber (module docstring)
+                s2 = ca.bilin(ca.DM(self.Q[:3, :3]), e[:3, j], e[:3, j])
+                quad += kappa ** 2 * (ca.sqrt(1.0 + s2 / kappa ** 2) - 1.0) - 0.5 * s2
+            cost += w[j + 1] * quad
         cost += 0.5 * ca.bilin(S, e[:, N - 1], e[:, N - 1])
         du_ref = UB + dU - UR
         for j in range(N):

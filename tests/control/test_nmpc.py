@@ -248,6 +248,14 @@ def test_bad_arguments(vehicle, reference, tvlqr):
         NMPC(vehicle, reference, 0.1, tvlqr=tvlqr)
     with pytest.raises(ValueError, match="feedback"):
         NMPC(vehicle, reference, DT, tvlqr=tvlqr, feedback="explicit")
+    for bad in (0.0, -1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="huber_position"):
+            NMPC(vehicle, reference, DT, tvlqr=tvlqr, huber_position=bad)
+    Q = tvlqr.Q.copy()
+    Q[0, 3] = Q[3, 0] = 0.1 * Q[3, 3]
+    with pytest.raises(ValueError, match="cross terms"):
+        NMPC(vehicle, reference, DT, tvlqr=tvlqr, Q=Q)
+    NMPC(vehicle, reference, DT, tvlqr=tvlqr, Q=Q, huber_position=None, fallback="tvlqr")  # the quadratic cost takes it
 
 
 @pytest.mark.slow
@@ -261,9 +269,49 @@ def test_rti_iterated_to_convergence_equals_ipopt(vehicle, reference, tvlqr):
     ipopt = NMPC(vehicle, reference, DT, horizon=5, tvlqr=tvlqr, fallback="tvlqr", solver="ipopt")
     u_rti, u_ipopt = rti(1.0, x), ipopt(1.0, x)
     assert rti.info["status"] == "solved" and ipopt.info["status"] == "ipopt:Solve_Succeeded"
+    # the start (0.19 m off) is in the pseudo-Huber's linear part: the reweighting matters
+    assert rti.position_weights(_perturbation(0.5)[None])[0] < 0.5
     # Gauss-Newton converges to the KKT point of the same NLP only up to the residual-weighted
     # curvature it leaves out; measured difference ~1e-4 of the input range
-    np.testing.assert_allclose(u_rti, u_ipopt, atol=1e-3 * np.abs(vehicle.limits.u_upper).max())
+    tol = 1e-3 * np.abs(vehicle.limits.u_upper).max()
+    np.testing.assert_allclose(u_rti, u_ipopt, atol=tol)
+    # and the comparison can fail: the quadratic cost's NMPC is elsewhere
+    quad = NMPC(vehicle, reference, DT, horizon=5, tvlqr=tvlqr, fallback="tvlqr", cold_iterations=12,
+                eps_abs=1e-10, huber_position=None)
+    assert np.abs(quad(1.0, x) - u_ipopt).max() > 10 * tol
+
+
+def _pseudo_huber_stage(e, Q, kappa):
+    """The stage cost of the module docstring, written out: ``kappa^2 (sqrt(1 + s^2/kappa^2) - 1)
+    + 1/2 r' Q_rr r`` with ``s^2 = p' Q_pp p``."""
+    s2 = e[:3] @ Q[:3, :3] @ e[:3]
+    return kappa ** 2 * (np.sqrt(1.0 + s2 / kappa ** 2) - 1.0) + 0.5 * e[3:] @ Q[3:, 3:] @ e[3:]
+
+
+def test_position_weights_give_the_pseudo_huber_gradient_and_a_majorizing_curvature(nmpc):
+    """IRLS: ``rho Q e`` (the reweighted Gauss-Newton gradient) is the pseudo-Huber stage
+    cost's gradient (central differences), and ``rho Q`` lies above its Hessian (a majorizer,
+    so the reweighted step does not overshoot); at zero error ``rho = 1`` (the TVLQR's cost)."""
+    rng = np.random.default_rng(7)
+    Q, kappa = nmpc.Q, nmpc.huber_position
+    assert kappa == 2.0 and nmpc.position_weights(np.zeros((1, 16)))[0] == 1.0
+    h = 1e-6
+    for scale in (0.01, 0.2, 2.0):  # within, near and far beyond the 0.1 m threshold
+        e = rng.standard_normal(16) * np.r_[np.full(3, scale), np.full(13, 0.1)]
+        rho = nmpc.position_weights(e[None])[0]
+        W = Q.copy()
+        W[:3, :3] *= rho
+        fd = np.array([(_pseudo_huber_stage(e + h * d, Q, kappa) - _pseudo_huber_stage(e - h * d, Q, kappa)) / (2 * h)
+                       for d in np.eye(16)])
+        np.testing.assert_allclose(W @ e, fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+        hp = 1e-4
+        hess = np.array([[(_pseudo_huber_stage(e + hp * (a + b), Q, kappa) - _pseudo_huber_stage(e + hp * (a - b), Q, kappa)
+                           - _pseudo_huber_stage(e - hp * (a - b), Q, kappa) + _pseudo_huber_stage(e - hp * (a + b), Q, kappa))
+                          / (4 * hp * hp) for b in np.eye(16)[:3]] for a in np.eye(16)[:3]])
+        assert np.linalg.eigvalsh(W[:3, :3] - 0.5 * (hess + hess.T)).min() > -1e-6 * np.abs(Q[:3, :3]).max()
+    # far out the pull is bounded: |rho Q_pp p| -> kappa sqrt(q) for Bryson's isotropic Q_pp
+    p = np.r_[10.0, 0.0, 0.0, np.zeros(13)]
+    assert nmpc.position_weights(p[None])[0] * Q[0, 0] * 10.0 == pytest.approx(kappa * np.sqrt(Q[0, 0]), rel=1e-3)
 
 
 def _random_parametric_qp(rng, n=8, m=14, npar=3):
@@ -472,8 +520,14 @@ def _stagewise_condensed(ctrl, lin, nodes, h, ur, ub):
     for j in range(N):
         c = lin["gap"][j] + lin["A"][j] @ c
         M[j, :, 0], M[j, :, 1:17], M[j, :, 17:] = c, phi[j], gamma[j]
-        Wj = w[j + 1] * ctrl.Q if j < N - 1 else ctrl._terminal_weight(int(nodes[-1]))
         Jj, ej = lin["J"][j], lin["e"][j]
+        if j < N - 1:  # a stage: Q with its position block reweighted for the pseudo-Huber
+            Wj = w[j + 1] * ctrl.Q.copy()
+            if ctrl.huber_position is not None:
+                s2 = ej[:3] @ ctrl.Q[:3, :3] @ ej[:3]
+                Wj[:3, :3] /= np.sqrt(1.0 + s2 / ctrl.huber_position ** 2)
+        else:
+            Wj = ctrl._terminal_weight(int(nodes[-1]))
         Qt = Jj.T @ Wj @ Jj
         H_ref += gamma[j].T @ Qt @ gamma[j]
         G_ref += gamma[j].T @ Qt @ phi[j]
