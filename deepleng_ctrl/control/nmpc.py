@@ -17,7 +17,7 @@ reference's end) and ``ur_j`` the mean reference input over interval ``j``.  ``p
 and hydrodynamic factors (:mod:`.nmpc_model`), CasADi parameters set by :meth:`NMPC.adapt`.
 
 Stage cost: the TVLQR's quadratic with a pseudo-Huber position term (``huber_position`` =
-``kappa``, default 2; None: the plain ``1/2 |e|^2_Q``).  With ``e = (p, r)`` (position, the rest) and
+``kappa``, default 4; None: the plain ``1/2 |e|^2_Q``).  With ``e = (p, r)`` (position, the rest) and
 ``s^2 = p' Q_pp p`` (the position error in tolerances: ``|p| / 0.05 m`` with Bryson's Q)::
 
     l(e) = kappa^2 (sqrt(1 + s^2 / kappa^2) - 1) + 1/2 r' Q_rr r
@@ -197,7 +197,7 @@ class NMPC:
         banded QP with the nodes and the dynamics as equalities, proxsuite sparse).
     ipopt_options : IPOPT options for ``solver="ipopt"``.
     huber_position : ``kappa``, the pseudo-Huber threshold of the stage cost's position term
-        in tolerances of ``Q`` (module docstring; default 2: quadratic up to 0.1 m with
+        in tolerances of ``Q`` (module docstring; default 4: quadratic up to 0.2 m with
         Bryson's 0.05 m, linear beyond; chosen on tuning seeds, docs/control.md); None: the
         plain quadratic.  Needs a ``Q`` without position-to-other cross terms.
     feedback : ``"sensitivity"`` (default: the preparation solves the QP for the predicted
@@ -239,7 +239,7 @@ class NMPC:
                  eps_abs: float = 1e-6, slack_weight: float = 1e6, slack_linear_weight: float = 1e4,
                  soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
                  whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity",
-                 huber_position: float | None = 2.0):
+                 huber_position: float | None = 4.0):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt}")

@@ -269,8 +269,8 @@ def test_rti_iterated_to_convergence_equals_ipopt(vehicle, reference, tvlqr):
     ipopt = NMPC(vehicle, reference, DT, horizon=5, tvlqr=tvlqr, fallback="tvlqr", solver="ipopt")
     u_rti, u_ipopt = rti(1.0, x), ipopt(1.0, x)
     assert rti.info["status"] == "solved" and ipopt.info["status"] == "ipopt:Solve_Succeeded"
-    # the start (0.19 m off) is in the pseudo-Huber's linear part: the reweighting matters
-    assert rti.position_weights(_perturbation(0.5)[None])[0] < 0.5
+    # the start (0.19 m off) is where the pseudo-Huber bends: the reweighting matters
+    assert rti.position_weights(_perturbation(0.5)[None])[0] < 0.75
     # Gauss-Newton converges to the KKT point of the same NLP only up to the residual-weighted
     # curvature it leaves out; measured difference ~1e-4 of the input range
     tol = 1e-3 * np.abs(vehicle.limits.u_upper).max()
@@ -294,9 +294,9 @@ def test_position_weights_give_the_pseudo_huber_gradient_and_a_majorizing_curvat
     so the reweighted step does not overshoot); at zero error ``rho = 1`` (the TVLQR's cost)."""
     rng = np.random.default_rng(7)
     Q, kappa = nmpc.Q, nmpc.huber_position
-    assert kappa == 2.0 and nmpc.position_weights(np.zeros((1, 16)))[0] == 1.0
+    assert kappa == 4.0 and nmpc.position_weights(np.zeros((1, 16)))[0] == 1.0
     h = 1e-6
-    for scale in (0.01, 0.2, 2.0):  # within, near and far beyond the 0.1 m threshold
+    for scale in (0.01, 0.2, 2.0):  # within, near and far beyond the 0.2 m threshold
         e = rng.standard_normal(16) * np.r_[np.full(3, scale), np.full(13, 0.1)]
         rho = nmpc.position_weights(e[None])[0]
         W = Q.copy()
