@@ -1005,13 +1005,13 @@ class NMPC:
         dxs = ca.horzcat(dx0, dX)
         gap, e = core(XB[:, :-1], UB, XB[:, 1:], Hh, XR, P, dxs[:, :-1], dU, dX)
         w = Hh / self.dt
-        Qd = ca.DM(self.Q)
+        Qd, Qpp = ca.DM(self.Q), ca.DM(self.Q[:3, :3])
         kappa = self.huber_position
         cost = 0
         for j in range(N - 1):
             quad = 0.5 * ca.bilin(Qd, e[:, j], e[:, j])
-            if kappa is not None:  # the position term's pseudo-Huber (module docstring)
-                s2 = ca.bilin(ca.DM(self.Q[:3, :3]), e[:3, j], e[:3, j])
+            if kappa is not None:  # the position block's 1/2 s^2 becomes the pseudo-Huber (no cross terms)
+                s2 = ca.bilin(Qpp, e[:3, j], e[:3, j])
                 quad += kappa ** 2 * (ca.sqrt(1.0 + s2 / kappa ** 2) - 1.0) - 0.5 * s2
             cost += w[j + 1] * quad
         cost += 0.5 * ca.bilin(S, e[:, N - 1], e[:, N - 1])
