@@ -71,3 +71,11 @@ def test_every_public_name_exists():
         module = importlib.import_module(info.name)
         missing += [f"{info.name}.{n}" for n in getattr(module, "__all__", []) if not hasattr(module, n)]
     assert not missing, f"names in __all__ that do not exist: {missing}"
+
+
+def test_the_packaged_urdf_is_the_repositorys():
+    """``load_vehicle()`` reads the copy inside the package (so that an installed wheel has
+    it); it must stay byte for byte the repository's ``urdf/deepleng.urdf``."""
+    repo = PACKAGE.parent / "urdf" / "deepleng.urdf"
+    packaged = PACKAGE / "data" / "deepleng.urdf"
+    assert packaged.read_bytes() == repo.read_bytes(), "copy urdf/deepleng.urdf to deepleng_ctrl/data/"

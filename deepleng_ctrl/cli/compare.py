@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -18,7 +17,8 @@ from ..studies.compare import (CONTROLLER_NAMES, DEFAULT_CONTROLLERS, DEFAULT_MA
 from ..studies import compare as _study
 from ..trajectory import Trajectory
 
-__all__ = ["add_arguments", "add_campaign_arguments", "check_output_folder", "execution_from_args", "execute",
+__all__ = ["add_arguments", "add_campaign_arguments", "check_output_folder", "check_study_options",
+           "execution_from_args", "execute",
            "register", "run", "main"]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -95,6 +95,8 @@ def _load_references(vehicle, names, folder, margin, thrust_margin, scheme):
         return refs, info, failed
     folder = Path(folder)
     if not folder.is_dir():
+        if folder.exists():
+            raise ValueError(f"--trajectories {folder} is not a folder (it must hold <maneuver>.npz files)")
         raise FileNotFoundError(f"--trajectories folder not found: {folder}")
     refs, info = {}, {}
     for name in names:
@@ -107,6 +109,34 @@ def _load_references(vehicle, names, folder, margin, thrust_margin, scheme):
                      "plan_margin": refs[key].metadata.get("plan_margin"),
                      "thrust_margin": refs[key].metadata.get("thrust_margin")}
     return refs, info, []
+
+
+def check_study_options(args, *, scenarios: bool = True) -> None:
+    """Fail fast, before anything is planned: the controller (and, unless ``scenarios`` is
+    False, the scenario) names, ``--seeds``, ``--first-seed`` and the run settings (``--dt``,
+    ``--horizon``, ``--step``, ``--settle``, ``--goal-tolerance``: the checks of
+    :class:`~deepleng_ctrl.studies.campaign.RunSettings`, reported with the option's name)."""
+    from ..studies.campaign import RunSettings
+
+    for c in csv_list(args.controllers):
+        if c not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
+    if scenarios:
+        for s in csv_list(args.scenarios):
+            get_scenario(s)
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.first_seed < 0:
+        raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
+    try:
+        RunSettings(dt=args.dt, horizon=args.horizon, step=args.step, settle=args.settle,
+                    goal_tolerance=args.goal_tolerance, first_seed=args.first_seed)
+    except ValueError as exc:
+        field, _, rest = str(exc).partition(" ")
+        raise ValueError(f"--{field.replace('_', '-')} {rest}" if field in _OPTION_FIELDS else str(exc)) from None
+
+
+_OPTION_FIELDS = ("dt", "horizon", "step", "settle", "goal_tolerance", "first_seed")
 
 
 def execution_from_args(args):
@@ -163,18 +193,10 @@ def execute(args) -> tuple[Path, dict]:
     the output folder and the results (results.json, table.txt written)."""
     from .. import load_vehicle
 
+    check_study_options(args)
     out = check_output_folder(args)
     controllers = csv_list(args.controllers)
-    for c in controllers:
-        if c not in CONTROLLER_NAMES:
-            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
     scenarios = [get_scenario(s) for s in csv_list(args.scenarios)]
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    if args.first_seed < 0:
-        raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
-    if not (args.dt > 0 and math.isfinite(args.dt)):
-        raise ValueError(f"--dt must be a positive number of seconds, got {args.dt}")
     execution = execution_from_args(args)
     vehicle = load_vehicle(args.urdf)
     refs, info, failed = prepared_references(args, vehicle, out)

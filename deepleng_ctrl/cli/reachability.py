@@ -101,9 +101,13 @@ def _load_results(args) -> tuple:
     out = Path(args.out) if args.out else folder / "reachability.json"
     if out.exists() and not args.force:
         raise FileExistsError(f"{out} exists; pass --force to overwrite it")
-    results = json.loads(res_path.read_text())
-    if results.get("format") != "deepleng_ctrl.compare":
-        raise ValueError(f"{res_path} is not a deepleng compare results file (format {results.get('format')!r})")
+    try:
+        results = json.loads(res_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{res_path} is not valid JSON ({exc})") from None
+    fmt = results.get("format") if isinstance(results, dict) else None
+    if fmt != "deepleng_ctrl.compare":
+        raise ValueError(f"{res_path} is not a deepleng compare results file (format {fmt!r})")
     tol = args.tolerance if args.tolerance is not None else results.get("settings", {}).get("goal_tolerance", 0.5)
     if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
         raise ValueError(f"--tolerance must be a positive number of metres, got {tol}")

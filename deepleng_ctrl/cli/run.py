@@ -33,7 +33,7 @@ from contextlib import redirect_stdout
 from ..model import load_vehicle
 from ..trajectory import Trajectory
 from ..studies.report import main_job_blocks, plan_rows, write_reports
-from .compare import add_arguments, check_output_folder, execute as execute_comparison
+from .compare import add_arguments, check_output_folder, check_study_options, execute as execute_comparison
 from .info import passive_drift
 
 __all__ = ["register", "run", "DEFAULT_RUN_SCENARIOS", "DEFAULT_RUN_SEEDS"]
@@ -64,6 +64,7 @@ def _drift_summary(vehicle) -> str:
 
 def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
+    check_study_options(args)  # before the summary and the 20 s drift
     check_output_folder(args)
     vehicle = load_vehicle(args.urdf)
     summary = vehicle.summary()

@@ -15,7 +15,7 @@ from ..studies import sweep as _study
 from ..studies.campaign import RunSettings
 from ..studies.compare import text_table
 from .common import csv_list
-from .compare import (CONTROLLER_NAMES, add_arguments, check_output_folder, execution_from_args,
+from .compare import (add_arguments, check_output_folder, check_study_options, execution_from_args,
                       prepared_references)
 
 __all__ = ["register", "run", "DEFAULT_GRID"]
@@ -47,10 +47,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("deepleng sweep takes --grid and --base-scenario, not --scenarios")
     grid = _study.parse_grid(args.grid or DEFAULT_GRID)
     base = get_scenario(args.base_scenario)
+    check_study_options(args, scenarios=False)
     controllers = csv_list(args.controllers)
-    for c in controllers:
-        if c not in CONTROLLER_NAMES:
-            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
     _study.grid_scenarios(base, grid)  # invalid values fail here, before anything is planned
     out = check_output_folder(args)
     execution = execution_from_args(args)

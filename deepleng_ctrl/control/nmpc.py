@@ -17,8 +17,12 @@ reference's end) and ``ur_j`` the mean reference input over interval ``j``.  ``p
 and hydrodynamic factors (:mod:`.nmpc_model`), CasADi parameters set by :meth:`NMPC.adapt`.
 
 Stage cost: the TVLQR's quadratic with a pseudo-Huber position term (``huber_position`` =
-``kappa``, default 4; None: the plain ``1/2 |e|^2_Q``).  With ``e = (p, r)`` (position, the rest) and
-``s^2 = p' Q_pp p`` (the position error in tolerances: ``|p| / 0.05 m`` with Bryson's Q)::
+``kappa``, default 4; None: the plain ``1/2 |e|^2_Q``).  With ``e = (p, r)`` (``p`` [m]: the
+error's first three components, the translation of the SE(3) log ``log6(M_ref^-1 M)``, in the
+reference's body frame; it is the position error rotated into that frame when the attitude
+error is zero, and at most ``(theta/2) / sin(theta/2)`` times its length otherwise: 1 % at
+25 deg, 5 % at 64 deg; ``r``: the rest) and ``s^2 = p' Q_pp p`` (the position error in
+tolerances: ``|p| / 0.05 m`` with Bryson's Q)::
 
     l(e) = kappa^2 (sqrt(1 + s^2 / kappa^2) - 1) + 1/2 r' Q_rr r
 
@@ -70,15 +74,19 @@ solution is recomputed on its active set (``"solve"``; :func:`~.active_set.polis
 the input does not carry proxsuite's last digit).  The input is ``ub_0 + D_0 z_0``; the feedback's time is
 ``info["feedback_time"]``.  ``feedback="solve"`` does no solve in the preparation and always
 solves in the feedback.  The full step is taken (a damped update of the guess was measured
-and did not pay: docs/control.md).  The first call (and the first after a fallback)
-does ``cold_iterations`` SQP iterations from the reference.
+and did not pay: docs/control.md).  The first call, and the first after a fallback caused
+by an exception or with no recent solution, does ``cold_iterations`` SQP iterations from the
+reference.
 
 Safeguards.  proxsuite's status is checked every step (``check_duality_gap`` on and the
 infeasibility heuristic off, as measured for the QP tracker: :mod:`.qp_tracker`); iteration
 caps ``max_iter``/``max_iter_in``.  A QP that is not solved, a non-finite linearization or an
 exception falls back along ``fallback``: the QP tracker (itself falling back to TVLQR), then
-TVLQR, then the reference input, recorded in ``info["fallback"]`` (bool), ``info["fallback_to"]`` (the name used)
-and ``info["status"]``; the next call starts cold.
+TVLQR, then the reference input, recorded in ``info["fallback"]`` (bool), ``info["fallback_to"]`` (the name used),
+``info["status"]`` and ``info["error"]``.  After an exception the next call starts cold; after
+an unsolved QP it shifts the last solution (if it is at most half a horizon old) and prepares
+inside the call (``info["late"]``), else it starts cold.  A state of the wrong shape or a
+non-finite time raises ValueError instead (a caller's error).
 
 ``solver="ipopt"`` solves the same NLP (exact constraints and costs, no linearization) to
 convergence with IPOPT every period, warm-started with the shifted solution: the upper bound
@@ -130,6 +138,17 @@ def _check_huber(kappa, Q):
     return float(kappa)
 
 
+def _positive_number(name: str, value) -> float:
+    """``value`` as a finite float > 0, else ValueError naming ``name``."""
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        out = math.nan
+    if isinstance(value, bool) or not (math.isfinite(out) and out > 0.0):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return out
+
+
 def condense_affine(A, B, gap) -> np.ndarray:
     """Stacked predictions of the affine recursion ``dx_{j+1} = gap_j + A_j dx_j + B_j du_j``,
     ``j = 0..N-1``, in one array::
@@ -138,8 +157,9 @@ def condense_affine(A, B, gap) -> np.ndarray:
 
     (``Phi, Gamma`` of :func:`~.qp_tracker.condense`; ``c_j = gap_j + A_j c_{j-1}``, ``c_0 =
     gap_0``; ``dU = [du_0; ...; du_{N-1}]``).  One matrix product per stage: the affine map
-    ``[dx; 1] -> [gap + A dx; 1]`` carries all three, ``Mt_j = At_j [Mt_{j-1}; e_0']`` with
-    ``At_j = [[A_j, gap_j], [0, 1]]``.
+    ``[dx; 1] -> [gap + A dx; 1]`` carries all three: with ``Mt_j = [M_j; e_0']`` (the last
+    row picks the constant 1) and ``At_j = [[A_j, gap_j], [0, 1]]``, ``Mt_j = At_j Mt_{j-1}``
+    plus ``B_j`` in the columns of ``du_j``.
 
     Parameters: ``A (N, nx, nx)``, ``B (N, nx, nu)``, ``gap (N, nx)``.  Returns ``M (N, nx, 1 +
     nx + N nu)`` (columns of inputs at or after the node's interval are zero).
@@ -177,9 +197,10 @@ class NMPC:
     dt : control period [s].
     horizon : number of shooting intervals ``N``.
     interval_steps : shooting interval in control periods (``h = interval_steps dt``).
-    Q, R : stage weights per control period (default the TVLQR's).
+    Q, R : stage weights per control period (default the TVLQR's).  With ``tvlqr`` given they
+        weigh the stages only: the terminal ``S`` and the fallbacks keep that TVLQR's own weights.
     tvlqr : TVLQR with the same ``dt`` (terminal cost ``S``, default weights, fallback);
-        built here when None.
+        built here (with ``Q``, ``R``) when None.
     current : (3,) world-frame current [m/s] the model assumes (default 0); params :
         ``Vehicle.modified`` factors (default nominal).  Both changeable later: :meth:`adapt`.
     fallback : ``"qp_tracker"`` (default: a :class:`~.qp_tracker.QPTracker` built here or
@@ -190,7 +211,8 @@ class NMPC:
     soft_steps : nodes (1..N) with soft angle/rate limits: ``"all"`` (default), ``"thinned"``
         (:func:`~.qp_tracker.default_soft_steps`: on the recovery runs the unconstrained nodes
         in between drifted and proxsuite hit its caps, see docs/control.md) or a sequence.
-    cold_iterations : SQP iterations of a cold start (first call, after a fallback).
+    cold_iterations : SQP iterations of a cold start (the first call; after a fallback, see
+        the module docstring's safeguards).
     compiled : use the compiled C interval Function (False: CasADi's SX VM, ~15x slower).
     whiten : hand the condensed QP to proxsuite in whitened input variables (identity Hessian).
     backend : ``"dense"`` (condensed QP, proxsuite dense; the default) or ``"sparse"`` (the
@@ -210,7 +232,10 @@ class NMPC:
     info : dict of the last call: ``status`` (proxsuite status name or ``"ipopt:<status>"``),
         ``fallback`` (bool), ``fallback_to`` (``""`` or the controller whose input was used:
         ``"qp_tracker"``, ``"tvlqr"``, ``"feedforward"``), ``iterations``
-        (QP inner iterations), ``feedback_time``, ``preparation_time`` (of this call, for
+        (QP iterations behind this input: its preparations' solves, which ran in the previous
+        call, whose ``preparation_iterations`` they are, or in this one when cold or late,
+        plus any solve in the feedback; IPOPT's iterations with ``solver="ipopt"``),
+        ``feedback_time``, ``preparation_time`` (of this call, for
         the next step), ``step_time`` [s] (wall clock), ``step_cpu_time``,
         ``feedback_cpu_time`` [s] (thread CPU time: without the time the OS gave to other
         processes), ``qp_path`` (``"sensitivity"``: the prepared solution moved to the measured
@@ -240,13 +265,15 @@ class NMPC:
                  soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
                  whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity",
                  huber_position: float | None = 4.0):
-        dt = float(dt)
-        if not (math.isfinite(dt) and dt > 0.0):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        dt = _positive_number("dt", dt)
         for nm, val, lo in (("horizon", horizon, 1), ("interval_steps", interval_steps, 1),
                             ("max_iter", max_iter, 0), ("max_iter_in", max_iter_in, 0),
                             ("cold_iterations", cold_iterations, 1)):
-            if isinstance(val, bool) or int(val) != val or val < lo:
+            try:
+                ok = not isinstance(val, bool) and int(val) == val and val >= lo
+            except (TypeError, ValueError, OverflowError):  # None, a string, NaN, inf
+                ok = False
+            if not ok:
                 raise ValueError(f"{nm} must be an integer >= {lo}, got {val!r}")
         if fallback not in ("qp_tracker", "tvlqr"):
             raise ValueError(f"fallback must be 'qp_tracker' or 'tvlqr', got {fallback!r}")
@@ -258,8 +285,7 @@ class NMPC:
             raise ValueError(f"solver must be 'rti' or 'ipopt', got {solver!r}")
         for nm, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
                         ("slack_linear_weight", slack_linear_weight)):
-            if not (math.isfinite(float(val)) and float(val) > 0.0):
-                raise ValueError(f"{nm} must be a positive number, got {val!r}")
+            _positive_number(nm, val)
         self.vehicle, self.traj, self.dt = vehicle, traj, dt
         self.horizon, self.m = int(horizon), int(interval_steps)
         self.solver, self.fallback_kind, self.whiten = solver, fallback, bool(whiten)
@@ -276,7 +302,7 @@ class NMPC:
         self.R = _check_weight(tvlqr.R if R is None else R, vehicle.nu, "R", definite=True)
         self._S, self._S_inf = np.asarray(tvlqr.S), np.asarray(tvlqr.S_inf)
         self.huber_position = _check_huber(huber_position, self.Q)
-        self._qp_tracker = qp_tracker
+        self._qp_tracker = qp_tracker if fallback == "qp_tracker" else None  # "tvlqr": not tried
         if fallback == "qp_tracker" and qp_tracker is None:
             from .qp_tracker import QPTracker
             self._qp_tracker = QPTracker(vehicle, traj, dt=dt, horizon=20, tvlqr=tvlqr)
@@ -409,13 +435,17 @@ class NMPC:
         lin = {"gap": gap.reshape(N, 16).copy(), "A": A.reshape(N, 16, 16).transpose(0, 2, 1).copy(),
                "B": B.reshape(N, 3, 16).transpose(0, 2, 1).copy(), "e": e.reshape(N, 16).copy(),
                "J": J.reshape(N, 16, 16).transpose(0, 2, 1).copy(), "xb": xb, "ub": ub}
-        if not all(np.all(np.isfinite(lin[k])) for k in ("gap", "A", "B", "e", "J")):
-            raise FloatingPointError("the linearization about the guess is not finite")
+        for k in ("gap", "A", "B", "e", "J"):
+            if not np.all(np.isfinite(lin[k])):
+                bad = np.flatnonzero(~np.isfinite(lin[k]).reshape(N, -1).all(axis=1))
+                raise FloatingPointError(f"the linearization about the guess is not finite: {k} of interval(s) "
+                                         f"{bad.tolist()} (0..{N - 1})")
         return lin
 
     def position_weights(self, e) -> np.ndarray:
         """IRLS factors ``rho (n,)`` of the stage cost's position block for node errors
-        ``e (n, 16)``: ``(1 + p' Q_pp p / kappa^2)^(-1/2)`` (module docstring); ones without
+        ``e (n, 16)`` (``difference(x_ref, x)``; ``p = e[:, :3]`` in the reference's body frame,
+        module docstring): ``(1 + p' Q_pp p / kappa^2)^(-1/2)``; ones without
         ``huber_position``."""
         e = np.asarray(e, dtype=float)
         if self.huber_position is None:
@@ -704,7 +734,7 @@ class NMPC:
         self._z = np.zeros(self.m_rows)
         self._slack = np.zeros(_NS)
         self._u_applied = None
-        self._next_tick = None
+        self._last_qp = None
         self._c_feedback_done = 0.0
         for c in (self.tvlqr, self._qp_tracker):
             if c is not None and hasattr(c, "reset"):
@@ -765,13 +795,22 @@ class NMPC:
         self._clock("sensitivity")
 
     def __call__(self, t: float, x) -> np.ndarray:
-        """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s]."""
+        """Input ``u (3,)`` for the measured state ``x (17,)`` at time ``t`` [s].
+
+        An ``x`` of the wrong shape or a non-finite ``t`` raises ValueError (the caller's
+        error).  A state with non-finite values or a non-unit quaternion (a navigation fault at
+        run time) goes down the fallback chain instead, with the reason in ``info["error"]``:
+        the vehicle keeps getting a command."""
         t_start = time.perf_counter()
         c_start = time.thread_time()
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.vehicle.nx,):
+            raise ValueError(f"x must be a state of shape ({self.vehicle.nx},), got shape {x.shape}")
+        if not math.isfinite(float(t)):
+            raise ValueError(f"t must be a finite time [s], got {t!r}")
         self._phases, self._clock_last = {}, c_start
         self.stats["calls"] += 1
         tick = self.tick(t)
-        x = np.asarray(x, dtype=float)
         ready = self._prep is not None and self._prep["tick"] == tick and self._X is not None
         # not prepared (the last step fell back, or an irregular call): shift the last solution
         # now if it is recent, else start cold
@@ -782,6 +821,7 @@ class NMPC:
                 "error": "", "u_nmpc": None, "slack": np.full(_NS, np.nan), "feedback_time": 0.0,
                 "preparation_time": 0.0, "qp_path": "", "preparation_iterations": 0, "polished": False}
         try:
+            self.vehicle.check_x(x, "x")  # values: a fault here falls back (docstring)
             if self.solver == "ipopt":
                 u = self._ipopt_step(tick, x, info)
             else:
@@ -816,7 +856,7 @@ class NMPC:
         """Feedback (after a preparation); a cold start iterates ``cold_iterations`` times."""
         if cold:
             self.stats["cold_starts"] += 1
-            xb, ub = self._cold_guess(tick, self.vehicle.check_x(x, "x"))
+            xb, ub = self._cold_guess(tick, x)
             self._z = np.zeros(self.m_rows)
             self._slack = np.zeros(_NS)
             self._prep = self._prepare(tick, xb, ub)
@@ -941,39 +981,45 @@ class NMPC:
         self._load_qp(self._prep)
 
     def _fall_back(self, t: float, x, info: dict) -> np.ndarray:
-        """QP tracker (which falls back to TVLQR itself), TVLQR, the reference input."""
+        """QP tracker (which falls back to TVLQR itself), TVLQR, the reference input; the
+        input returned is kept as the one sent (the next shift predicts the first node with
+        it)."""
         self.stats["fallbacks"] += 1
         self._prep = None
         if info["error"]:  # an exception (non-finite data): the last solution is no guess
             self._X = None
         errors = [info["error"]] if info["error"] else []
-        if self._qp_tracker is not None:
+        u, used = None, "feedforward"
+        for name, ctrl in (("qp_tracker", self._qp_tracker), ("tvlqr", self.tvlqr)):
+            if ctrl is None:
+                continue
             try:
-                u = np.asarray(self._qp_tracker(t, x), dtype=float)
-                if np.all(np.isfinite(u)):
-                    info["fallback"] = True
-                    info["fallback_to"] = "tvlqr" if self._qp_tracker.info.get("fallback") else "qp_tracker"
-                    info["error"] = "; ".join(errors)
-                    return u
+                u = np.asarray(ctrl(t, x), dtype=float)
             except _FAILURES as exc:
-                errors.append(f"qp_tracker: {type(exc).__name__}: {exc}")
-        try:
-            u = np.asarray(self.tvlqr(t, x), dtype=float)
-            if np.all(np.isfinite(u)):
-                info["fallback"], info["fallback_to"] = True, "tvlqr"
-                info["error"] = "; ".join(errors)
-                return np.minimum(np.maximum(u, self._u_lo), self._u_hi)
-        except _FAILURES as exc:
-            errors.append(f"tvlqr: {type(exc).__name__}: {exc}")
-        info["fallback"], info["fallback_to"] = True, "feedforward"
+                errors.append(f"{name}: {type(exc).__name__}: {exc}")
+                continue
+            if np.all(np.isfinite(u)):  # the QP tracker says whether it fell back to TVLQR itself
+                used = "tvlqr" if name == "tvlqr" or ctrl.info.get("fallback") else name
+                break
+            errors.append(f"{name}: non-finite input {u}")
+            u = None
+        if u is None:
+            u = self._ticks_u[min(self.tick(t), self._ticks_u.shape[0] - 1)]
+        info["fallback"], info["fallback_to"] = True, used
         info["error"] = "; ".join(errors)
-        tick = min(self.tick(t), self._ticks_u.shape[0] - 1)
-        return np.minimum(np.maximum(self._ticks_u[tick], self._u_lo), self._u_hi)
+        u = np.minimum(np.maximum(u, self._u_lo), self._u_hi)
+        self._u_applied = u
+        return u
 
     # ------------------------------------------------------------------ diagnostics
     def qp_data(self) -> dict:
         """The QP of the last feedback, ``min 1/2 y'Hy + g'y, l <= C y <= u`` (copies), its
-        solution ``y`` and multipliers ``z`` (proxsuite's sign convention)."""
+        solution ``y`` and multipliers ``z`` (proxsuite's sign convention).  RuntimeError
+        before the first QP of a run (and always with ``solver="ipopt"``, which solves no QP)."""
+        if self.solver == "ipopt":
+            raise RuntimeError("NMPC.qp_data: solver='ipopt' solves the NLP, not a QP")
+        if self._last_qp is None:
+            raise RuntimeError("NMPC.qp_data: no QP solved since reset()")
         prep, dx0, y, z = self._last_qp
         if self.backend == "sparse":  # the banded QP (its equality right-hand side also moves with dx_0)
             return {"H": prep["H"].copy(), "g": prep["g0"].copy(), "C": prep["C"].copy(), "l": prep["l0"].copy(),
@@ -1036,12 +1082,10 @@ class NMPC:
                                                              for _ in self.soft_steps])
         self._nlp_ubg = np.concatenate([np.zeros(16 * N)] + [np.r_[self._soft_hi, inf * np.ones(_NS)]
                                                              for _ in self.soft_steps])
-        self._nlp_lam = None
         self.qp = None
 
     def _ipopt_step(self, tick: int, x, info: dict):
         N = self.horizon
-        x = self.vehicle.check_x(x, "x")
         t0 = time.perf_counter()
         if self._X is None or self._sol_nodes is None:
             xb, ub = self._cold_guess(tick, x)

@@ -211,7 +211,8 @@ def load_vehicle(path: str | Path | None = None) -> "Vehicle":
 
     Parameters
     ----------
-    path : URDF file; ``None`` loads the packaged ``urdf/deepleng.urdf``.
+    path : URDF file; ``None`` loads the packaged copy ``deepleng_ctrl/data/deepleng.urdf`` of the
+        repository's ``urdf/deepleng.urdf`` (a test keeps the two identical).
 
     Raises
     ------

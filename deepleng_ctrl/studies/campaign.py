@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import pickle
 import sys
@@ -144,6 +145,17 @@ class RunSettings:
             raise ValueError(f"keep_logs must be one of {KEEP_LOGS}, got {self.keep_logs!r}")
         if int(self.first_seed) != self.first_seed or self.first_seed < 0:
             raise ValueError(f"first_seed must be a non-negative integer, got {self.first_seed}")
+        if isinstance(self.horizon, bool) or int(self.horizon) != self.horizon or self.horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1 (QP tracker steps), got {self.horizon}")
+        for name in ("dt", "step", "goal_tolerance"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a positive finite number, got {getattr(self, name)}")
+        if self.step > self.dt:
+            raise ValueError(f"step must not exceed dt (the fine step divides the control period), got step = "
+                             f"{self.step} s > dt = {self.dt} s")
+        if not (math.isfinite(float(self.settle)) and self.settle >= 0.0):
+            raise ValueError(f"settle must be >= 0 s, got {self.settle}")
 
 
 @dataclass(frozen=True)

@@ -256,6 +256,51 @@ def test_bad_arguments(vehicle, reference, tvlqr):
     with pytest.raises(ValueError, match="cross terms"):
         NMPC(vehicle, reference, DT, tvlqr=tvlqr, Q=Q)
     NMPC(vehicle, reference, DT, tvlqr=tvlqr, Q=Q, huber_position=None, fallback="tvlqr")  # the quadratic cost takes it
+    for nm, bad in (("horizon", None), ("horizon", "20"), ("interval_steps", float("nan")), ("max_iter", 2.5),
+                    ("eps_abs", "x"), ("slack_weight", None), ("slack_linear_weight", float("inf"))):
+        with pytest.raises(ValueError, match=nm):  # named, not a bare TypeError of int()/float()
+            NMPC(vehicle, reference, DT, tvlqr=tvlqr, **{nm: bad})
+
+
+def test_call_rejects_a_malformed_state_and_falls_back_on_bad_values(vehicle, reference, tvlqr):
+    """A state of the wrong shape or a NaN time is the caller's error (ValueError, nothing
+    changes); a 17-vector with a zero quaternion is a navigation fault: the fallback answers,
+    its reason names ``x``, and the input it sent is the one the next shift predicts with."""
+    ctrl = NMPC(vehicle, reference, DT, tvlqr=tvlqr)
+    with pytest.raises(RuntimeError, match="no QP"):
+        ctrl.qp_data()
+    x = reference.state(1.0)
+    for bad_x, bad_t in ((np.zeros(5), 1.0), (x[None, :], 1.0), (x, float("nan"))):
+        with pytest.raises(ValueError, match="shape|finite time"):
+            ctrl(bad_t, bad_x)
+    assert ctrl.stats["calls"] == 0 and ctrl.stats["fallbacks"] == 0
+    ctrl(1.0, x)
+    assert not ctrl.info["fallback"]
+    ctrl.qp_data()  # a QP was solved: its data are there
+    zero_quat = x.copy()
+    zero_quat[3:7] = 0.0
+    u = ctrl(1.05, zero_quat)
+    assert ctrl.info["fallback"] and "x[3:7]" in ctrl.info["error"]
+    np.testing.assert_array_equal(ctrl._u_applied, u)
+    ctrl.reset()
+    with pytest.raises(RuntimeError, match="no QP"):
+        ctrl.qp_data()
+
+
+def test_tvlqr_fallback_never_asks_the_qp_tracker(vehicle, reference, tvlqr):
+    class Refuses:
+        info: dict = {}
+
+        def __call__(self, t, x):
+            raise AssertionError("the QP tracker was asked although fallback='tvlqr'")
+
+    ctrl = NMPC(vehicle, reference, DT, tvlqr=tvlqr, fallback="tvlqr", qp_tracker=Refuses(), max_iter=1,
+                max_iter_in=1, eps_abs=1e-12)
+    t = 1.0
+    x = vehicle.integrate(reference.state(t), _perturbation(1.0))
+    u = ctrl(t, x)
+    assert ctrl.info["fallback_to"] == "tvlqr"
+    np.testing.assert_allclose(u, np.clip(tvlqr(t, x), vehicle.limits.u_lower, vehicle.limits.u_upper))
 
 
 @pytest.mark.slow

@@ -68,6 +68,41 @@ def test_compare_bad_arguments(traj_dir, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("command", ["compare", "run", "sweep"])
+@pytest.mark.parametrize("option, value, says", [
+    ("--horizon", "0", "--horizon must be an integer >= 1"), ("--step", "0", "--step must be a positive"),
+    ("--step", "0.1", "--step must not exceed dt"), ("--settle", "-1", "--settle must be >= 0"),
+    ("--goal-tolerance", "-1", "--goal-tolerance must be a positive"), ("--dt", "nan", "--dt must be a positive"),
+    ("--seeds", "0", "--seeds must be >= 1"), ("--controllers", "pid", "unknown controller 'pid'")])
+def test_study_commands_refuse_bad_options_before_planning(command, option, value, says, tmp_path, capsys,
+                                                           monkeypatch):
+    """Every bad run option fails fast with its name (exit 2), before a reference is planned
+    or the main job prints the vehicle and simulates its drift."""
+    import deepleng_ctrl.cli.compare as cli_compare
+
+    def no_planning(*args, **kwargs):
+        raise AssertionError("planned although an option was bad")
+
+    monkeypatch.setattr(cli_compare, "plan_references", no_planning)
+    out = tmp_path / "o"
+    assert cli_main([command, option, value, "--out", str(out), "--quiet"]) == 2
+    captured = capsys.readouterr()
+    assert says in captured.err and "Traceback" not in captured.err
+    assert "passive drift" not in captured.out
+    assert not out.exists()
+
+
+def test_run_settings_name_the_bad_field():
+    from deepleng_ctrl.studies.campaign import RunSettings
+
+    for field, value in (("dt", 0.0), ("horizon", 0), ("step", float("inf")), ("settle", -0.1),
+                         ("goal_tolerance", 0.0)):
+        with pytest.raises(ValueError, match=field):
+            RunSettings(**{field: value})
+    with pytest.raises(ValueError, match="must not exceed dt"):
+        RunSettings(dt=0.05, step=0.06)
+
+
 def test_run_comparison_in_memory_and_summary():
     v = load_vehicle()
     ref = smooth_reference(v, 2.0)

@@ -214,6 +214,13 @@ def test_app_writes_json_and_refuses_to_overwrite(reference, tmp_path, capsys):
 
     assert cli_main(["reachability", str(tmp_path / "nowhere")]) == 2
     assert "no results.json" in capsys.readouterr().err
+    for text, says in (("[1, 2]", "not a deepleng compare results file"), ("{bad", "not valid JSON")):
+        bad = tmp_path / f"bad{len(text)}"
+        bad.mkdir()
+        (bad / "results.json").write_text(text)
+        assert main([str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert says in err and str(bad / "results.json") in err and "Traceback" not in err
     # nothing failed for this controller: said so, an empty report written
     assert main([str(folder), "--controllers", "tvlqr", "--out", str(tmp_path / "none.json")]) == 0
     assert "no failed runs selected" in capsys.readouterr().err
