@@ -116,6 +116,7 @@ __all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity", "condense_a
 _SOFT_TANGENT = np.array([6, 7, 14, 15])  # psi, phi, psi_dot, phi_dot in the tangent (16,)
 _SOFT_STATE = np.array([7, 8, 15, 16])    # the same in the state (17,)
 _NS = 4
+_EYE16_FLAT = np.eye(16).reshape(-1)  # data of the banded QP's identity blocks (the dx_{j+1} columns)
 _FAILURES = (ValueError, RuntimeError, FloatingPointError, np.linalg.LinAlgError)
 _MODELS: dict = {}  # NMPCModel per (vehicle, compiled), per_vehicle: the compiled library is loaded once
 
@@ -536,6 +537,27 @@ class NMPC:
                 ac.append(c)
         self._sp_h = (np.concatenate(hr), np.concatenate(hc))
         self._sp_a = (np.concatenate(ar), np.concatenate(ac))
+        self._sp_C = self._sparse_constraints()
+
+    def _sparse_constraints(self):
+        """The banded QP's inequality matrix (constant: built once): the input and slack rows,
+        then the soft rows ``(dX - s) / sqrt 2 <= (hi - xb) / sqrt 2`` and ``(dX + s) / sqrt 2 >=
+        (lo - xb) / sqrt 2`` at the soft nodes."""
+        N, n_u, n = self.horizon, self.n_u, self.n
+        sj, ns = self.soft_steps - 1, self.n_soft
+        rows = [np.arange(n_u), n_u + np.arange(_NS)]
+        cols = [np.arange(n_u), n_u + np.arange(_NS)]
+        vals = [np.ones(n_u), np.ones(_NS)]
+        xcols = (n + 16 * sj[:, None] + _SOFT_TANGENT[None, :]).reshape(-1)
+        scols = np.tile(n_u + np.arange(_NS), sj.size)
+        r2 = 1.0 / math.sqrt(2.0)
+        for side, sign in ((0, -1.0), (1, 1.0)):
+            r0 = n + side * ns + np.arange(ns)
+            rows += [r0, r0]
+            cols += [xcols, scols]
+            vals += [np.full(ns, r2), np.full(ns, sign * r2)]
+        return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(self.m_rows, n + 16 * N))
 
     def _qp_data_sparse(self, lin, nodes, h, ur) -> dict:
         """The banded QP of one preparation: dynamics as equalities, no condensing."""
@@ -554,39 +576,29 @@ class NMPC:
                             np.full(_NS, self._w1), qt.reshape(-1)])
         adata = []
         for j in range(N):
-            adata += [np.eye(16).reshape(-1), (-lin["B"][j] * d[None, :]).reshape(-1)]
+            adata += [_EYE16_FLAT, (-lin["B"][j] * d[None, :]).reshape(-1)]
             if j:
                 adata.append(-lin["A"][j].reshape(-1))
         A = sp.csc_matrix((np.concatenate(adata), self._sp_a), shape=(16 * N, nv))
         b0 = lin["gap"].reshape(-1).copy()
         E = np.zeros((16 * N, 16))
         E[:16] = lin["A"][0]  # b = b0 + E dx_0
-        m = self.m_rows
+        m, ns = self.m_rows, self.n_soft
         sj = self.soft_steps - 1
-        ns = self.n_soft
-        rows = [np.arange(n_u), n_u + np.arange(_NS)]
-        cols = [np.arange(n_u), n_u + np.arange(_NS)]
-        vals = [np.ones(n_u), np.ones(_NS)]
-        xcols = (n + 16 * sj[:, None] + _SOFT_TANGENT[None, :]).reshape(-1)
-        scols = np.tile(n_u + np.arange(_NS), sj.size)
-        r2 = 1.0 / math.sqrt(2.0)
-        for side, sign in ((0, -1.0), (1, 1.0)):  # upper: dX - s <= hi - xb; lower: dX + s >= lo - xb
-            r0 = n + side * ns + np.arange(ns)
-            rows += [r0, r0]
-            cols += [xcols, scols]
-            vals += [np.full(ns, r2), np.full(ns, sign * r2)]
-        C = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, nv))
+        soft_hi, soft_lo, _ = self._soft_tiles
+        lo_box, hi_box = self._box_tiles()
         l0, u0 = np.full(m, -np.inf), np.full(m, np.inf)
         ub = lin["ub"].reshape(-1)
-        l0[:n_u] = (np.tile(self._u_lo, N) - ub) / self._d_all
-        u0[:n_u] = (np.tile(self._u_hi, N) - ub) / self._d_all
+        l0[:n_u] = (lo_box - ub) / self._d_all
+        u0[:n_u] = (hi_box - ub) / self._d_all
         l0[n_u:n] = 0.0
         base = lin["xb"][1:][sj][:, _SOFT_STATE].reshape(-1)
-        u0[n:n + ns] = r2 * (np.tile(self._soft_hi, sj.size) - base)
-        l0[n + ns:] = r2 * (np.tile(self._soft_lo, sj.size) - base)
+        r2 = 1.0 / math.sqrt(2.0)
+        u0[n:n + ns] = r2 * (soft_hi - base)
+        l0[n + ns:] = r2 * (soft_lo - base)
         if not (np.all(np.isfinite(hdata)) and np.all(np.isfinite(g)) and np.all(np.isfinite(A.data))):
             raise FloatingPointError("the banded QP is not finite (the guess diverged)")
-        return {"H": H, "g0": g, "A": A, "b0": b0, "E": E, "C": C, "l0": l0, "u0": u0, "lin": lin, "nodes": nodes,
+        return {"H": H, "g0": g, "A": A, "b0": b0, "E": E, "C": self._sp_C, "l0": l0, "u0": u0, "lin": lin, "nodes": nodes,
                 "h": h}
 
     def _qp_data(self, lin, nodes, h, ur) -> dict:
