@@ -243,3 +243,18 @@ def test_steep_elevation_fast_has_the_papers_cost():
     assert np.all(fast.weights.thruster_angle == 0.0)  # the paper's cost: no angle term
     assert fast.monotonic_climb and fast.goal.height == slow.goal.height
     assert np.all(fast.box_lower == slow.box_lower) and fast.initial_guess == "tail_first"
+
+
+@pytest.mark.parametrize("exc", [ValueError("bad value"), FileNotFoundError("no such file"),
+                                 FileExistsError("exists"), IsADirectoryError("is a directory"),
+                                 NotADirectoryError("not a folder"), PermissionError("no permission")])
+def test_run_command_turns_user_errors_into_exit_2(exc, capsys):
+    from deepleng_ctrl.cli.common import run_command
+
+    def fails(args):
+        raise exc
+
+    assert run_command(fails, None, "deepleng x") == 2
+    assert capsys.readouterr().err == f"deepleng x: error: {exc}\n"
+    with pytest.raises(RuntimeError):  # a bug is not a user error: it keeps its traceback
+        run_command(lambda args: (_ for _ in ()).throw(RuntimeError("bug")), None, "deepleng x")
