@@ -44,7 +44,12 @@ Measurement models (``r`` the residual, ``H`` its Jacobian in the error)
 * ``depth``: ``z = -p_z + n``; ``H = -e_z' R_hat`` on the body-frame position error.
 * ``usbl_ping``: clone ``p_WB`` (mean ``p_hat``, error ``R_hat e_p``) into the state;
   ``usbl``: ``z = p_WB(t_ping) + n``, ``H = [I]`` on that clone, which is then dropped.
-  Exact for a latency of any length (Roumeliotis and Burdick 2002, stochastic cloning).
+  The clone carries the ping's position error and its correlations with the rest through
+  the predictions, so a fix of any latency updates the present state consistently, to the
+  same first order as the rest of the filter (the clone's Jacobian is taken at the ping, the
+  error reset is the identity).  Stochastic cloning: Roumeliotis and Burdick, "Stochastic
+  cloning: a generalized framework for processing relative state measurements", ICRA 2002,
+  written for relative measurements; here it is used for a delayed absolute one.
 * ``encoders``: ``z = (psi, phi, psi_dot, phi_dot) + n``.
 * ``state``: ``z = x`` (a full-state reading); ``r = difference(x_hat, z)``, ``H = [I]``.
 
@@ -58,9 +63,10 @@ covariance after a prediction raises ``FloatingPointError`` naming the step.  Th
 the error after injecting a correction is the identity (first order).
 
 Why an EKF and not a UKF or MHE: the exact Jacobians of the dynamics with respect to the
-state, the current and the parameters are available in closed form (about 0.1-0.2 ms per
-linearization), so one linearization per control step gives a filter well inside the compute
-budget; a UKF over 25 states needs 51 sigma-point propagations per step (about 51 x 4
+state, the current and the parameters are available in closed form (numerically about
+0.2 ms per linearization, compiled about 10 us: ``docs/estimation.md`` section 9), so one
+linearization per control step gives a filter well inside the compute budget; a UKF over the
+26 components (23 without an IMU) needs 53 sigma-point propagations per step (about 53 x 4
 accelerations), and MHE a nonlinear solve per step.  Notes and measurements:
 ``docs/estimation.md``.
 """
@@ -93,6 +99,8 @@ _B = slice(N_CORE, N_CORE + 3)  # the gyro bias, when it is a state
 COM_SHIFT_STD, COM_SHIFT_WALK = 0.003, 1e-6
 _ENC = np.array([7, 8, 15, 16])  # thruster angles and rates in x
 LINEARIZATIONS = ("auto", "compiled", "numeric")
+#: [s] a reading older than the filter's time by more than this is stale (not used, counted)
+STALE_TOLERANCE = 1e-9
 
 
 def _vec(value, n: int, what: str, *, positive: bool = False) -> np.ndarray:
@@ -132,6 +140,10 @@ class FilterConfig:
         cannot be compiled), ``"numeric"`` (``ParametricDynamics.linearize`` and numpy), or
         ``"auto"`` (compiled, else numeric with a RuntimeWarning that names the reason).
         Both give the same numbers to rounding (tested).
+    max_step : longest prediction step [s]; a longer prediction is split into equal steps
+        (one step of the Taylor scheme over 0.2 s is 6e-3 off the sub-stepped mean, over
+        0.5 s 4e-2, with a covariance several times too small; the control loop predicts
+        over 0.05 s or less).
     """
 
     accel_noise: tuple = (0.005, 0.005, 0.005, 0.01, 0.01, 0.01, 0.5, 0.5)
@@ -145,6 +157,7 @@ class FilterConfig:
     min_eigenvalue: float = 1e-12
     integrator: str = "taylor2"
     linearization: str = "auto"
+    max_step: float = 0.05
 
     def __post_init__(self):
         _vec(self.accel_noise, 8, "accel_noise")
@@ -165,6 +178,7 @@ class FilterConfig:
             raise ValueError(f"FilterConfig.integrator must be 'taylor2' or 'rk4', got {self.integrator!r}")
         if self.linearization not in LINEARIZATIONS:
             raise ValueError(f"FilterConfig.linearization must be one of {LINEARIZATIONS}, got {self.linearization!r}")
+        _vec(self.max_step, 1, "max_step", positive=True)
 
 
 def transition(a_mat, g_c, g_p, dt: float, qc) -> tuple[np.ndarray, np.ndarray]:
@@ -199,6 +213,19 @@ def _compiled_prediction(vehicle, mode: str, n: int):
         warnings.warn(f"NavigationFilter: compiled prediction unavailable, using the numeric one (~15x slower): "
                       f"{exc}", RuntimeWarning, stacklevel=3)
         return None
+
+
+#: (value, std) lengths of a reading of each kind (``state``: the 17-vector and its 16 tangent stds)
+READING_SIZES = {"ahrs": (4, 3), "gyro": (3, 3), "dvl": (3, 3), "depth": (1, 1), "usbl": (3, 3),
+                 "encoders": (4, 4), "state": (17, 16)}
+
+
+def _check_reading_shapes(kind: str, z_shape, std_shape) -> None:
+    """ValueError naming the reading's kind unless its value and std have their lengths."""
+    nz, ns = READING_SIZES[kind]
+    if tuple(z_shape) != (nz,) or tuple(std_shape) != (ns,):
+        raise ValueError(f"NavigationFilter: a {kind!r} reading needs a value of shape ({nz},) and a std of shape "
+                         f"({ns},), got {tuple(z_shape)} and {tuple(std_shape)}")
 
 
 def _diag(mat: np.ndarray) -> np.ndarray:
@@ -258,10 +285,12 @@ class NavigationFilter:
 
     Attributes
     ----------
-    t, x, current, theta, gyro_bias : the mean.  P : the covariance (n, n).
+    t, x, current, theta, gyro_bias : the mean.  P : the covariance ``(n + 3k, n + 3k)``: the
+        filter's own ``n`` components (23, or 26 with the gyro bias) and ``k`` pending USBL
+        clones.
     linearization : ``"compiled"`` or ``"numeric"``, the prediction path in use.
     counters : dict ``updates``, ``rejected``, ``gated``, ``repaired``, ``clones_dropped``,
-        ``predictions``.
+        ``predictions``, ``stale`` (readings older than the filter's time, not used).
     names : labels of the error components (without clones).
     """
 
@@ -302,7 +331,7 @@ class NavigationFilter:
         self._limits = joint_stops(vehicle.limits)
         self.clones: list[_Clone] = []
         self.counters = {"predictions": 0, "updates": 0, "rejected": 0, "gated": 0, "repaired": 0,
-                         "clones_dropped": 0}
+                         "clones_dropped": 0, "stale": 0}
         self._gate = {m: float(chi2.ppf(cfg.gate_probability, m)) for m in range(1, 17)}
         self._h_base = self._base_jacobians()
         self._h_cache: dict = {}
@@ -328,6 +357,8 @@ class NavigationFilter:
         parts = [self.vehicle.difference(self.x, x_true), np.asarray(current_true, float) - self.current,
                  th - self.theta]
         if self.has_bias:
+            if bias_true is None:
+                raise ValueError("mean_vector_error: this filter estimates a gyro bias; pass bias_true (3,)")
             parts.append(np.asarray(bias_true, float) - self.gyro_bias)
         return np.concatenate(parts)
 
@@ -338,11 +369,25 @@ class NavigationFilter:
 
     # ------------------------------------------------------------------ prediction
     def predict(self, t: float, u) -> None:
-        """Propagate the mean and covariance to time ``t`` [s] with the input ``u`` (3,) held."""
-        dt = float(t) - self.t
+        """Propagate the mean and covariance to time ``t`` [s] with the input ``u`` (3,) held,
+        in steps of at most ``FilterConfig.max_step``.  A non-finite ``t`` or an input that
+        is not 3 finite numbers raises ValueError before anything changes."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise ValueError(f"NavigationFilter.predict: t must be a finite time [s], got {t}")
+        dt = t - self.t
         if dt <= 1e-12:
             return
         u = np.asarray(u, dtype=float)
+        if u.shape != (3,) or not math.isfinite(u @ u):
+            raise ValueError(f"NavigationFilter.predict: u must be 3 finite numbers (f, tau_psi, tau_phi), got {u}")
+        n_steps = max(1, math.ceil(dt / self.config.max_step - 1e-9))
+        t0 = self.t
+        for i in range(1, n_steps + 1):
+            self._predict_step(t if i == n_steps else t0 + dt * i / n_steps, u)
+
+    def _predict_step(self, t: float, u: np.ndarray) -> None:
+        dt = t - self.t
         cur, th, n = self.current, self.theta, self.n
         if self._compiled is not None:
             f1, x_new, phi, p_core = self._compiled.step(self.x, u, cur, th, dt, self._qc, self.P[:n, :n])
@@ -356,8 +401,10 @@ class NavigationFilter:
         # the plant's stops and rate clamps, exact within the step (a clamp at its end let the
         # joint angles run ahead by accel dt^2 / 2: docs/estimation.md section 12)
         integrate_joint_limits(self.x[:9], self.x[9:], x_new[:9], x_new[9:], dt, *self._limits)
+        if not math.isfinite(x_new @ x_new):
+            raise FloatingPointError(f"NavigationFilter: the state became non-finite predicting to t = {t:.3f} s")
+        self._propagate_covariance(phi, p_core, t)  # raises before the mean changes if P is not finite
         self.x = x_new
-        self._propagate_covariance(phi, p_core, t)
         self.t = float(t)
         self.counters["predictions"] += 1
 
@@ -416,13 +463,26 @@ class NavigationFilter:
     def process(self, meas, u) -> bool:
         """Predict to the reading's time (if later than the filter's) and use it.
 
-        Returns True if the reading changed the estimate (a ping always returns True)."""
+        Returns True if the reading changed the estimate (a ping always returns True).  A
+        reading (other than a USBL fix, which refers to its ping) older than the filter's time
+        by more than ``STALE_TOLERANCE``, or with a non-finite time, is not used: counted in
+        ``counters["stale"]``, returns False."""
+        if meas.kind != "usbl" and not self._is_current(meas.t):
+            return False
         if meas.t > self.t + 1e-12 and meas.kind != "usbl":
             self.predict(meas.t, u)
         if meas.kind == "usbl_ping":
             self._clone(meas.t)
             return True
         return self.update(meas)
+
+    def _is_current(self, t) -> bool:
+        """Whether a reading at time ``t`` can be used now (finite, not older than the filter
+        by more than ``STALE_TOLERANCE``); counts it as stale if not."""
+        if math.isfinite(t) and t >= self.t - STALE_TOLERANCE:
+            return True
+        self.counters["stale"] += 1
+        return False
 
     def process_all(self, readings, u) -> None:
         """:meth:`process` a time-ordered list of readings, those of one time (other than
@@ -437,6 +497,10 @@ class NavigationFilter:
             j = i + 1
             while j < n and readings[j].t == m.t and readings[j].kind not in ("usbl", "usbl_ping"):
                 j += 1
+            if not self._is_current(m.t):
+                self.counters["stale"] += j - i - 1  # the group shares the time
+                i = j
+                continue
             if m.t > self.t + 1e-12:
                 self.predict(m.t, u)
             if j == i + 1:
@@ -456,6 +520,7 @@ class NavigationFilter:
             self.counters["rejected"] += 1
             return None
         z, std = np.asarray(z, dtype=float), np.asarray(std, dtype=float)
+        _check_reading_shapes(meas.kind, z.shape, std.shape)
         if not math.isfinite(z @ z + std @ std) or std.min() <= 0.0:
             self.counters["rejected"] += 1
             return None
@@ -478,6 +543,8 @@ class NavigationFilter:
             return None
         if not (math.isfinite(z_all @ z_all + std_all @ std_all) and std_all.min() > 0.0):
             return None
+        for m in readings:
+            _check_reading_shapes(m.kind, np.shape(m.z), np.shape(m.std))
         parts = []
         for fn, m in zip(fns, readings):
             out = fn(m, np.asarray(m.z, dtype=float))
@@ -500,7 +567,12 @@ class NavigationFilter:
 
     def update_batch(self, readings) -> int:
         """Use several readings of the filter's time (no USBL) in one Joseph update, each
-        gated on its own marginal innovation ``r_i' S_ii^-1 r_i``; returns how many were used."""
+        gated on its own marginal innovation ``r_i' S_ii^-1 r_i``; returns how many were used.
+        USBL pings and fixes go through :meth:`process` (ValueError here)."""
+        for m in readings:
+            if m.kind in ("usbl", "usbl_ping"):
+                raise ValueError(f"NavigationFilter.update_batch: a {m.kind!r} reading goes through process(), "
+                                 "which keeps its clone")
         fast = self._residuals_valid(readings)
         if fast is None:  # some reading is unusable: check them one by one (and count)
             parts, std = [res for res in map(self._residual, readings) if res is not None], None
@@ -530,6 +602,10 @@ class NavigationFilter:
                     return len(sizes) if self._kalman(r, h_mat, std=None, var=var, gate=False, count=len(sizes),
                                                       pre=(ph, s_mat, chol)) else 0
         keep = self._marginal_gates(r, s_mat, sizes)
+        if keep is None:  # a block of S is not positive definite: repair P once, as a single update does
+            self._repair()
+            ph, s_mat = self._innovation(h_mat, var)
+            keep = self._marginal_gates(r, s_mat, sizes, one_by_one=True)
         used = len(keep)
         if not used:
             return 0
@@ -539,11 +615,12 @@ class NavigationFilter:
             ph, s_mat = ph[:, rows], s_mat[np.ix_(rows, rows)]
         return used if self._kalman(r, h_mat, std=None, var=var, gate=False, count=used, pre=(ph, s_mat)) else 0
 
-    def _marginal_gates(self, r, s_mat, sizes) -> list:
+    def _marginal_gates(self, r, s_mat, sizes, *, one_by_one: bool = False) -> list | None:
         """Row indices (one array per kept reading) of the readings whose marginal statistic
-        ``r_i' S_ii^-1 r_i`` is inside the gate; gated readings and those whose block
-        ``S_ii`` is not positive definite are counted.  One factorization of the block
-        diagonal of ``S`` (its Cholesky factor is the blocks' factors)."""
+        ``r_i' S_ii^-1 r_i`` is inside the gate (gated readings counted).  One factorization
+        of the block diagonal of ``S`` (its Cholesky factor is the blocks' factors); if it
+        fails, None, or with ``one_by_one`` the blocks checked one at a time, those that are
+        not positive definite rejected and counted."""
         info_key = self._blocks.get(sizes)
         if info_key is None:
             starts = np.cumsum((0,) + sizes[:-1])
@@ -565,6 +642,8 @@ class NavigationFilter:
             n_ok = int(ok.sum())
             self.counters["gated"] += len(sizes) - n_ok
             return rows if n_ok == len(sizes) else [rows[i] for i in np.flatnonzero(ok)]
+        if not one_by_one:
+            return None
         keep = []  # a block is not PD: one by one
         for blk in rows:
             c_b, info = dpotrf(s_mat[np.ix_(blk, blk)], lower=1, clean=1)
@@ -628,8 +707,8 @@ class NavigationFilter:
         a = self._identity(ph.shape[0]) - k @ h_mat  # I - K H
         p_new = a @ self.P @ a.T
         p_new += (k * var) @ k.T
+        self._inject(k @ r)  # raises before the covariance changes if the correction is not finite
         self.P = p_new
-        self._inject(k @ r)
         self.counters["updates"] += count
         return True
 

@@ -34,8 +34,14 @@ def identifiability(result, threshold: float = 0.1) -> dict:
 
     Raises
     ------
-    ValueError if the run had no estimator, or its log has no finite estimate.
+    ValueError if the run had no estimator, its log has no finite estimate, or ``threshold``
+    is not a number in (0, 1].
+
+    ``std_prior`` is the first logged std (the filter's prior: the readings at the start time
+    touch neither the parameters nor the current).
     """
+    if isinstance(threshold, bool) or not (isinstance(threshold, (int, float, np.floating)) and 0.0 < threshold <= 1.0):
+        raise ValueError(f"identifiability: threshold must be a ratio of stds in (0, 1], got {threshold!r}")
     extra = result.log.extra
     if "est_std" not in extra:
         raise ValueError("identifiability: the run had no estimator (use sensors='navigation' or an adaptive "

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..estimation.estimate import Estimate
 from ..estimation.ekf import NavigationFilter
-from .sensors import Measurement, NavigationSensors, StateSensor
+from .sensors import SENSOR_KINDS, Measurement, NavigationSensors, StateSensor
 
 __all__ = ["StateObserver", "FilterObserver", "FULL_STATE_STD_FLOOR", "DECIMATED_KINDS"]
 
@@ -66,8 +66,17 @@ class FilterObserver:
         self.sensors = sensors
         self.state_sensor = state_sensor
         # a reading's std is at least the floor (a zero std would reject every reading)
-        self.state_std = (FULL_STATE_STD_FLOOR if state_std is None
-                          else np.maximum(np.asarray(state_std, dtype=float), FULL_STATE_STD_FLOOR))
+        if state_std is None:
+            self.state_std = FULL_STATE_STD_FLOOR
+        else:
+            std = np.asarray(state_std, dtype=float)
+            if std.shape not in ((), (16,)) or not np.all(np.isfinite(std)) or np.any(std < 0.0):
+                raise ValueError(f"FilterObserver: state_std must be 16 (or one) finite stds >= 0 in the tangent "
+                                 f"chart, got {state_std}")
+            self.state_std = np.maximum(np.broadcast_to(std, (16,)), FULL_STATE_STD_FLOOR)
+        if isinstance(decimate, str) or any(k not in SENSOR_KINDS for k in decimate):
+            raise ValueError(f"FilterObserver: decimate must be a sequence of sensor kinds from {SENSOR_KINDS}, "
+                             f"got {decimate!r}")
         self.decimate = tuple(decimate)
         self._buffer: list = []
         self._k = 0  # fine step of the plant

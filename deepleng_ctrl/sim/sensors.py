@@ -27,8 +27,11 @@ Two kinds (a scenario's ``sensors``):
     0.01 deg/s/sqrt(Hz), bias instability 10 deg/h) -- 0.2 deg is used on all three axes,
     since under ice heading comes from a north-seeking FOG (e.g. iXblue Phins: 0.01 deg
     heading) rather than a magnetometer, and 0.2 deg is the pessimistic figure; gyro white
-    noise 0.07 deg/s per 100 Hz sample (0.007 deg/s/sqrt(Hz)); bias: initial std 0.05 deg/s,
-    random walk 1e-4 rad/s/sqrt(s).
+    noise 0.07 deg/s per 100 Hz sample (0.007 deg/s/sqrt(Hz), 0.7 of the MTi-300's density:
+    a better-than-datasheet gyro, chosen so, not derived); bias: initial std 0.05 deg/s, random
+    walk 1e-4 rad/s/sqrt(s) (not derived from the 10 deg/h instability either: it is faster,
+    1e-3 rad/s = 206 deg/h of std after 100 s, so the filter must track a bias that moves more
+    than the datasheet's).
   - DVL: Nortek DVL1000 / Teledyne RDI Workhorse Navigator (single-ping std about 0.5-1 cm/s
     at 1 m/s, 2-8 Hz), bottom (or ice-ceiling) lock with 5 % independent dropouts per ping.
   - Pressure depth: Keller Series 33X (0.01-0.02 % of full scale: 2 cm on a 100 m range).
@@ -36,7 +39,9 @@ Two kinds (a scenario's ``sensors``):
     about 30-100 m), 1 Hz interrogation, fix delivered 0.5 s after the ping (acoustic travel
     plus processing), 10 % dropouts.  The vehicle interrogates, so it knows the ping times.
   - Thruster encoders: 12-bit absolute magnetic encoders (quantum 1.5e-3 rad, std
-    quantum / sqrt(12) = 4.4e-4 rad); rates from their differences.
+    quantum / sqrt(12) = 4.4e-4 rad, rounded to 5e-4); the rates with 5e-3 rad/s white noise,
+    as from the servo drive's own velocity estimate (an assumption: differences of two such
+    angles 0.01 s apart would have a std of about 0.06 rad/s, correlated between samples).
 
   Simplifications (stated, not hidden): all sensors sit at the hull origin (no lever arms);
   the DVL sees the ground velocity (bottom or ice track, not water track); the AHRS output
@@ -103,15 +108,24 @@ class Measurement(NamedTuple):
     std: np.ndarray | None
 
 
-def _positive(value, what):
-    value = float(value)
+def _number(value, what) -> float:
+    if isinstance(value, (bool, str)):
+        raise ValueError(f"{what} must be a number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number, got {value!r}") from None
+
+
+def _positive(value, what, why: str = ""):
+    value = _number(value, f"SensorConfig.{what}")
     if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"SensorConfig.{what} must be a positive finite number, got {value}")
+        raise ValueError(f"SensorConfig.{what} must be a positive finite number{why}, got {value}")
     return value
 
 
 def _nonneg(value, what):
-    value = float(value)
+    value = _number(value, f"SensorConfig.{what}")
     if not math.isfinite(value) or value < 0.0:
         raise ValueError(f"SensorConfig.{what} must be a finite number >= 0, got {value}")
     return value
@@ -120,8 +134,9 @@ def _nonneg(value, what):
 @dataclass(frozen=True)
 class SensorConfig:
     """Rates [Hz], noise std, dropout probabilities and latency of the navigation suite
-    (defaults and their sources: module docstring).  Every field is validated: a rate of
-    zero or below, a NaN or negative std, a dropout outside [0, 1) raise ValueError."""
+    (defaults and their sources: module docstring).  Every field is validated: a rate or
+    a measurement noise std of zero or below (the filter rejects readings with a zero std),
+    a NaN, a negative bias std or walk or latency, a dropout outside [0, 1) raise ValueError."""
 
     imu_rate: float = 100.0
     attitude_std: float = math.radians(0.2)          # [rad] per axis
@@ -144,8 +159,10 @@ class SensorConfig:
     def __post_init__(self):
         for name in ("imu_rate", "dvl_rate", "depth_rate", "usbl_rate", "encoder_rate"):
             _positive(getattr(self, name), name)
-        for name in ("attitude_std", "gyro_std", "gyro_bias_std", "gyro_bias_walk", "dvl_std", "depth_std",
-                     "usbl_std", "usbl_latency", "encoder_angle_std", "encoder_rate_std"):
+        for name in ("attitude_std", "gyro_std", "dvl_std", "depth_std", "usbl_std", "encoder_angle_std",
+                     "encoder_rate_std"):
+            _positive(getattr(self, name), name, " (a reading with a zero std is not used by the filter)")
+        for name in ("gyro_bias_std", "gyro_bias_walk", "usbl_latency"):
             _nonneg(getattr(self, name), name)
         for name in ("dvl_dropout", "usbl_dropout"):
             p = _nonneg(getattr(self, name), name)
@@ -186,7 +203,8 @@ class NavigationSensors:
     config : SensorConfig.
     rngs : dict of numpy Generators with keys ``imu``, ``dvl``, ``depth``, ``usbl``,
         ``encoders`` (the run's streams, :func:`~deepleng_ctrl.sim.scenarios.run_streams`).
-    fine_step : the plant's RK4 step h [s]; sample periods are whole multiples of it.
+    fine_step : the plant's RK4 step h [s]; sample periods are whole multiples of it (the USBL
+        latency too: rounded to whole steps).
     t0 : start time [s] of the run (step 0).
 
     Attributes
@@ -197,7 +215,9 @@ class NavigationSensors:
 
     def __init__(self, config: SensorConfig, rngs: dict, fine_step: float, t0: float = 0.0):
         self.config = config
-        self.h = _positive(fine_step, "fine_step")
+        self.h = _number(fine_step, "NavigationSensors: fine_step")
+        if not (math.isfinite(self.h) and self.h > 0.0):
+            raise ValueError(f"NavigationSensors: fine_step must be a positive finite time [s], got {fine_step}")
         self.t0 = float(t0)
         c = config
         self.periods = {"imu": _period_steps(c.imu_rate, self.h), "dvl": _period_steps(c.dvl_rate, self.h),

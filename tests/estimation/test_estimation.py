@@ -185,6 +185,57 @@ def test_nan_and_bad_readings_are_rejected_and_counted(filt):
         filt.update(Measurement("sonar", 0.0, np.zeros(3), np.ones(3)))
 
 
+def test_stale_and_non_finite_times_and_inputs_change_nothing(filt):
+    """A reading older than the filter, or at a NaN time, is not used (counted as stale); a
+    ping at such a time makes no clone; a NaN time or a bad input to ``predict`` raises
+    before the mean or the covariance change."""
+    u = np.array([30.0, 0.0, 0.0])
+    filt.predict(1.0, u)
+    x1, p1, t1 = filt.x.copy(), filt.P.copy(), filt.t
+    assert not filt.process(Measurement("dvl", 0.5, np.array([0.5, 0.0, 0.0]), np.full(3, 0.01)), u)
+    assert not filt.process(Measurement("depth", np.nan, np.array([10.0]), np.array([0.02])), u)
+    assert not filt.process(Measurement("usbl_ping", 0.5, None, None), u) and not filt.clones
+    filt.process_all([Measurement("ahrs", 0.9, x1[3:7], np.full(3, 0.01)),
+                      Measurement("gyro", 0.9, np.zeros(3), np.full(3, 1e-3))], u)
+    assert filt.counters["stale"] == 5 and filt.counters["updates"] == 0
+    for t, uu in ((np.nan, u), (np.inf, u), (2.0, np.array([np.nan, 0.0, 0.0])), (2.0, np.array([30.0]))):
+        with pytest.raises(ValueError, match="predict"):
+            filt.predict(t, uu)
+    assert filt.t == t1 and np.array_equal(filt.x, x1) and np.array_equal(filt.P, p1)
+
+
+def test_a_long_prediction_is_split_into_steps_of_at_most_max_step(vehicle):
+    """``predict`` over 0.5 s equals ten predictions over 0.05 s (the default ``max_step``),
+    to rounding."""
+    x0 = vehicle.make_state(position=(0.0, 0.0, -10.0), linear_velocity=(0.5, 0.0, 0.0))
+    u = np.array([40.0, 0.1, -0.05])
+    one, ten = (NavigationFilter(vehicle, x0, STD0, gyro_bias=True) for _ in range(2))
+    one.predict(0.5, u)
+    for k in range(1, 11):
+        ten.predict(0.05 * k, u)
+    assert one.counters["predictions"] == 10
+    np.testing.assert_allclose(one.x, ten.x, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(one.P, ten.P, rtol=1e-10, atol=1e-15)
+    with pytest.raises(ValueError, match="max_step"):
+        FilterConfig(max_step=0.0)
+
+
+def test_readings_of_the_wrong_shape_and_usbl_in_a_batch_are_refused(filt):
+    with pytest.raises(ValueError, match="'dvl' reading needs a value of shape \\(3,\\)"):
+        filt.update(Measurement("dvl", 0.0, np.zeros(2), np.full(2, 0.01)))
+    with pytest.raises(ValueError, match="'dvl' reading"):  # the stds' total length is right, their split is not
+        filt.update_batch([Measurement("dvl", 0.0, np.zeros(3), np.full(2, 0.01)),
+                           Measurement("depth", 0.0, np.array([10.0]), np.full(2, 0.02))])
+    with pytest.raises(ValueError, match="'depth' reading"):
+        filt.update(Measurement("depth", 0.0, 10.0, 0.02))  # numbers, not (1,) arrays
+    with pytest.raises(ValueError, match="process"):
+        filt.update_batch([Measurement("dvl", 0.0, np.zeros(3), np.full(3, 0.01)),
+                           Measurement("usbl", 0.0, np.zeros(3), np.full(3, 0.3))])
+    assert filt.counters["updates"] == 0
+    with pytest.raises(ValueError, match="bias_true"):
+        filt.mean_vector_error(filt.x, np.zeros(3), np.zeros(4))
+
+
 def test_outliers_are_gated(filt):
     assert filt.update(Measurement("depth", 0.0, np.array([10.05]), np.array([0.02])))
     assert not filt.update(Measurement("depth", 0.0, np.array([25.0]), np.array([0.02])))
@@ -199,6 +250,14 @@ def test_non_positive_covariance_is_repaired_or_reported(filt):
     filt.P[0, 0] = np.nan
     with pytest.raises(FloatingPointError, match="covariance"):
         filt.predict(0.05, np.zeros(3))
+
+
+def test_a_batch_with_a_non_positive_block_repairs_like_a_single_update(filt):
+    filt.P[8, 8] = -1.0  # the DVL's block of S is not positive definite
+    used = filt.update_batch([Measurement("dvl", 0.0, np.array([0.5, 0.0, 0.0]), np.full(3, 0.01)),
+                              Measurement("depth", 0.0, np.array([10.0]), np.array([0.02]))])
+    assert used == 2 and filt.counters["repaired"] == 1 and filt.counters["rejected"] == 0
+    assert np.linalg.eigvalsh(filt.P).min() > 0.0
 
 
 def test_bad_configuration_is_rejected(vehicle):
@@ -255,6 +314,9 @@ def test_identifiability_report(vehicle, smooth, tvlqr):
         assert row["identifiable"] == (row["std_final"] <= 0.1 * row["std_prior"])
     with pytest.raises(ValueError, match="no estimator"):
         identifiability(simulate(vehicle, tvlqr, smooth, SCENARIOS["nominal"], seed=0, duration=1.0))
+    for bad in (0.0, -0.1, 1.5, float("nan"), "0.1", True):
+        with pytest.raises(ValueError, match="threshold"):
+            identifiability(res, threshold=bad)
 
 
 def test_scenario_estimator_override(vehicle, smooth, tvlqr):

@@ -102,10 +102,30 @@ def test_gyro_bias_walks(moving_state):
 
 @pytest.mark.parametrize("field, value", [("imu_rate", 0.0), ("dvl_rate", -5.0), ("usbl_rate", float("nan")),
                                           ("dvl_std", float("nan")), ("depth_std", -0.1), ("dvl_dropout", 1.0),
-                                          ("usbl_latency", float("inf"))])
+                                          ("usbl_latency", float("inf")), ("attitude_std", 0.0),
+                                          ("encoder_rate_std", 0.0), ("dvl_rate", "5"), ("gyro_std", None)])
 def test_bad_sensor_configs_are_rejected(field, value):
     with pytest.raises(ValueError, match=field):
         SensorConfig(**{field: value})
+
+
+def test_a_sensor_without_bias_or_latency_is_a_valid_config():
+    cfg = SensorConfig(gyro_bias_std=0.0, gyro_bias_walk=0.0, usbl_latency=0.0)
+    assert cfg.gyro_bias_walk == 0.0 and cfg.usbl_latency == 0.0
+
+
+def test_filter_observer_checks_its_options(vehicle):
+    from deepleng_ctrl.estimation import NavigationFilter
+    from deepleng_ctrl.sim import FilterObserver
+
+    filt = NavigationFilter(vehicle, vehicle.neutral_state(), np.full(16, 0.01))
+    for bad in (np.full(3, 0.01), np.full(16, np.nan), -np.ones(16)):
+        with pytest.raises(ValueError, match="state_std"):
+            FilterObserver(filt, state_std=bad)
+    for bad in ("ahrs", ("ahrs", "sonar")):
+        with pytest.raises(ValueError, match="decimate"):
+            FilterObserver(filt, decimate=bad)
+    assert FilterObserver(filt, state_std=0.0).state_std.shape == (16,)
 
 
 def test_scenario_sensor_fields_are_validated():
