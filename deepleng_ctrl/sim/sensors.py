@@ -117,10 +117,10 @@ def _number(value, what) -> float:
         raise ValueError(f"{what} must be a number, got {value!r}") from None
 
 
-def _positive(value, what, why: str = ""):
-    value = _number(value, f"SensorConfig.{what}")
+def _positive(value, what, why: str = "", owner: str = "SensorConfig."):
+    value = _number(value, f"{owner}{what}")
     if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"SensorConfig.{what} must be a positive finite number{why}, got {value}")
+        raise ValueError(f"{owner}{what} must be a positive finite number{why}, got {value}")
     return value
 
 
@@ -215,9 +215,7 @@ class NavigationSensors:
 
     def __init__(self, config: SensorConfig, rngs: dict, fine_step: float, t0: float = 0.0):
         self.config = config
-        self.h = _number(fine_step, "NavigationSensors: fine_step")
-        if not (math.isfinite(self.h) and self.h > 0.0):
-            raise ValueError(f"NavigationSensors: fine_step must be a positive finite time [s], got {fine_step}")
+        self.h = _positive(fine_step, "fine_step", " [s]", owner="NavigationSensors: ")
         self.t0 = float(t0)
         c = config
         self.periods = {"imu": _period_steps(c.imu_rate, self.h), "dvl": _period_steps(c.dvl_rate, self.h),

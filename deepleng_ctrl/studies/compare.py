@@ -444,8 +444,9 @@ def _robustness_figures(summary: list, out: Path, overwrite: bool) -> None:
 
 
 # ---------------------------------------------------------------------------- the run
-def _check_comparison(controllers, scenarios, seeds, settle) -> tuple[list, list]:
-    """Validated controller names and Scenario objects (ValueError naming the problem)."""
+def _check_comparison(controllers, scenarios, seeds) -> tuple[list, list]:
+    """Validated controller names and Scenario objects (ValueError naming the problem; the
+    run settings, ``settle`` among them, are checked by :class:`RunSettings`)."""
     controllers = list(controllers)
     for c in controllers:
         if c not in CONTROLLER_NAMES:
@@ -455,8 +456,6 @@ def _check_comparison(controllers, scenarios, seeds, settle) -> tuple[list, list
         raise ValueError(f"scenario names must be unique, got {[s.name for s in scenarios]}")
     if int(seeds) != seeds or seeds < 1:
         raise ValueError(f"seeds must be a positive integer, got {seeds}")
-    if not math.isfinite(settle) or settle < 0.0:
-        raise ValueError(f"settle must be >= 0 s, got {settle}")
     return controllers, scenarios
 
 
@@ -589,7 +588,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
         default serial, in this process); ``progress`` switches its progress bar.
     resume : continue the campaign in ``out`` (finished runs kept, the settings must match).
     """
-    controllers, scenarios = _check_comparison(controllers, scenarios, seeds, settle)
+    controllers, scenarios = _check_comparison(controllers, scenarios, seeds)
     RunSettings(figures=figures, html=html, keep_logs=keep_logs)  # ValueError naming a bad option
     files = out is not None
     settings = RunSettings(dt=dt, horizon=horizon, step=step, settle=settle, goal_tolerance=goal_tolerance,

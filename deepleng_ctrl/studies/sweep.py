@@ -198,7 +198,7 @@ def run_sweep(vehicle, references: dict, controllers, grid: dict, *, base: Scena
     if out is None:
         settings = replace(settings, figures="none", html="none", keep_logs="none")
     cells = grid_scenarios(base, {k: [float(v) for v in vals] for k, vals in grid.items()})
-    controllers, scenarios = _check_comparison(controllers, [sc for _, sc in cells], seeds, settings.settle)
+    controllers, scenarios = _check_comparison(controllers, [sc for _, sc in cells], seeds)
     t0 = time.perf_counter()
     refs_info = _reference_entries(vehicle, references, reference_info, out, overwrite or resume)
     infos, specs, records = run_campaign("sweep", vehicle, references, controllers, scenarios, seeds, settings,
