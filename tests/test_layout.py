@@ -12,7 +12,7 @@ PACKAGE = Path(deepleng_ctrl.__file__).parent
 # the pipeline, in order: a subpackage may import from itself, the shared top-level modules
 # and the ones before it, never from one after it (estimation feeds control, so it comes first)
 ORDER = ("model", "planning", "estimation", "control", "sim", "studies", "viz", "cli")
-SHARED = {"trajectory", "rotations", "io"}
+SHARED = {"trajectory", "rotations", "io", "checks"}
 # the lazy imports that studies make of viz (figures and playback pages of a study's runs)
 ALLOWED_LATER = {("studies", "viz")}
 

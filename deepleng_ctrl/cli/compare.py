@@ -188,13 +188,16 @@ def prepared_references(args, vehicle, out: Path) -> tuple[dict, dict, list]:
     return refs, info, failed
 
 
-def execute(args) -> tuple[Path, dict]:
+def execute(args, out: Path | None = None) -> tuple[Path, dict]:
     """Run the comparison of the options ``args`` (on the execution they choose); returns
-    the output folder and the results (results.json, table.txt written)."""
+    the output folder and the results (results.json, table.txt written).  ``out``: the folder
+    a caller already had checked (:func:`check_study_options` and :func:`check_output_folder`
+    ran), else both run here."""
     from .. import load_vehicle
 
-    check_study_options(args)
-    out = check_output_folder(args)
+    if out is None:
+        check_study_options(args)
+        out = check_output_folder(args)
     controllers = csv_list(args.controllers)
     scenarios = [get_scenario(s) for s in csv_list(args.scenarios)]
     execution = execution_from_args(args)

@@ -65,7 +65,7 @@ def _drift_summary(vehicle) -> str:
 def run(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
     check_study_options(args)  # before the summary and the 20 s drift
-    check_output_folder(args)
+    out = check_output_folder(args)
     vehicle = load_vehicle(args.urdf)
     summary = vehicle.summary()
     print(summary)
@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_html and args.html == "none":  # the curated pages, made by the workers with their runs
         args.html = "first"
         args.html_only = tuple((c, s) for c in _PLAYBACK_CONTROLLERS for s in _PLAYBACK_SCENARIOS)
-    out, results = execute_comparison(args)
+    out, results = execute_comparison(args, out)
     trajectories = {m: Trajectory.load(out / info["file"]) for m, info in results["references"].items()}
 
     from ..viz.figures import plot_trajectory  # lazily: matplotlib

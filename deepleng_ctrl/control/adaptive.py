@@ -46,6 +46,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..model.dynamics import integrate_joint_limits, joint_stops
+from ..checks import check_integer, check_positive
 from ..rotations import quat_to_matrix
 from ..trajectory import Trajectory
 from .tvlqr import TVLQR, linearize_along
@@ -449,14 +450,11 @@ class AdaptiveTracker:
                           ("blend_time", blend_time), ("current_tolerance", current_tolerance),
                           ("param_tolerance", param_tolerance), ("final_position_weight", final_position_weight),
                           ("max_plan_miss", max_plan_miss)):
-            if not math.isfinite(float(val)) or float(val) < 0.0:
-                raise ValueError(f"{what} must be a finite number >= 0, got {val}")
-        if plan_prior_std is not None and (not math.isfinite(float(plan_prior_std)) or float(plan_prior_std) <= 0.0):
-            raise ValueError(f"plan_prior_std must be None or a finite number > 0 [m], got {plan_prior_std}")
-        if isinstance(knots, bool) or int(knots) != knots or knots < 3:
-            raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
-        if isinstance(replan_max_iter, bool) or int(replan_max_iter) != replan_max_iter or replan_max_iter < 1:
-            raise ValueError(f"replan_max_iter must be an integer >= 1, got {replan_max_iter!r}")
+            check_positive(val, what, allow_zero=True)
+        if plan_prior_std is not None:
+            check_positive(plan_prior_std, "plan_prior_std", "m", note=" (or None)")
+        check_integer(knots, "knots", 3)
+        check_integer(replan_max_iter, "replan_max_iter", 1)
         self.vehicle, self.reference, self.dt = vehicle, traj, float(dt)
         self.replan, self.knots = bool(replan), int(knots)
         self.replan_period, self.min_remaining = float(replan_period), float(min_remaining)

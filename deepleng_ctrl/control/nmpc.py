@@ -105,6 +105,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from proxsuite import proxqp
 
+from ..checks import check_integer, check_positive
 from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector, per_vehicle
 from .active_set import ActiveSetSensitivity, active_set_sensitivity, polish_qp
 from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, configure_warm_started,
@@ -137,17 +138,6 @@ def _check_huber(kappa, Q):
         raise ValueError("huber_position needs a Q without position-to-other cross terms (Q[:3, 3:] = 0); "
                          "pass huber_position=None for this Q")
     return float(kappa)
-
-
-def _positive_number(name: str, value) -> float:
-    """``value`` as a finite float > 0, else ValueError naming ``name``."""
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        out = math.nan
-    if isinstance(value, bool) or not (math.isfinite(out) and out > 0.0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return out
 
 
 def condense_affine(A, B, gap) -> np.ndarray:
@@ -266,16 +256,11 @@ class NMPC:
                  soft_steps="all", cold_iterations: int = 3, compiled: bool = True, ipopt_options=None,
                  whiten: bool = True, backend: str = "dense", feedback: str = "sensitivity",
                  huber_position: float | None = 4.0):
-        dt = _positive_number("dt", dt)
+        dt = check_positive(dt, "dt", "s")
         for nm, val, lo in (("horizon", horizon, 1), ("interval_steps", interval_steps, 1),
                             ("max_iter", max_iter, 0), ("max_iter_in", max_iter_in, 0),
                             ("cold_iterations", cold_iterations, 1)):
-            try:
-                ok = not isinstance(val, bool) and int(val) == val and val >= lo
-            except (TypeError, ValueError, OverflowError):  # None, a string, NaN, inf
-                ok = False
-            if not ok:
-                raise ValueError(f"{nm} must be an integer >= {lo}, got {val!r}")
+            check_integer(val, nm, lo)
         if fallback not in ("qp_tracker", "tvlqr"):
             raise ValueError(f"fallback must be 'qp_tracker' or 'tvlqr', got {fallback!r}")
         if backend not in ("dense", "sparse"):
@@ -286,7 +271,7 @@ class NMPC:
             raise ValueError(f"solver must be 'rti' or 'ipopt', got {solver!r}")
         for nm, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
                         ("slack_linear_weight", slack_linear_weight)):
-            _positive_number(nm, val)
+            check_positive(val, nm)
         self.vehicle, self.traj, self.dt = vehicle, traj, dt
         self.horizon, self.m = int(horizon), int(interval_steps)
         self.solver, self.fallback_kind, self.whiten = solver, fallback, bool(whiten)

@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from ..model.compiled import BufferedFunction, compile_function
+from ..checks import check_positive
 from ..model.symbolic import SymbolicVehicle, hydro_scale_terms
 
 __all__ = ["BufferedFunction", "NMPCModel", "PARAM_NAMES", "SUPPORTED_PARAMS", "compile_function", "compiled_step",
@@ -65,10 +66,7 @@ def params_vector(vehicle, current=None, params: dict | None = None) -> np.ndarr
         raise ValueError(f"NMPC parameters are {SUPPORTED_PARAMS}; {unknown} would need a model rebuild")
     scales = []
     for name in SUPPORTED_PARAMS[:3]:
-        val = float(params.get(name, 1.0))
-        if not (np.isfinite(val) and val > 0.0):
-            raise ValueError(f"{name} must be a positive number, got {val!r}")
-        scales.append(val)
+        scales.append(check_positive(params.get(name, 1.0), name))
     rho = params.get("fluid_density")
     if rho is not None:
         rho = float(rho)

@@ -46,6 +46,7 @@ import scipy.sparse as _sparse
 from proxsuite import proxqp
 
 from .active_set import polish_qp
+from ..checks import check_integer, check_positive
 
 __all__ = ["QPTracker", "check_input_box", "condense", "configure_warm_started", "default_soft_steps"]
 
@@ -195,12 +196,8 @@ def _soft_steps(soft_steps, horizon: int) -> np.ndarray:
 def _check_options(*, dt, horizon, backend, variables, warm_start, certify_unconstrained, max_iter, max_iter_in,
                    eps_abs, slack_weight, slack_linear_weight) -> tuple[float, int]:
     """Validate :class:`QPTracker`'s scalar options; returns ``(dt, horizon)`` as float, int."""
-    dt = float(dt)
-    if not (math.isfinite(dt) and dt > 0.0):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt}")
-    if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
-        raise ValueError(f"horizon must be a positive integer number of steps, got {horizon!r}")
-    horizon = int(horizon)
+    dt = check_positive(dt, "dt", "s")
+    horizon = check_integer(horizon, "horizon", 1, " (steps)")
     if backend not in ("dense", "sparse"):
         raise ValueError(f"backend must be 'dense' or 'sparse', got {backend!r}")
     if variables not in ("innovation", "input"):
@@ -210,12 +207,10 @@ def _check_options(*, dt, horizon, backend, variables, warm_start, certify_uncon
     if certify_unconstrained and variables != "innovation":
         raise ValueError("certify_unconstrained needs variables='innovation' (w = 0 is the unconstrained minimizer there)")
     for name, val in (("max_iter", max_iter), ("max_iter_in", max_iter_in)):
-        if isinstance(val, bool) or int(val) != val or val < 1:
-            raise ValueError(f"{name} must be a positive integer, got {val!r}")
+        check_integer(val, name, 1)
     for name, val in (("eps_abs", eps_abs), ("slack_weight", slack_weight),
                       ("slack_linear_weight", slack_linear_weight)):
-        if not (math.isfinite(float(val)) and float(val) > 0.0):
-            raise ValueError(f"{name} must be a positive number, got {val!r}")
+        check_positive(val, name)
     return dt, horizon
 
 

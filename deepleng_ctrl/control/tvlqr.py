@@ -72,6 +72,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
+from ..checks import check_integer, check_positive
 from ..model import dynamics as _dyn
 from ..rotations import quat_to_matrix, slerp
 
@@ -228,11 +229,8 @@ def linearize_along(vehicle, traj, dt: float, *, extra_steps: int = 0, current=N
     ReferenceLinearization with ``K + 1 = N + 1 + extra_steps`` knots, ``N =
     ceil(duration / dt)``.
     """
-    dt = float(dt)
-    if not math.isfinite(dt) or dt <= 0.0:
-        raise ValueError(f"dt must be a positive number of seconds, got {dt}")
-    if int(extra_steps) != extra_steps or extra_steps < 0:
-        raise ValueError(f"extra_steps must be a non-negative integer, got {extra_steps}")
+    dt = check_positive(dt, "dt", "s")
+    check_integer(extra_steps, "extra_steps", 0)
     current = vehicle.check_current(current)
     n_final = math.ceil(traj.duration / dt - 1e-9)
     if n_final < 1:
@@ -438,9 +436,7 @@ class OpenLoop:
 
     def __init__(self, traj, dt: float = 0.05):
         self.traj = traj
-        self.dt = float(dt)
-        if not math.isfinite(self.dt) or self.dt <= 0.0:
-            raise ValueError(f"dt must be a positive number of seconds, got {dt}")
+        self.dt = check_positive(dt, "dt", "s")
         self.info: dict = {}
 
     def reset(self) -> None:

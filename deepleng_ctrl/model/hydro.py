@@ -37,6 +37,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..checks import check_positive
+
 
 __all__ = ["HydroParams", "buoyancy_derivative", "buoyancy_terms", "hydro_force", "hydro_force_terms", "hydro_force_derivatives", "rotate_to_body", "smooth_abs"]
 
@@ -85,14 +87,8 @@ class HydroParams:
 
     def __post_init__(self):
         for name in ("fluid_density", "volume", "gravity"):
-            val = float(getattr(self, name))
-            if not np.isfinite(val) or val <= 0.0:
-                raise ValueError(f"hydrodynamics: {name} must be a positive finite number, got {val}")
-            object.__setattr__(self, name, val)
-        eps = float(self.abs_eps)
-        if not np.isfinite(eps) or eps < 0.0:
-            raise ValueError(f"hydrodynamics: abs_eps must be >= 0, got {eps}")
-        object.__setattr__(self, "abs_eps", eps)
+            object.__setattr__(self, name, check_positive(getattr(self, name), f"hydrodynamics: {name}"))
+        object.__setattr__(self, "abs_eps", check_positive(self.abs_eps, "hydrodynamics: abs_eps", allow_zero=True))
         r_b = np.asarray(self.center_of_buoyancy, dtype=float)
         if r_b.shape != (3,) or not np.all(np.isfinite(r_b)):
             raise ValueError(f"hydrodynamics: center_of_buoyancy must be 3 finite numbers, got {r_b}")

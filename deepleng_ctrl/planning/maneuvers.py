@@ -50,6 +50,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..rotations import rpy_to_quat
+from ..checks import check_integer, check_number, check_positive
 
 __all__ = [
     "BUILTIN_MANEUVERS",
@@ -133,19 +134,9 @@ def _quat(value, name: str) -> np.ndarray:
 
 
 def _scalar(value, name: str, *, positive: bool = False, nonnegative: bool = False) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got a boolean")
-    try:
-        val = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a number, got {value!r}") from exc
-    if not math.isfinite(val):
-        raise ValueError(f"{name} must be finite, got {val}")
-    if positive and val <= 0.0:
-        raise ValueError(f"{name} must be > 0, got {val}")
-    if nonnegative and val < 0.0:
-        raise ValueError(f"{name} must be >= 0, got {val}")
-    return val
+    if positive or nonnegative:
+        return check_positive(value, name, allow_zero=nonnegative)
+    return check_number(value, name)
 
 
 # ---------------------------------------------------------------------------- data classes
@@ -370,9 +361,7 @@ class Maneuver:
         if target is None:
             raise ValueError("a maneuver needs a cost target position: give target or goal.position")
         object.__setattr__(self, "target", _vec(target, 3, "target"))
-        if isinstance(self.knots, bool) or not isinstance(self.knots, (int, np.integer)) or self.knots < 3:
-            raise ValueError(f"knots must be an integer >= 3, got {self.knots!r}")
-        object.__setattr__(self, "knots", int(self.knots))
+        object.__setattr__(self, "knots", check_integer(self.knots, "knots", 3))
         h_min = _scalar(self.h_min, "h_min", positive=True)
         h_max = _scalar(self.h_max, "h_max", positive=True)
         if h_min > h_max:
@@ -813,8 +802,7 @@ def concatenate_quarters(traj, n: int, *, tol: float = 1e-4):
     """
     from ..trajectory import Trajectory
 
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be an integer >= 1, got {n!r}")
+    n = check_integer(n, "n", 1)
     x, u, t = np.asarray(traj.x), np.asarray(traj.u), np.asarray(traj.t)
     mismatch = max(np.max(np.abs(x[-1, 7:] - x[0, 7:])), np.max(np.abs(u[-1] - u[0])))
     if mismatch > tol:

@@ -61,6 +61,7 @@ import casadi as ca
 import numpy as np
 
 from .maneuvers import SCHEMES, Maneuver, load_maneuver, thrust_limit_at
+from ..checks import check_integer
 from ..rotations import quat_multiply, quat_to_matrix, rpy_to_quat, slerp
 from ..trajectory import Trajectory
 from ..model.vehicle import VehicleLimits
@@ -170,8 +171,7 @@ class Planner:
     def __init__(self, vehicle, knots: int, scheme: str = "implicit_euler", *, goal_orientation: bool = True,
                  monotonic_climb: bool = False, ipopt_options: dict | None = None, verbose: bool = False,
                  expand: bool = True, symbolic=None):
-        if isinstance(knots, bool) or not isinstance(knots, (int, np.integer)) or knots < 3:
-            raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
+        knots = check_integer(knots, "knots", 3)
         if scheme not in SCHEMES:
             raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
         t_build = time.perf_counter()

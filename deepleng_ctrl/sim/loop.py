@@ -37,6 +37,7 @@ import time
 
 import numpy as np
 
+from ..checks import check_positive
 from ..estimation.oracle import OracleObserver
 from ..trajectory import Trajectory
 from .log import RunLog
@@ -47,13 +48,6 @@ from .scenarios import SCENARIOS, CurrentProcess, Scenario, run_streams
 from .sensors import NavigationSensors, SensorConfig, StateSensor
 
 __all__ = ["simulate"]
-
-
-def _positive(value, what: str) -> float:
-    value = float(value)
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{what} must be a positive number of seconds, got {value}")
-    return value
 
 
 def _divergence(x, x_ref, t: float, threshold: float) -> str:
@@ -141,9 +135,9 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     SimResult (never raises for a diverging run).
     """
     scenario = SCENARIOS["nominal"] if scenario is None else scenario
-    duration = _positive(reference.duration if duration is None else duration, "duration")
-    dt_c = _positive(controller.dt, "controller.dt")
-    step = _positive(step, "step")
+    duration = check_positive(reference.duration if duration is None else duration, "duration", "s")
+    dt_c = check_positive(controller.dt, "controller.dt", "s")
+    step = check_positive(step, "step", "s")
     n_sub = max(1, math.ceil(dt_c / step - 1e-9))
     n_ctrl = math.ceil(duration / dt_c - 1e-9)
 

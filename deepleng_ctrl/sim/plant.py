@@ -36,6 +36,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
+from ..checks import check_positive
 from ..model import dynamics as _dyn
 from ..model.dynamics import integrate_joint_limits, joint_stops
 
@@ -74,9 +75,8 @@ def rk4_step(vehicle, x, u, dt: float, current=None) -> np.ndarray:
     x = vehicle.check_x(x)
     u = vehicle.check_u(u)
     current = vehicle.check_current(current)
-    if not math.isfinite(dt) or dt <= 0.0:
-        raise ValueError(f"dt must be a positive number of seconds, got {dt}")
-    q, v = _rk4(vehicle, vehicle.model, x[:vehicle.nq], x[vehicle.nq:], u, float(dt), current)
+    dt = check_positive(dt, "dt", "s")
+    q, v = _rk4(vehicle, vehicle.model, x[:vehicle.nq], x[vehicle.nq:], u, dt, current)
     return np.concatenate([q, v])
 
 
@@ -128,9 +128,7 @@ class Plant:
         the vehicle's limits again).  A degraded thruster (``Scenario.thrust_limit_schedule``)."""
         lo, hi = self.limits.u_lower.copy(), self.limits.u_upper.copy()
         if f_max is not None:
-            f_max = float(f_max)
-            if not (math.isfinite(f_max) and f_max > 0.0):
-                raise ValueError(f"f_max must be a positive thrust [N], got {f_max}")
+            f_max = check_positive(f_max, "f_max", "N")
             lo[0], hi[0] = max(lo[0], -f_max), min(hi[0], f_max)
         self._u_lo, self._u_hi = lo, hi
 

@@ -62,6 +62,8 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from ..checks import check_positive
+
 __all__ = ["StateSensor", "Measurement", "SensorConfig", "NavigationSensors", "SENSOR_KINDS"]
 
 SENSOR_KINDS = ("ahrs", "gyro", "dvl", "depth", "usbl", "encoders")
@@ -108,29 +110,6 @@ class Measurement(NamedTuple):
     std: np.ndarray | None
 
 
-def _number(value, what) -> float:
-    if isinstance(value, (bool, str)):
-        raise ValueError(f"{what} must be a number, got {value!r}")
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be a number, got {value!r}") from None
-
-
-def _positive(value, what, why: str = "", owner: str = "SensorConfig."):
-    value = _number(value, f"{owner}{what}")
-    if not math.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{owner}{what} must be a positive finite number{why}, got {value}")
-    return value
-
-
-def _nonneg(value, what):
-    value = _number(value, f"SensorConfig.{what}")
-    if not math.isfinite(value) or value < 0.0:
-        raise ValueError(f"SensorConfig.{what} must be a finite number >= 0, got {value}")
-    return value
-
-
 @dataclass(frozen=True)
 class SensorConfig:
     """Rates [Hz], noise std, dropout probabilities and latency of the navigation suite
@@ -158,14 +137,15 @@ class SensorConfig:
 
     def __post_init__(self):
         for name in ("imu_rate", "dvl_rate", "depth_rate", "usbl_rate", "encoder_rate"):
-            _positive(getattr(self, name), name)
+            check_positive(getattr(self, name), f"SensorConfig.{name}")
         for name in ("attitude_std", "gyro_std", "dvl_std", "depth_std", "usbl_std", "encoder_angle_std",
                      "encoder_rate_std"):
-            _positive(getattr(self, name), name, " (a reading with a zero std is not used by the filter)")
+            check_positive(getattr(self, name), f"SensorConfig.{name}",
+                           note=" (a reading with a zero std is not used by the filter)")
         for name in ("gyro_bias_std", "gyro_bias_walk", "usbl_latency"):
-            _nonneg(getattr(self, name), name)
+            check_positive(getattr(self, name), f"SensorConfig.{name}", allow_zero=True)
         for name in ("dvl_dropout", "usbl_dropout"):
-            p = _nonneg(getattr(self, name), name)
+            p = check_positive(getattr(self, name), f"SensorConfig.{name}", allow_zero=True)
             if p >= 1.0:
                 raise ValueError(f"SensorConfig.{name} must be below 1, got {p}")
 
@@ -215,7 +195,7 @@ class NavigationSensors:
 
     def __init__(self, config: SensorConfig, rngs: dict, fine_step: float, t0: float = 0.0):
         self.config = config
-        self.h = _positive(fine_step, "fine_step", " [s]", owner="NavigationSensors: ")
+        self.h = check_positive(fine_step, "NavigationSensors: fine_step", "s")
         self.t0 = float(t0)
         c = config
         self.periods = {"imu": _period_steps(c.imu_rate, self.h), "dvl": _period_steps(c.dvl_rate, self.h),

@@ -63,6 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write_bytes, atomic_write_json, json_ready
+from ..checks import check_integer, check_positive
 from ..sim import DEFAULT_STEP, Scenario, simulate
 
 __all__ = [
@@ -143,14 +144,10 @@ class RunSettings:
                 raise ValueError(f"{name} must be 'none', 'first' or 'all', got {getattr(self, name)!r}")
         if self.keep_logs not in KEEP_LOGS:
             raise ValueError(f"keep_logs must be one of {KEEP_LOGS}, got {self.keep_logs!r}")
-        if int(self.first_seed) != self.first_seed or self.first_seed < 0:
-            raise ValueError(f"first_seed must be a non-negative integer, got {self.first_seed}")
-        if isinstance(self.horizon, bool) or int(self.horizon) != self.horizon or self.horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1 (QP tracker steps), got {self.horizon}")
-        for name in ("dt", "step", "goal_tolerance"):
-            value = float(getattr(self, name))
-            if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"{name} must be a positive finite number, got {getattr(self, name)}")
+        check_integer(self.first_seed, "first_seed", 0)
+        check_integer(self.horizon, "horizon", 1, " (QP tracker steps)")
+        for name, unit in (("dt", "s"), ("step", "s"), ("goal_tolerance", "m")):
+            check_positive(getattr(self, name), name, unit)
         if self.step > self.dt:
             raise ValueError(f"step must not exceed dt (the fine step divides the control period), got step = "
                              f"{self.step} s > dt = {self.dt} s")
@@ -180,8 +177,8 @@ class Execution:
     max_in_flight: int | None = None
 
     def __post_init__(self):
-        if self.workers is not None and (int(self.workers) != self.workers or self.workers < 1):
-            raise ValueError(f"workers must be a positive integer, got {self.workers}")
+        if self.workers is not None:
+            check_integer(self.workers, "workers", 1)
 
     @property
     def in_process(self) -> bool:

@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import check_integer
 from ..sim import DEFAULT_STEP, get_scenario
 from ..trajectory import Trajectory
 from .campaign import (Execution, RunSettings, content_hash, enumerate_runs, execute_runs, open_executor,
@@ -454,8 +455,7 @@ def _check_comparison(controllers, scenarios, seeds) -> tuple[list, list]:
     scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
     if len({s.name for s in scenarios}) != len(scenarios):
         raise ValueError(f"scenario names must be unique, got {[s.name for s in scenarios]}")
-    if int(seeds) != seeds or seeds < 1:
-        raise ValueError(f"seeds must be a positive integer, got {seeds}")
+    check_integer(seeds, "seeds", 1)
     return controllers, scenarios
 
 

@@ -61,10 +61,10 @@ from __future__ import annotations
 
 import math
 import time
-from numbers import Integral, Real
 
 import numpy as np
 
+from ..checks import check_integer, check_positive
 from .compare import reference_plant_limits, vehicle_with_limits
 from ..planning.maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
 from ..sim import SCENARIOS, Scenario, get_scenario
@@ -106,8 +106,7 @@ def _check_inputs(vehicle, reference, scenario, seed):
         scenario = get_scenario(scenario)  # ValueError naming the unknown scenario
     elif not isinstance(scenario, Scenario):
         raise ValueError(f"scenario must be a Scenario or a scenario name, got {type(scenario).__name__}")
-    if isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    check_integer(seed, "seed", 0)
     sha = reference.metadata.get("vehicle_sha256")
     if sha is not None and sha != vehicle.urdf_sha256:
         raise ValueError(f"the reference was planned for another vehicle (vehicle_sha256 {str(sha)[:12]}... != "
@@ -268,13 +267,6 @@ def _validation(plant, traj, limits, current, goal, replay_dt) -> dict:
     return out
 
 
-def _num(value, name: str, *, positive: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value) or (
-            positive and value <= 0.0):
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
-
-
 # ---------------------------------------------------------------------------- the oracle
 def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tolerance: float = DEFAULT_TOLERANCE,
                     knots: int | None = None, scheme: str | None = None, hard_goal: bool = True,
@@ -341,16 +333,13 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
     vehicle, or bad numbers.  Solver failures are not raised: they are reported in
     ``status`` / ``attempts`` / ``hard_goal``.
     """
-    tolerance = _num(tolerance, "tolerance")
-    regularization = _num(regularization, "regularization", positive=False)
-    if isinstance(max_iter, bool) or not isinstance(max_iter, Integral) or max_iter < 1:
-        raise ValueError(f"max_iter must be a positive integer, got {max_iter!r}")
+    tolerance = check_positive(tolerance, "tolerance")
+    regularization = check_positive(regularization, "regularization", allow_zero=True)
+    max_iter = check_integer(max_iter, "max_iter", 1)
     env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
     plant, current, x0, limits = env["plant"], env["current"], env["x0"], env["limits"]
     n = reference.n if knots is None else knots
-    if isinstance(n, bool) or not isinstance(n, Integral) or n < 3:
-        raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
-    n = int(n)
+    n = check_integer(n, "knots", 3)
     scheme = scheme or reference.metadata.get("scheme") or "trapezoidal"
     if scheme not in SCHEMES:
         raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
@@ -471,18 +460,18 @@ def reachable_from(vehicle, reference: Trajectory, scenario, seed: int, t_start:
     0 < t_start < duration] with the rest of the reference's horizon.  Returns the dict of
     :func:`_rest_of_run`.
     """
-    t_start = _num(t_start, "t_start")
+    t_start = check_positive(t_start, "t_start")
     if not 0.0 < t_start < reference.duration:
         raise ValueError(f"t_start must lie inside the run (0, {reference.duration:.3f}) s, got {t_start}")
     x_start = vehicle.check_x(x_start, "x_start")
-    regularization = _num(regularization, "regularization", positive=False)
+    regularization = check_positive(regularization, "regularization", allow_zero=True)
     env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
     scheme = scheme or reference.metadata.get("scheme") or "trapezoidal"
     if scheme not in SCHEMES:
         raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
     goal = np.asarray(reference.x[-1, :3], dtype=float)
     return _rest_of_run(env, reference, goal, t_start, x_start, scheme, regularization, int(max_iter),
-                        _num(tolerance, "tolerance"), refine, closed_loop_dt)
+                        check_positive(tolerance, "tolerance"), refine, closed_loop_dt)
 
 
 def _soft_solves(oracle: _Oracle, reference: Trajectory, current: np.ndarray, n: int, tolerance: float,
@@ -678,8 +667,8 @@ def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, k
     for lv in levels:
         if lv not in KNOWLEDGE:
             raise ValueError(f"unknown knowledge level {lv!r}; choose from {KNOWLEDGE}")
-    tolerance = _num(tolerance, "tolerance")
-    dt = _num(dt, "dt")
+    tolerance = check_positive(tolerance, "tolerance")
+    dt = check_positive(dt, "dt")
     env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
     real, cur, sc = env["realization"], env["current"], env["scenario"]
     offset = tuple(float(o) for o in real["initial_offset"])

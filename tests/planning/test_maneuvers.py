@@ -151,12 +151,12 @@ def test_example_toml_loads_and_converts_degrees():
     (_minimal(angle_margin=0.0), r"angle_margin must be in \(0, 1\]"),
     (_minimal(angle_margin=1.2), r"angle_margin must be in \(0, 1\]"),
     (_minimal(thrust_margin=-0.5), r"thrust_margin must be in \(0, 1\]"),
-    (_minimal(thrust_margin="lots"), "thrust_margin must be a number"),
+    (_minimal(thrust_margin="lots"), "thrust_margin must be a finite number"),
     (_minimal(weights={"thruster_angle": [1.0]}), r"weights\.thruster_angle must have shape \(2,\)"),
     (_minimal(weights={"thruster_angle": [1.0, -1.0]}), r"weights\.thruster_angle must be >= 0"),
-    (_minimal(weights={"final_position": -1.0}), r"weights\.final_position must be >= 0"),
-    (_minimal(weights={"final_position": float("inf")}), r"weights\.final_position must be finite"),
-    (_minimal(weights={"final_position": [1.0, 2.0]}), r"weights\.final_position must be a number"),
+    (_minimal(weights={"final_position": -1.0}), r"weights\.final_position must be a finite number >= 0"),
+    (_minimal(weights={"final_position": float("inf")}), r"weights\.final_position must be a finite number"),
+    (_minimal(weights={"final_position": [1.0, 2.0]}), r"weights\.final_position must be a finite number"),
 ])
 def test_toml_errors(data, match):
     with pytest.raises(ValueError, match=match):
@@ -257,9 +257,9 @@ def test_final_position_weight():
     assert maneuver_from_dict(_minimal()).weights.final_position == 0.0
     m = maneuver_from_dict(_minimal(weights={"final_position": 25.0}))
     assert m.weights.final_position == 25.0 and m.to_dict()["weights"]["final_position"] == 25.0
-    with pytest.raises(ValueError, match="weights.final_position must be >= 0"):
+    with pytest.raises(ValueError, match="weights.final_position must be a finite number >= 0"):
         Weights(final_position=-0.1)
-    with pytest.raises(ValueError, match="weights.final_position must be a number"):
+    with pytest.raises(ValueError, match="weights.final_position must be a finite number"):
         Weights(final_position=True)
     # a fixed time step (h_min == h_max) is a valid maneuver
     assert m.replace(h_min=0.1, h_max=0.1).h_min == 0.1

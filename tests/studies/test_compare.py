@@ -70,9 +70,9 @@ def test_compare_bad_arguments(traj_dir, tmp_path):
 
 @pytest.mark.parametrize("command", ["compare", "run", "sweep"])
 @pytest.mark.parametrize("option, value, says", [
-    ("--horizon", "0", "--horizon must be an integer >= 1"), ("--step", "0", "--step must be a positive"),
+    ("--horizon", "0", "--horizon must be an integer >= 1"), ("--step", "0", "--step must be a finite number > 0"),
     ("--step", "0.1", "--step must not exceed dt"), ("--settle", "-1", "--settle must be >= 0"),
-    ("--goal-tolerance", "-1", "--goal-tolerance must be a positive"), ("--dt", "nan", "--dt must be a positive"),
+    ("--goal-tolerance", "-1", "--goal-tolerance must be a finite number > 0"), ("--dt", "nan", "--dt must be a finite number > 0"),
     ("--seeds", "0", "--seeds must be >= 1"), ("--controllers", "pid", "unknown controller 'pid'")])
 def test_study_commands_refuse_bad_options_before_planning(command, option, value, says, tmp_path, capsys,
                                                            monkeypatch):
