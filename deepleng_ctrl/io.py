@@ -35,22 +35,45 @@ def _check_target(path: Path, overwrite: bool) -> Path:
     return path
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: The process's file-creation mask at import: the files written get the mode a plain
+#: ``open(path, "w")`` would give them (``mkstemp`` alone makes them private, 0600).
+_FILE_MODE = 0o666 & ~_umask()
+
+
 def atomic_write_bytes(path, data: bytes, *, overwrite: bool = False) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file + rename)."""
+    """Write ``data`` to ``path`` atomically (temporary file + rename).  Without ``overwrite``
+    the temporary file is hard-linked to ``path``, which fails if ``path`` exists, so a file
+    that appears meanwhile is never replaced (where the file system has no hard links, the
+    existence check and the rename are two steps)."""
     path = _check_target(Path(path), overwrite)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    exists = f"{path} exists; pass overwrite=True (or --force) to replace it"
     try:
         with os.fdopen(fd, "wb") as fh:
+            os.fchmod(fh.fileno(), _FILE_MODE)
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        if not overwrite and path.exists():  # appeared meanwhile
-            raise FileExistsError(f"{path} exists; pass overwrite=True (or --force) to replace it")
-        os.replace(tmp, path)
-    except BaseException:
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                raise FileExistsError(exists) from None
+            except OSError:  # no hard links on this file system
+                if path.exists():
+                    raise FileExistsError(exists) from None
+                os.replace(tmp, path)
+    finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
     return path
 
 

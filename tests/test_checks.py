@@ -64,7 +64,10 @@ def test_constructors_name_a_missing_argument(vehicle):
         name = next(iter(kw))
         with pytest.raises(ValueError, match=f"{name} must be"):
             RunSettings(**kw)
-    with pytest.raises(ValueError, match="workers must be"):
-        Execution(workers="2")
+    for kw in ({"workers": "2"}, {"retries": -1}, {"max_in_flight": 0}):
+        with pytest.raises(ValueError, match=f"{next(iter(kw))} must be"):
+            Execution(**kw)
+    with pytest.raises(ValueError, match="settle must be"):
+        RunSettings(settle=None)
     with pytest.raises(ValueError, match="dt must be"):
         rk4_step(vehicle, ref.state(0.0), ref.input(0.0), None)

@@ -153,3 +153,30 @@ def test_json_writer_makes_strict_json(tmp_path):
         atomic_write_json(path, {})
     atomic_write_json(path, {"x": 1}, overwrite=True)
     assert json.loads(path.read_text()) == {"x": 1}
+
+
+def test_atomic_writes_get_the_usual_mode_and_never_replace_a_file_that_appears(tmp_path, monkeypatch):
+    import os
+    import stat
+
+    from deepleng_ctrl import io as dio
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    path = dio.atomic_write_text(tmp_path / "a.txt", "one")
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask  # not mkstemp's private 0600
+    # a file that appears between the check and the rename is kept, and no temporary is left
+    target = tmp_path / "b.txt"
+    real_check = dio._check_target
+
+    def racing(p, overwrite):
+        out = real_check(p, overwrite)
+        target.write_text("theirs")
+        return out
+
+    monkeypatch.setattr(dio, "_check_target", racing)
+    with pytest.raises(FileExistsError, match="exists"):
+        dio.atomic_write_text(target, "mine")
+    assert target.read_text() == "theirs" and sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]
+    dio.atomic_write_text(target, "mine", overwrite=True)
+    assert target.read_text() == "mine"

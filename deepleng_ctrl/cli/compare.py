@@ -118,12 +118,8 @@ def check_study_options(args, *, scenarios: bool = True) -> None:
     :class:`~deepleng_ctrl.studies.campaign.RunSettings`, reported with the option's name)."""
     from ..studies.campaign import RunSettings
 
-    for c in csv_list(args.controllers):
-        if c not in CONTROLLER_NAMES:
-            raise ValueError(f"unknown controller {c!r}; choose from {','.join(CONTROLLER_NAMES)}")
-    if scenarios:
-        for s in csv_list(args.scenarios):
-            get_scenario(s)
+    # the names: known, unique, at least one of each (the sweep's scenarios are its grid's)
+    _study._check_comparison(csv_list(args.controllers), csv_list(args.scenarios) if scenarios else ["nominal"], 1)
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     if args.first_seed < 0:

@@ -27,7 +27,9 @@ the runs that missed the goal tolerance (or every run with ``--all``), and for e
 smallest final position error any admissible input achieves on that run's true plant
 (mismatched added mass and damping, the constant current) with perfect knowledge, the
 planner's hard-goal status, and a closed-loop check (TVLQR on the true model).  Prints a
-table and writes a JSON file (never overwriting one without ``--force``)::
+table and writes a JSON file (never overwriting one without ``--force``).  The file is
+rewritten whole after every run (``"complete": false`` until the last), so an interrupted
+check keeps what it did and ``--resume`` goes on from there::
 
     python apps/reachability.py /tmp/reach_mc                 # failed runs of any controller
     python apps/reachability.py /tmp/reach_mc --controllers mpc --out reach.json --force
@@ -37,7 +39,8 @@ results folder), ``settings`` (tolerance, knots, hard_goal, refine, max_iter,
 closed_loop_dt, selection), ``runs`` (one per (maneuver, scenario, seed): the oracle's dict
 without the plan trajectory, plus ``tracker_errors`` {controller: final position error [m]}
 and ``tracker_success`` {controller: bool} from ``results.json``), ``summary`` (per
-maneuver: runs, reachable, unreachable), ``wall_time`` [s].
+maneuver: runs, reachable, unreachable), ``wall_time`` [s] (of this invocation),
+``complete`` (bool: every selected run is in ``runs``).
 """
 
 
@@ -74,6 +77,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, default=None, help="at most this many runs (the first ones)")
     p.add_argument("--out", default=None, help="output JSON (default: RESULTS/reachability.json)")
     p.add_argument("--force", action="store_true", help="overwrite the output JSON")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted check in --out: its runs are kept, the others checked "
+                        "(the settings must be the same)")
     p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
 
 
@@ -99,8 +105,16 @@ def _load_results(args) -> tuple:
     if not res_path.is_file():
         raise FileNotFoundError(f"no results.json in {folder}")
     out = Path(args.out) if args.out else folder / "reachability.json"
-    if out.exists() and not args.force:
-        raise FileExistsError(f"{out} exists; pass --force to overwrite it")
+    if out.is_dir():
+        raise IsADirectoryError(f"--out {out} is a folder; give a file name")
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"--out {out}: the folder {out.parent} does not exist")
+    if args.resume and args.force:
+        raise ValueError("--resume keeps the runs in --out and --force replaces them: give one")
+    if args.resume and not out.is_file():
+        raise FileNotFoundError(f"--resume: {out} not found (nothing to resume)")
+    if out.exists() and not (args.force or args.resume):
+        raise FileExistsError(f"{out} exists; pass --force to overwrite it or --resume to continue it")
     try:
         results = json.loads(res_path.read_text())
     except json.JSONDecodeError as exc:
@@ -108,6 +122,8 @@ def _load_results(args) -> tuple:
     fmt = results.get("format") if isinstance(results, dict) else None
     if fmt != "deepleng_ctrl.compare":
         raise ValueError(f"{res_path} is not a deepleng compare results file (format {fmt!r})")
+    if not isinstance(results.get("settings"), dict):
+        raise ValueError(f"{res_path} has no 'settings' (the comparison's dt and tolerance)")
     tol = args.tolerance if args.tolerance is not None else results.get("settings", {}).get("goal_tolerance", 0.5)
     if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
         raise ValueError(f"--tolerance must be a positive number of metres, got {tol}")
@@ -194,6 +210,34 @@ def _print_summary(rows: list, summary: dict, tol: float, all_runs: bool) -> Non
                   + f" within {tol} m")
 
 
+def _settings(args, tol: float) -> dict:
+    """What decides the check's rows (a resumed file must have been made with the same)."""
+    return {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,
+            "refine": not args.no_refine, "max_iter": args.max_iter,
+            "closed_loop": not args.no_closed_loop, "thrust_search": not args.no_thrust_search,
+            "current_search": bool(args.current_search), "ablation": bool(args.ablation),
+            "known_from": args.known_from, "all": bool(args.all),
+            "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)}
+
+
+def _resumed_rows(out: Path, source: str, settings: dict) -> list:
+    """The runs of the interrupted check in ``out`` (ValueError if it is another check's)."""
+    try:
+        old = json.loads(out.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--resume: {out} is not valid JSON ({exc})") from None
+    if not isinstance(old, dict) or old.get("format") != RESULTS_FORMAT or not isinstance(old.get("runs"), list):
+        raise ValueError(f"--resume: {out} is not a deepleng reachability file")
+    if old.get("source") != source or old.get("settings") != json.loads(json.dumps(settings)):
+        raise ValueError(f"--resume: {out} was made from another results folder or with other options "
+                         f"(source {old.get('source')!r}, settings {old.get('settings')}); use --force to start over")
+    return old["runs"]
+
+
+def _row_key(r: dict) -> tuple:
+    return (r["maneuver"], r["scenario"], int(r["seed"]))
+
+
 def run(args) -> int:
     """Run the app on parsed arguments (see :func:`add_arguments`); returns 0."""
     from .. import load_vehicle
@@ -206,25 +250,36 @@ def run(args) -> int:
     if not selected:
         print(f"reachability: no {'' if args.all else 'failed '}runs selected in {res_path}; nothing to check"
               + ("" if args.all else " (--all checks every run)"), file=sys.stderr)
+    settings = _settings(args, tol)
+    rows = _resumed_rows(out, str(folder), settings) if args.resume else []
+    done = {_row_key(r) for r in rows}
+    if args.resume:
+        print(f"reachability: resuming {out}: {sum(k in done for k, _ in selected)} of {len(selected)} runs "
+              "already checked", file=sys.stderr)
     vehicle = load_vehicle(args.urdf)
     refs: dict = {}
-    rows, t_all = [], time.perf_counter()
+    t_all = time.perf_counter()
+    doc = {"format": RESULTS_FORMAT, "version": 1, "source": str(folder),
+           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": list(sys.argv),
+           "settings": settings}
+    owned = args.force or args.resume  # after the first write the file is this check's own
+
+    def save(complete: bool) -> None:
+        nonlocal owned
+        doc.update(runs=rows, summary=summarize_reachability(rows, tol), wall_time=time.perf_counter() - t_all,
+                   complete=complete)
+        atomic_write_json(out, doc, overwrite=owned)
+        owned = True
+
     for i, (key, ent) in enumerate(selected):
+        if key in done:
+            continue
         t0 = time.perf_counter()
         rows.append(_check_run(vehicle, _reference(refs, results, folder, key[0]), results, key, ent, tol, args))
         print(_progress_line(i, len(selected), key, ent, rows[-1], time.perf_counter() - t0), file=sys.stderr)
-    summary = summarize_reachability(rows, tol)
-    _print_summary(rows, summary, tol, args.all)
-    doc = {"format": RESULTS_FORMAT, "version": 1, "source": str(folder),
-           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": list(sys.argv),
-           "settings": {"tolerance": tol, "knots": args.knots, "hard_goal": not args.no_hard_goal,
-                        "refine": not args.no_refine, "max_iter": args.max_iter,
-                        "closed_loop": not args.no_closed_loop, "thrust_search": not args.no_thrust_search,
-                        "current_search": bool(args.current_search), "ablation": bool(args.ablation),
-                        "known_from": args.known_from,
-                        "all": bool(args.all),
-                        "controllers": _csv(args.controllers), "maneuvers": _csv(args.maneuvers)},
-           "runs": rows, "summary": summary, "wall_time": time.perf_counter() - t_all}
-    atomic_write_json(out, doc, overwrite=args.force)
+        save(complete=False)
+    rows.sort(key=_row_key)
+    save(complete=True)
+    _print_summary(rows, doc["summary"], tol, args.all)
     print(f"wrote {out} ({len(rows)} runs, {doc['wall_time']:.0f} s)")
     return 0

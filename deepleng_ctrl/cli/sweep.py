@@ -60,8 +60,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     doc = _study.run_sweep(vehicle, refs, controllers, grid, base=base, seeds=args.seeds, settings=settings,
                            out=out, execution=execution, resume=args.resume, overwrite=args.force,
-                           reference_info=info)
-    doc["skipped"] = failed + doc["skipped"]
+                           reference_info=info, skipped=failed)
     print(_table(doc))
     print(f"wrote {out / 'sweep.json'} ({doc['runs']} runs in {len(doc['cells'])} cells, "
           f"{time.perf_counter() - t0:.0f} s) and {len(doc['figures'])} figures")

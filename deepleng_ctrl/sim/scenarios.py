@@ -233,6 +233,17 @@ class Scenario:
         """The scheduled thrust limit [N] at ``t_rel`` [s] after the start (None: the vehicle's)."""
         return thrust_limit_at(self.thrust_limit_schedule, t_rel)
 
+    @property
+    def is_random(self) -> bool:
+        """Whether a run of this scenario depends on its seed: :meth:`realize` draws something
+        (parameters, current, offsets, buoyancy, CG shift, estimate error) or the run does
+        (the OU current, noise on the state, navigation sensors).  A deterministic scenario
+        needs one seed."""
+        return bool(self.mismatch > 0 or self.current_speed > 0 or self.current_ou_sigma > 0
+                    or self.noise_std is not None or self.initial_offset_std is not None
+                    or self.buoyancy_surplus > 0 or self.com_shift_max > 0 or self.estimate_error_std is not None
+                    or self.sensors != "state")
+
     def realize(self, seed: int = 0) -> dict:
         """The per-seed draws: ``added_mass_scale``, ``damping_scale``, ``current`` (3,),
         ``initial_offset`` (16,) (plain floats/lists, JSON-ready)."""

@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import pickle
 import sys
@@ -151,8 +150,7 @@ class RunSettings:
         if self.step > self.dt:
             raise ValueError(f"step must not exceed dt (the fine step divides the control period), got step = "
                              f"{self.step} s > dt = {self.dt} s")
-        if not (math.isfinite(float(self.settle)) and self.settle >= 0.0):
-            raise ValueError(f"settle must be >= 0 s, got {self.settle}")
+        check_positive(self.settle, "settle", "s", allow_zero=True)
 
 
 @dataclass(frozen=True)
@@ -179,6 +177,9 @@ class Execution:
     def __post_init__(self):
         if self.workers is not None:
             check_integer(self.workers, "workers", 1)
+        check_integer(self.retries, "retries", 0)
+        if self.max_in_flight is not None:
+            check_integer(self.max_in_flight, "max_in_flight", 1)
 
     @property
     def in_process(self) -> bool:
@@ -186,9 +187,9 @@ class Execution:
 
 
 def is_random(sc: Scenario) -> bool:
-    """Whether a scenario draws anything from its seed (a deterministic one runs once)."""
-    return bool(sc.mismatch > 0 or sc.current_speed > 0 or sc.current_ou_sigma > 0 or sc.noise_std is not None
-                or sc.initial_offset_std is not None)
+    """Whether a scenario depends on its seed (:attr:`Scenario.is_random`; a deterministic one
+    runs once)."""
+    return sc.is_random
 
 
 def scenario_seeds(sc: Scenario, seeds: int, first_seed: int = 0) -> range:

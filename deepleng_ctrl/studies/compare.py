@@ -453,8 +453,12 @@ def _check_comparison(controllers, scenarios, seeds) -> tuple[list, list]:
         if c not in CONTROLLER_NAMES:
             raise ValueError(f"unknown controller {c!r}; choose from {CONTROLLER_NAMES}")
     scenarios = [get_scenario(s) if isinstance(s, str) else s for s in scenarios]
-    if len({s.name for s in scenarios}) != len(scenarios):
-        raise ValueError(f"scenario names must be unique, got {[s.name for s in scenarios]}")
+    for what, names in (("controllers", controllers), ("scenarios", [s.name for s in scenarios])):
+        if not names:
+            raise ValueError(f"{what}: none given (a comparison needs at least one)")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"{what} must be unique; {twice} given more than once")
     check_integer(seeds, "seeds", 1)
     return controllers, scenarios
 
@@ -477,8 +481,17 @@ def _results_header(vehicle, references: dict, controllers: list, scenarios: lis
 
 
 def _reference_entries(vehicle, references: dict, reference_info: dict | None, out: Path | None,
-                       overwrite: bool) -> dict:
-    """maneuver -> its ``results["references"]`` entry; the references saved to ``out/trajectories``."""
+                       overwrite: bool, resume: bool = False) -> dict:
+    """maneuver -> its ``results["references"]`` entry; the references saved to
+    ``out/trajectories``.  On a ``resume`` a reference already saved there is not written
+    again: it must be the same trajectory (ValueError naming it, before anything is written;
+    rewriting it would leave a folder whose campaign can no longer be resumed)."""
+    if out is not None and resume:
+        for man, ref in references.items():
+            path = out / "trajectories" / f"{man}.npz"
+            if path.is_file() and content_hash(Trajectory.load(path)) != content_hash(ref):
+                raise ValueError(f"resume: the reference {man!r} differs from the campaign's {path} "
+                                 "(resume with the saved references, or start a new campaign)")
     entries = {}
     for man, ref in references.items():
         veh = _vehicle_for(vehicle, ref)
@@ -487,8 +500,10 @@ def _reference_entries(vehicle, references: dict, reference_info: dict | None, o
                 "file": None}
         info.update((reference_info or {}).get(man, {}))
         if out is not None:
-            (out / "trajectories").mkdir(parents=True, exist_ok=True)
-            ref.save(out / "trajectories" / f"{man}.npz", overwrite=overwrite)
+            path = out / "trajectories" / f"{man}.npz"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if not (resume and path.is_file()):  # a resumed campaign's own file is kept as it is
+                ref.save(path, overwrite=overwrite)
             info["file"] = f"trajectories/{man}.npz"
         entries[man] = info
     return entries
@@ -597,7 +612,7 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
                            html_only=tuple(tuple(p) for p in html_only))
     execution = Execution(serial=True, progress=progress) if execution is None else execution
     results = _results_header(vehicle, references, controllers, scenarios, seeds, settings)
-    results["references"] = _reference_entries(vehicle, references, reference_info, out, overwrite or resume)
+    results["references"] = _reference_entries(vehicle, references, reference_info, out, overwrite, resume)
     infos, specs, records = run_campaign("compare", vehicle, references, controllers, scenarios, seeds, settings,
                                          out=out, execution=execution, resume=resume, overwrite=overwrite)
     results["controllers"], results["skipped"] = _controller_entries(infos, references)

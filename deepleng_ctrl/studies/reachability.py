@@ -589,18 +589,28 @@ def _thrust_needed(oracle: _Oracle, plan: Trajectory, tolerance, steps: int = 7)
             "peak_thrust_of_that_plan": float(np.max(np.abs(best.u[:, 0]))), "solves": solves}
 
 
+def _truth_scenario(env, name: str = "truth", current=None) -> Scenario:
+    """The realized plant of ``env`` (:func:`plant_for`) as a fixed Scenario, nothing drawn:
+    the seed's added-mass and damping scales, buoyancy and CG shift (as drawn where the
+    scenario draws them, e.g. ``europa``), the fluid density, ``env["thrust_schedule"]`` and
+    the constant ``current`` (3,) [m/s] (default the realized one); no initial offset."""
+    real, sc = env["realization"], env["scenario"]
+    cur = env["current"] if current is None else current
+    shift = real.get("com_shift", sc.com_shift)
+    return Scenario(name, current=tuple(float(c) for c in cur), added_mass_scale=float(real["added_mass_scale"]),
+                    damping_scale=float(real["damping_scale"]),
+                    buoyancy_scale=float(real.get("buoyancy_scale", sc.buoyancy_scale)),
+                    fluid_density=sc.fluid_density, com_shift=None if shift is None else tuple(float(v) for v in shift),
+                    thrust_limit_schedule=env["thrust_schedule"])
+
+
 def _closed_loop(env, plant, plan: Trajectory, goal, current, dt: float) -> dict:
     """TVLQR with the TRUE model and current tracking ``plan`` in :func:`deepleng_ctrl.sim.simulate`
     (zero-order hold at ``dt``, thrust saturation, angle stops, rate clamps) on the true plant."""
     from ..sim import simulate
     from ..control.tvlqr import TVLQR
 
-    real = env["realization"]
-    # the realized plant as a fixed scenario: same parameters, same constant current, no draws
-    sc = Scenario("reachability", current=tuple(float(c) for c in current),
-                  added_mass_scale=float(real["added_mass_scale"]), damping_scale=float(real["damping_scale"]),
-                  buoyancy_scale=env["scenario"].buoyancy_scale, fluid_density=env["scenario"].fluid_density,
-                  com_shift=env["scenario"].com_shift, thrust_limit_schedule=env["thrust_schedule"])
+    sc = _truth_scenario(env, "reachability", current)
     t0 = time.perf_counter()
     ctrl = TVLQR(plant, plan, dt, current=current)
     res = simulate(env["base"].modified(limits=plant.limits), ctrl, plan, sc, seed=0)
@@ -672,14 +682,9 @@ def knowledge_ablation(vehicle, reference: Trajectory, scenario, seed: int, *, k
     env = plant_for(vehicle, reference, scenario, seed, limits=plant_limits)
     real, cur, sc = env["realization"], env["current"], env["scenario"]
     offset = tuple(float(o) for o in real["initial_offset"])
-    # the truth as a fixed scenario; no initial offset: the plans start at the run's start state;
-    # buoyancy and CG shift as drawn for this seed where the scenario draws them (europa)
-    buoy = float(real.get("buoyancy_scale", sc.buoyancy_scale))
-    shift = real.get("com_shift", sc.com_shift)
-    shift = None if shift is None else tuple(float(s) for s in shift)
-    truth = Scenario("truth", current=tuple(float(c) for c in cur), added_mass_scale=float(real["added_mass_scale"]),
-                     damping_scale=float(real["damping_scale"]), buoyancy_scale=buoy,
-                     fluid_density=sc.fluid_density, com_shift=shift)
+    # the truth as a fixed scenario; no initial offset: the plans start at the run's start state
+    truth = _truth_scenario(env)
+    buoy, shift = truth.buoyancy_scale, truth.com_shift
     base = env["base"]
     out = {"scenario": sc.name, "seed": int(seed), "realization": real, "current": cur.tolist(),
            "goal": reference.x[-1, :3].tolist(), "tolerance": tolerance, "dt": dt}
@@ -786,6 +791,17 @@ def select_runs(results: dict, *, all_runs: bool = False, controllers=None, mane
     runs = results.get("runs")
     if not isinstance(runs, list):
         raise ValueError("results.json has no 'runs' list")
+    for i, r in enumerate(runs):
+        missing = [k for k in ("maneuver", "scenario", "seed", "controller", "success") if not isinstance(r, dict)
+                   or k not in r]
+        if missing:
+            raise ValueError(f"results.json: run {i} has no {', '.join(missing)}")
+        check_integer(r["seed"], f"results.json: run {i}'s seed", 0)
+    for what, given in (("controllers", controllers), ("maneuvers", maneuvers)):
+        known = {r[what[:-1]] for r in runs}
+        unknown = sorted(set(given or ()) - known)
+        if unknown:
+            raise ValueError(f"{what} {unknown} are not in results.json (its {what}: {sorted(known)})")
     by_key: dict = {}
     for r in runs:
         if controllers is not None and r["controller"] not in controllers:

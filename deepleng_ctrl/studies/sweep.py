@@ -83,10 +83,18 @@ def cell_name(cell: dict) -> str:
 def grid_scenarios(base: Scenario, grid: dict) -> list:
     """``[(cell dict, Scenario)]`` for every cell of the grid, in row-major order (the last
     field fastest); each Scenario validates its values (ValueError, e.g. mismatch >= 1)."""
-    out = []
+    unknown = sorted(set(grid) - set(GRID_FIELDS))
+    if unknown:
+        raise ValueError(f"grid fields {unknown} are not numeric Scenario fields; choose from {GRID_FIELDS}")
+    out, names = [], {}
     for values in itertools.product(*grid.values()):
         cell = dict(zip(grid, values))
-        out.append((cell, replace(base, name=cell_name(cell), **cell)))
+        name = cell_name(cell)
+        if name in names:  # values closer than cell_name's 6 significant digits
+            raise ValueError(f"grid cells {names[name]} and {cell} have the same name {name!r}: values must differ "
+                             "in their first 6 significant digits")
+        names[name] = cell
+        out.append((cell, replace(base, name=name, **cell)))
     return out
 
 
@@ -180,7 +188,7 @@ def _figures(cells: list, grid: dict, out: Path, goal_tolerance: float, overwrit
 def run_sweep(vehicle, references: dict, controllers, grid: dict, *, base: Scenario | str = "nominal",
               seeds: int = 20, settings: RunSettings | None = None, out: Path | None = None,
               execution: Execution | None = None, resume: bool = False, overwrite: bool = False,
-              reference_info: dict | None = None, stream=None) -> dict:
+              reference_info: dict | None = None, stream=None, skipped: list | None = None) -> dict:
     """Run the sweep and return the ``sweep.json`` dictionary (module docstring); with ``out``
     the records, figures and ``sweep.json`` are written there.
 
@@ -192,6 +200,8 @@ def run_sweep(vehicle, references: dict, controllers, grid: dict, *, base: Scena
     seeds : Monte-Carlo seeds per random cell (``settings.first_seed`` on).
     settings : the runs' settings (default :class:`RunSettings` with logs of failed runs kept).
     execution : where the runs execute (default serial).
+    skipped : skip records made before the sweep (e.g. maneuvers whose planning failed),
+        listed first in ``sweep.json``'s ``skipped``.
     """
     base = get_scenario(base) if isinstance(base, str) else base
     settings = RunSettings(keep_logs="failed") if settings is None else settings
@@ -200,11 +210,12 @@ def run_sweep(vehicle, references: dict, controllers, grid: dict, *, base: Scena
     cells = grid_scenarios(base, {k: [float(v) for v in vals] for k, vals in grid.items()})
     controllers, scenarios = _check_comparison(controllers, [sc for _, sc in cells], seeds)
     t0 = time.perf_counter()
-    refs_info = _reference_entries(vehicle, references, reference_info, out, overwrite or resume)
+    refs_info = _reference_entries(vehicle, references, reference_info, out, overwrite, resume)
     infos, specs, records = run_campaign("sweep", vehicle, references, controllers, scenarios, seeds, settings,
                                          out=out, execution=execution, resume=resume, overwrite=overwrite,
                                          extra_settings={"grid": grid, "base": base.to_dict()}, stream=stream)
-    ctrl_info, skipped = _controller_entries(infos, references, stream)
+    ctrl_info, not_built = _controller_entries(infos, references, stream)
+    skipped = list(skipped or []) + not_built
     runs = [records[s.key] for s in specs]
     doc = {"format": SWEEP_FORMAT, "version": 1, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
            "command": list(sys.argv), "settings": {**settings.__dict__, "seeds": int(seeds),

@@ -252,6 +252,27 @@ def test_resume_ignores_records_of_an_earlier_campaign_in_the_folder(vehicle, re
     assert all(r["metrics"]["simulated_time"] == pytest.approx(1.5) for r in res["runs"])
 
 
+def test_resume_with_another_reference_is_refused_before_anything_is_written(vehicle, refs, tmp_path):
+    """A resume given a reference other than the campaign's saved one fails and leaves the
+    saved trajectory as it was (so the campaign can still be resumed with it)."""
+    import hashlib
+
+    out = tmp_path / "camp"
+    out.mkdir()
+    run_comparison(vehicle, {"wig": refs["wig"]}, ["open_loop"], [NOISY], seeds=1, out=out, figures="none",
+                   progress=False)
+    saved = out / "trajectories" / "wig.npz"
+    before = hashlib.sha256(saved.read_bytes()).hexdigest()
+    other = trim_reference(vehicle, duration=1.5)
+    with pytest.raises(ValueError, match="reference 'wig' differs"):
+        run_comparison(vehicle, {"wig": other}, ["open_loop"], [NOISY], seeds=1, out=out, figures="none",
+                       progress=False, resume=True)
+    assert hashlib.sha256(saved.read_bytes()).hexdigest() == before
+    res = run_comparison(vehicle, {"wig": refs["wig"]}, ["open_loop"], [NOISY], seeds=1, out=out, figures="none",
+                         progress=False, resume=True)  # still resumable with its own reference
+    assert len(res["runs"]) == 1
+
+
 def _slow_square(x):
     time.sleep(0.2)
     return x * x
@@ -351,3 +372,21 @@ def test_a_shipped_object_survives_the_death_of_every_worker_that_held_it(cluste
             os.kill(pids[address], signal.SIGKILL)
         assert client.submit(_nbytes, shipped, pure=False).result(timeout=120) == 1000
         client.wait_for_workers(2, timeout=60)  # the nannies' new workers, for the next tests
+
+
+@pytest.mark.parametrize("field, value", [("mismatch", 0.3), ("current_speed", 0.1), ("buoyancy_surplus", 0.005),
+                                          ("com_shift_max", 0.003), ("estimate_error_std", (0.1,) * 16),
+                                          ("initial_offset_std", (0.1,) * 16)])
+def test_a_scenario_that_draws_anything_runs_every_seed(field, value):
+    """Every field that ``Scenario.realize`` draws from makes the scenario random (N seeds),
+    and the draws then differ between seeds: one drawn field alone is enough."""
+    from dataclasses import replace
+
+    from deepleng_ctrl.studies.campaign import is_random, scenario_seeds
+
+    quiet = Scenario("quiet")
+    assert not is_random(quiet) and scenario_seeds(quiet, 5, 10) == range(10, 11)
+    sc = replace(quiet, **{field: value})
+    assert is_random(sc) and scenario_seeds(sc, 5, 10) == range(10, 15)
+    assert json.dumps(sc.realize(0), sort_keys=True) != json.dumps(sc.realize(1), sort_keys=True)
+    assert is_random(replace(quiet, sensors="navigation"))  # the sensors' noise is seeded

@@ -71,9 +71,10 @@ def test_compare_bad_arguments(traj_dir, tmp_path):
 @pytest.mark.parametrize("command", ["compare", "run", "sweep"])
 @pytest.mark.parametrize("option, value, says", [
     ("--horizon", "0", "--horizon must be an integer >= 1"), ("--step", "0", "--step must be a finite number > 0"),
-    ("--step", "0.1", "--step must not exceed dt"), ("--settle", "-1", "--settle must be >= 0"),
+    ("--step", "0.1", "--step must not exceed dt"), ("--settle", "-1", "--settle must be a finite number >= 0"),
     ("--goal-tolerance", "-1", "--goal-tolerance must be a finite number > 0"), ("--dt", "nan", "--dt must be a finite number > 0"),
-    ("--seeds", "0", "--seeds must be >= 1"), ("--controllers", "pid", "unknown controller 'pid'")])
+    ("--seeds", "0", "--seeds must be >= 1"), ("--controllers", "pid", "unknown controller 'pid'"),
+    ("--controllers", "tvlqr,tvlqr", "controllers must be unique")])
 def test_study_commands_refuse_bad_options_before_planning(command, option, value, says, tmp_path, capsys,
                                                            monkeypatch):
     """Every bad run option fails fast with its name (exit 2), before a reference is planned
@@ -258,3 +259,18 @@ def test_run_command_turns_user_errors_into_exit_2(exc, capsys):
     assert capsys.readouterr().err == f"deepleng x: error: {exc}\n"
     with pytest.raises(RuntimeError):  # a bug is not a user error: it keeps its traceback
         run_command(lambda args: (_ for _ in ()).throw(RuntimeError("bug")), None, "deepleng x")
+
+
+@pytest.mark.parametrize("controllers, scenarios, says", [
+    (["open_loop", "open_loop"], ["nominal"], r"controllers must be unique; \['open_loop'\]"),
+    ([], ["nominal"], "controllers: none given"), (["open_loop"], [], "scenarios: none given"),
+    (["open_loop"], ["nominal", "nominal"], r"scenarios must be unique; \['nominal'\]")])
+def test_comparison_refuses_duplicate_and_empty_lists_before_writing(vehicle, controllers, scenarios, says, tmp_path):
+    from deepleng_ctrl.sim import smooth_reference
+    from deepleng_ctrl.studies.compare import run_comparison
+
+    out = tmp_path / "o"
+    with pytest.raises(ValueError, match=says):
+        run_comparison(vehicle, {"wig": smooth_reference(vehicle, 1.5)}, controllers, scenarios, seeds=1, out=out,
+                       figures="none", progress=False)
+    assert not out.exists()

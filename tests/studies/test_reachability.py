@@ -298,3 +298,77 @@ def test_thrust_schedule_is_applied_at_the_knots(vehicle, reference):
     free = best_achievable(vehicle, reference, "nominal", 0, hard_goal=False, refine=False, replay_dt=None,
                            closed_loop_dt=None)["trajectory"]
     assert np.max(np.abs(free.u[after, 0])) > f_max + 1e-3
+
+
+@pytest.mark.parametrize("scenario, seed", [("europa", 3), ("thruster_degraded", 0), ("combined", 7)])
+def test_truth_scenario_is_the_realized_plant(vehicle, reference, scenario, seed):
+    """The fixed scenario the oracle's closed-loop checks and the knowledge ablation fly builds
+    the same plant as ``plant_for`` (two constructions that must agree): the seed's buoyancy
+    and CG-shift draws, the scales, the current and the thrust-limit schedule."""
+    from deepleng_ctrl.studies.reachability import _truth_scenario
+
+    env = plant_for(vehicle, reference, scenario, seed)
+    truth = _truth_scenario(env)
+    again = truth.plant(env["base"], truth.realize(0))
+    x = reference.state(0.5 * reference.duration)
+    u = reference.input(0.5 * reference.duration)
+    np.testing.assert_allclose(again.dynamics(x, u, env["current"]), env["plant"].dynamics(x, u, env["current"]),
+                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(truth.realize(0)["current"], env["current"], atol=1e-15)
+    assert truth.thrust_limit_schedule == env["thrust_schedule"]
+    if scenario == "europa":  # it draws buoyancy and a CG shift: the nominal ones differ
+        nominal = Scenario("n", added_mass_scale=truth.added_mass_scale, damping_scale=truth.damping_scale)
+        assert not np.allclose(nominal.plant(env["base"], nominal.realize(0)).dynamics(x, u, env["current"]),
+                               env["plant"].dynamics(x, u, env["current"]), rtol=1e-9, atol=1e-9)
+
+
+def test_app_checks_its_output_first_and_resumes_an_interrupted_check(reference, tmp_path, capsys, monkeypatch):
+    """A bad --out fails before any solve; every finished run is saved at once, so an
+    interrupted check is resumed where it stopped (the finished runs are not solved again)."""
+    import deepleng_ctrl.cli.reachability as app
+
+    folder = tmp_path / "mc"
+    _fake_results(folder, reference)
+    fast = [str(folder), "--all", "--no-refine", "--no-hard-goal", "--no-closed-loop", "--no-thrust-search"]
+    solved = []
+    real_check = app._check_run
+
+    def counting(vehicle, ref, results, key, ent, tol, args):
+        solved.append(key)
+        if len(solved) == 2 and interrupt:
+            raise KeyboardInterrupt  # the second run never finishes
+        return real_check(vehicle, ref, results, key, ent, tol, args)
+
+    monkeypatch.setattr(app, "_check_run", counting)
+    interrupt = True
+    for bad, says in ((tmp_path, "is a folder"), (tmp_path / "nowhere" / "r.json", "does not exist")):
+        assert main(fast + ["--out", str(bad)]) == 2
+        assert says in capsys.readouterr().err and not solved
+    out = tmp_path / "r.json"
+    assert main(fast + ["--out", str(out)]) == 130  # Ctrl-C during the second run
+    assert "interrupted" in capsys.readouterr().err
+    part = json.loads(out.read_text())
+    assert part["complete"] is False and [r["seed"] for r in part["runs"]] == [0]
+    assert main(fast + ["--out", str(out)]) == 2  # not overwritten silently
+    assert "--resume" in capsys.readouterr().err
+    assert main(fast + ["--out", str(out), "--resume", "--max-iter", "100"]) == 2  # other settings
+    assert "other options" in capsys.readouterr().err
+    interrupt, solved[:] = False, []
+    assert main(fast + ["--out", str(out), "--resume"]) == 0
+    assert solved == [("pole_balancing", "combined", 1)]  # only the run that was not finished
+    doc = json.loads(out.read_text())
+    assert doc["complete"] is True and [r["seed"] for r in doc["runs"]] == [0, 1]
+    assert doc["runs"][0] == part["runs"][0] and doc["summary"]["pole_balancing"]["runs"] == 2
+
+
+def test_select_runs_names_unknown_names_and_malformed_runs(reference, tmp_path):
+    results = _fake_results(tmp_path / "mc", reference)
+    with pytest.raises(ValueError, match=r"controllers \['mcp'\] are not in results.json"):
+        select_runs(results, controllers=["mcp"])
+    with pytest.raises(ValueError, match=r"maneuvers \['helix'\]"):
+        select_runs(results, maneuvers=["helix"])
+    for broken, says in (({k: v for k, v in results["runs"][1].items() if k != "controller"}, "run 1 has no controller"),
+                         (dict(results["runs"][1], seed=None), "run 1's seed")):
+        bad = dict(results, runs=[results["runs"][0], broken])
+        with pytest.raises(ValueError, match=says):
+            select_runs(bad)

@@ -37,6 +37,10 @@ def test_parse_grid_and_cells():
             parse_grid(bad)
     with pytest.raises(ValueError, match="mismatch must be below 1"):
         grid_scenarios(get_scenario("nominal"), {"mismatch": [1.5]})
+    with pytest.raises(ValueError, match="same name 'mismatch0.1'"):  # distinct values, one cell name
+        grid_scenarios(get_scenario("nominal"), parse_grid(["mismatch=0.1000001,0.1000002"]))
+    with pytest.raises(ValueError, match=r"grid fields \['bogus'\]"):  # the API, as parse_grid refuses it
+        grid_scenarios(get_scenario("nominal"), {"bogus": [1.0]})
 
 
 def test_sweep_on_two_workers_matches_serial_and_resumes(vehicle, traj_dir, tmp_path, capsys):
@@ -86,3 +90,14 @@ def test_sweep_refuses_scenarios_and_bad_grid(traj_dir, tmp_path, capsys):
     assert cli_main(base + ["--grid", "mismatch=2"]) == 2
     assert "mismatch must be below 1" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_sweep_json_lists_the_skips_made_before_it(vehicle, tmp_path):
+    """Maneuvers whose planning failed (the command line's ``failed``) are in the file itself."""
+    before = [{"maneuver": "helix", "controller": "", "reason": "planning failed: Infeasible_Problem_Detected"}]
+    out = tmp_path / "sw"
+    out.mkdir()
+    doc = run_sweep(vehicle, {"wig": smooth_reference(vehicle, 1.5)}, ["open_loop"], {"mismatch": [0.0]}, seeds=1,
+                    settings=RunSettings(figures="none", keep_logs="none"), out=out, skipped=before)
+    assert doc["skipped"][:1] == before
+    assert json.loads((out / "sweep.json").read_text())["skipped"][:1] == before
