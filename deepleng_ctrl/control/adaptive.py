@@ -1001,17 +1001,28 @@ class AdaptiveNMPC(AdaptiveTracker):
       step) still catches up.  Measured on the tuning seeds (europa 10-19): seed 14's fast
       climb, predicted 1.0 m off, ended 0.29 m off on the old plan and 0.69 m off on the
       best-effort plan (docs/control.md, "Best-effort re-plans").
+    * ``knots`` is 40 by default (:class:`AdaptiveTracker`'s 20 for the others): the NMPC
+      follows a plan's interpolation over its 5 s horizon, and at 20 knots over the rest of
+      a 10 s climb (0.48 s apart, twice the NMPC's 0.25 s interval) it could not.  On the
+      full-limit fast climb (``combined``, tuning seed 1663) the first re-plan's NMPC let the
+      vehicle drift 1.3 m sideways with the current it knew (1.58 m off at the end; 0.51 m at
+      40 knots); tuning seeds 30-49 flew 16 of 20 within 0.5 m at 20 knots, 18 at 40, and the
+      `europa` fast climb (10-21) and helix (10-15) flew the same runs (docs/control.md, "Re-plans the
+      NMPC can follow").  A re-plan at 40 knots takes ~1.3-1.8x the compute.
 
     ``horizon`` [steps] is the fallback QP tracker's; the NMPC uses its defaults (20
     intervals of 0.25 s).  Other parameters: :class:`AdaptiveTracker`.
     """
 
     name = "nmpc_adaptive"
+    #: re-plan knots (class docstring)
+    DEFAULT_KNOTS = 40
     live_params = True
 
     def __init__(self, vehicle, traj, dt: float = 0.05, horizon: int = 20, **kwargs):
         self.horizon = int(horizon)
         kwargs.setdefault("best_effort", False)
+        kwargs.setdefault("knots", self.DEFAULT_KNOTS)
         super().__init__(vehicle, traj, dt, **kwargs)
 
     def _synthesize(self, model, traj, current, params=None):

@@ -266,6 +266,10 @@ def test_nmpc_adaptive_jobs_build_nmpcs_on_the_compiled_nominal_model(vehicle, c
     from deepleng_ctrl.control.qp_tracker import QPTracker
 
     ctrl = AdaptiveNMPC(vehicle, cruise, 0.05, replan=False)
+    # its re-plans have 40 knots (the other adaptive trackers' 20; class docstring), and a
+    # caller's count is kept
+    assert ctrl.knots == AdaptiveNMPC.DEFAULT_KNOTS == 40
+    assert AdaptiveNMPC(vehicle, cruise, 0.05, replan=False, knots=25).knots == 25
     base = ctrl._inner
     snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.array([0.05, 0.0, 0.0]),
             "params": {"damping_scale": 1.3}, "inner": base, "tracked": cruise, "t_a": 2.5, "u_box": None}
