@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
+from ..checks import check_positive
 from ..io import atomic_write_json
 from ..studies.reachability import (RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
                                     reachable_from, recorded_scenario, select_runs, summarize_reachability,
@@ -124,14 +124,13 @@ def _load_results(args) -> tuple:
         raise ValueError(f"{res_path} is not a deepleng compare results file (format {fmt!r})")
     if not isinstance(results.get("settings"), dict):
         raise ValueError(f"{res_path} has no 'settings' (the comparison's dt and tolerance)")
-    tol = args.tolerance if args.tolerance is not None else results.get("settings", {}).get("goal_tolerance", 0.5)
-    if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
-        raise ValueError(f"--tolerance must be a positive number of metres, got {tol}")
-    if args.known_from is not None and not (math.isfinite(args.known_from) and args.known_from > 0.0):
-        raise ValueError(f"--known-from must be a positive number of seconds, got {args.known_from}")
+    tol = args.tolerance if args.tolerance is not None else results["settings"].get("goal_tolerance", 0.5)
+    tol = check_positive(tol, "--tolerance", "m")
+    if args.known_from is not None:
+        check_positive(args.known_from, "--known-from", "s")
     if args.limit is not None and args.limit < 1:
         raise ValueError(f"--limit must be >= 1, got {args.limit}")
-    return folder, res_path, out, results, float(tol)
+    return folder, res_path, out, results, tol
 
 
 def _reference(refs: dict, results: dict, folder: Path, man: str) -> Trajectory:
