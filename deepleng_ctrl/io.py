@@ -56,7 +56,8 @@ def atomic_write_bytes(path, data: bytes, *, overwrite: bool = False) -> Path:
     exists = f"{path} exists; pass overwrite=True (or --force) to replace it"
     try:
         with os.fdopen(fd, "wb") as fh:
-            os.fchmod(fh.fileno(), _FILE_MODE)
+            if hasattr(os, "fchmod"):  # POSIX
+                os.fchmod(fh.fileno(), _FILE_MODE)
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())

@@ -1004,9 +1004,10 @@ class AdaptiveNMPC(AdaptiveTracker):
     * ``knots`` is 40 by default (:class:`AdaptiveTracker`'s 20 for the others): the NMPC
       follows a plan's interpolation over its 5 s horizon, and at 20 knots over the rest of
       a 10 s climb (0.48 s apart, twice the NMPC's 0.25 s interval) it could not.  On the
-      full-limit fast climb (``combined``, tuning seed 1663) the first re-plan's NMPC let the
-      vehicle drift 1.3 m sideways with the current it knew (1.58 m off at the end; 0.51 m at
-      40 knots); tuning seeds 30-49 flew 16 of 20 within 0.5 m at 20 knots, 18 at 40, and the
+      full-limit fast climb (``combined``, seed 1663, where the misses were found) the first
+      re-plan's NMPC let the vehicle drift 1.3 m sideways with the current it knew (1.58 m off
+      at the end; 0.51 m at 40 knots); tuning seeds 30-49 flew 16 of 20 within 0.5 m at 20
+      knots, 18 at 40, and the
       `europa` fast climb (10-21) and helix (10-15) flew the same runs (docs/control.md, "Re-plans the
       NMPC can follow").  A re-plan at 40 knots takes ~1.3-1.8x the compute.
 
