@@ -28,12 +28,20 @@ def check_integer(value, name: str, minimum: int = 1, note: str = "") -> int:
     return int(value)
 
 
+def _as_float(value) -> float:
+    """``float(value)``, or NaN for what is not a real number (a bool, a string, None, an
+    array of more than one element)."""
+    if isinstance(value, (bool, str, bytes)):
+        return math.nan
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
 def check_number(value, name: str) -> float:
     """``value`` as a finite ``float`` (a bool or a string is refused)."""
-    try:
-        out = float(value) if not isinstance(value, (bool, str, bytes)) else math.nan
-    except (TypeError, ValueError):
-        out = math.nan
+    out = _as_float(value)
     if not math.isfinite(out):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     return out
@@ -42,11 +50,8 @@ def check_number(value, name: str) -> float:
 def check_positive(value, name: str, unit: str = "", *, allow_zero: bool = False, note: str = "") -> float:
     """``value`` as a finite ``float > 0`` (``>= 0`` with ``allow_zero``); ``unit`` (e.g.
     ``"s"``) and ``note`` (why the bound) are shown in the message."""
-    try:
-        out = check_number(value, name)
-    except ValueError:
-        out = math.nan
-    if not (out >= 0.0 if allow_zero else out > 0.0):  # NaN fails both
+    out = _as_float(value)
+    if not (math.isfinite(out) and (out >= 0.0 if allow_zero else out > 0.0)):
         bound = ">= 0" if allow_zero else "> 0"
         raise ValueError(f"{name} must be a finite number {bound}{f' [{unit}]' if unit else ''}{note}, got {value!r}")
     return out
