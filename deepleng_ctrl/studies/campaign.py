@@ -7,7 +7,12 @@ controller's model are functions of the spec and of the campaign's :class:`RunSe
 (every random draw comes from ``SeedSequence(seed)``, see :mod:`deepleng_ctrl.sim.scenarios`,
 and a controller is reset before each run), so the records are identical, figure for
 figure, serial or on any number of workers and in any completion order.  Only the timing
-fields (:data:`TIMING_FIELDS`: wall-clock and controller times) differ.
+fields (:data:`TIMING_FIELDS`: wall-clock and controller times) differ, and, for the
+adaptive trackers, the compute-time records of their background jobs (``adaptation``:
+``sim_wait``, each job's ``compute_time`` and ``wall_time``).  One exception: an adaptive
+run whose job overran its latency budget uses that plan from ``t_request + R`` on, ``R`` the
+job's measured CPU time, so such a run depends on the machine (counted in ``overruns``;
+docs/control.md, "Charged latency").
 
 Execution (:class:`Execution`)
 ------------------------------

@@ -246,7 +246,13 @@ def write_reports(blocks: list, folder: Path, *, title: str, overwrite: bool = F
 
 
 def _scenario_text(sc: dict) -> str:
+    """One line saying what a scenario (its ``Scenario.to_dict()``) changes from still water
+    and the nominal plant."""
     parts = []
+    if sc.get("added_mass_scale", 1.0) != 1.0 or sc.get("damping_scale", 1.0) != 1.0:
+        parts.append(f"added mass x {sc.get('added_mass_scale', 1.0):g}, damping x {sc.get('damping_scale', 1.0):g}")
+    if any(sc.get("current") or ()):
+        parts.append(f"constant current {tuple(sc['current'])} m/s")
     if sc.get("mismatch"):
         parts.append(f"added mass and damping x U[{1 - sc['mismatch']:.2f}, {1 + sc['mismatch']:.2f}]")
     if sc.get("current_speed"):
@@ -255,7 +261,20 @@ def _scenario_text(sc: dict) -> str:
         parts.append(f"slowly varying current (std {sc['current_ou_sigma']} m/s, {sc['current_ou_tau']} s)")
     if sc.get("noise_std") is not None:
         parts.append("state-estimate noise")
-    if sc.get("initial_offset_std") is not None or sc.get("initial_offset") is not None:
+    if sc.get("initial_offset_std") is not None or sc.get("initial_offset") is not None \
+            or sc.get("initial_world_offset") is not None:
         parts.append("initial offset")
+    if sc.get("buoyancy_surplus"):
+        parts.append(f"buoyancy surplus U[-{100 * sc['buoyancy_surplus']:g}, +{100 * sc['buoyancy_surplus']:g}] % of "
+                     "the weight")
+    if sc.get("com_shift_max"):
+        parts.append(f"CG shifted up to {1000 * sc['com_shift_max']:g} mm along the hull")
+    for t, f in sc.get("thrust_limit_schedule") or ():
+        parts.append(f"thrust limit {f:g} N from t = {t:g} s"
+                     + (" (reported to the trackers)" if sc.get("thrust_limit_reported") else ""))
+    if sc.get("sensors", "state") != "state":
+        parts.append(f"{sc['sensors']} sensors and the filter")
+    if sc.get("estimate_error_std") is not None:
+        parts.append("initial estimate error")
     return ", ".join(parts) if parts else "(no disturbance)"
 

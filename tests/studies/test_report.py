@@ -20,3 +20,18 @@ def test_plan_rows_show_margins_and_their_source():
     assert _margin_text(rows["b"]) == "0.6, 0.5; by continuation in 4 solves"
     assert _margin_text(rows["c"]) == "None, None"  # a loaded reference without margins
     assert rows["a"]["scheme"] == "trapezoidal" and rows["a"]["status"] == "Solve_Succeeded"
+
+
+def test_every_built_in_scenario_is_described_by_what_it_changes():
+    """The report's scenario line names each disturbance; only still water on the nominal
+    plant is "(no disturbance)" (it once said so of ``thruster_degraded``)."""
+    from deepleng_ctrl.sim import SCENARIOS
+    from deepleng_ctrl.studies.report import _scenario_text
+
+    for name, sc in SCENARIOS.items():
+        text = _scenario_text(sc.to_dict())
+        assert (text == "(no disturbance)") == (name == "nominal"), (name, text)
+    assert "thrust limit 45 N from t = 5 s" in _scenario_text(SCENARIOS["thruster_degraded"].to_dict())
+    assert "reported" in _scenario_text(SCENARIOS["thruster_degraded_reported"].to_dict())
+    europa = _scenario_text(SCENARIOS["europa"].to_dict())
+    assert "navigation sensors" in europa and "CG shifted up to 3 mm" in europa and "buoyancy" in europa
