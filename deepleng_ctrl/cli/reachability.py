@@ -12,7 +12,7 @@ from pathlib import Path
 from ..checks import check_positive
 from ..io import atomic_write_json
 from ..studies.reachability import (RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
-                                    reachable_from, recorded_scenario, select_runs, summarize_reachability,
+                                    reachable_from, recorded_scenario, run_key, select_runs, summarize_reachability,
                                     ablation_text)
 from ..trajectory import Trajectory
 from .common import csv_list, run_command
@@ -233,10 +233,6 @@ def _resumed_rows(out: Path, source: str, settings: dict) -> list:
     return old["runs"]
 
 
-def _row_key(r: dict) -> tuple:
-    return (r["maneuver"], r["scenario"], int(r["seed"]))
-
-
 def run(args) -> int:
     """Run the app on parsed arguments (see :func:`add_arguments`); returns 0."""
     from .. import load_vehicle
@@ -251,7 +247,7 @@ def run(args) -> int:
               + ("" if args.all else " (--all checks every run)"), file=sys.stderr)
     settings = _settings(args, tol)
     rows = _resumed_rows(out, str(folder), settings) if args.resume else []
-    done = {_row_key(r) for r in rows}
+    done = {run_key(r) for r in rows}
     if args.resume:
         print(f"reachability: resuming {out}: {sum(k in done for k, _ in selected)} of {len(selected)} runs "
               "already checked", file=sys.stderr)
@@ -277,7 +273,7 @@ def run(args) -> int:
         rows.append(_check_run(vehicle, _reference(refs, results, folder, key[0]), results, key, ent, tol, args))
         print(_progress_line(i, len(selected), key, ent, rows[-1], time.perf_counter() - t0), file=sys.stderr)
         save(complete=False)
-    rows.sort(key=_row_key)
+    rows.sort(key=run_key)
     save(complete=True)
     _print_summary(rows, doc["summary"], tol, args.all)
     print(f"wrote {out} ({len(rows)} runs, {doc['wall_time']:.0f} s)")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..checks import check_positive
 from ..model.parameters import COM_SHIFT_NAME, PARAMETER_NAMES
 
 __all__ = ["IDENTIFIABLE_NAMES", "identifiability"]
@@ -40,7 +41,7 @@ def identifiability(result, threshold: float = 0.1) -> dict:
     ``std_prior`` is the first logged std (the filter's prior: the readings at the start time
     touch neither the parameters nor the current).
     """
-    if isinstance(threshold, bool) or not (isinstance(threshold, (int, float, np.floating)) and 0.0 < threshold <= 1.0):
+    if check_positive(threshold, "identifiability: threshold", note=" (a ratio of stds)") > 1.0:
         raise ValueError(f"identifiability: threshold must be a ratio of stds in (0, 1], got {threshold!r}")
     extra = result.log.extra
     if "est_std" not in extra:

@@ -83,6 +83,7 @@ __all__ = [
     "plant_for",
     "reachable_from",
     "recorded_scenario",
+    "run_key",
     "select_runs",
     "summarize_reachability",
 ]
@@ -784,6 +785,12 @@ def recorded_scenario(results: dict, name: str) -> Scenario:
         raise ValueError(f"results.json settings for scenario {name!r} are malformed: {exc}") from exc
 
 
+def run_key(r: dict) -> tuple:
+    """``(maneuver, scenario, seed)`` of a run record (of ``results.json`` or of the oracle's
+    rows): what the oracle checks once, whatever the controllers."""
+    return (r["maneuver"], r["scenario"], int(r["seed"]))
+
+
 def select_runs(results: dict, *, all_runs: bool = False, controllers=None, maneuvers=None) -> list:
     """Distinct (maneuver, scenario, seed) of the failed (or all) runs, with every listed
     controller's final error, success and run log (its path in the results folder, or None
@@ -808,7 +815,7 @@ def select_runs(results: dict, *, all_runs: bool = False, controllers=None, mane
             continue
         if maneuvers is not None and r["maneuver"] not in maneuvers:
             continue
-        key = (r["maneuver"], r["scenario"], int(r["seed"]))
+        key = run_key(r)
         ent = by_key.setdefault(key, {"selected": False, "errors": {}, "success": {}, "logs": {}})
         ent["errors"][r["controller"]] = (r.get("metrics") or {}).get("final_position_error")
         ent["logs"][r["controller"]] = r.get("log")
