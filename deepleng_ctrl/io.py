@@ -108,11 +108,20 @@ def atomic_write_json(path, obj, *, overwrite: bool = False) -> Path:
     return atomic_write_text(path, text, overwrite=overwrite)
 
 
+# the header entries save_npz writes, and numpy.savez_compressed's own keyword parameters (an
+# array named "allow_pickle" would be taken as that flag and silently not saved)
+_RESERVED_NPZ_NAMES = frozenset({"format", "version", "metadata", "file", "allow_pickle"})
+
+
 def save_npz(path, kind: str, version: int, arrays: dict, metadata: dict, *, overwrite: bool = False) -> Path:
     """Save ``arrays`` with a format tag and JSON metadata to an ``.npz`` (no pickle)."""
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"{path}: the file name must end in .npz")
+    clash = sorted(str(k) for k in arrays if not isinstance(k, str) or k in _RESERVED_NPZ_NAMES)
+    if clash:
+        raise ValueError(f"{path}: array name(s) {clash} are reserved or not strings (the file's own entries "
+                         f"and numpy.savez's parameters: {sorted(_RESERVED_NPZ_NAMES)})")
     buf = io.BytesIO()
     payload = {k: np.asarray(v) for k, v in arrays.items()}
     for k, v in payload.items():

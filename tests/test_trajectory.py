@@ -180,3 +180,13 @@ def test_atomic_writes_get_the_usual_mode_and_never_replace_a_file_that_appears(
     assert target.read_text() == "theirs" and sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]
     dio.atomic_write_text(target, "mine", overwrite=True)
     assert target.read_text() == "mine"
+
+
+@pytest.mark.parametrize("name", ["allow_pickle", "file", "metadata", "format", "version"])
+def test_save_npz_refuses_reserved_array_names(tmp_path, name):
+    # "allow_pickle" used to be taken by numpy as its flag and the array silently not saved;
+    # the others collided with the file's own entries or numpy's parameter (TypeError)
+    path = tmp_path / "a.npz"
+    with pytest.raises(ValueError, match=f"'{name}'"):
+        save_npz(path, "something", 1, {name: np.arange(3.0), "t": np.arange(2.0)}, {})
+    assert not path.exists()

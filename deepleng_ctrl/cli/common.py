@@ -15,12 +15,13 @@ def csv_list(text: str) -> list:
 
 def run_command(func, args, name: str) -> int:
     """``func(args)`` as an exit status: 0 (or what it returns); 2 with ``name: error: ...``
-    on stderr for a ValueError or a file-system error of the user's paths (not found, exists,
-    a folder where a file belongs or the other way round, no permission); 130 on Ctrl-C."""
+    on stderr for a ValueError, a file-system error of the user's paths (not found, exists,
+    a folder where a file belongs or the other way round, no permission) or a server that does
+    not answer (ConnectionError, e.g. ``--scheduler``); 130 on Ctrl-C."""
     try:
         return int(func(args) or 0)
     except (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
-            PermissionError) as exc:
+            PermissionError, ConnectionError) as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

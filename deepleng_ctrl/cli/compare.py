@@ -137,12 +137,15 @@ _OPTION_FIELDS = ("dt", "horizon", "step", "settle", "goal_tolerance", "first_se
 
 def execution_from_args(args):
     """The :class:`~deepleng_ctrl.studies.campaign.Execution` of the command-line options."""
-    from ..studies.campaign import Execution
+    from ..studies.campaign import Execution, check_scheduler
 
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
-    return Execution(workers=args.workers, serial=args.serial, scheduler=args.scheduler,
-                     dashboard_host=args.dashboard_host, progress=not args.quiet, retries=args.retries)
+    execution = Execution(workers=args.workers, serial=args.serial, scheduler=args.scheduler,
+                          dashboard_host=args.dashboard_host, progress=not args.quiet, retries=args.retries)
+    if args.scheduler is not None:  # an unreachable cluster fails here, not after the planning
+        check_scheduler(args.scheduler)
+    return execution
 
 
 def check_output_folder(args) -> Path:

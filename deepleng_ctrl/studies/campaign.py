@@ -9,7 +9,7 @@ and a controller is reset before each run), so the records are identical, figure
 figure, serial or on any number of workers and in any completion order.  Only the timing
 fields (:data:`TIMING_FIELDS`: wall-clock and controller times) differ, and, for the
 adaptive trackers, the compute-time records of their background jobs (``adaptation``:
-``sim_wait``, each job's ``compute_time`` and ``wall_time``).  One exception: an adaptive
+``sim_wait`` and each job's ``compute_time``); :func:`strip_timing` removes both.  One exception: an adaptive
 run whose job overran its latency budget uses that plan from ``t_request + R`` on, ``R`` the
 job's measured CPU time, so such a run depends on the machine (counted in ``overruns``;
 docs/control.md, "Charged latency").
@@ -75,6 +75,8 @@ __all__ = [
     "KEEP_LOGS",
     "TIMING_FIELDS",
     "WORKER_ENV",
+    "check_scheduler",
+    "connect_scheduler",
     "Execution",
     "RunSettings",
     "RunSpec",
@@ -233,10 +235,17 @@ def content_hash(obj) -> str:
 
 
 def strip_timing(record: dict) -> dict:
-    """A run record without its timing fields (:data:`TIMING_FIELDS` of its metrics): what
-    must agree between two executions of one spec."""
+    """A run record without its timing fields: :data:`TIMING_FIELDS` of its metrics and, for
+    an adaptive tracker, ``adaptation["sim_wait"]`` and each job's ``compute_time``.  What is
+    left must agree between two executions of one spec (see the module docstring for the
+    one exception, a job that overran)."""
     out = dict(record)
     out["metrics"] = {k: v for k, v in record["metrics"].items() if k not in TIMING_FIELDS}
+    if "adaptation" in record:
+        adaptation = {k: v for k, v in record["adaptation"].items() if k != "sim_wait"}
+        adaptation["jobs"] = [{k: v for k, v in job.items() if k != "compute_time"}
+                              for job in record["adaptation"].get("jobs", [])]
+        out["adaptation"] = adaptation
     return out
 
 
@@ -527,6 +536,29 @@ def _local_cluster(execution: Execution, stream):
                         silence_logs=logging.ERROR)
 
 
+def connect_scheduler(address: str, timeout: float = 10.0):
+    """A ``distributed.Client`` of the existing scheduler at ``address``.
+
+    Raises ValueError for an address dask cannot parse and ConnectionError, naming the
+    address, when no scheduler answers within ``timeout`` [s] (instead of distributed's
+    30 s wait and traceback)."""
+    from distributed import Client
+
+    try:
+        return Client(address, timeout=timeout)
+    except ValueError as exc:
+        raise ValueError(f"--scheduler {address!r} is not a dask address ({exc}); e.g. tcp://10.0.0.5:8786") from None
+    except OSError as exc:  # TimeoutError and refused connections are OSErrors
+        raise ConnectionError(f"no dask scheduler answers at {address} within {timeout:g} s ({exc}); start "
+                              "one there (dask scheduler) or leave --scheduler out for a local cluster") from None
+
+
+def check_scheduler(address: str, timeout: float = 10.0) -> None:
+    """Fail fast (before anything is planned) unless a dask scheduler answers at ``address``
+    (:func:`connect_scheduler`'s errors)."""
+    connect_scheduler(address, timeout).close()
+
+
 @contextmanager
 def open_executor(execution: Execution | None = None, stream=None):
     """The executor of ``execution`` (serial, a local cluster started here and shut down on
@@ -540,7 +572,7 @@ def open_executor(execution: Execution | None = None, stream=None):
 
     t0 = time.perf_counter()
     cluster = None if execution.scheduler else _local_cluster(execution, stream)
-    client = Client(execution.scheduler if cluster is None else cluster)
+    client = connect_scheduler(execution.scheduler) if cluster is None else Client(cluster)
     try:
         ex = _Dask(client, execution.retries, execution.max_in_flight)
         ex.start_time = time.perf_counter() - t0

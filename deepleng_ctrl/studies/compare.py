@@ -474,7 +474,7 @@ def _results_header(vehicle, references: dict, controllers: list, scenarios: lis
                      "first_seed": settings.first_seed, "settle": settings.settle,
                      "goal_tolerance": settings.goal_tolerance, "maneuvers": list(references),
                      "controllers": controllers, "scenarios": {s.name: s.to_dict() for s in scenarios},
-                     "keep_logs": settings.keep_logs},
+                     "keep_logs": settings.keep_logs, "figures": settings.figures},
         "vehicle": {"source": vehicle.source, "urdf_sha256": vehicle.urdf_sha256},
         "references": {}, "controllers": {}, "skipped": [], "runs": [],
     }

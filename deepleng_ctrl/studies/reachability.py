@@ -65,7 +65,7 @@ import time
 import numpy as np
 
 from ..checks import check_integer, check_positive
-from .compare import reference_plant_limits, vehicle_with_limits
+from .compare import reference_plant_limits, text_table, vehicle_with_limits
 from ..planning.maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
 from ..sim import SCENARIOS, Scenario, get_scenario
 from ..trajectory import Trajectory
@@ -134,7 +134,8 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
     plant limits), ``realization`` (``Scenario.realize(seed)``), ``current`` (3,) world
     [m/s] (the constant part), ``x0`` (17,) the run's start state, ``limits``
     (VehicleLimits), ``limits_source``, ``ignored`` (list of disturbances the oracle does
-    not model: the OU current, estimate noise), ``scenario`` (Scenario), ``base`` (the
+    not model: the OU current, estimate noise, the navigation sensors' estimate errors: it
+    plans on the exact state), ``scenario`` (Scenario), ``base`` (the
     vehicle with the plant limits, before the scenario's parameter changes).
     """
     from ..model.vehicle import VehicleLimits
@@ -155,6 +156,8 @@ def plant_for(vehicle, reference: Trajectory, scenario, seed: int, *, limits=Non
         ignored.append("slowly varying (OU) current")
     if scenario.noise_std is not None:
         ignored.append("state-estimate noise")
+    if scenario.sensors == "navigation":
+        ignored.append("navigation sensors and their filter's estimate error")
     return {"plant": plant, "realization": real, "current": np.asarray(real["current"], dtype=float),
             "x0": x0, "limits": plant.limits, "limits_source": source, "ignored": ignored,
             "scenario": scenario, "base": base, "thrust_schedule": scenario.thrust_limit_schedule}
@@ -746,10 +749,7 @@ def format_table(rows: list) -> str:
             _f((r.get("closed_loop") or {}).get("final_error_to_goal"), ".3f"),
             _f((r.get("causal") or {}).get("min_error"), ".3f"),
             _f(((r.get("informed") or {}).get(r.get("controller")) or {}).get("min_error"), ".3f")])
-    widths = [max(len(h), *(len(x[i]) for x in out_rows)) if out_rows else len(h) for i, h in enumerate(head)]
-    lines = [" | ".join(h.ljust(w) for h, w in zip(head, widths)), "-|-".join("-" * w for w in widths)]
-    lines += [" | ".join(c.ljust(w) for c, w in zip(x, widths)) for x in out_rows]
-    return "\n".join(lines)
+    return text_table(head, out_rows)
 
 
 def ablation_text(ab) -> str:

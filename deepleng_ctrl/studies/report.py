@@ -87,9 +87,13 @@ def _scenarios_text(results: dict) -> str:
                                      for name, sc in results["settings"]["scenarios"].items()) + "."
 
 
-def _figure_blocks(folder: Path, pattern: str, caption) -> list:
-    return [Block("figure", path=f"figures/{p.name}", text=caption(p.stem))
-            for p in sorted((Path(folder) / "figures").glob(pattern))]
+def _figure_blocks(folder: Path, stems, caption) -> list:
+    """The figures ``folder/figures/<stem>.png`` of this study that exist, in the order of
+    ``stems`` (named from the results, not globbed: a folder reused with ``--force`` may
+    still hold an earlier study's figures)."""
+    figures = Path(folder) / "figures"
+    return [Block("figure", path=f"figures/{stem}.png", text=caption(stem))
+            for stem in dict.fromkeys(stems) if (figures / f"{stem}.png").is_file()]
 
 
 def comparison_blocks(results: dict, folder: Path, pages=()) -> list:
@@ -103,9 +107,13 @@ def comparison_blocks(results: dict, folder: Path, pages=()) -> list:
               Block("text", _scenarios_text(results)), Block("table", head=head, rows=rows)]
     for s in results.get("skipped", []):
         blocks.append(Block("text", f"Skipped: {s.get('controller') or 'maneuver'} on {s['maneuver']}: {s['reason']}"))
-    robust = _figure_blocks(folder, "robustness__*.png", lambda stem: f"{stem.split('__', 1)[1]}: success rate and "
+    made = results["settings"].get("figures", "first") != "none"
+    summary = results["summary"] if made else []
+    robust = _figure_blocks(folder, [f"robustness__{r['maneuver']}" for r in summary],
+                            lambda stem: f"{stem.split('__', 1)[1]}: success rate and "
                             "final position error per scenario and controller")
-    errors = _figure_blocks(folder, "errors__*.png", lambda stem: "position error, first seed: "
+    errors = _figure_blocks(folder, [f"errors__{r['maneuver']}__{r['scenario']}" for r in summary],
+                            lambda stem: "position error, first seed: "
                             + stem.split("__", 1)[1].replace("__", ", scenario "))
     if robust:
         blocks += [Block("heading", "Robustness", level=3), *robust]
@@ -147,7 +155,8 @@ def main_job_blocks(vehicle_summary: str, drift: str, plan_rows: list, results: 
                            str(r["status"]), str(r["iterations"]), _fmt(r["solve_time"], ".3f"),
                            _fmt(r["defect_max"], ".1e"), _fmt(r["replay_drift"], ".3f"), margin_text(r)]
                           for r in plan_rows])]
-    blocks += _figure_blocks(folder, "plan__*.png", lambda stem: f"{stem[6:]}: planned reference")
+    blocks += _figure_blocks(folder, [f"plan__{r['maneuver']}" for r in plan_rows],
+                             lambda stem: f"{stem[6:]}: planned reference")
     return blocks + comparison_blocks(results, folder, pages)
 
 
@@ -236,13 +245,21 @@ def to_html(blocks: list, folder: Path, title: str = "deepleng_ctrl report") -> 
 
 
 def write_reports(blocks: list, folder: Path, *, title: str, overwrite: bool = False) -> tuple[Path, Path]:
-    """Write ``report.md`` and ``report.html`` of ``blocks`` into ``folder`` (atomically)."""
+    """Write ``report.md`` and ``report.html`` of ``blocks`` into ``folder`` (atomically).
+
+    Both are rendered before either is written, so a page that cannot be rendered (e.g. an
+    unreadable figure) leaves neither file behind; without ``overwrite`` both names are
+    checked first."""
     from ..io import atomic_write_text
 
     folder = Path(folder)
-    md = atomic_write_text(folder / "report.md", to_markdown(blocks), overwrite=overwrite)
-    page = atomic_write_text(folder / "report.html", to_html(blocks, folder, title), overwrite=overwrite)
-    return md, page
+    paths = folder / "report.md", folder / "report.html"
+    if not overwrite:
+        for path in paths:
+            if path.exists():
+                raise FileExistsError(f"{path} exists (not overwritten)")
+    texts = to_markdown(blocks), to_html(blocks, folder, title)
+    return tuple(atomic_write_text(path, text, overwrite=overwrite) for path, text in zip(paths, texts))
 
 
 def _scenario_text(sc: dict) -> str:

@@ -22,9 +22,9 @@ import pytest
 
 from deepleng_ctrl.cli.compare import main as compare_main
 from deepleng_ctrl.sim import Scenario, get_scenario, smooth_reference, trim_reference
-from deepleng_ctrl.studies.campaign import (TIMING_FIELDS, WORKER_ENV, Execution, RunSettings, content_hash,
-                                            enumerate_runs, execute_runs, open_executor, prepare_folder, ship,
-                                            strip_timing, synthesize)
+from deepleng_ctrl.studies.campaign import (TIMING_FIELDS, WORKER_ENV, Execution, RunSettings, connect_scheduler,
+                                            content_hash, enumerate_runs, execute_runs, open_executor, prepare_folder,
+                                            ship, strip_timing, synthesize)
 from deepleng_ctrl.studies.compare import run_comparison
 
 CONTROLLERS = ["open_loop", "tvlqr", "mpc"]  # mpc: bit for bit since the active-set polish
@@ -80,6 +80,16 @@ def test_timing_fields_are_the_only_ones_removed(serial):
     rec = next(iter(serial.values()))
     assert not set(TIMING_FIELDS) & set(rec["metrics"])
     assert {"final_position_error", "rms_position_error", "thrust_energy", "saturated_fraction"} <= set(rec["metrics"])
+
+
+def test_strip_timing_removes_the_adaptive_jobs_compute_times_and_keeps_the_rest():
+    job = {"t_request": 1.0, "t_usable": 2.0, "compute_time": 0.31, "overrun": False, "error": None}
+    rec = {"metrics": {"final_position_error": 0.1, "wall_time": 3.0},
+           "adaptation": {"sim_wait": 0.2, "overruns": 0, "jobs": [job]}}
+    out = strip_timing(rec)
+    assert out["metrics"] == {"final_position_error": 0.1}
+    assert out["adaptation"] == {"overruns": 0, "jobs": [{k: v for k, v in job.items() if k != "compute_time"}]}
+    assert rec["adaptation"]["sim_wait"] == 0.2 and "compute_time" in rec["adaptation"]["jobs"][0]  # not mutated
 
 
 def test_same_records_on_two_local_workers_with_keep_logs_failed(vehicle, refs, serial, tmp_path):
@@ -213,6 +223,22 @@ def test_worker_killed_mid_run_its_task_runs_elsewhere(vehicle, refs, serial, cl
     with Client(cluster.scheduler_address) as client:
         client.wait_for_workers(2, timeout=60)
         assert killed[0] not in client.run(os.getpid).values()  # the nanny started a new worker
+
+
+def test_a_scheduler_that_does_not_answer_fails_before_anything_is_planned_or_written(traj_dir, tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(ConnectionError, match=f"no dask scheduler answers at tcp://127.0.0.1:{port} within 1 s"):
+        connect_scheduler(f"tcp://127.0.0.1:{port}", timeout=1.0)
+    out = tmp_path / "out"
+    argv = ["--maneuvers", "wig", "--trajectories", str(traj_dir), "--controllers", "tvlqr",
+            "--scenarios", "nominal", "--figures", "none", "--quiet", "--out", str(out)]
+    assert compare_main(argv + ["--scheduler", "tcp://127.0.0.1:abc"]) == 2
+    assert "--scheduler 'tcp://127.0.0.1:abc' is not a dask address" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_prepare_folder_names_the_differences(tmp_path, vehicle, refs):

@@ -44,6 +44,7 @@ def test_plant_is_built_as_the_simulator_builds_it(vehicle, reference):
     env = plant_for(vehicle, ref, "combined", 7, limits=weak)
     assert env["limits_source"] == "argument" and tuple(env["plant"].limits.thrust) == (-3.0, 3.0)
     assert "slowly varying (OU) current" in plant_for(vehicle, ref, "current", 0)["ignored"]
+    assert any("navigation sensors" in item for item in plant_for(vehicle, ref, "europa", 0)["ignored"])
 
 
 def test_nominal_plant_reaches_the_reference_goal(vehicle, reference):

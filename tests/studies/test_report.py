@@ -35,3 +35,24 @@ def test_every_built_in_scenario_is_described_by_what_it_changes():
     assert "reported" in _scenario_text(SCENARIOS["thruster_degraded_reported"].to_dict())
     europa = _scenario_text(SCENARIOS["europa"].to_dict())
     assert "navigation sensors" in europa and "CG shifted up to 3 mm" in europa and "buoyancy" in europa
+
+
+def test_the_report_lists_this_studys_figures_not_an_earlier_ones(tmp_path):
+    """A folder reused with --force may hold another study's figures: only those named by
+    the results are listed, and none when the study made no figures."""
+    from deepleng_ctrl.studies.report import comparison_blocks
+
+    figures = tmp_path / "figures"
+    figures.mkdir()
+    for stem in ("robustness__a", "errors__a__nominal", "robustness__old", "errors__old__nominal"):
+        (figures / f"{stem}.png").write_bytes(b"png")
+    stat = {"median": 0.1, "max": 0.1}
+    summary = [{"maneuver": "a", "scenario": "nominal", "controller": "tvlqr", "runs": 1, "ok": 1, "success_rate": 1.0,
+                "final_position_error": stat, "rms_position_error": stat, "worst_attitude_error_deg": stat,
+                "saturated_fraction_mean": 0.0, "angle_stop_fraction_mean": 0.0, "controller_time_median_ms": 0.1,
+                "controller_time_p99_ms": 0.1, "real_time_factor_median": 10.0, "goal_tolerance": 0.5}]
+    results = {"settings": {"figures": "first", "scenarios": {}}, "summary": summary, "runs": []}
+    listed = [b.path for b in comparison_blocks(results, tmp_path) if b.kind == "figure"]
+    assert listed == ["figures/robustness__a.png", "figures/errors__a__nominal.png"]
+    results["settings"]["figures"] = "none"
+    assert not [b for b in comparison_blocks(results, tmp_path) if b.kind == "figure"]

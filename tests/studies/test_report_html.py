@@ -55,6 +55,17 @@ def test_markdown_and_html_hold_the_same_content(folder):
         write_reports(_blocks(), folder, title="t")
 
 
+def test_a_report_that_cannot_be_rendered_leaves_neither_file(tmp_path):
+    blocks = [Block("heading", "t"), Block("figure", path="figures/gone.png", text="gone")]
+    with pytest.raises(FileNotFoundError):
+        write_reports(blocks, tmp_path, title="t")
+    assert not (tmp_path / "report.md").exists() and not (tmp_path / "report.html").exists()
+    (tmp_path / "report.html").write_text("earlier")
+    with pytest.raises(FileExistsError, match="report.html"):  # checked before report.md is written
+        write_reports(blocks[:1], tmp_path, title="t")
+    assert not (tmp_path / "report.md").exists()
+
+
 _PROBE = """<script>
 window.addEventListener("load", function () {
   var imgs = Array.from(document.images).map(function (i) { return i.naturalWidth + "x" + i.naturalHeight; });
