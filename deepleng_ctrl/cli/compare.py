@@ -80,7 +80,8 @@ def add_campaign_arguments(p: argparse.ArgumentParser) -> None:
 
 def register(subparsers) -> None:
     """Add the ``compare`` sub-command to the ``deepleng`` parser."""
-    p = subparsers.add_parser("compare", help="compare open-loop, TVLQR and QP-tracker execution of maneuvers",
+    p = subparsers.add_parser("compare", help="compare the controllers (open loop, TVLQR, QP tracker, NMPC, adaptive) "
+                              "on maneuvers x scenarios x seeds",
                               description=_study.__doc__.split("\n\n")[0])
     add_arguments(p)
     p.set_defaults(func=run)

@@ -2,8 +2,9 @@
 
 ``deepleng compare`` (and ``apps/compare_controllers.py``) plans the maneuvers (or loads
 them from ``--trajectories DIR/<maneuver>.npz``), builds each controller once per maneuver
-(open-loop feedforward, TVLQR, the proxsuite QP tracker; optionally ``tvlqr_i``, TVLQR with
-integral action on the position), runs every scenario
+(:data:`CONTROLLER_NAMES`: open-loop feedforward, TVLQR, ``tvlqr_i`` with integral action
+on the position, the proxsuite QP tracker, the NMPC and the adaptive trackers that estimate
+the current and the model in flight), runs every scenario
 (:data:`deepleng_ctrl.sim.SCENARIOS`) with ``--seeds`` Monte-Carlo seeds (a scenario without
 random elements, e.g. ``nominal``, runs once), prints a table and writes an output folder.
 The runs are a campaign (:mod:`deepleng_ctrl.studies.campaign`): tasks on dask.distributed
