@@ -114,9 +114,11 @@ def _load_references(vehicle, names, folder, margin, thrust_margin, scheme):
 
 def check_study_options(args, *, scenarios: bool = True) -> None:
     """Fail fast, before anything is planned: the controller (and, unless ``scenarios`` is
-    False, the scenario) names, ``--seeds``, ``--first-seed`` and the run settings (``--dt``,
-    ``--horizon``, ``--step``, ``--settle``, ``--goal-tolerance``: the checks of
-    :class:`~deepleng_ctrl.studies.campaign.RunSettings`, reported with the option's name)."""
+    False, the scenario) names, ``--seeds``, ``--first-seed``, ``--workers``, ``--retries``,
+    the margins (in (0, 1], and only when planning: not with ``--trajectories``) and the run
+    settings (``--dt``, ``--horizon``, ``--step``, ``--settle``, ``--goal-tolerance``: the
+    checks of :class:`~deepleng_ctrl.studies.campaign.RunSettings`, reported with the option's
+    name)."""
     from ..studies.campaign import RunSettings
 
     # the names: known, unique, at least one of each (the sweep's scenarios are its grid's)
@@ -125,26 +127,51 @@ def check_study_options(args, *, scenarios: bool = True) -> None:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     if args.first_seed < 0:
         raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
+    if getattr(args, "trajectories", None) is not None:
+        given = [f"--{n.replace('_', '-')}" for n in ("plan_margin", "thrust_margin") if getattr(args, n) is not None]
+        if given:
+            raise ValueError(f"{' and '.join(given)} appl{'y' if len(given) > 1 else 'ies'} to planning; the "
+                             "references of --trajectories are already planned (their margins are in their "
+                             "metadata): leave them out")
+    else:
+        try:
+            _study.check_margins(getattr(args, "plan_margin", None), getattr(args, "thrust_margin", None))
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("the plan margin", "--plan-margin")
+                             .replace("the thrust margin", "--thrust-margin")) from None
     try:
         RunSettings(dt=args.dt, horizon=args.horizon, step=args.step, settle=args.settle,
                     goal_tolerance=args.goal_tolerance, first_seed=args.first_seed)
     except ValueError as exc:
-        field, _, rest = str(exc).partition(" ")
-        raise ValueError(f"--{field.replace('_', '-')} {rest}" if field in _OPTION_FIELDS else str(exc)) from None
+        raise _option_error(exc, ("dt", "horizon", "step", "settle", "goal_tolerance", "first_seed")) from None
+    _execution(args)  # --workers, --retries
 
 
-_OPTION_FIELDS = ("dt", "horizon", "step", "settle", "goal_tolerance", "first_seed")
+def _option_error(exc: ValueError, fields) -> ValueError:
+    """A library check's ``"<field> must ..."`` as the command line's ``"--<field> must ..."``
+    (for the ``fields`` that are options of the same name)."""
+    field, _, rest = str(exc).partition(" ")
+    return ValueError(f"--{field.replace('_', '-')} {rest}" if field in fields else str(exc))
+
+
+def _execution(args):
+    from ..studies.campaign import Execution
+
+    try:
+        return Execution(workers=args.workers, serial=args.serial, scheduler=args.scheduler,
+                         dashboard_host=args.dashboard_host, progress=not args.quiet, retries=args.retries)
+    except ValueError as exc:
+        raise _option_error(exc, ("workers", "retries")) from None
 
 
 def execution_from_args(args):
-    """The :class:`~deepleng_ctrl.studies.campaign.Execution` of the command-line options."""
-    from ..studies.campaign import Execution, check_scheduler
+    """The :class:`~deepleng_ctrl.studies.campaign.Execution` of the command-line options;
+    with ``--scheduler``, ConnectionError unless a scheduler answers there (before anything
+    is planned)."""
+    from ..studies.campaign import check_scheduler
 
-    if args.retries < 0:
-        raise ValueError(f"--retries must be >= 0, got {args.retries}")
-    execution = Execution(workers=args.workers, serial=args.serial, scheduler=args.scheduler,
-                          dashboard_host=args.dashboard_host, progress=not args.quiet, retries=args.retries)
-    if args.scheduler is not None:  # an unreachable cluster fails here, not after the planning
+    execution = _execution(args)
+    if args.scheduler is not None:
         check_scheduler(args.scheduler)
     return execution
 

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import check_integer
+from ..checks import check_integer, check_number
 from ..sim import DEFAULT_STEP, get_scenario
 from ..trajectory import Trajectory
 from .campaign import (Execution, RunSettings, content_hash, enumerate_runs, execute_runs, open_executor,
@@ -63,6 +63,7 @@ __all__ = [
     "summary_table",
     "text_table",
     "group_runs",
+    "check_margins",
     "plan_references",
     "reference_plant_limits",
     "run_campaign",
@@ -179,6 +180,13 @@ def _plan_margined(vehicle, man, full, am: float, tm: float):
         return prev, [[float(a), float(t)] for a, t in path]
 
 
+def check_margins(margin=None, thrust_margin=None) -> None:
+    """ValueError unless each margin given (not None) is a number in (0, 1]."""
+    for what, val in (("plan margin", margin), ("thrust margin", thrust_margin)):
+        if val is not None and not (0.0 < check_number(val, f"the {what}") <= 1.0):
+            raise ValueError(f"the {what} must be in (0, 1], got {val}")
+
+
 def plan_references(vehicle, names, *, margin: float | None = None, thrust_margin: float | None = None,
                     scheme: str | None = None, stream=None):
     """Plan maneuvers (names or TOML paths) with the planner, keeping a margin on the limits.
@@ -211,9 +219,7 @@ def plan_references(vehicle, names, *, margin: float | None = None, thrust_margi
     """
     from ..planning.maneuvers import load_maneuver
 
-    for what, val in (("plan margin", margin), ("thrust margin", thrust_margin)):
-        if val is not None and not (0.0 < float(val) <= 1.0):
-            raise ValueError(f"the {what} must be in (0, 1], got {val}")
+    check_margins(margin, thrust_margin)
     stream = sys.stderr if stream is None else stream
     refs, info, failed = {}, {}, []
     for name in names:

@@ -65,6 +65,7 @@ def test_compare_bad_arguments(traj_dir, tmp_path):
     assert main(["--maneuvers", "wiggle", "--controllers", "pid"] + base) == 2
     assert main(["--maneuvers", "wiggle", "--scenarios", "storm"] + base) == 2
     assert main(["--maneuvers", "nothere"] + base) == 2
+    assert main(["--maneuvers", "wiggle", "--plan-margin", "1"] + base) == 2  # a loaded reference is not planned
     assert not (tmp_path / "o").exists()
 
 
@@ -74,7 +75,9 @@ def test_compare_bad_arguments(traj_dir, tmp_path):
     ("--step", "0.1", "--step must not exceed dt"), ("--settle", "-1", "--settle must be a finite number >= 0"),
     ("--goal-tolerance", "-1", "--goal-tolerance must be a finite number > 0"), ("--dt", "nan", "--dt must be a finite number > 0"),
     ("--seeds", "0", "--seeds must be >= 1"), ("--controllers", "pid", "unknown controller 'pid'"),
-    ("--controllers", "tvlqr,tvlqr", "controllers must be unique")])
+    ("--controllers", "tvlqr,tvlqr", "controllers must be unique"),
+    ("--plan-margin", "2", "--plan-margin must be in (0, 1]"), ("--thrust-margin", "0", "--thrust-margin must be in"),
+    ("--workers", "0", "--workers must be an integer >= 1"), ("--retries", "-1", "--retries must be an integer >= 0")])
 def test_study_commands_refuse_bad_options_before_planning(command, option, value, says, tmp_path, capsys,
                                                            monkeypatch):
     """Every bad run option fails fast with its name (exit 2), before a reference is planned
