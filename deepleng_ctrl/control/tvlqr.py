@@ -148,7 +148,10 @@ class ReferenceLinearization:
         return int(self.times.size)
 
     def knot(self, t: float) -> int:
-        """Index of the knot whose hold interval contains ``t`` (clamped to ``[0, K]``)."""
+        """Index of the knot whose hold interval contains ``t`` (clamped to ``[0, K]``);
+        ValueError for a time that is not finite."""
+        if not math.isfinite(t):
+            raise ValueError(f"t must be a finite time [s], got {t!r}")
         k = math.floor((t - self.times[0]) / self.dt + 1e-9)
         return min(max(k, 0), self.times.size - 1)
 

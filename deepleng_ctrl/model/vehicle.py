@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from ..checks import check_positive
 from . import dynamics as _dyn
 from .hydro import HydroParams
 
@@ -331,7 +332,15 @@ class Vehicle:
         com_shift : (3,) [m] shift of the hull's centre of gravity in hull axes.
         limits : replacement actuator limits.
         abs_eps : smoothing of ``|x|`` in the quadratic damping (0 = exact), see HydroParams.
+
+        The scales must be finite numbers >= 0 and ``fluid_density`` > 0 (ValueError naming
+        the argument).
         """
+        for name, scale in (("added_mass_scale", added_mass_scale), ("damping_scale", damping_scale),
+                            ("buoyancy_scale", buoyancy_scale)):
+            check_positive(scale, name, allow_zero=True)
+        if fluid_density is not None:
+            check_positive(fluid_density, "fluid_density", "kg/m^3")
         hydro = self.hydro.replace(
             added_mass=self.hydro.added_mass * added_mass_scale,
             linear_damping=self.hydro.linear_damping * damping_scale,

@@ -46,6 +46,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..checks import check_integer
 from ..estimation.ekf import FilterConfig
 from ..planning.maneuvers import check_thrust_schedule, thrust_limit_at
 from .sensors import SensorConfig
@@ -61,8 +62,9 @@ SENSOR_MODES = ("state", "navigation")
 
 
 def run_streams(seed: int) -> dict:
-    """The independent random generators of one run, by kind (see the module docstring)."""
-    children = np.random.SeedSequence(int(seed)).spawn(len(_STREAMS))
+    """The independent random generators of one run, by kind (see the module docstring);
+    ``seed`` an integer >= 0 (ValueError naming it otherwise)."""
+    children = np.random.SeedSequence(check_integer(seed, "seed", 0)).spawn(len(_STREAMS))
     return {name: np.random.default_rng(child) for name, child in zip(_STREAMS, children)}
 
 

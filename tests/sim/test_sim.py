@@ -191,6 +191,11 @@ def test_bad_inputs(vehicle, smooth, tvlqr):
         Scenario(noise_std=(1.0, 2.0))
     with pytest.raises(ValueError, match="duration"):
         simulate(vehicle, tvlqr, smooth, duration=-1.0)
+    for seed in (-1, 1.5, None):  # numpy's "expected non-negative integer" named nothing
+        with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+            simulate(vehicle, tvlqr, smooth, duration=0.1, seed=seed)
+    with pytest.raises(ValueError, match="t must be a finite time"):  # was int(NaN)'s message
+        tvlqr(float("nan"), smooth.state(0.0))
 
 
 def test_attitude_error():
