@@ -82,8 +82,8 @@ import pinocchio as pin
 from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.stats import chi2
 
+from ..checks import check_number
 from ..model.dynamics import integrate_joint_limits, joint_stops
-
 from ..model.parameters import COM_SHIFT_NAME, PARAMETER_NAMES, ParametricDynamics, modified_kwargs
 from .compiled import N_CORE, N_THETA, CompiledPrediction
 from .estimate import Estimate
@@ -103,14 +103,16 @@ LINEARIZATIONS = ("auto", "compiled", "numeric")
 STALE_TOLERANCE = 1e-9
 
 
-def _vec(value, n: int, what: str, *, positive: bool = False) -> np.ndarray:
+def _vec(value, n: int, what: str, *, positive: bool = False, owner: str = "FilterConfig.") -> np.ndarray:
+    """``value`` broadcast to ``(n,)``: finite and >= 0 (> 0 with ``positive``), else a
+    ValueError naming ``owner + what``."""
+    message = f"{owner}{what} must be {n} finite numbers {'> 0' if positive else '>= 0'} (or one for all), got {value}"
     try:
         arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
     except (TypeError, ValueError):
-        raise ValueError(f"FilterConfig.{what} must be {n} finite numbers >= 0 (or one), got {value}") from None
+        raise ValueError(message) from None
     if not np.all(np.isfinite(arr)) or np.any(arr < 0.0) or (positive and np.any(arr <= 0.0)):
-        raise ValueError(f"FilterConfig.{what} must be {n} finite numbers >= 0{' (> 0)' if positive else ''}, "
-                         f"got {value}")
+        raise ValueError(message)
     return arr
 
 
@@ -300,7 +302,7 @@ class NavigationFilter:
         cfg = self.config
         self.vehicle = vehicle
         self.dyn = ParametricDynamics(vehicle)
-        self.t = float(t0)
+        self.t = check_number(t0, "NavigationFilter: t0")
         self.x = vehicle.check_x(x0, "x0").copy()
         self.current = np.zeros(3) if current0 is None else vehicle.check_current(current0).copy()
         self.theta = np.zeros(N_THETA)
@@ -312,8 +314,8 @@ class NavigationFilter:
         self.has_bias = bool(gyro_bias)
         self.gyro_bias = np.zeros(3)
         self.n = N_CORE + (3 if self.has_bias else 0)
-        std0 = np.concatenate([_vec(state_std, 16, "state_std", positive=True), _vec(cfg.current_std, 3, "c"),
-                               _vec(cfg.param_std, N_THETA, "p")] + ([np.full(3, float(cfg.gyro_bias_std))]
+        std0 = np.concatenate([_vec(state_std, 16, "state_std", positive=True, owner="NavigationFilter: "),
+                               _vec(cfg.current_std, 3, "current_std"), _vec(cfg.param_std, N_THETA, "param_std")] + ([np.full(3, float(cfg.gyro_bias_std))]
                                                                  if self.has_bias else []))
         self.P = np.diag(std0 ** 2)
         self.prior_std = std0

@@ -262,8 +262,10 @@ def test_a_batch_with_a_non_positive_block_repairs_like_a_single_update(filt):
 
 def test_bad_configuration_is_rejected(vehicle):
     x0 = vehicle.neutral_state()
-    with pytest.raises(ValueError, match="state_std"):
+    with pytest.raises(ValueError, match=r"NavigationFilter: state_std must be 16 finite numbers > 0"):
         NavigationFilter(vehicle, x0, np.zeros(16))
+    with pytest.raises(ValueError, match="NavigationFilter: t0 must be a finite number"):
+        NavigationFilter(vehicle, x0, np.full(16, 0.01), t0=float("nan"))
     with pytest.raises(ValueError, match="accel_noise"):
         FilterConfig(accel_noise=(np.nan,) * 8)
     with pytest.raises(ValueError, match="gate_probability"):
