@@ -31,6 +31,7 @@ metadata   str          JSON object (maneuver, solver status, iterations, solve
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,14 @@ TRAJECTORY_FORMAT = "deepleng_ctrl.trajectory"
 _VERSION = 1
 _NX, _NU = 17, 3
 
+
+
+def _finite_time(t) -> float:
+    """``t`` as a float; ValueError unless it is a finite time (NaN would interpolate to NaN)."""
+    t = float(t)
+    if not math.isfinite(t):
+        raise ValueError(f"t must be finite, got {t}")
+    return t
 
 class Trajectory:
     """Knots ``t (N,)``, states ``x (N, 17)``, inputs ``u (N, 3)`` and metadata.
@@ -124,9 +133,7 @@ class Trajectory:
 
     def state(self, t: float) -> np.ndarray:
         """Interpolated state (17,) at time ``t`` [s] (see the module docstring)."""
-        t = float(t)
-        if not np.isfinite(t):
-            raise ValueError(f"t must be finite, got {t}")
+        t = _finite_time(t)
         if t <= self.t[0]:
             return self.x[0].copy()
         if t >= self.t[-1]:
@@ -147,8 +154,8 @@ class Trajectory:
         return out
 
     def input(self, t: float) -> np.ndarray:
-        """Interpolated input (3,) at time ``t``; the end values are held outside the knots."""
-        t = float(t)
+        """Interpolated input (3,) at time ``t`` [s]; the end values are held outside the knots."""
+        t = _finite_time(t)
         if t <= self.t[0]:
             return self.u[0].copy()
         if t >= self.t[-1]:
