@@ -47,13 +47,13 @@ _VERSION = 1
 _NX, _NU = 17, 3
 
 
-
 def _finite_time(t) -> float:
     """``t`` as a float; ValueError unless it is a finite time (NaN would interpolate to NaN)."""
     t = float(t)
     if not math.isfinite(t):
         raise ValueError(f"t must be finite, got {t}")
     return t
+
 
 class Trajectory:
     """Knots ``t (N,)``, states ``x (N, 17)``, inputs ``u (N, 3)`` and metadata.

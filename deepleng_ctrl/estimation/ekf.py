@@ -106,7 +106,8 @@ STALE_TOLERANCE = 1e-9
 def _vec(value, n: int, what: str, *, positive: bool = False, owner: str = "FilterConfig.") -> np.ndarray:
     """``value`` broadcast to ``(n,)``: finite and >= 0 (> 0 with ``positive``), else a
     ValueError naming ``owner + what``."""
-    message = f"{owner}{what} must be {n} finite numbers {'> 0' if positive else '>= 0'} (or one for all), got {value}"
+    bound = "> 0" if positive else ">= 0"
+    message = f"{owner}{what} must be {n} finite numbers {bound} (or one for all), got {value}"
     try:
         arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
     except (TypeError, ValueError):
@@ -314,9 +315,10 @@ class NavigationFilter:
         self.has_bias = bool(gyro_bias)
         self.gyro_bias = np.zeros(3)
         self.n = N_CORE + (3 if self.has_bias else 0)
+        bias_std = [np.full(3, float(cfg.gyro_bias_std))] if self.has_bias else []
         std0 = np.concatenate([_vec(state_std, 16, "state_std", positive=True, owner="NavigationFilter: "),
-                               _vec(cfg.current_std, 3, "current_std"), _vec(cfg.param_std, N_THETA, "param_std")] + ([np.full(3, float(cfg.gyro_bias_std))]
-                                                                 if self.has_bias else []))
+                               _vec(cfg.current_std, 3, "current_std"), _vec(cfg.param_std, N_THETA, "param_std"),
+                               *bias_std])
         self.P = np.diag(std0 ** 2)
         self.prior_std = std0
         qc = np.zeros(self.n)

@@ -9,10 +9,10 @@ and a controller is reset before each run), so the records are identical, figure
 figure, serial or on any number of workers and in any completion order.  Only the timing
 fields (:data:`TIMING_FIELDS`: wall-clock and controller times) differ, and, for the
 adaptive trackers, the compute-time records of their background jobs (``adaptation``:
-``sim_wait`` and each job's ``compute_time``); :func:`strip_timing` removes both.  One exception: an adaptive
-run whose job overran its latency budget uses that plan from ``t_request + R`` on, ``R`` the
-job's measured CPU time, so such a run depends on the machine (counted in ``overruns``;
-docs/control.md, "Charged latency").
+``sim_wait`` and each job's ``compute_time``); :func:`strip_timing` removes both.  One
+exception: an adaptive run whose job overran its latency budget uses that plan from
+``t_request + R`` on, ``R`` the job's measured CPU time, so such a run depends on the
+machine (counted in ``overruns``; docs/control.md, "Charged latency").
 
 Execution (:class:`Execution`)
 ------------------------------
@@ -547,10 +547,11 @@ def connect_scheduler(address: str, timeout: float = 10.0):
     try:
         return Client(address, timeout=timeout)
     except ValueError as exc:
-        raise ValueError(f"--scheduler {address!r} is not a dask address ({exc}); e.g. tcp://10.0.0.5:8786") from None
+        raise ValueError(f"the scheduler address {address!r} is not a dask address ({exc}); "
+                         "e.g. tcp://10.0.0.5:8786") from None
     except OSError as exc:  # TimeoutError and refused connections are OSErrors
         raise ConnectionError(f"no dask scheduler answers at {address} within {timeout:g} s ({exc}); start "
-                              "one there (dask scheduler) or leave --scheduler out for a local cluster") from None
+                              "one there (`dask scheduler`) or run on a local cluster instead") from None
 
 
 def check_scheduler(address: str, timeout: float = 10.0) -> None:

@@ -237,7 +237,7 @@ def test_a_scheduler_that_does_not_answer_fails_before_anything_is_planned_or_wr
     argv = ["--maneuvers", "wig", "--trajectories", str(traj_dir), "--controllers", "tvlqr",
             "--scenarios", "nominal", "--figures", "none", "--quiet", "--out", str(out)]
     assert compare_main(argv + ["--scheduler", "tcp://127.0.0.1:abc"]) == 2
-    assert "--scheduler 'tcp://127.0.0.1:abc' is not a dask address" in capsys.readouterr().err
+    assert "the scheduler address 'tcp://127.0.0.1:abc' is not a dask address" in capsys.readouterr().err
     assert not out.exists()
 
 
