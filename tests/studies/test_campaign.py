@@ -239,6 +239,10 @@ def test_a_scheduler_that_does_not_answer_fails_before_anything_is_planned_or_wr
     assert compare_main(argv + ["--scheduler", "tcp://127.0.0.1:abc"]) == 2
     assert "the scheduler address 'tcp://127.0.0.1:abc' is not a dask address" in capsys.readouterr().err
     assert not out.exists()
+    assert compare_main(argv + ["--scheduler", f"tcp://127.0.0.1:{port}"]) == 2  # the command's 10 s wait
+    err = capsys.readouterr().err
+    assert f"no dask scheduler answers at tcp://127.0.0.1:{port}" in err and "Traceback" not in err
+    assert not out.exists()
 
 
 def test_prepare_folder_names_the_differences(tmp_path, vehicle, refs):
