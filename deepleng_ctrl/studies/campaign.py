@@ -77,6 +77,7 @@ __all__ = [
     "WORKER_ENV",
     "check_scheduler",
     "connect_scheduler",
+    "wait_for_a_worker",
     "Execution",
     "RunSettings",
     "RunSpec",
@@ -405,11 +406,7 @@ class _Dask:
     def __init__(self, client, retries: int, max_in_flight: int | None, wait: float = 60.0):
         self.client, self.retries = client, int(retries)
         self.resubmits = 3  # a run the scheduler cancels (not one that raised) is submitted again
-        try:
-            client.wait_for_workers(1, timeout=wait)
-        except TimeoutError:
-            raise RuntimeError(f"the dask scheduler {client.scheduler.address} has no worker after {wait:g} s "
-                               "(start some: dask worker ADDRESS --nthreads 1)") from None
+        wait_for_a_worker(client, wait)
         self.workers = max(1, len(client.scheduler_info(n_workers=-1)["workers"]))
         self.max_in_flight = max_in_flight or 4 * self.workers + 8
         self.dashboard = getattr(client, "dashboard_link", None)
@@ -554,10 +551,26 @@ def connect_scheduler(address: str, timeout: float = 10.0):
                               "one there (`dask scheduler`) or run on a local cluster instead") from None
 
 
+def wait_for_a_worker(client, wait: float) -> None:
+    """Return once the client's scheduler has a worker; ConnectionError naming the scheduler
+    if none joined within ``wait`` [s]."""
+    try:
+        client.wait_for_workers(1, timeout=wait)
+    except TimeoutError:
+        address = client.scheduler.address
+        raise ConnectionError(f"the dask scheduler {address} has no worker after {wait:g} s (start some: "
+                              f"dask worker {address} --nthreads 1)") from None
+
+
 def check_scheduler(address: str, timeout: float = 10.0) -> None:
     """Fail fast (before anything is planned) unless a dask scheduler answers at ``address``
-    (:func:`connect_scheduler`'s errors)."""
-    connect_scheduler(address, timeout).close()
+    and has a worker, each within ``timeout`` [s] (:func:`connect_scheduler`'s errors, or
+    :func:`wait_for_a_worker`'s)."""
+    client = connect_scheduler(address, timeout)
+    try:
+        wait_for_a_worker(client, timeout)
+    finally:
+        client.close()
 
 
 @contextmanager

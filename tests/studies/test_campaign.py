@@ -22,9 +22,9 @@ import pytest
 
 from deepleng_ctrl.cli.compare import main as compare_main
 from deepleng_ctrl.sim import Scenario, get_scenario, smooth_reference, trim_reference
-from deepleng_ctrl.studies.campaign import (TIMING_FIELDS, WORKER_ENV, Execution, RunSettings, connect_scheduler,
-                                            content_hash, enumerate_runs, execute_runs, open_executor, prepare_folder,
-                                            ship, strip_timing, synthesize)
+from deepleng_ctrl.studies.campaign import (TIMING_FIELDS, WORKER_ENV, Execution, RunSettings, check_scheduler,
+                                            connect_scheduler, content_hash, enumerate_runs, execute_runs,
+                                            open_executor, prepare_folder, ship, strip_timing, synthesize)
 from deepleng_ctrl.studies.compare import run_comparison
 
 CONTROLLERS = ["open_loop", "tvlqr", "mpc"]  # mpc: bit for bit since the active-set polish
@@ -243,6 +243,14 @@ def test_a_scheduler_that_does_not_answer_fails_before_anything_is_planned_or_wr
     err = capsys.readouterr().err
     assert f"no dask scheduler answers at tcp://127.0.0.1:{port}" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_a_scheduler_without_workers_is_refused_by_name():
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=0, host="127.0.0.1", dashboard_address=None) as lc:
+        with pytest.raises(ConnectionError, match=f"the dask scheduler {lc.scheduler_address} has no worker after 1 s"):
+            check_scheduler(lc.scheduler_address, timeout=1.0)
 
 
 def test_prepare_folder_names_the_differences(tmp_path, vehicle, refs):
