@@ -31,12 +31,12 @@ metadata   str          JSON object (maneuver, solver status, iterations, solve
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
+from .checks import check_number
 from .io import FileFormatError, load_npz, save_npz
 from .rotations import slerp
 
@@ -45,14 +45,6 @@ __all__ = ["Trajectory", "TRAJECTORY_FORMAT"]
 TRAJECTORY_FORMAT = "deepleng_ctrl.trajectory"
 _VERSION = 1
 _NX, _NU = 17, 3
-
-
-def _finite_time(t) -> float:
-    """``t`` as a float; ValueError unless it is a finite time (NaN would interpolate to NaN)."""
-    t = float(t)
-    if not math.isfinite(t):
-        raise ValueError(f"t must be finite, got {t}")
-    return t
 
 
 class Trajectory:
@@ -133,7 +125,7 @@ class Trajectory:
 
     def state(self, t: float) -> np.ndarray:
         """Interpolated state (17,) at time ``t`` [s] (see the module docstring)."""
-        t = _finite_time(t)
+        t = check_number(t, "t")  # NaN would interpolate to NaN
         if t <= self.t[0]:
             return self.x[0].copy()
         if t >= self.t[-1]:
@@ -155,7 +147,7 @@ class Trajectory:
 
     def input(self, t: float) -> np.ndarray:
         """Interpolated input (3,) at time ``t`` [s]; the end values are held outside the knots."""
-        t = _finite_time(t)
+        t = check_number(t, "t")  # NaN would interpolate to NaN
         if t <= self.t[0]:
             return self.u[0].copy()
         if t >= self.t[-1]:
@@ -174,7 +166,7 @@ class Trajectory:
         existing file unless ``overwrite=True``."""
         arrays = {"t": self.t, "x": self.x, "u": self.u}
         for k, v in self.extra.items():
-            if k in arrays or k in ("format", "version", "metadata"):
+            if k in arrays:  # the file's header names and numpy's are save_npz's to refuse
                 raise ValueError(f"extra array name {k!r} is reserved")
             arrays[k] = v
         return save_npz(path, TRAJECTORY_FORMAT, _VERSION, arrays, self.metadata, overwrite=overwrite)

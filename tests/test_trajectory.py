@@ -187,14 +187,14 @@ def test_save_npz_refuses_reserved_array_names(tmp_path, name):
     # "allow_pickle" used to be taken by numpy as its flag and the array silently not saved;
     # the others collided with the file's own entries or numpy's parameter (TypeError)
     path = tmp_path / "a.npz"
-    with pytest.raises(ValueError, match=f"'{name}'"):
+    with pytest.raises(ValueError, match=rf"array name\(s\) \['{name}'\] are reserved"):
         save_npz(path, "something", 1, {name: np.arange(3.0), "t": np.arange(2.0)}, {})
     assert not path.exists()
 
 
-@pytest.mark.parametrize("t", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("t", [float("nan"), float("inf"), -float("inf"), None, "1.0"])
 def test_interpolation_refuses_a_time_that_is_not_finite(t):
     traj = Trajectory(np.array([0.0, 1.0]), np.tile(np.r_[np.zeros(6), 1.0, np.zeros(10)], (2, 1)), np.ones((2, 3)))
     for method in (traj.state, traj.input):  # input(NaN) returned NaN inputs before
-        with pytest.raises(ValueError, match="t must be finite"):
+        with pytest.raises(ValueError, match="t must be a finite number"):
             method(t)

@@ -127,18 +127,14 @@ def check_study_options(args, *, scenarios: bool = True) -> None:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     if args.first_seed < 0:
         raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
-    if getattr(args, "trajectories", None) is not None:
+    if args.trajectories is not None:
         given = [f"--{n.replace('_', '-')}" for n in ("plan_margin", "thrust_margin") if getattr(args, n) is not None]
         if given:
             raise ValueError(f"{' and '.join(given)} appl{'y' if len(given) > 1 else 'ies'} to planning; the "
                              "references of --trajectories are already planned (their margins are in their "
                              "metadata): leave them out")
     else:
-        try:
-            _study.check_margins(getattr(args, "plan_margin", None), getattr(args, "thrust_margin", None))
-        except ValueError as exc:
-            raise ValueError(str(exc).replace("the plan margin", "--plan-margin")
-                             .replace("the thrust margin", "--thrust-margin")) from None
+        _study.check_margins(args.plan_margin, args.thrust_margin, names=("--plan-margin", "--thrust-margin"))
     try:
         RunSettings(dt=args.dt, horizon=args.horizon, step=args.step, settle=args.settle,
                     goal_tolerance=args.goal_tolerance, first_seed=args.first_seed)

@@ -72,7 +72,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from ..checks import check_integer, check_positive
+from ..checks import check_integer, check_number, check_positive
 from ..model import dynamics as _dyn
 from ..rotations import quat_to_matrix, slerp
 
@@ -150,9 +150,7 @@ class ReferenceLinearization:
     def knot(self, t: float) -> int:
         """Index of the knot whose hold interval contains ``t`` (clamped to ``[0, K]``);
         ValueError for a time that is not finite."""
-        if not math.isfinite(t):
-            raise ValueError(f"t must be a finite time [s], got {t!r}")
-        k = math.floor((t - self.times[0]) / self.dt + 1e-9)
+        k = math.floor((check_number(t, "t") - self.times[0]) / self.dt + 1e-9)
         return min(max(k, 0), self.times.size - 1)
 
 

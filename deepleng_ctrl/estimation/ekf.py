@@ -107,7 +107,8 @@ def _vec(value, n: int, what: str, *, positive: bool = False, owner: str = "Filt
     """``value`` broadcast to ``(n,)``: finite and >= 0 (> 0 with ``positive``), else a
     ValueError naming ``owner + what``."""
     bound = "> 0" if positive else ">= 0"
-    message = f"{owner}{what} must be {n} finite numbers {bound} (or one for all), got {value}"
+    count = "a finite number" if n == 1 else f"{n} finite numbers"
+    message = f"{owner}{what} must be {count} {bound}{'' if n == 1 else ' (or one for all)'}, got {value}"
     try:
         arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
     except (TypeError, ValueError):

@@ -333,12 +333,12 @@ class Vehicle:
         limits : replacement actuator limits.
         abs_eps : smoothing of ``|x|`` in the quadratic damping (0 = exact), see HydroParams.
 
-        The scales must be finite numbers >= 0 and ``fluid_density`` > 0 (ValueError naming
-        the argument).
+        The added-mass and damping scales must be finite numbers >= 0 (0: an ablation without
+        the term), the buoyancy scale and ``fluid_density`` > 0 (ValueError naming the argument).
         """
-        for name, scale in (("added_mass_scale", added_mass_scale), ("damping_scale", damping_scale),
-                            ("buoyancy_scale", buoyancy_scale)):
-            check_positive(scale, name, allow_zero=True)
+        check_positive(added_mass_scale, "added_mass_scale", allow_zero=True)
+        check_positive(damping_scale, "damping_scale", allow_zero=True)
+        check_positive(buoyancy_scale, "buoyancy_scale", note=" (it scales the displaced volume)")
         if fluid_density is not None:
             check_positive(fluid_density, "fluid_density", "kg/m^3")
         hydro = self.hydro.replace(

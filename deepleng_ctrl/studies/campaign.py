@@ -75,6 +75,8 @@ __all__ = [
     "KEEP_LOGS",
     "TIMING_FIELDS",
     "WORKER_ENV",
+    "WORKER_WAIT",
+    "ClusterUnavailable",
     "check_scheduler",
     "connect_scheduler",
     "wait_for_a_worker",
@@ -102,6 +104,8 @@ KEEP_LOGS = ("none", "failed", "all")
 TIMING_FIELDS = ("wall_time", "controller_time_median_ms", "controller_time_p99_ms", "estimator_time_median_ms",
                  "estimator_time_p99_ms", "real_time_factor")
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: [s] how long a campaign waits for the first worker of an existing scheduler
+WORKER_WAIT = 60.0
 
 
 # ---------------------------------------------------------------------------- specs
@@ -403,7 +407,7 @@ def _shipped(obj):
 class _Dask:
     """Tasks on a ``distributed.Client``, streamed with ``as_completed``."""
 
-    def __init__(self, client, retries: int, max_in_flight: int | None, wait: float = 60.0):
+    def __init__(self, client, retries: int, max_in_flight: int | None, wait: float = WORKER_WAIT):
         self.client, self.retries = client, int(retries)
         self.resubmits = 3  # a run the scheduler cancels (not one that raised) is submitted again
         wait_for_a_worker(client, wait)
@@ -533,42 +537,52 @@ def _local_cluster(execution: Execution, stream):
                         silence_logs=logging.ERROR)
 
 
-def connect_scheduler(address: str, timeout: float = 10.0):
-    """A ``distributed.Client`` of the existing scheduler at ``address``.
+class ClusterUnavailable(ConnectionError):
+    """An existing dask cluster that cannot run the campaign: no scheduler answers at the
+    address, or it has no worker (the command line reports it in one line, exit 2)."""
 
-    Raises ValueError for an address dask cannot parse and ConnectionError, naming the
-    address, when no scheduler answers within ``timeout`` [s] (instead of distributed's
-    30 s wait and traceback)."""
+
+def connect_scheduler(address: str, timeout: float | None = None):
+    """A ``distributed.Client`` of the existing scheduler at ``address``; ``timeout`` [s] to
+    connect (None: distributed's ``comm.timeouts.connect``, which the client also keeps as
+    its reconnect window, so the campaign's own client uses the default).
+
+    Raises ValueError for an address dask cannot parse and :class:`ClusterUnavailable`,
+    naming the address, when no scheduler answers in time (instead of distributed's
+    traceback)."""
     from distributed import Client
 
     try:
-        return Client(address, timeout=timeout)
+        return Client(address) if timeout is None else Client(address, timeout=timeout)
     except ValueError as exc:
         raise ValueError(f"the scheduler address {address!r} is not a dask address ({exc}); "
                          "e.g. tcp://10.0.0.5:8786") from None
-    except OSError as exc:  # TimeoutError and refused connections are OSErrors
-        raise ConnectionError(f"no dask scheduler answers at {address} within {timeout:g} s ({exc}); start "
-                              "one there (`dask scheduler`) or run on a local cluster instead") from None
+    except (FileNotFoundError, PermissionError):  # e.g. a TLS certificate: not the scheduler's silence
+        raise
+    except OSError as exc:  # distributed's "Timed out trying to connect", refused connections
+        within = "" if timeout is None else f" within {timeout:g} s"
+        raise ClusterUnavailable(f"no dask scheduler answers at {address}{within} ({exc}); start one there "
+                                 "(`dask scheduler`) or run on a local cluster instead") from None
 
 
-def wait_for_a_worker(client, wait: float) -> None:
-    """Return once the client's scheduler has a worker; ConnectionError naming the scheduler
-    if none joined within ``wait`` [s]."""
+def wait_for_a_worker(client, wait: float = WORKER_WAIT) -> None:
+    """Return once the client's scheduler has a worker; :class:`ClusterUnavailable` naming
+    the scheduler if none joined within ``wait`` [s]."""
     try:
         client.wait_for_workers(1, timeout=wait)
     except TimeoutError:
         address = client.scheduler.address
-        raise ConnectionError(f"the dask scheduler {address} has no worker after {wait:g} s (start some: "
-                              f"dask worker {address} --nthreads 1)") from None
+        raise ClusterUnavailable(f"the dask scheduler {address} has no worker after {wait:g} s (start some: "
+                                 f"dask worker {address} --nthreads 1)") from None
 
 
-def check_scheduler(address: str, timeout: float = 10.0) -> None:
+def check_scheduler(address: str, timeout: float = 10.0, worker_wait: float = WORKER_WAIT) -> None:
     """Fail fast (before anything is planned) unless a dask scheduler answers at ``address``
-    and has a worker, each within ``timeout`` [s] (:func:`connect_scheduler`'s errors, or
-    :func:`wait_for_a_worker`'s)."""
+    within ``timeout`` [s] and has a worker within ``worker_wait`` [s] (the campaign's own
+    wait; :func:`connect_scheduler`'s and :func:`wait_for_a_worker`'s errors)."""
     client = connect_scheduler(address, timeout)
     try:
-        wait_for_a_worker(client, timeout)
+        wait_for_a_worker(client, worker_wait)
     finally:
         client.close()
 

@@ -180,11 +180,11 @@ def _plan_margined(vehicle, man, full, am: float, tm: float):
         return prev, [[float(a), float(t)] for a, t in path]
 
 
-def check_margins(margin=None, thrust_margin=None) -> None:
-    """ValueError unless each margin given (not None) is a number in (0, 1]."""
-    for what, val in (("plan margin", margin), ("thrust margin", thrust_margin)):
-        if val is not None and not (0.0 < check_number(val, f"the {what}") <= 1.0):
-            raise ValueError(f"the {what} must be in (0, 1], got {val}")
+def check_margins(margin=None, thrust_margin=None, names=("the plan margin", "the thrust margin")) -> None:
+    """ValueError naming it (``names``) unless each margin given (not None) is a number in (0, 1]."""
+    for what, val in zip(names, (margin, thrust_margin)):
+        if val is not None and not (0.0 < check_number(val, what) <= 1.0):
+            raise ValueError(f"{what} must be in (0, 1], got {val}")
 
 
 def plan_references(vehicle, names, *, margin: float | None = None, thrust_margin: float | None = None,

@@ -142,9 +142,10 @@ def test_modified_vehicle_is_independent(vehicle):
     assert vehicle.center_of_gravity()[2] == pytest.approx(-0.010, abs=1e-9)  # original untouched
     with pytest.raises(ValueError, match="com_shift"):
         vehicle.modified(com_shift=(0.0, 0.0))
-    for name, value in (("damping_scale", -1.0), ("added_mass_scale", float("nan")), ("buoyancy_scale", None),
-                        ("fluid_density", 0.0)):
-        with pytest.raises(ValueError, match=f"{name} must be a finite number"):
+    for name, value, says in (("damping_scale", -1.0, ">= 0"), ("added_mass_scale", float("nan"), ">= 0"),
+                              ("buoyancy_scale", None, "> 0"), ("buoyancy_scale", 0.0, "> 0"),
+                              ("fluid_density", 0.0, r"> 0 \[kg/m\^3\]")):  # the unit: not HydroParams' message
+        with pytest.raises(ValueError, match=f"^{name} must be a finite number {says}"):
             vehicle.modified(**{name: value})
     assert np.all(vehicle.modified(added_mass_scale=0.0).hydro.added_mass == 0.0)  # an ablation: allowed
 

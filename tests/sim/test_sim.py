@@ -194,7 +194,7 @@ def test_bad_inputs(vehicle, smooth, tvlqr):
     for seed in (-1, 1.5, None):  # numpy's "expected non-negative integer" named nothing
         with pytest.raises(ValueError, match="seed must be an integer >= 0"):
             simulate(vehicle, tvlqr, smooth, duration=0.1, seed=seed)
-    with pytest.raises(ValueError, match="t must be a finite time"):  # was int(NaN)'s message
+    with pytest.raises(ValueError, match="t must be a finite number"):  # was int(NaN)'s message
         tvlqr(float("nan"), smooth.state(0.0))
 
 

@@ -250,7 +250,23 @@ def test_a_scheduler_without_workers_is_refused_by_name():
 
     with LocalCluster(n_workers=0, host="127.0.0.1", dashboard_address=None) as lc:
         with pytest.raises(ConnectionError, match=f"the dask scheduler {lc.scheduler_address} has no worker after 1 s"):
-            check_scheduler(lc.scheduler_address, timeout=1.0)
+            check_scheduler(lc.scheduler_address, timeout=1.0, worker_wait=1.0)
+
+
+def test_only_the_clusters_connection_errors_become_one_line():
+    """A connection that breaks for another reason is a failure, not a bad input: its
+    traceback is kept."""
+    from deepleng_ctrl.cli.common import run_command
+    from deepleng_ctrl.studies.campaign import ClusterUnavailable
+
+    def fails(exc):
+        def run(args):
+            raise exc
+        return run
+
+    assert run_command(fails(ClusterUnavailable("no dask scheduler answers")), None, "t") == 2
+    with pytest.raises(ConnectionResetError):
+        run_command(fails(ConnectionResetError("peer reset")), None, "t")
 
 
 def test_prepare_folder_names_the_differences(tmp_path, vehicle, refs):

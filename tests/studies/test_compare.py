@@ -60,12 +60,14 @@ def test_compare_smoke_writes_results_and_refuses_overwrite(traj_dir, tmp_path, 
     assert json.loads((out / "results.json").read_text())["created"]
 
 
-def test_compare_bad_arguments(traj_dir, tmp_path):
+def test_compare_bad_arguments(traj_dir, tmp_path, capsys):
     base = ["--trajectories", str(traj_dir), "--out", str(tmp_path / "o"), "--quiet"]
     assert main(["--maneuvers", "wiggle", "--controllers", "pid"] + base) == 2
     assert main(["--maneuvers", "wiggle", "--scenarios", "storm"] + base) == 2
     assert main(["--maneuvers", "nothere"] + base) == 2
+    capsys.readouterr()
     assert main(["--maneuvers", "wiggle", "--plan-margin", "1"] + base) == 2  # a loaded reference is not planned
+    assert "--plan-margin applies to planning" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 
