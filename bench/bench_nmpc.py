@@ -31,12 +31,18 @@ For each reference (the exact smooth open-loop reference, plus planned maneuvers
   its input the bound on quality: the maximum difference to the RTI's input on the same
   steps is reported).
 
-Medians and 99th percentiles are over all steps.  The machine is shared (2 cores): the
-1-minute load average at start and end is recorded.
+Each variant's closed loop runs ``--repeats`` times (default 5), the variants' order rotated
+every repeat, after one untimed warm-up run of the default (which also records the QPs for
+the sparse replay): a step statistic (median, p99, max over a run's steps) is the median of
+its repeats' values, each repeat's step median and p99 are kept beside it (``repeats``).  On
+this VM one run per variant was not enough: two runs of the same code two hours apart gave
+the default 5.42 and 8.21 ms and the ``feedback_solve`` variant 9.36 and 4.50 ms.  The
+machine is shared (2 cores): the 1-minute load average at start and end is recorded.
 
 Usage (from the repository root)::
 
     python -m bench.bench_nmpc [--out bench/results/nmpc.json] [--trajectories DIR] [--scenario recovery]
+                               [--repeats 5]
 """
 
 from __future__ import annotations
@@ -166,22 +172,56 @@ def _closed_loop(ctrl, vehicle, ref, args, scenario, record: bool):
     return out, rec
 
 
+# the timings taken as medians over the repeats (each repeat's own median, p99, max)
+_TIMED = ("step_ms", "feedback_ms", "step_cpu_ms", "feedback_cpu_ms", "feedback_warm_ms", "preparation_ms")
+
+
+def _median_of_repeats(runs: list) -> dict:
+    """One variant's figures over its repeats: the first repeat's record with every timing
+    statistic of :data:`_TIMED` and every phase's median replaced by the median over the
+    repeats (their spread in ``repeats``); the non-timing fields are the same in every repeat
+    (the same closed loop)."""
+    out = dict(runs[0])
+    for key in _TIMED:
+        if all(r[key] is not None for r in runs):
+            out[key] = {k: float(np.median([r[key][k] for r in runs])) for k in ("median", "p99", "max")}
+            out[key]["n"] = runs[0][key]["n"]
+    phases = sorted({ph for r in runs for ph in r["phase_cpu_ms"]})
+    zero = {"median": 0.0, "share": 0.0}
+    out["phase_cpu_ms"] = {ph: {k: float(np.median([r["phase_cpu_ms"].get(ph, zero)[k] for r in runs]))
+                                for k in ("median", "share")} for ph in phases}
+    out["repeats"] = [{"step_cpu_ms_median": r["step_cpu_ms"]["median"], "step_cpu_ms_p99": r["step_cpu_ms"]["p99"],
+                       "feedback_ms_median": r["feedback_ms"]["median"],
+                       "final_position_error": r["final_position_error"]} for r in runs]
+    return out
+
+
 def bench_reference(name, vehicle, ref, args, scenario) -> dict:
+    """The variants' closed loops on ``ref``, ``--repeats`` times each, in an order rotated
+    every repeat (this VM's speed drifts by up to 2x within a minute, so one run per
+    variant ranks the variants by when they ran).  Before them one untimed run of the
+    default records its QPs for the sparse-backend replay and warms the compiled code."""
     load0 = os.getloadavg()[0]
     tvlqr = TVLQR(vehicle, ref, args.dt)
     qp = QPTracker(vehicle, ref, dt=args.dt, horizon=20, tvlqr=tvlqr)
-    variants = {}
-    out = None
+    ctrls, build = {}, {}
     for label, kw in VARIANTS.items():
         t0 = time.perf_counter()
-        ctrl = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp, **kw)
-        t_build = time.perf_counter() - t0
-        stats, rec = _closed_loop(ctrl, vehicle, ref, args, scenario, record=label == "default")
-        stats["build_s"] = t_build
-        if label == "default":
-            out = dict(stats)
-            out["sparse_backend_same_qps"] = _sparse_replay(rec.qps, ctrl._eps_abs)
-        variants[label] = stats
+        ctrls[label] = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp, **kw)
+        build[label] = time.perf_counter() - t0
+    warm_up, rec = _closed_loop(ctrls["default"], vehicle, ref, args, scenario, record=True)
+    sparse = _sparse_replay(rec.qps, ctrls["default"]._eps_abs)
+    labels = list(VARIANTS)
+    runs = {label: [] for label in labels}
+    for r in range(args.repeats):
+        for label in labels[r % len(labels):] + labels[:r % len(labels)]:
+            runs[label].append(_closed_loop(ctrls[label], vehicle, ref, args, scenario, record=False)[0])
+    variants = {label: {**_median_of_repeats(runs[label]), "build_s": build[label]} for label in labels}
+    out = dict(variants["default"])
+    out["sparse_backend_same_qps"] = sparse
+    # kept for the record, not in the medians: the process's first closed loop (the compiled
+    # code's first calls are 2-3x slower) with the QP copies for the replay between its steps
+    out["warm_up_run"] = {k: warm_up[k] for k in ("step_cpu_ms", "feedback_ms", "phase_cpu_ms")}
     out["variants"] = variants
     duration = ref.duration + args.tail
     for label, base in (("tvlqr", tvlqr), ("qp_tracker", qp)):
@@ -224,7 +264,10 @@ def main(argv=None) -> int:
     p.add_argument("--trajectories", default=None, help="folder of planned Trajectory .npz files")
     p.add_argument("--only", default=None, help="comma-separated reference names to run (default: all)")
     p.add_argument("--ipopt-steps", type=int, default=10, help="control steps of the IPOPT baseline (0: skip)")
+    p.add_argument("--repeats", type=int, default=5, help="closed loops per variant (medians over them)")
     args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error("--repeats must be >= 1")
     nominal = load_vehicle()
     scenario = get_scenario(args.scenario)
     refs = {"smooth_reference": smooth_reference(nominal)}
