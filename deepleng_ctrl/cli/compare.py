@@ -125,8 +125,6 @@ def check_study_options(args, *, scenarios: bool = True) -> None:
     _study._check_comparison(csv_list(args.controllers), csv_list(args.scenarios) if scenarios else ["nominal"], 1)
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    if args.first_seed < 0:
-        raise ValueError(f"--first-seed must be >= 0, got {args.first_seed}")
     if args.trajectories is not None:
         given = [f"--{n.replace('_', '-')}" for n in ("plan_margin", "thrust_margin") if getattr(args, n) is not None]
         if given:

@@ -69,10 +69,7 @@ def params_vector(vehicle, current=None, params: dict | None = None) -> np.ndarr
         scales.append(check_positive(params.get(name, 1.0), name))
     rho = params.get("fluid_density")
     if rho is not None:
-        rho = float(rho)
-        if not (np.isfinite(rho) and rho > 0.0):
-            raise ValueError(f"fluid_density must be a positive number [kg/m^3], got {rho!r}")
-        scales[2] *= rho / vehicle.hydro.fluid_density
+        scales[2] *= check_positive(rho, "fluid_density", "kg/m^3") / vehicle.hydro.fluid_density
     return np.concatenate([cur, scales])
 
 

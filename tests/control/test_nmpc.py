@@ -46,6 +46,9 @@ def test_model_step_is_the_plants_rk4_with_parameters(vehicle, nmpc, reference):
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="com_shift"):
         params_vector(vehicle, cur, {"com_shift": (0.0, 0.0, 0.01)})
+    for rho in (0.0, "1025", float("nan")):  # a string used to pass through float()
+        with pytest.raises(ValueError, match=r"fluid_density must be a finite number > 0 \[kg/m\^3\]"):
+            params_vector(vehicle, cur, {"fluid_density": rho})
 
 
 def test_interval_jacobians_against_central_differences(vehicle, nmpc, reference):
