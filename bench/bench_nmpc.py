@@ -7,7 +7,7 @@ For each reference (the exact smooth open-loop reference, plus planned maneuvers
 * wall clock (``perf_counter``) and thread CPU time (``thread_time``: without the time the OS
   gave to other processes, which on this shared machine dominates the wall-clock tails);
 * the construction time (the compiled interval Function is cached on disk: the first build
-  on a machine compiles it, ~20-30 s; later builds load it);
+  on a machine compiles it, about 55 s at -O2; later builds load it);
 * a closed-loop simulation (``deepleng_ctrl.sim.simulate``, scenario ``--scenario``, default
   ``recovery``: 1.5 m to the side, 1 m deep, 25 deg off in heading, 0.3 m/s slow) with the
   NMPC at N = ``--horizon`` intervals.  Every step records its wall
@@ -20,8 +20,10 @@ For each reference (the exact smooth open-loop reference, plus planned maneuvers
 * the variants of :data:`VARIANTS` on the same run: the default NMPC (the preparation solves
   the QP for the predicted state, the feedback moves that solution to the measured state on
   its active set), the same with the QP solved in the feedback (``feedback="solve"``), and the
-  previous default (``feedback="solve"``, shooting interval 0.1 s); per variant the number of
-  warm steps whose input came from the sensitivity (``sensitivity_steps`` of ``warm_steps``);
+  previous default (``feedback="solve"``, shooting interval 0.1 s), and the default with its
+  interval Function compiled at ``-O1`` instead of ``nmpc_model.INTERVAL_LEVEL`` (``-O2``);
+  per variant the number of warm steps whose input came from the sensitivity
+  (``sensitivity_steps`` of ``warm_steps``);
 * proxsuite's sparse backend on the same condensed QPs (re-solved from the recorded data
   with the same warm start), as the QP tracker's benchmark does;
 * baselines in the same run: TVLQR's and the QP tracker's closed loops on the same scenario
@@ -60,6 +62,7 @@ import scipy.sparse as sp
 from bench.common import machine_info, print_load_range, print_table, write_results
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.nmpc import NMPC
+from deepleng_ctrl.control.nmpc_model import INTERVAL_LEVEL, BufferedFunction, NMPCModel, compile_function
 from deepleng_ctrl.control.qp_tracker import QPTracker
 from deepleng_ctrl.control.tvlqr import TVLQR
 from deepleng_ctrl.sim import get_scenario, simulate, smooth_reference
@@ -140,6 +143,16 @@ VARIANTS = {
     "feedback_solve": {"feedback": "solve"},  # proxsuite in the feedback phase
     "previous_default": {"feedback": "solve", "interval_steps": 2},  # before the sensitivity feedback and h = 0.3 s
 }
+#: the default NMPC with its interval Function swapped for the -O1 build (the level before
+#: ``nmpc_model.INTERVAL_LEVEL``): the in-run baseline of that level
+O1_VARIANT = "default_interval_O1"
+
+
+def _intervals_at(vehicle, horizon: int, level: str) -> BufferedFunction:
+    """The NMPC's ``horizon`` mapped intervals of ``vehicle`` compiled at gcc ``level``
+    (what ``NMPCModel.intervals_buffered`` gives, at another level)."""
+    fun = compile_function(NMPCModel(vehicle, compiled=False).interval, level=level)
+    return BufferedFunction(fun.map(horizon, [False] * 5 + [True], [False] * 5, {}))
 
 
 def _closed_loop(ctrl, vehicle, ref, args, scenario, record: bool):
@@ -209,9 +222,12 @@ def bench_reference(name, vehicle, ref, args, scenario) -> dict:
         t0 = time.perf_counter()
         ctrls[label] = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp, **kw)
         build[label] = time.perf_counter() - t0
+    ctrls[O1_VARIANT] = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp)
+    ctrls[O1_VARIANT]._fun = _intervals_at(vehicle, args.horizon, "-O1")
+    build[O1_VARIANT] = None  # built beside the default, not timed
     warm_up, rec = _closed_loop(ctrls["default"], vehicle, ref, args, scenario, record=True)
     sparse = _sparse_replay(rec.qps, ctrls["default"]._eps_abs)
-    labels = list(VARIANTS)
+    labels = [*VARIANTS, O1_VARIANT]
     runs = {label: [] for label in labels}
     for r in range(args.repeats):
         for label in labels[r % len(labels):] + labels[:r % len(labels)]:
@@ -275,7 +291,8 @@ def main(argv=None) -> int:
         for path in sorted(Path(args.trajectories).glob("*.npz")):
             refs[path.stem] = Trajectory.load(path)
     only = None if args.only is None else set(args.only.split(","))
-    results = {"machine": machine_info(), "settings": dict(vars(args)), "scenario": scenario.to_dict(),
+    results = {"machine": machine_info(), "settings": {**vars(args), "interval_level": INTERVAL_LEVEL},
+               "scenario": scenario.to_dict(),
                "targets": {"step_median_ms": 5.0, "step_p99_ms": 15.0, "feedback_median_ms": 1.0},
                "references": {}}
     rows = []

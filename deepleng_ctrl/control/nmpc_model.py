@@ -43,6 +43,10 @@ PARAM_NAMES = ("current_x", "current_y", "current_z", "added_mass_scale", "dampi
 NP = len(PARAM_NAMES)
 #: the ``Vehicle.modified`` keywords that are NMPC parameters (anything else needs a rebuild)
 SUPPORTED_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density")
+#: gcc level of the interval Function (the other compiled Functions keep -O1): measured 0.87-0.91
+#: ms for 20 intervals against 0.99-1.19 ms at -O1 (thread time, same process; about 55 s of
+#: compiling once, against about 16 s), results equal to -O1's to 4e-12 (fused multiply-adds)
+INTERVAL_LEVEL = "-O2"
 
 
 def nmpc_params(params) -> dict:
@@ -112,7 +116,7 @@ class NMPCModel:
         self.interval = ca.Function("nmpc_interval", [xb, ub, xbn, h, xrn, p], outs,
                                     ["xb", "ub", "xbn", "h", "xrn", "p"], ["gap", "A", "B", "e", "J"])
         if self.compiled:
-            self.interval = compile_function(self.interval, cache_dir)
+            self.interval = compile_function(self.interval, cache_dir, level=INTERVAL_LEVEL)
             self.step = _compile_step(vehicle, self.step, cache_dir)
         self._mapped: dict = {}
 

@@ -21,9 +21,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["BufferedFunction", "compile_function", "host_fingerprint"]
+__all__ = ["BufferedFunction", "LEVELS", "compile_function", "host_fingerprint"]
 
-_CC_FLAGS = ("-O1", "-shared", "-fPIC")
+_CC_FLAGS = ("-shared", "-fPIC")
+#: The optimization levels a caller may ask for (``level`` of :func:`compile_function`).
+LEVELS = ("-O0", "-O1", "-O2", "-O3", "-Os")
 #: Tuned for the host CPU first: the NMPC's 20 intervals in 1.05 ms of thread time instead of
 #: 1.18 ms at plain -O1 on this machine's AMD EPYC (after warm-up; -O3 -march=native 0.83 ms
 #: at 3.5x the compile time, not taken; docs/control.md); the portable flags if the
@@ -56,22 +58,26 @@ def host_fingerprint() -> str:
     return "\n".join(parts)
 
 
-def _flag_sets() -> list[tuple[tuple[str, ...], str]]:
+def _flag_sets(level: str = "-O1") -> list[tuple[tuple[str, ...], str]]:
     """``(flags, cache-key text)`` in the order to try: ``$DEEPLENG_CFLAGS`` alone if set (split
-    like a shell; e.g. ``"-O1"`` for a build that runs on any CPU of the architecture), else
-    the native build (keyed by :func:`host_fingerprint`), then the portable one."""
+    like a shell, replacing ``level`` too; e.g. ``"-O1"`` for a build that runs on any CPU of the
+    architecture), else ``level`` tuned for the host (keyed by :func:`host_fingerprint`), then
+    ``level`` portable."""
+    if level not in LEVELS:
+        raise ValueError(f"compile_function: level must be one of {LEVELS}, got {level!r}")
     custom = os.environ.get("DEEPLENG_CFLAGS")
     if custom is not None:
-        flags = (*shlex.split(custom), "-shared", "-fPIC")
+        flags = (*shlex.split(custom), *_CC_FLAGS)
         key = " ".join(flags) + ("\n" + host_fingerprint() if "native" in custom else "")
         return [(flags, key)]
-    native = (_CC_FLAGS[0], *_NATIVE_FLAGS, *_CC_FLAGS[1:])
-    return [(native, " ".join(native) + "\n" + host_fingerprint()), (_CC_FLAGS, " ".join(_CC_FLAGS))]
+    native = (level, *_NATIVE_FLAGS, *_CC_FLAGS)
+    portable = (level, *_CC_FLAGS)
+    return [(native, " ".join(native) + "\n" + host_fingerprint()), (portable, " ".join(portable))]
 
 
-def compile_function(fun: ca.Function, cache_dir=None) -> ca.Function:
-    """``fun`` compiled to C (CasADi code generation, ``cc -O1 -march=native``) and loaded as
-    an external.
+def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") -> ca.Function:
+    """``fun`` compiled to C (CasADi code generation, ``cc <level> -march=native``) and loaded
+    as an external.
 
     The shared library is cached under ``cache_dir`` (default ``$DEEPLENG_CACHE/casadi`` or
     ``~/.cache/deepleng_ctrl/casadi``) by the SHA-256 of the generated source, the flags and,
@@ -83,8 +89,12 @@ def compile_function(fun: ca.Function, cache_dir=None) -> ca.Function:
     interval Function of the default vehicle has ~167k SX instructions; CasADi's SX virtual
     machine evaluates 20 of them in ~22 ms, the ``-O1`` code in ~1.2 ms, ``-O1
     -march=native`` in ~1.05 ms (thread time, after the first few hundred calls of a
-    process, which are 2-3x slower); compiling takes ~20 s once.  Raises RuntimeError with the
-    compiler's output if no C compiler is found or every flag set fails.
+    process, which are 2-3x slower); compiling takes ~20 s once.  ``level="-O2"`` (what the
+    NMPC's interval Function uses) evaluates them in ~0.88 ms and compiles in ~55 s; its
+    results differ from ``-O1``'s in the last bits (4e-12 at most on the interval's outputs:
+    gcc contracts a * b + c into fused multiply-adds from -O2 on).  Raises ValueError for a
+    ``level`` not in :data:`LEVELS`, RuntimeError with the compiler's output if no C compiler
+    is found or every flag set fails.
     """
     name = fun.name()
     cg = ca.CodeGenerator(name, {"with_header": False})
@@ -92,7 +102,7 @@ def compile_function(fun: ca.Function, cache_dir=None) -> ca.Function:
     src = cg.dump()
     root = Path(cache_dir) if cache_dir is not None else _cache_dir()
     errors = []
-    for flags, key in _flag_sets():
+    for flags, key in _flag_sets(level):
         lib = root / f"{name}_{hashlib.sha256((src + key).encode()).hexdigest()[:20]}.so"
         if lib.exists():
             return ca.external(name, str(lib))

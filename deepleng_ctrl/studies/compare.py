@@ -569,6 +569,18 @@ def run_campaign(kind: str, vehicle, references: dict, controllers: list, scenar
     return infos, specs, records
 
 
+def _remove_summary_figures(out: Path, references: dict, scenarios: list) -> None:
+    """Delete the summary figures this study draws (``robustness__<m>``, ``errors__<m>__<s>``)
+    that an earlier study left in ``out/figures`` (a fresh start with ``--force``).  The error
+    figures are drawn from the first-seed runs simulated in this process, so a study resumed
+    after an interruption would otherwise keep, under this study's name, the figure of the
+    study it replaced (the report lists the figures that exist)."""
+    stems = [f"robustness__{m}" for m in references]
+    stems += [f"errors__{m}__{s.name}" for m in references for s in scenarios]
+    for stem in stems:
+        (Path(out) / "figures" / f"{stem}.png").unlink(missing_ok=True)
+
+
 def _error_figures(records: list, out: Path, overwrite: bool) -> None:
     """``figures/errors__<maneuver>__<scenario>.png``: every controller's position error on
     the first seed (from the series the runs carry when figures are made)."""
@@ -620,6 +632,8 @@ def run_comparison(vehicle, references: dict, controllers, scenarios, *, seeds: 
     execution = Execution(serial=True, progress=progress) if execution is None else execution
     results = _results_header(vehicle, references, controllers, scenarios, seeds, settings)
     results["references"] = _reference_entries(vehicle, references, reference_info, out, overwrite, resume)
+    if files and overwrite and not resume:
+        _remove_summary_figures(out, references, scenarios)
     infos, specs, records = run_campaign("compare", vehicle, references, controllers, scenarios, seeds, settings,
                                          out=out, execution=execution, resume=resume, overwrite=overwrite)
     results["controllers"], results["skipped"] = _controller_entries(infos, references)

@@ -62,3 +62,17 @@ def test_custom_flags_replace_the_defaults_and_errors_name_them(tmp_path, monkey
 def test_host_fingerprint_names_the_architecture():
     fp = compiled.host_fingerprint()
     assert isinstance(fp, str) and fp.splitlines()[0] != ""
+
+
+def test_level_sets_the_flags_and_a_bad_level_is_refused(tmp_path):
+    native, portable = compiled._flag_sets("-O2")
+    assert native[0][0] == "-O2" and "-march=native" in native[0] and portable[0] == ("-O2", "-shared", "-fPIC")
+    assert compiled._flag_sets()[1][0] == ("-O1", "-shared", "-fPIC")  # the default level
+    fun = _small_function("levels")
+    x = np.array([1.0, 2.0, 3.0])
+    for level in ("-O1", "-O2"):  # two libraries: the level is part of the cache key
+        lib_fun = compiled.compile_function(fun, tmp_path, level=level)
+        np.testing.assert_allclose(np.asarray(lib_fun(x)).ravel(), np.asarray(fun(x)).ravel(), rtol=1e-14)
+    assert len(list(tmp_path.glob("levels_*.so"))) == 2
+    with pytest.raises(ValueError, match="level must be one of"):
+        compiled.compile_function(fun, tmp_path, level="-O7")

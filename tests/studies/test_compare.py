@@ -55,9 +55,15 @@ def test_compare_smoke_writes_results_and_refuses_overwrite(traj_dir, tmp_path, 
     assert cli_main(["compare"] + argv) == 2
     assert "not empty" in capsys.readouterr().err
     assert (out / "results.json").read_bytes() == before
-    # ... unless --force
+    # ... unless --force, which removes the summary figures this study would draw (a resumed
+    # study must not show the replaced one's), and nothing else
+    (out / "figures" / "unrelated.png").write_bytes(b"kept")
+    assert (out / "figures" / "robustness__wiggle.png").is_file()
     assert main(argv[:-1] + ["--figures", "none", "--force", "--quiet"]) == 0
     assert json.loads((out / "results.json").read_text())["created"]
+    assert not (out / "figures" / "errors__wiggle__noise.png").exists()
+    assert not (out / "figures" / "robustness__wiggle.png").exists()
+    assert (out / "figures" / "unrelated.png").read_bytes() == b"kept"
 
 
 def test_compare_bad_arguments(traj_dir, tmp_path, capsys):
