@@ -16,22 +16,27 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "json_ready", "save_npz", "load_npz",
-           "FileFormatError"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "check_target", "json_ready", "save_npz",
+           "load_npz", "FileFormatError"]
 
 
 class FileFormatError(ValueError):
     """A file is not of the expected format (wrong kind, version, keys or shapes)."""
 
 
-def _check_target(path: Path, overwrite: bool) -> Path:
+def check_target(path, overwrite: bool, what: str = "", how: str = "overwrite=True (or --force)") -> Path:
+    """``path`` as a Path if a file may be written there: FileExistsError if it exists and
+    ``overwrite`` is false (naming ``how`` to allow it), IsADirectoryError if it is a folder,
+    FileNotFoundError if its folder does not exist.  ``what`` names the file in the messages
+    (e.g. ``"figure"``); a command checks its outputs with it before any long work."""
     path = Path(path)
+    name = f"{what} {path}" if what else str(path)
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True (or --force) to replace it")
+        raise FileExistsError(f"{name} exists; pass {how} to replace it")
     if path.exists() and path.is_dir():
-        raise IsADirectoryError(f"{path} is a directory")
+        raise IsADirectoryError(f"{name} is a directory")
     if not path.parent.exists():
-        raise FileNotFoundError(f"folder {path.parent} does not exist")
+        raise FileNotFoundError(f"folder {path.parent}{f' for the {what}' if what else ''} does not exist")
     return path
 
 
@@ -51,7 +56,7 @@ def atomic_write_bytes(path, data: bytes, *, overwrite: bool = False) -> Path:
     the temporary file is hard-linked to ``path``, which fails if ``path`` exists, so a file
     that appears meanwhile is never replaced (where the file system has no hard links, the
     existence check and the rename are two steps)."""
-    path = _check_target(Path(path), overwrite)
+    path = check_target(path, overwrite)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     exists = f"{path} exists; pass overwrite=True (or --force) to replace it"
     try:

@@ -167,14 +167,14 @@ def test_atomic_writes_get_the_usual_mode_and_never_replace_a_file_that_appears(
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask  # not mkstemp's private 0600
     # a file that appears between the check and the rename is kept, and no temporary is left
     target = tmp_path / "b.txt"
-    real_check = dio._check_target
+    real_check = dio.check_target
 
     def racing(p, overwrite):
         out = real_check(p, overwrite)
         target.write_text("theirs")
         return out
 
-    monkeypatch.setattr(dio, "_check_target", racing)
+    monkeypatch.setattr(dio, "check_target", racing)
     with pytest.raises(FileExistsError, match="exists"):
         dio.atomic_write_text(target, "mine")
     assert target.read_text() == "theirs" and sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "b.txt"]

@@ -46,18 +46,10 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _check_output(path: Path, force: bool, what: str) -> None:
-    if path.exists() and not force:
-        raise FileExistsError(f"{what} {path} exists; pass --force to replace it")
-    if path.exists() and path.is_dir():
-        raise ValueError(f"{what} {path} is a directory")
-    if not path.parent.exists():
-        raise FileNotFoundError(f"folder {path.parent} for the {what} does not exist")
-
-
 def run(args) -> int:
     """Run ``deepleng plan``; returns the exit status."""
     from .. import load_vehicle
+    from ..io import check_target
     from ..planning.maneuvers import load_maneuver
     from ..planning.planner import PlanningError, plan, validation_summary
     from ..trajectory import Trajectory
@@ -65,7 +57,7 @@ def run(args) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise ValueError(f"--out {out}: the trajectory file must end in .npz")
-    _check_output(out, args.force, "output file")
+    check_target(out, args.force, "output file", "--force")
     plot_path = None
     if args.plot is not None:
         plot_path = Path(args.plot)
@@ -73,7 +65,7 @@ def run(args) -> int:
             raise ValueError(f"--plot {plot_path}: the figure must end in .png, .pdf or .svg")
         if plot_path.resolve() == out.resolve():
             raise ValueError("--plot and --out name the same file")
-        _check_output(plot_path, args.force, "figure")
+        check_target(plot_path, args.force, "figure", "--force")
     if args.repeat < 1:
         raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
     if args.knots is not None and args.knots < 3:

@@ -312,6 +312,14 @@ def test_cli_plan(tmp_path, capsys):
     assert main(["plan", "pole_balancing", "--out", str(tmp_path / "p.npz"), "--knots", "20", "--quiet",
                  "--no-replay", "--repeat", "2"]) == 2  # does not end in its start state
     assert not (tmp_path / "p.npz").exists()
+    # outputs checked before any solving, the messages naming which file
+    assert main(["plan", "quarter_helix", "--out", str(tmp_path / "nowhere" / "h.npz"), "--quiet"]) == 2
+    assert "for the output file does not exist" in capsys.readouterr().err
+    (tmp_path / "d.png").mkdir()
+    assert main(["plan", "quarter_helix", "--out", str(tmp_path / "h2.npz"), "--plot", str(tmp_path / "d.png"),
+                 "--force", "--quiet"]) == 2
+    assert f"figure {tmp_path / 'd.png'} is a directory" in capsys.readouterr().err
+    assert not (tmp_path / "h2.npz").exists()
     # unknown maneuver, bad knots
     assert main(["plan", "backflip", "--out", str(tmp_path / "x.npz")]) == 2
     assert main(["plan", "quarter_helix", "--out", str(tmp_path / "x.npz"), "--knots", "2"]) == 2
