@@ -7,7 +7,8 @@ For each reference (the exact smooth open-loop reference, plus planned maneuvers
 * wall clock (``perf_counter``) and thread CPU time (``thread_time``: without the time the OS
   gave to other processes, which on this shared machine dominates the wall-clock tails);
 * the construction time (the compiled interval Function is cached on disk: the first build
-  on a machine compiles it, about 55 s at -O2; later builds load it);
+  on a machine compiles it, about 55 s at -O2, and the -O1 variant's about 16 s; later builds
+  load them);
 * a closed-loop simulation (``deepleng_ctrl.sim.simulate``, scenario ``--scenario``, default
   ``recovery``: 1.5 m to the side, 1 m deep, 25 deg off in heading, 0.3 m/s slow) with the
   NMPC at N = ``--horizon`` intervals.  Every step records its wall
@@ -21,7 +22,8 @@ For each reference (the exact smooth open-loop reference, plus planned maneuvers
   the QP for the predicted state, the feedback moves that solution to the measured state on
   its active set), the same with the QP solved in the feedback (``feedback="solve"``), and the
   previous default (``feedback="solve"``, shooting interval 0.1 s), and the default with its
-  interval Function compiled at ``-O1`` instead of ``nmpc_model.INTERVAL_LEVEL`` (``-O2``);
+  interval Function compiled at ``-O1`` instead of ``nmpc_model.INTERVAL_LEVEL`` (``-O2``;
+  left out when ``$DEEPLENG_CFLAGS`` is set, which replaces both levels);
   per variant the number of warm steps whose input came from the sensitivity
   (``sensitivity_steps`` of ``warm_steps``);
 * proxsuite's sparse backend on the same condensed QPs (re-solved from the recorded data
@@ -148,6 +150,15 @@ VARIANTS = {
 O1_VARIANT = "default_interval_O1"
 
 
+def _warm_up(fun: BufferedFunction, like: BufferedFunction, calls: int = 400) -> None:
+    """``calls`` untimed evaluations of ``fun`` on ``like``'s current inputs (a compiled
+    library's first few hundred calls in a process are 2-3x slower)."""
+    for dst, src in zip(fun.args, like.args):
+        dst[:] = src
+    for _ in range(calls):
+        fun.evaluate()
+
+
 def _intervals_at(vehicle, horizon: int, level: str) -> BufferedFunction:
     """The NMPC's ``horizon`` mapped intervals of ``vehicle`` compiled at gcc ``level``
     (what ``NMPCModel.intervals_buffered`` gives, at another level)."""
@@ -222,12 +233,16 @@ def bench_reference(name, vehicle, ref, args, scenario) -> dict:
         t0 = time.perf_counter()
         ctrls[label] = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp, **kw)
         build[label] = time.perf_counter() - t0
-    ctrls[O1_VARIANT] = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp)
-    ctrls[O1_VARIANT]._fun = _intervals_at(vehicle, args.horizon, "-O1")
-    build[O1_VARIANT] = None  # built beside the default, not timed
+    labels = list(VARIANTS)
+    if "DEEPLENG_CFLAGS" not in os.environ:  # (which would replace both levels alike)
+        ctrls[O1_VARIANT] = NMPC(vehicle, ref, args.dt, horizon=args.horizon, tvlqr=tvlqr, qp_tracker=qp)
+        ctrls[O1_VARIANT]._fun = _intervals_at(vehicle, args.horizon, "-O1")
+        build[O1_VARIANT] = None  # built beside the default, not timed
+        labels.append(O1_VARIANT)
     warm_up, rec = _closed_loop(ctrls["default"], vehicle, ref, args, scenario, record=True)
     sparse = _sparse_replay(rec.qps, ctrls["default"]._eps_abs)
-    labels = [*VARIANTS, O1_VARIANT]
+    if O1_VARIANT in ctrls:  # its library's first calls too, on the default's last inputs
+        _warm_up(ctrls[O1_VARIANT]._fun, ctrls["default"]._fun)
     runs = {label: [] for label in labels}
     for r in range(args.repeats):
         for label in labels[r % len(labels):] + labels[:r % len(labels)]:
@@ -291,7 +306,9 @@ def main(argv=None) -> int:
         for path in sorted(Path(args.trajectories).glob("*.npz")):
             refs[path.stem] = Trajectory.load(path)
     only = None if args.only is None else set(args.only.split(","))
-    results = {"machine": machine_info(), "settings": {**vars(args), "interval_level": INTERVAL_LEVEL},
+    results = {"machine": machine_info(),
+               "settings": {**vars(args), "interval_level": INTERVAL_LEVEL,
+                            "DEEPLENG_CFLAGS": os.environ.get("DEEPLENG_CFLAGS")},
                "scenario": scenario.to_dict(),
                "targets": {"step_median_ms": 5.0, "step_p99_ms": 15.0, "feedback_median_ms": 1.0},
                "references": {}}

@@ -25,16 +25,16 @@ class FileFormatError(ValueError):
 
 
 def check_target(path, overwrite: bool, what: str = "", how: str = "overwrite=True (or --force)") -> Path:
-    """``path`` as a Path if a file may be written there: FileExistsError if it exists and
-    ``overwrite`` is false (naming ``how`` to allow it), IsADirectoryError if it is a folder,
+    """``path`` as a Path if a file may be written there: IsADirectoryError if it is a folder,
+    FileExistsError if it exists and ``overwrite`` is false (naming ``how`` to allow it),
     FileNotFoundError if its folder does not exist.  ``what`` names the file in the messages
     (e.g. ``"figure"``); a command checks its outputs with it before any long work."""
     path = Path(path)
     name = f"{what} {path}" if what else str(path)
+    if path.is_dir():  # first: no --force could make a folder a file
+        raise IsADirectoryError(f"{name} is a directory")
     if path.exists() and not overwrite:
         raise FileExistsError(f"{name} exists; pass {how} to replace it")
-    if path.exists() and path.is_dir():
-        raise IsADirectoryError(f"{name} is a directory")
     if not path.parent.exists():
         raise FileNotFoundError(f"folder {path.parent}{f' for the {what}' if what else ''} does not exist")
     return path

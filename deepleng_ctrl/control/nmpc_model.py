@@ -45,7 +45,8 @@ NP = len(PARAM_NAMES)
 SUPPORTED_PARAMS = ("added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density")
 #: gcc level of the interval Function (the other compiled Functions keep -O1): measured 0.87-0.91
 #: ms for 20 intervals against 0.99-1.19 ms at -O1 (thread time, same process; about 55 s of
-#: compiling once, against about 16 s), results equal to -O1's to 4e-12 (fused multiply-adds)
+#: compiling once, against 16-20 s), results equal to -O1's to 4e-12 (fused multiply-adds).
+#: ``$DEEPLENG_CFLAGS``, if set, replaces it like every other flag (compile_function).
 INTERVAL_LEVEL = "-O2"
 
 

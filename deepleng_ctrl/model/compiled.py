@@ -84,25 +84,26 @@ def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") ->
     for a native build, the host CPU (:func:`host_fingerprint`), written atomically (compile
     to a temporary name, then rename), so a vehicle with other numbers gets another file and
     concurrent processes never load a half-written one.  ``$DEEPLENG_CFLAGS`` replaces the
-    optimization flags (``-shared -fPIC`` are always added); without it a compiler that
-    rejects ``-march=native`` gets the portable ``-O1``.  Measured (bench/bench_nmpc.py): the
+    optimization flags, ``level`` included (``-shared -fPIC`` are always added); without it a
+    compiler that rejects ``-march=native`` gets the portable ``level``.  Measured (bench/bench_nmpc.py): the
     interval Function of the default vehicle has ~167k SX instructions; CasADi's SX virtual
     machine evaluates 20 of them in ~22 ms, the ``-O1`` code in ~1.2 ms, ``-O1
     -march=native`` in ~1.05 ms (thread time, after the first few hundred calls of a
-    process, which are 2-3x slower); compiling takes ~20 s once.  ``level="-O2"`` (what the
+    process, which are 2-3x slower); compiling takes 16-20 s once.  ``level="-O2"`` (what the
     NMPC's interval Function uses) evaluates them in ~0.88 ms and compiles in ~55 s; its
     results differ from ``-O1``'s in the last bits (4e-12 at most on the interval's outputs:
     gcc contracts a * b + c into fused multiply-adds from -O2 on).  Raises ValueError for a
     ``level`` not in :data:`LEVELS`, RuntimeError with the compiler's output if no C compiler
     is found or every flag set fails.
     """
+    flag_sets = _flag_sets(level)  # a bad level is refused before the code generation
     name = fun.name()
     cg = ca.CodeGenerator(name, {"with_header": False})
     cg.add(fun)
     src = cg.dump()
     root = Path(cache_dir) if cache_dir is not None else _cache_dir()
     errors = []
-    for flags, key in _flag_sets(level):
+    for flags, key in flag_sets:
         lib = root / f"{name}_{hashlib.sha256((src + key).encode()).hexdigest()[:20]}.so"
         if lib.exists():
             return ca.external(name, str(lib))

@@ -571,10 +571,9 @@ def run_campaign(kind: str, vehicle, references: dict, controllers: list, scenar
 
 def _remove_summary_figures(out: Path, references: dict, scenarios: list) -> None:
     """Delete the summary figures this study draws (``robustness__<m>``, ``errors__<m>__<s>``)
-    that an earlier study left in ``out/figures`` (a fresh start with ``--force``).  The error
-    figures are drawn from the first-seed runs simulated in this process, so a study resumed
-    after an interruption would otherwise keep, under this study's name, the figure of the
-    study it replaced (the report lists the figures that exist)."""
+    that an earlier study left in ``out/figures`` (a fresh start with ``--force``): until this
+    study has drawn its own (at its end, and never with ``figures="none"``), the folder would
+    show the replaced study's figures under this study's names."""
     stems = [f"robustness__{m}" for m in references]
     stems += [f"errors__{m}__{s.name}" for m in references for s in scenarios]
     for stem in stems:

@@ -64,7 +64,8 @@ def test_host_fingerprint_names_the_architecture():
     assert isinstance(fp, str) and fp.splitlines()[0] != ""
 
 
-def test_level_sets_the_flags_and_a_bad_level_is_refused(tmp_path):
+def test_level_sets_the_flags_and_a_bad_level_is_refused(tmp_path, monkeypatch):
+    monkeypatch.delenv("DEEPLENG_CFLAGS", raising=False)  # it would replace the level
     native, portable = compiled._flag_sets("-O2")
     assert native[0][0] == "-O2" and "-march=native" in native[0] and portable[0] == ("-O2", "-shared", "-fPIC")
     assert compiled._flag_sets()[1][0] == ("-O1", "-shared", "-fPIC")  # the default level

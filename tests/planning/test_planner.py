@@ -317,7 +317,7 @@ def test_cli_plan(tmp_path, capsys):
     assert "for the output file does not exist" in capsys.readouterr().err
     (tmp_path / "d.png").mkdir()
     assert main(["plan", "quarter_helix", "--out", str(tmp_path / "h2.npz"), "--plot", str(tmp_path / "d.png"),
-                 "--force", "--quiet"]) == 2
+                 "--quiet"]) == 2  # said whether or not --force is given
     assert f"figure {tmp_path / 'd.png'} is a directory" in capsys.readouterr().err
     assert not (tmp_path / "h2.npz").exists()
     # unknown maneuver, bad knots
