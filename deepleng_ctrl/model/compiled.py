@@ -85,11 +85,11 @@ def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") ->
     to a temporary name, then rename), so a vehicle with other numbers gets another file and
     concurrent processes never load a half-written one.  ``$DEEPLENG_CFLAGS`` replaces the
     optimization flags, ``level`` included (``-shared -fPIC`` are always added); without it a
-    compiler that rejects ``-march=native`` gets the portable ``level``.  Measured (bench/bench_nmpc.py): the
-    interval Function of the default vehicle has ~167k SX instructions; CasADi's SX virtual
-    machine evaluates 20 of them in ~22 ms, the ``-O1`` code in ~1.2 ms, ``-O1
-    -march=native`` in ~1.05 ms (thread time, after the first few hundred calls of a
-    process, which are 2-3x slower); compiling takes 16-20 s once.  ``level="-O2"`` (what the
+    compiler that rejects ``-march=native`` gets the portable ``level``.  Measured
+    (bench/bench_nmpc.py): the interval Function of the default vehicle has ~167k SX
+    instructions; CasADi's SX virtual machine evaluates 20 of them in ~22 ms, the ``-O1``
+    code in ~1.2 ms, ``-O1 -march=native`` in ~1.05 ms (thread time, after the first few
+    hundred calls of a process, which are 2-3x slower); compiling takes 16-20 s once.  ``level="-O2"`` (what the
     NMPC's interval Function uses) evaluates them in ~0.88 ms and compiles in ~55 s; its
     results differ from ``-O1``'s in the last bits (4e-12 at most on the interval's outputs:
     gcc contracts a * b + c into fused multiply-adds from -O2 on).  Raises ValueError for a

@@ -55,8 +55,8 @@ def test_compare_smoke_writes_results_and_refuses_overwrite(traj_dir, tmp_path, 
     assert cli_main(["compare"] + argv) == 2
     assert "not empty" in capsys.readouterr().err
     assert (out / "results.json").read_bytes() == before
-    # ... unless --force, which removes the summary figures this study would draw (a resumed
-    # study must not show the replaced one's), and nothing else
+    # ... unless --force, which removes the summary figures this study would draw (with
+    # --figures none it draws none, and the replaced study's must not stand in), and nothing else
     (out / "figures" / "unrelated.png").write_bytes(b"kept")
     assert (out / "figures" / "robustness__wiggle.png").is_file()
     assert main(argv[:-1] + ["--figures", "none", "--force", "--quiet"]) == 0
