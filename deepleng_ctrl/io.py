@@ -24,7 +24,14 @@ class FileFormatError(ValueError):
     """A file is not of the expected format (wrong kind, version, keys or shapes)."""
 
 
-def check_target(path, overwrite: bool, what: str = "", how: str = "overwrite=True (or --force)") -> Path:
+_HOW = "overwrite=True (or --force)"
+
+
+def _exists(name, how: str = _HOW) -> str:
+    return f"{name} exists; pass {how} to replace it"
+
+
+def check_target(path, overwrite: bool, what: str = "", how: str = _HOW) -> Path:
     """``path`` as a Path if a file may be written there: IsADirectoryError if it is a folder,
     FileExistsError if it exists and ``overwrite`` is false (naming ``how`` to allow it),
     FileNotFoundError if its folder does not exist.  ``what`` names the file in the messages
@@ -34,7 +41,7 @@ def check_target(path, overwrite: bool, what: str = "", how: str = "overwrite=Tr
     if path.is_dir():  # first: no --force could make a folder a file
         raise IsADirectoryError(f"{name} is a directory")
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{name} exists; pass {how} to replace it")
+        raise FileExistsError(_exists(name, how))
     if not path.parent.exists():
         raise FileNotFoundError(f"folder {path.parent}{f' for the {what}' if what else ''} does not exist")
     return path
@@ -58,7 +65,7 @@ def atomic_write_bytes(path, data: bytes, *, overwrite: bool = False) -> Path:
     existence check and the rename are two steps)."""
     path = check_target(path, overwrite)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    exists = f"{path} exists; pass overwrite=True (or --force) to replace it"
+    exists = _exists(path)  # the race's message is the check's
     try:
         with os.fdopen(fd, "wb") as fh:
             if hasattr(os, "fchmod"):  # POSIX

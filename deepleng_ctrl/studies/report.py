@@ -250,14 +250,10 @@ def write_reports(blocks: list, folder: Path, *, title: str, overwrite: bool = F
     Both are rendered before either is written, so a page that cannot be rendered (e.g. an
     unreadable figure) leaves neither file behind; without ``overwrite`` both names are
     checked first."""
-    from ..io import atomic_write_text
+    from ..io import atomic_write_text, check_target
 
     folder = Path(folder)
-    paths = folder / "report.md", folder / "report.html"
-    if not overwrite:
-        for path in paths:
-            if path.exists():
-                raise FileExistsError(f"{path} exists (not overwritten)")
+    paths = tuple(check_target(folder / name, overwrite) for name in ("report.md", "report.html"))
     texts = to_markdown(blocks), to_html(blocks, folder, title)
     return tuple(atomic_write_text(path, text, overwrite=overwrite) for path, text in zip(paths, texts))
 
