@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from ..checks import check_positive
-from ..io import atomic_write_json
+from ..io import atomic_write_json, check_target
 from ..studies.reachability import (RESULTS_FORMAT, best_achievable, format_table, knowledge_ablation,
                                     reachable_from, recorded_scenario, run_key, select_runs, summarize_reachability,
                                     ablation_text)
@@ -105,16 +105,11 @@ def _load_results(args) -> tuple:
     if not res_path.is_file():
         raise FileNotFoundError(f"no results.json in {folder}")
     out = Path(args.out) if args.out else folder / "reachability.json"
-    if out.is_dir():
-        raise IsADirectoryError(f"--out {out} is a folder; give a file name")
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"--out {out}: the folder {out.parent} does not exist")
     if args.resume and args.force:
         raise ValueError("--resume keeps the runs in --out and --force replaces them: give one")
+    out = check_target(out, args.force or args.resume, "--out", how="--resume to continue it or --force")
     if args.resume and not out.is_file():
         raise FileNotFoundError(f"--resume: {out} not found (nothing to resume)")
-    if out.exists() and not (args.force or args.resume):
-        raise FileExistsError(f"{out} exists; pass --force to overwrite it or --resume to continue it")
     try:
         results = json.loads(res_path.read_text())
     except json.JSONDecodeError as exc:

@@ -342,7 +342,7 @@ def test_app_checks_its_output_first_and_resumes_an_interrupted_check(reference,
 
     monkeypatch.setattr(app, "_check_run", counting)
     interrupt = True
-    for bad, says in ((tmp_path, "is a folder"), (tmp_path / "nowhere" / "r.json", "does not exist")):
+    for bad, says in ((tmp_path, "is a directory"), (tmp_path / "nowhere" / "r.json", "does not exist")):
         assert main(fast + ["--out", str(bad)]) == 2
         assert says in capsys.readouterr().err and not solved
     out = tmp_path / "r.json"
