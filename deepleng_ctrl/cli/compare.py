@@ -122,9 +122,11 @@ def check_study_options(args, *, scenarios: bool = True) -> None:
     from ..studies.campaign import RunSettings
 
     # the names: known, unique, at least one of each (the sweep's scenarios are its grid's)
-    _study._check_comparison(csv_list(args.controllers), csv_list(args.scenarios) if scenarios else ["nominal"], 1)
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    try:
+        _study._check_comparison(csv_list(args.controllers), csv_list(args.scenarios) if scenarios else ["nominal"],
+                                 args.seeds)
+    except ValueError as exc:
+        raise _option_error(exc, ("seeds",)) from None
     if args.trajectories is not None:
         given = [f"--{n.replace('_', '-')}" for n in ("plan_margin", "thrust_margin") if getattr(args, n) is not None]
         if given:

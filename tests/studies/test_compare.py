@@ -82,7 +82,7 @@ def test_compare_bad_arguments(traj_dir, tmp_path, capsys):
     ("--horizon", "0", "--horizon must be an integer >= 1"), ("--step", "0", "--step must be a finite number > 0"),
     ("--step", "0.1", "--step must not exceed dt"), ("--settle", "-1", "--settle must be a finite number >= 0"),
     ("--goal-tolerance", "-1", "--goal-tolerance must be a finite number > 0"), ("--dt", "nan", "--dt must be a finite number > 0"),
-    ("--seeds", "0", "--seeds must be >= 1"), ("--controllers", "pid", "unknown controller 'pid'"),
+    ("--seeds", "0", "--seeds must be an integer >= 1"), ("--controllers", "pid", "unknown controller 'pid'"),
     ("--controllers", "tvlqr,tvlqr", "controllers must be unique"),
     ("--plan-margin", "2", "--plan-margin must be in (0, 1]"), ("--thrust-margin", "0", "--thrust-margin must be in"),
     ("--workers", "0", "--workers must be an integer >= 1"), ("--retries", "-1", "--retries must be an integer >= 0")])
