@@ -46,10 +46,33 @@ from deepleng_ctrl.sim import CurrentProcess, Plant, StateSensor, get_scenario, 
 from deepleng_ctrl.studies.compare import _vehicle_for, plan_references
 
 
-def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25) -> dict:
+PACINGS = ("sleep", "spin", "none")
+
+
+def wait_until(deadline: float, pacing: str = "sleep") -> float:
+    """Wait for ``time.perf_counter()`` to reach ``deadline`` [s]: ``"sleep"`` (the OS
+    sleeps the thread), ``"spin"`` (busy-wait, the core kept running) or ``"none"`` (no
+    wait: back to back).  Returns how late the call already was [s] (0 if early)."""
+    pause = deadline - time.perf_counter()
+    if pacing == "sleep":
+        if pause > 0.0:
+            time.sleep(pause)
+    elif pacing == "spin":
+        while time.perf_counter() < deadline:
+            pass
+    elif pacing != "none":
+        raise ValueError(f"pacing must be one of {PACINGS}, got {pacing!r}")
+    return max(0.0, -pause)
+
+
+def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25, pacing: str = "sleep") -> dict:
     """One real-time paced closed loop (see the module docstring); per-step records.  The
     observer is the simulator's for this controller and scenario (the navigation filter
-    under ``"navigation"`` sensors, for either controller)."""
+    under ``"navigation"`` sensors, for either controller).  ``pacing``: how the loop waits
+    for its next period (:func:`wait_until`; ``"sleep"`` is the real-time loop, the others
+    are for ``bench/bench_pacing.py``)."""
+    if pacing not in PACINGS:
+        raise ValueError(f"pacing must be one of {PACINGS}, got {pacing!r}")
     from deepleng_ctrl.sim.loop import _observer  # the loop's own observer choice
 
     dt = controller.dt
@@ -71,10 +94,7 @@ def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25)
     t_wall0 = time.perf_counter()
     for k in range(n):
         t = ref.t0 + k * dt
-        pause = t_wall0 + k * dt - time.perf_counter()
-        if pause > 0.0:
-            time.sleep(pause)
-        late[k] = max(0.0, -pause)
+        late[k] = wait_until(t_wall0 + k * dt, pacing)
         x = plant.state()
         w0, c0 = time.perf_counter(), time.thread_time()
         est = observer.estimate(t, x, u_app)
@@ -92,6 +112,19 @@ def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25)
     return {"wall": wall, "cpu": cpu, "est_wall": est_wall, "est_cpu": est_cpu, "busy": busy, "late": late,
             "final_error": final,
             "stats": dict(getattr(controller, "stats", {}))}
+
+
+def plain_tracker_setup(maneuver: str, horizon: int = 20, dt: float = 0.05):
+    """``(vehicle, reference, QPTracker)``: the built-in ``maneuver`` planned as ``deepleng
+    compare`` plans it, the vehicle its reference was planned for, and the plain QP tracker
+    of that reference (``horizon`` steps of ``dt`` [s]); SystemExit if planning fails."""
+    base = load_vehicle()
+    refs, _, failed = plan_references(base, [maneuver])
+    if not refs:
+        raise SystemExit(f"planning failed: {failed}")
+    ref = refs[maneuver]
+    vehicle = _vehicle_for(base, ref)
+    return vehicle, ref, QPTracker(vehicle, ref, dt=dt, horizon=horizon, tvlqr=TVLQR(vehicle, ref, dt))
 
 
 def _pct(a, q):
@@ -147,14 +180,7 @@ def main(argv=None) -> int:
                              "oracle's estimate (the tracker's own step), under 'navigation' the filter's")
     parser.add_argument("--seed", type=int, default=1000)
     args = parser.parse_args(argv)
-    base = load_vehicle()
-    refs, _, failed = plan_references(base, [args.maneuver])
-    if not refs:
-        raise SystemExit(f"planning failed: {failed}")
-    ref = refs[args.maneuver]
-    vehicle = _vehicle_for(base, ref)
-    tv = TVLQR(vehicle, ref, 0.05)
-    plain = QPTracker(vehicle, ref, dt=0.05, horizon=args.horizon, tvlqr=tv)
+    vehicle, ref, plain = plain_tracker_setup(args.maneuver, args.horizon)
     load0 = os.getloadavg()
     rows = {}
     for name in args.scenarios.split(","):
