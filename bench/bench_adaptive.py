@@ -70,9 +70,8 @@ def paced_run(vehicle, controller, ref, scenario, seed: int, *, n_sub: int = 25,
     observer is the simulator's for this controller and scenario (the navigation filter
     under ``"navigation"`` sensors, for either controller).  ``pacing``: how the loop waits
     for its next period (:func:`wait_until`; ``"sleep"`` is the real-time loop, the others
-    are for ``bench/bench_pacing.py``)."""
-    if pacing not in PACINGS:
-        raise ValueError(f"pacing must be one of {PACINGS}, got {pacing!r}")
+    are for ``bench/bench_pacing.py``; an unknown one is refused by :func:`wait_until` at
+    the first step)."""
     from deepleng_ctrl.sim.loop import _observer  # the loop's own observer choice
 
     dt = controller.dt
