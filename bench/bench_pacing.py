@@ -15,14 +15,13 @@ of the machine:
 
 Cases, each step timed in thread CPU time:
 
-* ``workload``: a fixed numpy workload (60 products of 30 x 30 matrices, about 1 ms): the
+* ``workload``: a fixed numpy workload (60 times ``x <- a x a' + p`` on 30 x 30 matrices, about 1 ms): the
   baseline that is not this package's code;
 * ``europa observer`` and ``europa step``: the plain QP tracker's closed loop on ``europa``
   (the navigation filter's step, and filter + tracker), as in ``bench_adaptive``.
 
 If ``sleep`` costs more than ``none`` for the workload by about the same factor as for the
-filter, the penalty is the machine's (a core woken from idle: caches and frequency), not the
-filter's.  Usage (from the repository root)::
+filter, the penalty is the machine's (a core woken from idle), not the filter's.  Usage (from the repository root)::
 
     python -m bench.bench_pacing [--out bench/results/pacing.json] [--repeats 3] [--seed 1000]
 """
@@ -43,8 +42,8 @@ DT = 0.05  # s: the control period of every case
 
 
 def workload_run(pacing: str, steps: int, seed: int = 0) -> np.ndarray:
-    """Thread CPU time [s] of each of ``steps`` calls of a fixed numpy workload, one per
-    ``DT`` period under ``pacing``."""
+    """Thread CPU time [s] of each of ``steps`` calls of a fixed numpy workload (60 times
+    ``x <- a x a' + p``, 30 x 30), one per ``DT`` period under ``pacing``."""
     rng = np.random.default_rng(seed)
     a, p = 0.1 * rng.standard_normal((30, 30)), rng.standard_normal((30, 30))
     out = np.empty(steps)
