@@ -15,13 +15,15 @@ of the machine:
 
 Cases, each step timed in thread CPU time:
 
-* ``workload``: a fixed numpy workload (60 times ``x <- a x a' + p`` on 30 x 30 matrices, about 1 ms): the
-  baseline that is not this package's code;
+* ``workload``: a fixed numpy workload (60 times ``x <- a x a' + p`` on 30 x 30 matrices,
+  about 1 ms): the baseline that is not this package's code;
 * ``europa observer`` and ``europa step``: the plain QP tracker's closed loop on ``europa``
   (the navigation filter's step, and filter + tracker), as in ``bench_adaptive``.
 
 If ``sleep`` costs more than ``none`` for the workload by about the same factor as for the
-filter, the penalty is the machine's (a core woken from idle), not the filter's.  Usage (from the repository root)::
+filter, the penalty is the machine's (a core woken from idle), not the filter's.
+
+Usage (from the repository root)::
 
     python -m bench.bench_pacing [--out bench/results/pacing.json] [--repeats 3] [--seed 1000]
 """
