@@ -89,9 +89,9 @@ def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") ->
     (bench/bench_nmpc.py): the interval Function of the default vehicle has ~167k SX
     instructions; CasADi's SX virtual machine evaluates 20 of them in ~22 ms, the ``-O1``
     code in ~1.2 ms, ``-O1 -march=native`` in ~1.05 ms (thread time, after the first few
-    hundred calls of a process, which are 2-3x slower); compiling takes 16-20 s once.  ``level="-O2"`` (what the
-    NMPC's interval Function uses) evaluates them in ~0.88 ms and compiles in ~55 s; its
-    results differ from ``-O1``'s in the last bits (4e-12 at most on the interval's outputs:
+    hundred calls of a process, which are 2-3x slower); compiling takes 16-20 s once.
+    ``level="-O2"`` (what the NMPC's interval Function uses) evaluates them in ~0.88 ms and
+    compiles in ~55 s; its results differ from ``-O1``'s in the last bits (4e-12 at most on the interval's outputs:
     gcc contracts a * b + c into fused multiply-adds from -O2 on).  Raises ValueError for a
     ``level`` not in :data:`LEVELS`, RuntimeError with the compiler's output if no C compiler
     is found or every flag set fails.
