@@ -53,6 +53,11 @@ def skew(w: np.ndarray) -> np.ndarray:
 def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` from unit quaternions ``(..., 4)`` in (x, y, z, w)."""
     quat = np.asarray(quat, dtype=float)
+    if quat.shape == (4,):  # one quaternion (the control loop's case): floats, one array, ~5x faster
+        x, y, z, w = quat.tolist()
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
     x, y, z, w = (quat[..., i] for i in range(4))
     r = np.empty(quat.shape[:-1] + (3, 3))
     r[..., 0, 0] = 1 - 2 * (y * y + z * z)

@@ -55,6 +55,8 @@ __all__ = ["AdaptiveNMPC", "AdaptiveQPTracker", "AdaptiveTVLQR", "AdaptiveTracke
            "consistent_feedforward", "position_shrink", "prior_conflict", "quantize_params", "remaining"]
 
 _NQ, _NU = 9, 3
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 _PRIOR_NEGLIGIBLE = 0.01  # position_shrink: trace(P_pp) below this times prior_std^2 -> no prior
 _SWITCH_DEFAULT = sys.getswitchinterval()
 _SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
@@ -64,7 +66,8 @@ _SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
 def check_estimate(estimate, nx: int = 17) -> str:
     """Why ``estimate`` cannot be used ("" if it can): the time, state (``nx``,), current
     (3,) and every parameter must be finite, the quaternion unit (to 1e-6 after the
-    estimator's normalization), scale parameters positive."""
+    estimator's normalization), scale parameters positive.  Runs every control step, so
+    scalar parameters (the filter's) are checked as floats, without numpy round trips."""
     try:
         t = float(estimate.t)
         x = np.asarray(estimate.x, dtype=float)
@@ -73,17 +76,23 @@ def check_estimate(estimate, nx: int = 17) -> str:
         return f"malformed estimate ({exc})"
     if not math.isfinite(t):
         return f"non-finite time {t}"
-    if x.shape != (nx,) or not np.all(np.isfinite(x)):
+    if x.shape != (nx,) or not np.isfinite(x).all():
         return f"state not {nx} finite numbers"
-    if abs(float(np.linalg.norm(x[3:7])) - 1.0) > 1e-6:
-        return f"quaternion norm {np.linalg.norm(x[3:7]):.9g} is not 1"
-    if c.shape != (3,) or not np.all(np.isfinite(c)):
+    quat = x[3:7]
+    norm = math.sqrt(float(quat @ quat))
+    if abs(norm - 1.0) > 1e-6:
+        return f"quaternion norm {norm:.9g} is not 1"
+    if c.shape != (3,) or not np.isfinite(c).all():
         return "current not 3 finite numbers"
     for key, val in dict(estimate.params or {}).items():
-        arr = np.asarray(val, dtype=float)
-        if not np.all(np.isfinite(arr)):
+        if isinstance(val, float):
+            finite, positive = math.isfinite(val), val > 0.0
+        else:
+            arr = np.asarray(val, dtype=float)
+            finite, positive = bool(np.isfinite(arr).all()), bool((arr > 0.0).all())
+        if not finite:
             return f"parameter {key} = {val} is not finite"
-        if key.endswith("_scale") and np.any(arr <= 0.0):
+        if key.endswith("_scale") and not positive:
             return f"parameter {key} = {val} must be > 0"
     return ""
 
@@ -185,10 +194,10 @@ def position_shrink(estimate, prior_std: float | None):
     rot = quat_to_matrix(estimate.x[3:7])
     p_w = rot @ cov[:3, :3] @ rot.T
     try:
-        gain = s0 * np.linalg.inv(s0 * np.eye(3) + 0.5 * (p_w + p_w.T))
+        gain = s0 * np.linalg.inv(s0 * _EYE3 + 0.5 * (p_w + p_w.T))
     except np.linalg.LinAlgError:  # a covariance that is not one: the estimate as is
         return None
-    return gain if np.isfinite(gain.sum()) else None
+    return gain if math.isfinite(float(gain.sum())) else None
 
 
 def prior_conflict(gain, prior_std: float, offset) -> float:
@@ -203,6 +212,15 @@ def prior_conflict(gain, prior_std: float, offset) -> float:
     Bayesian model checking, e.g. Evans & Moshonov 2006)."""
     e = np.asarray(offset, dtype=float)
     return float(e @ gain @ e) / (prior_std * prior_std)
+
+
+def _relative_change(a, b) -> float:
+    """``max |b - a| / max(|a|, 1e-3)`` over the entries of two parameter values (floats, the
+    filter's scalars, without numpy; or arrays)."""
+    if isinstance(a, float) and isinstance(b, float):
+        return abs(b - a) / max(abs(a), 1e-3)
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return float(np.max(np.abs(b - a) / np.maximum(np.abs(a), 1e-3)))
 
 
 def _rk4(model, x, u, dt: float, current):
@@ -589,7 +607,7 @@ class AdaptiveTracker:
     def __call__(self, t: float, x) -> np.ndarray:
         """``u (3,)`` for the estimated state ``x (17,)`` at time ``t`` [s]."""
         x = np.asarray(x, dtype=float)
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             self.stats["held_steps"] += 1
             u = np.zeros(_NU) if self._u_prev is None else self._u_prev.copy()
             self.info = {"held": True, "plan": self.stats["adopted"]}
@@ -634,13 +652,12 @@ class AdaptiveTracker:
 
     def _moved(self, estimate) -> bool:
         params, current = self._built_for
-        if np.max(np.abs(np.asarray(estimate.current, dtype=float) - current)) > self.current_tolerance:
+        if float(np.abs(np.asarray(estimate.current, dtype=float) - current).max()) > self.current_tolerance:
             return True
-        keys = set(params) | set(estimate.params or {})
-        for key in keys:
-            a = np.asarray(params.get(key, 1.0 if key.endswith("_scale") else 0.0), dtype=float)
-            b = np.asarray((estimate.params or {}).get(key, 1.0 if key.endswith("_scale") else 0.0), dtype=float)
-            if np.max(np.abs(b - a) / np.maximum(np.abs(a), 1e-3)) > self.param_tolerance:
+        new = estimate.params or {}
+        for key in set(params) | set(new):
+            default = 1.0 if key.endswith("_scale") else 0.0
+            if _relative_change(params.get(key, default), new.get(key, default)) > self.param_tolerance:
                 return True
         return False
 

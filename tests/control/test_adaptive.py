@@ -113,6 +113,22 @@ def test_a_nan_estimate_is_rejected_and_counted(vehicle, cruise):
     assert "state" in check_estimate(_estimate(0.0, bad_x)) and check_estimate(_estimate(0.0, x)) == ""
 
 
+def test_check_estimate_names_each_bad_parameter(cruise):
+    """Scalar parameters (checked as floats) and array ones (as arrays) get the same verdicts."""
+    x = cruise.state(0.0)
+    assert check_estimate(_estimate(0.0, x, damping_scale=0.8, com_shift=(0.0, 0.0, 0.003))) == ""
+    assert check_estimate(_estimate(0.0, x, damping_scale=np.float64(0.8))) == ""
+    for value in (float("nan"), (1.0, float("inf"), 1.0), np.array([np.nan])):
+        assert "damping_scale" in check_estimate(_estimate(0.0, x, damping_scale=value)) and "finite" in \
+            check_estimate(_estimate(0.0, x, damping_scale=value))
+    for value in (0.0, -0.5, (1.0, 0.0, 1.0), np.array([1.0, -1.0])):
+        assert "must be > 0" in check_estimate(_estimate(0.0, x, added_mass_scale=value))
+    assert check_estimate(_estimate(0.0, x, com_shift=(0.0, -0.003, 0.0))) == ""  # not a scale: may be negative
+    bad_q = x.copy()
+    bad_q[3:7] *= 1.01
+    assert "quaternion norm" in check_estimate(_estimate(0.0, bad_q))
+
+
 def _assert_same_commands(vehicle, ref, adaptive, plain, *, steps, sigma, seed, atol):
     """Both controllers, reset, on the same seeded states near ``ref`` (tangent noise ``sigma``);
     the adaptive one fed the true nominal estimate (zero current): equal commands."""
