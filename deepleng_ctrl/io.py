@@ -34,7 +34,8 @@ def _exists(name, how: str = _HOW) -> str:
 def check_target(path, overwrite: bool, what: str = "", how: str = _HOW) -> Path:
     """``path`` as a Path if a file may be written there: IsADirectoryError if it is a folder,
     FileExistsError if it exists and ``overwrite`` is false (naming ``how`` to allow it),
-    FileNotFoundError if its folder does not exist.  ``what`` names the file in the messages
+    FileNotFoundError if its folder does not exist, NotADirectoryError if that "folder" is a
+    file.  ``what`` names the file in the messages
     (e.g. ``"figure"``); a command checks its outputs with it before any long work."""
     path = Path(path)
     name = f"{what} {path}" if what else str(path)
@@ -42,8 +43,11 @@ def check_target(path, overwrite: bool, what: str = "", how: str = _HOW) -> Path
         raise IsADirectoryError(f"{name} is a directory")
     if path.exists() and not overwrite:
         raise FileExistsError(_exists(name, how))
-    if not path.parent.exists():
-        raise FileNotFoundError(f"folder {path.parent}{f' for the {what}' if what else ''} does not exist")
+    if not path.parent.is_dir():
+        where = f"folder {path.parent}{f' for the {what}' if what else ''}"
+        if path.parent.exists():
+            raise NotADirectoryError(f"{where} is a file, not a folder")
+        raise FileNotFoundError(f"{where} does not exist")
     return path
 
 

@@ -9,8 +9,9 @@ Progress: IPOPT's iteration table (objective, ``inf_pr`` = constraint violation,
 solver fails or the problem is infeasible (the message names IPOPT's status), for a bad
 maneuver or option, or when an output file exists and ``--force`` is not given.  Nothing is
 half-written: output files are checked before solving, the figure is rendered in memory,
-and both files are written atomically after a successful solve (the trajectory is removed
-again if the figure cannot be written).
+and both files are written atomically after a successful solve, the figure first; if the
+trajectory then cannot be written, the figure is put back as it was (removed, or its old
+bytes restored under ``--force``), so a failed write leaves both files as they were.
 """
 
 from __future__ import annotations
@@ -109,18 +110,31 @@ def run(args) -> int:
         buf = io.BytesIO()
         fig.savefig(buf, format=plot_path.suffix.lower().lstrip("."), dpi=120)
         fig_bytes = buf.getvalue()
-    traj.save(out, overwrite=args.force)
-    print(f"wrote {out}")
-    if fig_bytes is not None:
-        from ..io import atomic_write_bytes
-
-        try:
-            atomic_write_bytes(plot_path, fig_bytes, overwrite=args.force)
-        except BaseException:
-            out.unlink(missing_ok=True)  # whole or nothing
-            raise
-        print(f"wrote {plot_path}")
+    _write_outputs(traj, out, plot_path, fig_bytes, args.force)
     if not report["ok"]:
         print("deepleng plan: warning: the validation found defects or bound violations above 1e-6 "
               "(see above)", file=sys.stderr)
     return 0
+
+
+def _write_outputs(traj, out: Path, plot_path: Path | None, fig_bytes: bytes | None, force: bool) -> None:
+    """Write the figure (if any), then the trajectory, each atomically; if the trajectory
+    fails, the figure is restored to what it was (module docstring) and the error raised."""
+    from ..io import atomic_write_bytes
+
+    if fig_bytes is not None:
+        old = plot_path.read_bytes() if plot_path.is_file() else None
+        atomic_write_bytes(plot_path, fig_bytes, overwrite=force)  # a failure here changed nothing
+        try:
+            traj.save(out, overwrite=force)
+        except BaseException:
+            if old is None:
+                plot_path.unlink(missing_ok=True)
+            else:
+                atomic_write_bytes(plot_path, old, overwrite=True)
+            raise
+        print(f"wrote {out}")
+        print(f"wrote {plot_path}")
+        return
+    traj.save(out, overwrite=force)
+    print(f"wrote {out}")

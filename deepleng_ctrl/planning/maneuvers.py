@@ -318,7 +318,7 @@ class Maneuver:
         (:func:`deepleng_ctrl.studies.compare.plan_references`, ``deepleng compare`` and ``deepleng
         run``), so that the feedback keeps authority under model mismatch; None = the
         comparison's defaults (:data:`deepleng_ctrl.studies.compare.DEFAULT_PLAN_MARGIN`,
-        :data:`~deepleng_ctrl.studies.compare.DEFAULT_THRUST_MARGIN`).  :func:`deepleng_ctrl.planner.plan`
+        :data:`~deepleng_ctrl.studies.compare.DEFAULT_THRUST_MARGIN`).  :func:`deepleng_ctrl.planning.planner.plan`
         itself plans with ``limits`` and ignores them.
     description : free text.
     """
@@ -471,6 +471,9 @@ def pole_balancing(*, start_speed: float = 1.0, knots: int = 40, thrust_limit: f
     nose-up and end in a steady nose-up climb (final acceleration and thruster rates zero,
     final position and velocity free).  ``thrust_limit`` [N] raises/lowers the symmetric
     thrust bound (None: the vehicle's limit); ``target`` is the cost's target position."""
+    check_positive(start_speed, "pole_balancing: start_speed", "m/s", allow_zero=True)
+    if thrust_limit is not None:
+        thrust_limit = check_positive(thrust_limit, "pole_balancing: thrust_limit", "N")
     up = rpy_to_quat(0.0, -0.5 * math.pi, 0.0)  # +90 deg elevation: negative pitch in FLU
     limits = ManeuverLimits() if thrust_limit is None else ManeuverLimits(thrust=(-thrust_limit, thrust_limit))
     return Maneuver(
@@ -500,6 +503,8 @@ def quarter_helix(*, speed: float = 1.0, radius: float = 10.0, depth_change: flo
     ``speed`` [m/s] at the origin to the same cruise at ``(radius, radius, depth_change)``.
     The end state equals the start state up to a rigid motion, so copies concatenate
     (:func:`concatenate_quarters`)."""
+    speed = check_positive(speed, "quarter_helix: speed", "m/s")
+    radius = check_positive(radius, "quarter_helix: radius", "m")
     end_q = rpy_to_quat(0.0, 0.0, 0.5 * math.pi)
     return Maneuver(
         name="quarter_helix",
@@ -580,7 +585,13 @@ def steep_elevation(*, height: float = 5.0, half_width: float = 3.0, knots: int 
     iterations, 22 s), since the hull has to run forward 4.5 m first so that
     the backward climb and a level return leave it at x = 0; ending it in a fixed -70 or
     -90 deg attitude did not converge with the margins.
+
+    ``half_width`` must be > 0, and ``height`` > 0 for the monotonic climb (a goal below
+    the start cannot be reached by a climb that never sinks): ValueError naming them.
     """
+    half_width = check_positive(half_width, "steep_elevation: half_width", "m")
+    height = check_positive(height, "steep_elevation: height", "m") if monotonic else \
+        check_number(height, "steep_elevation_rest: height")
     if not monotonic:
         return Maneuver(
             name="steep_elevation_rest",

@@ -417,8 +417,9 @@ class Planner:
 
         Parameters
         ----------
-        maneuver : Maneuver (or a built-in name / TOML path); its knots, scheme and
-            constraint structure must match this planner's.
+        maneuver : Maneuver (or a built-in name / TOML path); its constraint structure must
+            match this planner's (ValueError otherwise); it is solved on this planner's knots
+            and scheme, which replace its own (also in ``metadata["maneuver_spec"]``).
         warm_start : an earlier Trajectory used as the initial point (resampled to the knots).
         validate_result : run :func:`validate` and store its dict in the metadata.
         replay_dt : RK4 step of the open-loop replay in the validation [s].
@@ -448,6 +449,8 @@ class Planner:
         st = self.structure
         if (man.goal.quaternion is not None) != st.goal_orientation or man.monotonic_climb != st.monotonic_climb:
             raise ValueError(f"maneuver {man.name!r} does not have this planner's constraint structure {st}")
+        if (man.knots, man.scheme) != (self.knots, self.scheme):
+            man = man.replace(knots=self.knots, scheme=self.scheme)  # what is solved, and recorded
         scales, params = _check_params(params)
         vehicle = self.vehicle if not params else self.vehicle.modified(**params)
         limits = man.limits.resolve(vehicle.limits)

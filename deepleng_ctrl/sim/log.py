@@ -10,14 +10,19 @@ from ..trajectory import Trajectory
 __all__ = ["RunLog"]
 
 
+_NUMBER = (bool, int, float, np.integer, np.floating, np.bool_)
+
+
 def _numeric_info(infos: list) -> dict:
-    """``info_<key>`` (N,) arrays of the numeric fields of the controller's info dicts."""
+    """``info_<key>`` (N,) arrays of the numeric fields of the controller's info dicts; a step
+    where the key is missing or not a number (a status string in one step, a count in the
+    next) gets NaN."""
     keys = {}
     for d in infos:
         for k, val in d.items():
-            if isinstance(val, (bool, int, float, np.integer, np.floating, np.bool_)):
+            if isinstance(val, _NUMBER):
                 keys.setdefault(k, None)
-    return {"info_" + k: np.array([float(d.get(k, np.nan)) if d.get(k) is not None else np.nan for d in infos])
+    return {"info_" + k: np.array([float(v) if isinstance(v := d.get(k), _NUMBER) else np.nan for d in infos])
             for k in keys}
 
 

@@ -151,7 +151,7 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     plant = Plant(vehicle, scenario.initial_state(vehicle, reference.state(t0), real), dt_c / n_sub)
     observer = _observer(vehicle_plant, scenario, controller, real, rngs, sensor, plant.state(), t0, dt_c / n_sub,
                          current)
-    theta_true = scenario.truth_parameters(real)
+    theta_true = scenario.truth_parameters(real, vehicle_plant.hydro.fluid_density)
     adapt = getattr(controller, "adapt", None)
     tell_limits = _limit_teller(scenario, controller)
     told = None
@@ -168,9 +168,10 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         message = _divergence(x, log.x_ref[i], t, scenario.divergence_threshold)
         if message or i == n_ctrl:  # diverged, or the final state: no new command
             status = "diverged" if message else status
+            x_est = x  # the estimate's column: the filter's at the final instant, else the truth
             if observer.uses_filter and not message:
-                _estimate(observer, log, i, t, x, c, u_app, theta_true)
-            log.record_control(i, x, u_app, u_app)
+                x_est = _estimate(observer, log, i, t, x, c, u_app, theta_true).x
+            log.record_control(i, x_est, u_app, u_app)
             break
         if scenario.thrust_limit_schedule is not None:
             plant.set_thrust_limit(scenario.thrust_limit(t - t0))
@@ -206,12 +207,14 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         current.advance()
     wall = time.perf_counter() - wall0
     return _result(log, i + 1, status, message, plant, controller, reference, scenario, real, seed, dt_c, wall,
-                   observer)
+                   observer, theta_true)
 
 
 def _result(log: RunLog, n_valid: int, status: str, message: str, plant: Plant, controller, reference,
-            scenario: Scenario, real: dict, seed: int, dt_c: float, wall: float, observer=None) -> SimResult:
-    """Metrics and the log Trajectory of a finished (or stopped) run."""
+            scenario: Scenario, real: dict, seed: int, dt_c: float, wall: float, observer=None,
+            theta_true=None) -> SimResult:
+    """Metrics and the log Trajectory of a finished (or stopped) run (``theta_true``: the
+    plant's parameters, :meth:`Scenario.truth_parameters`, for the estimator's metrics)."""
     r = log.rows(n_valid)
     metrics, pos_err, att_err = run_metrics(r["t"], r["x"], r["x_ref"], r["u_app"], r["u_cmd"], r["ctrl_time"],
                                             t0=reference.t0, tf_ref=reference.tf, dt_c=dt_c, plant=plant,
@@ -219,10 +222,12 @@ def _result(log: RunLog, n_valid: int, status: str, message: str, plant: Plant, 
     metrics = {"status": status, "controller": getattr(controller, "name", type(controller).__name__), **metrics}
     if observer is not None and observer.uses_filter:
         metrics.update(estimator_metrics(log.estimator_rows(n_valid), r["t"], r["current"],
-                                         scenario.truth_parameters(real), observer.counters(), t0=reference.t0))
+                                         theta_true, observer.counters(), t0=reference.t0))
     meta = {"kind": "simulation", "status": status, "message": message, "controller": metrics["controller"],
             "scenario": scenario.to_dict(), "realization": real, "metrics": metrics,
             "reference": dict(reference.metadata), "seed": int(seed), "limits": plant.limits.to_dict()}
+    if hasattr(log, "est_names"):  # the labels of the est_error / est_std columns
+        meta["est_names"] = list(log.est_names)
     traj = log.trajectory(n_valid, meta, {"position_error": pos_err, "attitude_error": att_err})
     return SimResult(status=status, message=message, log=traj, metrics=metrics, realization=real,
                      info=log.infos)

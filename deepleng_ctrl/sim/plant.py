@@ -5,10 +5,15 @@ Integration
 -----------
 The plant is the full :class:`~deepleng_ctrl.model.vehicle.Vehicle` dynamics (Fossen 2021
 eq. 10.7: rigid multibody + added mass, Munk moments, linear and quadratic damping with the
-*exact* ``|x|``, buoyancy, current), integrated with the classical 4th-order Runge-Kutta
-scheme on the package's chart: stage states ``integrate(x, c h k_i)`` and the step
-``integrate(x, h/6 (k1 + 2 k2 + 2 k3 + k4))`` (RK4 with frozen-frame tangent increments, in
-the style of Runge-Kutta-Munthe-Kaas).  The default fine step, 2 ms, and why it suffices:
+*exact* ``|x|``, buoyancy, current), integrated with the classical Runge-Kutta stages on
+the package's chart: stage states ``integrate(x, c h k_i)`` and the step
+``integrate(x, h/6 (k1 + 2 k2 + 2 k3 + k4))`` (frozen-frame tangent increments, in the style
+of Runge-Kutta-Munthe-Kaas but without its commutator corrections).  The velocities are
+4th-order accurate; the pose is 2nd order once the step is small, since the composition of
+body-frame increments of a turning hull drops the ``[v_i, v_j]`` terms: over 0.8 s of a
+turning, accelerating state the pose error falls 11x, 16x, then 4.0x per halving of the step
+from h = 0.1 s (``tests/sim/test_sim.py``).  At the default fine step, 2 ms, that pose error
+is about 1e-7 m per 0.8 s, far below anything measured; the step and why it suffices:
 ``docs/simulation.md``.
 
 Actuator limits

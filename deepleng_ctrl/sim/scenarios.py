@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..checks import check_integer
+from ..checks import check_integer, check_positive
 from ..estimation.ekf import FilterConfig
 from ..planning.maneuvers import check_thrust_schedule, thrust_limit_at
 from .sensors import SensorConfig
@@ -208,6 +208,18 @@ class Scenario:
             raise ValueError(f"Scenario.mismatch must be below 1 (scales stay positive), got {self.mismatch}")
         if self.noise_std is not None and np.any(np.asarray(self.noise_std) < 0):
             raise ValueError("Scenario.noise_std must be >= 0")
+        if self.initial_offset_std is not None and np.any(np.asarray(self.initial_offset_std) < 0):
+            raise ValueError("Scenario.initial_offset_std must be >= 0")
+        if self.fluid_density is not None:
+            object.__setattr__(self, "fluid_density",
+                               check_positive(self.fluid_density, "Scenario.fluid_density", "kg/m^3"))
+        # one canonical form for the vector fields, tuples, however they were given (the JSON
+        # lists of to_dict() included): Scenario(**s.to_dict()) == s, and it stays hashable
+        for name in ("current", "com_shift", "noise_std", "initial_offset", "initial_offset_std",
+                     "initial_world_offset", "estimate_error_std"):
+            val = getattr(self, name)
+            if val is not None:
+                object.__setattr__(self, name, tuple(float(v) for v in val))
 
     def to_dict(self) -> dict:
         """JSON-ready fields (``Scenario(**d)`` rebuilds it, lists as tuples)."""
@@ -277,14 +289,23 @@ class Scenario:
                                      * np.asarray(self.estimate_error_std)).tolist()
         return out
 
-    def truth_parameters(self, realization: dict) -> np.ndarray:
+    def truth_parameters(self, realization: dict, nominal_density: float | None = None) -> np.ndarray:
         """(4,) the plant's ``theta`` (:data:`~deepleng_ctrl.model.parameters.PARAMETER_NAMES`
         and the CG offset): log added-mass scale, log damping scale, buoyancy surplus (relative
-        to the nominal) and the hull CG shift along the hull x axis [m]."""
+        to the nominal) and the hull CG shift along the hull x axis [m].
+
+        The buoyancy is ``rho g V`` times the buoyancy scale, so a plant :attr:`fluid_density`
+        enters the surplus as ``scale * rho / rho_nominal - 1``: ``nominal_density`` [kg/m^3]
+        is then required (the vehicle's ``hydro.fluid_density``; ValueError without it)."""
         shift = realization.get("com_shift", self.com_shift)
+        buoyancy = float(realization.get("buoyancy_scale", self.buoyancy_scale))
+        if self.fluid_density is not None:
+            if nominal_density is None:
+                raise ValueError(f"Scenario {self.name!r} sets fluid_density: truth_parameters needs the vehicle's "
+                                 f"nominal_density [kg/m^3]")
+            buoyancy *= float(self.fluid_density) / check_positive(nominal_density, "nominal_density", "kg/m^3")
         return np.array([math.log(realization["added_mass_scale"]), math.log(realization["damping_scale"]),
-                         realization.get("buoyancy_scale", self.buoyancy_scale) - 1.0,
-                         0.0 if shift is None else float(shift[0])])
+                         buoyancy - 1.0, 0.0 if shift is None else float(shift[0])])
 
     def plant(self, vehicle, realization: dict):
         """The truth vehicle for a realization (the nominal one if nothing is changed)."""

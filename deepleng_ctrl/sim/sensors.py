@@ -163,8 +163,17 @@ class SensorConfig:
         return cls(**data)
 
 
-def _period_steps(rate: float, fine_step: float) -> int:
-    return max(1, int(round(1.0 / (rate * fine_step))))
+def _period_steps(rate: float, fine_step: float, name: str) -> int:
+    """The sample period of ``rate`` [Hz] in whole fine steps; ValueError naming the rate if
+    the nearest whole period is more than 1 % off it (a 300 Hz IMU on 2 ms steps would
+    otherwise run at 250 Hz, its per-sample noise unchanged)."""
+    steps = max(1, int(round(1.0 / (rate * fine_step))))
+    achieved = 1.0 / (steps * fine_step)
+    if abs(achieved - rate) > 0.01 * rate:
+        raise ValueError(f"SensorConfig.{name} = {rate:g} Hz is not a whole number of the plant's "
+                         f"{fine_step * 1e3:g} ms fine steps (the nearest is {achieved:g} Hz): choose a rate whose "
+                         f"period is a multiple of the step")
+    return steps
 
 
 def _quat_mul_exp(quat, rotvec) -> np.ndarray:
@@ -183,8 +192,9 @@ class NavigationSensors:
     config : SensorConfig.
     rngs : dict of numpy Generators with keys ``imu``, ``dvl``, ``depth``, ``usbl``,
         ``encoders`` (the run's streams, :func:`~deepleng_ctrl.sim.scenarios.run_streams`).
-    fine_step : the plant's RK4 step h [s]; sample periods are whole multiples of it (the USBL
-        latency too: rounded to whole steps).
+    fine_step : the plant's RK4 step h [s]; sample periods are whole multiples of it (a rate
+        more than 1 % off the nearest is refused, ValueError; the USBL latency is rounded to
+        whole steps).
     t0 : start time [s] of the run (step 0).
 
     Attributes
@@ -198,9 +208,9 @@ class NavigationSensors:
         self.h = check_positive(fine_step, "NavigationSensors: fine_step", "s")
         self.t0 = float(t0)
         c = config
-        self.periods = {"imu": _period_steps(c.imu_rate, self.h), "dvl": _period_steps(c.dvl_rate, self.h),
-                        "depth": _period_steps(c.depth_rate, self.h), "usbl": _period_steps(c.usbl_rate, self.h),
-                        "encoders": _period_steps(c.encoder_rate, self.h)}
+        self.periods = {kind: _period_steps(getattr(c, f"{field}_rate"), self.h, f"{field}_rate")
+                        for kind, field in (("imu", "imu"), ("dvl", "dvl"), ("depth", "depth"), ("usbl", "usbl"),
+                                            ("encoders", "encoder"))}
         self._latency_steps = int(round(c.usbl_latency / self.h))
         self._rng = {k: rngs[k] for k in ("imu", "dvl", "depth", "usbl", "encoders")}
         self.gyro_bias = c.gyro_bias_std * self._rng["imu"].standard_normal(3)

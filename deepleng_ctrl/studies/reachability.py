@@ -780,7 +780,7 @@ def recorded_scenario(results: dict, name: str) -> Scenario:
             raise ValueError(f"results.json has no settings for scenario {name!r} and it is not built in")
         return SCENARIOS[name]
     try:
-        return Scenario(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+        return Scenario(**fields)  # its vector fields back to tuples: equal to the recorded one
     except TypeError as exc:
         raise ValueError(f"results.json settings for scenario {name!r} are malformed: {exc}") from exc
 

@@ -19,6 +19,10 @@ from deepleng_ctrl.planning.maneuvers import (
     cruise_trim,
     load_maneuver,
     maneuver_from_dict,
+    pole_balancing,
+    quarter_helix,
+    steep_elevation,
+    steep_elevation_rest,
 )
 from deepleng_ctrl.rotations import elevation, quat_to_rpy, rpy_to_quat
 from deepleng_ctrl.trajectory import Trajectory
@@ -196,6 +200,26 @@ def test_maneuver_validation_in_python():
     with pytest.raises(ValueError):
         m.replace(knots=1)
     assert m.to_dict()["goal"]["position"] == [1.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize("build, match", [
+    (lambda: pole_balancing(thrust_limit=-5.0), "pole_balancing: thrust_limit must be a finite number > 0"),
+    (lambda: pole_balancing(start_speed=float("nan")), "pole_balancing: start_speed must be"),
+    (lambda: quarter_helix(radius=-10.0), "quarter_helix: radius must be a finite number > 0"),
+    (lambda: quarter_helix(speed=0.0), "quarter_helix: speed must be a finite number > 0"),
+    (lambda: steep_elevation(height=-2.0), "steep_elevation: height must be a finite number > 0"),
+    (lambda: steep_elevation(half_width=0.0), "steep_elevation: half_width must be a finite number > 0"),
+    (lambda: steep_elevation_rest(height=float("inf")), "steep_elevation_rest: height must be a finite number"),
+])
+def test_builtin_maneuver_arguments_are_checked_by_name(build, match):
+    """A bad argument of a built-in maneuver is named, not a field derived from it."""
+    with pytest.raises(ValueError, match=match):
+        build()
+
+
+def test_builtin_maneuver_arguments_that_are_fine():
+    assert steep_elevation_rest(height=-2.0).goal.position[2] == -2.0  # rest to rest may dive
+    assert pole_balancing(start_speed=0.0, thrust_limit=60.0).limits.thrust[1] == 60.0
 
 
 def test_margins_and_thruster_angle_weight():

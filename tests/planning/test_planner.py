@@ -320,9 +320,39 @@ def test_cli_plan(tmp_path, capsys):
                  "--quiet"]) == 2  # said whether or not --force is given
     assert f"figure {tmp_path / 'd.png'} is a directory" in capsys.readouterr().err
     assert not (tmp_path / "h2.npz").exists()
+    (tmp_path / "afile").write_text("x")  # a figure "folder" that is a file: refused before solving
+    assert main(["plan", "quarter_helix", "--out", str(tmp_path / "h3.npz"), "--plot",
+                 str(tmp_path / "afile" / "f.png"), "--force", "--quiet"]) == 2
+    assert f"folder {tmp_path / 'afile'} for the figure is a file, not a folder" in capsys.readouterr().err
+    assert not (tmp_path / "h3.npz").exists()
     # unknown maneuver, bad knots
     assert main(["plan", "backflip", "--out", str(tmp_path / "x.npz")]) == 2
     assert main(["plan", "quarter_helix", "--out", str(tmp_path / "x.npz"), "--knots", "2"]) == 2
+
+
+def test_cli_plan_outputs_whole_or_neither(tmp_path, monkeypatch):
+    """If the trajectory cannot be written after the figure was, the figure is put back: removed
+    if it is new, its old bytes restored if ``--force`` replaced it; the old trajectory stays."""
+    from deepleng_ctrl.cli.plan import _write_outputs
+
+    traj = Trajectory(np.array([0.0, 1.0]), np.tile(np.r_[np.zeros(6), 1.0, np.zeros(10)], (2, 1)), np.zeros((2, 3)))
+    out, fig = tmp_path / "t.npz", tmp_path / "t.png"
+    _write_outputs(traj, out, fig, b"new figure", False)
+    assert fig.read_bytes() == b"new figure" and Trajectory.load(out).n == 2
+
+    def fail(self, path, *, overwrite=False):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Trajectory, "save", fail)
+    old_traj = out.read_bytes()
+    with pytest.raises(OSError, match="disk full"):
+        _write_outputs(traj, out, fig, b"newer figure", True)
+    assert fig.read_bytes() == b"new figure" and out.read_bytes() == old_traj
+    fresh = tmp_path / "fresh.png"
+    with pytest.raises(OSError, match="disk full"):
+        _write_outputs(traj, tmp_path / "u.npz", fresh, b"figure", False)
+    assert not fresh.exists() and not (tmp_path / "u.npz").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.npz", "t.png"]  # no temporary files left
 
 
 def test_cli_infeasible_writes_nothing(tmp_path, capsys):

@@ -143,9 +143,20 @@ def test_scenarios_round_trip_through_json_ready_dicts():
     import json
 
     for name, sc in SCENARIOS.items():
-        d = json.loads(json.dumps(sc.to_dict()))
-        again = Scenario(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-        assert again == sc, name
+        again = Scenario(**json.loads(json.dumps(sc.to_dict())))  # Scenario turns the lists back to tuples
+        assert again == sc and hash(again) == hash(sc), name
+    arrays = Scenario("a", current=np.array([0.1, 0.0, 0.0]), noise_std=np.full(16, 1e-3))
+    assert arrays.current == (0.1, 0.0, 0.0) and hash(arrays) == hash(Scenario(**arrays.to_dict()))
+
+
+def test_a_rate_off_the_fine_step_grid_is_refused():
+    """Sample periods are whole fine steps: a rate more than 1 % off the nearest is named."""
+    with pytest.raises(ValueError, match="imu_rate = 300 Hz .* nearest is 250 Hz"):
+        NavigationSensors(SensorConfig(imu_rate=300.0), run_streams(0), 0.002)
+    with pytest.raises(ValueError, match="encoder_rate = 2000 Hz"):
+        NavigationSensors(SensorConfig(encoder_rate=2000.0), run_streams(0), 0.002)
+    sensors = NavigationSensors(SensorConfig(imu_rate=50.0, dvl_rate=4.0), run_streams(0), 0.002)
+    assert sensors.periods == {"imu": 10, "dvl": 125, "depth": 100, "usbl": 500, "encoders": 5}
 
 
 def test_existing_streams_keep_their_draws():

@@ -34,7 +34,10 @@ class _Const:
         return self.u.copy()
 
 
-def test_rk4_reproduces_trim_and_is_fourth_order(vehicle):
+def test_rk4_reproduces_trim_and_its_orders(vehicle):
+    """Exact on a trim; on a turning, accelerating state the error falls 12-40x per halving
+    of a large step (the 4th-order velocities dominate) and 4x once the step is small (the
+    pose's frozen-frame composition is 2nd order: plant module docstring)."""
     traj = trim_reference(vehicle, 40.0, 5.0, yaw=0.4, position=(1, 2, -3))
     x = traj.x[0]
     for _ in range(500):
@@ -54,6 +57,18 @@ def test_rk4_reproduces_trim_and_is_fourth_order(vehicle):
             x = rk4_step(vehicle, x, u, 0.1 / n)
         errs.append(np.linalg.norm(vehicle.difference(exact, x)))
     assert 12.0 < errs[0] / errs[1] < 40.0 and 12.0 < errs[1] / errs[2] < 40.0, errs
+
+    def pose_error(n, ref):
+        x = x0
+        for _ in range(n):
+            x = rk4_step(vehicle, x, u, 0.8 / n)
+        return np.linalg.norm(vehicle.difference(ref, x)[:6])
+
+    fine = x0
+    for _ in range(4096):
+        fine = rk4_step(vehicle, fine, u, 0.8 / 4096)
+    ratio = pose_error(256, fine) / pose_error(512, fine)
+    assert 3.5 < ratio < 5.0, ratio  # 2nd order: 4 per halving
     with pytest.raises(ValueError):
         rk4_step(vehicle, x0, u, -1.0)
 
@@ -180,6 +195,43 @@ def test_log_round_trip(vehicle, smooth, tvlqr, tmp_path):
     assert back.metadata["metrics"]["status"] == "ok"
     with pytest.raises(FileExistsError):
         res.log.save(path)
+
+
+def test_fluid_density_enters_the_true_buoyancy_surplus(vehicle):
+    """The plant's buoyancy is rho g V times its scale: the filter's true theta says so."""
+    rho0 = vehicle.hydro.fluid_density
+    sc = Scenario("fresh", fluid_density=1000.0, buoyancy_scale=1.002)
+    theta = sc.truth_parameters(sc.realize(0), rho0)
+    assert theta[2] == pytest.approx(1.002 * 1000.0 / rho0 - 1.0, rel=1e-12)
+    plant = sc.plant(vehicle, sc.realize(0))
+    assert plant.hydro.buoyancy == pytest.approx((1.0 + theta[2]) * vehicle.hydro.buoyancy, rel=1e-12)  # scale included
+    with pytest.raises(ValueError, match="nominal_density"):
+        sc.truth_parameters(sc.realize(0))
+    for bad in (-1.0, 0.0, float("nan"), "water"):
+        with pytest.raises(ValueError, match="Scenario.fluid_density"):
+            Scenario(fluid_density=bad)
+    with pytest.raises(ValueError, match="initial_offset_std must be >= 0"):
+        Scenario(initial_offset_std=[-1.0] + [0.0] * 15)
+
+
+def test_navigation_log_final_row_and_labels(vehicle, smooth, tvlqr):
+    """The log's last x_est is the filter's estimate (not the truth), and the estimator's
+    columns are labelled in the metadata."""
+    res = simulate(vehicle, tvlqr, smooth, SCENARIOS["europa"], seed=1, duration=1.0)
+    log = res.log
+    x_est, x = log.extra["x_est"], log.x
+    assert np.linalg.norm(x_est[-1, :3] - x[-1, :3]) > 1e-4  # europa starts with a 0.3 m estimate error
+    assert np.linalg.norm(x_est[-1, :3] - x_est[-2, :3]) < 0.2  # continuous with the row before
+    names = log.metadata["est_names"]
+    assert len(names) == log.extra["est_error"].shape[1] and names[:3] == ["px", "py", "pz"]
+
+
+def test_numeric_info_with_a_value_that_changes_type():
+    from deepleng_ctrl.sim.log import _numeric_info
+
+    out = _numeric_info([{"solver": 0, "ok": True}, {"solver": "max_iter"}, {"solver": 2.5, "ok": None}])
+    np.testing.assert_array_equal(out["info_solver"], [0.0, np.nan, 2.5])
+    np.testing.assert_array_equal(out["info_ok"], [1.0, np.nan, np.nan])
 
 
 def test_bad_inputs(vehicle, smooth, tvlqr):
