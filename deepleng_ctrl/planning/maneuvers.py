@@ -380,6 +380,11 @@ class Maneuver:
                 raise ValueError(f"box.lower must be < box.upper, got {lo} and {hi}")
             if np.any(x0[:3] < lo) or np.any(x0[:3] > hi):
                 raise ValueError(f"the start position {x0[:3]} lies outside the box [{lo}, {hi}]")
+            goal = self.goal
+            if goal.position is not None and (np.any(goal.position < lo) or np.any(goal.position > hi)):
+                raise ValueError(f"the goal position {goal.position} lies outside the box [{lo}, {hi}]")
+            if goal.height is not None and not lo[2] <= goal.height <= hi[2]:
+                raise ValueError(f"the goal height {goal.height} m lies outside the box's z range [{lo[2]}, {hi[2]}]")
             object.__setattr__(self, "box_lower", lo)
             object.__setattr__(self, "box_upper", hi)
         if self.scheme not in SCHEMES:
@@ -390,6 +395,11 @@ class Maneuver:
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
             object.__setattr__(self, name, bool(getattr(self, name)))
+        goal = self.goal
+        z_goal = goal.height if goal.height is not None else None if goal.position is None else goal.position[2]
+        if self.monotonic_climb and z_goal is not None and z_goal < x0[2]:
+            raise ValueError(f"monotonic_climb: the goal height {float(z_goal)} m lies below the start's "
+                             f"{float(x0[2])} m, which a climb that never sinks cannot reach")
         object.__setattr__(self, "current", _vec(self.current, 3, "current"))
         if self.duration_guess is not None:
             object.__setattr__(self, "duration_guess",

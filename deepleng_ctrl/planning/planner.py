@@ -454,6 +454,7 @@ class Planner:
         scales, params = _check_params(params)
         vehicle = self.vehicle if not params else self.vehicle.modified(**params)
         limits = man.limits.resolve(vehicle.limits)
+        _check_joint_values(man.goal.thruster, man.goal.thruster_rates, limits, f"maneuver {man.name!r}: the goal's")
         u_start, u_end = _trim_inputs(vehicle, man, limits)
         if initial_input is not None:
             u_start = np.asarray(initial_input, dtype=float)
@@ -582,6 +583,21 @@ def _violation(w, g, lbx, ubx, lbg, ubg) -> float:
                      np.max(np.maximum(lbx - w, 0.0), initial=0.0), np.max(np.maximum(w - ubx, 0.0), initial=0.0)))
 
 
+def _check_joint_values(angles, rates, limits, what: str) -> None:
+    """Fixed thruster ``angles`` (2,) [rad] and ``rates`` (2,) [rad/s] (either None) must lie
+    within ``limits`` (1e-9 slack): the NLP fixes them at a knot, and a fixed value outside its
+    limit would override the limit there instead of being refused (ValueError naming it)."""
+    if angles is not None:
+        a = np.asarray(angles, dtype=float)
+        if np.any(a < limits.angle_lower - 1e-9) or np.any(a > limits.angle_upper + 1e-9):
+            raise ValueError(f"{what} thruster angles {np.round(a, 4)} rad lie outside the angle limits "
+                             f"[{limits.angle_lower}, {limits.angle_upper}]")
+    if rates is not None:
+        r = np.asarray(rates, dtype=float)
+        if np.any(np.abs(r) > np.asarray(limits.rate) + 1e-9):
+            raise ValueError(f"{what} thruster rates {np.round(r, 4)} rad/s exceed the rate limits {limits.rate}")
+
+
 def _check_input(u, limits, what: str) -> None:
     if np.any(u < limits.u_lower - 1e-9) or np.any(u > limits.u_upper + 1e-9):
         raise ValueError(f"{what} {np.round(u, 4)} lies outside the input bounds "
@@ -645,11 +661,16 @@ def plan(vehicle, maneuver, *, knots: int | None = None, scheme: str | None = No
     Raises
     ------
     PlanningError on solver failure or infeasibility (with ``.status``; unless
-    ``raise_on_failure=False``); ValueError for a bad maneuver or options.
+    ``raise_on_failure=False``); ValueError for a bad maneuver or options, or a start or goal
+    whose fixed thruster angles or rates lie outside the limits.
     """
     man = load_maneuver(maneuver)
     if knots is not None or scheme is not None:
         man = man.replace(knots=man.knots if knots is None else knots, scheme=man.scheme if scheme is None else scheme)
+    # a user's plan must start within the limits (the re-plans from a tracker's state call
+    # Planner.solve after putting their start inside the limits: docs/control.md "Physical starts")
+    _check_joint_values(man.x0[7:9], man.x0[15:17], man.limits.resolve(vehicle.limits),
+                        f"maneuver {man.name!r}: the start's")
     planner = _planner_for(vehicle, man, man.knots, man.scheme, ipopt_options, verbose)
     return planner.solve(man, warm_start=warm_start, validate_result=validate_result, replay_dt=replay_dt,
                          raise_on_failure=raise_on_failure)

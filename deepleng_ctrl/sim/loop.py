@@ -44,7 +44,7 @@ from .log import RunLog
 from .metrics import SimResult, estimator_metrics, run_metrics
 from .plant import DEFAULT_STEP, Plant, PlantFailure
 from .observers import FilterObserver, StateObserver
-from .scenarios import SCENARIOS, CurrentProcess, Scenario, run_streams
+from .scenarios import SCENARIOS, CurrentProcess, Scenario, get_scenario, run_streams
 from .sensors import NavigationSensors, SensorConfig, StateSensor
 
 __all__ = ["simulate"]
@@ -125,7 +125,7 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
         ``name``; optionally ``adapt(estimate)`` and ``needs_estimator`` (module docstring).
     reference : Trajectory; the run starts at ``reference.t0`` from ``x_ref(t0)`` (plus the
         scenario's initial offset) and errors are measured against it.
-    scenario : Scenario (default nominal).
+    scenario : Scenario, or a built-in's name (default nominal).
     duration : simulated time [s] (default: the reference's duration).
     seed : seed of all random draws.
     step : fine integration step [s] (shrunk to divide the control period).
@@ -135,6 +135,10 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     SimResult (never raises for a diverging run).
     """
     scenario = SCENARIOS["nominal"] if scenario is None else scenario
+    if isinstance(scenario, str):  # a built-in's name (ValueError listing them if unknown)
+        scenario = get_scenario(scenario)
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"simulate: scenario must be a Scenario or a built-in's name, got {type(scenario).__name__}")
     duration = check_positive(reference.duration if duration is None else duration, "duration", "s")
     dt_c = check_positive(controller.dt, "controller.dt", "s")
     step = check_positive(step, "step", "s")

@@ -119,7 +119,7 @@ class Plant:
         self.limits = lim
         self._u_lo, self._u_hi = lim.u_lower, lim.u_upper
         self._stops = joint_stops(lim)
-        self.h = float(fine_step)
+        self.h = check_positive(fine_step, "Plant: fine_step", "s")
         x0 = np.asarray(x0, dtype=float)
         self.q, self.v = x0[:vehicle.nq].copy(), x0[vehicle.nq:].copy()
         self.fine_steps = self.stop_steps = self.clamp_steps = 0

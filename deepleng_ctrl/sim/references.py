@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from ..checks import check_integer, check_positive
 from ..trajectory import Trajectory
 from .plant import _rk4
 
@@ -64,6 +65,9 @@ def smooth_reference(vehicle, duration: float = 8.0, *, step: float = 0.002, kno
     ``knot_every`` steps; ``u`` is smooth, so ``Trajectory.input``'s linear interpolation
     reproduces it to ~1e-6).  The hull turns, pitches and climbs: a 3-D curving path.
     """
+    check_positive(duration, "smooth_reference: duration", "s")
+    check_positive(step, "smooth_reference: step", "s")
+    check_integer(knot_every, "smooth_reference: knot_every", 1)
     x = vehicle.make_state(linear_velocity=(0.3, 0.0, 0.0))
     model, nq = vehicle.model, vehicle.nq
     ts, xs, us = [], [], []

@@ -217,6 +217,17 @@ def test_builtin_maneuver_arguments_are_checked_by_name(build, match):
         build()
 
 
+def test_a_goal_outside_the_box_or_below_a_monotonic_start_is_refused():
+    base = steep_elevation_rest()
+    with pytest.raises(ValueError, match="goal position .* outside the box"):
+        base.replace(goal=Goal(position=(5.6, 0.0, 5.0), quaternion=(0.0, 0.0, 0.0, 1.0)))
+    climb = steep_elevation()
+    with pytest.raises(ValueError, match="goal height 9.0 m lies outside the box"):
+        climb.replace(box_lower=(-3.0, -3.0, -1.0), box_upper=(3.0, 3.0, 8.0), goal=Goal(height=9.0))
+    with pytest.raises(ValueError, match="monotonic_climb: the goal height -1.0 m lies below"):
+        climb.replace(goal=Goal(height=-1.0))
+
+
 def test_builtin_maneuver_arguments_that_are_fine():
     assert steep_elevation_rest(height=-2.0).goal.position[2] == -2.0  # rest to rest may dive
     assert pole_balancing(start_speed=0.0, thrust_limit=60.0).limits.thrust[1] == 60.0

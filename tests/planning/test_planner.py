@@ -4,6 +4,7 @@ warm starts, files and the ``deepleng plan`` command."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -328,6 +329,23 @@ def test_cli_plan(tmp_path, capsys):
     # unknown maneuver, bad knots
     assert main(["plan", "backflip", "--out", str(tmp_path / "x.npz")]) == 2
     assert main(["plan", "quarter_helix", "--out", str(tmp_path / "x.npz"), "--knots", "2"]) == 2
+
+
+def test_fixed_thruster_values_outside_the_limits_are_refused(vehicle):
+    """The NLP fixes the start's and the goal's thruster angles and rates at a knot, which
+    would override the limits there: such values are refused before any solve."""
+    base = load_maneuver("quarter_helix").replace(knots=12)
+    x0 = base.x0.copy()
+    x0[7] = 0.6  # the thruster-angle limit is 30 deg (0.524 rad)
+    with pytest.raises(ValueError, match="the start's thruster angles"):
+        plan(vehicle, base.replace(x0=x0))
+    x0 = base.x0.copy()
+    x0[16] = 50.0
+    with pytest.raises(ValueError, match="the start's thruster rates"):
+        plan(vehicle, base.replace(x0=x0))
+    goal = dataclasses.replace(base.goal, thruster=(0.0, -0.6))
+    with pytest.raises(ValueError, match="the goal's thruster angles"):
+        plan(vehicle, base.replace(goal=goal))
 
 
 def test_cli_plan_outputs_whole_or_neither(tmp_path, monkeypatch):

@@ -226,6 +226,23 @@ def test_navigation_log_final_row_and_labels(vehicle, smooth, tvlqr):
     assert len(names) == log.extra["est_error"].shape[1] and names[:3] == ["px", "py", "pz"]
 
 
+def test_simulate_takes_a_scenario_name_and_refuses_bad_steps(vehicle, smooth, tvlqr):
+    from deepleng_ctrl.sim import Plant, smooth_reference
+
+    by_name = simulate(vehicle, tvlqr, smooth, "current", duration=0.5, seed=1)
+    by_object = simulate(vehicle, tvlqr, smooth, SCENARIOS["current"], duration=0.5, seed=1)
+    np.testing.assert_array_equal(by_name.log.x, by_object.log.x)
+    with pytest.raises(ValueError, match="no_such_scenario"):
+        simulate(vehicle, tvlqr, smooth, "no_such_scenario", duration=0.5)
+    with pytest.raises(TypeError, match="scenario must be a Scenario"):
+        simulate(vehicle, tvlqr, smooth, 3, duration=0.5)
+    with pytest.raises(ValueError, match="Plant: fine_step"):
+        Plant(vehicle, smooth.x[0], -0.002)
+    for kwargs, what in (({"step": 0.0}, "step"), ({"knot_every": 0}, "knot_every"), ({"duration": -1.0}, "duration")):
+        with pytest.raises(ValueError, match=f"smooth_reference: {what}"):
+            smooth_reference(vehicle, **kwargs)
+
+
 def test_numeric_info_with_a_value_that_changes_type():
     from deepleng_ctrl.sim.log import _numeric_info
 
