@@ -126,7 +126,8 @@ def simulate(vehicle_plant, controller, reference: Trajectory, scenario: Scenari
     reference : Trajectory; the run starts at ``reference.t0`` from ``x_ref(t0)`` (plus the
         scenario's initial offset) and errors are measured against it.
     scenario : Scenario, or a built-in's name (default nominal).
-    duration : simulated time [s] (default: the reference's duration).
+    duration : simulated time [s] (default: the reference's duration), rounded up to whole
+        control periods of the controller's ``dt`` (the log's last row is at that time).
     seed : seed of all random draws.
     step : fine integration step [s] (shrunk to divide the control period).
 

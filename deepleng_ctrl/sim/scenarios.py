@@ -90,6 +90,8 @@ def _config(value, cls, name):
         except TypeError as exc:
             raise ValueError(f"Scenario.{name} is malformed: {exc}") from exc
     raise ValueError(f"Scenario.{name} must be a {cls.__name__}, a dict or None, got {type(value).__name__}")
+
+
 def _heading_frame(quat) -> np.ndarray:
     """(3, 3) world-from-heading rotation: z world up, x the horizontal projection of the
     body x axis of ``quat`` (x, y, z, w) (world x if the nose points straight up or down)."""
@@ -144,7 +146,8 @@ class Scenario:
     buoyancy_surplus : half-width of the uniform buoyancy surplus draw (fraction, 0 = none).
     com_shift_max : half-width [m] of the uniform CG shift draw along the hull x axis.
     sensors : ``"state"`` or ``"navigation"`` (module docstring).
-    sensor_config : SensorConfig (or its dict) of the navigation sensors (None = defaults).
+    sensor_config : SensorConfig (or its dict) of the navigation sensors (None = defaults;
+        only with ``sensors = "navigation"``, ValueError otherwise).
     estimate_error_std : (16,) std of the filter's initial state error (None = 1e-3 floor).
     estimator : FilterConfig (or its dict) of the navigation filter (None = defaults).
     """
@@ -178,6 +181,9 @@ class Scenario:
         if self.sensors not in SENSOR_MODES:
             raise ValueError(f"Scenario.sensors must be one of {SENSOR_MODES}, got {self.sensors!r}")
         object.__setattr__(self, "sensor_config", _config(self.sensor_config, SensorConfig, "sensor_config"))
+        if self.sensor_config is not None and self.sensors != "navigation":
+            raise ValueError("Scenario.sensor_config configures the navigation sensors: it needs sensors = "
+                             f"'navigation' (got sensors = {self.sensors!r}, which would ignore it)")
         object.__setattr__(self, "estimator", _config(self.estimator, FilterConfig, "estimator"))
         est = _vec(self.estimate_error_std, 16, "estimate_error_std")
         if est is not None and np.any(est < 0):

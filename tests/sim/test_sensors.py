@@ -134,7 +134,9 @@ def test_scenario_sensor_fields_are_validated():
     with pytest.raises(ValueError, match="imu_rate"):
         Scenario("x", sensors="navigation", sensor_config={"imu_rate": 0.0})
     with pytest.raises(ValueError, match="sensor_config"):
-        Scenario("x", sensor_config={"no_such_rate": 1.0})
+        Scenario("x", sensors="navigation", sensor_config={"no_such_rate": 1.0})
+    with pytest.raises(ValueError, match="sensor_config configures the navigation sensors"):
+        Scenario("x", sensor_config={"imu_rate": 50.0})  # sensors = "state" would ignore it
     with pytest.raises(ValueError, match="estimate_error_std"):
         Scenario("x", estimate_error_std=(0.1,) * 15)
 
