@@ -35,8 +35,8 @@ def check_target(path, overwrite: bool, what: str = "", how: str = _HOW) -> Path
     """``path`` as a Path if a file may be written there: IsADirectoryError if it is a folder,
     FileExistsError if it exists and ``overwrite`` is false (naming ``how`` to allow it),
     FileNotFoundError if its folder does not exist, NotADirectoryError if that "folder" is a
-    file.  ``what`` names the file in the messages
-    (e.g. ``"figure"``); a command checks its outputs with it before any long work."""
+    file.  ``what`` names the file in the messages (e.g. ``"figure"``); a command checks its
+    outputs with it before any long work."""
     path = Path(path)
     name = f"{what} {path}" if what else str(path)
     if path.is_dir():  # first: no --force could make a folder a file

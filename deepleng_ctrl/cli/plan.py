@@ -125,16 +125,14 @@ def _write_outputs(traj, out: Path, plot_path: Path | None, fig_bytes: bytes | N
     if fig_bytes is not None:
         old = plot_path.read_bytes() if plot_path.is_file() else None
         atomic_write_bytes(plot_path, fig_bytes, overwrite=force)  # a failure here changed nothing
-        try:
-            traj.save(out, overwrite=force)
-        except BaseException:
-            if old is None:
-                plot_path.unlink(missing_ok=True)
-            else:
-                atomic_write_bytes(plot_path, old, overwrite=True)
-            raise
-        print(f"wrote {out}")
-        print(f"wrote {plot_path}")
-        return
-    traj.save(out, overwrite=force)
+    try:
+        traj.save(out, overwrite=force)
+    except BaseException:
+        if fig_bytes is not None and old is None:
+            plot_path.unlink(missing_ok=True)
+        elif fig_bytes is not None:
+            atomic_write_bytes(plot_path, old, overwrite=True)
+        raise
     print(f"wrote {out}")
+    if fig_bytes is not None:
+        print(f"wrote {plot_path}")
