@@ -21,18 +21,31 @@ from pathlib import Path
 import numpy as np
 
 from deepleng_ctrl import load_vehicle
+from deepleng_ctrl.cli.common import csv_list, run_command
 from deepleng_ctrl.estimation.identifiability import IDENTIFIABLE_NAMES, identifiability
-from deepleng_ctrl.io import atomic_write_json
+from deepleng_ctrl.io import atomic_write_json, check_target
 from deepleng_ctrl.sim import get_scenario, simulate
-from deepleng_ctrl.studies.compare import DEFAULT_MANEUVERS, _vehicle_for, build_controller, plan_references
+from deepleng_ctrl.studies.compare import (CONTROLLER_NAMES, DEFAULT_MANEUVERS, _vehicle_for, build_controller,
+                                           plan_references)
 from deepleng_ctrl.trajectory import Trajectory
 
 
 def _seeds(text: str) -> list:
-    if "-" in text:
-        a, b = (int(s) for s in text.split("-"))
-        return list(range(a, b + 1))
-    return [int(s) for s in text.split(",")]
+    """``"0-9"``, ``"3,5,8"`` or a mix (``"0-2,5"``) -> the seeds, in order, each once;
+    ValueError naming the part that is not a seed or a range ``a-b`` with ``a <= b``."""
+    seeds = []
+    for part in csv_list(text):
+        lo, sep, hi = part.partition("-")
+        try:
+            a, b = int(lo), int(hi) if sep else int(lo)
+        except ValueError:
+            raise ValueError(f"--seeds: {part!r} is not a seed or a range a-b") from None
+        if a < 0 or b < a:
+            raise ValueError(f"--seeds: {part!r} must be seeds >= 0, a range a-b with a <= b")
+        seeds.extend(range(a, b + 1))
+    if not seeds:
+        raise ValueError(f"--seeds: no seeds in {text!r}")
+    return list(dict.fromkeys(seeds))
 
 
 def _references(vehicle, names, folder):
@@ -91,19 +104,32 @@ def summary(rows: list) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", default="0-9", help="seeds: a-b or a,b,c (default 0-9; >= 1000 are held out)")
+    p.add_argument("--seeds", default="0-9", help="seeds: a-b, a,b,c or a mix such as 0-2,5 (default 0-9; >= 1000 "
+                                                  "are held out)")
     p.add_argument("--maneuvers", default=",".join(DEFAULT_MANEUVERS))
     p.add_argument("--scenario", default="europa")
     p.add_argument("--controller", default="tvlqr")
     p.add_argument("--trajectories", default=None, help="folder of <maneuver>.npz references (default: plan)")
     p.add_argument("--out", required=True, help="JSON file for the records")
     p.add_argument("--force", action="store_true", help="overwrite --out")
-    args = p.parse_args(argv)
+    return run_command(_study, p.parse_args(argv), "estimation_study")
+
+
+def _study(args) -> int:
+    # every option checked before any planning or simulation
+    out = check_target(args.out, args.force, "output file", "--force")
+    scenario = get_scenario(args.scenario)
+    if scenario.sensors != "navigation":
+        raise ValueError(f"--scenario {args.scenario}: its sensors are {scenario.sensors!r}; this study needs the "
+                         f"navigation filter (a scenario with sensors = 'navigation', e.g. europa)")
+    if args.controller not in CONTROLLER_NAMES:
+        raise ValueError(f"--controller {args.controller!r} is not one of {', '.join(CONTROLLER_NAMES)}")
+    seeds = _seeds(args.seeds)
     vehicle = load_vehicle()
-    refs = _references(vehicle, args.maneuvers.split(","), args.trajectories)
-    rows = run(vehicle, refs, get_scenario(args.scenario), _seeds(args.seeds), args.controller)
-    atomic_write_json(Path(args.out), {"scenario": args.scenario, "controller": args.controller,
-                                       "seeds": args.seeds, "runs": rows}, overwrite=args.force)
+    refs = _references(vehicle, csv_list(args.maneuvers), args.trajectories)
+    rows = run(vehicle, refs, scenario, seeds, args.controller)
+    atomic_write_json(out, {"scenario": args.scenario, "controller": args.controller,
+                            "seeds": args.seeds, "runs": rows}, overwrite=args.force)
     print(summary(rows))
     return 0
 

@@ -61,9 +61,9 @@ def run(args) -> int:
     check_target(out, args.force, "output file", "--force")
     plot_path = None
     if args.plot is not None:
-        plot_path = Path(args.plot)
-        if plot_path.suffix.lower() not in (".png", ".pdf", ".svg"):
-            raise ValueError(f"--plot {plot_path}: the figure must end in .png, .pdf or .svg")
+        from ..viz.figures import check_figure_path
+
+        plot_path = check_figure_path(args.plot)
         if plot_path.resolve() == out.resolve():
             raise ValueError("--plot and --out name the same file")
         check_target(plot_path, args.force, "figure", "--force")
@@ -102,14 +102,9 @@ def run(args) -> int:
               f"{traj.x[-1, :3].round(3)} m")
     fig_bytes = None
     if plot_path is not None:
-        import io
+        from ..viz.figures import plot_trajectory, render_figure
 
-        from ..viz.figures import plot_trajectory
-
-        fig = plot_trajectory(traj)
-        buf = io.BytesIO()
-        fig.savefig(buf, format=plot_path.suffix.lower().lstrip("."), dpi=120)
-        fig_bytes = buf.getvalue()
+        fig_bytes = render_figure(plot_trajectory(traj), plot_path)
     _write_outputs(traj, out, plot_path, fig_bytes, args.force)
     if not report["ok"]:
         print("deepleng plan: warning: the validation found defects or bound violations above 1e-6 "

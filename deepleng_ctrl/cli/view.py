@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import warnings
+from pathlib import Path
 
 __all__ = ["register", "run"]
 
@@ -70,6 +71,13 @@ def run(args) -> int:
         raise ValueError(f"--seconds must be positive, got {args.seconds}")
     if args.html is not None and (args.seconds is not None or args.port is not None):
         raise ValueError("--seconds and --port apply to the live server, not to --html export")
+    if args.html is not None:
+        html = Path(args.html)
+        if html.suffix.lower() not in (".html", ".htm"):
+            raise ValueError(f"--html {html}: the page must end in .html or .htm")
+        for name, given in (("TRAJECTORY", args.trajectory), ("--log", args.log)):
+            if given is not None and Path(given).resolve() == html.resolve():
+                raise ValueError(f"--html {html} names the {name} input file")
     reference = Trajectory.load(args.trajectory)
     executed = None
     if args.log is not None:

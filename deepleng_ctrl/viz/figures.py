@@ -12,6 +12,7 @@ needed, no global backend switch) and written atomically through :mod:`deepleng_
 from __future__ import annotations
 
 import io as _io
+from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -20,7 +21,7 @@ from matplotlib.figure import Figure
 from ..io import atomic_write_bytes
 from ..rotations import elevation, quat_to_rpy
 
-__all__ = ["plot_trajectory", "save_figure"]
+__all__ = ["FIGURE_SUFFIXES", "check_figure_path", "plot_trajectory", "render_figure", "save_figure"]
 
 
 def _angles_deg(x: np.ndarray) -> np.ndarray:
@@ -34,14 +35,28 @@ def _angles_deg(x: np.ndarray) -> np.ndarray:
     return np.degrees(rpy)
 
 
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def check_figure_path(path) -> Path:
+    """``path`` as a Path if its suffix names a figure format (:data:`FIGURE_SUFFIXES`, any
+    case), else ValueError naming it."""
+    path = Path(path)
+    if path.suffix.lower() not in FIGURE_SUFFIXES:
+        raise ValueError(f"{path}: figure files must end in .png, .pdf or .svg")
+    return path
+
+
+def render_figure(fig: Figure, path, *, dpi: int = 120) -> bytes:
+    """``fig`` rendered in memory in the format of ``path``'s suffix (:func:`check_figure_path`)."""
+    buf = _io.BytesIO()
+    fig.savefig(buf, format=check_figure_path(path).suffix.lower().lstrip("."), dpi=dpi)
+    return buf.getvalue()
+
+
 def save_figure(fig: Figure, path, *, overwrite: bool = False, dpi: int = 120) -> None:
     """Render ``fig`` to PNG/PDF/SVG bytes (by the file suffix) and write them atomically."""
-    buf = _io.BytesIO()
-    suffix = str(path).rsplit(".", 1)[-1].lower() if "." in str(path) else "png"
-    if suffix not in ("png", "pdf", "svg"):
-        raise ValueError(f"{path}: figure files must end in .png, .pdf or .svg")
-    fig.savefig(buf, format=suffix, dpi=dpi)
-    atomic_write_bytes(path, buf.getvalue(), overwrite=overwrite)
+    atomic_write_bytes(path, render_figure(fig, path, dpi=dpi), overwrite=overwrite)
 
 
 def plot_trajectory(traj, path=None, reference=None, title=None, *, overwrite: bool = False,
@@ -77,7 +92,7 @@ def plot_trajectory(traj, path=None, reference=None, title=None, *, overwrite: b
             ax.plot(t, x[:, i], style, color=colors[i], alpha=alpha, label=f"{name}{suffix}")
         ax = axes[0, 1]
         ang = _angles_deg(x)
-        for i, name in enumerate(("roll", "pitch", "yaw")):
+        for i, name in enumerate(("roll", "pitch (+ nose down)", "yaw")):
             ax.plot(t, ang[:, i], style, color=colors[i], alpha=alpha, label=f"{name}{suffix}")
         ax.plot(t, np.degrees(elevation(x[:, 3:7])), style, color=colors[3], alpha=alpha,
                 label=f"elevation (nose up){suffix}")
@@ -88,8 +103,8 @@ def plot_trajectory(traj, path=None, reference=None, title=None, *, overwrite: b
         ax.plot(t, u[:, 0], style, color=colors[0], alpha=alpha, label=f"thrust f{suffix}")
     limits = traj.metadata.get("limits") or (reference.metadata.get("limits") if reference is not None else None)
     if limits:
-        for bound in limits["angle_lower"][:1] + limits["angle_upper"][:1]:
-            axes[1, 0].axhline(np.degrees(bound), color="grey", lw=0.8, ls=":")
+        for bound in np.unique(np.concatenate([np.ravel(limits["angle_lower"]), np.ravel(limits["angle_upper"])])):
+            axes[1, 0].axhline(np.degrees(bound), color="grey", lw=0.8, ls=":")  # both joints' stops
         for bound in limits["thrust"]:
             axes[1, 1].axhline(bound, color="grey", lw=0.8, ls=":")
     axes[0, 0].set_ylabel("position [m] (world, z up)")

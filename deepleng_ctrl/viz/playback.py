@@ -278,13 +278,20 @@ class Playback:
         self._view: dict = {}
 
     # -------------------------------------------------------------------- sampling
-    def _frame_poses(self, traj: Trajectory):
-        """World poses (4x4) of the frames that carry visuals, and inputs, at ``self.times``."""
+    def _frame_poses(self, traj: Trajectory, *, hold_end: bool = False):
+        """World poses (4x4) of the frames that carry visuals, and inputs, at ``self.times``.
+        ``hold_end`` (an executed run): after the log's end the vehicle stays where the log
+        ends, with no thrust, rather than following the trajectory's continuation (a run that
+        stopped early, e.g. diverged, is not shown flying on)."""
         model = self.vehicle.model
         data = model.createData()
         names = sorted({v.frame for v in self._visuals} | {self.vehicle.thruster_frame})
         ids = {n: model.getFrameId(n) for n in names}
-        xs, us = traj.sample(self.times)
+        if hold_end:
+            xs, us = traj.sample(np.minimum(self.times, traj.tf))
+            us[self.times > traj.tf + 1e-9] = 0.0
+        else:
+            xs, us = traj.sample(self.times)
         poses = {n: np.empty((len(self.times), 4, 4)) for n in names}
         for k, x in enumerate(xs):
             pin.framesForwardKinematics(model, data, x[:model.nq])
@@ -394,7 +401,7 @@ class Playback:
             cmds += self._vehicle_commands("reference", False, ref_poses, ref_u, clips)
         else:
             cmds += self._vehicle_commands("reference", True, ref_poses, None, clips)
-            exe_poses, exe_u = self._frame_poses(self.executed)
+            exe_poses, exe_u = self._frame_poses(self.executed, hold_end=True)
             cmds += self._vehicle_commands("executed", False, exe_poses, exe_u, clips)
             cmds += self._trail_commands(exe_poses[hull][:, :3, 3], clips)
             all_positions.append(exe_poses[hull][:, :3, 3])

@@ -286,6 +286,16 @@ def test_plot_written_atomically(plans, tmp_path):
         plot_trajectory(run, tmp_path / "f.png")
     with pytest.raises(ValueError, match="png"):
         plot_trajectory(run, tmp_path / "f.jpg")
+    (tmp_path / "out.d").mkdir()
+    with pytest.raises(ValueError, match="must end in .png"):  # no suffix: refused, not a silent PNG
+        plot_trajectory(run, tmp_path / "out.d" / "fig")
+    plot_trajectory(run, tmp_path / "out.d" / "FIG.PDF")
+    assert (tmp_path / "out.d" / "FIG.PDF").read_bytes()[:4] == b"%PDF"
+    # both joints' stops drawn in the thruster-angle panel (dotted lines)
+    lim = run.metadata["limits"]
+    bounds = np.unique(np.degrees(np.r_[lim["angle_lower"], lim["angle_upper"]]))
+    dotted = sorted(ln.get_ydata()[0] for ln in fig.axes[2].get_lines() if ln.get_linestyle() == ":")
+    np.testing.assert_allclose(dotted, bounds)
 
 
 def test_cli_plan(tmp_path, capsys):

@@ -147,6 +147,23 @@ def test_thrust_arrow_scales_with_f_and_points_along_thruster_x(vehicle):
         assert np.all(anchor[:, 0] < -0.2) and np.allclose(anchor[:, 1:], 0.0)
 
 
+def test_an_executed_run_that_stopped_early_stays_where_it_stopped(vehicle):
+    """A log that ends before the reference (a diverged run) is held at its last state with
+    no thrust, not extrapolated along the log's continuation."""
+    ref = swinging_trajectory(vehicle)
+    short = Trajectory(ref.t[:9], ref.x[:9], ref.u[:9], metadata={"kind": "simulation"})
+    pb = Playback(vehicle, ref, short, fps=10)
+    after = pb.times > short.tf + 1e-9
+    assert after.sum() > 5
+    hull = track_values(tracks(pb, "/meshcat/deepleng/executed/hull")[".position"])
+    np.testing.assert_allclose(hull[after], np.tile(short.x[-1, :3], (after.sum(), 1)), atol=1e-12)
+    fwd = track_values(tracks(pb, "/meshcat/deepleng/executed/thruster/thrust_forward")[".scale"])
+    rev = track_values(tracks(pb, "/meshcat/deepleng/executed/thruster/thrust_reverse")[".scale"])
+    assert np.allclose(fwd[after, 0], 1e-6) and np.allclose(rev[after, 0], 1e-6)  # no arrow
+    ref_hull = track_values(tracks(pb, "/meshcat/deepleng/reference/hull")[".position"])
+    np.testing.assert_allclose(ref_hull[-1], ref.x[-1, :3], atol=1e-9)  # the reference plays on
+
+
 def test_ghost_reference_and_growing_trail(vehicle, runs):
     reference, executed = runs
     pb = Playback(vehicle, reference, executed, fps=20, speed=2.0)
@@ -290,6 +307,14 @@ def test_cli_html_export_and_overwrite(files, tmp_path, capsys):
     assert out.read_text() == first  # untouched
     assert cli_main(["view", str(ref), "--html", str(out), "--force"]) == 0
     assert out.read_text() != first
+    # the page must be .html, and never one of the inputs (even with --force)
+    before = log.read_bytes()
+    assert cli_main(["view", str(ref), "--log", str(log), "--html", str(log), "--force"]) == 2
+    assert "must end in .html" in capsys.readouterr().err and log.read_bytes() == before
+    same = tmp_path / "ref_copy.html"
+    same.write_bytes(ref.read_bytes())
+    assert cli_main(["view", str(same), "--html", str(same), "--force"]) == 2
+    assert "names the TRAJECTORY input file" in capsys.readouterr().err
 
 
 def test_cli_bad_input(files, tmp_path, capsys, runs):
