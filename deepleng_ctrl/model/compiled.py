@@ -66,13 +66,14 @@ def _flag_sets(level: str = "-O1") -> list[tuple[tuple[str, ...], str]]:
     if level not in LEVELS:
         raise ValueError(f"compile_function: level must be one of {LEVELS}, got {level!r}")
     custom = os.environ.get("DEEPLENG_CFLAGS")
+    arch = "\n" + platform.machine()  # every build is one architecture's, even a portable one
     if custom is not None:
         flags = (*shlex.split(custom), *_CC_FLAGS)
-        key = " ".join(flags) + ("\n" + host_fingerprint() if "native" in custom else "")
+        key = " ".join(flags) + ("\n" + host_fingerprint() if "native" in custom else arch)
         return [(flags, key)]
     native = (level, *_NATIVE_FLAGS, *_CC_FLAGS)
     portable = (level, *_CC_FLAGS)
-    return [(native, " ".join(native) + "\n" + host_fingerprint()), (portable, " ".join(portable))]
+    return [(native, " ".join(native) + "\n" + host_fingerprint()), (portable, " ".join(portable) + arch)]
 
 
 def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") -> ca.Function:
@@ -80,10 +81,11 @@ def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") ->
     as an external.
 
     The shared library is cached under ``cache_dir`` (default ``$DEEPLENG_CACHE/casadi`` or
-    ``~/.cache/deepleng_ctrl/casadi``) by the SHA-256 of the generated source, the flags and,
-    for a native build, the host CPU (:func:`host_fingerprint`), written atomically (compile
-    to a temporary name, then rename), so a vehicle with other numbers gets another file and
-    concurrent processes never load a half-written one.  ``$DEEPLENG_CFLAGS`` replaces the
+    ``~/.cache/deepleng_ctrl/casadi``) by the SHA-256 of the generated source, the flags, the
+    architecture and, for a native build, the host CPU (:func:`host_fingerprint`), written
+    atomically (compile to a temporary name, then rename), so a vehicle with other numbers gets
+    another file and concurrent processes never load a half-written one; a cached file that
+    cannot be loaded (damaged, or not a library) is removed and built again.  ``$DEEPLENG_CFLAGS`` replaces the
     optimization flags, ``level`` included (``-shared -fPIC`` are always added); without it a
     compiler that rejects ``-march=native`` gets the portable ``level``.  Measured
     (bench/bench_nmpc.py): the interval Function of the default vehicle has ~167k SX
@@ -106,7 +108,10 @@ def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") ->
     for flags, key in flag_sets:
         lib = root / f"{name}_{hashlib.sha256((src + key).encode()).hexdigest()[:20]}.so"
         if lib.exists():
-            return ca.external(name, str(lib))
+            try:
+                return ca.external(name, str(lib))
+            except RuntimeError:  # a damaged or foreign file under our name: built again, once
+                lib.unlink(missing_ok=True)
         err = _build_library(src, name, flags, lib)
         if err is None:
             return ca.external(name, str(lib))

@@ -44,7 +44,7 @@ __all__ = ["HydroParams", "buoyancy_derivative", "buoyancy_terms", "hydro_force"
 
 
 def _as_matrix6(value, name: str, *, require_psd: bool) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
+    arr = np.array(value, dtype=float)  # a copy: the stored one is made read-only, the caller's is not
     if arr.shape == (6,):
         arr = np.diag(arr)
     if arr.shape != (6, 6):
@@ -89,14 +89,14 @@ class HydroParams:
         for name in ("fluid_density", "volume", "gravity"):
             object.__setattr__(self, name, check_positive(getattr(self, name), f"hydrodynamics: {name}"))
         object.__setattr__(self, "abs_eps", check_positive(self.abs_eps, "hydrodynamics: abs_eps", allow_zero=True))
-        r_b = np.asarray(self.center_of_buoyancy, dtype=float)
+        r_b = np.array(self.center_of_buoyancy, dtype=float)  # copies (made read-only below), not the caller's
         if r_b.shape != (3,) or not np.all(np.isfinite(r_b)):
             raise ValueError(f"hydrodynamics: center_of_buoyancy must be 3 finite numbers, got {r_b}")
         object.__setattr__(self, "center_of_buoyancy", r_b)
         object.__setattr__(self, "added_mass", _as_matrix6(self.added_mass, "added_mass", require_psd=True))
         object.__setattr__(self, "linear_damping",
                            _as_matrix6(self.linear_damping, "linear_damping", require_psd=True))
-        dq = np.asarray(self.quadratic_damping, dtype=float)
+        dq = np.array(self.quadratic_damping, dtype=float)
         if dq.shape != (6,) or not np.all(np.isfinite(dq)) or np.any(dq < 0.0):
             raise ValueError(f"hydrodynamics: quadratic_damping must be 6 finite numbers >= 0, got {dq}")
         object.__setattr__(self, "quadratic_damping", dq)

@@ -227,6 +227,37 @@ def load_vehicle(path: str | Path | None = None) -> "Vehicle":
     return Vehicle.from_urdf_string(text, source=str(path))
 
 
+def _check_joint_chain(model: pin.Model) -> None:
+    """The layout every part of the package assumes (``u[1:]`` acts on ``v[6], v[7]``, the
+    state's ``x[7:9]`` are ``(psi, phi)``): the free-flyer, then ``thruster_yaw`` on it, then
+    ``thruster_pitch`` on the yaw joint, each with one coordinate (ValueError otherwise)."""
+    yaw, pitch = model.getJointId("thruster_yaw"), model.getJointId("thruster_pitch")
+    if model.parents[yaw] != 1 or model.parents[pitch] != yaw:
+        raise ValueError("the thruster joints must form the chain root -> thruster_yaw -> thruster_pitch, got "
+                         f"thruster_yaw on {model.names[model.parents[yaw]]!r} and thruster_pitch on "
+                         f"{model.names[model.parents[pitch]]!r}")
+    if (model.idx_qs[yaw], model.idx_vs[yaw], model.idx_qs[pitch], model.idx_vs[pitch]) != (7, 6, 8, 7):
+        raise ValueError("the thruster joints must be one-coordinate (revolute) joints at q[7], q[8] / v[6], v[7] "
+                         "(yaw, then pitch)")
+
+
+def _check_inertias(model: pin.Model) -> None:
+    """Every body's mass > 0 and rotational inertia physical: symmetric positive
+    semi-definite principal moments that satisfy the triangle inequality (ValueError
+    naming the link)."""
+    for joint in range(1, model.njoints):
+        inertia = model.inertias[joint]
+        name = model.names[joint]
+        if not (math.isfinite(inertia.mass) and inertia.mass > 0.0):
+            raise ValueError(f"the body on joint {name!r} has mass {inertia.mass}: it must be > 0 [kg]")
+        moments = np.linalg.eigvalsh(0.5 * (inertia.inertia + inertia.inertia.T))
+        tol = 1e-9 * max(1.0, float(np.abs(moments).max()))
+        a, b, c = moments
+        if moments.min() < -tol or a + b < c - tol:
+            raise ValueError(f"the body on joint {name!r} has principal moments of inertia {moments.round(6)} kg m^2: "
+                             f"they must be >= 0 and each at most the sum of the other two")
+
+
 class Vehicle:
     """A DeepLeng-like AUV: Pinocchio multibody model plus Fossen hydrodynamics.
 
@@ -260,15 +291,23 @@ class Vehicle:
         for name in ("thruster_yaw", "thruster_pitch"):
             if not model.existJointName(name):
                 raise ValueError(f"URDF has no joint named {name!r}")
+        _check_joint_chain(model)
+        _check_inertias(model)
         if not model.existFrame(hydro.link):
             raise ValueError(f"<hydrodynamics link={hydro.link!r}>: no such link in the URDF")
-        if model.frames[model.getFrameId(hydro.link)].parentJoint != 1:
-            raise ValueError(f"<hydrodynamics link={hydro.link!r}> must be the free-flyer root link")
+        hull = model.frames[model.getFrameId(hydro.link)]
+        if hull.parentJoint != 1 or not hull.placement.isIdentity():
+            raise ValueError(f"<hydrodynamics link={hydro.link!r}> must be the free-flyer root link (not a link "
+                             f"fixed to it at an offset: its parameters are given in the root's frame)")
         if not model.existFrame(thruster_frame):
             raise ValueError(f"<thruster link={thruster_frame!r}>: no such link in the URDF")
         self.thruster_frame = thruster_frame
         self.thruster_frame_id = model.getFrameId(thruster_frame)
         frame = model.frames[self.thruster_frame_id]
+        if frame.parentJoint != model.getJointId("thruster_pitch"):
+            raise ValueError(f"<thruster link={thruster_frame!r}> must be carried by the joint 'thruster_pitch' "
+                             f"(the thrust turns with both thruster angles), it is carried by "
+                             f"{model.names[frame.parentJoint]!r}")
         self._thrust_joint = frame.parentJoint
         # unit thrust (+x of the thruster frame, through its origin) in its joint's frame
         self._thrust_unit = frame.placement.act(pin.Force(np.array([1.0, 0.0, 0.0]), np.zeros(3)))

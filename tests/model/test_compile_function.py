@@ -3,6 +3,7 @@ source, flags and (for a native build) the host CPU, and falls back to portable 
 
 from __future__ import annotations
 
+import platform
 import shutil
 
 import casadi as ca
@@ -33,6 +34,26 @@ def test_compiled_equals_sx_and_is_cached(tmp_path):
     assert sorted(tmp_path.glob("small_*.so")) == libs and libs[0].stat().st_mtime_ns == mtime
 
 
+def test_a_damaged_cached_library_is_built_again(tmp_path):
+    fun = _small_function("damaged")
+    compiled.compile_function(fun, tmp_path)
+    (lib,) = tmp_path.glob("damaged_*.so")
+    lib.write_bytes(b"\x7fELF not really a library")  # e.g. a truncated copy or another machine's
+    lib_fun = compiled.compile_function(fun, tmp_path)
+    x = np.array([0.3, -1.2, 2.5])
+    np.testing.assert_allclose(np.asarray(lib_fun(x)).ravel(), np.asarray(fun(x)).ravel(), rtol=1e-14, atol=1e-14)
+    assert [p.name for p in tmp_path.glob("damaged_*.so")] == [lib.name] and lib.stat().st_size > 1000
+
+
+def test_every_build_is_keyed_by_the_architecture(monkeypatch):
+    monkeypatch.delenv("DEEPLENG_CFLAGS", raising=False)
+    monkeypatch.setattr(compiled.platform, "machine", lambda: "aarch64")
+    (_, native), (_, portable) = compiled._flag_sets()
+    assert native.endswith(compiled.host_fingerprint()) and portable.endswith("\naarch64")
+    monkeypatch.setenv("DEEPLENG_CFLAGS", "-O1")
+    assert compiled._flag_sets()[0][1].endswith("\naarch64")
+
+
 def test_native_build_is_keyed_by_the_host_cpu(tmp_path, monkeypatch):
     fun = _small_function()
     compiled.compile_function(fun, tmp_path)
@@ -51,7 +72,7 @@ def test_rejected_native_flag_falls_back_to_portable(tmp_path, monkeypatch):
 
 def test_custom_flags_replace_the_defaults_and_errors_name_them(tmp_path, monkeypatch):
     monkeypatch.setenv("DEEPLENG_CFLAGS", "-O0")
-    assert compiled._flag_sets() == [(("-O0", "-shared", "-fPIC"), "-O0 -shared -fPIC")]
+    assert compiled._flag_sets() == [(("-O0", "-shared", "-fPIC"), "-O0 -shared -fPIC\n" + platform.machine())]
     compiled.compile_function(_small_function("custom"), tmp_path)
     monkeypatch.setenv("DEEPLENG_CFLAGS", "-mno-such-option-anywhere")
     with pytest.raises(RuntimeError, match="mno-such-option-anywhere"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import subprocess
 import sys
@@ -84,6 +85,16 @@ def test_full_matrix_form(tmp_path, urdf_text):
     (lambda t: re.sub(r"<thruster link=.*?/>", "", t), "no <thruster"),
     (lambda t: t.replace('min_thrust="-70.0"', 'min_thrust="80"'), "below max_thrust"),
     (lambda t: t.replace('name="thruster_pitch"', 'name="tilt"'), "thruster_pitch"),
+    (lambda t: t.replace('name="thruster_yaw"', 'name="TMP"').replace('name="thruster_pitch"', 'name="thruster_yaw"')
+     .replace('name="TMP"', 'name="thruster_pitch"'), "root -> thruster_yaw -> thruster_pitch"),
+    (lambda t: t.replace('<mass value="114.5"/>', '<mass value="-114.5"/>'), "must be > 0 [kg]"),
+    (lambda t: t.replace('ixx="1.14"', 'ixx="500"'), "principal moments of inertia"),
+    (lambda t: t.replace('<thruster link="thruster"', '<thruster link="hull"'),
+     "must be carried by the joint 'thruster_pitch'"),
+    (lambda t: t.replace('<hydrodynamics link="hull"', '<hydrodynamics link="sonar"').replace(
+        "</robot>", '<link name="sonar"/><joint name="sonar_mount" type="fixed"><parent link="hull"/>'
+        '<child link="sonar"/><origin xyz="1.2 0 0.1" rpy="0 0 1.57"/></joint></robot>'),
+     "must be the free-flyer root link"),
     (lambda t: t.replace("</robot>", ""), "malformed URDF"),
     (lambda t: t.replace("<robot", "<robt").replace("</robot>", "</robt>"), "not a URDF"),
 ])
@@ -154,6 +165,15 @@ def test_hydro_params_are_read_only(vehicle):
     with pytest.raises(ValueError):
         vehicle.hydro.added_mass[0, 0] = 5.0
     assert isinstance(vehicle, Vehicle)
+    # the stored arrays are copies: the caller's own arrays stay writable and unshared
+    h = vehicle.hydro
+    mine = {"center_of_buoyancy": np.array(h.center_of_buoyancy), "added_mass": np.array(h.added_mass),
+            "linear_damping": np.array(h.linear_damping), "quadratic_damping": np.array(h.quadratic_damping)}
+    params = dataclasses.replace(h, **mine)
+    for name, arr in mine.items():
+        assert arr.flags.writeable, name
+        arr[...] = 0.0
+        assert np.array_equal(getattr(params, name), getattr(h, name)), name
 
 
 def test_limits_dict_round_trip_and_malformed_input():
