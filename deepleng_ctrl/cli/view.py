@@ -16,6 +16,7 @@ See :mod:`deepleng_ctrl.viz.playback` for what is drawn.
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import signal
 import sys
 import threading
@@ -62,6 +63,16 @@ def _sigterm_interrupts():
         signal.signal(signal.SIGTERM, previous)
 
 
+def _is_loopback(host: str) -> bool:
+    """``localhost`` or a loopback address (127.0.0.0/8)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def run(args) -> int:
     from .. import load_vehicle
     from ..trajectory import Trajectory
@@ -101,10 +112,15 @@ def run(args) -> int:
 
             webbrowser.open(path.resolve().as_uri(), new=2)
         return 0
-    if args.host not in ("127.0.0.1", "localhost"):
+    if not _is_loopback(args.host):
         print(f"deepleng view: warning: serving on {args.host}, not loopback: other machines may connect",
               file=sys.stderr)
-    with serve(playback, host=args.host, port=args.port, open_browser=args.open) as server, _sigterm_interrupts():
+    try:
+        server = serve(playback, host=args.host, port=args.port, open_browser=args.open)
+    except RuntimeError as exc:  # the port is taken, the address is not this machine's ...
+        print(f"deepleng view: error: {exc}", file=sys.stderr)
+        return 1
+    with server, _sigterm_interrupts():
         print(f"meshcat: {server.url}", flush=True)
         print("serving; Ctrl-C to stop" if args.seconds is None else f"serving for {args.seconds:g} s", flush=True)
         deadline = None if args.seconds is None else time.monotonic() + args.seconds

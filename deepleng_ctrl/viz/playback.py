@@ -613,7 +613,11 @@ def _bridge_main(host: str, port: str, parent_pid: str) -> None:
             app.listen = listen_on_host
             return app
 
-    bridge = _HostBridge(host=host, port=None if port == "auto" else int(port))
+    try:
+        bridge = _HostBridge(host=host, port=None if port == "auto" else int(port))
+    except Exception as exc:  # a busy port, an address not on this machine: one line for serve()
+        print(f"error={type(exc).__name__}: {exc} (host {host}, port {port})", flush=True)
+        sys.exit(2)
     parent = int(parent_pid)
 
     def stop_if_orphaned():
@@ -722,6 +726,11 @@ def serve(playback: Playback, host: str = "127.0.0.1", port: int | None = None, 
     Returns
     -------
     LiveServer (``.url`` is the page; ``.close()`` stops the server).
+
+    Raises
+    ------
+    ValueError for a bad argument; RuntimeError naming the reason if the server cannot start
+    (the port is taken, the address is not this machine's) or does not answer.
     """
     if not isinstance(playback, Playback):
         raise ValueError(f"serve() needs a Playback, got {type(playback).__name__}")
@@ -749,6 +758,11 @@ def serve(playback: Playback, host: str = "127.0.0.1", port: int | None = None, 
             if len(urls) == 2:
                 break
             if process.poll() is not None:
+                log.seek(0)
+                said = [ln.partition("=")[2] for ln in log.read().decode("utf-8", "replace").splitlines()
+                        if ln.startswith("error=")]
+                if said:  # the server's own one-line reason (busy port, no such address)
+                    raise RuntimeError(f"the meshcat server could not start: {said[-1]}")
                 raise RuntimeError(f"the meshcat server failed to start{server._diagnostics()}")
             time.sleep(0.05)
         else:

@@ -350,6 +350,18 @@ def test_cli_live_server_runs_for_given_seconds(files, capsys):
     assert re.search(r"meshcat: http://127\.0\.0\.1:\d+/static/", out)
 
 
+def test_cli_live_server_on_a_taken_port_says_so_in_one_line(files, capsys):
+    ref, _ = files
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert cli_main(["view", str(ref), "--port", str(port), "--seconds", "0.5"]) == 1
+    err = capsys.readouterr().err
+    assert "the meshcat server could not start" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1, err
+
+
 # ------------------------------------------------------------------------------ live server
 def listening_addresses(port: int) -> set:
     """Local addresses with a listening TCP socket on ``port`` (Linux /proc)."""
