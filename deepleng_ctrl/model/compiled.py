@@ -85,9 +85,10 @@ def compile_function(fun: ca.Function, cache_dir=None, *, level: str = "-O1") ->
     architecture and, for a native build, the host CPU (:func:`host_fingerprint`), written
     atomically (compile to a temporary name, then rename), so a vehicle with other numbers gets
     another file and concurrent processes never load a half-written one; a cached file that
-    cannot be loaded (damaged, or not a library) is removed and built again.  ``$DEEPLENG_CFLAGS`` replaces the
-    optimization flags, ``level`` included (``-shared -fPIC`` are always added); without it a
-    compiler that rejects ``-march=native`` gets the portable ``level``.  Measured
+    cannot be loaded (damaged, or not a library) is removed and built again.
+    ``$DEEPLENG_CFLAGS`` replaces the optimization flags, ``level`` included (``-shared
+    -fPIC`` are always added); without it a compiler that rejects ``-march=native`` gets the
+    portable ``level``.  Measured
     (bench/bench_nmpc.py): the interval Function of the default vehicle has ~167k SX
     instructions; CasADi's SX virtual machine evaluates 20 of them in ~22 ms, the ``-O1``
     code in ~1.2 ms, ``-O1 -march=native`` in ~1.05 ms (thread time, after the first few

@@ -242,14 +242,15 @@ def _check_joint_chain(model: pin.Model) -> None:
 
 
 def _check_inertias(model: pin.Model) -> None:
-    """Every body's mass > 0 and rotational inertia physical: symmetric positive
-    semi-definite principal moments that satisfy the triangle inequality (ValueError
-    naming the link)."""
+    """Every body's inertia physical: the hull's (the free-flyer's) mass > 0, the thruster
+    bodies' >= 0 (a massless gimbal link is allowed), and principal moments of inertia >= 0
+    that satisfy the triangle inequality (ValueError naming the joint that carries it)."""
     for joint in range(1, model.njoints):
         inertia = model.inertias[joint]
         name = model.names[joint]
-        if not (math.isfinite(inertia.mass) and inertia.mass > 0.0):
-            raise ValueError(f"the body on joint {name!r} has mass {inertia.mass}: it must be > 0 [kg]")
+        if not (math.isfinite(inertia.mass) and (inertia.mass > 0.0 if joint == 1 else inertia.mass >= 0.0)):
+            bound = "> 0" if joint == 1 else ">= 0"
+            raise ValueError(f"the body on joint {name!r} has mass {inertia.mass}: it must be {bound} [kg]")
         moments = np.linalg.eigvalsh(0.5 * (inertia.inertia + inertia.inertia.T))
         tol = 1e-9 * max(1.0, float(np.abs(moments).max()))
         a, b, c = moments

@@ -88,6 +88,7 @@ def test_full_matrix_form(tmp_path, urdf_text):
     (lambda t: t.replace('name="thruster_yaw"', 'name="TMP"').replace('name="thruster_pitch"', 'name="thruster_yaw"')
      .replace('name="TMP"', 'name="thruster_pitch"'), "root -> thruster_yaw -> thruster_pitch"),
     (lambda t: t.replace('<mass value="114.5"/>', '<mass value="-114.5"/>'), "must be > 0 [kg]"),
+    (lambda t: t.replace('<mass value="0.2"/>', '<mass value="-0.2"/>'), "must be >= 0 [kg]"),
     (lambda t: t.replace('ixx="1.14"', 'ixx="500"'), "principal moments of inertia"),
     (lambda t: t.replace('<thruster link="thruster"', '<thruster link="hull"'),
      "must be carried by the joint 'thruster_pitch'"),
@@ -159,6 +160,15 @@ def test_modified_vehicle_is_independent(vehicle):
         with pytest.raises(ValueError, match=f"^{name} must be a finite number {says}"):
             vehicle.modified(**{name: value})
     assert np.all(vehicle.modified(added_mass_scale=0.0).hydro.added_mass == 0.0)  # an ablation: allowed
+
+
+def test_a_massless_gimbal_link_is_a_valid_urdf(tmp_path, urdf_text):
+    text = urdf_text.replace('<mass value="0.2"/>', '<mass value="0.0"/>').replace(
+        '<inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/>',
+        '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/>')
+    v = load_text(tmp_path, text)
+    assert v.model.inertias[v.model.getJointId("thruster_yaw")].mass == 0.0
+    assert np.all(np.isfinite(v.acceleration(v.neutral_state()[:9], np.zeros(8), np.array([10.0, 0.0, 0.0]))))
 
 
 def test_hydro_params_are_read_only(vehicle):
