@@ -163,6 +163,11 @@ class SensorConfig:
         return cls(**data)
 
 
+#: sensor kind -> the SensorConfig field of its rate
+_RATE_FIELDS = {"imu": "imu_rate", "dvl": "dvl_rate", "depth": "depth_rate", "usbl": "usbl_rate",
+                "encoders": "encoder_rate"}
+
+
 def _period_steps(rate: float, fine_step: float, name: str) -> int:
     """The sample period of ``rate`` [Hz] in whole fine steps; ValueError naming the rate if
     the nearest whole period is more than 1 % off it (a 300 Hz IMU on 2 ms steps would
@@ -208,9 +213,7 @@ class NavigationSensors:
         self.h = check_positive(fine_step, "NavigationSensors: fine_step", "s")
         self.t0 = float(t0)
         c = config
-        self.periods = {kind: _period_steps(getattr(c, f"{field}_rate"), self.h, f"{field}_rate")
-                        for kind, field in (("imu", "imu"), ("dvl", "dvl"), ("depth", "depth"), ("usbl", "usbl"),
-                                            ("encoders", "encoder"))}
+        self.periods = {kind: _period_steps(getattr(c, field), self.h, field) for kind, field in _RATE_FIELDS.items()}
         self._latency_steps = int(round(c.usbl_latency / self.h))
         self._rng = {k: rngs[k] for k in ("imu", "dvl", "depth", "usbl", "encoders")}
         self.gyro_bias = c.gyro_bias_std * self._rng["imu"].standard_normal(3)
