@@ -117,16 +117,18 @@ def _write_outputs(traj, out: Path, plot_path: Path | None, fig_bytes: bytes | N
     fails, the figure is restored to what it was (module docstring) and the error raised."""
     from ..io import atomic_write_bytes
 
+    old = None  # the figure's bytes before this write (None: there was none)
     if fig_bytes is not None:
         old = plot_path.read_bytes() if plot_path.is_file() else None
         atomic_write_bytes(plot_path, fig_bytes, overwrite=force)  # a failure here changed nothing
     try:
         traj.save(out, overwrite=force)
     except BaseException:
-        if fig_bytes is not None and old is None:
-            plot_path.unlink(missing_ok=True)
-        elif fig_bytes is not None:
-            atomic_write_bytes(plot_path, old, overwrite=True)
+        if fig_bytes is not None:
+            if old is None:
+                plot_path.unlink(missing_ok=True)
+            else:
+                atomic_write_bytes(plot_path, old, overwrite=True)
         raise
     print(f"wrote {out}")
     if fig_bytes is not None:
