@@ -16,6 +16,8 @@ All functions accept a single quaternion ``(4,)`` or a stack ``(N, 4)``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -53,6 +55,8 @@ def skew(w: np.ndarray) -> np.ndarray:
 def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` from unit quaternions ``(..., 4)`` in (x, y, z, w)."""
     quat = np.asarray(quat, dtype=float)
+    if quat.ndim == 0 or quat.shape[-1] != 4:
+        raise ValueError(f"quaternions must have shape (..., 4) in (x, y, z, w), got shape {quat.shape}")
     if quat.shape == (4,):  # one quaternion (the control loop's case): floats, one array, ~5x faster
         x, y, z, w = quat.tolist()
         return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -110,8 +114,10 @@ def quat_from_axis_angle(axis, angle: float) -> np.ndarray:
     """Quaternion (x, y, z, w) of a rotation by ``angle`` [rad] about ``axis`` (3,)."""
     axis = np.asarray(axis, dtype=float)
     n = np.linalg.norm(axis)
-    if not np.isfinite(n) or n == 0.0:
+    if axis.shape != (3,) or not np.isfinite(n) or n == 0.0:
         raise ValueError(f"rotation axis must be a finite non-zero 3-vector, got {axis}")
+    if not math.isfinite(float(angle)):
+        raise ValueError(f"rotation angle must be a finite number [rad], got {angle!r}")
     half = 0.5 * float(angle)
     return np.concatenate([np.sin(half) * axis / n, [np.cos(half)]])
 

@@ -3,6 +3,7 @@ and against Pinocchio's quaternion-to-matrix."""
 
 import numpy as np
 import pinocchio as pin
+import pytest
 
 from deepleng_ctrl.rotations import quat_to_matrix
 
@@ -24,3 +25,14 @@ def test_quat_to_matrix_one_and_batched_agree_with_pinocchio():
     # a list (not an array) and a (1, 4) batch take the general path with the same result
     np.testing.assert_allclose(quat_to_matrix(list(quats[0])), batched[0], rtol=0.0, atol=1e-15)
     assert quat_to_matrix(quats[:1]).shape == (1, 3, 3)
+
+
+def test_bad_rotation_inputs_are_named():
+    from deepleng_ctrl.rotations import quat_from_axis_angle
+
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 4\)"):
+        quat_to_matrix(np.zeros(3))
+    with pytest.raises(ValueError, match="rotation angle must be a finite number"):
+        quat_from_axis_angle([0.0, 0.0, 1.0], float("nan"))
+    with pytest.raises(ValueError, match="finite non-zero 3-vector"):
+        quat_from_axis_angle([0.0, 1.0], 0.3)

@@ -100,6 +100,33 @@ class VehicleLimits:
     rate: np.ndarray
     torque: np.ndarray
 
+    def __post_init__(self):
+        """Refuse limits no actuator has (ValueError naming the field): thrust finite with
+        ``min < max``; angles (2,) with ``lower < upper``; rates and torques (2,) ``> 0`` (inf
+        allowed: no limit)."""
+        try:
+            thrust = tuple(float(t) for t in self.thrust)
+        except (TypeError, ValueError):
+            raise ValueError(f"VehicleLimits.thrust must be (min, max) [N], got {self.thrust!r}") from None
+        if len(thrust) != 2 or not all(math.isfinite(t) for t in thrust) or not thrust[0] < thrust[1]:
+            raise ValueError(f"VehicleLimits.thrust must be finite (min, max) with min < max [N], got {self.thrust!r}")
+        object.__setattr__(self, "thrust", thrust)
+        for name in ("angle_lower", "angle_upper", "rate", "torque"):
+            try:
+                arr = np.array(getattr(self, name), dtype=float)
+            except (TypeError, ValueError):
+                raise ValueError(f"VehicleLimits.{name} must be 2 numbers, got {getattr(self, name)!r}") from None
+            if arr.shape != (2,) or np.any(np.isnan(arr)):
+                raise ValueError(f"VehicleLimits.{name} must be 2 numbers (psi, phi), got {getattr(self, name)!r}")
+            object.__setattr__(self, name, arr)
+        if not np.all(self.angle_lower < self.angle_upper):
+            raise ValueError(f"VehicleLimits: thruster angle bounds need lower < upper, got {self.angle_lower}, "
+                             f"{self.angle_upper}")
+        for name in ("rate", "torque"):
+            if np.any(getattr(self, name) <= 0.0):
+                raise ValueError(f"VehicleLimits.{name} must be > 0 (a joint that cannot move is not a thruster), "
+                                 f"got {getattr(self, name)}")
+
     @property
     def u_lower(self) -> np.ndarray:
         """(3,) lower input bounds (f, tau_psi, tau_phi)."""
@@ -376,6 +403,9 @@ class Vehicle:
         The added-mass and damping scales must be finite numbers >= 0 (0: an ablation without
         the term), the buoyancy scale and ``fluid_density`` > 0 (ValueError naming the argument).
         """
+        if limits is not None and not isinstance(limits, VehicleLimits):
+            raise ValueError(f"limits must be a VehicleLimits (e.g. vehicle.limits.replace(...)), got "
+                             f"{type(limits).__name__}")
         check_positive(added_mass_scale, "added_mass_scale", allow_zero=True)
         check_positive(damping_scale, "damping_scale", allow_zero=True)
         check_positive(buoyancy_scale, "buoyancy_scale", note=" (it scales the displaced volume)")

@@ -186,6 +186,18 @@ def test_hydro_params_are_read_only(vehicle):
         assert np.array_equal(getattr(params, name), getattr(h, name)), name
 
 
+def test_impossible_limits_are_refused_by_name(vehicle):
+    lim = vehicle.limits
+    for kwargs, says in (({"thrust": (10.0, -10.0)}, "thrust"), ({"thrust": (0.0, float("inf"))}, "thrust"),
+                         ({"rate": (0.0, 1.0)}, "rate must be > 0"), ({"torque": (1.0, -1.0)}, "torque must be > 0"),
+                         ({"angle_lower": (0.6, 0.0)}, "lower < upper"), ({"rate": (1.0,)}, "rate must be 2 numbers")):
+        with pytest.raises(ValueError, match=says):
+            lim.replace(**kwargs)
+    assert np.all(lim.replace(rate=(np.inf, np.inf)).rate == np.inf)  # no limit is a limit
+    with pytest.raises(ValueError, match="limits must be a VehicleLimits"):
+        vehicle.modified(limits="x")
+
+
 def test_limits_dict_round_trip_and_malformed_input():
     lim = load_vehicle().limits.replace(thrust=(-50.0, 60.0), rate=(0.5, 0.7))
     d = lim.to_dict()
