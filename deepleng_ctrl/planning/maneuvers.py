@@ -139,6 +139,17 @@ def _scalar(value, name: str, *, positive: bool = False, nonnegative: bool = Fal
     return check_number(value, name)
 
 
+#: The state fields a start or a goal may fix, with their slices of the (17,) state (the
+#: orientation, a quaternion, apart): one table for the goal's checks, the TOML loader, the
+#: planner's bounds, initial guess, final trim and validation.
+STATE_FIELDS = (("position", slice(0, 3)), ("thruster", slice(7, 9)), ("linear_velocity", slice(9, 12)),
+                ("angular_velocity", slice(12, 15)), ("thruster_rates", slice(15, 17)))
+
+
+def _width(sl: slice) -> int:
+    return sl.stop - sl.start
+
+
 # ---------------------------------------------------------------------------- data classes
 @dataclass(frozen=True, eq=False)
 class Goal:
@@ -172,16 +183,20 @@ class Goal:
             if self.position is not None:
                 raise ValueError("goal.height fixes the final z when goal.position is free: give one, not both")
             object.__setattr__(self, "height", _scalar(self.height, "goal.height"))
-        for name, n in (("position", 3), ("thruster", 2), ("linear_velocity", 3), ("angular_velocity", 3),
-                        ("thruster_rates", 2)):
+        for name, sl in STATE_FIELDS:
             val = getattr(self, name)
             if val is not None:
-                object.__setattr__(self, name, _vec(val, n, f"goal.{name}"))
+                object.__setattr__(self, name, _vec(val, _width(sl), f"goal.{name}"))
         if self.quaternion is not None:
             object.__setattr__(self, "quaternion", _quat(self.quaternion, "goal.quaternion"))
         if not isinstance(self.trim, (bool, np.bool_)):
             raise ValueError(f"goal.trim must be true or false, got {self.trim!r}")
         object.__setattr__(self, "trim", bool(self.trim))
+
+    def fixed_values(self) -> list:
+        """``(name, slice of the state, value)`` of every fixed field of :data:`STATE_FIELDS`
+        (the quaternion and ``height`` apart)."""
+        return [(name, sl, val) for name, sl in STATE_FIELDS if (val := getattr(self, name)) is not None]
 
     def tangent_mask(self) -> np.ndarray:
         """(16,) bool: which tangent coordinates of the final state are fixed (orientation
@@ -729,23 +744,19 @@ def maneuver_from_dict(data: dict, *, source: str = "<dict>") -> Maneuver:
         quat0 = _orientation(start, "[start]")
         x0 = np.zeros(17)
         x0[6] = 1.0
-        for key, sl, n in (("position", slice(0, 3), 3), ("thruster", slice(7, 9), 2),
-                           ("linear_velocity", slice(9, 12), 3), ("angular_velocity", slice(12, 15), 3),
-                           ("thruster_rates", slice(15, 17), 2)):
+        for key, sl in STATE_FIELDS:
             if key in start:
-                x0[sl] = _vec(start[key], n, f"[start].{key}")
+                x0[sl] = _vec(start[key], _width(sl), f"[start].{key}")
         if quat0 is not None:
             x0[3:7] = quat0
-        goal_kw = {k: goal[k] for k in ("position", "thruster", "linear_velocity", "angular_velocity",
-                                        "thruster_rates") if k in goal}
+        goal_kw = {k: goal[k] for k, _ in STATE_FIELDS if k in goal}
         goal_kw["quaternion"] = _orientation(goal, "[goal]")
         goal_kw["trim"] = _bool(goal.get("trim", True), "[goal].trim")
         if "height" in goal:
             goal_kw["height"] = _scalar(goal["height"], "[goal].height")
-        for k, n in (("position", 3), ("thruster", 2), ("linear_velocity", 3), ("angular_velocity", 3),
-                     ("thruster_rates", 2)):
+        for k, sl in STATE_FIELDS:  # named as in the file (Goal would say goal.<field>)
             if k in goal_kw:
-                goal_kw[k] = _vec(goal_kw[k], n, f"[goal].{k}")
+                goal_kw[k] = _vec(goal_kw[k], _width(sl), f"[goal].{k}")
         lim = _check_keys(data.get("limits", {}), {"thrust", "angle_lower", "angle_upper", "rate", "torque"},
                           "[limits]")
         wts = _check_keys(data.get("weights", {}), {"position", "input", "input_rate", "duration", "thruster_rate",

@@ -283,11 +283,8 @@ class Planner:
             lo[0, _NX:_NX + _NU] = hi[0, _NX:_NX + _NU] = u_start
         goal = man.goal
         last = n - 1
-        for val, sl in ((goal.position, slice(0, 3)), (goal.thruster, slice(7, 9)),
-                        (goal.linear_velocity, slice(9, 12)), (goal.angular_velocity, slice(12, 15)),
-                        (goal.thruster_rates, slice(15, 17))):
-            if val is not None:
-                lo[last, sl] = hi[last, sl] = val
+        for _, sl, val in goal.fixed_values():
+            lo[last, sl] = hi[last, sl] = val
         if goal.height is not None:
             lo[last, 2] = hi[last, 2] = goal.height
         if goal.trim:
@@ -326,9 +323,8 @@ class Planner:
         x[:, 0:3] = (h00[:, None] * x0[0:3] + h10[:, None] * tan0 + h01[:, None] * p_end + h11[:, None] * tan1)
         if goal.quaternion is not None:
             x[:, 3:7] = slerp(x0[3:7], goal.quaternion, s)
-        for val, sl in ((goal.thruster, slice(7, 9)), (goal.linear_velocity, slice(9, 12)),
-                        (goal.angular_velocity, slice(12, 15)), (goal.thruster_rates, slice(15, 17))):
-            if val is not None:
+        for name, sl, val in goal.fixed_values():
+            if name != "position":  # the position follows the Hermite curve above
                 x[:, sl] = (1 - s)[:, None] * x0[sl] + s[:, None] * val
         ua = np.zeros(3) if u_start is None else u_start
         ub = ua if u_end is None else u_end
@@ -565,10 +561,10 @@ def _trim_inputs(vehicle, man, limits) -> tuple:
         _check_input(u_start, limits, f"maneuver {man.name!r}: the start trim input")
     goal = man.goal
     if goal.trim and goal.tangent_mask()[3:].all():
-        xf = np.zeros(_NX)
-        xf[0:3] = goal.position if goal.position is not None else 0.0
-        xf[3:7], xf[7:9], xf[9:12] = goal.quaternion, goal.thruster, goal.linear_velocity
-        xf[12:15], xf[15:17] = goal.angular_velocity, goal.thruster_rates
+        xf = np.zeros(_NX)  # the position, if free, at the origin (the trim does not depend on it)
+        xf[3:7] = goal.quaternion
+        for _, sl, val in goal.fixed_values():
+            xf[sl] = val
         u_end, resid = trim_input(vehicle, xf, man.current)
         if resid > 1e-7:
             raise ValueError(f"maneuver {man.name!r}: the goal state is not a trim (residual acceleration "
@@ -783,10 +779,8 @@ def validate(vehicle, traj: Trajectory, limits=None, *, scheme: str | None = Non
             goal_err["height"] = float(abs(x[-1, 2] - g.height))
         if g.quaternion is not None:
             goal_err["orientation"] = _rotation_angle(g.quaternion, x[-1, 3:7])
-        for name, val, sl in (("thruster", g.thruster, slice(7, 9)), ("linear_velocity", g.linear_velocity,
-                              slice(9, 12)), ("angular_velocity", g.angular_velocity, slice(12, 15)),
-                              ("thruster_rates", g.thruster_rates, slice(15, 17))):
-            if val is not None:
+        for name, sl, val in g.fixed_values():
+            if name != "position":  # its error is the distance, above
                 goal_err[name] = float(np.max(np.abs(x[-1, sl] - val)))
         if g.trim:
             goal_err["final_acceleration"] = float(np.max(np.abs(f[-1, _NV:])))
