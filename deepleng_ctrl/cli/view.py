@@ -76,16 +76,14 @@ def _is_loopback(host: str) -> bool:
 def run(args) -> int:
     from .. import load_vehicle
     from ..trajectory import Trajectory
-    from ..viz.playback import Playback, serve
+    from ..viz.playback import Playback, check_html_path, serve
 
     if args.seconds is not None and not (args.seconds > 0):
         raise ValueError(f"--seconds must be positive, got {args.seconds}")
     if args.html is not None and (args.seconds is not None or args.port is not None):
         raise ValueError("--seconds and --port apply to the live server, not to --html export")
     if args.html is not None:
-        html = Path(args.html)
-        if html.suffix.lower() not in (".html", ".htm"):
-            raise ValueError(f"--html {html}: the page must end in .html or .htm")
+        html = check_html_path(args.html)  # before loading anything
         for name, given in (("TRAJECTORY", args.trajectory), ("--log", args.log)):
             if given is not None and Path(given).resolve() == html.resolve():
                 raise ValueError(f"--html {html} names the {name} input file")

@@ -55,6 +55,7 @@ __all__ = [
     "Playback",
     "LiveServer",
     "serve",
+    "check_html_path",
     "demo_runs",
     "VehicleMismatchWarning",
     "HULL_COLOR",
@@ -462,13 +463,23 @@ class Playback:
 
     def save_html(self, path, overwrite: bool = False) -> _FsPath:
         """Write :meth:`to_html` to ``path`` atomically; refuses to overwrite an existing file
-        unless ``overwrite=True`` (FileExistsError)."""
-        return atomic_write_text(path, self.to_html(), overwrite=overwrite)
+        unless ``overwrite=True`` (FileExistsError), and a name that is not a page
+        (:func:`check_html_path`)."""
+        return atomic_write_text(check_html_path(path), self.to_html(), overwrite=overwrite)
 
     def __repr__(self) -> str:
         exe = "" if self.executed is None else f", executed={self.executed!r}"
         return (f"Playback(reference={self.reference!r}{exe}, fps={self.fps:g}, speed={self.speed:g}, "
                 f"{len(self.times)} key frames)")
+
+
+def check_html_path(path) -> _FsPath:
+    """``path`` as a Path if it names a page (``.html`` or ``.htm``, any case), else
+    ValueError naming it: a playback page never lands in a trajectory or log file."""
+    path = _FsPath(path)
+    if path.suffix.lower() not in (".html", ".htm"):
+        raise ValueError(f"{path}: the page must end in .html or .htm")
+    return path
 
 
 def _page_html(commands, *, title: str, caption: str, t0: float, speed: float, view: dict | None = None,

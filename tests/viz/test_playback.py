@@ -232,6 +232,8 @@ def test_html_is_self_contained_and_carries_the_commands(vehicle, runs, tmp_path
     assert [d["type"] for d in decoded] == [c["type"] for c in lowered(pb)]
     assert decoded[-1]["type"] == "set_animation"
     assert "window.deeplengSeek" in html and "#t=" not in html.split("<script>")[0]
+    with pytest.raises(ValueError, match="must end in .html"):
+        pb.save_html(tmp_path / "run.npz")  # a page never lands in a trajectory's name
     out = pb.save_html(tmp_path / "run.html")
     assert out.read_text() == html
     with pytest.raises(FileExistsError):
