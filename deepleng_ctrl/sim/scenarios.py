@@ -119,6 +119,12 @@ def _vec(value, n, name):
     return arr
 
 
+#: Scenario's vector fields: (name, length, a standard deviation that must be >= 0)
+_VECTOR_FIELDS = (("current", 3, False), ("com_shift", 3, False), ("noise_std", 16, True),
+                  ("initial_offset", 16, False), ("initial_offset_std", 16, True),
+                  ("initial_world_offset", 4, False), ("estimate_error_std", 16, True))
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Disturbances of one closed-loop run (see the module docstring for their meaning).
@@ -185,20 +191,12 @@ class Scenario:
             raise ValueError("Scenario.sensor_config configures the navigation sensors: it needs sensors = "
                              f"'navigation' (got sensors = {self.sensors!r}, which would ignore it)")
         object.__setattr__(self, "estimator", _config(self.estimator, FilterConfig, "estimator"))
-        est = _vec(self.estimate_error_std, 16, "estimate_error_std")
-        if est is not None and np.any(est < 0):
-            raise ValueError("Scenario.estimate_error_std must be >= 0")
-        _vec(self.current, 3, "current")
-        _vec(self.initial_world_offset, 4, "initial_world_offset")
         # one canonical form, ((t, f), ...), however it was given (a JSON list of lists included)
         object.__setattr__(self, "thrust_limit_schedule",
                            check_thrust_schedule(self.thrust_limit_schedule, "Scenario.thrust_limit_schedule"))
         if not isinstance(self.thrust_limit_reported, (bool, np.bool_)):
             raise ValueError(f"Scenario.thrust_limit_reported must be true or false, got {self.thrust_limit_reported!r}")
         object.__setattr__(self, "thrust_limit_reported", bool(self.thrust_limit_reported))
-        _vec(self.com_shift, 3, "com_shift")
-        for name in ("noise_std", "initial_offset", "initial_offset_std"):
-            _vec(getattr(self, name), 16, name)
         for name in ("current_speed", "current_ou_sigma", "mismatch", "buoyancy_surplus", "com_shift_max"):
             val = float(getattr(self, name))
             if not math.isfinite(val) or val < 0.0:
@@ -212,20 +210,17 @@ class Scenario:
             raise ValueError(f"Scenario.buoyancy_surplus must be below 1, got {self.buoyancy_surplus}")
         if self.mismatch >= 1.0:
             raise ValueError(f"Scenario.mismatch must be below 1 (scales stay positive), got {self.mismatch}")
-        if self.noise_std is not None and np.any(np.asarray(self.noise_std) < 0):
-            raise ValueError("Scenario.noise_std must be >= 0")
-        if self.initial_offset_std is not None and np.any(np.asarray(self.initial_offset_std) < 0):
-            raise ValueError("Scenario.initial_offset_std must be >= 0")
         if self.fluid_density is not None:
             object.__setattr__(self, "fluid_density",
                                check_positive(self.fluid_density, "Scenario.fluid_density", "kg/m^3"))
-        # one canonical form for the vector fields, tuples, however they were given (the JSON
-        # lists of to_dict() included): Scenario(**s.to_dict()) == s, and it stays hashable
-        for name in ("current", "com_shift", "noise_std", "initial_offset", "initial_offset_std",
-                     "initial_world_offset", "estimate_error_std"):
-            val = getattr(self, name)
-            if val is not None:
-                object.__setattr__(self, name, tuple(float(v) for v in val))
+        # the vector fields: checked, and kept in one canonical form, tuples, however they were
+        # given (the JSON lists of to_dict() included): Scenario(**s.to_dict()) == s, hashable
+        for name, n, is_std in _VECTOR_FIELDS:
+            arr = _vec(getattr(self, name), n, name)
+            if arr is not None:
+                if is_std and np.any(arr < 0):
+                    raise ValueError(f"Scenario.{name} must be >= 0")
+                object.__setattr__(self, name, tuple(float(v) for v in arr))
 
     def to_dict(self) -> dict:
         """JSON-ready fields (``Scenario(**d)`` rebuilds it, lists as tuples)."""
