@@ -295,12 +295,11 @@ class ManeuverLimits:
                 raise ValueError(f"limits.{name} must be > 0, got {val}")
 
     def resolve(self, base):
-        """A :class:`~deepleng_ctrl.model.vehicle.VehicleLimits` = ``base`` with these overrides."""
-        out = base.replace(thrust=self.thrust, angle_lower=self.angle_lower, angle_upper=self.angle_upper,
-                           rate=self.rate, torque=self.torque)
-        if not np.all(out.angle_lower < out.angle_upper):
-            raise ValueError(f"thruster angle bounds need lower < upper, got {out.angle_lower}, {out.angle_upper}")
-        return out
+        """A :class:`~deepleng_ctrl.model.vehicle.VehicleLimits` = ``base`` with these overrides
+        (ValueError from ``VehicleLimits`` if they cross the base's bounds, e.g. a lower angle
+        bound above the base's upper one)."""
+        return base.replace(thrust=self.thrust, angle_lower=self.angle_lower, angle_upper=self.angle_upper,
+                            rate=self.rate, torque=self.torque)
 
 
 @dataclass(frozen=True, eq=False)
