@@ -190,6 +190,10 @@ class Execution:
         if self.workers is not None:
             check_integer(self.workers, "workers", 1)
         check_integer(self.retries, "retries", 0)
+        host = self.dashboard_host
+        if not isinstance(host, str) or not host or ":" in host or any(ch.isspace() for ch in host):
+            raise ValueError(f"dashboard_host must be a host name or an IPv4 address such as 127.0.0.1 or "
+                             f"0.0.0.0 (no port; IPv6 addresses are not supported), got {host!r}")
         if self.max_in_flight is not None:
             check_integer(self.max_in_flight, "max_in_flight", 1)
 
@@ -395,8 +399,14 @@ class _InProcess:
         return [fn(*args) for _, args in calls]
 
     def stream(self, fn, calls):
+        """Yield ``(key, result)`` of each call in turn; a run that raises stops the campaign
+        with an error naming it, as :meth:`_Dask.stream` does."""
         for key, args in calls:
-            yield key, fn(*args)
+            try:
+                result = fn(*args)
+            except Exception as exc:
+                raise RuntimeError(f"run {key} failed: {type(exc).__name__}: {exc}") from exc
+            yield key, result
 
 
 def _shipped(obj):
@@ -527,7 +537,7 @@ class _Dask:
                 fut.cancel()
 
 
-def _local_cluster(execution: Execution, stream):
+def _local_cluster(execution: Execution):
     from distributed import LocalCluster
     import logging
 
@@ -599,7 +609,7 @@ def open_executor(execution: Execution | None = None, stream=None):
     from distributed import Client
 
     t0 = time.perf_counter()
-    cluster = None if execution.scheduler else _local_cluster(execution, stream)
+    cluster = None if execution.scheduler else _local_cluster(execution)
     client = connect_scheduler(execution.scheduler) if cluster is None else Client(cluster)
     try:
         ex = _Dask(client, execution.retries, execution.max_in_flight)
@@ -642,7 +652,7 @@ def _settings_diff(old: dict, new: dict, prefix: str = "") -> list:
         a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
         if isinstance(a, dict) and isinstance(b, dict):
             diffs += _settings_diff(a, b, f"{prefix}{k}.")
-        elif a != b:
+        elif json.dumps(a, sort_keys=True) != json.dumps(b, sort_keys=True):  # 0 and 0.0 differ here too
             diffs.append(f"{prefix}{k} ({json.dumps(a)[:80]} there, {json.dumps(b)[:80]} now)")
     return diffs
 
@@ -688,10 +698,25 @@ def load_records(out: Path, keys, fingerprint: str | None = None) -> dict:
     for key in keys:
         path = record_path(out, key)
         if path.is_file():
-            rec = json.loads(path.read_text())
+            rec = _read_record(path)
             if fingerprint is None or rec.get("_campaign") == fingerprint:
                 done[key] = rec
     return done
+
+
+def _read_record(path: Path) -> dict:
+    """A run's record file; one that is not a JSON object is refused, naming the file.  This
+    package writes records whole (:func:`~deepleng_ctrl.io.atomic_write_json`), so such a file
+    is not one of its records, and it is not replaced silently."""
+    try:
+        rec = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--resume: {path} is not a run record ({type(exc).__name__}: {exc}); "
+                         "move or delete it, then resume again") from None
+    if not isinstance(rec, dict):
+        raise ValueError(f"--resume: {path} is not a run record (a JSON {type(rec).__name__}, not an object); "
+                         "move or delete it, then resume again")
+    return rec
 
 
 def _store(out: Path, key: str, record: dict, files: dict, overwrite: bool) -> None:

@@ -80,6 +80,20 @@ def cell_name(cell: dict) -> str:
     return "_".join(f"{k}{v:g}" for k, v in cell.items())
 
 
+def _float_grid(grid) -> dict:
+    """``grid`` with every value a float, so that a grid given as ``{"mismatch": [0, 0.1]}``
+    and the command line's ``mismatch=0,0.1`` are the same sweep (and resume each other)."""
+    if not isinstance(grid, dict) or not grid:
+        raise ValueError(f"grid must be a non-empty dict field -> values, got {grid!r}")
+    out = {}
+    for name, values in grid.items():
+        try:
+            out[name] = [float(v) for v in values]
+        except (TypeError, ValueError):
+            raise ValueError(f"grid {name}: values must be a list of numbers, got {values!r}") from None
+    return out
+
+
 def grid_scenarios(base: Scenario, grid: dict) -> list:
     """``[(cell dict, Scenario)]`` for every cell of the grid, in row-major order (the last
     field fastest); each Scenario validates its values (ValueError, e.g. mismatch >= 1)."""
@@ -207,7 +221,8 @@ def run_sweep(vehicle, references: dict, controllers, grid: dict, *, base: Scena
     settings = RunSettings(keep_logs="failed") if settings is None else settings
     if out is None:
         settings = replace(settings, figures="none", html="none", keep_logs="none")
-    cells = grid_scenarios(base, {k: [float(v) for v in vals] for k, vals in grid.items()})
+    grid = _float_grid(grid)  # one form for the cells, the fingerprint and sweep.json (0 and 0.0 alike)
+    cells = grid_scenarios(base, grid)
     controllers, scenarios = _check_comparison(controllers, [sc for _, sc in cells], seeds)
     t0 = time.perf_counter()
     refs_info = _reference_entries(vehicle, references, reference_info, out, overwrite, resume)

@@ -444,3 +444,36 @@ def test_a_scenario_that_draws_anything_runs_every_seed(field, value):
     assert is_random(sc) and scenario_seeds(sc, 5, 10) == range(10, 15)
     assert json.dumps(sc.realize(0), sort_keys=True) != json.dumps(sc.realize(1), sort_keys=True)
     assert is_random(replace(quiet, sensors="navigation"))  # the sensors' noise is seeded
+
+
+def _fails_on_three(x):
+    if x == 3:
+        raise ValueError("three is bad")
+    return x
+
+
+def test_a_serial_run_that_raises_is_named_as_on_a_cluster():
+    with open_executor(Execution(serial=True)) as ex:
+        got = ex.stream(_fails_on_three, [(f"r{i}", (i,)) for i in range(5)])
+        assert [next(got), next(got), next(got)] == [("r0", 0), ("r1", 1), ("r2", 2)]
+        with pytest.raises(RuntimeError, match=r"run r3 failed: ValueError: three is bad"):
+            next(got)
+
+
+@pytest.mark.parametrize("text, what", [('{"_campaign": "ab', "JSONDecodeError"), ("", "JSONDecodeError"),
+                                        ("[1, 2]", "a JSON list"), (b"\xff\xfe{", "UnicodeDecodeError")])
+def test_resume_refuses_a_record_file_that_is_not_a_record_by_name(tmp_path, text, what):
+    from deepleng_ctrl.studies.campaign import load_records, record_path
+
+    path = record_path(tmp_path, "m__c__s__s0")
+    path.parent.mkdir(parents=True)
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(ValueError, match=rf"{path.name} is not a run record \({what}"):
+        load_records(tmp_path, ["m__c__s__s0"], fingerprint="f" * 64)
+    assert path.read_bytes() == (text if isinstance(text, bytes) else text.encode())  # left as it was
+
+
+@pytest.mark.parametrize("host", ["::1", "[::1]", "", "127.0.0.1:8787", "local host", None])
+def test_a_dashboard_host_the_cluster_cannot_bind_is_refused_by_name(host):
+    with pytest.raises(ValueError, match="dashboard_host must be a host name or an IPv4 address"):
+        Execution(dashboard_host=host)

@@ -101,3 +101,27 @@ def test_sweep_json_lists_the_skips_made_before_it(vehicle, tmp_path):
                     settings=RunSettings(figures="none", keep_logs="none"), out=out, skipped=before)
     assert doc["skipped"][:1] == before
     assert json.loads((out / "sweep.json").read_text())["skipped"][:1] == before
+
+
+def test_a_sweep_given_integers_is_the_command_lines_sweep_and_resumes_it(vehicle, tmp_path, capsys):
+    """``{"mismatch": [0]}`` and ``--grid mismatch=0`` are one sweep: the same fingerprint, so
+    either resumes the other; a grid of non-numbers is refused by name."""
+    out = tmp_path / "sw"
+    out.mkdir()
+    refs = {"wig": smooth_reference(vehicle, 1.0)}
+    settings = RunSettings(figures="none", keep_logs="none")
+    first = run_sweep(vehicle, refs, ["open_loop"], {"mismatch": [0]}, seeds=1, settings=settings, out=out)
+    assert first["grid"] == {"mismatch": [0.0]}
+    again = run_sweep(vehicle, refs, ["open_loop"], parse_grid(["mismatch=0"]), seeds=1, settings=settings, out=out,
+                      resume=True)
+    assert "1 of 1 runs already done" in capsys.readouterr().err
+    assert again["cells"] == first["cells"]
+    with pytest.raises(ValueError, match=r"grid mismatch: values must be a list of numbers, got \['a'\]"):
+        run_sweep(vehicle, refs, ["open_loop"], {"mismatch": ["a"]}, seeds=1, settings=settings)
+
+
+def test_resume_names_a_setting_that_changed_from_an_integer_to_a_float():
+    from deepleng_ctrl.studies.campaign import _settings_diff
+
+    assert _settings_diff({"grid": {"m": [0, 1]}}, {"grid": {"m": [0.0, 1.0]}}) == ["grid.m ([0, 1] there, [0.0, 1.0] now)"]
+    assert _settings_diff({"a": {"b": 1.0}}, {"a": {"b": 1.0}}) == []
