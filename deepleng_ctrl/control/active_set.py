@@ -192,7 +192,7 @@ def polish_qp(H, g, C, l, u, z, tol: float, *, hessian_diagonal=None):
         return None
     y, z_a = out
     cy = C @ y
-    if (cy - u).max() > tol or (l - cy).max() > tol:  # another row violated
+    if (cy - u).max(initial=-np.inf) > tol or (l - cy).max(initial=-np.inf) > tol:  # another row violated (m may be 0)
         return None
     if z_a.size and (z_a[upper].min(initial=0.0) < 0.0 or z_a[~upper].max(initial=0.0) > 0.0):
         return None  # a multiplier of the wrong sign

@@ -108,9 +108,9 @@ from proxsuite import proxqp
 from ..checks import check_integer, check_positive
 from .nmpc_model import NP, BufferedFunction, NMPCModel, nmpc_params, params_vector, per_vehicle
 from .active_set import ActiveSetSensitivity, active_set_sensitivity, polish_qp
-from .qp_tracker import (_STATUS_NAMES, _check_weight, check_input_box, configure_warm_started,
+from .qp_tracker import (_STATUS_NAMES, check_input_box, configure_warm_started,
                          default_soft_steps)
-from .tvlqr import _hold_mean_inputs, _states_at
+from .tvlqr import _hold_mean_inputs, _states_at, check_weight
 
 __all__ = ["NMPC", "ActiveSetSensitivity", "active_set_sensitivity", "condense_affine"]
 
@@ -284,8 +284,8 @@ class NMPC:
         elif abs(float(tvlqr.dt) - dt) > 1e-12:
             raise ValueError(f"tvlqr.dt = {tvlqr.dt} differs from dt = {dt}")
         self.tvlqr = tvlqr
-        self.Q = _check_weight(tvlqr.Q if Q is None else Q, vehicle.ndx, "Q", definite=False)
-        self.R = _check_weight(tvlqr.R if R is None else R, vehicle.nu, "R", definite=True)
+        self.Q = check_weight(tvlqr.Q if Q is None else Q, vehicle.ndx, "Q", definite=False)
+        self.R = check_weight(tvlqr.R if R is None else R, vehicle.nu, "R", definite=True)
         self._S, self._S_inf = np.asarray(tvlqr.S), np.asarray(tvlqr.S_inf)
         self.huber_position = _check_huber(huber_position, self.Q)
         self._qp_tracker = qp_tracker if fallback == "qp_tracker" else None  # "tvlqr": not tried
@@ -400,7 +400,8 @@ class NMPC:
         from the next call on (the step prepared for it is prepared again inside that call,
         ``info["late"]``; nothing is rebuilt).  The bounds need not lie within the vehicle's own
         limits.  A QP tracker fallback with the same method is told too.  ValueError for bounds
-        that are not (3,), not finite or not ``lower < upper``."""
+        that are not (3,), NaN, an infinite thrust or not ``lower < upper`` (+-inf torques:
+        unbounded)."""
         lo, hi = check_input_box(u_lower, u_upper, 3)
         if np.array_equal(lo, self._u_lo) and np.array_equal(hi, self._u_hi):
             return

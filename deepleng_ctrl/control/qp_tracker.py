@@ -38,7 +38,6 @@ Derivation, solver notes, the settings measured and dropped, and the comparison 
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -46,6 +45,7 @@ import scipy.sparse as _sparse
 from proxsuite import proxqp
 
 from .active_set import polish_qp
+from .tvlqr import check_lin_current, check_weight
 from ..checks import check_integer, check_positive
 
 __all__ = ["QPTracker", "check_input_box", "condense", "configure_warm_started", "default_soft_steps"]
@@ -109,26 +109,19 @@ def condense(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return phi, gamma
 
 
-def _check_weight(mat, n: int, name: str, *, definite: bool) -> np.ndarray:
-    mat = np.asarray(mat, dtype=float)
-    if mat.shape != (n, n) or not np.all(np.isfinite(mat)):
-        raise ValueError(f"{name} must be a finite ({n}, {n}) matrix, got shape {mat.shape}")
-    if not np.allclose(mat, mat.T, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(mat).max()))):
-        raise ValueError(f"{name} must be symmetric")
-    low = float(np.linalg.eigvalsh(mat).min())
-    if (definite and low <= 0.0) or low < -1e-10 * max(1.0, float(np.abs(mat).max())):
-        kind = "positive definite" if definite else "positive semidefinite"
-        raise ValueError(f"{name} must be {kind}; its smallest eigenvalue is {low:.3g}")
-    return 0.5 * (mat + mat.T)
-
-
 def check_input_box(u_lower, u_upper, nu: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """``(u_lower, u_upper)`` as finite float arrays ``(nu,)`` with lower < upper, or ValueError."""
+    """``(u_lower, u_upper)`` as float arrays ``(nu,)`` with lower < upper, or ValueError.
+
+    The thrust (component 0) must be finite; the others (the joint torques) may be unbounded
+    (``-inf`` / ``+inf``), as :class:`~deepleng_ctrl.model.VehicleLimits` allows: the vehicle's
+    own box must pass, since ``reset`` and a told limit hand it back.  NaN is refused."""
     lo, hi = np.array(u_lower, dtype=float), np.array(u_upper, dtype=float)
     if lo.shape != (nu,) or hi.shape != (nu,):
         raise ValueError(f"input limits must be two ({nu},) arrays, got shapes {lo.shape} and {hi.shape}")
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        raise ValueError(f"input limits must be finite, got {lo} and {hi}")
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)):
+        raise ValueError(f"input limits must be numbers or +-inf, got {lo} and {hi}")
+    if not (np.isfinite(lo[0]) and np.isfinite(hi[0])):
+        raise ValueError(f"the thrust limits (component 0) must be finite, got {lo[0]} and {hi[0]}")
     if not np.all(lo < hi):
         raise ValueError(f"input limits need lower < upper in every component, got {lo} and {hi}")
     return lo, hi
@@ -187,7 +180,13 @@ def _soft_steps(soft_steps, horizon: int) -> np.ndarray:
             soft_steps = default_soft_steps(horizon)
         else:
             raise ValueError(f"soft_steps must be 'all', 'thinned' or a list of steps, got {soft_steps!r}")
-    soft_steps = np.unique(np.asarray(soft_steps, dtype=int))
+    try:
+        steps = np.asarray(soft_steps, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise ValueError(f"soft_steps must be 'all', 'thinned' or a list of steps, got {soft_steps!r}") from None
+    if not np.all(np.isfinite(steps)) or np.any(steps != np.rint(steps)):
+        raise ValueError(f"soft_steps must be whole horizon steps, got {steps.tolist()}")
+    soft_steps = np.unique(steps.astype(int))
     if soft_steps.size == 0 or soft_steps[0] < 1 or soft_steps[-1] > horizon:
         raise ValueError(f"soft_steps must be horizon steps in 1..{horizon}, got {soft_steps.tolist()}")
     return soft_steps
@@ -323,6 +322,8 @@ class QPTracker:
             lin = linearize_along(vehicle, traj, dt, extra_steps=horizon, current=current)
         elif abs(float(lin.dt) - dt) > 1e-12:
             raise ValueError(f"lin.dt = {lin.dt} differs from dt = {dt}")
+        else:
+            current = check_lin_current(lin, current)
         final = int(lin.final)
         if lin.n_knots < final + 1 + horizon:
             raise ValueError(f"the linearization has {lin.n_knots} knots; the tracker needs {final + 1 + horizon} "
@@ -340,8 +341,8 @@ class QPTracker:
                 raise ValueError("tvlqr was built on a different linearization (other reference, model or current)")
         Q = tvlqr.Q if Q is None else Q
         R = tvlqr.R if R is None else R
-        self.Q = _check_weight(Q, vehicle.ndx, "Q", definite=False)
-        self.R = _check_weight(R, vehicle.nu, "R", definite=True)
+        self.Q = check_weight(Q, vehicle.ndx, "Q", definite=False)
+        self.R = check_weight(R, vehicle.nu, "R", definite=True)
         nk = final + 1  # start knots: the reference's; after the final knot its trim QP is reused
 
         self.vehicle, self.traj, self.dt, self.horizon = vehicle, traj, dt, horizon
@@ -352,7 +353,6 @@ class QPTracker:
         self._innovation = variables == "innovation"
         self.state_bounds = bool(state_bounds)
         self.nk = nk
-        self._t0 = float(lin.times[0])
         lim = vehicle.limits
         self._u_lo, self._u_hi = lim.u_lower.astype(float), lim.u_upper.astype(float)
         n_u = vehicle.nu * horizon
@@ -584,18 +584,15 @@ class QPTracker:
         if hasattr(self.tvlqr, "reset"):
             self.tvlqr.reset()
 
-    def knot(self, t: float) -> int:
-        """Start knot index used at time ``t`` [s] (clamped to the TVLQR's knots)."""
-        k = math.floor((float(t) - self._t0) / self.dt + 1e-9)
-        return min(max(k, 0), self.nk - 1)
-
     def qp_data(self) -> dict:
         """The QP solved in the last call, ``min 1/2 x'Hx + g'x  s.t.  l <= C x <= u`` in the
         QP's variables ``x = [w or z; s]`` (see ``variables``): ``H (n, n)``, ``g (n,)``,
         ``C (m, n)``, ``l, u (m,)``; and the affine map from a solution ``x`` to the planned
         input deviations ``dU = plan_offset + plan_map @ x`` [N, N m] (``plan_offset (3N,)``,
         ``plan_map (3N, n)``; the first three entries are the applied step's), ``D (3N,)``.
-        Copies; for other solvers and for KKT checks."""
+        Copies; for other solvers and for KKT checks.  RuntimeError before the first call."""
+        if "k" not in self.info:
+            raise RuntimeError("qp_data: no step has been solved yet (call the tracker first)")
         k = self.info["k"]
         d = self._d_all
         pmap = np.zeros((self.n_u, self.n))

@@ -32,7 +32,7 @@ trim there (``scipy.linalg.solve_discrete_are`` on ``A_N, B_N``) gives ``S_inf, 
 terminal cost ``S_N = S_inf`` and the controller after ``t_f`` (seed paper, eq. for ``K^f``).
 Then, for ``k = N-1 ... 0``::
 
-    K_k = (R + B_k^T S_{k+1} B_k)^-1 B_k^T S_{k+1} A_k            (Cholesky solve)
+    K_k = (R + B_k^T S_{k+1} B_k)^-1 B_k^T S_{k+1} A_k            (LU solve)
     S_k = Q + K_k^T R K_k + (A_k - B_k K_k)^T S_{k+1} (A_k - B_k K_k)   (Joseph form)
 
 symmetrized at every step.  The Joseph form is a sum of positive semi-definite terms, so
@@ -85,6 +85,8 @@ __all__ = [
     "OpenLoop",
     "ReferenceLinearization",
     "bryson",
+    "check_lin_current",
+    "check_weight",
     "dlqr",
     "expm_batched",
     "linearize_along",
@@ -290,22 +292,39 @@ def bryson(max_error=None, max_input=None):
     return np.diag(1.0 / e ** 2), np.diag(1.0 / m ** 2)
 
 
-def _check_weights(Q, R, nx: int = _NDX):
-    Q = np.asarray(Q, dtype=float)
-    R = np.asarray(R, dtype=float)
-    if Q.shape != (nx, nx):
-        raise ValueError(f"Q must have shape ({nx}, {nx}), got {Q.shape}")
-    if R.shape != (_NU, _NU):
-        raise ValueError(f"R must have shape ({_NU}, {_NU}), got {R.shape}")
-    if not (np.all(np.isfinite(Q)) and np.all(np.isfinite(R))):
-        raise ValueError("Q and R must be finite")
-    if not (np.allclose(Q, Q.T) and np.allclose(R, R.T)):
-        raise ValueError("Q and R must be symmetric")
-    if np.linalg.eigvalsh(Q).min() < -1e-12 * max(1.0, np.abs(Q).max()):
-        raise ValueError("Q must be positive semi-definite")
-    if np.linalg.eigvalsh(R).min() <= 0.0:
-        raise ValueError("R must be positive definite")
-    return 0.5 * (Q + Q.T), 0.5 * (R + R.T)
+def check_weight(mat, n: int, name: str, *, definite: bool) -> np.ndarray:
+    """``mat`` as a finite symmetric ``(n, n)`` weight, positive definite (``definite``) or
+    semidefinite, symmetrized; ValueError naming ``name`` otherwise.  One check for every
+    tracker (TVLQR, the QP tracker, the NMPC), so a weight one accepts the others accept:
+    symmetric to 1e-9 relative, eigenvalues above ``-1e-10 max|mat|`` (semidefinite)."""
+    mat = np.asarray(mat, dtype=float)
+    if mat.shape != (n, n) or not np.all(np.isfinite(mat)):
+        raise ValueError(f"{name} must be a finite ({n}, {n}) matrix, got shape {mat.shape}")
+    if not np.allclose(mat, mat.T, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(mat).max()))):
+        raise ValueError(f"{name} must be symmetric")
+    low = float(np.linalg.eigvalsh(mat).min())
+    if (definite and low <= 0.0) or low < -1e-10 * max(1.0, float(np.abs(mat).max())):
+        kind = "positive definite" if definite else "positive semidefinite"
+        raise ValueError(f"{name} must be {kind}; its smallest eigenvalue is {low:.3g}")
+    return 0.5 * (mat + mat.T)
+
+
+def _check_weights(Q, R, nx: int = _NDX, nu: int = _NU):
+    return check_weight(Q, nx, "Q", definite=False), check_weight(R, nu, "R", definite=True)
+
+
+def check_lin_current(lin, current):
+    """The current a tracker built on ``lin`` assumes: ``current`` if given (it must be the
+    one ``lin`` was linearized with, None and zero alike), else ``lin.current``.  ValueError
+    when they differ: the gains would be those of another plant than the one reported."""
+    if current is None:
+        return lin.current
+    have = np.zeros(3) if lin.current is None else np.asarray(lin.current, dtype=float)
+    want = np.asarray(current, dtype=float)
+    if want.shape != have.shape or not np.allclose(want, have, rtol=0.0, atol=1e-12):
+        raise ValueError(f"current {want.tolist()} differs from the one lin was linearized with "
+                         f"({None if lin.current is None else have.tolist()}): linearize with it, or pass lin alone")
+    return current
 
 
 def _gain(a, b, s, r):
@@ -341,7 +360,10 @@ def dlqr(A, B, Q, R, max_cost_ratio: float | None = None):
     ------
     ValueError if no discount in (0.999, 0.99, 0.95, 0.9) gives a finite solution either.
     """
-    Q, R = _check_weights(Q, R, np.shape(A)[0])
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or B.ndim != 2 or B.shape[0] != A.shape[0]:
+        raise ValueError(f"dlqr needs A (n, n) and B (n, p), got {A.shape} and {B.shape}")
+    Q, R = _check_weights(Q, R, A.shape[0], B.shape[1])
     ratio_max = MAX_COST_RATIO if max_cost_ratio is None else float(max_cost_ratio)
     if not ratio_max > 0.0:
         raise ValueError(f"max_cost_ratio must be positive, got {max_cost_ratio}")
@@ -402,6 +424,13 @@ def riccati_recursion(A, B, Q, R, S_N, times=None):
     e_n^T S_N e_n``.  Raises ValueError if S becomes non-finite (it cannot for PSD ``S_N``,
     PSD ``Q`` and PD ``R``; reported with the knot if it does).
     """
+    A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+    if A.ndim != 3 or A.shape[1] != A.shape[2] or B.ndim != 3 or B.shape[:2] != A.shape[:2]:
+        raise ValueError(f"riccati_recursion needs A (n, m, m) and B (n, m, p), got {A.shape} and {B.shape}")
+    m, p = B.shape[1:]
+    for name, mat, size in (("Q", Q, m), ("R", R, p), ("S_N", S_N, m)):
+        if np.shape(mat) != (size, size):
+            raise ValueError(f"riccati_recursion: {name} must be ({size}, {size}), got {np.shape(mat)}")
     n = A.shape[0]
     K = np.empty((n, B.shape[2], A.shape[1]))
     S = np.empty((n, A.shape[1], A.shape[1]))
@@ -465,7 +494,9 @@ class TVLQR:
     Attributes
     ----------
     K : (K+1, 3, 16) gains at the knots (``K[k] = K_inf`` for ``k >= N``).
-    S : (K+1, 16, 16) cost-to-go matrices (``S[k] = S_inf`` for ``k >= N``).
+    S : (K+1, 16, 16) cost-to-go matrices (``S[k] = S_inf`` for ``k > N``; ``S[N]`` is
+        ``terminal_cost`` if given, else ``S_inf``).
+    current : the world current [m/s] the model assumes (``lin.current`` if not given).
     K_inf (3, 16), S_inf (16, 16) : infinite-horizon LQR of the final trim.
     terminal : dict from :func:`dlqr` (status of the final-trim DARE).
     lin : ReferenceLinearization.
@@ -478,10 +509,12 @@ class TVLQR:
                  terminal_cost=None):
         self.vehicle = vehicle
         self.traj = traj
+        dt = check_positive(dt, "dt", "s")
         if lin is None:
             lin = linearize_along(vehicle, traj, dt, current=current)
-        elif abs(lin.dt - float(dt)) > 1e-12:
+        elif abs(lin.dt - dt) > 1e-12:
             raise ValueError(f"lin.dt = {lin.dt} differs from dt = {dt}")
+        self.current = check_lin_current(lin, current)
         self.lin = lin
         self.dt = lin.dt
         if Q is None or R is None:
@@ -498,12 +531,7 @@ class TVLQR:
         self.S[n:] = self.S_inf
         s_n = self.S_inf
         if terminal_cost is not None:
-            s_n = np.asarray(terminal_cost, dtype=float)
-            if (s_n.shape != (_NDX, _NDX) or not np.all(np.isfinite(s_n)) or not np.allclose(s_n, s_n.T)
-                    or np.linalg.eigvalsh(0.5 * (s_n + s_n.T)).min() < -1e-9 * max(1.0, np.abs(s_n).max())):
-                raise ValueError(f"terminal_cost must be a finite symmetric PSD ({_NDX}, {_NDX}) matrix")
-            s_n = 0.5 * (s_n + s_n.T)
-            self.S[n] = s_n
+            s_n = self.S[n] = check_weight(terminal_cost, _NDX, "terminal_cost", definite=False)
         self.K[:n], self.S[:n] = riccati_recursion(lin.A[:n], lin.B[:n], self.Q, self.R, s_n, lin.times)
         for arr in (self.K, self.S):
             arr.setflags(write=False)
@@ -568,12 +596,9 @@ class IntegralTVLQR(TVLQR):
     def __init__(self, vehicle, traj, dt: float = 0.05, Q=None, R=None, *, current=None, lin=None,
                  max_integral: float = 1.0, integral_limit: float | None = None):
         super().__init__(vehicle, traj, dt, Q, R, current=current, lin=lin)
-        max_integral = float(max_integral)
-        if not math.isfinite(max_integral) or max_integral <= 0.0:
-            raise ValueError(f"max_integral must be > 0 (m s), got {max_integral}")
-        self.integral_limit = 3.0 * max_integral if integral_limit is None else float(integral_limit)
-        if not math.isfinite(self.integral_limit) or self.integral_limit <= 0.0:
-            raise ValueError(f"integral_limit must be > 0 (m s), got {integral_limit}")
+        max_integral = check_positive(max_integral, "max_integral", "m s")
+        self.integral_limit = (3.0 * max_integral if integral_limit is None
+                               else check_positive(integral_limit, "integral_limit", "m s"))
         lin, nk, n, na = self.lin, self.lin.n_knots, self.lin.final, _NDX + 3
         a = np.zeros((nk, na, na))
         a[:, :_NDX, :_NDX] = lin.A

@@ -152,3 +152,13 @@ def test_wrong_side_multipliers_on_both_infinite_sides_are_dropped_without_a_war
         warnings.simplefilter("error")
         y2, z2 = polish_qp(d["H"], d["g"], d["C"], d["l"], d["u"], z, 1e-5)
     assert np.array_equal(y2, ref[0]) and np.array_equal(z2, ref[1])
+
+
+def test_a_qp_without_inequality_rows_is_its_unconstrained_minimizer():
+    """``min 1/2 y'Hy + g'y`` with no rows: the polish returns ``-H^-1 g`` (it raised on the
+    empty row set)."""
+    H = np.array([[2.0, 0.5], [0.5, 1.0]])
+    g = np.array([1.0, -1.0])
+    y, z = polish_qp(H, g, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), 1e-9)
+    np.testing.assert_allclose(H @ y, -g, atol=1e-12)
+    assert z.shape == (0,)

@@ -371,6 +371,10 @@ def test_bad_arguments(vehicle, reference, lin, tvlqr):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, soft_steps=[0, 3])
     with pytest.raises(ValueError, match="soft_steps"):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, soft_steps="some")
+    with pytest.raises(ValueError, match=r"soft_steps must be whole horizon steps, got \[1.7, 3.9\]"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, soft_steps=[1.7, 3.9])
+    with pytest.raises(RuntimeError, match="no step has been solved yet"):
+        QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin).qp_data()
     with pytest.raises(ValueError, match="slack_weight"):
         QPTracker(vehicle, reference, DT, N, tvlqr=tvlqr, lin=lin, slack_weight=-1.0)
     with pytest.raises(ValueError, match="variables"):
@@ -437,7 +441,32 @@ def test_told_input_limits_equal_a_tracker_built_with_them(vehicle, reference, l
     np.testing.assert_allclose(told(t, x), plain(t, x), rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="lower < upper"):
         told.set_input_limits(hi, lo)
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match="numbers or"):
         told.set_input_limits([np.nan, -1.0, -1.0], hi)
+    with pytest.raises(ValueError, match=r"thrust limits \(component 0\) must be finite"):
+        told.set_input_limits(lo, [np.inf, 1.0, 1.0])
     with pytest.raises(ValueError, match=r"\(3,\)"):
         told.set_input_limits(lo[:2], hi)
+
+
+def test_unbounded_joint_torques_are_a_box_the_tracker_takes_back(vehicle, reference, lin, tvlqr):
+    """VehicleLimits allows unbounded joint torques; such a vehicle's own box can be told and
+    restored by ``reset`` (it was refused as not finite), and a run that reports a thrust
+    drop to such a tracker completes."""
+    free = vehicle.modified(limits=vehicle.limits.replace(torque=(np.inf, np.inf)))
+    assert np.isinf(free.limits.u_upper[1:]).all()
+    qp = QPTracker(free, reference, DT, N, lin=lin, tvlqr=tvlqr)
+    t = reference.t0 + 10 * DT
+    x = vehicle.integrate(reference.state(t), np.r_[0.3, np.zeros(15)])
+    u_fresh = qp(t, x)
+    qp.set_input_limits([-40.0, -5.0, -5.0], [40.0, 5.0, 5.0])
+    assert abs(qp(t, x)[0]) <= 40.0 + 1e-9
+    qp.reset()
+    np.testing.assert_allclose(qp(t, x), u_fresh, rtol=1e-9, atol=1e-9)
+    scenario = sim.Scenario("told_drop", thrust_limit_schedule=((0.2, 45.0),), thrust_limit_reported=True)
+    qp.reset()
+    res = sim.simulate(free, qp, reference, scenario, duration=0.5)
+    u_cmd = res.log.extra["u_cmd"]
+    after = res.log.t[:len(u_cmd)] >= 0.2 + 1e-9
+    assert res.status == "ok" and after.sum() >= 5
+    assert np.abs(u_cmd[after, 0]).max() <= 45.0 + 1e-9

@@ -282,3 +282,81 @@ def test_expm_batched_matches_scipy():
     assert np.allclose(expm_batched(np.zeros((2, 4, 4))), np.eye(4))
     with pytest.raises(ValueError, match="non-finite"):
         expm_batched(np.full((1, 2, 2), np.nan))
+
+
+def test_a_current_that_is_not_the_linearizations_is_refused(vehicle):
+    """Gains reported for one plant but computed for another: a ``current`` other than the
+    one ``lin`` was linearized with is refused; ``lin`` alone reports its own current."""
+    from deepleng_ctrl.control.qp_tracker import QPTracker
+
+    traj = _cruise(vehicle, duration=2.0)
+    c = np.array([0.1, -0.05, 0.0])
+    still = linearize_along(vehicle, traj, 0.05, extra_steps=20)
+    moving = linearize_along(vehicle, traj, 0.05, extra_steps=20, current=c)
+    with pytest.raises(ValueError, match="differs from the one lin was linearized with"):
+        TVLQR(vehicle, traj, 0.05, current=c, lin=still)
+    with pytest.raises(ValueError, match="differs from the one lin was linearized with"):
+        QPTracker(vehicle, traj, 0.05, 20, current=c, lin=still)
+    with pytest.raises(ValueError, match="differs from the one lin was linearized with"):
+        TVLQR(vehicle, traj, 0.05, current=2 * c, lin=moving)
+    assert np.array_equal(TVLQR(vehicle, traj, 0.05, lin=moving).current, c)
+    assert np.array_equal(QPTracker(vehicle, traj, 0.05, 20, lin=moving).current, c)
+    assert TVLQR(vehicle, traj, 0.05, current=np.zeros(3), lin=still).current is not None  # zero is no current
+    n = moving.final + 1
+    tv, own = TVLQR(vehicle, traj, 0.05, current=c, lin=moving), TVLQR(vehicle, traj, 0.05, current=c)
+    np.testing.assert_allclose(tv.K[:n], own.K[:n], rtol=1e-9, atol=1e-9)
+    assert np.abs(tv.K[:n] - TVLQR(vehicle, traj, 0.05, lin=still).K[:n]).max() > 1e-3  # the current matters
+
+
+def test_one_weight_check_for_every_tracker(vehicle):
+    """A weight TVLQR takes, the QP tracker built on that TVLQR takes too (they had two
+    checks with other tolerances: a Q 5e-6 off symmetric passed one and failed the other)."""
+    from deepleng_ctrl.control.qp_tracker import QPTracker
+
+    traj = _cruise(vehicle, duration=2.0)
+    lin = linearize_along(vehicle, traj, 0.05, extra_steps=20)
+    q, r = bryson()
+    skew = q.copy()
+    skew[0, 1], skew[1, 0] = 1.0, 1.0 + 5e-6
+    for build in (lambda Q: TVLQR(vehicle, traj, 0.05, Q, r, lin=lin),
+                  lambda Q: QPTracker(vehicle, traj, 0.05, 20, Q, r, lin=lin)):
+        with pytest.raises(ValueError, match="Q must be symmetric"):
+            build(skew)
+    near = q.copy()
+    near[0, 1], near[1, 0] = 1.0, 1.0 + 1e-12
+    tv = TVLQR(vehicle, traj, 0.05, near, r, lin=lin)
+    assert QPTracker(vehicle, traj, 0.05, 20, tvlqr=tv, lin=lin).Q[0, 1] == tv.Q[0, 1]
+
+
+def test_the_terminal_cost_is_the_cost_to_go_at_the_final_knot_only(vehicle):
+    traj = _cruise(vehicle, duration=2.0)
+    lin = linearize_along(vehicle, traj, 0.05, extra_steps=5)
+    s_n = 3.0 * np.eye(16)
+    tv = TVLQR(vehicle, traj, 0.05, lin=lin, terminal_cost=s_n)
+    n = lin.final
+    np.testing.assert_array_equal(tv.S[n], s_n)
+    np.testing.assert_array_equal(tv.S[n + 1], tv.S_inf)
+    np.testing.assert_array_equal(tv.K[n], tv.K_inf)
+
+
+def test_bad_shapes_and_scalars_are_named(vehicle):
+    from deepleng_ctrl.control.tvlqr import IntegralTVLQR, riccati_recursion
+
+    q, r = bryson()
+    A, B = np.eye(16), np.zeros((16, 3))
+    with pytest.raises(ValueError, match=r"R must be a finite \(2, 2\) matrix"):
+        dlqr(A, np.zeros((16, 2)), q, r)
+    with pytest.raises(ValueError, match=r"dlqr needs A \(n, n\) and B \(n, p\)"):
+        dlqr(A[:, :15], B, q, r)
+    with pytest.raises(ValueError, match=r"riccati_recursion: Q must be \(16, 16\)"):
+        riccati_recursion(A[None], B[None], q[:15, :15], r, q)
+    with pytest.raises(ValueError, match=r"riccati_recursion needs A"):
+        riccati_recursion(A, B, q, r, q)
+    traj = _cruise(vehicle, duration=2.0)
+    lin = linearize_along(vehicle, traj, 0.05)
+    with pytest.raises(ValueError, match="dt must be a finite number > 0"):
+        TVLQR(vehicle, traj, "a", lin=lin)
+    with pytest.raises(ValueError, match="max_integral must be a finite number > 0"):
+        IntegralTVLQR(vehicle, traj, 0.05, lin=lin, max_integral="a")
+    with pytest.raises(ValueError, match="integral_limit must be a finite number > 0"):
+        IntegralTVLQR(vehicle, traj, 0.05, lin=lin, integral_limit=0.0)
