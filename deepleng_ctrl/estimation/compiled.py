@@ -67,7 +67,7 @@ def _skew(w):
 
 
 def _linearization_exprs(sym: SymbolicVehicle, x, u, cur, theta):
-    """``f (16), A (16x16, error form), G_c (16x3), G_p (16x3)`` as SX (module docstring)."""
+    """``f (16), A (16x16, error form), G_c (16x3), G_p (16 x N_THETA)`` as SX (module docstring)."""
     nq, nv = sym.nq, sym.nv
     dx, a = ca.SX.sym("dx", sym.ndx), ca.SX.sym("a", nv)
     scales = ca.vertcat(ca.exp(theta[0]), ca.exp(theta[1]), 1.0 + theta[2])

@@ -43,7 +43,9 @@ Measurement models (``r`` the residual, ``H`` its Jacobian in the error)
 * ``dvl``: ``z = v_B + n`` (ground velocity, body axes).
 * ``depth``: ``z = -p_z + n``; ``H = -e_z' R_hat`` on the body-frame position error.
 * ``usbl_ping``: clone ``p_WB`` (mean ``p_hat``, error ``R_hat e_p``) into the state;
-  ``usbl``: ``z = p_WB(t_ping) + n``, ``H = [I]`` on that clone, which is then dropped.
+  ``usbl``: ``z = p_WB(t_ping) + n``, ``H = [I]`` on that clone, which is then dropped
+  (also when the fix is gated or rejected: ``clones_dropped`` counts the pings whose fix
+  never came).
   The clone carries the ping's position error and its correlations with the rest through
   the predictions, so a fix of any latency updates the present state consistently, to the
   same first order as the rest of the filter (the clone's Jacobian is taken at the ping, the
@@ -232,6 +234,13 @@ def _check_reading_shapes(kind: str, z_shape, std_shape) -> None:
                          f"({ns},), got {tuple(z_shape)} and {tuple(std_shape)}")
 
 
+def _usable(z: np.ndarray, std: np.ndarray) -> bool:
+    """Whether a reading's value and std (1-d float arrays) can be used: all finite and every
+    std > 0 (a zero std would make ``S`` singular); the one check of :meth:`NavigationFilter.update`
+    and :meth:`NavigationFilter.update_batch` (there on all the readings stacked)."""
+    return math.isfinite(z @ z + std @ std) and std.min() > 0.0
+
+
 def _diag(mat: np.ndarray) -> np.ndarray:
     """A view of the diagonal of a C-contiguous square array (``flat[::n + 1]`` costs ~4 us)."""
     if not mat.flags.c_contiguous:  # reshape would copy: an update of the copy would be lost
@@ -375,13 +384,20 @@ class NavigationFilter:
     # ------------------------------------------------------------------ prediction
     def predict(self, t: float, u) -> None:
         """Propagate the mean and covariance to time ``t`` [s] with the input ``u`` (3,) held,
-        in steps of at most ``FilterConfig.max_step``.  A non-finite ``t`` or an input that
-        is not 3 finite numbers raises ValueError before anything changes."""
+        in steps of at most ``FilterConfig.max_step``.  A ``t`` at the filter's time (within
+        ``STALE_TOLERANCE`` before it, the rounding of sample times) changes nothing.  A
+        non-finite ``t``, a ``t`` earlier than that (the filter cannot go back: a silent no-op
+        would leave the caller's clock and the filter's apart), or an input that is not 3
+        finite numbers raises ValueError before anything changes."""
         t = float(t)
         if not math.isfinite(t):
             raise ValueError(f"NavigationFilter.predict: t must be a finite time [s], got {t}")
         dt = t - self.t
         if dt <= 1e-12:
+            if dt < -STALE_TOLERANCE:
+                raise ValueError(f"NavigationFilter.predict: t = {t!r} s is earlier than the filter's time "
+                                 f"{self.t!r} s (by {-dt:.3g} s, more than STALE_TOLERANCE = {STALE_TOLERANCE:g} s): "
+                                 "the filter only predicts forward")
             return
         u = np.asarray(u, dtype=float)
         if u.shape != (3,) or not math.isfinite(u @ u):
@@ -468,10 +484,15 @@ class NavigationFilter:
     def process(self, meas, u) -> bool:
         """Predict to the reading's time (if later than the filter's) and use it.
 
-        Returns True if the reading changed the estimate (a ping always returns True).  A
+        Returns True if the reading changed the estimate (a USBL ping: if it was cloned).  A
         reading (other than a USBL fix, which refers to its ping) older than the filter's time
         by more than ``STALE_TOLERANCE``, or with a non-finite time, is not used: counted in
-        ``counters["stale"]``, returns False."""
+        ``counters["stale"]``, returns False (a stale ping makes no clone).  A reading the
+        filter cannot take whatever its values (an unknown kind, a value or std of the wrong
+        shape, a gyro reading without the bias state) raises ValueError before anything
+        changes, so before the prediction to its time."""
+        if meas.kind != "usbl_ping":
+            self._check_reading(meas)
         if meas.kind != "usbl" and not self._is_current(meas.t):
             return False
         if meas.t > self.t + 1e-12 and meas.kind != "usbl":
@@ -491,7 +512,12 @@ class NavigationFilter:
 
     def process_all(self, readings, u) -> None:
         """:meth:`process` a time-ordered list of readings, those of one time (other than
-        USBL pings and fixes) in one stacked update (:meth:`update_batch`)."""
+        USBL pings and fixes) in one stacked update (:meth:`update_batch`).  Every reading is
+        checked first as :meth:`process` checks it: one it refuses raises ValueError before
+        any reading is used."""
+        for m in readings:
+            if m.kind != "usbl_ping":
+                self._check_reading(m)
         i, n = 0, len(readings)
         while i < n:
             m = readings[i]
@@ -514,22 +540,34 @@ class NavigationFilter:
                 self.update_batch(readings[i:j])
             i = j
 
+    def _check_reading(self, meas) -> None:
+        """ValueError naming the reading unless the filter can take its kind: a known kind
+        (not a ping: :meth:`process` clones those), the gyro only with the bias state, a value
+        and a std of the kind's shapes (:data:`READING_SIZES`; a missing value or std is not
+        refused here, it is counted as rejected).  Changes nothing, so it runs before a
+        prediction."""
+        kind = meas.kind
+        if kind not in self._models:
+            raise ValueError(f"NavigationFilter: unknown measurement kind {kind!r} (one of "
+                             f"{tuple(self._models)}, or 'usbl_ping' through process())")
+        if kind == "gyro" and not self.has_bias:
+            raise ValueError("NavigationFilter: a gyro reading needs gyro_bias=True")
+        if meas.z is not None and meas.std is not None:
+            _check_reading_shapes(kind, np.shape(meas.z), np.shape(meas.std))
+
     def _residual(self, meas):
         """``(r, H, std, clone index or None)`` of a reading, or None if it is unusable
         (counted).  ``H`` (m, n_all) may be a cached read-only array: never modify it."""
-        model = self._models.get(meas.kind)
-        if model is None:
-            raise ValueError(f"NavigationFilter: unknown measurement kind {meas.kind!r}")
+        self._check_reading(meas)
         z, std = meas.z, meas.std
         if z is None or std is None:
             self.counters["rejected"] += 1
             return None
         z, std = np.asarray(z, dtype=float), np.asarray(std, dtype=float)
-        _check_reading_shapes(meas.kind, z.shape, std.shape)
-        if not math.isfinite(z @ z + std @ std) or std.min() <= 0.0:
+        if not _usable(z, std):
             self.counters["rejected"] += 1
             return None
-        out = model(meas, z)
+        out = self._models[meas.kind](meas, z)
         if out is None:  # e.g. a USBL fix without its clone, a zero quaternion
             self.counters["rejected"] += 1
             return None
@@ -546,10 +584,10 @@ class NavigationFilter:
             std_all = np.concatenate([m.std for m in readings])
         except (KeyError, TypeError, ValueError):  # an unknown kind, a None value, a 0-d array
             return None
-        if not (math.isfinite(z_all @ z_all + std_all @ std_all) and std_all.min() > 0.0):
+        if not _usable(z_all, std_all):
             return None
         for m in readings:
-            _check_reading_shapes(m.kind, np.shape(m.z), np.shape(m.std))
+            self._check_reading(m)
         parts = []
         for fn, m in zip(fns, readings):
             out = fn(m, np.asarray(m.z, dtype=float))
@@ -560,9 +598,15 @@ class NavigationFilter:
 
     def update(self, meas) -> bool:
         """Use one reading (a :class:`~deepleng_ctrl.sim.sensors.Measurement`) at the filter's
-        time; returns False if it was rejected or gated (and counts it)."""
+        time; returns False if it was rejected or gated (and counts it).  A USBL fix, used,
+        gated or rejected, drops its ping's clone (a clone is the fix's only use, and
+        ``counters["clones_dropped"]`` counts only pings whose fix never came)."""
         res = self._residual(meas)
         if res is None:
+            if meas.kind == "usbl":  # e.g. a non-finite fix: its clone has no other use
+                i = self._clone_index(meas.t)
+                if i is not None:
+                    self._drop_clone(i)
             return False
         r, h_mat, std, drop_clone = res
         ok = self._kalman(r, h_mat, std)
@@ -580,6 +624,8 @@ class NavigationFilter:
                                  "which keeps its clone")
         fast = self._residuals_valid(readings)
         if fast is None:  # some reading is unusable: check them one by one (and count)
+            for m in readings:  # a refused one raises before any is counted
+                self._check_reading(m)
             parts, std = [res for res in map(self._residual, readings) if res is not None], None
         else:
             parts, std = fast
@@ -779,9 +825,7 @@ class NavigationFilter:
         r = _attitude_residual(self.x[3:7], z)
         return None if r is None else (r, self._h_fixed("ahrs"), None)
 
-    def _h_gyro(self, meas, z):
-        if not self.has_bias:
-            raise ValueError("NavigationFilter: a gyro reading needs gyro_bias=True")
+    def _h_gyro(self, meas, z):  # gyro_bias=True: checked by _check_reading
         return z - self.x[12:15] - self.gyro_bias, self._h_fixed("gyro"), None
 
     def _h_dvl(self, meas, z):
@@ -816,14 +860,21 @@ class NavigationFilter:
         self.P = p_new
         self.clones.append(_Clone(float(t), self.x[:3].copy()))
 
-    def _h_usbl(self, meas, z):
+    def _clone_index(self, t: float) -> int | None:
+        """The index of the (first) clone of the ping at time ``t`` (within 1e-9 s), or None."""
         for i, c in enumerate(self.clones):
-            if abs(c.t - meas.t) < 1e-9:
-                h = np.zeros((3, self.P.shape[0]))
-                col = self.n + 3 * i
-                h[:, col:col + 3] = np.eye(3)
-                return z - c.p, h, i
+            if abs(c.t - t) < 1e-9:
+                return i
         return None
+
+    def _h_usbl(self, meas, z):
+        i = self._clone_index(meas.t)
+        if i is None:
+            return None
+        h = np.zeros((3, self.P.shape[0]))
+        col = self.n + 3 * i
+        h[:, col:col + 3] = np.eye(3)
+        return z - self.clones[i].p, h, i
 
     def _drop_clone(self, i: int) -> None:
         col = self.n + 3 * i

@@ -23,7 +23,8 @@ class Estimate:
         describe the estimated plant (for example ``added_mass_scale``, ``damping_scale``,
         ``buoyancy_scale``); empty = the nominal model.
     cov : (n, n) covariance of the estimator's tangent-space error (state, then current,
-        then parameters, in the order of ``names``), or None.
+        then parameters, then the gyro bias when the estimator has one, as the navigation
+        filter does with an IMU; in the order of ``names``), or None.
     names : labels of the ``n`` error components of ``cov``.
     """
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..estimation.estimate import Estimate
-from ..estimation.ekf import NavigationFilter
+from ..estimation.ekf import NavigationFilter, _vec
 from .sensors import SENSOR_KINDS, Measurement, NavigationSensors, StateSensor
 
 __all__ = ["StateObserver", "FilterObserver", "FULL_STATE_STD_FLOOR", "DECIMATED_KINDS"]
@@ -54,6 +54,8 @@ class FilterObserver:
     filt : NavigationFilter (its ``t`` is the run's start).
     sensors : NavigationSensors, or None for full-state readings from ``state_sensor``.
     state_sensor : StateSensor of the full-state readings (used when ``sensors`` is None).
+        One of ``sensors`` and ``state_sensor`` is needed (ValueError here otherwise: the
+        filter would have nothing to read).
     state_std : (16,) std given to a full-state reading (floored at :data:`FULL_STATE_STD_FLOOR`).
     decimate : kinds taken once per control step (the newest reading of the period).
     """
@@ -62,18 +64,18 @@ class FilterObserver:
 
     def __init__(self, filt: NavigationFilter, sensors: NavigationSensors | None = None, *,
                  state_sensor: StateSensor | None = None, state_std=None, decimate=DECIMATED_KINDS):
+        if sensors is None and state_sensor is None:
+            raise ValueError("FilterObserver: needs sensors (NavigationSensors) or state_sensor (StateSensor) to "
+                             "feed the filter, got neither")
         self.filter = filt
         self.sensors = sensors
         self.state_sensor = state_sensor
         # a reading's std is at least the floor (a zero std would reject every reading)
         if state_std is None:
             self.state_std = FULL_STATE_STD_FLOOR
-        else:
-            std = np.asarray(state_std, dtype=float)
-            if std.shape not in ((), (16,)) or not np.all(np.isfinite(std)) or np.any(std < 0.0):
-                raise ValueError(f"FilterObserver: state_std must be 16 (or one) finite stds >= 0 in the tangent "
-                                 f"chart, got {state_std}")
-            self.state_std = np.maximum(np.broadcast_to(std, (16,)), FULL_STATE_STD_FLOOR)
+        else:  # in the tangent chart
+            self.state_std = np.maximum(_vec(state_std, 16, "state_std", owner="FilterObserver: "),
+                                        FULL_STATE_STD_FLOOR)
         if isinstance(decimate, str) or any(k not in SENSOR_KINDS for k in decimate):
             raise ValueError(f"FilterObserver: decimate must be a sequence of sensor kinds from {SENSOR_KINDS}, "
                              f"got {decimate!r}")

@@ -56,6 +56,7 @@ to, the value, the noise std).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
@@ -69,19 +70,34 @@ __all__ = ["StateSensor", "Measurement", "SensorConfig", "NavigationSensors", "S
 SENSOR_KINDS = ("ahrs", "gyro", "dvl", "depth", "usbl", "encoders")
 
 
+def _state_noise_std(value) -> np.ndarray:
+    """``value`` as the (16,) tangent-chart std of :class:`StateSensor`; ValueError naming
+    ``StateSensor: noise_std`` unless it is 16 finite numbers >= 0."""
+    message = f"StateSensor: noise_std must be None or 16 finite stds >= 0 (tangent chart), got {value!r}"
+    try:
+        std = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(message) from None
+    if std.shape != (16,) or not np.all(np.isfinite(std)) or np.any(std < 0.0):
+        raise ValueError(message)
+    return std
+
+
 class StateSensor:
     """The exact state plus optional tangent-chart noise.
 
     Parameters
     ----------
     vehicle : Vehicle whose chart ``integrate`` perturbs the state.
-    noise_std : (16,) std of the noise in the tangent chart, or None for the exact state.
+    noise_std : (16,) std of the noise in the tangent chart, finite and >= 0 (ValueError
+        here otherwise, not a broadcast error at the first :meth:`estimate`), or None for
+        the exact state.
     rng : numpy Generator of the noise.
     """
 
     def __init__(self, vehicle, noise_std, rng: np.random.Generator):
         self._vehicle = vehicle
-        self._std = None if noise_std is None else np.asarray(noise_std, dtype=float)
+        self._std = None if noise_std is None else _state_noise_std(noise_std)
         self._rng = rng
 
     def estimate(self, t: float, x: np.ndarray) -> np.ndarray:
@@ -163,6 +179,8 @@ class SensorConfig:
         return cls(**data)
 
 
+#: the random streams NavigationSensors draws from (keys of ``rngs``)
+_SENSOR_STREAMS = ("imu", "dvl", "depth", "usbl", "encoders")
 #: sensor kind -> the SensorConfig field of its rate
 _RATE_FIELDS = {"imu": "imu_rate", "dvl": "dvl_rate", "depth": "depth_rate", "usbl": "usbl_rate",
                 "encoders": "encoder_rate"}
@@ -194,9 +212,10 @@ class NavigationSensors:
 
     Parameters
     ----------
-    config : SensorConfig.
+    config : SensorConfig (TypeError otherwise, e.g. for a dict: ``SensorConfig.from_dict``).
     rngs : dict of numpy Generators with keys ``imu``, ``dvl``, ``depth``, ``usbl``,
-        ``encoders`` (the run's streams, :func:`~deepleng_ctrl.sim.scenarios.run_streams`).
+        ``encoders`` (the run's streams, :func:`~deepleng_ctrl.sim.scenarios.run_streams`;
+        ValueError naming the missing keys).
     fine_step : the plant's RK4 step h [s]; sample periods are whole multiples of it (a rate
         more than 1 % off the nearest is refused, ValueError; the USBL latency is rounded to
         whole steps).
@@ -209,13 +228,23 @@ class NavigationSensors:
     """
 
     def __init__(self, config: SensorConfig, rngs: dict, fine_step: float, t0: float = 0.0):
+        if not isinstance(config, SensorConfig):
+            raise TypeError(f"NavigationSensors: config must be a SensorConfig (SensorConfig.from_dict makes one "
+                            f"from a dict), got {type(config).__name__} {config!r}")
+        if not isinstance(rngs, Mapping):
+            raise TypeError(f"NavigationSensors: rngs must be a dict of numpy Generators by stream name "
+                            f"(run_streams(seed)), got {type(rngs).__name__}")
+        missing = [k for k in _SENSOR_STREAMS if k not in rngs]
+        if missing:
+            raise ValueError(f"NavigationSensors: rngs lacks the streams {missing} (needs {list(_SENSOR_STREAMS)}, as "
+                             f"run_streams(seed) gives them), got the keys {sorted(map(str, rngs))}")
         self.config = config
         self.h = check_positive(fine_step, "NavigationSensors: fine_step", "s")
         self.t0 = float(t0)
         c = config
         self.periods = {kind: _period_steps(getattr(c, field), self.h, field) for kind, field in _RATE_FIELDS.items()}
         self._latency_steps = int(round(c.usbl_latency / self.h))
-        self._rng = {k: rngs[k] for k in ("imu", "dvl", "depth", "usbl", "encoders")}
+        self._rng = {k: rngs[k] for k in _SENSOR_STREAMS}
         self.gyro_bias = c.gyro_bias_std * self._rng["imu"].standard_normal(3)
         self._pending = []  # (arrival step, Measurement) of USBL fixes in flight
         self._std = {"ahrs": np.full(3, c.attitude_std), "gyro": np.full(3, c.gyro_std),

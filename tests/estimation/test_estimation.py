@@ -204,6 +204,45 @@ def test_stale_and_non_finite_times_and_inputs_change_nothing(filt):
     assert filt.t == t1 and np.array_equal(filt.x, x1) and np.array_equal(filt.P, p1)
 
 
+def test_a_refused_reading_changes_nothing_not_even_the_time(vehicle, filt):
+    """A reading of an unknown kind, of the wrong shape, or a gyro reading without the bias
+    state raises ValueError from ``process`` and ``process_all`` before the prediction to
+    its time: the filter is untouched (a stale one of an unknown kind raises too)."""
+    u = np.array([30.0, 0.0, 0.0])
+    x0, p0 = filt.x.copy(), filt.P.copy()
+    good = Measurement("dvl", 0.5, np.array([0.5, 0.0, 0.0]), np.full(3, 0.01))
+    for bad, match in ((Measurement("sonar", 0.5, np.zeros(3), np.ones(3)), "unknown measurement kind 'sonar'"),
+                       (Measurement("dvl", 1.0, np.zeros(2), np.ones(2)), "'dvl' reading needs a value of shape"),
+                       (Measurement("usbl", 1.0, np.zeros(2), np.ones(3)), "'usbl' reading needs a value of shape")):
+        with pytest.raises(ValueError, match=match):
+            filt.process(bad, u)
+        with pytest.raises(ValueError, match=match):  # the good reading before it is not used either
+            filt.process_all([good, bad], u)
+    assert filt.t == 0.0 and filt.counters["predictions"] == filt.counters["updates"] == 0
+    assert np.array_equal(filt.x, x0) and np.array_equal(filt.P, p0)
+    no_bias = NavigationFilter(vehicle, x0, STD0)
+    with pytest.raises(ValueError, match="gyro_bias=True"):
+        no_bias.process(Measurement("gyro", 0.5, np.zeros(3), np.full(3, 1e-3)), u)
+    assert no_bias.t == 0.0
+    filt.predict(1.0, u)
+    with pytest.raises(ValueError, match="unknown measurement kind"):
+        filt.process(Measurement("sonar", 0.5, np.zeros(3), np.ones(3)), u)
+    assert filt.counters["stale"] == 0
+
+
+def test_predicting_backwards_is_refused(filt):
+    """``predict`` to a time before the filter's (by more than STALE_TOLERANCE) raises
+    ValueError naming both times; within the tolerance it is a no-op."""
+    u = np.array([30.0, 0.0, 0.0])
+    filt.predict(1.0, u)
+    x1, p1 = filt.x.copy(), filt.P.copy()
+    with pytest.raises(ValueError, match=r"predict: t = 0.5 s is earlier than the filter's time 1.0 s"):
+        filt.predict(0.5, u)
+    filt.predict(1.0 - 1e-12, u)  # the rounding of a sample time
+    assert filt.t == 1.0 and np.array_equal(filt.x, x1) and np.array_equal(filt.P, p1)
+    assert filt.counters["predictions"] == 20
+
+
 def test_a_long_prediction_is_split_into_steps_of_at_most_max_step(vehicle):
     """``predict`` over 0.5 s equals ten predictions over 0.05 s (the default ``max_step``),
     to rounding."""
@@ -299,6 +338,28 @@ def test_usbl_fix_uses_its_clone_after_the_latency(filt):
     filt.process(Measurement("usbl_ping", 1.0, None, None), u)
     filt.drop_clones_before(2.5)
     assert not filt.clones and filt.counters["clones_dropped"] == 1 and filt.P.shape == (26, 26)
+
+
+def test_a_rejected_or_gated_usbl_fix_drops_its_clone(filt):
+    """A fix that is not used (non-finite value, zero std, an outlier) drops its ping's
+    clone: it is counted as rejected or gated, never later as a clone dropped by age (a
+    ping whose fix never came)."""
+    u = np.array([30.0, 0.0, 0.0])
+    for k, fix in enumerate((np.array([np.nan, 0.0, 0.0]), None, "zero std", "outlier")):
+        t = float(k)
+        filt.process(Measurement("usbl_ping", t, None, None), u)
+        filt.predict(t + 0.5, u)
+        assert len(filt.clones) == 1 and filt.P.shape == (29, 29)
+        p_ping = filt.clones[0].p
+        z, std = fix, np.full(3, 0.3)
+        if isinstance(fix, str):
+            z = p_ping.copy() if fix == "zero std" else p_ping + 50.0
+            std = np.zeros(3) if fix == "zero std" else std
+        assert not filt.process(Measurement("usbl", t, z, std), u)
+        assert not filt.clones and filt.P.shape == (26, 26)
+    filt.drop_clones_before(10.0)
+    assert filt.counters["rejected"] == 3 and filt.counters["gated"] == 1
+    assert filt.counters["clones_dropped"] == 0 and filt.counters["updates"] == 0
 
 
 def test_identifiability_report(vehicle, smooth, tvlqr):

@@ -10,7 +10,7 @@ import pinocchio as pin
 import pytest
 
 from deepleng_ctrl.sim.scenarios import SCENARIOS, Scenario, run_streams
-from deepleng_ctrl.sim.sensors import NavigationSensors, SensorConfig
+from deepleng_ctrl.sim.sensors import NavigationSensors, SensorConfig, StateSensor
 
 H = 0.002
 
@@ -119,13 +119,49 @@ def test_filter_observer_checks_its_options(vehicle):
     from deepleng_ctrl.sim import FilterObserver
 
     filt = NavigationFilter(vehicle, vehicle.neutral_state(), np.full(16, 0.01))
-    for bad in (np.full(3, 0.01), np.full(16, np.nan), -np.ones(16)):
-        with pytest.raises(ValueError, match="state_std"):
-            FilterObserver(filt, state_std=bad)
+    exact = StateSensor(vehicle, None, np.random.default_rng(0))
+    for bad in (np.full(3, 0.01), np.full(16, np.nan), -np.ones(16), "abc"):
+        with pytest.raises(ValueError, match="FilterObserver: state_std"):
+            FilterObserver(filt, state_sensor=exact, state_std=bad)
     for bad in ("ahrs", ("ahrs", "sonar")):
         with pytest.raises(ValueError, match="decimate"):
-            FilterObserver(filt, decimate=bad)
-    assert FilterObserver(filt, state_std=0.0).state_std.shape == (16,)
+            FilterObserver(filt, state_sensor=exact, decimate=bad)
+    assert FilterObserver(filt, state_sensor=exact, state_std=0.0).state_std.shape == (16,)
+
+
+def test_a_filter_observer_without_any_sensor_is_refused(vehicle):
+    """Neither ``sensors`` nor ``state_sensor``: ValueError at construction, not an
+    AttributeError at the first estimate."""
+    from deepleng_ctrl.estimation import NavigationFilter
+    from deepleng_ctrl.sim import FilterObserver
+
+    filt = NavigationFilter(vehicle, vehicle.neutral_state(), np.full(16, 0.01))
+    with pytest.raises(ValueError, match="FilterObserver: needs sensors .* or state_sensor"):
+        FilterObserver(filt)
+
+
+def test_state_sensor_checks_its_noise_std(vehicle):
+    """``noise_std`` must be None or 16 finite stds >= 0: refused at construction with its
+    name, not by a numpy broadcast error at the first reading."""
+    rng = np.random.default_rng(0)
+    for bad in ([0.1] * 3, np.full(16, np.nan), np.r_[-0.1, np.zeros(15)], 0.1, "abc"):
+        with pytest.raises(ValueError, match="StateSensor: noise_std"):
+            StateSensor(vehicle, bad, rng)
+    x = vehicle.neutral_state()
+    assert StateSensor(vehicle, None, rng).estimate(0.0, x) is x
+    assert np.array_equal(StateSensor(vehicle, np.zeros(16), rng).estimate(0.0, x), x)
+
+
+def test_navigation_sensors_check_their_config_and_streams():
+    """A dict as ``config`` (TypeError naming SensorConfig) and ``rngs`` without a stream
+    (ValueError naming the missing keys) are refused at construction."""
+    with pytest.raises(TypeError, match="NavigationSensors: config must be a SensorConfig.*got dict"):
+        NavigationSensors({"imu_rate": 100.0}, run_streams(0), H)
+    streams = {k: v for k, v in run_streams(0).items() if k not in ("usbl", "dvl")}
+    with pytest.raises(ValueError, match=r"NavigationSensors: rngs lacks the streams \['dvl', 'usbl'\]"):
+        NavigationSensors(SensorConfig(), streams, H)
+    with pytest.raises(TypeError, match="NavigationSensors: rngs must be a dict"):
+        NavigationSensors(SensorConfig(), None, H)
 
 
 def test_scenario_sensor_fields_are_validated():
