@@ -31,13 +31,12 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
 import numpy as np
 
-from bench.common import machine_info, print_table, write_results
+from bench.common import bench_parser, machine_info, print_table, write_results
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.adaptive import AdaptiveQPTracker
 from deepleng_ctrl.control.qp_tracker import QPTracker
@@ -169,9 +168,7 @@ def _row(name: str, r: dict) -> list:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="bench/results/adaptive.json")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser = bench_parser(__doc__, "adaptive", repeats=2)
     parser.add_argument("--maneuver", default="pole_balancing")
     parser.add_argument("--horizon", type=int, default=20)
     parser.add_argument("--scenarios", default="current_steady,europa",

@@ -19,6 +19,10 @@ recorded, then resumed.  Recorded: the driver's peak RSS in each part (``VmHWM``
 byte-identical after the resume, so none was rerun) and the final count (none lost, none
 twice).
 
+The results file keeps the part not run: each part's section (``throughput``, ``sweep``)
+holds the ``machine`` facts (commit, date, packages) of the run that measured it; the
+top-level ``machine`` is the last invocation's, whichever part it ran.
+
 Usage (from the repository root)::
 
     python -m bench.bench_campaign [--part throughput|sweep] [--repeats 3] [--out bench/results/campaign.json]
@@ -26,7 +30,6 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -36,7 +39,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench.common import machine_info, print_table, write_results
+from bench.common import bench_parser, machine_info, print_table, write_results
 
 _CLI = "import sys; from deepleng_ctrl.cli import main; sys.exit(main(sys.argv[1:]))"
 
@@ -53,7 +56,9 @@ def _campaign(execution, vehicle, refs, controllers, scenarios, seeds, scheduler
         shipped = ship(ex, vehicle, refs)
         infos = synthesize(ex, shipped, controllers, settings)
         t2 = time.perf_counter()
-        specs = enumerate_runs({m: controllers for m in refs}, set(infos), scenarios, seeds)
+        # the pairs that were built, as deepleng_ctrl.studies.compare.run_campaign takes them
+        built = {pair for pair, info in infos.items() if "skipped" not in info}
+        specs = enumerate_runs({m: controllers for m in refs}, built, scenarios, seeds)
         records = execute_runs(ex, specs, shipped, settings, progress=False)
         t3 = time.perf_counter()
     t4 = time.perf_counter()
@@ -197,21 +202,20 @@ def sweep(out: Path, seeds: int, kill_fraction: float) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = bench_parser(__doc__, "campaign", repeats=3, repeats_help="throughput: repeats per configuration")
     parser.add_argument("--part", choices=("throughput", "sweep"), default="throughput")
-    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--runs", type=int, default=200, help="throughput: runs of the campaign (half per controller)")
     parser.add_argument("--seeds", type=int, default=35, help="sweep: seeds per random cell")
     parser.add_argument("--kill-at", type=float, default=0.4, help="sweep: fraction of runs recorded at the kill")
     parser.add_argument("--sweep-out", default="/tmp/deepleng_bench_sweep/sweep",
                         help="sweep: its output folder (must not exist)")
-    parser.add_argument("--out", default="bench/results/campaign.json")
     args = parser.parse_args(argv)
     path = Path(args.out)
     results = json.loads(path.read_text()) if path.is_file() else {}
-    results["machine"] = machine_info()
+    machine = machine_info()
+    results["machine"] = machine  # the last invocation's; each part keeps its own below
     if args.part == "throughput":
-        results["throughput"] = throughput(args.repeats, args.runs // 2)
+        results["throughput"] = {**throughput(args.repeats, args.runs // 2), "machine": machine}
         t = results["throughput"]
         print_table([[n, f"{m['runs_per_s']:.2f}", f"{m['runs_s']:.1f}", f"{m['cluster_start_s']:.2f}",
                       f"{m['ship_and_synthesis_s']:.2f}", f"{m['close_s'] + m.get('cluster_close_s', 0):.2f}"]
@@ -223,8 +227,8 @@ def main(argv=None) -> int:
         out = Path(args.sweep_out)
         if out.exists():
             raise SystemExit(f"{out} exists; remove it or give another --sweep-out")
-        results["sweep"] = sweep(out, args.seeds, args.kill_at)
-        print(json.dumps({k: v for k, v in results["sweep"].items() if k != "argv"}, indent=1))
+        results["sweep"] = {**sweep(out, args.seeds, args.kill_at), "machine": machine}
+        print(json.dumps({k: v for k, v in results["sweep"].items() if k not in ("argv", "machine")}, indent=1))
     write_results(path, results)
     print(f"wrote {path}")
     return 0

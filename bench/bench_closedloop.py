@@ -10,6 +10,12 @@ Measures, in one run, medians over ``--repeats``:
   controller for open loop (the plant's own cost, the baseline), TVLQR and the QP tracker
   (if :mod:`deepleng_ctrl.control.qp_tracker` is importable), at the default 2 ms and at a 1 ms fine step,
   on an exact smooth reference and on the planned maneuvers of ``--trajectories DIR``.
+  Every case is simulated ``--repeats`` times; per row of ``closed_loop_speed`` (its
+  ``repeats`` says how many): ``real_time_factor_median`` is the median of the runs' real-time
+  factors, ``controller_time_median_ms`` the median of the runs' controller-step medians,
+  ``controller_time_p99_ms`` the median of the runs' p99s, ``simulated_s`` the median of the
+  simulated durations (the same in every run of a deterministic loop), and ``status`` is
+  ``"ok"`` if every run was, else the first other status.
 
 Usage (from the repository root)::
 
@@ -19,27 +25,19 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
-import time
-from pathlib import Path
 
-from bench.common import machine_info, print_table, time_call, write_results
+from bench.common import (bench_parser, load_trajectories, machine_info, median_wall, print_table, time_call,
+                          write_results)
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.sim import simulate, smooth_reference
-from deepleng_ctrl.trajectory import Trajectory
 from deepleng_ctrl.control.tvlqr import TVLQR, OpenLoop, linearize_along
 
-
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - t0)
-    return statistics.median(runs)
+#: what each row of ``closed_loop_speed`` holds (written into the JSON beside it)
+SPEED_FIELDS = ("medians over the row's `repeats` simulations: real_time_factor_median (of the runs' real-time "
+                "factors), controller_time_median_ms (of the runs' controller-step medians), controller_time_p99_ms "
+                "(of the runs' p99s), simulated_s; status: 'ok' if every run was ok, else the first other status")
 
 
 def _controllers(vehicle, ref, dt):
@@ -54,14 +52,23 @@ def _controllers(vehicle, ref, dt):
     return out
 
 
+def speed_row(results: list) -> dict:
+    """One row of ``closed_loop_speed`` from the ``simulate`` results of its repeats
+    (see :data:`SPEED_FIELDS`)."""
+    def median(key):
+        return statistics.median(r.metrics[key] for r in results)
+
+    bad = [r.status for r in results if r.status != "ok"]
+    return {"repeats": len(results), "simulated_s": median("simulated_time"), "status": bad[0] if bad else "ok",
+            "real_time_factor_median": median("real_time_factor"),
+            "controller_time_median_ms": median("controller_time_median_ms"),
+            "controller_time_p99_ms": median("controller_time_p99_ms")}
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="bench/results/closedloop.json")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser = bench_parser(__doc__, "closedloop", repeats=5)
     parser.add_argument("--trajectories", default=None, help="folder of planned <maneuver>.npz references")
     args = parser.parse_args(argv)
-    if args.repeats < 1:
-        parser.error("--repeats must be >= 1")
     vehicle = load_vehicle()
     dt = 0.05
     ref = smooth_reference(vehicle, 10.0)
@@ -71,9 +78,9 @@ def main(argv=None) -> int:
     base_dyn = time_call(lambda: vehicle.dynamics(x_mid, u_mid), number=1000, repeats=args.repeats)
     lin = linearize_along(vehicle, ref, dt)
     n_knots = lin.n_knots
-    t_lin = _median_time(lambda: linearize_along(vehicle, ref, dt), args.repeats)
-    t_ric = _median_time(lambda: TVLQR(vehicle, ref, dt, lin=lin), args.repeats)
-    t_all = _median_time(lambda: TVLQR(vehicle, ref, dt), args.repeats)
+    t_lin = median_wall(lambda: linearize_along(vehicle, ref, dt), args.repeats, warm_up=True).median
+    t_ric = median_wall(lambda: TVLQR(vehicle, ref, dt, lin=lin), args.repeats, warm_up=True).median
+    t_all = median_wall(lambda: TVLQR(vehicle, ref, dt), args.repeats, warm_up=True).median
     synthesis = {"knots": n_knots, "linearize_along_ms": t_lin * 1e3, "riccati_ms": t_ric * 1e3,
                  "total_ms": t_all * 1e3, "target_ms": 20.0,
                  "baseline_linearize_error_us": base_lin["median_us"], "baseline_dynamics_us": base_dyn["median_us"],
@@ -81,8 +88,7 @@ def main(argv=None) -> int:
 
     refs = {"smooth_reference": ref}
     if args.trajectories:
-        for path in sorted(Path(args.trajectories).glob("*.npz")):
-            refs[path.stem] = Trajectory.load(path)
+        refs.update(load_trajectories(args.trajectories))
     speed = []
     for name, r in refs.items():
         ctrls = _controllers(vehicle, r, dt)
@@ -90,19 +96,10 @@ def main(argv=None) -> int:
             for step in (0.002, 0.001):
                 if step == 0.001 and cname != "tvlqr":
                     continue
-                rtf = []
-                status = "ok"
-                for _ in range(args.repeats if step == 0.002 else 1):
-                    res = simulate(vehicle, ctrl, r, step=step)
-                    rtf.append(res.metrics["real_time_factor"])
-                    status = res.status
-                speed.append({"reference": name, "controller": cname, "fine_step": step,
-                              "simulated_s": res.metrics["simulated_time"], "status": status,
-                              "real_time_factor_median": statistics.median(rtf),
-                              "controller_time_median_ms": res.metrics["controller_time_median_ms"],
-                              "controller_time_p99_ms": res.metrics["controller_time_p99_ms"]})
+                runs = [simulate(vehicle, ctrl, r, step=step) for _ in range(args.repeats)]
+                speed.append({"reference": name, "controller": cname, "fine_step": step, **speed_row(runs)})
     results = {"machine": machine_info(), "repeats": args.repeats, "tvlqr_synthesis": synthesis,
-               "closed_loop_speed": speed, "target_real_time_factor": 20.0}
+               "closed_loop_speed": speed, "closed_loop_speed_fields": SPEED_FIELDS, "target_real_time_factor": 20.0}
     write_results(args.out, results)
 
     print(f"TVLQR synthesis, {n_knots} knots (median of {args.repeats}):")

@@ -43,21 +43,19 @@ processes preempt the loop): compare the CPU-time columns and the load average p
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from bench.common import machine_info, print_load_range, print_table, write_results
+from bench.common import (bench_parser, load_trajectories, machine_info, print_load_range, print_table, step_stats,
+                          write_results)
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.qp_tracker import QPTracker
 from deepleng_ctrl.sim import get_scenario, simulate, smooth_reference
-from deepleng_ctrl.trajectory import Trajectory
 from deepleng_ctrl.control.tvlqr import TVLQR, linearize_along
 
 OFFSET = (0.3, -0.3, 0.2, 0.0, 0.0, 0.1, 0.1, -0.1) + (0.0,) * 8  # m, rad: start off the reference
@@ -155,15 +153,9 @@ class _Probe:
         return u
 
 
-def _stats(values) -> dict:
-    a = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
-    if a.size == 0:
-        return {"median": None, "p99": None, "max": None, "n": 0}
-    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()), "n": int(a.size)}
-
-
-def _us(d: dict) -> dict:
-    return {k: (None if v is None else (v * 1e6 if k != "n" else v)) for k, v in d.items()}
+def _us(values) -> dict:
+    """Step statistics in microseconds of per-step times in seconds (None / non-finite dropped)."""
+    return step_stats(values, 1e6)
 
 
 def _fresh_init_replay(tracker: QPTracker, steps: list) -> dict:
@@ -183,7 +175,7 @@ def _fresh_init_replay(tracker: QPTracker, steps: list) -> dict:
         qp.init(H=d["H"], g=d["g"], C=d["C"], l=d["l"], u=d["u"])
         qp.solve()
         walls.append(time.perf_counter() - w0)
-    return _us(_stats(walls))
+    return _us(walls)
 
 
 def bench_reference(name, vehicle, ref, args, scenario):
@@ -232,8 +224,8 @@ def bench_reference(name, vehicle, ref, args, scenario):
                  if label == "input_variables" and not args.no_osqp else None)
         oprobe = _Probe(other, otwin)
         res_o = simulate(vehicle, oprobe, ref, scenario, seed=args.seed, duration=duration)
-        base[label] = {"step_wall_us": _us(_stats(r["wall"] for r in oprobe.rows)),
-                       "step_cpu_us": _us(_stats(r["cpu"] for r in oprobe.rows)),
+        base[label] = {"step_wall_us": _us(r["wall"] for r in oprobe.rows),
+                       "step_cpu_us": _us(r["cpu"] for r in oprobe.rows),
                        "iterations": {"median": float(np.median([r["iters"] for r in oprobe.rows])),
                                       "max": int(max(r["iters"] for r in oprobe.rows))},
                        "fallbacks": int(sum(r["fallback"] for r in oprobe.rows)),
@@ -241,7 +233,7 @@ def bench_reference(name, vehicle, ref, args, scenario):
                        "final_position_error": res_o.metrics["final_position_error"]}
         if otwin is not None:
             orows = [r for r in oprobe.rows if "osqp_wall" in r]
-            base[label]["osqp_update_solve_wall_us"] = _us(_stats(r["osqp_wall"] for r in orows))
+            base[label]["osqp_update_solve_wall_us"] = _us(r["osqp_wall"] for r in orows)
             base[label]["osqp_iterations_median"] = float(np.median([r["osqp_iters"] for r in orows]))
             base[label]["speedup_vs_osqp_wall"] = (base[label]["osqp_update_solve_wall_us"]["median"]
                                                    / base[label]["step_wall_us"]["median"])
@@ -249,9 +241,9 @@ def bench_reference(name, vehicle, ref, args, scenario):
     out = {
         "knots": int(tracker.nk), "n_variables": int(tracker.n), "n_constraints": int(tracker.m),
         "linearize_s": t_lin, "tvlqr_s": t_lqr, "precompute_s": t_pre,
-        "step_wall_us": _us(_stats(r["wall"] for r in rows)),
-        "step_cpu_us": _us(_stats(r["cpu"] for r in rows)),
-        "proxsuite_update_solve_us": _us(_stats(r["solve"] for r in rows)),
+        "step_wall_us": _us(r["wall"] for r in rows),
+        "step_cpu_us": _us(r["cpu"] for r in rows),
+        "proxsuite_update_solve_us": _us(r["solve"] for r in rows),
         "iterations": {"median": float(np.median([r["iters"] for r in rows])), "max": int(max(r["iters"] for r in rows))},
         "fallbacks": int(sum(r["fallback"] for r in rows)), "steps": len(rows),
         "tvlqr_step_us": {"median": res_lqr.metrics["controller_time_median_ms"] * 1e3,
@@ -264,8 +256,8 @@ def bench_reference(name, vehicle, ref, args, scenario):
     }
     if twin is not None:
         orows = [r for r in rows if "osqp_wall" in r]
-        out["osqp_update_solve_wall_us"] = _us(_stats(r["osqp_wall"] for r in orows))
-        out["osqp_update_solve_cpu_us"] = _us(_stats(r["osqp_cpu"] for r in orows))
+        out["osqp_update_solve_wall_us"] = _us(r["osqp_wall"] for r in orows)
+        out["osqp_update_solve_cpu_us"] = _us(r["osqp_cpu"] for r in orows)
         out["osqp_iterations"] = {"median": float(np.median([r["osqp_iters"] for r in orows])),
                                   "max": int(max(r["osqp_iters"] for r in orows))}
         out["osqp_not_solved"] = int(sum(not r["osqp_ok"] for r in orows))
@@ -287,8 +279,7 @@ def _fmt(v) -> str:
 def _references(vehicle, args):
     refs = {"smooth_reference": smooth_reference(vehicle)}
     if args.trajectories:
-        for path in sorted(Path(args.trajectories).glob("*.npz")):
-            refs[path.stem] = Trajectory.load(path)
+        refs.update(load_trajectories(args.trajectories))
     elif args.plan:
         from deepleng_ctrl.studies.compare import plan_references
 
@@ -301,9 +292,7 @@ def _references(vehicle, args):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="bench/results/mpc.json")
-    p.add_argument("--repeats", type=int, default=3)
+    p = bench_parser(__doc__, "mpc", repeats=3)
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--dt", type=float, default=0.05)
     p.add_argument("--eps", type=float, default=None, help="eps_abs for both solvers (default: QPTracker's)")

@@ -51,17 +51,16 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from proxsuite import proxqp
 import scipy.sparse as sp
 
-from bench.common import machine_info, print_load_range, print_table, write_results
+from bench.common import (bench_parser, load_trajectories, machine_info, print_load_range, print_table, step_stats,
+                          write_results)
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.control.nmpc import NMPC
 from deepleng_ctrl.control.nmpc_model import INTERVAL_LEVEL, BufferedFunction, NMPCModel, compile_function
@@ -69,13 +68,11 @@ from deepleng_ctrl.control.qp_tracker import QPTracker
 from deepleng_ctrl.control.tvlqr import TVLQR
 from deepleng_ctrl.sim import get_scenario, simulate, smooth_reference
 from deepleng_ctrl.studies.compare import _vehicle_for
-from deepleng_ctrl.trajectory import Trajectory
 
 
 def _stats_ms(values) -> dict:
-    arr = np.asarray(list(values), dtype=float) * 1e3
-    return {"median": float(np.median(arr)), "p99": float(np.percentile(arr, 99)), "max": float(arr.max()),
-            "n": int(arr.size)}
+    """Step statistics in milliseconds of per-step times in seconds (:func:`bench.common.step_stats`)."""
+    return step_stats(values, 1e3)
 
 
 def _phase_stats(infos) -> dict:
@@ -285,8 +282,7 @@ def bench_ipopt(vehicle, ref, args, scenario) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="bench/results/nmpc.json")
+    p = bench_parser(__doc__, "nmpc", repeats=5, repeats_help="closed loops per variant (medians over them)")
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--dt", type=float, default=0.05)
     p.add_argument("--scenario", default="recovery")
@@ -295,16 +291,12 @@ def main(argv=None) -> int:
     p.add_argument("--trajectories", default=None, help="folder of planned Trajectory .npz files")
     p.add_argument("--only", default=None, help="comma-separated reference names to run (default: all)")
     p.add_argument("--ipopt-steps", type=int, default=10, help="control steps of the IPOPT baseline (0: skip)")
-    p.add_argument("--repeats", type=int, default=5, help="closed loops per variant (medians over them)")
     args = p.parse_args(argv)
-    if args.repeats < 1:
-        p.error("--repeats must be >= 1")
     nominal = load_vehicle()
     scenario = get_scenario(args.scenario)
     refs = {"smooth_reference": smooth_reference(nominal)}
     if args.trajectories:
-        for path in sorted(Path(args.trajectories).glob("*.npz")):
-            refs[path.stem] = Trajectory.load(path)
+        refs.update(load_trajectories(args.trajectories))
     only = None if args.only is None else set(args.only.split(","))
     results = {"machine": machine_info(),
                "settings": {**vars(args), "interval_level": INTERVAL_LEVEL,

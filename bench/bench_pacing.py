@@ -30,14 +30,13 @@ Usage (from the repository root)::
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
 import numpy as np
 
 from bench.bench_adaptive import PACINGS, paced_run, plain_tracker_setup, wait_until
-from bench.common import machine_info, print_table, write_results
+from bench.common import bench_parser, machine_info, print_table, step_stats, write_results
 from deepleng_ctrl.sim import get_scenario
 
 DT = 0.05  # s: the control period of every case
@@ -61,19 +60,16 @@ def workload_run(pacing: str, steps: int, seed: int = 0) -> np.ndarray:
 
 
 def _stats(samples: list) -> dict:
-    a = np.concatenate(samples) * 1e3
-    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "steps": int(a.size)}
+    """Median and p99 [ms] over all steps of the runs' per-step times [s] (this file's keys)."""
+    s = step_stats(np.concatenate(samples), 1e3)
+    return {"median_ms": s["median"], "p99_ms": s["p99"], "steps": s["n"]}
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="bench/results/pacing.json")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser = bench_parser(__doc__, "pacing", repeats=3)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--maneuver", default="pole_balancing")
     args = parser.parse_args(argv)
-    if args.repeats < 1:
-        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     vehicle, ref, tracker = plain_tracker_setup(args.maneuver, 20, DT)
     scenario = get_scenario("europa")
     steps = int(round(ref.duration / DT))

@@ -26,11 +26,10 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # before IPOPT/SPRAL's OpenMP runtime starts
 
-import argparse
 import statistics
 import sys
 
-from bench.common import machine_info, print_table, write_results
+from bench.common import bench_parser, machine_info, print_table, write_results
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.planning.maneuvers import BUILTIN_MANEUVERS, load_maneuver
 from deepleng_ctrl.planning.planner import Planner, PlanningError
@@ -61,14 +60,10 @@ def _solve_stats(planner, man, repeats: int, warm_start=None):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default="bench/results/planner.json")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap = bench_parser(__doc__, "planner", repeats=3)
     ap.add_argument("--no-spral", action="store_true", help="skip the SPRAL baseline")
     ap.add_argument("--target", type=float, default=2.0, help="solve-time target [s]")
     args = ap.parse_args(argv)
-    if args.repeats < 1:
-        ap.error("--repeats must be >= 1")
     vehicle = load_vehicle()
     results = {"machine": machine_info(), "target_s": args.target, "omp_num_threads": os.environ.get(
         "OMP_NUM_THREADS"), "maneuvers": {}}
@@ -80,7 +75,6 @@ def main(argv=None) -> int:
         variants = [("default (mumps)", man, {}), ("implicit_euler (mumps)", man.replace(scheme="implicit_euler"), {})]
         if not args.no_spral:
             variants.append(("spral", man, {"linear_solver": "spral"}))
-        cold = None
         for label, m, opts in variants:
             planner = Planner(vehicle, m.knots, m.scheme, goal_orientation=m.goal.quaternion is not None,
                               monotonic_climb=m.monotonic_climb, ipopt_options=opts, symbolic=sym)
@@ -92,19 +86,16 @@ def main(argv=None) -> int:
                          "-" if res["solve_time_median_s"] is None else f"{res['solve_time_median_s']:.3f}",
                          f"{planner.build_time:.2f}",
                          f"{res.get('function_eval_share', float('nan')):.0%}" if "function_eval_share" in res else "-"])
-            if label.startswith("default"):
-                cold = (planner, traj)
-                if traj is not None:
-                    wres, _ = _solve_stats(planner, m, args.repeats, warm_start=traj)
-                    entry["warm start (mumps)"] = wres
-                    rows.append([name, "warm start (mumps)", wres["status"], wres["iterations"],
-                                 "-" if wres["solve_time_median_s"] is None else f"{wres['solve_time_median_s']:.3f}",
-                                 "(reused)", f"{wres.get('function_eval_share', float('nan')):.0%}"])
+            if label.startswith("default") and traj is not None:
+                wres, _ = _solve_stats(planner, m, args.repeats, warm_start=traj)
+                entry["warm start (mumps)"] = wres
+                rows.append([name, "warm start (mumps)", wres["status"], wres["iterations"],
+                             "-" if wres["solve_time_median_s"] is None else f"{wres['solve_time_median_s']:.3f}",
+                             "(reused)", f"{wres.get('function_eval_share', float('nan')):.0%}"])
         default = entry["default (mumps)"]
         entry["meets_target"] = bool(default["status"] == "Solve_Succeeded" and default["solve_time_median_s"]
                                      is not None and default["solve_time_median_s"] <= args.target)
         results["maneuvers"][name] = entry
-        del cold
     print(f"planner benchmark: median of {args.repeats} cold solves, default knots, "
           f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
     print_table(rows, ["maneuver", "variant", "status", "iters", "solve [s]", "build [s]", "f-eval share"])

@@ -11,13 +11,12 @@ Usage (from the repository root): python -m bench.bench_symbolic [--out bench/re
 
 from __future__ import annotations
 
-import statistics
 import sys
-import time
 
 import numpy as np
 
-from bench.common import benchmark_point, machine_info, print_table, time_call, timing_parser, write_results
+from bench.common import (benchmark_point, machine_info, median_wall, print_table, time_call, timing_parser,
+                          write_results)
 from deepleng_ctrl import load_vehicle
 from deepleng_ctrl.model.symbolic import SymbolicVehicle
 
@@ -28,11 +27,8 @@ def main(argv=None) -> int:
     args = timing_parser(__doc__, "symbolic").parse_args(argv)
 
     vehicle = load_vehicle()
-    builds = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        sym = SymbolicVehicle(vehicle)
-        builds.append((time.perf_counter() - t0) * 1e3)
+    built = median_wall(lambda: SymbolicVehicle(vehicle), args.repeats)
+    sym = built.result
     x, u, current, rng = benchmark_point(vehicle)
     q, v = x[:9], x[9:]
     a = vehicle.acceleration(q, v, u, current)
@@ -74,7 +70,7 @@ def main(argv=None) -> int:
     rows.append((f"inverse_dynamics.map({KNOTS})", "", f"{t_map['median_us']:.1f}", f"{KNOTS} x Vehicle.acceleration",
                  f"{t_loop['median_us']:.1f}"))
 
-    build = {"median_ms": statistics.median(builds), "min_ms": min(builds), "max_ms": max(builds),
+    build = {"median_ms": built.median * 1e3, "min_ms": built.min * 1e3, "max_ms": built.max * 1e3,
              "repeats": args.repeats}
     results = {"benchmark": "symbolic", "machine": machine_info(), "build_SymbolicVehicle": build, "cases": cases}
     write_results(args.out, results)
