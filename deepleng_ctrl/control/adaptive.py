@@ -17,9 +17,10 @@ the estimated current).  The re-plan keeps
 than ``max_plan_miss`` is solved again on ``retry_margin`` of them (the full limits by
 default) and not adopted if that one misses too, unless it ends clearly closer to the goal
 than the running tracker is predicted to (``best_effort``).  Without a re-plan the
-tracker of the rest of the reference is re-synthesized with a feedforward made consistent with
-the estimated plant (:func:`consistent_feedforward`, per-knot least squares in generalized
-forces).  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
+tracker of the rest of the tracked plan is re-synthesized with a feedforward made consistent
+with the estimated plant (:func:`consistent_feedforward`, per-knot least squares in
+generalized forces), always from the plan itself (the reference or the last adopted re-plan)
+and the model it was planned on, so the feedforward follows the newest estimate.  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
 compute time; ``R > L`` is counted as an overrun), so a run is reproducible for a given
 maneuver, controller, scenario and seed whatever the load.  The switch is bumpless (the
 command's jump is spread over ``blend_time``).  While the filter is unsure of the position,
@@ -40,6 +41,7 @@ import sys
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -60,14 +62,42 @@ _EYE3.setflags(write=False)
 _PRIOR_NEGLIGIBLE = 0.01  # position_shrink: trace(P_pp) below this times prior_std^2 -> no prior
 _SWITCH_DEFAULT = sys.getswitchinterval()
 _SWITCH_BUSY = 5e-4  # s: the GIL hand-over bound while a background job runs
+_busy_jobs = 0  # jobs running in this process (all LatencyWorkers): the interval is process-wide
+_busy_lock = threading.Lock()
+
+
+def _job_started() -> None:
+    """The short switch interval from the first running job on (:class:`LatencyWorker`)."""
+    global _busy_jobs
+    with _busy_lock:
+        _busy_jobs += 1
+        if _busy_jobs == 1:
+            sys.setswitchinterval(_SWITCH_BUSY)
+
+
+def _job_ended() -> None:
+    """The default switch interval once no job runs: a job that ends while another worker's
+    still runs leaves the interval short."""
+    global _busy_jobs
+    with _busy_lock:
+        _busy_jobs -= 1
+        if _busy_jobs == 0:
+            sys.setswitchinterval(_SWITCH_DEFAULT)
 
 
 # ---------------------------------------------------------------------------- helpers
+# the Vehicle.modified keywords an estimate may carry, and those that must be > 0
+_PARAM_KEYS = frozenset({"added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density", "com_shift"})
+_POSITIVE_KEYS = frozenset({"added_mass_scale", "damping_scale", "buoyancy_scale", "fluid_density"})
+
+
 def check_estimate(estimate, nx: int = 17) -> str:
     """Why ``estimate`` cannot be used ("" if it can): the time, state (``nx``,), current
     (3,) and every parameter must be finite, the quaternion unit (to 1e-6 after the
-    estimator's normalization), scale parameters positive.  Runs every control step, so
-    scalar parameters (the filter's) are checked as floats, without numpy round trips."""
+    estimator's normalization); the parameters are ``Vehicle.modified`` keywords (the scales
+    and ``fluid_density`` > 0, ``com_shift`` (3,)); a covariance, if any, is square and
+    matches ``names``.  Runs every control step, so scalar parameters (the filter's) are
+    checked as floats, without numpy round trips."""
     try:
         t = float(estimate.t)
         x = np.asarray(estimate.x, dtype=float)
@@ -84,16 +114,39 @@ def check_estimate(estimate, nx: int = 17) -> str:
         return f"quaternion norm {norm:.9g} is not 1"
     if c.shape != (3,) or not np.isfinite(c).all():
         return "current not 3 finite numbers"
-    for key, val in dict(estimate.params or {}).items():
-        if isinstance(val, float):
-            finite, positive = math.isfinite(val), val > 0.0
-        else:
+    params = estimate.params or {}
+    if not isinstance(params, Mapping):
+        return f"params is a {type(params).__name__}, not a mapping of Vehicle.modified keywords"
+    for key, val in params.items():
+        why = _check_param(key, val)
+        if why:
+            return why
+    cov = estimate.cov
+    if cov is not None:
+        shape = np.shape(cov)
+        if len(shape) != 2 or shape[0] != shape[1] or (estimate.names and len(estimate.names) != shape[0]):
+            return f"covariance of shape {shape} is not square or does not match its {len(estimate.names)} names"
+    return ""
+
+
+def _check_param(key, val) -> str:
+    """Why one estimated parameter cannot be used ("" if it can); :func:`check_estimate`."""
+    if key not in _PARAM_KEYS:
+        return f"parameter {key!r} is not one of {sorted(_PARAM_KEYS)}"
+    if isinstance(val, float):
+        finite, positive, shape = math.isfinite(val), val > 0.0, ()
+    else:
+        try:
             arr = np.asarray(val, dtype=float)
-            finite, positive = bool(np.isfinite(arr).all()), bool((arr > 0.0).all())
-        if not finite:
-            return f"parameter {key} = {val} is not finite"
-        if key.endswith("_scale") and not positive:
-            return f"parameter {key} = {val} must be > 0"
+        except (TypeError, ValueError):
+            return f"parameter {key} = {val!r} is not a number"
+        finite, positive, shape = bool(np.isfinite(arr).all()), bool((arr > 0.0).all()), arr.shape
+    if not finite:
+        return f"parameter {key} = {val} is not finite"
+    if shape != ((3,) if key == "com_shift" else ()):
+        return f"parameter {key} has shape {shape}, not {(3,) if key == 'com_shift' else 'a scalar'}"
+    if key in _POSITIVE_KEYS and not positive:
+        return f"parameter {key} = {val} must be > 0"
     return ""
 
 
@@ -313,11 +366,15 @@ class LatencyWorker:
             except Exception as exc:  # reported in the job record, never swallowed silently
                 return None, f"{type(exc).__name__}: {exc}", time.thread_time() - c0, time.perf_counter() - w0
             finally:
-                sys.setswitchinterval(_SWITCH_DEFAULT)
+                _job_ended()
 
         self._t_request = float(t_request)
-        sys.setswitchinterval(_SWITCH_BUSY)
-        self._future = self._pool.submit(timed)
+        _job_started()
+        try:
+            self._future = self._pool.submit(timed)
+        except BaseException:
+            _job_ended()
+            raise
 
     def poll(self, t: float):
         """The job's result if it is usable at simulated time ``t`` [s] (else None); a job
@@ -398,7 +455,7 @@ class AdaptiveTracker:
     retry_margin : a re-plan that misses by more than ``max_plan_miss`` is solved once more
         with this fraction of the limits (warm-started from the first; both solves are
         charged to the job) and adopted if that one ends within ``max_plan_miss``
-        (``stats["retried_plans"]``); None: no retry.  Default 1.0: a goal that only the
+        (``stats["retried_plans"]``); None: no retry; at least ``replan_margin``.  Default 1.0: a goal that only the
         full authority reaches is flown on the limits rather than missed by construction
         (``docs/control.md``, "Re-plans on the full limits").
     best_effort : when the re-plan and its retry both miss by more than ``max_plan_miss``,
@@ -473,7 +530,10 @@ class AdaptiveTracker:
             check_positive(plan_prior_std, "plan_prior_std", "m", note=" (or None)")
         check_integer(knots, "knots", 3)
         check_integer(replan_max_iter, "replan_max_iter", 1)
-        self.vehicle, self.reference, self.dt = vehicle, traj, float(dt)
+        dt = check_positive(dt, "dt", "s")
+        if tracker is not None and abs(float(getattr(tracker, "dt", dt)) - dt) > 1e-12:
+            raise ValueError(f"tracker.dt = {tracker.dt} differs from dt = {dt}: one control grid for both")
+        self.vehicle, self.reference, self.dt = vehicle, traj, dt
         self.replan, self.knots = bool(replan), int(knots)
         self.replan_period, self.min_remaining = float(replan_period), float(min_remaining)
         self.blend_time, self.final_position_weight = float(blend_time), float(final_position_weight)
@@ -483,8 +543,9 @@ class AdaptiveTracker:
         if not 0.0 < float(replan_margin) <= 1.0:
             raise ValueError(f"replan_margin must be in (0, 1], got {replan_margin}")
         self.replan_margin = float(replan_margin)
-        if retry_margin is not None and not 0.0 < float(retry_margin) <= 1.0:
-            raise ValueError(f"retry_margin must be None or in (0, 1], got {retry_margin}")
+        if retry_margin is not None and not self.replan_margin <= float(retry_margin) <= 1.0:
+            raise ValueError(f"retry_margin must be None or in [replan_margin, 1] = [{self.replan_margin}, 1] "
+                             f"(a retry allows more than the first solve), got {retry_margin}")
         self.retry_margin = None if retry_margin is None else float(retry_margin)
         self.best_effort = bool(best_effort)
         self.plan_prior_std = None if plan_prior_std is None else float(plan_prior_std)
@@ -536,6 +597,10 @@ class AdaptiveTracker:
         self._worker.reset_stats()
         self._u_box, self._limits_changed = None, False
         self._inner, self._tracked = self._base, self.reference
+        # the plan the tracked reference comes from and the model it was planned on:
+        # (trajectory, Vehicle.modified keywords, current); a segment's feedforward is made
+        # consistent with the estimate from it, not from the last segment's inputs
+        self._plan = (self.reference, {}, self._ref_current)
         self._inner.reset()
         self._built_for = ({}, np.zeros(3) if self._ref_current is None else self._ref_current.copy())
         self._estimate = None
@@ -556,7 +621,7 @@ class AdaptiveTracker:
         why = check_estimate(estimate, self.vehicle.nx)
         if why:
             self.stats["rejected_estimates"] += 1
-            self.stats.setdefault("last_rejection", why)
+            self.stats["last_rejection"] = why
             return False
         self._shrink = None if self._prior_dropped else position_shrink(estimate, self.plan_prior_std)
         if self._shrink is not None:
@@ -678,7 +743,7 @@ class AdaptiveTracker:
         self._last_request = t
         snapshot = {"t": t, "x": np.array(estimate.x, dtype=float), "current": np.array(estimate.current, dtype=float),
                     "params": dict(estimate.params or {}), "inner": self._inner, "tracked": self._tracked,
-                    "t_a": self._grid_time(t + self.latency), "u_box": self._u_box}
+                    "plan": self._plan, "t_a": self._grid_time(t + self.latency), "u_box": self._u_box}
         self._limits_changed = False
         self._worker.submit(lambda: self._job(snapshot), t)
 
@@ -692,7 +757,7 @@ class AdaptiveTracker:
                 self.stats[f"{key}s"].append(result[key])
         if result["tracker"] is None:  # no new plan, and the running tracker follows the estimate itself
             return
-        self._inner, self._tracked = result["tracker"], result["reference"]
+        self._inner, self._tracked, self._plan = result["tracker"], result["reference"], result["plan"]
         if self._prior_dropped and result.get("replanned") and result.get("t_request", -math.inf) >= self._conflict_t:
             # a plan made from the (unfused) estimate after the conflict: the prior is tested again.
             # Not a tracker re-synthesized on the old path (a re-plan rejected or not asked for),
@@ -740,12 +805,12 @@ class AdaptiveTracker:
         if new_ref is None and self.live_params:  # nothing to re-synthesize: keep the running tracker
             out["tracker"], out["reference"] = None, snap["tracked"]
             return out
-        if new_ref is None:
-            seg = remaining(snap["tracked"], t_a)
-            if snap["tracked"] is ref:  # the original plan: planned with the nominal model
-                nominal = self._model({})[0]
-                seg = consistent_feedforward(model, seg, current, nominal, self._ref_current)
-            new_ref = seg
+        if new_ref is None:  # the rest of the tracked plan, its feedforward that of the estimated plant
+            plan, plan_params, plan_current = out["plan"] = snap["plan"]
+            new_ref = consistent_feedforward(model, remaining(plan, t_a), current, self._model(plan_params)[0],
+                                             plan_current)
+        else:  # planned on the nominal vehicle with the estimate's factors (_plan_params)
+            out["plan"] = (new_ref, self._plan_params(params), current)
         out["reference"] = new_ref
         out["tracker"] = self._synthesize(model, new_ref, current, params)
         return out

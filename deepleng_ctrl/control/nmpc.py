@@ -292,7 +292,7 @@ class NMPC:
         if fallback == "qp_tracker" and qp_tracker is None:
             from .qp_tracker import QPTracker
             self._qp_tracker = QPTracker(vehicle, traj, dt=dt, horizon=20, tvlqr=tvlqr)
-        self.p = params_vector(vehicle, current, params)
+        self.p = self._p_built = params_vector(vehicle, current, params)  # reset() returns to it
         self.model = _model_for(vehicle, compiled)
         self._fun = self.model.intervals_buffered(self.horizon)
         self._step = BufferedFunction(self.model.step)
@@ -721,8 +721,11 @@ class NMPC:
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
-        """Forget the guess, the warm start, the counters and a box told by
-        :meth:`set_input_limits` (before a new run: it starts with the vehicle's limits)."""
+        """Forget the guess, the warm start, the counters, a box told by
+        :meth:`set_input_limits` and the current and factors set since construction
+        (:meth:`adapt`, :meth:`set_params`): a new run starts with the vehicle's limits and the
+        model this NMPC was built with, whatever the last run estimated."""
+        self.p = self._p_built
         lim = self.vehicle.limits
         self._u_lo, self._u_hi = lim.u_lower.astype(float), lim.u_upper.astype(float)
         self.info: dict = {}

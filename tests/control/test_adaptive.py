@@ -82,7 +82,8 @@ def test_bumpless_transfer_to_a_different_tracker(vehicle, cruise):
     u_prev = ctrl(1.0, x)
     pushed = type(cruise)(cruise.t, cruise.x, cruise.u + np.array([10.0, 0.0, 0.0]))
     other = TVLQR(vehicle, pushed, 0.05)
-    ctrl._adopt({"tracker": other, "reference": pushed, "params": {}, "current": np.zeros(3)})
+    ctrl._adopt({"tracker": other, "reference": pushed, "plan": (pushed, {}, None), "params": {},
+                 "current": np.zeros(3)})
     u = [ctrl(1.05 + 0.05 * k, cruise.state(1.05 + 0.05 * k)) for k in range(12)]
     np.testing.assert_allclose(u[0], u_prev, atol=1e-12)
     assert abs(other(1.05, cruise.state(1.05))[0] - u_prev[0] - 10.0) < 1e-6  # what a raw switch would do
@@ -121,12 +122,88 @@ def test_check_estimate_names_each_bad_parameter(cruise):
     for value in (float("nan"), (1.0, float("inf"), 1.0), np.array([np.nan])):
         assert "damping_scale" in check_estimate(_estimate(0.0, x, damping_scale=value)) and "finite" in \
             check_estimate(_estimate(0.0, x, damping_scale=value))
-    for value in (0.0, -0.5, (1.0, 0.0, 1.0), np.array([1.0, -1.0])):
+    for value in (0.0, -0.5, np.float64(-0.5)):
         assert "must be > 0" in check_estimate(_estimate(0.0, x, added_mass_scale=value))
+    for value in ((1.0, 0.0, 1.0), np.array([1.0, 1.0])):  # Vehicle.modified takes one factor
+        assert "added_mass_scale has shape" in check_estimate(_estimate(0.0, x, added_mass_scale=value))
     assert check_estimate(_estimate(0.0, x, com_shift=(0.0, -0.003, 0.0))) == ""  # not a scale: may be negative
     bad_q = x.copy()
     bad_q[3:7] *= 1.01
     assert "quaternion norm" in check_estimate(_estimate(0.0, bad_q))
+    # what a job or the NMPC would raise on later is refused here, by name
+    assert "fluid_density = -5.0 must be > 0" in check_estimate(_estimate(0.0, x, fluid_density=-5.0))
+    assert "damping_scale = 'a' is not a number" in check_estimate(_estimate(0.0, x, damping_scale="a"))
+    assert "'thrust_scale' is not one of" in check_estimate(_estimate(0.0, x, thrust_scale=1.0))
+    assert "com_shift has shape ()" in check_estimate(_estimate(0.0, x, com_shift=0.003))
+    assert "damping_scale has shape (3,)" in check_estimate(_estimate(0.0, x, damping_scale=(1.0, 1.0, 1.0)))
+    assert "not a mapping" in check_estimate(Estimate(t=0.0, x=x, params=[("damping_scale", 1.0)]))
+    assert "covariance of shape (2, 2)" in check_estimate(Estimate(t=0.0, x=x, cov=np.eye(2),
+                                                                   names=("px", "py", "pz")))
+    assert check_estimate(Estimate(t=0.0, x=x, cov=np.eye(3), names=("px", "py", "pz"))) == ""
+
+
+def test_the_last_rejection_is_the_newest_and_bad_options_are_named(vehicle, cruise):
+    ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False)
+    x = cruise.state(0.0)
+    bad_x = x.copy()
+    bad_x[9] = np.nan
+    assert not ctrl.adapt(_estimate(0.0, bad_x))
+    assert not ctrl.adapt(_estimate(0.05, x, damping_scale=-1.0))
+    assert ctrl.stats["last_rejection"] == "parameter damping_scale = -1.0 must be > 0"
+    tv = TVLQR(vehicle, cruise, 0.1)
+    with pytest.raises(ValueError, match=r"tracker.dt = 0.1 differs from dt = 0.05"):
+        AdaptiveTVLQR(vehicle, cruise, 0.05, tracker=tv, replan=False)
+    for bad in (0.0, -0.05, float("nan")):
+        with pytest.raises(ValueError, match="dt must be a finite number > 0"):
+            AdaptiveTVLQR(vehicle, cruise, bad, tracker=tv, replan=False)
+    with pytest.raises(ValueError, match=r"retry_margin must be None or in \[replan_margin, 1\]"):
+        AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, replan_margin=0.9, retry_margin=0.5)
+
+
+def test_the_switch_interval_is_short_while_any_job_runs():
+    """Two workers' overlapping jobs: the first to end leaves the interval short for the
+    other; the default comes back when none runs."""
+    import sys
+    import threading
+
+    default = sys.getswitchinterval()
+    a, b = LatencyWorker(0.0), LatencyWorker(0.0)
+    go_a, go_b = threading.Event(), threading.Event()
+    a.submit(lambda: go_a.wait(5.0), 0.0)
+    b.submit(lambda: go_b.wait(5.0), 0.0)
+    assert sys.getswitchinterval() < default
+    go_a.set()
+    a.drain()
+    assert sys.getswitchinterval() < default  # b still runs
+    go_b.set()
+    b.drain()
+    assert sys.getswitchinterval() == default
+
+
+def test_without_a_replan_the_feedforward_follows_the_newest_estimate(vehicle, cruise):
+    """Each re-synthesis on the rest of the plan makes its feedforward consistent with the
+    estimated plant from the plan itself: after a second estimate the feedforward is that of
+    the second plant, not the first's (it kept the first's once a segment was adopted)."""
+    ctrl = AdaptiveTVLQR(vehicle, cruise, 0.05, replan=False, latency=0.1)
+
+    def fly(t0, t1, **params):
+        t = t0
+        while t < t1 - 1e-9:
+            ctrl.adapt(_estimate(t, cruise.state(t), **params))
+            ctrl(t, cruise.state(t))
+            t = round(t + 0.05, 10)
+
+    fly(0.0, 1.0, damping_scale=1.3)
+    first = ctrl._tracked.input(3.0).copy()
+    fly(1.0, 2.0, damping_scale=1.6)
+    assert ctrl.stats["adopted"] >= 2
+    t_a = ctrl._tracked.t0
+    from deepleng_ctrl.control.adaptive import quantize_params
+
+    plant = vehicle.modified(**quantize_params({"damping_scale": 1.6}))  # the worker's model grid
+    want = consistent_feedforward(plant, remaining(cruise, t_a), None, vehicle)
+    np.testing.assert_allclose(ctrl._tracked.input(3.0), want.input(3.0), rtol=1e-9, atol=1e-9)
+    assert ctrl._tracked.input(3.0)[0] > first[0] + 5.0  # more drag: more thrust
 
 
 def _assert_same_commands(vehicle, ref, adaptive, plain, *, steps, sigma, seed, atol):
@@ -270,6 +347,13 @@ def test_nmpc_adaptive_with_the_nominal_model_is_the_nmpc(vehicle):
                                     com_shift=(0.001, 0.0, 0.0)))
     np.testing.assert_array_equal(adaptive._inner.p, params_vector(vehicle, (0.05, -0.02, 0.0),
                                                                    {"damping_scale": 1.3, "added_mass_scale": 0.8}))
+    # a new run forgets the last run's estimate (campaign workers reuse controllers): a run
+    # whose first estimate is rejected flies the model it was built with
+    adaptive.reset()
+    np.testing.assert_array_equal(adaptive._inner.p, params_vector(vehicle, None, None))
+    plain.set_params(current=(0.1, 0.0, 0.0))
+    plain.reset()
+    np.testing.assert_array_equal(plain.p, params_vector(vehicle, None, None))
 
 
 def test_nmpc_adaptive_jobs_build_nmpcs_on_the_compiled_nominal_model(vehicle, cruise):
@@ -288,7 +372,8 @@ def test_nmpc_adaptive_jobs_build_nmpcs_on_the_compiled_nominal_model(vehicle, c
     assert AdaptiveNMPC(vehicle, cruise, 0.05, replan=False, knots=25).knots == 25
     base = ctrl._inner
     snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.array([0.05, 0.0, 0.0]),
-            "params": {"damping_scale": 1.3}, "inner": base, "tracked": cruise, "t_a": 2.5, "u_box": None}
+            "params": {"damping_scale": 1.3}, "inner": base, "tracked": cruise, "plan": (cruise, {}, None),
+            "t_a": 2.5, "u_box": None}
     out = ctrl._job(snap)
     assert out["tracker"] is None and out["reference"] is cruise
     ctrl._adopt(out)
@@ -312,7 +397,7 @@ def test_a_replan_that_ends_off_the_goal_is_not_adopted(vehicle, cruise, monkeyp
     reference is re-synthesized on the estimated model instead; one within it is adopted."""
     ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20, max_plan_miss=0.25)
     snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.zeros(3), "params": {"damping_scale": 1.2},
-            "inner": ctrl._inner, "tracked": cruise, "t_a": 2.5, "u_box": None}
+            "inner": ctrl._inner, "tracked": cruise, "plan": (cruise, {}, None), "t_a": 2.5, "u_box": None}
 
     def plan_ending(offset):
         return lambda *a, **k: _plan_ending(cruise, 2.5, offset)
@@ -344,7 +429,7 @@ def test_a_replan_off_the_goal_is_retried_on_the_full_limits(vehicle, cruise, mo
     warm-started from the first plan, and that one is adopted when it ends on the goal;
     without a retry margin it is rejected after the first solve."""
     snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.zeros(3), "params": {"damping_scale": 1.2},
-            "t_a": 2.5, "u_box": None, "tracked": cruise}
+            "t_a": 2.5, "u_box": None, "tracked": cruise, "plan": (cruise, {}, None)}
     calls = []
 
     def replan(model, params, current, snap_, start, *, margin=None, warm=None):
@@ -408,7 +493,7 @@ def test_a_replan_off_the_goal_is_adopted_when_clearly_closer_than_the_running_t
     least max_plan_miss nearer the goal than the running tracker is predicted to (its TVLQR law
     rolled out on the estimated model); else it is rejected, the prediction recorded."""
     snap = {"t": 1.0, "x": cruise.state(1.0), "current": np.zeros(3), "params": {"damping_scale": 1.2},
-            "t_a": 2.5, "u_box": None, "tracked": cruise}
+            "t_a": 2.5, "u_box": None, "tracked": cruise, "plan": (cruise, {}, None)}
 
     def replan(model, params, current, snap_, start, *, margin=None, warm=None):
         return _plan_ending(cruise, 2.5, 0.6 if margin == 1.0 else 1.0)  # the retry is the closer one
@@ -455,7 +540,7 @@ def test_the_running_trackers_predicted_end(vehicle, cruise):
     cruise needs 30 N nominally)."""
     ctrl = AdaptiveQPTracker(vehicle, cruise, 0.05, 20)
     snap = {"t": 2.0, "x": cruise.state(2.0), "current": np.zeros(3), "params": {}, "inner": ctrl._inner,
-            "tracked": cruise, "t_a": 2.0, "u_box": None}
+            "tracked": cruise, "plan": (cruise, {}, None), "t_a": 2.0, "u_box": None}
     start = (cruise.state(2.0), cruise.input(2.0))
     nominal = ctrl._keep_miss(vehicle, None, snap, start)
     assert nominal < 1e-6
@@ -547,7 +632,7 @@ def test_a_replan_starts_inside_its_own_limits(vehicle, cruise):
     keep = np.r_[0:7, 9:15]
     np.testing.assert_allclose(man.x0[keep], x_a[keep], rtol=0, atol=1e-12)
     snap = {"t": 3.0, "x": x_a, "current": np.zeros(3), "params": {}, "inner": ctrl._inner, "tracked": cruise,
-            "t_a": 4.0, "u_box": None}
+            "plan": (cruise, {}, None), "t_a": 4.0, "u_box": None}
     plan = ctrl._replan(vehicle, {}, None, snap, (x_a, cruise.input(4.0)))
     assert plan.t[0] == pytest.approx(4.0) and ctrl._plan_miss(plan) < 0.05
 
@@ -562,7 +647,7 @@ def test_a_replan_keeps_the_tracked_joint_torques_and_does_not_ring(vehicle, cru
     x_a[7], x_a[8] = 0.2, -0.2
     u_a = np.array([35.0, -5.0, 5.0])  # a feedback command pulling the joints back
     snap = {"t": 2.0, "x": x_a, "current": np.zeros(3), "params": {}, "inner": ctrl._inner, "tracked": cruise,
-            "t_a": 3.0, "u_box": None}
+            "plan": (cruise, {}, None), "t_a": 3.0, "u_box": None}
     plan = ctrl._replan(vehicle, {}, None, snap, (x_a, u_a))
     torque = plan.u[1:, 1:]  # after the first knot
     flips = np.abs(np.diff(np.sign(torque), axis=0)).sum(axis=0) / 2
@@ -677,7 +762,8 @@ def test_an_estimate_far_off_its_plan_drops_the_prior_until_a_new_plan(vehicle, 
 
     def adopt(replanned, t_request):
         ctrl._adopt({"params": {}, "current": np.zeros(3), "tracker": TVLQR(vehicle, cruise, 0.05),
-                     "reference": cruise, "replanned": replanned, "t_request": t_request})
+                     "reference": cruise, "plan": (cruise, {}, None), "replanned": replanned,
+                     "t_request": t_request})
 
     adopt(False, t)  # a tracker re-synthesized on the old path
     adopt(True, t - 0.5)  # a re-plan from a snapshot taken (fused) before the conflict
