@@ -172,7 +172,7 @@ def write_results(path, results: dict) -> Path:
 
 
 def print_table(rows, headers) -> None:
-    widths = [max(len(str(h)), *(len(str(r[i])) for r in rows)) for i, h in enumerate(headers)]
+    widths = [max([len(str(h))] + [len(str(r[i])) for r in rows]) for i, h in enumerate(headers)]
     print(" | ".join(str(h).ljust(w) for h, w in zip(headers, widths)))
     print("-|-".join("-" * w for w in widths))
     for r in rows:

@@ -195,3 +195,8 @@ def test_campaign_keeps_each_parts_machine(tmp_path):
     assert doc["sweep"] == {"runs": 5, "machine": old}  # the part not run keeps its own machine
     assert doc["throughput"]["machine"] == new
     assert doc["machine"] == new  # the last invocation's
+
+
+def test_print_table_prints_the_headers_of_an_empty_table(capsys):
+    common.print_table([], ["name", "ms"])
+    assert capsys.readouterr().out.splitlines() == ["name | ms", "-----|---"]
