@@ -47,7 +47,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from scipy.stats import chi2
 
-from ..model.dynamics import integrate_joint_limits, joint_stops
+from ..model.dynamics import acceleration, integrate_joint_limits, joint_stops, rk4_chart
 from ..checks import check_integer, check_positive
 from ..rotations import quat_to_matrix
 from ..trajectory import Trajectory
@@ -277,12 +277,11 @@ def _relative_change(a, b) -> float:
 
 
 def _rk4(model, x, u, dt: float, current):
-    """One RK4 step of ``model.dynamics`` on the chart (the plant's integrator, for predictions)."""
-    k1 = model.dynamics(x, u, current)
-    k2 = model.dynamics(model.integrate(x, 0.5 * dt * k1), u, current)
-    k3 = model.dynamics(model.integrate(x, 0.5 * dt * k2), u, current)
-    k4 = model.dynamics(model.integrate(x, dt * k3), u, current)
-    return model.integrate(x, dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+    """One RK4 step of ``model`` on the chart: the plant's integrator
+    (:func:`~deepleng_ctrl.model.dynamics.rk4_chart`), for predictions."""
+    nq = model.nq
+    q, v = rk4_chart(model.model, x[:nq], x[nq:], dt, lambda qs, vs: acceleration(model, qs, vs, u, current))
+    return np.concatenate([q, v])
 
 
 def _compiled_step_or_none(vehicle):

@@ -85,7 +85,7 @@ from scipy.linalg.lapack import dpotrf, dpotrs
 from scipy.stats import chi2
 
 from ..checks import check_number
-from ..model.dynamics import integrate_joint_limits, joint_stops
+from ..model.dynamics import integrate_joint_limits, joint_stops, rk4_chart
 from ..model.parameters import COM_SHIFT_NAME, PARAMETER_NAMES, ParametricDynamics, modified_kwargs
 from .compiled import N_CORE, N_THETA, CompiledPrediction
 from .estimate import Estimate
@@ -463,21 +463,15 @@ class NavigationFilter:
         return out
 
     def _rk4(self, f1, u, h) -> np.ndarray:
-        model, acc = self.vehicle.model, self.dyn.acceleration
-        cur, th = self.current, self.theta
-        q, v = self.x[:9], self.x[9:]
-        a1 = f1[8:]
-        v2 = v + (0.5 * h) * a1
-        a2 = acc(pin.integrate(model, q, (0.5 * h) * v), v2, u, cur, th)
-        v3 = v + (0.5 * h) * a2
-        a3 = acc(pin.integrate(model, q, (0.5 * h) * v2), v3, u, cur, th)
-        v4 = v + h * a3
-        a4 = acc(pin.integrate(model, q, h * v3), v4, u, cur, th)
+        """The plant's RK4 step (:func:`~deepleng_ctrl.model.dynamics.rk4_chart`) on the filter's
+        model, its first stage ``f1`` (17,) given; the quaternion renormalized."""
+        acc, cur, th = self.dyn.acceleration, self.current, self.theta
+        qn, vn = rk4_chart(self.vehicle.model, self.x[:9], self.x[9:], h, lambda q, v: acc(q, v, u, cur, th),
+                           a1=f1[8:])
         out = np.empty(17)
-        qn = pin.integrate(model, q, (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4))
         out[:9] = qn
         out[3:7] /= math.sqrt(qn[3:7] @ qn[3:7])
-        out[9:] = v + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        out[9:] = vn
         return out
 
     # ------------------------------------------------------------------ measurements

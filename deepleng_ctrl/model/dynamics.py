@@ -40,7 +40,7 @@ from .hydro import hydro_force_derivatives, hydro_force_terms
 from ..rotations import skew
 
 __all__ = ["prepare", "mass_matrix", "acceleration", "linearize", "acceleration_general",
-           "linearize_general", "se3_ad", "enforce_joint_limits", "joint_stops", "clamped_joint_motion",
+           "linearize_general", "rk4_chart", "se3_ad", "enforce_joint_limits", "joint_stops", "clamped_joint_motion",
            "integrate_joint_limits"]
 
 
@@ -91,6 +91,27 @@ def acceleration(vehicle, q: np.ndarray, v: np.ndarray, u: np.ndarray, current=N
     tau, fext = _forces(vehicle, q, v, u, current)
     model, data = vehicle._am
     return pin.aba(model, data, q, v, tau, fext)
+
+
+def rk4_chart(model, q: np.ndarray, v: np.ndarray, h: float, acc, a1=None):
+    """One classical RK4 step of ``(q, v)' = (v, acc(q, v))`` on the chart, ``(q_new, v_new)``.
+
+    ``model`` is the pinocchio model whose ``integrate`` moves the configuration (``q (nq,)``,
+    ``v (nv,)``, body-frame twist for the free flyer); ``acc(q, v) -> (nv,)`` the generalized
+    acceleration with the input and current held over the step; ``a1``, if given, is
+    ``acc(q, v)`` already computed.  The stages are those of the plant, the filter's
+    prediction and the adaptive trackers' roll-outs (one implementation, so they agree to the
+    bit); the pose is 2nd order (no commutator terms, docs/simulation.md)."""
+    a1 = acc(q, v) if a1 is None else a1
+    v2 = v + (0.5 * h) * a1
+    a2 = acc(pin.integrate(model, q, (0.5 * h) * v), v2)
+    v3 = v + (0.5 * h) * a2
+    a3 = acc(pin.integrate(model, q, (0.5 * h) * v2), v3)
+    v4 = v + h * a3
+    a4 = acc(pin.integrate(model, q, h * v3), v4)
+    q_new = pin.integrate(model, q, (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4))
+    v_new = v + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    return q_new, v_new
 
 
 def linearize(vehicle, x: np.ndarray, u: np.ndarray, current=None):

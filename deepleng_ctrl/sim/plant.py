@@ -39,7 +39,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pinocchio as pin
 
 from ..checks import check_positive
 from ..model import dynamics as _dyn
@@ -51,18 +50,10 @@ DEFAULT_STEP = 0.002  # fine integration step [s] (docs/simulation.md)
 
 
 def _rk4(vehicle, model, q, v, u, h, current):
-    """One RK4 step on the chart with the unchecked internals; returns (q, v)."""
+    """One RK4 step on the chart with the unchecked internals (:func:`~deepleng_ctrl.model.dynamics.rk4_chart`);
+    returns (q, v)."""
     acc = _dyn.acceleration
-    a1 = acc(vehicle, q, v, u, current)
-    v2 = v + (0.5 * h) * a1
-    a2 = acc(vehicle, pin.integrate(model, q, (0.5 * h) * v), v2, u, current)
-    v3 = v + (0.5 * h) * a2
-    a3 = acc(vehicle, pin.integrate(model, q, (0.5 * h) * v2), v3, u, current)
-    v4 = v + h * a3
-    a4 = acc(vehicle, pin.integrate(model, q, h * v3), v4, u, current)
-    q_new = pin.integrate(model, q, (h / 6.0) * (v + 2.0 * v2 + 2.0 * v3 + v4))
-    v_new = v + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-    return q_new, v_new
+    return _dyn.rk4_chart(model, q, v, h, lambda qs, vs: acc(vehicle, qs, vs, u, current))
 
 
 def rk4_step(vehicle, x, u, dt: float, current=None) -> np.ndarray:
