@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"comma-separated from {','.join(CONTROLLER_NAMES)} (default: %(default)s)")
     p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
                    help=f"comma-separated from {','.join(SCENARIOS)} (default: %(default)s)")
-    p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default 3)")
+    p.add_argument("--seeds", type=int, default=3, help="Monte-Carlo seeds per random scenario (default %(default)s)")
     p.add_argument("--first-seed", type=int, default=0,
                    help="run seeds FIRST_SEED .. FIRST_SEED + SEEDS - 1 (default 0; seeds >= 1000 are held out "
                         "from tuning)"),
@@ -46,20 +46,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheme", default=DEFAULT_SCHEME,
                    help="transcription scheme to plan with ('maneuver' = each maneuver's own; on failure the "
                         "maneuver's own is tried) (default %(default)s)")
-    p.add_argument("--dt", type=float, default=0.05, help="control period [s] (default 0.05)")
-    p.add_argument("--horizon", type=int, default=20, help="QP tracker horizon in steps (default 20)")
-    p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default 0.002)")
+    p.add_argument("--dt", type=float, default=0.05, help="control period [s] (default %(default)s)")
+    p.add_argument("--horizon", type=int, default=20, help="QP tracker horizon in steps (default %(default)s)")
+    p.add_argument("--step", type=float, default=DEFAULT_STEP, help="fine integration step [s] (default %(default)s)")
     p.add_argument("--settle", type=float, default=0.0, help="simulate this long after the reference ends [s]")
-    p.add_argument("--goal-tolerance", type=float, default=0.5, help="success radius [m] (default 0.5)")
+    p.add_argument("--goal-tolerance", type=float, default=0.5, help="success radius [m] (default %(default)s)")
     p.add_argument("--html", choices=("none", "first", "all"), default="none",
-                   help="self-contained meshcat playback page per run: none (default), first (the first seed) or all "
-                        "(about 1.5 MB each)")
+                   help="self-contained meshcat playback page per run: none, first (the first seed) or all "
+                        "(about 1.5 MB each) (default %(default)s)")
     p.add_argument("--figures", choices=("none", "first", "all"), default="first",
-                   help="per-run figures: none, first (the first seed, default) or all")
+                   help="per-run figures: none, first (the first seed) or all (default %(default)s)")
     p.add_argument("--urdf", default=None, help="vehicle URDF (default: the packaged one)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--keep-logs", choices=("none", "failed", "all"), default="all",
-                   help="which run logs to write to runs/: none, failed (not a success) or all (default)")
+                   help="which run logs to write to runs/: none, failed (not a success) or all (default %(default)s)")
     add_campaign_arguments(p)
 
 

@@ -50,7 +50,9 @@ def run(args) -> int:
 
 def register(subparsers) -> None:
     """Add the ``info`` sub-command to the ``deepleng`` parser."""
-    info = subparsers.add_parser("info", help="print the vehicle's parameters and a passive-drift summary")
+    info = subparsers.add_parser("info", help="print the vehicle's parameters and a passive-drift summary",
+                                 description="Print the vehicle's parameters (masses, added mass, damping, limits) "
+                                             "and simulate it drifting with no thrust from a pitched start.")
     info.add_argument("--urdf", default=None, help="URDF file (default: the packaged deepleng.urdf)")
     info.add_argument("--pitch-deg", type=float, default=10.0, help="initial pitch [deg] (default 10)")
     info.add_argument("--seconds", type=float, default=20.0, help="drift duration [s] (default 20)")

@@ -86,14 +86,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def register(subparsers) -> None:
     """Add a ``reachability`` sub-command to the ``deepleng`` parser."""
     p = subparsers.add_parser("reachability", help="could the missed Monte-Carlo runs have reached the goal?",
-                              description=_APP_DOC)
+                              description=_APP_DOC.split("\n\n")[1].replace("\n", " ").replace("``", ""))
     add_arguments(p)
     p.set_defaults(func=run)
 
 
 def main(argv=None) -> int:
     """Stand-alone entry point (``apps/reachability.py``); returns the exit code."""
-    p = argparse.ArgumentParser(prog="reachability", description=_APP_DOC)
+    p = argparse.ArgumentParser(prog="reachability", description=_APP_DOC,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(p)
     return run_command(run, p.parse_args(argv), "reachability")
 
