@@ -122,6 +122,11 @@ def _load_results(args) -> tuple:
         raise ValueError(f"{res_path} has no 'settings' (the comparison's dt and tolerance)")
     tol = args.tolerance if args.tolerance is not None else results["settings"].get("goal_tolerance", 0.5)
     tol = check_positive(tol, "--tolerance", "m")
+    settle = results["settings"].get("settle", 0.0) or 0.0
+    if settle != 0.0:
+        raise ValueError(f"{res_path}: the comparison ran with --settle {settle} s, so its runs were judged "
+                         f"{settle} s after the reference's end; the oracle plans to the reference's end and "
+                         "would answer another question (not supported)")
     if args.known_from is not None:
         check_positive(args.known_from, "--known-from", "s")
     if args.limit is not None and args.limit < 1:
@@ -172,7 +177,12 @@ def _informed(vehicle, ref: Trajectory, scenario, seed: int, ent: dict, tol: flo
         if path is None or not path.is_file():
             out[ctrl] = {"error": "run log not kept (deepleng compare --keep-logs failed)"}
             continue
-        x_start = Trajectory.load(path).state(ref.t0 + args.known_from)
+        run_log = Trajectory.load(path)
+        if run_log.t[-1] < ref.t0 + args.known_from - 1e-9:  # stopped early: no state there, only extrapolation
+            out[ctrl] = {"error": f"run log ends at {run_log.t[-1] - ref.t0:.3f} s (status "
+                                  f"{run_log.metadata.get('status', '?')}), before --known-from {args.known_from} s"}
+            continue
+        x_start = run_log.state(ref.t0 + args.known_from)
         out[ctrl] = reachable_from(vehicle, ref, scenario, seed, args.known_from, x_start, tolerance=tol,
                                    max_iter=args.max_iter, refine=not args.no_refine,
                                    closed_loop_dt=None if args.no_closed_loop else dt)
@@ -196,7 +206,9 @@ def _print_summary(rows: list, summary: dict, tol: float, all_runs: bool) -> Non
                   for r in rows for c, e in r["tracker_errors"].items() if all_runs or not r["tracker_success"][c]]
     print(format_table(table_rows))
     for man, s in summary.items():
-        print(f"{man}: {s['runs']} runs, {s['reachable']} reachable with perfect knowledge, {s['unreachable']} not; "
+        unsolved = s.get("no_feasible_solve", 0)
+        print(f"{man}: {s['runs']} runs, {s['reachable']} reachable with perfect knowledge, {s['unreachable']} not"
+              + (f", {unsolved} without a feasible solve (no verdict; see each run's status)" if unsolved else "") + "; "
               f"TVLQR on the true model within {tol} m in {s['closed_loop_within_tolerance']}")
         abl = {k[len("within_tolerance_knowing_"):]: v for k, v in s.items()
                if k.startswith("within_tolerance_knowing_")}
@@ -223,7 +235,8 @@ def _resumed_rows(out: Path, source: str, settings: dict) -> list:
         raise ValueError(f"--resume: {out} is not valid JSON ({exc})") from None
     if not isinstance(old, dict) or old.get("format") != RESULTS_FORMAT or not isinstance(old.get("runs"), list):
         raise ValueError(f"--resume: {out} is not a deepleng reachability file")
-    if old.get("source") != source or old.get("settings") != json.loads(json.dumps(settings)):
+    same_source = Path(str(old.get("source"))).resolve() == Path(source).resolve()  # "mc" and "/abs/mc" alike
+    if not same_source or old.get("settings") != json.loads(json.dumps(settings)):
         raise ValueError(f"--resume: {out} was made from another results folder or with other options "
                          f"(source {old.get('source')!r}, settings {old.get('settings')}); use --force to start over")
     return old["runs"]
@@ -241,6 +254,12 @@ def run(args) -> int:
     if not selected:
         print(f"reachability: no {'' if args.all else 'failed '}runs selected in {res_path}; nothing to check"
               + ("" if args.all else " (--all checks every run)"), file=sys.stderr)
+    if args.known_from is not None:  # before any solve: a start after a maneuver's end has nothing to plan
+        for man in sorted({key[0] for key, _ in selected}):
+            duration = (results.get("references", {}).get(man) or {}).get("duration")
+            if duration is not None and args.known_from >= float(duration):
+                raise ValueError(f"--known-from {args.known_from} s is not inside maneuver {man!r} "
+                                 f"(its reference lasts {float(duration):.3f} s)")
     settings = _settings(args, tol)
     rows = _resumed_rows(out, str(folder), settings) if args.resume else []
     done = {run_key(r) for r in rows}

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from ..checks import check_integer, check_number
-from ..sim import DEFAULT_STEP, get_scenario
+from ..sim import DEFAULT_STEP, Scenario, get_scenario
 from ..trajectory import Trajectory
 from .campaign import (Execution, RunSettings, content_hash, enumerate_runs, execute_runs, open_executor,
                        prepare_folder, scenario_seeds, ship, synthesize)
@@ -261,7 +261,8 @@ def build_controller(name: str, vehicle, ref: Trajectory, *, dt: float = 0.05, h
     variants and ``nmpc_adaptive`` (:mod:`deepleng_ctrl.control.adaptive`; built on ``tvlqr``
     when given).
 
-    Raises ImportError if ``mpc`` is requested and :mod:`deepleng_ctrl.control.qp_tracker` is not there.
+    Raises ImportError if a tracker needs a module that cannot be imported (proxsuite for the
+    QP tracker, and through it ``mpc``, ``nmpc`` and the adaptive trackers built on them).
     """
     from ..control.tvlqr import TVLQR, IntegralTVLQR, OpenLoop
 
@@ -454,8 +455,10 @@ def _robustness_figures(summary: list, out: Path, overwrite: bool) -> None:
 # ---------------------------------------------------------------------------- the run
 def _check_comparison(controllers, scenarios, seeds) -> tuple[list, list]:
     """Validated controller names and Scenario objects (ValueError naming the problem; the
-    run settings, ``settle`` among them, are checked by :class:`RunSettings`)."""
-    controllers = list(controllers)
+    run settings, ``settle`` among them, are checked by :class:`RunSettings`).  One name (or
+    one Scenario) given alone is taken as a list of one, not split into characters."""
+    controllers = [controllers] if isinstance(controllers, str) else list(controllers)
+    scenarios = [scenarios] if isinstance(scenarios, (str, Scenario)) else scenarios
     for c in controllers:
         if c not in CONTROLLER_NAMES:
             raise ValueError(f"unknown controller {c!r}; choose from {CONTROLLER_NAMES}")

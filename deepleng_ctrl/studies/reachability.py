@@ -66,7 +66,7 @@ import numpy as np
 
 from ..checks import check_integer, check_positive
 from .compare import reference_plant_limits, text_table, vehicle_with_limits
-from ..planning.maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights
+from ..planning.maneuvers import SCHEMES, Goal, Maneuver, ManeuverLimits, Weights, thrust_limit_at
 from ..sim import SCENARIOS, Scenario, get_scenario
 from ..trajectory import Trajectory
 
@@ -244,11 +244,18 @@ class _Oracle:
 
 
 # ---------------------------------------------------------------------------- diagnostics
-def _limit_usage(traj: Trajectory, limits) -> dict:
+def _limit_usage(traj: Trajectory, limits, thrust_schedule=None) -> dict:
+    """How much of the limits a plan uses; the thrust's at each knot is the limit in force
+    there (``thrust_schedule`` from the plan's start, intersected with ``limits.thrust``)."""
     u, x = traj.u, traj.x
     f_lo, f_hi = float(limits.thrust[0]), float(limits.thrust[1])
-    span_f = f_hi - f_lo
-    on_f = (u[:, 0] >= f_hi - _ON_LIMIT * span_f) | (u[:, 0] <= f_lo + _ON_LIMIT * span_f)
+    lo, hi = np.full(len(u), f_lo), np.full(len(u), f_hi)
+    for k, t in enumerate(traj.t - traj.t0):
+        cap = thrust_limit_at(thrust_schedule, float(t))
+        if cap is not None:
+            lo[k], hi[k] = max(f_lo, -cap), min(f_hi, cap)
+    span_f = hi - lo
+    on_f = (u[:, 0] >= hi - _ON_LIMIT * span_f) | (u[:, 0] <= lo + _ON_LIMIT * span_f)
     span_a = limits.angle_upper - limits.angle_lower
     on_a = ((x[:, 7:9] >= limits.angle_upper - _ON_LIMIT * span_a)
             | (x[:, 7:9] <= limits.angle_lower + _ON_LIMIT * span_a))
@@ -259,6 +266,16 @@ def _limit_usage(traj: Trajectory, limits) -> dict:
             "pitch_angle_on_limit_fraction": float(on_a[:, 1].mean()),
             "rate_on_limit_fraction": float(on_r.any(axis=1).mean()),
             "any_on_limit_fraction": float((on_f | on_a.any(axis=1) | on_r.any(axis=1)).mean())}
+
+
+def _schedule_from(schedule, t_start: float):
+    """A thrust-limit schedule as seen from ``t_start`` [s] after the run's start: the limit in
+    force then from 0 on, the later changes shifted (None for no schedule)."""
+    if schedule is None:
+        return None
+    now = thrust_limit_at(schedule, t_start)
+    later = tuple((t - t_start, f) for t, f in schedule if t > t_start + 1e-9)
+    return (((0.0, now),) if now is not None else ()) + later or None
 
 
 def _validation(plant, traj, limits, current, goal, replay_dt) -> dict:
@@ -365,7 +382,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
         "limits_source": env["limits_source"],
         "ignored": env["ignored"], "attempts": attempts, "build_time": oracle.build_time,
     }
-    ref_usage = _limit_usage(reference, limits)
+    ref_usage = _limit_usage(reference, limits, env["thrust_schedule"])
     open_loop = _open_loop_error(plant, reference, limits, scheme, current, replay_dt)
     causal = _causal(env, reference, goal, scheme, regularization, max_iter, tolerance, refine,
                      closed_loop_dt) if causal else None
@@ -379,7 +396,7 @@ def best_achievable(vehicle, reference: Trajectory, scenario, seed: int, *, tole
                     "current_tolerated": None, "causal": causal, "trajectory": None})
         return out
     traj = best["trajectory"]
-    diag = _limit_usage(traj, limits)
+    diag = _limit_usage(traj, limits, env["thrust_schedule"])
     diag["reference_peak_thrust"] = ref_usage["peak_thrust"]
     diag["open_loop_final_error"] = open_loop
     out.update({"reachable": bool(best["final_error"] <= tolerance), "min_error": best["final_error"],
@@ -430,7 +447,7 @@ def _rest_of_run(env: dict, reference: Trajectory, goal, t_start: float, x_start
 
     rest = remaining(reference, reference.t0 + t_start)
     schedule = env["thrust_schedule"]
-    shifted = None if schedule is None else tuple((max(0.0, t - t_start), f) for t, f in schedule)
+    shifted = _schedule_from(schedule, t_start)
     n = max(3, int(np.count_nonzero(reference.t > reference.t0 + t_start + 1e-9)) + 1)
     oracle = _Oracle(env["plant"], np.asarray(x_start, dtype=float), goal, float(rest.duration), scheme,
                      env["current"], env["limits"], regularization, max_iter, thrust_schedule=shifted)
@@ -739,7 +756,7 @@ def format_table(rows: list) -> str:
             str(r.get("maneuver")), str(r.get("controller", "-")), str(r.get("seed")),
             _f(real.get("added_mass_scale"), ".2f"), _f(real.get("damping_scale"), ".2f"),
             _f(r.get("current_heading_deg"), ".0f"), _f(r.get("tracker_error"), ".3f"),
-            _f(r.get("min_error"), ".3f"), "yes" if r.get("reachable") else "NO", str(r.get("status")),
+            _f(r.get("min_error"), ".3f"), "yes" if r.get("reachable") else "NO" if r.get("min_error") is not None else "?", str(r.get("status")),
             "-" if hg is None else str(hg.get("status")),
             "-" if lim is None else f"{d['peak_thrust']:.1f} / {max(abs(lim[0]), abs(lim[1])):.0f}",
             _f(None if "thrust_on_limit_fraction" not in d else 100 * d["thrust_on_limit_fraction"], ".0f"),
@@ -826,15 +843,19 @@ def select_runs(results: dict, *, all_runs: bool = False, controllers=None, mane
 
 
 def summarize_reachability(rows: list, tolerance: float) -> dict:
-    """Per maneuver: ``runs``, ``reachable``, ``unreachable``, ``closed_loop_within_tolerance``
+    """Per maneuver: ``runs``, ``reachable``, ``unreachable`` (the best feasible plan ends
+    farther than ``tolerance``), ``no_feasible_solve`` (no solve was feasible: no verdict),
+    ``closed_loop_within_tolerance``
     (the true-model TVLQR ended within ``tolerance`` [m]) and, with an ablation,
     ``within_tolerance_knowing_<level>``, from the rows of :func:`best_achievable`."""
     summary: dict = {}
     for r in rows:
-        s = summary.setdefault(r["maneuver"], {"runs": 0, "reachable": 0, "unreachable": 0,
+        s = summary.setdefault(r["maneuver"], {"runs": 0, "reachable": 0, "unreachable": 0, "no_feasible_solve": 0,
                                                "closed_loop_within_tolerance": 0})
         s["runs"] += 1
-        s["reachable" if r["reachable"] else "unreachable"] += 1
+        # a run no solve was feasible for is not a physics verdict (the status says why)
+        s["reachable" if r["reachable"] else "unreachable" if r.get("min_error") is not None
+          else "no_feasible_solve"] += 1
         cl = r.get("closed_loop")
         if cl and cl["status"] == "ok" and cl["final_error_to_goal"] <= tolerance:
             s["closed_loop_within_tolerance"] += 1

@@ -285,3 +285,12 @@ def test_comparison_refuses_duplicate_and_empty_lists_before_writing(vehicle, co
         run_comparison(vehicle, {"wig": smooth_reference(vehicle, 1.5)}, controllers, scenarios, seeds=1, out=out,
                        figures="none", progress=False)
     assert not out.exists()
+
+
+def test_one_controller_or_scenario_name_is_a_list_of_one():
+    from deepleng_ctrl.studies.compare import _check_comparison
+
+    controllers, scenarios = _check_comparison("tvlqr", "nominal", 1)
+    assert controllers == ["tvlqr"] and [s.name for s in scenarios] == ["nominal"]
+    with pytest.raises(ValueError, match="unknown controller 'tvlqr,mpc'"):
+        _check_comparison("tvlqr,mpc", "nominal", 1)

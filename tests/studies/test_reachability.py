@@ -373,3 +373,72 @@ def test_select_runs_names_unknown_names_and_malformed_runs(reference, tmp_path)
         bad = dict(results, runs=[results["runs"][0], broken])
         with pytest.raises(ValueError, match=says):
             select_runs(bad)
+
+
+def test_app_refuses_what_it_would_answer_wrongly_before_any_solve(reference, tmp_path, capsys):
+    """A study with --settle judged its runs after the reference's end; a --known-from at or
+    after a maneuver's end has nothing to plan; a log that stops before --known-from has no
+    state there (it was extrapolated); a resume names the folder either way."""
+    folder = tmp_path / "mc"
+    results = _fake_results(folder, reference)
+    settled = tmp_path / "settled"
+    settled.mkdir()
+    (settled / "results.json").write_text(json.dumps(dict(results, settings=dict(results["settings"], settle=1.0))))
+    assert main([str(settled)]) == 2
+    assert "ran with --settle 1.0 s" in capsys.readouterr().err
+    results["references"]["pole_balancing"]["duration"] = reference.duration
+    (folder / "results.json").write_text(json.dumps(results))
+    args = [str(folder), "--no-refine", "--no-hard-goal", "--no-closed-loop", "--no-thrust-search"]
+    assert main(args + ["--known-from", str(reference.duration + 0.5), "--out", str(tmp_path / "late.json")]) == 2
+    assert "is not inside maneuver 'pole_balancing'" in capsys.readouterr().err
+    assert not (tmp_path / "late.json").exists()
+    short = Trajectory(reference.t[:5], reference.x[:5], reference.u[:5], metadata={"status": "diverged"})
+    short.save(folder / "runs" / "pole_balancing__mpc__combined__s1.npz", overwrite=True)
+    out = tmp_path / "short.json"
+    assert main(args + ["--known-from", str(0.8 * reference.duration), "--out", str(out)]) == 0
+    inf = json.loads(out.read_text())["runs"][0]["informed"]["mpc"]
+    assert "run log ends at" in inf["error"] and "status diverged" in inf["error"]
+    # resumed with the same folder named another way
+    relative = folder.relative_to(tmp_path)
+    import os
+
+    here = os.getcwd()
+    try:
+        os.chdir(tmp_path)
+        assert main([str(relative)] + args[1:] + ["--known-from", str(0.8 * reference.duration), "--out", str(out),
+                                                  "--resume"]) == 0
+    finally:
+        os.chdir(here)
+    assert "1 of 1 runs already checked" in capsys.readouterr().err
+
+
+def test_a_run_without_a_feasible_solve_gets_no_verdict():
+    from deepleng_ctrl.studies.reachability import format_table, summarize_reachability
+
+    rows = [{"maneuver": "m", "reachable": False, "min_error": None, "status": "Invalid_Number_Detected"},
+            {"maneuver": "m", "reachable": False, "min_error": 0.9, "status": "Solve_Succeeded"},
+            {"maneuver": "m", "reachable": True, "min_error": 0.1, "status": "Solve_Succeeded"}]
+    assert summarize_reachability(rows, 0.5)["m"] == {"runs": 3, "reachable": 1, "unreachable": 1,
+                                                      "no_feasible_solve": 1, "closed_loop_within_tolerance": 0}
+    lines = format_table([dict(r, controller="mpc", tracker_error=1.0, seed=0, scenario="s") for r in rows])
+    verdicts = [[c.strip() for c in line.split("|")][8:10] for line in lines.splitlines()[2:]]
+    assert verdicts == [["?", "Invalid_Number_Detected"], ["NO", "Solve_Succeeded"], ["yes", "Solve_Succeeded"]]
+
+
+def test_a_thrust_schedule_seen_from_a_later_start_and_on_the_limit(vehicle):
+    from deepleng_ctrl.studies.reachability import _limit_usage, _schedule_from
+
+    sched = ((2.0, 55.0), (4.0, 45.0))
+    assert _schedule_from(sched, 6.0) == ((0.0, 45.0),)  # two changes before the start (it was refused)
+    assert _schedule_from(sched, 3.0) == ((0.0, 55.0), (1.0, 45.0))
+    assert _schedule_from(sched, 1.0) == ((1.0, 55.0), (3.0, 45.0))
+    assert _schedule_from(None, 3.0) is None
+    t = np.linspace(0.0, 8.0, 41)
+    x = np.zeros((41, 17))
+    x[:, 6] = 1.0
+    u = np.zeros((41, 3))
+    u[:, 0] = 45.0  # on the limit once 45 N is in force, far below the full 70 N
+    limits = vehicle.limits  # +-70 N
+    usage = _limit_usage(Trajectory(t, x, u), limits, sched)
+    assert usage["thrust_on_limit_fraction"] == pytest.approx(np.mean(t >= 4.0 - 1e-9))
+    assert _limit_usage(Trajectory(t, x, u), limits)["thrust_on_limit_fraction"] == 0.0
