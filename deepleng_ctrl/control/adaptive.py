@@ -20,9 +20,11 @@ than the running tracker is predicted to (``best_effort``).  Without a re-plan t
 tracker of the rest of the tracked plan is re-synthesized with a feedforward made consistent
 with the estimated plant (:func:`consistent_feedforward`, per-knot least squares in
 generalized forces), always from the plan itself (the reference or the last adopted re-plan)
-and the model it was planned on, so the feedforward follows the newest estimate.  A job's result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its
-compute time; ``R > L`` is counted as an overrun), so a run is reproducible for a given
-maneuver, controller, scenario and seed whatever the load.  The switch is bumpless (the
+and the model it was planned on, so the feedforward follows the newest estimate.  A job's
+result is usable at ``t_request + max(L, R)`` (``L = latency``, ``R`` its compute time;
+``R > L`` is counted as an overrun), so a run whose jobs keep within ``L`` is reproducible for
+a given maneuver, controller, scenario and seed whatever the load; an overrunning job's
+adoption time, and so the run, depends on the machine's speed.  The switch is bumpless (the
 command's jump is spread over ``blend_time``).  While the filter is unsure of the position,
 the estimated position is fused with the tracked plan's (:func:`position_shrink`, the plan
 prior) for the command and the jobs, unless the estimate contradicts the plan (a chi-square
