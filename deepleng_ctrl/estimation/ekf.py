@@ -494,7 +494,7 @@ class NavigationFilter:
         if meas.kind == "usbl_ping":
             self._clone(meas.t)
             return True
-        return self.update(meas)
+        return self._update(meas)
 
     def _is_current(self, t) -> bool:
         """Whether a reading at time ``t`` can be used now (finite, not older than the filter
@@ -529,9 +529,9 @@ class NavigationFilter:
             if m.t > self.t + 1e-12:
                 self.predict(m.t, u)
             if j == i + 1:
-                self.update(m)
+                self._update(m)
             else:
-                self.update_batch(readings[i:j])
+                self._update_batch(readings[i:j])
             i = j
 
     def _check_reading(self, meas) -> None:
@@ -539,7 +539,8 @@ class NavigationFilter:
         (not a ping: :meth:`process` clones those), the gyro only with the bias state, a value
         and a std of the kind's shapes (:data:`READING_SIZES`; a missing value or std is not
         refused here, it is counted as rejected).  Changes nothing, so it runs before a
-        prediction."""
+        prediction.  Run once per reading, at the public entry points (:meth:`process`,
+        :meth:`process_all`, :meth:`update`, :meth:`update_batch`); what they call trusts it."""
         kind = meas.kind
         if kind not in self._models:
             raise ValueError(f"NavigationFilter: unknown measurement kind {kind!r} (one of "
@@ -551,8 +552,8 @@ class NavigationFilter:
 
     def _residual(self, meas):
         """``(r, H, std, clone index or None)`` of a reading, or None if it is unusable
-        (counted).  ``H`` (m, n_all) may be a cached read-only array: never modify it."""
-        self._check_reading(meas)
+        (counted).  ``H`` (m, n_all) may be a cached read-only array: never modify it.  The
+        reading passed :meth:`_check_reading`."""
         z, std = meas.z, meas.std
         if z is None or std is None:
             self.counters["rejected"] += 1
@@ -580,8 +581,6 @@ class NavigationFilter:
             return None
         if not _usable(z_all, std_all):
             return None
-        for m in readings:
-            self._check_reading(m)
         parts = []
         for fn, m in zip(fns, readings):
             out = fn(m, np.asarray(m.z, dtype=float))
@@ -595,6 +594,11 @@ class NavigationFilter:
         time; returns False if it was rejected or gated (and counts it).  A USBL fix, used,
         gated or rejected, drops its ping's clone (a clone is the fix's only use, and
         ``counters["clones_dropped"]`` counts only pings whose fix never came)."""
+        self._check_reading(meas)
+        return self._update(meas)
+
+    def _update(self, meas) -> bool:
+        """:meth:`update` of a reading that passed :meth:`_check_reading`."""
         res = self._residual(meas)
         if res is None:
             if meas.kind == "usbl":  # e.g. a non-finite fix: its clone has no other use
@@ -616,10 +620,14 @@ class NavigationFilter:
             if m.kind in ("usbl", "usbl_ping"):
                 raise ValueError(f"NavigationFilter.update_batch: a {m.kind!r} reading goes through process(), "
                                  "which keeps its clone")
+        for m in readings:  # a refused one raises before any is used or counted
+            self._check_reading(m)
+        return self._update_batch(readings)
+
+    def _update_batch(self, readings) -> int:
+        """:meth:`update_batch` of readings that passed :meth:`_check_reading` (no USBL)."""
         fast = self._residuals_valid(readings)
-        if fast is None:  # some reading is unusable: check them one by one (and count)
-            for m in readings:  # a refused one raises before any is counted
-                self._check_reading(m)
+        if fast is None:  # some reading is unusable: take them one by one (and count)
             parts, std = [res for res in map(self._residual, readings) if res is not None], None
         else:
             parts, std = fast
