@@ -92,6 +92,13 @@ DEFAULT_TOLERANCE = 0.5  # [m], the comparison's goal tolerance
 ERROR_SCALE = 0.1  # E [m]: the final error enters the cost as (|e| / E)^2
 REGULARIZATION = 1e-3  # rho: weight of the planner's default regularization
 _ON_LIMIT = 0.01  # a knot is "on a limit" within 1 % of the limit's range
+_FEASIBLE_VIOLATION = 1e-6  # a solve IPOPT did not accept still counts below this constraint violation
+
+
+def _feasible(r: dict) -> bool:
+    """Whether a solve's point counts (:meth:`_Oracle.solve`'s dict): IPOPT accepted it, or
+    it is (nearly) feasible anyway (e.g. stopped at the iteration cap)."""
+    return r["success"] or r["constraint_violation"] <= _FEASIBLE_VIOLATION
 
 
 
@@ -508,9 +515,7 @@ def _soft_solves(oracle: _Oracle, reference: Trajectory, current: np.ndarray, n:
         attempts.append({"start": label, "knots": nn, "status": r["status"], "success": r["success"],
                          "iterations": r["iterations"], "final_error": r["final_error"],
                          "solve_time": r["solve_time"], "constraint_violation": r["constraint_violation"]})
-        # a point IPOPT did not accept counts only if it is (nearly) feasible
-        feasible = r["success"] or r["constraint_violation"] <= 1e-6
-        if feasible and (best is None or r["final_error"] < best["final_error"]):
+        if _feasible(r) and (best is None or r["final_error"] < best["final_error"]):
             best = r
 
     attempt("reference", _guess(reference), n)
@@ -563,7 +568,7 @@ def _current_tolerated(oracle: _Oracle, plan: Trajectory, tolerance, top: float 
     def reaches(c, guess):
         cur = c * direction
         r = oracle.solve(_guess(guess), plan.n, current=cur)
-        ok = (r["success"] or r["constraint_violation"] <= 1e-6) and r["final_error"] <= tolerance
+        ok = _feasible(r) and r["final_error"] <= tolerance
         solves.append({"speed": c, "status": r["status"], "final_error": r["final_error"]})
         return ok, r["trajectory"]
 
@@ -599,7 +604,7 @@ def _thrust_needed(oracle: _Oracle, plan: Trajectory, tolerance, steps: int = 7)
         mid = 0.5 * (lo_s + hi_s)
         lim = limits.replace(thrust=(limits.thrust[0] * mid, limits.thrust[1] * mid))
         r = oracle.solve(_guess(best), plan.n, limits=lim, schedule_scale=mid)
-        ok = (r["success"] or r["constraint_violation"] <= 1e-6) and r["final_error"] <= tolerance
+        ok = _feasible(r) and r["final_error"] <= tolerance
         solves.append({"scale": mid, "status": r["status"], "final_error": r["final_error"]})
         if ok:
             hi_s, best = mid, r["trajectory"]
